@@ -1,0 +1,1 @@
+"""The `drivelog` command line: argument parsing, progress display, errors to exit codes."""

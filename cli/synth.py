@@ -1,0 +1,69 @@
+"""`drivelog synth OUT`: a realistic sample drive log, with its profile and ground truth."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from drivelog.errors import DrivelogError
+from drivelog.logs.write import FORMATS
+from drivelog.progress import Progress
+from drivelog.synth.log import SynthConfig
+from pipelines.synth import run_synth
+
+
+def camera_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not WIDTHxHEIGHT, e.g. 1280x720") from None
+    return width, height
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "synth",
+        help="write a synthetic drive log (cameras, CAN, GNSS) with its profile and ground truth",
+        description="Simulate a drive through a Manhattan-like town (turns, straight crossings, "
+        "gentle curves, stops, a lead car) and write it as a log: front/left/right JPEG cameras at "
+        "15 Hz, raw CAN frames at 100 Hz per message encoded with drivelog's DBC, GNSS at 10 Hz. "
+        "Beside OUT it writes STEM.profile.toml (the vehicle profile that reads it), "
+        "STEM.truth.json (per front frame the true route command and manoeuvre; the turn events) "
+        "and drivelog-synth.dbc. The same seed gives the same bytes.",
+    )
+    parser.add_argument(
+        "out", type=Path, metavar="OUT", help="sample.mcap, sample.bag, or a folder"
+    )
+    parser.add_argument(
+        "--format",
+        choices=FORMATS,
+        default=None,
+        help="mcap, ros1 (.bag) or ros2 (bag folder, sqlite3); default: from OUT's suffix",
+    )
+    parser.add_argument("--minutes", type=float, default=2.0, help="drive length (default 2)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--camera-size",
+        type=camera_size,
+        default=(320, 180),
+        metavar="WxH",
+        help="camera image size (default 320x180)",
+    )
+    parser.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    width, height = args.camera_size
+    cfg = SynthConfig(
+        minutes=args.minutes, seed=args.seed, camera_width=width, camera_height=height
+    )
+    if not args.out.name:
+        raise DrivelogError("OUT needs a name")
+    outputs = run_synth(args.out, args.format, cfg, force=args.force, progress=Progress())
+    print(f"log:     {outputs.log}  ({outputs.messages} messages)")
+    print(f"profile: {outputs.profile}")
+    print(f"truth:   {outputs.truth}")
+    print(f"dbc:     {outputs.dbc}")
+    return 0

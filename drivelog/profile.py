@@ -1,0 +1,286 @@
+"""Vehicle profiles: one TOML file that maps a log's layout to the roles drivelog needs.
+
+Every table is a frozen dataclass; its fields are the keys the table accepts, with their types and
+defaults. Unknown keys, missing required keys and wrong types are errors that name the key and the
+table, and list what the table accepts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivelog.errors import ProfileError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+#: The roles a signal can fill; each becomes a column of the frame table.
+SIGNAL_ROLES = ("speed", "steering", "throttle", "brake", "yaw_rate")
+REQUIRED_SIGNALS = ("speed", "steering")
+CAMERA_ROLES = ("front", "left", "right")
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    """How frames are timed and which frames are kept."""
+
+    source: Literal["header", "log"] = "header"  # header stamps where present, else log time
+    camera_tolerance_ms: float = 5.0  # side camera vs front frame (the paper's rig: 5 ms)
+    max_signal_age_ms: float = 50.0  # an older signal value drops the frame (5 periods at 100 Hz)
+    max_gap_s: float = 1.0  # a longer front-camera gap starts a new episode (15 frames at 15 Hz)
+
+
+@dataclass(frozen=True)
+class ImageConfig:
+    """The size and quality of the images the dataset stores."""
+
+    width: int = 320
+    height: int = 180
+    jpeg_quality: int = 90
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Camera topics by role; the front camera is the clock and is required."""
+
+    front: str
+    left: str | None = None
+    right: str | None = None
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The raw CAN topic (`can_msgs/msg/Frame`) and the DBC that describes it."""
+
+    topic: str
+    dbc: str  # relative to the profile file
+
+    def dbc_path(self, profile_path: Path) -> Path:
+        return (profile_path.parent / self.dbc).resolve()
+
+
+@dataclass(frozen=True)
+class SignalConfig:
+    """Where one signal comes from, and how it becomes its unit.
+
+    Either a decoded topic (`topic` and `field`) or CAN (`can_message` and `can_signals`, which
+    `reduce` combines). The value is then `(value * scale + offset) / full_scale`.
+    """
+
+    topic: str | None = None
+    field: str | None = None
+    can_message: str | None = None
+    can_signals: tuple[str, ...] = ()
+    reduce: Literal["sum", "mean"] = "sum"
+    scale: float = 1.0
+    offset: float = 0.0
+    full_scale: float = 1.0  # this value maps to 1 (steering: the lock-to-centre angle)
+    max_age_ms: float | None = None  # overrides clock.max_signal_age_ms for this signal
+
+    @property
+    def from_can(self) -> bool:
+        return self.can_message is not None
+
+    def convert(self, values: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Apply scale, offset and full scale."""
+        return (values * self.scale + self.offset) / self.full_scale
+
+
+@dataclass(frozen=True)
+class PositionConfig:
+    """The position topic: `sensor_msgs/NavSatFix`, `foxglove.LocationFix` or odometry."""
+
+    topic: str
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Vehicle geometry for dead reckoning (bicycle model)."""
+
+    wheelbase_m: float = 2.7
+    steering_ratio: float = 15.0  # steering-wheel angle / road-wheel angle
+    steering_wheel_max_deg: float = 450.0  # steering = 1 at this steering-wheel angle
+
+
+@dataclass(frozen=True)
+class VehicleProfile:
+    """A whole profile, as loaded and checked by `load_profile`."""
+
+    path: Path
+    cameras: CameraConfig
+    signals: Mapping[str, SignalConfig]
+    clock: ClockConfig = field(default_factory=ClockConfig)
+    images: ImageConfig = field(default_factory=ImageConfig)
+    can: CanConfig | None = None
+    position: PositionConfig | None = None
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+
+    def topics(self) -> dict[str, str]:
+        """Every topic the profile reads, mapped to the key that names it."""
+        out = {self.cameras.front: "cameras.front"}
+        for role in CAMERA_ROLES[1:]:
+            topic = getattr(self.cameras, role)
+            if topic:
+                out[topic] = f"cameras.{role}"
+        if self.can is not None:
+            out[self.can.topic] = "can.topic"
+        for name, sig in self.signals.items():
+            if sig.topic:
+                out[sig.topic] = f"signals.{name}.topic"
+        if self.position is not None:
+            out[self.position.topic] = "position.topic"
+        return out
+
+    def check_topics(self, log_topics: Iterable[str], log_name: str) -> None:
+        """Raise a ProfileError naming the first profile topic the log lacks, with the log's."""
+        present = set(log_topics)
+        for topic, key in self.topics().items():
+            if topic not in present:
+                raise ProfileError(
+                    f"{self.path}: {key} = '{topic}' is not in {log_name}; its topics are: "
+                    + (", ".join(sorted(present)) or "(none)")
+                )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The profile as plain data, for the record of an output."""
+        out = dataclasses.asdict(self)
+        out["path"] = str(self.path)
+        return out
+
+
+def _check_type(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _check_type(value, options[0], where)
+    if origin is Literal:
+        allowed = typing.get_args(hint)
+        if value not in allowed:
+            raise ProfileError(
+                f"{where} must be one of {', '.join(map(repr, allowed))}, got {value!r}"
+            )
+        return value
+    if origin is tuple:
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ProfileError(f"{where} must be a list of strings, got {value!r}")
+        return tuple(value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ProfileError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProfileError(f"{where} must be a whole number, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str) or not value:
+            raise ProfileError(f"{where} must be a non-empty string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported field type {hint}")  # a bug in a config dataclass
+
+
+def _build(cls: type[Any], table: Any, where: str, source: Path) -> Any:
+    """Make `cls` from a TOML table, naming the file and key in every error."""
+    if not isinstance(table, dict):
+        raise ProfileError(f"{source}: [{where}] must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise ProfileError(
+            f"{source}: [{where}] unknown key '{unknown[0]}'; allowed: {', '.join(fields)}"
+        )
+    values = {}
+    for name, f in fields.items():
+        if name in table:
+            values[name] = _check_type(table[name], hints[name], f"{source}: {where}.{name}")
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ProfileError(f"{source}: [{where}] missing required key '{name}'")
+    return cls(**values)
+
+
+def _check_signal(name: str, sig: SignalConfig, has_can: bool, source: Path) -> None:
+    where = f"{source}: [signals.{name}]"
+    if sig.from_can == (sig.topic is not None):
+        raise ProfileError(f"{where} needs either topic and field, or can_message and can_signals")
+    if sig.from_can:
+        if not sig.can_signals:
+            raise ProfileError(f"{where} can_message needs can_signals (a list of DBC signals)")
+        if not has_can:
+            raise ProfileError(f"{where} reads CAN but the profile has no [can] table")
+    elif sig.field is None:
+        raise ProfileError(f"{where} topic needs field (a dotted path, e.g. 'data')")
+    if sig.full_scale == 0:
+        raise ProfileError(f"{where} full_scale must not be 0")
+
+
+_SECTIONS = ("clock", "images", "cameras", "can", "signals", "position", "vehicle")
+
+
+def load_profile(path: str | Path) -> VehicleProfile:
+    """Load and check a vehicle profile.
+
+    Raises:
+        ProfileError: the file is missing, not TOML, or a key is unknown, missing or mistyped;
+            the message names the file and the key.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ProfileError(f"{path}: no such profile") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ProfileError(f"{path}: not valid TOML: {err}") from None
+    return profile_from_dict(data, path)
+
+
+def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
+    """Check a profile given as parsed TOML; `path` anchors relative paths and error messages."""
+    unknown = sorted(set(data) - set(_SECTIONS))
+    if unknown:
+        raise ProfileError(f"{path}: unknown table [{unknown[0]}]; allowed: {', '.join(_SECTIONS)}")
+    if "cameras" not in data:
+        raise ProfileError(f"{path}: missing table [cameras] (front is required)")
+    can = _build(CanConfig, data["can"], "can", path) if "can" in data else None
+    signal_tables = data.get("signals", {})
+    if not isinstance(signal_tables, dict):
+        raise ProfileError(f"{path}: [signals] must hold tables such as [signals.speed]")
+    signals: dict[str, SignalConfig] = {}
+    for name, table in signal_tables.items():
+        if name not in SIGNAL_ROLES:
+            raise ProfileError(
+                f"{path}: unknown signal [signals.{name}]; allowed: {', '.join(SIGNAL_ROLES)}"
+            )
+        signals[name] = _build(SignalConfig, table, f"signals.{name}", path)
+        _check_signal(name, signals[name], can is not None, path)
+    for name in REQUIRED_SIGNALS:
+        if name not in signals:
+            raise ProfileError(f"{path}: missing required signal [signals.{name}]")
+    profile = VehicleProfile(
+        path=path,
+        cameras=_build(CameraConfig, data["cameras"], "cameras", path),
+        signals=signals,
+        clock=_build(ClockConfig, data.get("clock", {}), "clock", path),
+        images=_build(ImageConfig, data.get("images", {}), "images", path),
+        can=can,
+        position=_build(PositionConfig, data["position"], "position", path)
+        if "position" in data
+        else None,
+        vehicle=_build(VehicleConfig, data.get("vehicle", {}), "vehicle", path),
+    )
+    images = profile.images
+    if images.width <= 0 or images.height <= 0 or not 1 <= images.jpeg_quality <= 100:
+        raise ProfileError(f"{path}: [images] needs positive width/height and jpeg_quality 1-100")
+    return profile

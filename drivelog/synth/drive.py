@@ -1,0 +1,182 @@
+"""A human-like driver on the route: pure-pursuit steering with weave, speed from curvature,
+stops at some junctions, a lead car to follow and stop behind, starts from standstill.
+
+The vehicle is a kinematic bicycle simulated at 100 Hz, the CAN rate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivelog.synth.route import STRAIGHT, RoutePath
+
+FloatArray = NDArray[np.float64]
+
+CAN_HZ = 100.0
+WHEELBASE_M = 2.7
+STEERING_RATIO = 15.0
+LEAD_LENGTH_M = 4.5
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """The driver's habits."""
+
+    cruise_mps: tuple[float, float] = (7.0, 12.0)  # cruise speed drawn per block
+    lateral_accel_mps2: float = 1.8  # speed limit in curves: sqrt(a / curvature)
+    brake_mps2: float = 1.6  # planned deceleration
+    max_accel_mps2: float = 1.5
+    junction_stop_share: float = 0.25  # share of junctions with a stop
+    stop_dwell_s: tuple[float, float] = (1.5, 4.0)
+    stop_before_centre_m: float = 9.0  # stop line distance before the junction centre
+    lead_share: float = 0.3  # share of the time a lead car is ahead
+    weave_m: float = 0.15  # standard deviation of the lateral weave in the lane
+    weave_tau_s: float = 3.0
+
+
+@dataclass(frozen=True)
+class DriveTrace:
+    """The simulated drive at 100 Hz."""
+
+    t: FloatArray  # seconds from the start
+    x: FloatArray
+    y: FloatArray
+    yaw: FloatArray
+    speed: FloatArray  # m/s
+    accel: FloatArray  # m/s^2
+    yaw_rate: FloatArray  # rad/s
+    steering_wheel_deg: FloatArray  # + left
+    throttle: FloatArray  # 0..1
+    brake: FloatArray  # 0..1
+    s: FloatArray  # distance along the route path (projection of the car)
+    lead_s: FloatArray  # route distance of the lead car's rear, NaN when there is none
+
+
+def _speed_envelope(path: RoutePath, cfg: DriveConfig, rng: np.random.Generator) -> FloatArray:
+    """Speed the driver would like at each path sample, braking in time for every curve."""
+    block = np.floor(path.s / 80.0).astype(np.int64)
+    cruise = rng.uniform(*cfg.cruise_mps, size=block.max() + 1)[block]
+    # Curvature looked at a few metres ahead and behind, as a driver sees the bend coming.
+    k = np.abs(path.curvature)
+    width = max(int(6.0 / path.step_m), 1)
+    k = np.convolve(k, np.ones(2 * width + 1) / (2 * width + 1), mode="same")
+    limit = np.minimum(cruise, np.sqrt(cfg.lateral_accel_mps2 / np.maximum(k, 1e-6)))
+    limit = np.maximum(limit, 2.5)
+    env = limit.copy()
+    step = path.step_m
+    for i in range(len(env) - 2, -1, -1):
+        env[i] = min(env[i], np.sqrt(env[i + 1] ** 2 + 2 * cfg.brake_mps2 * step))
+    return env
+
+
+def simulate_drive(
+    path: RoutePath, duration_s: float, rng: np.random.Generator, cfg: DriveConfig | None = None
+) -> DriveTrace:
+    """Drive `path` for `duration_s` seconds from standstill."""
+    cfg = cfg or DriveConfig()
+    dt = 1.0 / CAN_HZ
+    n = round(duration_s * CAN_HZ)
+    env = _speed_envelope(path, cfg, rng)
+    # Stop lines: before the junction box; a turn's arc already begins about there.
+    stops = [
+        (
+            j.s_start - (cfg.stop_before_centre_m if j.action == STRAIGHT else 1.0),
+            rng.uniform(*cfg.stop_dwell_s),
+        )
+        for j in path.junctions
+        if rng.random() < cfg.junction_stop_share
+    ]
+    out = {name: np.zeros(n) for name in DriveTrace.__dataclass_fields__}
+    x, y, yaw = float(path.x[0]), float(path.y[0]), float(path.heading[0])
+    v = accel = delta = 0.0
+    s_idx = 0
+    weave = 0.0
+    stop_k, dwell = 0, 0.0
+    lead_s, lead_v, lead_until, lead_pause = np.nan, 0.0, 0.0, 0.0
+    next_lead_t = rng.exponential(40.0)
+    search = int(4.0 / path.step_m)
+    last = len(path.s) - 1
+    for k in range(n):
+        t = k * dt
+        # Where the car is on the path: nearest sample in a window ahead of the last one.
+        window = slice(s_idx, min(s_idx + search, last + 1))
+        d2 = (path.x[window] - x) ** 2 + (path.y[window] - y) ** 2
+        s_idx = window.start + int(np.argmin(d2))
+        s = path.s[s_idx]
+        # Steering: pure pursuit to a point ahead, offset by a slow human weave.
+        weave += (
+            -weave / cfg.weave_tau_s * dt
+            + cfg.weave_m * np.sqrt(2 * dt / cfg.weave_tau_s) * rng.normal()
+        )
+        look = 3.0 + 0.6 * v
+        i_t = min(s_idx + int(look / path.step_m), last)
+        h_t = path.heading[i_t]
+        tx = path.x[i_t] - np.sin(h_t) * weave
+        ty = path.y[i_t] + np.cos(h_t) * weave
+        alpha = np.arctan2(ty - y, tx - x) - yaw
+        alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+        want = np.arctan2(2 * WHEELBASE_M * np.sin(alpha), look)
+        delta += np.clip(want - delta, -0.6 * dt, 0.6 * dt) + 0.0004 * rng.normal()
+        delta = float(np.clip(delta, -0.55, 0.55))
+        # Speed: the envelope, the next stop line, and the lead car.
+        target = env[s_idx]
+        if stop_k < len(stops):
+            s_stop, dwell_s = stops[stop_k]
+            gap = s_stop - s
+            target = min(target, np.sqrt(2 * cfg.brake_mps2 * max(gap - 0.3, 0.0)))
+            if gap < 1.0 and v < 0.3:
+                dwell += dt
+                target = 0.0
+                if dwell >= dwell_s:
+                    stop_k, dwell = stop_k + 1, 0.0
+            elif gap < -2.0:  # passed it (e.g. at standstill behind the lead)
+                stop_k, dwell = stop_k + 1, 0.0
+        a_cmd = 1.2 * (target - v)
+        if np.isnan(lead_s) and t >= next_lead_t:
+            lead_s, lead_v = s + 25.0, max(v, 4.0)
+            lead_until = t + rng.uniform(40.0, 90.0)
+        if not np.isnan(lead_s):
+            lead_i = path.index_at(lead_s)
+            lead_target = min(float(env[lead_i]), 7.5)
+            if lead_pause > 0:
+                lead_pause -= dt
+                lead_target = 0.0
+            elif rng.random() < dt / 25.0:  # the pace car stops now and then
+                lead_pause = rng.uniform(2.0, 6.0)
+            lead_v = max(lead_v + float(np.clip(lead_target - lead_v, -3.0, 1.2)) * dt, 0.0)
+            lead_s += lead_v * dt
+            gap = lead_s - s - LEAD_LENGTH_M
+            s_star = 3.0 + v * 1.4 + v * (v - lead_v) / (2 * np.sqrt(1.5 * 2.0))
+            a_idm = cfg.max_accel_mps2 * (
+                1 - (v / max(target, 0.5)) ** 4 - (max(s_star, 0) / max(gap, 0.1)) ** 2
+            )
+            a_cmd = min(a_cmd, a_idm)
+            if (t > lead_until and gap > 35.0) or lead_s > path.s[-1]:
+                lead_s = np.nan
+                next_lead_t = t + rng.exponential(40.0 * (1 - cfg.lead_share) / cfg.lead_share)
+        a_cmd = float(np.clip(a_cmd, -4.0, cfg.max_accel_mps2))
+        accel += (a_cmd - accel) * dt / 0.3
+        v = max(v + accel * dt, 0.0)
+        if v == 0.0:
+            accel = max(accel, 0.0)
+        yaw_rate = v / WHEELBASE_M * np.tan(delta)
+        x += v * np.cos(yaw) * dt
+        y += v * np.sin(yaw) * dt
+        yaw += yaw_rate * dt
+        drag = 0.04 + 0.012 * v
+        out["t"][k] = t
+        out["x"][k], out["y"][k], out["yaw"][k] = x, y, yaw
+        out["speed"][k], out["accel"][k], out["yaw_rate"][k] = v, accel, yaw_rate
+        out["steering_wheel_deg"][k] = np.degrees(delta) * STEERING_RATIO
+        out["throttle"][k] = np.clip((a_cmd + drag * 2.0) / 3.0, 0.0, 1.0) if a_cmd > -0.2 else 0.0
+        out["brake"][k] = np.clip(-a_cmd / 4.0, 0.0, 1.0) if a_cmd < -0.2 or v == 0.0 else 0.0
+        if v == 0.0:
+            out["brake"][k] = max(out["brake"][k], 0.3)
+        out["s"][k] = s
+        out["lead_s"][k] = lead_s
+        if s_idx >= last - search:
+            raise ValueError("the route is too short for the drive; build a longer one")
+    return DriveTrace(**out)

@@ -1,0 +1,168 @@
+"""The ego route: a random walk over the grid's junctions, as a dense right-lane path.
+
+Driving is on the right. At each junction the route goes straight, left or right; a turn is a
+circular arc between the incoming and the outgoing lane lines (right turns tighter than left).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivelog.synth.world import StreetGrid
+
+FloatArray = NDArray[np.float64]
+
+HEADINGS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])  # E, N, W, S
+STRAIGHT, LEFT, RIGHT = 0, 1, 2  # the route command values
+ACTION_PROBABILITIES = (0.5, 0.25, 0.25)
+
+
+@dataclass(frozen=True)
+class Junction:
+    """One junction on the route, with what the route does there and where (path metres)."""
+
+    index: int
+    x: float
+    y: float
+    action: int  # STRAIGHT, LEFT or RIGHT
+    s_start: float  # path distance where the turn arc begins (the junction centre if straight)
+    s_end: float  # path distance where it ends
+    angle_deg: float  # signed heading change: + left, - right, 0 straight
+
+
+@dataclass(frozen=True)
+class RoutePath:
+    """A path sampled every `step_m`: position, heading, curvature and distance."""
+
+    x: FloatArray
+    y: FloatArray
+    heading: FloatArray
+    curvature: FloatArray
+    s: FloatArray
+    junctions: tuple[Junction, ...]
+    step_m: float
+
+    def index_at(self, s: float | FloatArray) -> NDArray[np.int64]:
+        return np.clip(np.rint(np.asarray(s) / self.step_m).astype(np.int64), 0, len(self.s) - 1)
+
+
+def _lane_side(heading: int, half_lane: float) -> float:
+    # The right-hand lane: south of the centre going E, north going W, east going N, west going S.
+    return {0: -half_lane, 1: half_lane, 2: half_lane, 3: -half_lane}[heading]
+
+
+def _lane_points(
+    grid: StreetGrid, jx: float, jy: float, heading: int, a0: float, a1: float, step: float
+) -> FloatArray:
+    """Points of the right lane leaving junction (jx, jy) along `heading`, from along a0 to a1."""
+    along = np.arange(a0, a1, step)
+    d = HEADINGS[heading]
+    half = grid.lane_width_m / 2
+    side = _lane_side(heading, half)
+    if heading in (0, 2):  # along x, on horizontal street j
+        j = round(jy / grid.block_m)
+        xs = jx + d[0] * along
+        bend, _ = grid.bend(0, np.full(xs.shape, j), xs)
+        return np.stack([xs, jy + bend + side], axis=1)
+    i = round(jx / grid.block_m)
+    ys = jy + d[1] * along
+    bend, _ = grid.bend(1, np.full(ys.shape, i), ys)
+    return np.stack([jx + bend + side, ys], axis=1)
+
+
+def _turn_geometry(action: int, half: float, radius: float) -> tuple[float, float]:
+    """Along-distances from the junction centre where a turn arc starts (incoming) and ends."""
+    if action == LEFT:
+        return half - radius, radius - half
+    return -half - radius, half + radius
+
+
+def build_route(
+    grid: StreetGrid,
+    length_m: float,
+    rng: np.random.Generator,
+    step_m: float = 0.25,
+    left_radius_m: float = 10.0,
+    right_radius_m: float = 7.0,
+) -> RoutePath:
+    """A route of at least `length_m`, starting at junction (0, 0) heading east."""
+    half = grid.lane_width_m / 2
+    b = grid.block_m
+    pieces: list[FloatArray] = []
+    junctions: list[Junction] = []
+    heading, jx, jy = 0, 0.0, 0.0
+    start_along = 0.0
+    total = 0.0
+    k = 0
+    while total < length_m:
+        nx, ny = jx + HEADINGS[heading][0] * b, jy + HEADINGS[heading][1] * b
+        action = int(rng.choice(3, p=ACTION_PROBABILITIES))
+        radius = left_radius_m if action == LEFT else right_radius_m
+        entry, exit_along = (
+            (0.0, 0.0) if action == STRAIGHT else _turn_geometry(action, half, radius)
+        )
+        leg = _lane_points(grid, jx, jy, heading, start_along, b + entry, step_m)
+        pieces.append(leg)
+        total += len(leg) * step_m
+        s_start = total
+        new_heading = heading
+        if action != STRAIGHT:
+            new_heading = (heading + (1 if action == LEFT else -1)) % 4
+            arc = _arc_points(nx, ny, heading, action, half, radius, step_m)
+            pieces.append(arc)
+            total += len(arc) * step_m
+        junctions.append(
+            Junction(k, nx, ny, action, s_start, total, {0: 0.0, 1: 90.0, 2: -90.0}[action])
+        )
+        heading, jx, jy, start_along = new_heading, nx, ny, exit_along
+        k += 1
+    points = np.concatenate(pieces)
+    return _resample(points, junctions, step_m)
+
+
+def _arc_points(
+    jx: float, jy: float, heading: int, action: int, half: float, radius: float, step: float
+) -> FloatArray:
+    """A quarter circle from the incoming to the outgoing right lane of junction (jx, jy)."""
+    d = HEADINGS[heading]
+    left = np.array([-d[1], d[0]])
+    sign = 1.0 if action == LEFT else -1.0
+    entry, _ = _turn_geometry(action, half, radius)
+    start = np.array([jx, jy]) + d * entry - left * half
+    centre = start + sign * left * radius
+    n = max(int(np.ceil(radius * np.pi / 2 / step)), 2)
+    theta = np.linspace(0.0, np.pi / 2, n, endpoint=False)
+    # Rotate the centre-to-start vector about the centre, counter-clockwise for a left turn.
+    r0 = start - centre
+    cos, sin = np.cos(sign * theta), np.sin(sign * theta)
+    pts = np.stack([r0[0] * cos - r0[1] * sin, r0[0] * sin + r0[1] * cos], axis=1)
+    return centre + pts
+
+
+def _resample(points: FloatArray, junctions: list[Junction], step: float) -> RoutePath:
+    """Resample to an even arc-length step, keeping junction distances consistent."""
+    seg = np.hypot(*np.diff(points, axis=0).T)
+    raw_s = np.concatenate([[0.0], np.cumsum(seg)])
+    # Junction distances were counted in samples of the input; map them to true arc length.
+    counted = np.arange(len(points)) * step
+    s = np.arange(0.0, raw_s[-1], step)
+    x = np.interp(s, raw_s, points[:, 0])
+    y = np.interp(s, raw_s, points[:, 1])
+    heading = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
+    curvature = np.gradient(heading) / step
+    fixed = tuple(
+        Junction(
+            j.index,
+            j.x,
+            j.y,
+            j.action,
+            float(np.interp(j.s_start, counted, raw_s)),
+            float(np.interp(j.s_end, counted, raw_s)),
+            j.angle_deg,
+        )
+        for j in junctions
+    )
+    return RoutePath(x, y, heading, curvature, s, fixed, step)

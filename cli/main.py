@@ -28,10 +28,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warnings() -> None:
+    """Print the library's warnings (salvaged logs, dropped data) as `warning: ...` lines."""
+    logger = logging.getLogger("drivelog")
+    for handler in [h for h in logger.handlers if getattr(h, "drivelog_cli", False)]:
+        logger.removeHandler(handler)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("warning: %(message)s"))
+    handler.drivelog_cli = True  # type: ignore[attr-defined]
+    logger.addHandler(handler)
+    logger.setLevel(logging.WARNING)
+    logger.propagate = False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(format="warning: %(message)s", level=logging.WARNING, stream=sys.stderr)
+    _show_warnings()
     try:
         code: int = args.run(args)
     except DrivelogError as err:

@@ -51,8 +51,12 @@ class CanFrames:
 
     def select(self, can_id: int) -> CanFrames:
         """The frames of one arbitration id, in their order."""
-        mask = self.can_id == can_id
-        return CanFrames(self.time_ns[mask], self.can_id[mask], self.data[mask])
+        rows = np.flatnonzero(self.can_id == can_id)
+        # Gather whole payloads as one 64-bit word each: far faster than (n, 8) row indexing.
+        words = self.data.view(np.uint64)[:, 0].take(rows)
+        return CanFrames(
+            self.time_ns.take(rows), self.can_id.take(rows), words.view(np.uint8).reshape(-1, 8)
+        )
 
     @classmethod
     def concat(cls, parts: Sequence[CanFrames]) -> CanFrames:

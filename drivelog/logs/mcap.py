@@ -22,6 +22,8 @@ from drivelog.logs.base import LogMessage, TopicInfo, header_stamp_ns
 
 log = logging.getLogger(__name__)
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
 #: What a damaged file raises from inside the mcap library: bad records, bad lengths, bad
 #: compression. Any of them ends the salvage at the damage.
 _DAMAGE_ERRORS: tuple[type[Exception], ...] = (McapError, struct.error, ValueError, EOFError)
@@ -75,12 +77,13 @@ class McapLog:
         self._summary: Summary | None = None
         self._scan: _StreamScan | None = None
         with self._open() as stream:
+            if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                raise LogError(f"{path}: not a readable MCAP file (it does not start as one)")
+            stream.seek(0)
             try:
                 self._summary = _indexed_summary(SeekingReader(stream).get_summary())
-            except _DAMAGE_ERRORS:
+            except _DAMAGE_ERRORS:  # no footer or summary: truncated or still being written
                 self._summary = None
-            except Exception as err:  # an unreadable header: not an MCAP file at all
-                raise LogError(f"{path}: not a readable MCAP file ({err})") from err
 
     def _open(self) -> IO[bytes]:
         """A handle of its own for each pass, so that two iterations never share a position."""
@@ -226,7 +229,6 @@ class _StreamScan:
         self.damage: str | None = None
         times: list[int] = []
         channel_ids: list[int] = []
-        size = path.stat().st_size
         try:
             for record in StreamReader(stream, skip_magic=False).records:
                 if isinstance(record, Schema):
@@ -239,10 +241,11 @@ class _StreamScan:
                     times.append(record.log_time)
                     channel_ids.append(record.channel_id)
         except _DAMAGE_ERRORS as err:
-            lost = max(size - stream.tell(), 0)
+            reason = str(err) or type(err).__name__
+            span = (max(times) - min(times)) / 1e9 if times else 0.0
             self.damage = (
-                f"{path}: damaged or truncated at about byte {stream.tell()} of {size} ({err}); "
-                f"salvaged {len(times)} messages, lost what the last {lost} bytes held"
+                f"{path}: truncated or damaged ({reason}); salvaged {len(times)} messages "
+                f"({span:.1f} s of log), what followed the damage is lost"
             )
         self.log_times = np.asarray(times, dtype=np.int64)
         self.channel_ids = np.asarray(channel_ids, dtype=np.int64)

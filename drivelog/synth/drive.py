@@ -142,8 +142,10 @@ def simulate_drive(
             lead_i = path.index_at(lead_s)
             lead_target = min(float(env[lead_i]), 7.5)
             if lead_pause > 0:
-                lead_pause -= dt
+                # The pace car brakes to a halt, then waits there for the pause.
                 lead_target = 0.0
+                if lead_v < 0.05:
+                    lead_pause -= dt
             elif rng.random() < dt / 25.0:  # the pace car stops now and then
                 lead_pause = rng.uniform(2.0, 6.0)
             lead_v = max(lead_v + float(np.clip(lead_target - lead_v, -3.0, 1.2)) * dt, 0.0)

@@ -382,7 +382,7 @@ can_signals = ["WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEE
 reduce = "mean"
 scale = {1 / 3.6!r}
 
-[signals.steering]           # normalised, + left: 1 at {STEERING_FULL_SCALE_DEG:g} deg of steering wheel
+[signals.steering]           # + left; 1 at {STEERING_FULL_SCALE_DEG:g} deg of steering wheel
 can_message = "STEER_ANGLE_SENSOR"
 can_signals = ["STEER_ANGLE", "STEER_FRACTION"]
 reduce = "sum"

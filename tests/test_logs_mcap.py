@@ -1,0 +1,101 @@
+"""The MCAP reading layer against the 416 conformance files of foxglove/mcap."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from drivelog import LogError, open_log
+from drivelog.logs.mcap import McapLog
+from tests.conftest import SHARED_DATA
+
+CONFORMANCE = SHARED_DATA / "mcap-conformance"
+CASES = sorted(CONFORMANCE.glob("*/*.mcap")) if CONFORMANCE.is_dir() else []
+
+pytestmark = pytest.mark.shared_data
+
+
+def expected_messages(case: Path) -> list[tuple[int, int, int, int, bytes]]:
+    """The .json's Message records, in the order a time-ordered reader yields them."""
+    records = json.loads(case.with_suffix(".json").read_text())["records"]
+    out = []
+    for record in records:
+        if record["type"] != "Message":
+            continue
+        f = dict(record["fields"])
+        out.append(
+            (
+                int(f["channel_id"]),
+                int(f["sequence"]),
+                int(f["log_time"]),
+                int(f["publish_time"]),
+                bytes(int(b) for b in f["data"]),
+            )
+        )
+    return sorted(out, key=lambda m: m[2])  # stable: file order among equal log times
+
+
+def test_every_conformance_file_is_there() -> None:
+    assert len(CASES) == 416
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.stem for c in CASES])
+def test_conformance_file_reads_its_messages_exactly(case: Path) -> None:
+    with McapLog(case) as log:
+        got = [
+            (c.id, m.sequence, m.log_time, m.publish_time, bytes(m.data))
+            for _, c, m in log.records()
+        ]
+        assert log.damage is None
+    assert got == expected_messages(case)
+
+
+def test_messages_come_in_log_time_order_when_the_file_is_not() -> None:
+    case = CONFORMANCE / "TenMessages" / "TenMessages.mcap"
+    records = json.loads(case.with_suffix(".json").read_text())["records"]
+    file_order = [int(dict(r["fields"])["log_time"]) for r in records if r["type"] == "Message"]
+    assert file_order != sorted(file_order)
+    with open_log(case) as log:
+        times = [m.log_time_ns for m in log.messages(decode=False)]
+    assert times == sorted(file_order)
+
+
+def test_topic_filter_keeps_only_those_topics(synth_logs: dict) -> None:
+    with open_log(synth_logs["mcap"].log) as log:
+        topics = {m.topic for m in log.messages(["/gnss/fix"], decode=False)}
+    assert topics == {"/gnss/fix"}
+
+
+def test_truncated_mcap_is_salvaged_up_to_the_damage(synth_logs: dict, tmp_path: Path) -> None:
+    whole = synth_logs["mcap"].log
+    cut = tmp_path / "cut.mcap"
+    data = whole.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    with open_log(whole) as log:
+        total = sum(1 for _ in log.messages(decode=False))
+    with open_log(cut) as log:
+        salvaged = [m.log_time_ns for m in log.messages()]
+        damage = log.damage
+    assert 0 < len(salvaged) < total
+    assert salvaged == sorted(salvaged)
+    assert damage is not None and "truncated" in damage and "salvaged" in damage
+
+
+def test_a_file_that_is_not_mcap_fails_with_one_line(tmp_path: Path) -> None:
+    bogus = tmp_path / "bogus.mcap"
+    bogus.write_bytes(b"this is not an mcap file at all")
+    with pytest.raises(LogError, match="not a readable MCAP file"):
+        open_log(bogus)
+
+
+def test_unknown_encoding_fails_with_the_topic_named(tmp_path: Path) -> None:
+    case = CONFORMANCE / "OneMessage" / "OneMessage.mcap"
+    shutil.copy(case, tmp_path / "one.mcap")
+    with (
+        open_log(tmp_path / "one.mcap") as log,
+        pytest.raises(LogError, match="topic example: cannot decode message encoding 'a'"),
+    ):
+        list(log.messages())

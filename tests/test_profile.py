@@ -1,0 +1,143 @@
+"""Vehicle profiles: the documented example loads; every mistake names its key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from drivelog.errors import ProfileError
+from drivelog.profile import load_profile
+
+EXAMPLE = """
+[clock]
+source = "header"
+camera_tolerance_ms = 5
+max_signal_age_ms = 50
+max_gap_s = 1.0
+
+[images]
+width = 320
+height = 180
+jpeg_quality = 90
+
+[cameras]
+front = "/camera/front/image/compressed"
+left = "/camera/left/image/compressed"
+right = "/camera/right/image/compressed"
+
+[can]
+topic = "/can/rx"
+dbc = "car.dbc"
+
+[signals.speed]
+can_message = "WHEEL_SPEEDS"
+can_signals = ["WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR"]
+reduce = "mean"
+scale = 0.2777778
+
+[signals.steering]
+can_message = "STEER_ANGLE_SENSOR"
+can_signals = ["STEER_ANGLE", "STEER_FRACTION"]
+reduce = "sum"
+full_scale = 450.0
+
+[signals.throttle]
+topic = "/vehicle/throttle"
+field = "data"
+
+[position]
+topic = "/gnss/fix"
+"""
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "car.toml"
+    path.write_text(text)
+    return path
+
+
+def test_the_documented_example_loads(tmp_path: Path) -> None:
+    profile = load_profile(write(tmp_path, EXAMPLE))
+    assert profile.cameras.front == "/camera/front/image/compressed"
+    assert profile.signals["speed"].can_signals[3] == "WHEEL_SPEED_RR"
+    assert profile.signals["steering"].full_scale == 450.0
+    assert profile.signals["throttle"].field == "data"
+    assert profile.can is not None and profile.can.dbc_path(profile.path) == tmp_path / "car.dbc"
+    assert profile.clock.camera_tolerance_ms == 5.0
+    assert profile.images.width == 320
+
+
+def test_defaults_fill_what_is_left_out(tmp_path: Path) -> None:
+    minimal = (
+        '[cameras]\nfront = "/f"\n[signals.speed]\ntopic = "/v"\nfield = "data"\n'
+        '[signals.steering]\ntopic = "/s"\nfield = "data"\n'
+    )
+    profile = load_profile(write(tmp_path, minimal))
+    assert profile.clock.max_gap_s == 1.0 and profile.images.jpeg_quality == 90
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (
+            ("camera_tolerance_ms = 5", "camera_tolerence_ms = 5"),
+            r"\[clock\] unknown key 'camera_tolerence_ms'; allowed: source, camera_tolerance_ms",
+        ),
+        (("width = 320", 'width = "320"'), r"images\.width must be a whole number, got '320'"),
+        (('source = "header"', 'source = "gps"'), r"clock\.source must be one of 'header', 'log'"),
+        (('reduce = "mean"', 'reduce = "max"'), r"signals\.speed\.reduce must be one of"),
+        (
+            ("[signals.throttle]", "[signals.thrust]"),
+            r"unknown signal \[signals\.thrust\]; allowed",
+        ),
+        (("[position]", "[positions]"), r"unknown table \[positions\]; allowed"),
+        (
+            ('front = "/camera/front/image/compressed"\n', ""),
+            r"\[cameras\] missing required key 'front'",
+        ),
+        (('field = "data"', ""), r"\[signals\.throttle\] topic needs field"),
+        (
+            ("full_scale = 450.0", "full_scale = 0"),
+            r"\[signals\.steering\] full_scale must not be 0",
+        ),
+    ],
+)
+def test_mistakes_name_the_key(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
+    with pytest.raises(ProfileError, match=message) as info:
+        load_profile(write(tmp_path, EXAMPLE.replace(*edit)))
+    assert str(tmp_path / "car.toml") in str(info.value)
+
+
+def test_can_signals_without_a_can_table_are_an_error(tmp_path: Path) -> None:
+    text = EXAMPLE.replace('[can]\ntopic = "/can/rx"\ndbc = "car.dbc"\n', "")
+    with pytest.raises(
+        ProfileError, match=r"\[signals\.speed\] reads CAN but the profile has no \[can\]"
+    ):
+        load_profile(write(tmp_path, text))
+
+
+def test_speed_and_steering_are_required(tmp_path: Path) -> None:
+    text = EXAMPLE.replace("[signals.steering]", "[signals.brake]")
+    with pytest.raises(ProfileError, match=r"missing required signal \[signals\.steering\]"):
+        load_profile(write(tmp_path, text))
+
+
+def test_bad_toml_is_one_line(tmp_path: Path) -> None:
+    with pytest.raises(ProfileError, match="not valid TOML"):
+        load_profile(write(tmp_path, "[clock\nsource="))
+
+
+def test_a_missing_profile_is_one_line(tmp_path: Path) -> None:
+    with pytest.raises(ProfileError, match="no such profile"):
+        load_profile(tmp_path / "nope.toml")
+
+
+def test_a_topic_the_log_lacks_is_named_with_the_logs_topics(tmp_path: Path) -> None:
+    profile = load_profile(write(tmp_path, EXAMPLE))
+    with pytest.raises(
+        ProfileError,
+        match=r"cameras\.left = '/camera/left/image/compressed' is not in drive\.mcap; "
+        r"its topics are: /camera/front/image/compressed, /can/rx",
+    ):
+        profile.check_topics(["/camera/front/image/compressed", "/can/rx"], "drive.mcap")

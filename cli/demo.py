@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from cli.info import format_summary
+from drivelog.can import load_dbc
 from drivelog.info import summarize_log
 from drivelog.progress import Progress
 from drivelog.synth.log import SynthConfig
@@ -32,5 +33,5 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"sample log: {outputs.log}\nprofile:    {outputs.profile}\ntruth:      {outputs.truth}\n"
     )
-    print(format_summary(summarize_log(log)))
+    print(format_summary(summarize_log(log, load_dbc(outputs.dbc))))
     return 0

@@ -99,3 +99,39 @@ def test_unknown_encoding_fails_with_the_topic_named(tmp_path: Path) -> None:
         pytest.raises(LogError, match="topic example: cannot decode message encoding 'a'"),
     ):
         list(log.messages())
+
+
+def test_protobuf_foxglove_messages_decode_with_their_timestamp(tmp_path: Path) -> None:
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap_protobuf.writer import Writer
+
+    path = tmp_path / "foxglove.mcap"
+    with path.open("wb") as f, Writer(f) as writer:
+        for k in range(3):
+            image = CompressedImage(format="jpeg", data=bytes([k]), frame_id="front")
+            image.timestamp.seconds, image.timestamp.nanos = 100 + k, 5
+            writer.write_message("/front", image, log_time=(200 + k) * 10**9)
+    with open_log(path) as log:
+        got = list(log.messages())
+    assert [m.msgtype for m in got] == ["foxglove.CompressedImage"] * 3
+    assert [m.header_stamp_ns for m in got] == [(100 + k) * 10**9 + 5 for k in range(3)]
+    assert got[2].message.data == b"\x02"
+
+
+def test_json_messages_decode_to_dicts(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "json.mcap"
+    with path.open("wb") as f:
+        writer = Writer(f)
+        writer.start()
+        schema = writer.register_schema("Speed", "jsonschema", b"{}")
+        channel = writer.register_channel("/speed", "json", schema)
+        for k in range(2):
+            body = {"timestamp": {"sec": 7, "nsec": k}, "data": 1.5 * k}
+            writer.add_message(channel, log_time=k, publish_time=k, data=json.dumps(body).encode())
+        writer.finish()
+    with open_log(path) as log:
+        got = list(log.messages())
+    assert [m.message["data"] for m in got] == [0.0, 1.5]
+    assert [m.header_stamp_ns for m in got] == [7 * 10**9, 7 * 10**9 + 1]

@@ -41,10 +41,27 @@ class LogReader(Protocol):
         """Map each topic to its type and encoding."""
         ...
 
+    @property
+    def indexed(self) -> bool:
+        """Whether a log-time range can be read without reading what comes before it."""
+        ...
+
     def messages(
-        self, topics: Iterable[str] | None = None, *, decode: bool = True
+        self,
+        topics: Iterable[str] | None = None,
+        *,
+        decode: bool = True,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
     ) -> Iterator[LogMessage]:
-        """Yield the messages of `topics` (all when None) in log-time order."""
+        """Yield the messages of `topics` (all when None) in log-time order.
+
+        `start_ns` and `end_ns` bound the log time to [start_ns, end_ns).
+        """
+        ...
+
+    def time_span_ns(self) -> tuple[int, int] | None:
+        """First and last log time of the log's messages; None if it has none."""
         ...
 
     def close(self) -> None:

@@ -116,10 +116,30 @@ class McapLog:
             )
         return out
 
+    @property
+    def indexed(self) -> bool:
+        return self._summary is not None
+
+    def time_span_ns(self) -> tuple[int, int] | None:
+        stats = self._summary.statistics if self._summary is not None else None
+        if stats is not None and stats.message_count:
+            return stats.message_start_time, stats.message_end_time
+        if self._summary is not None:
+            starts = [c.message_start_time for c in self._summary.chunk_indexes]
+            ends = [c.message_end_time for c in self._summary.chunk_indexes]
+            return (min(starts), max(ends)) if starts else None
+        times = self._stream_scan().log_times
+        return (int(times.min()), int(times.max())) if len(times) else None
+
     def messages(
-        self, topics: Iterable[str] | None = None, *, decode: bool = True
+        self,
+        topics: Iterable[str] | None = None,
+        *,
+        decode: bool = True,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
     ) -> Iterator[LogMessage]:
-        for schema, channel, message in self.records(topics):
+        for schema, channel, message in self.records(topics, start_ns, end_ns):
             msgtype = schema.name if schema is not None else ""
             if not decode:
                 yield LogMessage(channel.topic, msgtype, message.log_time, None, message.data)
@@ -130,30 +150,41 @@ class McapLog:
             )
 
     def records(
-        self, topics: Iterable[str] | None = None
+        self,
+        topics: Iterable[str] | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
     ) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Yield the raw MCAP records (schema, channel, message) in log-time order."""
         wanted = None if topics is None else set(topics)
         if self._summary is not None:
-            return self._indexed(wanted)
-        return self._streamed(wanted)
+            return self._indexed(wanted, start_ns, end_ns)
+        return self._streamed(wanted, start_ns, end_ns)
 
-    def _indexed(self, wanted: set[str] | None) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    def _indexed(
+        self, wanted: set[str] | None, start_ns: int | None, end_ns: int | None
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
         try:
             with self._open() as stream:
-                yield from SeekingReader(stream).iter_messages(topics=wanted, log_time_order=True)
+                yield from SeekingReader(stream).iter_messages(
+                    topics=wanted, log_time_order=True, starting_at=start_ns, ending_before=end_ns
+                )
         except _DAMAGE_ERRORS as err:
             self.damage = f"{self.path}: damaged chunk, reading stopped there ({err})"
             log.warning("%s", self.damage)
 
     def _streamed(
-        self, wanted: set[str] | None
+        self, wanted: set[str] | None, start_ns: int | None, end_ns: int | None
     ) -> Iterator[tuple[Schema | None, Channel, Message]]:
         scan = self._stream_scan()
         keep = np.ones(len(scan.log_times), dtype=bool)
         if wanted is not None:
             ids = [cid for cid, ch in scan.channels.items() if ch.topic in wanted]
             keep = np.isin(scan.channel_ids, ids)
+        if start_ns is not None:
+            keep &= scan.log_times >= start_ns
+        if end_ns is not None:
+            keep &= scan.log_times < end_ns
         times = scan.log_times[keep]
         # rank[i]: place of the i-th kept message (file order) in time order (stable on ties).
         rank = np.empty(len(times), dtype=np.int64)

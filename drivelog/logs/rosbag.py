@@ -73,8 +73,22 @@ class RosbagLog:
             out[conn.topic] = TopicInfo(conn.topic, conn.msgtype, encoding)
         return out
 
+    indexed = True  # rosbags reads a time range through the bag's index or database
+
+    def time_span_ns(self) -> tuple[int, int] | None:
+        spans = [(r.start_time, r.end_time) for r in self._readers if r.message_count]
+        if not spans:
+            return None
+        # rosbags reports the end as one past the last message.
+        return min(s for s, _ in spans), max(e for _, e in spans) - 1
+
     def messages(
-        self, topics: Iterable[str] | None = None, *, decode: bool = True
+        self,
+        topics: Iterable[str] | None = None,
+        *,
+        decode: bool = True,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
     ) -> Iterator[LogMessage]:
         if not self._readers:
             raise LogError(f"{self.path}: the log is closed")
@@ -83,7 +97,8 @@ class RosbagLog:
         for reader in self._readers:
             conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
             if conns:
-                streams.append(self._guarded(reader.messages(connections=conns)))
+                stream = reader.messages(connections=conns, start=start_ns, stop=end_ns)
+                streams.append(self._guarded(stream))
         for conn, time_ns, raw in heapq.merge(*streams, key=lambda item: item[1]):
             if not decode:
                 yield LogMessage(conn.topic, conn.msgtype, time_ns, None, bytes(raw))

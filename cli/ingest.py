@@ -1,0 +1,52 @@
+"""`drivelog ingest LOG... --profile P --out DATASET`: synchronised episodes on the front clock."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from drivelog.progress import Progress
+from pipelines.ingest import IngestConfig, run_ingest
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "ingest",
+        help="synchronise logs on the front camera clock into a dataset",
+        description="Read each log with the vehicle profile, associate every front-camera frame "
+        "with the latest value of each signal at or before it (never a later one) and the side "
+        "cameras within the tolerance, drop frames whose sources are missing or too old (counted "
+        "by reason), split episodes at front-camera gaps, store images resized as JPEG, and write "
+        "DATASET (docs/dataset.md). Logs whose fingerprint and profile are unchanged are skipped.",
+    )
+    parser.add_argument(
+        "logs", nargs="+", type=Path, metavar="LOG", help="log files or bag folders"
+    )
+    parser.add_argument("--profile", type=Path, required=True, help="vehicle profile (TOML)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DATASET", help="dataset folder")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes (default: one per core)",
+    )
+    parser.add_argument("--force", action="store_true", help="redo logs that are already ingested")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = IngestConfig(workers=max(args.workers, 1), force=args.force)
+    record = run_ingest(args.logs, args.profile, args.out, cfg, Progress())
+    counts = record["counts"]
+    print(
+        f"{args.out}: {counts['kept_frames']} frames kept of {counts['front_frames']} "
+        f"in {counts['episodes']} episodes from {counts['logs']} logs"
+    )
+    for reason, n in counts["dropped"].items():
+        print(f"  dropped {n:6d}  {reason}")
+    for key, error in record["failed"].items():
+        print(f"drivelog ingest: error: {key}: {error}", file=sys.stderr)
+    return 1 if record["failed"] else 0

@@ -1,0 +1,131 @@
+"""The dataset format: a frame table and camera images as Parquet (fastparquet), with a record.
+
+    DATASET/
+      dataset.json              the record: format, profile, inputs, counts, drops by reason
+      frames.parquet            every kept frame of every log (global episode ids)
+      logs/KEY/record.json      one log's record: its fingerprint, counts and drops
+      logs/KEY/frames.parquet   that log's frames (episode ids local to the log)
+      logs/KEY/images/NNNNN.parquet   its images, one file per ingest unit (about 20 s)
+
+Later stages add their own tables beside frames.parquet, keyed by (episode, frame), and
+`Dataset.frames()` joins them. See docs/dataset.md.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from drivelog import atomic
+from drivelog.errors import DrivelogError
+from drivelog.images import decode_jpeg
+
+FORMAT = "drivelog-dataset"
+FORMAT_VERSION = 1
+RECORD = "dataset.json"
+FRAMES = "frames.parquet"
+LOGS = "logs"
+KEY = ["episode", "frame"]
+
+
+class DatasetError(DrivelogError):
+    """A dataset folder is missing, incomplete or of another format version."""
+
+
+def write_parquet(path: Path, table: pd.DataFrame, *, binary: tuple[str, ...] = ()) -> None:
+    """Write a table atomically with fastparquet; `binary` columns hold bytes (JPEGs)."""
+    import fastparquet
+
+    with atomic.atomic_path(path) as tmp:
+        fastparquet.write(
+            str(tmp),
+            table,
+            compression="UNCOMPRESSED" if binary else "ZSTD",
+            object_encoding={c: "bytes" for c in binary} or "infer",
+            write_index=False,
+            stats=False if binary else "auto",
+        )
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> pd.DataFrame:
+    import fastparquet
+
+    return fastparquet.ParquetFile(str(path)).to_pandas(columns=columns)
+
+
+def image_file(log_key: str, unit: int) -> str:
+    """The image file of one ingest unit, relative to the dataset folder."""
+    return f"{LOGS}/{log_key}/images/{unit:05d}.parquet"
+
+
+class Dataset:
+    """A dataset written by `drivelog ingest`; open one with `open_dataset`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        record_path = path / RECORD
+        if not record_path.is_file():
+            raise DatasetError(f"{path}: not a drivelog dataset (no {RECORD}); run drivelog ingest")
+        record = json.loads(record_path.read_text())
+        if record.get("format") != FORMAT or record.get("format_version") != FORMAT_VERSION:
+            raise DatasetError(
+                f"{path}: dataset format {record.get('format')} v{record.get('format_version')}; "
+                f"this drivelog reads {FORMAT} v{FORMAT_VERSION}: ingest again"
+            )
+        self.record: dict[str, Any] = record
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.record["cameras"])
+
+    @cached_property
+    def _frames(self) -> pd.DataFrame:
+        return read_parquet(self.path / FRAMES)
+
+    def frames(self) -> pd.DataFrame:
+        """The frame table: one row per kept frame, in (episode, frame) order.
+
+        Columns: episode, frame, timestamp_ns, the profile's signals (speed, steering, and
+        throttle, brake, yaw_rate where present), the position (lat, lon, or x, y from odometry)
+        where the profile has one, and log, unit, image_row (where its images are).
+        """
+        return self._frames.copy()
+
+    def _locate(self, episode: int, frame: int) -> tuple[str, int, int]:
+        table = self._frames
+        rows = np.flatnonzero(
+            (table["episode"].to_numpy() == episode) & (table["frame"].to_numpy() == frame)
+        )
+        if len(rows) == 0:
+            raise DatasetError(f"{self.path}: no frame {frame} in episode {episode}")
+        row = table.iloc[int(rows[0])]
+        return str(row["log"]), int(row["unit"]), int(row["image_row"])
+
+    def image_bytes(self, camera: str, episode: int, frame: int) -> bytes:
+        """One stored image as JPEG bytes."""
+        if camera not in self.cameras:
+            raise DatasetError(
+                f"{self.path}: no camera '{camera}'; it has {', '.join(self.cameras)}"
+            )
+        log_key, unit, row = self._locate(episode, frame)
+        table = read_parquet(self.path / image_file(log_key, unit), columns=[camera])
+        return bytes(table[camera].iloc[row])
+
+    def image(self, camera: str, episode: int, frame: int) -> NDArray[np.uint8]:
+        """One stored image, decoded to an RGB array (height, width, 3)."""
+        return decode_jpeg(self.image_bytes(camera, episode, frame))
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    """Open a dataset folder.
+
+    Raises:
+        DatasetError: the folder is not a complete dataset of this format version.
+    """
+    return Dataset(Path(path))

@@ -1,0 +1,151 @@
+"""Camera images: decode any supported message, resize to the stored size, encode as JPEG.
+
+JPEGs are decoded at reduced size when the target allows it (libjpeg's DCT scaling by 1/2, 1/4
+or 1/8, far cheaper than a full decode), and passed through untouched when they already have the
+target size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from drivelog.errors import DrivelogError
+
+
+class ImageError(DrivelogError):
+    """An image message cannot be decoded."""
+
+
+_REDUCED = (
+    (8, cv2.IMREAD_REDUCED_COLOR_8),
+    (4, cv2.IMREAD_REDUCED_COLOR_4),
+    (2, cv2.IMREAD_REDUCED_COLOR_2),
+)
+_SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, without decoding; None if not a JPEG."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in _SOF_MARKERS:
+            height = int.from_bytes(data[i + 5 : i + 7], "big")
+            width = int.from_bytes(data[i + 7 : i + 9], "big")
+            return width, height
+        if marker == 0xD8 or 0xD0 <= marker <= 0xD7 or marker == 0x01:
+            i += 2
+            continue
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
+
+
+def reduction_flag(size: tuple[int, int], target: tuple[int, int]) -> tuple[int, int]:
+    """The largest DCT reduction (factor, imdecode flag) that keeps the image >= the target."""
+    width, height = size
+    for factor, flag in _REDUCED:
+        if -(-width // factor) >= target[0] and -(-height // factor) >= target[1]:
+            return factor, flag
+    return 1, cv2.IMREAD_COLOR
+
+
+_RAW_CONVERSIONS: dict[str, tuple[int, int | None]] = {
+    # encoding: (channels, cv2 conversion to BGR or None)
+    "bgr8": (3, None),
+    "rgb8": (3, cv2.COLOR_RGB2BGR),
+    "bgra8": (4, cv2.COLOR_BGRA2BGR),
+    "rgba8": (4, cv2.COLOR_RGBA2BGR),
+    "mono8": (1, cv2.COLOR_GRAY2BGR),
+    "8UC1": (1, cv2.COLOR_GRAY2BGR),
+    "8UC3": (3, None),
+}
+
+
+def raw_to_bgr(encoding: str, width: int, height: int, step: int, data: Any) -> NDArray[np.uint8]:
+    """A raw image (sensor_msgs/Image, foxglove.RawImage) as a BGR array."""
+    buf = np.frombuffer(bytes(data), dtype=np.uint8)
+    if encoding in ("mono16", "16UC1"):
+        rows = buf[: height * step].reshape(height, step)[:, : width * 2]
+        wide = rows.copy().view("<u2").reshape(height, width)
+        gray = (wide >> 8).astype(np.uint8)
+        return np.asarray(cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
+    if encoding not in _RAW_CONVERSIONS:
+        raise ImageError(
+            f"raw image encoding '{encoding}' is not supported; drivelog reads "
+            + ", ".join([*_RAW_CONVERSIONS, "mono16", "16UC1"])
+        )
+    channels, conversion = _RAW_CONVERSIONS[encoding]
+    if len(buf) < height * step or step < width * channels:
+        raise ImageError(f"raw {encoding} image of {width}x{height} has too few bytes")
+    image = buf[: height * step].reshape(height, step)[:, : width * channels]
+    image = image.reshape(height, width, channels)
+    if conversion is None:
+        return np.ascontiguousarray(image)
+    return np.asarray(cv2.cvtColor(image, conversion), dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class Transcoder:
+    """Turns image messages into JPEGs of one size and quality."""
+
+    width: int
+    height: int
+    quality: int = 90
+    reduced_decoding: bool = True  # off only to measure what it gains
+
+    @property
+    def target(self) -> tuple[int, int]:
+        return self.width, self.height
+
+    def _encode(self, bgr: NDArray[np.uint8]) -> bytes:
+        if (bgr.shape[1], bgr.shape[0]) != self.target:
+            bgr = np.asarray(cv2.resize(bgr, self.target, interpolation=cv2.INTER_AREA))
+        ok, encoded = cv2.imencode(".jpg", bgr, [int(cv2.IMWRITE_JPEG_QUALITY), self.quality])
+        if not ok:
+            raise ImageError("JPEG encoding failed")
+        return bytes(encoded.tobytes())
+
+    def compressed(self, data: bytes) -> bytes:
+        """A JPEG or PNG image, as a JPEG of the target size."""
+        size = jpeg_size(data)
+        if size == self.target:
+            return data
+        flag = cv2.IMREAD_COLOR
+        if size is not None and self.reduced_decoding:
+            _, flag = reduction_flag(size, self.target)
+        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
+        if bgr is None:
+            raise ImageError("the compressed image does not decode (neither JPEG nor PNG?)")
+        return self._encode(np.asarray(bgr, dtype=np.uint8))
+
+    def message(self, message: Any) -> bytes:
+        """Any supported image message: CompressedImage (ROS or Foxglove), Image, RawImage."""
+        if hasattr(message, "encoding") and hasattr(message, "step"):
+            return self._encode(
+                raw_to_bgr(
+                    str(message.encoding),
+                    int(message.width),
+                    int(message.height),
+                    int(message.step),
+                    message.data,
+                )
+            )
+        data = message.data
+        return self.compressed(data if isinstance(data, bytes) else bytes(data))
+
+
+def decode_jpeg(data: bytes) -> NDArray[np.uint8]:
+    """A stored JPEG as an RGB array (height, width, 3)."""
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ImageError("the stored image does not decode")
+    return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)

@@ -1,0 +1,327 @@
+"""Ingest: a log's messages to synchronised frames on the front camera clock, unit by unit.
+
+A log is cut into units of front-camera time (about 20 s each). A unit collects the messages it
+needs, then synchronises its front frames (`drivelog.sync`), drops those with a missing or too-old
+source (counting each by its first reason), transcodes the kept frames' images, and hands them to
+a writer. Peak memory is one unit's messages, whatever the log's length.
+
+Units of a log with a time index are read independently (in parallel, each over its own log-time
+range); a log without one is read once, units finishing as log time passes them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivelog.can import CanFrames, decode_signals, find_message
+from drivelog.errors import DrivelogError
+from drivelog.images import ImageError, Transcoder
+from drivelog.logs import LogMessage, get_field
+from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile
+from drivelog.sync import latest_at_or_before, nearest_within
+
+log = logging.getLogger(__name__)
+
+#: How long after a unit's end (in log time) its messages may still arrive; later ones are
+#: counted as arrived_late.
+LOOKAHEAD_NS = 1_000_000_000
+#: A GNSS fix or pose older than this leaves the frame's position empty (it never drops a frame).
+POSITION_MAX_AGE_NS = 1_000_000_000
+UNIT_NS = 20_000_000_000
+FAR = 2**62
+
+
+class IngestError(DrivelogError):
+    """A log cannot be ingested with this profile."""
+
+
+@dataclass(frozen=True)
+class Unit:
+    """Front frames whose clock time lies in [start_ns, end_ns)."""
+
+    index: int
+    start_ns: int
+    end_ns: int
+
+
+def plan_units(span_ns: tuple[int, int] | None, unit_ns: int = UNIT_NS) -> list[Unit]:
+    """Cut a log's time span into units; the first and last are open-ended."""
+    if span_ns is None:
+        return [Unit(0, -FAR, FAR)]
+    start, end = span_ns
+    count = max(1, math.ceil((end - start + 1) / unit_ns))
+    bounds = [start + k * unit_ns for k in range(count + 1)]
+    bounds[0], bounds[-1] = -FAR, FAR
+    return [Unit(k, bounds[k], bounds[k + 1]) for k in range(count)]
+
+
+@dataclass
+class UnitResult:
+    """What one unit produced: its kept frames (columns) and the counts of the rest."""
+
+    unit: int
+    columns: dict[str, NDArray[Any]]
+    front_frames: int
+    drops: Counter[str] = field(default_factory=Counter)
+    nan_samples: Counter[str] = field(default_factory=Counter)
+
+    @property
+    def kept(self) -> int:
+        return len(self.columns["timestamp_ns"])
+
+
+ImageWriter = Callable[[Unit, NDArray[np.int64], dict[str, list[bytes]]], None]
+
+
+def _position_kind(msgtype: str) -> str:
+    name = msgtype.rsplit("/", 1)[-1].rsplit(".", 1)[-1]
+    if name in ("NavSatFix", "LocationFix"):
+        return "gnss"
+    if name in ("Odometry", "PoseStamped", "PoseWithCovarianceStamped"):
+        return "pose"
+    raise IngestError(
+        f"position topic has type {msgtype}; drivelog reads NavSatFix, LocationFix, Odometry, "
+        "PoseStamped and PoseWithCovarianceStamped"
+    )
+
+
+def _position(kind: str, message: Any) -> tuple[float, float]:
+    if kind == "gnss":
+        status = getattr(getattr(message, "status", None), "status", 0)
+        if isinstance(status, int) and status < 0:  # NavSatStatus.STATUS_NO_FIX
+            return math.nan, math.nan
+        return float(message.latitude), float(message.longitude)
+    pose = message.pose.pose if hasattr(message.pose, "pose") else message.pose
+    return float(pose.position.x), float(pose.position.y)
+
+
+class UnitAssembler:
+    """Collects a log's messages for a sequence of units and finishes each unit in turn."""
+
+    def __init__(
+        self,
+        profile: VehicleProfile,
+        dbc: Any,
+        topic_types: dict[str, str],
+        units: list[Unit],
+        write_images: ImageWriter,
+    ) -> None:
+        self.profile, self.dbc, self.units = profile, dbc, list(units)
+        self.write_images = write_images
+        self.use_header = profile.clock.source == "header"
+        self.cameras = {
+            role: getattr(profile.cameras, role)
+            for role in CAMERA_ROLES
+            if getattr(profile.cameras, role)
+        }
+        self.camera_topic = {topic: role for role, topic in self.cameras.items()}
+        self.topic_signals: dict[str, list[str]] = {}
+        for name, sig in profile.signals.items():
+            if sig.topic:
+                self.topic_signals.setdefault(sig.topic, []).append(name)
+        self.can_ids: set[int] = set()
+        for sig in profile.signals.values():
+            if sig.from_can:
+                self.can_ids.add(find_message(dbc, str(sig.can_message)).frame_id)
+        self.position_kind = (
+            _position_kind(topic_types[profile.position.topic]) if profile.position else None
+        )
+        self.position_columns = ("lat", "lon") if self.position_kind == "gnss" else ("x", "y")
+        images = profile.images
+        self.transcoder = Transcoder(images.width, images.height, images.jpeg_quality)
+        self.tolerance_ns = int(profile.clock.camera_tolerance_ms * 1e6)
+        self.max_age_ns = {
+            name: int(
+                (sig.max_age_ms if sig.max_age_ms is not None else profile.clock.max_signal_age_ms)
+                * 1e6
+            )
+            for name, sig in profile.signals.items()
+        }
+        self.lookback_ns = max([*self.max_age_ns.values(), POSITION_MAX_AGE_NS]) + LOOKAHEAD_NS
+        self._frames: dict[str, list[tuple[int, int, Any]]] = {role: [] for role in self.cameras}
+        self._can: list[tuple[int, int, bytes]] = []
+        self._signals: dict[str, list[tuple[int, float]]] = {n: [] for n in profile.signals}
+        self._position: list[tuple[int, float, float]] = []
+
+    def topics(self) -> list[str]:
+        """The topics the assembler reads."""
+        return list(self.profile.topics())
+
+    def read_range(self, unit: Unit) -> tuple[int | None, int | None]:
+        """The log-time range that holds every message a unit needs."""
+        start = None if unit.start_ns <= -FAR else unit.start_ns - self.lookback_ns
+        end = None if unit.end_ns >= FAR else unit.end_ns + LOOKAHEAD_NS
+        return start, end
+
+    def _time(self, message: LogMessage) -> int:
+        if self.use_header and message.header_stamp_ns is not None:
+            return message.header_stamp_ns
+        return message.log_time_ns
+
+    def add(self, message: LogMessage) -> None:
+        """Route one message to the buffers that need it."""
+        t = self._time(message)
+        topic = message.topic
+        role = self.camera_topic.get(topic)
+        if role is not None:
+            self._frames[role].append((t, message.log_time_ns, message.message))
+        if self.profile.can is not None and topic == self.profile.can.topic:
+            can_id = int(message.message.id)
+            if can_id in self.can_ids:
+                self._can.append((t, can_id, bytes(message.message.data)))
+        for name in self.topic_signals.get(topic, ()):
+            sig = self.profile.signals[name]
+            self._signals[name].append((t, float(get_field(message.message, str(sig.field)))))
+        if self.profile.position is not None and topic == self.profile.position.topic:
+            self._position.append((t, *_position(str(self.position_kind), message.message)))
+
+    def run(self, messages: Iterable[LogMessage]) -> Iterator[UnitResult]:
+        """Feed messages in log-time order; yield each unit's result as soon as it is complete."""
+        pending = list(self.units)
+        for message in messages:
+            self.add(message)
+            while pending and message.log_time_ns >= pending[0].end_ns + LOOKAHEAD_NS:
+                yield self.finish(pending.pop(0))
+        while pending:
+            yield self.finish(pending.pop(0))
+
+    def _signal_series(self) -> dict[str, tuple[NDArray[np.int64], NDArray[np.float64]]]:
+        """Each signal's samples, sorted by time, in its unit."""
+        out: dict[str, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
+        frames = None
+        if self._can:
+            t, ids, data = zip(*self._can, strict=True)
+            frames = CanFrames.from_arrays(t, ids, list(data))
+        for name, sig in self.profile.signals.items():
+            if sig.from_can:
+                times, values = self._can_signal(sig, frames)
+            elif self._signals[name]:
+                times_l, values_l = zip(*self._signals[name], strict=True)
+                times = np.asarray(times_l, np.int64)
+                values = sig.convert(np.asarray(values_l, np.float64))
+            else:
+                times, values = np.zeros(0, np.int64), np.zeros(0)
+            order = np.argsort(times, kind="stable")
+            out[name] = (times[order], values[order])
+        return out
+
+    def _can_signal(
+        self, sig: SignalConfig, frames: CanFrames | None
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        if frames is None:
+            return np.zeros(0, np.int64), np.zeros(0)
+        times, parts = decode_signals(self.dbc, frames, str(sig.can_message), sig.can_signals)
+        stacked = np.stack([parts[s] for s in sig.can_signals])
+        combined = stacked.sum(axis=0) if sig.reduce == "sum" else stacked.mean(axis=0)
+        return times, sig.convert(combined)
+
+    def finish(self, unit: Unit) -> UnitResult:
+        """Synchronise, filter and transcode one unit's front frames; trim the buffers."""
+        front_all = sorted(self._frames["front"], key=lambda f: f[0])
+        front = [f for f in front_all if unit.start_ns <= f[0] < unit.end_ns]
+        # A front frame of an earlier unit that arrived after that unit was finished.
+        late = sum(
+            1 for t, lt, _ in front_all if t < unit.start_ns and lt >= unit.start_ns + LOOKAHEAD_NS
+        )
+        self._check_clock(front)
+        frame_t = np.asarray([f[0] for f in front], dtype=np.int64)
+        result = UnitResult(unit.index, {}, len(front) + late)
+        if late:
+            result.drops["arrived_late"] += late
+        reason = np.full(len(front), "", dtype=object)
+        columns: dict[str, NDArray[Any]] = {"timestamp_ns": frame_t}
+        for name, (times, values) in self._signal_series().items():
+            bad = np.isnan(values)
+            if bad.any():
+                result.nan_samples[name] += int(bad.sum())
+                times, values = times[~bad], values[~bad]
+            idx = latest_at_or_before(times, frame_t)
+            missing = idx < 0
+            age = (
+                frame_t - times[np.maximum(idx, 0)]
+                if len(times)
+                else np.zeros(len(frame_t), np.int64)
+            )
+            stale = ~missing & (age > self.max_age_ns[name])
+            reason[(reason == "") & missing] = f"no_{name}"
+            reason[(reason == "") & stale] = f"stale_{name}"
+            columns[name] = np.where(
+                missing, np.nan, values[np.maximum(idx, 0)] if len(values) else np.nan
+            )
+        side_index: dict[str, NDArray[np.int64]] = {}
+        side_frames: dict[str, list[tuple[int, int, Any]]] = {}
+        for role in self.cameras:
+            if role == "front":
+                continue
+            side_frames[role] = sorted(self._frames[role], key=lambda f: f[0])
+            side_t = np.asarray([f[0] for f in side_frames[role]], dtype=np.int64)
+            side_index[role] = nearest_within(side_t, frame_t, self.tolerance_ns)
+            reason[(reason == "") & (side_index[role] < 0)] = f"no_{role}_within_tolerance"
+        images: dict[str, list[bytes]] = {role: [] for role in self.cameras}
+        for k in np.flatnonzero(reason == ""):
+            try:
+                encoded = {"front": self.transcoder.message(front[k][2])}
+                for role, index in side_index.items():
+                    encoded[role] = self.transcoder.message(side_frames[role][int(index[k])][2])
+            except ImageError:
+                reason[k] = "bad_image"
+                continue
+            for role, jpeg in encoded.items():
+                images[role].append(jpeg)
+        keep = reason == ""
+        for r in reason[~keep]:
+            result.drops[str(r)] += 1
+        columns = {name: col[keep] for name, col in columns.items()}
+        columns.update(self._positions(columns["timestamp_ns"]))
+        result.columns = columns
+        if keep.any():
+            self.write_images(unit, columns["timestamp_ns"], images)
+        self._trim(unit.end_ns)
+        return result
+
+    def _positions(self, frame_t: NDArray[np.int64]) -> dict[str, NDArray[np.float64]]:
+        if self.position_kind is None:
+            return {}
+        fixes = sorted(self._position)
+        times = np.asarray([f[0] for f in fixes], dtype=np.int64)
+        values = np.asarray([f[1:] for f in fixes], dtype=np.float64).reshape(-1, 2)
+        idx = latest_at_or_before(times, frame_t)
+        ok = idx >= 0
+        if len(times):
+            ok &= frame_t - times[np.maximum(idx, 0)] <= POSITION_MAX_AGE_NS
+        out = {}
+        for col, name in enumerate(self.position_columns):
+            picked = (
+                values[np.maximum(idx, 0), col] if len(values) else np.full(len(frame_t), np.nan)
+            )
+            out[name] = np.where(ok, picked, np.nan)
+        return out
+
+    def _check_clock(self, front: list[tuple[int, int, Any]]) -> None:
+        if not self.use_header or not front:
+            return
+        skew = float(np.median([t - lt for t, lt, _ in front]))
+        if abs(skew) > LOOKAHEAD_NS:
+            raise IngestError(
+                f"the front camera's header stamps differ from its log times by "
+                f"{skew / 1e9:.1f} s; "
+                'the sensors use another clock: set [clock] source = "log" in the profile'
+            )
+
+    def _trim(self, boundary_ns: int) -> None:
+        """Forget what no later unit needs: frames before it, samples older than its lookback."""
+        keep_from = boundary_ns - self.lookback_ns
+        for role, frames in self._frames.items():
+            self._frames[role] = [f for f in frames if f[0] >= boundary_ns - self.tolerance_ns]
+        self._can = [f for f in self._can if f[0] >= keep_from]
+        for name, samples in self._signals.items():
+            self._signals[name] = [s for s in samples if s[0] >= keep_from]
+        self._position = [p for p in self._position if p[0] >= keep_from]

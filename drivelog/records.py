@@ -1,0 +1,60 @@
+"""Records of what made an output: fingerprints of inputs and hashes of configuration."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+SAMPLE_BYTES = 1 << 20
+
+
+def _files(path: Path) -> list[Path]:
+    if path.is_dir():
+        return sorted(p for p in path.rglob("*") if p.is_file())
+    return [path]
+
+
+def fingerprint(path: Path) -> dict[str, Any]:
+    """Path, size and a sampled SHA-256 of a file or folder.
+
+    The hash covers each file's name, size, first and last MiB: it changes whenever a log is
+    re-recorded, appended to or truncated, and costs the same for a 1 MB and a 100 GB log. An edit
+    that keeps the size and touches only the middle of a file goes unnoticed (use --force).
+    """
+    digest = hashlib.sha256()
+    total = 0
+    for file in _files(path):
+        size = file.stat().st_size
+        total += size
+        digest.update(
+            f"{file.relative_to(path) if path.is_dir() else file.name}\0{size}\0".encode()
+        )
+        with file.open("rb") as f:
+            digest.update(f.read(SAMPLE_BYTES))
+            if size > SAMPLE_BYTES:
+                f.seek(max(size - SAMPLE_BYTES, SAMPLE_BYTES))
+                digest.update(f.read(SAMPLE_BYTES))
+    return {"path": str(path.resolve()), "size": total, "sha256": digest.hexdigest()}
+
+
+def config_hash(data: Any) -> str:
+    """SHA-256 of JSON-serialisable configuration, keys sorted."""
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def files_hash(paths: list[Path]) -> str:
+    """SHA-256 over the whole contents of small files (a profile and its DBC)."""
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def read_json(path: Path) -> Any:
+    """A JSON record, or None if missing or unreadable (a record is then rebuilt)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None

@@ -1,0 +1,360 @@
+"""`drivelog ingest`: logs to a dataset of synchronised frames, in parallel, resumable.
+
+Each log is cut into units (`drivelog.ingest`); units run across worker processes and write
+their own image files; when all units of a log are done its frame table and record are written.
+A log whose record matches its fingerprint and the profile is skipped on a re-run. The dataset's
+frame table and record are rebuilt from the logs' at the end. Every file is written atomically,
+so a run killed halfway and started again finishes with no duplicate and no half-written file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from drivelog import __version__, atomic
+from drivelog.can import load_dbc
+from drivelog.dataset import (
+    FORMAT,
+    FORMAT_VERSION,
+    FRAMES,
+    LOGS,
+    RECORD,
+    image_file,
+    read_parquet,
+    write_parquet,
+)
+from drivelog.errors import DrivelogError
+from drivelog.ingest import UNIT_NS, Unit, UnitAssembler, UnitResult, plan_units
+from drivelog.logs import open_log
+from drivelog.profile import VehicleProfile, load_profile
+from drivelog.progress import Progress
+from drivelog.records import config_hash, files_hash, fingerprint, read_json
+from drivelog.sync import split_episodes
+
+LOG_RECORD = "record.json"
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """How `drivelog ingest` runs."""
+
+    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    unit_s: float = UNIT_NS / 1e9  # front-camera seconds per unit of work
+    force: bool = False  # redo every log, even those whose record matches
+
+
+@dataclass(frozen=True)
+class _Task:
+    log: str
+    profile: str
+    out: str
+    key: str
+    units: tuple[Unit, ...]
+    ranged: bool  # read only each unit's own log-time range
+
+
+@dataclass
+class _TaskResult:
+    key: str
+    results: list[UnitResult]
+    damage: str | None = None
+    error: str | None = None
+
+
+def log_key(path: Path) -> str:
+    """A stable folder name for a log: its name and a hash of its absolute path."""
+    digest = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]
+    stem = path.name[: -len(path.suffix)] if path.suffix else path.name
+    return f"{stem}-{digest}"
+
+
+_PROFILES: dict[str, tuple[VehicleProfile, Any]] = {}
+
+
+def _profile_and_dbc(path: str) -> tuple[VehicleProfile, Any]:
+    """Load a profile (and its DBC) once per process."""
+    if path not in _PROFILES:
+        profile = load_profile(path)
+        dbc = load_dbc(profile.can.dbc_path(profile.path)) if profile.can else None
+        _PROFILES[path] = (profile, dbc)
+    return _PROFILES[path]
+
+
+def _run_task(task: _Task) -> _TaskResult:
+    """Ingest some units of one log (in a worker process)."""
+    try:
+        profile, dbc = _profile_and_dbc(task.profile)
+        out = Path(task.out)
+
+        def write_images(unit: Unit, stamps: np.ndarray, images: dict[str, list[bytes]]) -> None:
+            table = pd.DataFrame({"timestamp_ns": stamps, **images})
+            write_parquet(out / image_file(task.key, unit.index), table, binary=tuple(images))
+
+        with open_log(task.log) as log:
+            types = {t: info.msgtype for t, info in log.topics().items()}
+            assembler = UnitAssembler(profile, dbc, types, list(task.units), write_images)
+            if task.ranged:
+                start, end = assembler.read_range(task.units[0])
+                messages = log.messages(assembler.topics(), start_ns=start, end_ns=end)
+            else:
+                messages = log.messages(assembler.topics())
+            results = list(assembler.run(messages))
+            return _TaskResult(task.key, results, damage=log.damage)
+    except DrivelogError as err:
+        return _TaskResult(task.key, [], error=str(err))
+
+
+def _worker_init() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one process per core already
+
+
+def _clean_partial_files(out: Path) -> None:
+    """Remove what a killed run left: hidden temporary files and folders."""
+    for path in sorted(out.rglob(".*"), reverse=True):
+        if ".partial-" in path.name or ".old-" in path.name:
+            atomic.remove(path)
+
+
+@dataclass
+class _LogPlan:
+    path: Path
+    key: str
+    fingerprint: dict[str, Any]
+    units: list[Unit]
+    ranged: bool  # the log has a time index: each unit reads only its own range
+    results: list[UnitResult] = field(default_factory=list)
+    damage: str | None = None
+    error: str | None = None
+    tasks_left: int = 0
+
+
+def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """A log's frame table (episodes split at gaps) and its record, from its units' results."""
+    results = sorted(plan.results, key=lambda r: r.unit)
+    parts = []
+    for r in results:
+        if r.kept:
+            part = pd.DataFrame(r.columns)
+            part["unit"] = np.int32(r.unit)
+            part["image_row"] = np.arange(r.kept, dtype=np.int32)
+            parts.append(part)
+    frames = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({"timestamp_ns": []})
+    episode, frame = split_episodes(frames["timestamp_ns"].to_numpy(np.int64), max_gap_ns)
+    frames.insert(0, "log_episode", episode.astype(np.int32))
+    frames.insert(1, "frame", frame.astype(np.int32))
+    drops: Counter[str] = Counter()
+    nans: Counter[str] = Counter()
+    for r in results:
+        drops.update(r.drops)
+        nans.update(r.nan_samples)
+    record = {
+        "log": str(plan.path),
+        "key": plan.key,
+        "fingerprint": plan.fingerprint,
+        "front_frames": sum(r.front_frames for r in results),
+        "kept_frames": len(frames),
+        "episodes": int(episode.max() + 1) if len(episode) else 0,
+        "dropped": dict(sorted(drops.items())),
+        "nan_samples": dict(sorted(nans.items())),
+        "units": len(results),
+        "damage": plan.damage,
+    }
+    return frames, record
+
+
+class _IngestProgress:
+    """Per log and overall: frames, frames/s and time left, from finished units."""
+
+    def __init__(self, progress: Progress | None, plans: list[_LogPlan]) -> None:
+        self.progress, self.plans = progress, plans
+        self.t0 = time.monotonic()
+        self.last = 0.0
+
+    def update(self, plan: _LogPlan, final: bool = False) -> None:
+        if self.progress is None:
+            return
+        now = time.monotonic()
+        if not final and now - self.last < self.progress.interval_s:
+            return
+        self.last = now
+        elapsed = max(now - self.t0, 1e-9)
+        done_units = sum(len(p.results) for p in self.plans)
+        all_units = sum(len(p.units) for p in self.plans)
+        frames = sum(r.front_frames for p in self.plans for r in p.results)
+        log_frames = sum(r.front_frames for r in plan.results)
+        left = elapsed * (all_units - done_units) / max(done_units, 1)
+        print(
+            f"{plan.path.name}: {log_frames} frames, {len(plan.results)}/{len(plan.units)} units"
+            f" | all logs: {frames} frames, {frames / elapsed:.0f} frames/s, "
+            f"{done_units}/{all_units} units, {left:.0f} s left",
+            file=self.progress.stream,
+            flush=True,
+        )
+
+
+def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int) -> tuple[list[Unit], bool]:
+    with open_log(path) as log:
+        profile.check_topics(log.topics(), str(path))
+        return plan_units(log.time_span_ns(), unit_ns), log.indexed
+
+
+def run_ingest(
+    logs: list[Path],
+    profile_path: Path,
+    out: Path,
+    cfg: IngestConfig | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Ingest `logs` into the dataset folder `out`; returns the dataset record.
+
+    Raises:
+        DrivelogError: the profile is invalid, or no log could be ingested; a log that fails
+            while others succeed is reported in the record (and by the CLI) instead.
+    """
+    cfg = cfg or IngestConfig()
+    if not logs:
+        raise DrivelogError("no logs given")
+    if len({log_key(p) for p in logs}) != len(logs):
+        raise DrivelogError("a log is given twice")
+    profile, _ = _profile_and_dbc(str(profile_path))
+    dbc_files = [profile.can.dbc_path(profile.path)] if profile.can else []
+    stage_config = {"unit_s": cfg.unit_s, "profile": profile.to_dict()}
+    profile_sha = files_hash([profile.path, *dbc_files])
+    stage_sha = config_hash({"stage": stage_config, "files": profile_sha, "format": FORMAT_VERSION})
+    out.mkdir(parents=True, exist_ok=True)
+    _clean_partial_files(out)
+    plans: list[_LogPlan] = []
+    skipped: dict[str, dict[str, Any]] = {}
+    for path in logs:
+        key = log_key(path)
+        if not path.exists():
+            raise DrivelogError(f"{path}: no such file or folder")
+        print_ = fingerprint(path)
+        old = read_json(out / LOGS / key / LOG_RECORD)
+        if (
+            not cfg.force
+            and old
+            and old.get("fingerprint") == print_
+            and old.get("stage_sha256") == stage_sha
+        ):
+            skipped[key] = old
+            continue
+        atomic.remove(out / LOGS / key)
+        units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9))
+        plan = _LogPlan(path, key, print_, units, ranged=indexed)
+        plan.tasks_left = len(units) if indexed else 1
+        plans.append(plan)
+    tasks = [
+        _Task(str(p.path), str(profile_path), str(out), p.key, (u,), True)
+        for p in plans
+        if p.ranged
+        for u in p.units
+    ] + [
+        _Task(str(p.path), str(profile_path), str(out), p.key, tuple(p.units), False)
+        for p in plans
+        if not p.ranged
+    ]
+    by_key = {p.key: p for p in plans}
+    shown = _IngestProgress(progress, plans)
+    max_gap_ns = int(profile.clock.max_gap_s * 1e9)
+    for result in _execute(tasks, cfg.workers):
+        plan = by_key[result.key]
+        plan.results += result.results
+        plan.damage = plan.damage or result.damage
+        plan.error = plan.error or result.error
+        plan.tasks_left -= 1
+        shown.update(plan)
+        if plan.tasks_left == 0 and plan.error is None:
+            frames, record = _log_frames(plan, max_gap_ns)
+            record["stage_sha256"] = stage_sha
+            write_parquet(out / LOGS / plan.key / FRAMES, frames)
+            atomic.write_json(out / LOGS / plan.key / LOG_RECORD, record)
+            skipped[plan.key] = record
+            shown.update(plan, final=True)
+    failed = {p.key: str(p.error) for p in plans if p.error is not None}
+    for key in failed:
+        atomic.remove(out / LOGS / key)
+    if not skipped:
+        raise DrivelogError(
+            "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
+        )
+    return _write_dataset(out, logs, profile, stage_config, skipped, failed)
+
+
+def _execute(tasks: list[_Task], workers: int) -> Any:
+    if workers <= 1 or len(tasks) <= 1:
+        yield from map(_run_task, tasks)
+        return
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
+        yield from pool.imap_unordered(_run_task, tasks)
+
+
+def _write_dataset(
+    out: Path,
+    logs: list[Path],
+    profile: VehicleProfile,
+    stage_config: dict[str, Any],
+    records: dict[str, dict[str, Any]],
+    failed: dict[str, str],
+) -> dict[str, Any]:
+    """Join the logs' frame tables (in the order given) and write the dataset record."""
+    keys = [log_key(p) for p in logs if log_key(p) in records]
+    tables, offset = [], 0
+    for key in keys:
+        table = read_parquet(out / LOGS / key / FRAMES)
+        episodes = int(records[key]["episodes"])
+        table.insert(0, "episode", (table.pop("log_episode") + offset).astype(np.int32))
+        table["log"] = key
+        tables.append(table)
+        offset += episodes
+    frames = pd.concat(tables, ignore_index=True)
+    ordered = ["episode", "frame", "timestamp_ns"]
+    frames = frames[
+        ordered
+        + [c for c in frames.columns if c not in (*ordered, "log", "unit", "image_row")]
+        + ["log", "unit", "image_row"]
+    ]
+    write_parquet(out / FRAMES, frames)
+    for stale in (out / LOGS).iterdir():
+        if stale.name not in keys:
+            atomic.remove(stale)
+    dropped: Counter[str] = Counter()
+    for key in keys:
+        dropped.update(records[key]["dropped"])
+    record = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "drivelog_version": __version__,
+        "stage": "ingest",
+        "config": stage_config,
+        "cameras": [r for r in ("front", "left", "right") if getattr(profile.cameras, r)],
+        "columns": list(frames.columns),
+        "inputs": [records[k]["fingerprint"] for k in keys],
+        "logs": {k: records[k] for k in keys},
+        "failed": failed,
+        "counts": {
+            "logs": len(keys),
+            "front_frames": sum(int(records[k]["front_frames"]) for k in keys),
+            "kept_frames": len(frames),
+            "episodes": offset,
+            "dropped": dict(sorted(dropped.items())),
+        },
+    }
+    atomic.write_json(out / RECORD, record)
+    return record
+
+
+__all__ = ["IngestConfig", "log_key", "run_ingest"]

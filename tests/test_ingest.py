@@ -1,0 +1,432 @@
+"""`drivelog ingest`: the paper's front-clock synchronisation, checked frame by frame."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from drivelog.dataset import open_dataset
+from drivelog.errors import DrivelogError, ProfileError
+from drivelog.logs.write import RosLogWriter
+from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.synth import SynthOutputs
+from tests.conftest import DBC, RAV4, REPO
+
+ONE = IngestConfig(workers=1)
+
+
+def stamp(msg: object) -> int:
+    s = msg.header.stamp  # type: ignore[attr-defined]
+    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+
+
+def read_with_mcap(path: Path) -> list[tuple[str, object]]:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [(c.topic, m) for _, c, _, m in reader.iter_decoded_messages()]
+
+
+@pytest.fixture(scope="module")
+def ingested(synth_logs: dict[str, SynthOutputs], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("dataset") / "ds"
+    run_ingest([synth_logs["mcap"].log], synth_logs["mcap"].profile, out, ONE)
+    return out
+
+
+def can_series(log: Path, dbc_path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Speed and steering from every CAN frame, decoded frame by frame by cantools itself."""
+    import cantools
+
+    db = cantools.database.load_file(str(dbc_path))
+    speed_t, speed, steer_t, steer = [], [], [], []
+    for topic, msg in read_with_mcap(log):
+        if topic != CAN_TOPIC:
+            continue
+        if msg.id == 0xAA:  # type: ignore[attr-defined]
+            v = db.decode_message(0xAA, bytes(msg.data))  # type: ignore[attr-defined]
+            speed_t.append(stamp(msg))
+            speed.append(np.mean([v[f"WHEEL_SPEED_{w}"] for w in ("FL", "FR", "RL", "RR")]) / 3.6)
+        elif msg.id == 0x25:  # type: ignore[attr-defined]
+            v = db.decode_message(0x25, bytes(msg.data))  # type: ignore[attr-defined]
+            steer_t.append(stamp(msg))
+            steer.append((v["STEER_ANGLE"] + v["STEER_FRACTION"]) / 450.0)
+    return {
+        "speed": (np.asarray(speed_t), np.asarray(speed)),
+        "steering": (np.asarray(steer_t), np.asarray(steer)),
+    }
+
+
+def test_each_frame_carries_the_last_can_value_at_or_before_it(
+    ingested: Path, synth_logs: dict[str, SynthOutputs]
+) -> None:
+    frames = open_dataset(ingested).frames()
+    series = can_series(synth_logs["mcap"].log, synth_logs["mcap"].dbc)
+    t = frames["timestamp_ns"].to_numpy()
+    for name, (sample_t, values) in series.items():
+        order = np.argsort(sample_t, kind="stable")
+        sample_t, values = sample_t[order], values[order]
+        latest = np.searchsorted(sample_t, t, side="right") - 1
+        assert (latest >= 0).all()
+        assert (sample_t[latest] <= t).all()
+        np.testing.assert_allclose(frames[name].to_numpy(), values[latest], rtol=0, atol=1e-12)
+        # The next sample is later than the frame: had it been used, values would differ.
+        later = np.minimum(latest + 1, len(values) - 1)
+        changed = values[later] != values[latest]
+        assert changed.any()
+        assert not np.allclose(frames[name].to_numpy()[changed], values[later][changed])
+
+
+def test_side_images_are_the_side_frames_within_tolerance(
+    ingested: Path, synth_logs: dict[str, SynthOutputs]
+) -> None:
+    messages = read_with_mcap(synth_logs["mcap"].log)
+    dataset = open_dataset(ingested)
+    frames = dataset.frames()
+    for role in ("left", "right"):
+        side = [(stamp(m), bytes(m.data)) for t, m in messages if t == CAMERA_TOPICS[role]]  # type: ignore[attr-defined]
+        side_t = np.asarray([s[0] for s in side])
+        for _, row in frames.iloc[::37].iterrows():
+            nearest = int(np.argmin(np.abs(side_t - row["timestamp_ns"])))
+            assert abs(side_t[nearest] - row["timestamp_ns"]) <= 5_000_000
+            stored = dataset.image_bytes(role, int(row["episode"]), int(row["frame"]))
+            assert stored == side[nearest][1]  # same size as the profile's: passed through
+
+
+def test_drop_counts_add_up_to_the_front_frames(
+    ingested: Path, synth_logs: dict[str, SynthOutputs]
+) -> None:
+    record = json.loads((ingested / "dataset.json").read_text())
+    fronts = sum(
+        1 for t, _ in read_with_mcap(synth_logs["mcap"].log) if t == CAMERA_TOPICS["front"]
+    )
+    counts = record["counts"]
+    assert counts["front_frames"] == fronts
+    assert counts["kept_frames"] + sum(counts["dropped"].values()) == fronts
+    assert counts["kept_frames"] == len(open_dataset(ingested).frames())
+
+
+def test_frames_are_numbered_within_episodes_in_time_order(ingested: Path) -> None:
+    frames = open_dataset(ingested).frames()
+    for _, episode in frames.groupby("episode"):
+        assert episode["frame"].tolist() == list(range(len(episode)))
+        assert episode["timestamp_ns"].is_monotonic_increasing
+    assert {"lat", "lon", "throttle", "brake", "yaw_rate"} <= set(frames.columns)
+    assert frames["lat"].notna().mean() > 0.95
+
+
+def test_the_dataset_reads_with_pyarrow_polars_and_duckdb(ingested: Path) -> None:
+    import duckdb
+    import polars as pl
+    import pyarrow.parquet as pq
+
+    ours = open_dataset(ingested).frames()
+    arrow = pq.read_table(ingested / "frames.parquet").to_pandas()
+    polars = pl.read_parquet(ingested / "frames.parquet").to_pandas()
+    duck = duckdb.sql(f"select * from '{ingested / 'frames.parquet'}'").df()
+    for other in (arrow, polars, duck):
+        pd.testing.assert_frame_equal(
+            ours.reset_index(drop=True), other.reset_index(drop=True), check_dtype=False
+        )
+    images = next((ingested / "logs").glob("*/images/00000.parquet"))
+    table = pq.read_table(images)
+    assert table.schema.field("front").type in ("binary", "large_binary") or "binary" in str(
+        table.schema.field("front").type
+    )
+    first = table.column("front")[0].as_py()
+    assert cv2.imdecode(np.frombuffer(first, np.uint8), cv2.IMREAD_COLOR) is not None
+
+
+def test_an_image_comes_back_as_rgb_of_the_profile_size(ingested: Path) -> None:
+    image = open_dataset(ingested).image("front", 0, 5)
+    assert image.shape == (36, 64, 3) and image.dtype == np.uint8
+
+
+def test_two_workers_give_the_same_dataset_as_one(
+    ingested: Path, synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    run_ingest(
+        [synth_logs["mcap"].log],
+        synth_logs["mcap"].profile,
+        tmp_path / "ds",
+        IngestConfig(workers=2, unit_s=5.0),
+    )
+    pd.testing.assert_frame_equal(
+        open_dataset(tmp_path / "ds").frames().drop(columns=["unit", "image_row"]),
+        open_dataset(ingested).frames().drop(columns=["unit", "image_row"]),
+    )
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2"])
+def test_ros_bags_ingest_like_the_mcap(
+    fmt: str, ingested: Path, synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    run_ingest([synth_logs[fmt].log], synth_logs[fmt].profile, tmp_path / "ds", ONE)
+    ours = open_dataset(tmp_path / "ds").frames().drop(columns=["log"])
+    mcap = open_dataset(ingested).frames().drop(columns=["log"])
+    pd.testing.assert_frame_equal(ours, mcap)
+
+
+def test_a_rerun_skips_logs_that_are_unchanged(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    out = tmp_path / "ds"
+    run_ingest([synth_logs["mcap"].log], synth_logs["mcap"].profile, out, ONE)
+    images = sorted(out.rglob("images/*.parquet"))
+    mtimes = [p.stat().st_mtime_ns for p in images]
+    time.sleep(0.01)
+    run_ingest([synth_logs["mcap"].log], synth_logs["mcap"].profile, out, ONE)
+    assert [p.stat().st_mtime_ns for p in images] == mtimes
+    run_ingest(
+        [synth_logs["mcap"].log],
+        synth_logs["mcap"].profile,
+        out,
+        IngestConfig(workers=1, force=True),
+    )
+    assert [p.stat().st_mtime_ns for p in images] != mtimes
+
+
+def test_a_changed_profile_redoes_the_log(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    out = tmp_path / "ds"
+    run_ingest([synth_logs["mcap"].log], synth_logs["mcap"].profile, out, ONE)
+    profile = tmp_path / "p.toml"
+    text = synth_logs["mcap"].profile.read_text().replace("jpeg_quality = 90", "jpeg_quality = 50")
+    profile.write_text(
+        text.replace('dbc = "drivelog-synth.dbc"', f'dbc = "{synth_logs["mcap"].dbc}"')
+    )
+    record = run_ingest([synth_logs["mcap"].log], profile, out, ONE)
+    assert record["config"]["profile"]["images"]["jpeg_quality"] == 50
+
+
+def test_a_run_killed_halfway_finishes_with_no_duplicate(
+    synth_logs: dict[str, SynthOutputs], ingested: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "ds"
+    log, profile = synth_logs["mcap"].log, synth_logs["mcap"].profile
+    script = (
+        "from pathlib import Path; from pipelines.ingest import IngestConfig, run_ingest; "
+        f"run_ingest([Path({str(log)!r})], Path({str(profile)!r}), Path({str(out)!r}), "
+        "IngestConfig(workers=1, unit_s=2.0))"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(list(out.rglob("images/*.parquet"))) < 3:
+        time.sleep(0.02)
+    proc.kill()
+    proc.wait()
+    assert not (out / "dataset.json").exists()
+    run_ingest([log], profile, out, IngestConfig(workers=1, unit_s=2.0))
+    frames = open_dataset(out).frames()
+    assert frames["timestamp_ns"].is_unique
+    pd.testing.assert_frame_equal(
+        frames.drop(columns=["unit", "image_row"]),
+        open_dataset(ingested).frames().drop(columns=["unit", "image_row"]),
+    )
+    assert not [p for p in out.rglob("*") if ".partial-" in p.name]
+
+
+def test_a_truncated_log_is_ingested_up_to_the_damage(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    data = synth_logs["mcap"].log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    record = run_ingest([cut], synth_logs["mcap"].profile, tmp_path / "ds", ONE)
+    (log_record,) = record["logs"].values()
+    assert "salvaged" in log_record["damage"]
+    assert 0 < record["counts"]["kept_frames"] < 448 * 0.7
+    assert any("salvaged" in r.message for r in caplog.records)
+
+
+def test_a_profile_topic_missing_from_the_log_fails_listing_its_topics(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    profile = tmp_path / "p.toml"
+    text = synth_logs["mcap"].profile.read_text().replace("/gnss/fix", "/gps/fix")
+    profile.write_text(
+        text.replace('dbc = "drivelog-synth.dbc"', f'dbc = "{synth_logs["mcap"].dbc}"')
+    )
+    with pytest.raises(
+        ProfileError,
+        match=r"position\.topic = '/gps/fix' is not in .*drive\.mcap; "
+        r"its topics are: /camera/front/image/compressed, .*/gnss/fix",
+    ):
+        run_ingest([synth_logs["mcap"].log], profile, tmp_path / "ds", ONE)
+
+
+def test_out_of_order_messages_are_put_back_in_order(tmp_path: Path) -> None:
+    log = tmp_path / "shuffled.mcap"
+    db_path = REPO / "drivelog" / "data" / "drivelog-synth.dbc"
+    from drivelog.can import encode_signals, load_dbc
+
+    db = load_dbc(db_path)
+    rng = np.random.default_rng(0)
+    steer = np.arange(300) * 1.5  # a new value every 10 ms
+    payload = encode_signals(db, "STEER_ANGLE_SENSOR", {"STEER_ANGLE": steer})
+    wheels = encode_signals(
+        db,
+        "WHEEL_SPEEDS",
+        {f"WHEEL_SPEED_{w}": np.full(300, 36.0) for w in ("FL", "FR", "RL", "RR")},
+    )
+    events = []
+    for k in range(300):
+        t = 10**9 + k * 10_000_000
+        # Frames arrive up to 40 ms late, so log order differs from stamp order.
+        events.append(
+            (t + int(rng.integers(0, 40_000_000)), CAN_TOPIC, ("can", t, 0x25, payload[k]))
+        )
+        events.append((t + 1000, CAN_TOPIC, ("can", t, 0xAA, wheels[k])))
+    for k in range(40):
+        t = 10**9 + 50_000_000 + k * 66_666_667
+        events.append((t + 20_000_000, "/front", ("img", t)))
+    events.sort(key=lambda e: e[0])
+    jpeg = cv2.imencode(".jpg", np.zeros((36, 64, 3), np.uint8))[1].tobytes()
+    with RosLogWriter(log, "mcap") as writer:
+        writer.add_topic(CAN_TOPIC, "can_msgs/msg/Frame")
+        writer.add_topic("/front", "sensor_msgs/msg/CompressedImage")
+        for log_time, topic, item in events:
+            if item[0] == "can":
+                msg = writer.messages.can_frame(item[1], "can0", item[2], item[3])
+            else:
+                msg = writer.messages.compressed_image(item[1], "front", "jpeg", jpeg)
+            writer.write(topic, log_time, msg)
+    profile = tmp_path / "p.toml"
+    profile.write_text(
+        f'[images]\nwidth = 64\nheight = 36\n[cameras]\nfront = "/front"\n'
+        f'[can]\ntopic = "{CAN_TOPIC}"\ndbc = "{db_path}"\n'
+        '[signals.speed]\ncan_message = "WHEEL_SPEEDS"\ncan_signals = ["WHEEL_SPEED_FL"]\n'
+        '[signals.steering]\ncan_message = "STEER_ANGLE_SENSOR"\ncan_signals = ["STEER_ANGLE"]\n'
+    )
+    run_ingest([log], profile, tmp_path / "ds", ONE)
+    frames = open_dataset(tmp_path / "ds").frames()
+    t = frames["timestamp_ns"].to_numpy()
+    expected = steer[(t - 10**9) // 10_000_000]
+    np.testing.assert_allclose(frames["steering"].to_numpy(), expected)
+    assert len(frames) == 40
+
+
+@pytest.fixture(scope="module")
+def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The real RAV4 segment packed into an MCAP log: CAN bus 0, GNSS, a 20 Hz front camera."""
+    root = tmp_path_factory.mktemp("rav4")
+    raw = RAV4 / "processed_log" / "CAN" / "raw_can"
+    t, address, src, data = (np.load(raw / n) for n in ("t", "address", "src", "data"))
+    gnss = RAV4 / "processed_log" / "GNSS" / "live_gnss_ublox"
+    gnss_t, fixes = np.load(gnss / "t"), np.load(gnss / "value")
+    frame_t = np.load(RAV4 / "global_pose" / "frame_times")
+    # preview.png, reduced to 160x120 so that 1200 copies stay small; still a real PNG.
+    preview = cv2.imread(str(RAV4 / "preview.png"))
+    png = cv2.imencode(".png", cv2.resize(preview, (160, 120), interpolation=cv2.INTER_AREA))[
+        1
+    ].tobytes()
+    ns = lambda seconds: np.round(np.asarray(seconds) * 1e9).astype(np.int64)  # noqa: E731
+    events = [(int(s), "/can", k) for k, s in enumerate(ns(t)) if src[k] == 0]
+    events += [(int(s), "/gnss", k) for k, s in enumerate(ns(gnss_t))]
+    events += [(int(s), "/camera", k) for k, s in enumerate(ns(frame_t))]
+    events.sort()
+    log = root / "rav4.mcap"
+    with RosLogWriter(log, "mcap") as writer:
+        writer.add_topic("/can", "can_msgs/msg/Frame")
+        writer.add_topic("/gnss", "sensor_msgs/msg/NavSatFix")
+        writer.add_topic("/camera", "sensor_msgs/msg/CompressedImage")
+        make = writer.messages
+        for time_ns, topic, k in events:
+            if topic == "/can":
+                payload = np.frombuffer(data[k].ljust(8, b"\0"), np.uint8)
+                msg = make.can_frame(time_ns, "can0", int(address[k]), payload)
+            elif topic == "/gnss":
+                msg = make.nav_sat_fix(
+                    time_ns, "gps", float(fixes[k, 0]), float(fixes[k, 1]), 0.0, 1.0
+                )
+            else:
+                msg = make.compressed_image(time_ns, "front", "png", png)
+            writer.write(topic, time_ns, msg)
+    profile = root / "rav4.toml"
+    profile.write_text(
+        '[images]\nwidth = 80\nheight = 60\n[cameras]\nfront = "/camera"\n'
+        f'[can]\ntopic = "/can"\ndbc = "{DBC / "toyota_nodsu_pt_generated.dbc"}"\n'
+        '[signals.speed]\ncan_message = "WHEEL_SPEEDS"\n'
+        'can_signals = ["WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR"]\n'
+        f'reduce = "mean"\nscale = {1 / 3.6!r}\n'
+        "[signals.steering]           # in degrees here, to compare with comma\n"
+        'can_message = "STEER_ANGLE_SENSOR"\ncan_signals = ["STEER_ANGLE", "STEER_FRACTION"]\n'
+        '[position]\ntopic = "/gnss"\n'
+    )
+    return log, profile
+
+
+@pytest.mark.shared_data
+def test_the_rav4_segment_ingests_with_commas_own_values(
+    rav4_log: tuple[Path, Path], tmp_path: Path
+) -> None:
+    log, profile = rav4_log
+    record = run_ingest([log], profile, tmp_path / "ds", ONE)
+    frames = open_dataset(tmp_path / "ds").frames()
+    assert record["counts"]["front_frames"] == 1200
+    assert len(frames) > 1150
+    t = frames["timestamp_ns"].to_numpy()
+    processed = RAV4 / "processed_log" / "CAN"
+    for name, column, tolerance in (("steering_angle", "steering", 0.0), ("speed", "speed", 1e-9)):
+        sample_t = np.round(np.load(processed / name / "t") * 1e9).astype(np.int64)
+        values = np.load(processed / name / "value").ravel()
+        latest = np.searchsorted(sample_t, t, side="right") - 1
+        np.testing.assert_allclose(
+            frames[column].to_numpy(), values[latest], rtol=0, atol=tolerance
+        )
+    # No position before the first fix: left empty, never a dropped frame.
+    assert frames["lat"].notna().mean() > 0.99
+    assert frames["lat"].dropna().between(37.0, 38.5).all()
+    assert open_dataset(tmp_path / "ds").image("front", 0, 0).shape == (60, 80, 3)
+
+
+def test_the_cli_ingests_and_reports_drops(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cli.main import main
+
+    code = main(
+        [
+            "ingest",
+            str(synth_logs["ros1"].log),
+            "--profile",
+            str(synth_logs["ros1"].profile),
+            "--out",
+            str(tmp_path / "ds"),
+            "--workers",
+            "1",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0 and "frames kept of" in out
+
+
+def test_no_logs_is_an_error(tmp_path: Path, synth_logs: dict[str, SynthOutputs]) -> None:
+    with pytest.raises(DrivelogError, match="no logs given"):
+        run_ingest([], synth_logs["mcap"].profile, tmp_path / "ds", ONE)
+
+
+def test_copy_of_a_log_under_another_name_is_its_own_log(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    copy = tmp_path / "again.mcap"
+    shutil.copy(synth_logs["mcap"].log, copy)
+    record = run_ingest(
+        [synth_logs["mcap"].log, copy], synth_logs["mcap"].profile, tmp_path / "ds", ONE
+    )
+    assert record["counts"]["logs"] == 2
+    frames = open_dataset(tmp_path / "ds").frames()
+    assert frames["episode"].nunique() == 2 * record["logs"][next(iter(record["logs"]))]["episodes"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ from drivelog.can import load_dbc
 from drivelog.info import summarize_log
 from drivelog.progress import Progress
 from drivelog.synth.log import SynthConfig
+from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
 
 
@@ -18,8 +20,9 @@ def register(commands: Any) -> None:
     parser = commands.add_parser(
         "demo",
         help="run drivelog end to end on a built-in synthetic sample",
-        description="Write a synthetic sample drive with `drivelog synth` and show what it holds "
-        "with `drivelog info`. Later stages join the demo as they land.",
+        description="Write a synthetic sample drive (`drivelog synth`), show what it holds "
+        "(`drivelog info`) and ingest it into a dataset (`drivelog ingest`). Later stages join "
+        "the demo as they land.",
     )
     parser.add_argument("--out", type=Path, default=Path("demo"), help="folder (default ./demo)")
     parser.add_argument("--minutes", type=float, default=1.0, help="sample length (default 1)")
@@ -28,10 +31,20 @@ def register(commands: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     log = args.out / "sample.mcap"
-    cfg = SynthConfig(minutes=args.minutes, seed=0)
-    outputs = run_synth(log, "mcap", cfg, force=True, progress=Progress())
+    outputs = run_synth(
+        log, "mcap", SynthConfig(minutes=args.minutes, seed=0), force=True, progress=Progress()
+    )
     print(
         f"sample log: {outputs.log}\nprofile:    {outputs.profile}\ntruth:      {outputs.truth}\n"
     )
-    print(format_summary(summarize_log(log, load_dbc(outputs.dbc))))
+    print(format_summary(summarize_log(log, load_dbc(outputs.dbc))) + "\n")
+    dataset = args.out / "dataset"
+    record = run_ingest(
+        [log], outputs.profile, dataset, IngestConfig(workers=os.cpu_count() or 1), Progress()
+    )
+    counts = record["counts"]
+    print(
+        f"dataset:    {dataset}  ({counts['kept_frames']} of {counts['front_frames']} frames kept, "
+        f"{counts['episodes']} episodes; dropped: {counts['dropped'] or 'none'})"
+    )
     return 0

@@ -32,9 +32,11 @@ log = logging.getLogger(__name__)
 
 #: How long after a unit's end (in log time) its messages may still arrive; later ones are
 #: counted as arrived_late.
-LOOKAHEAD_NS = 1_000_000_000
+LOOKAHEAD_NS = 500_000_000
+#: How far a message's clock time may lie after its log time (clocks of sensor and recorder).
+SKEW_NS = 250_000_000
 #: A GNSS fix or pose older than this leaves the frame's position empty (it never drops a frame).
-POSITION_MAX_AGE_NS = 1_000_000_000
+POSITION_MAX_AGE_NS = 500_000_000
 UNIT_NS = 20_000_000_000
 FAR = 2**62
 
@@ -145,7 +147,7 @@ class UnitAssembler:
             )
             for name, sig in profile.signals.items()
         }
-        self.lookback_ns = max([*self.max_age_ns.values(), POSITION_MAX_AGE_NS]) + LOOKAHEAD_NS
+        self.lookback_ns = max([*self.max_age_ns.values(), POSITION_MAX_AGE_NS]) + SKEW_NS
         self._frames: dict[str, list[tuple[int, int, Any]]] = {role: [] for role in self.cameras}
         self._can: list[tuple[int, int, bytes]] = []
         self._signals: dict[str, list[tuple[int, float]]] = {n: [] for n in profile.signals}

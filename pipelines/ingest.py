@@ -9,6 +9,7 @@ so a run killed halfway and started again finishes with no duplicate and no half
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import multiprocessing
 import os
@@ -92,6 +93,9 @@ def _profile_and_dbc(path: str) -> tuple[VehicleProfile, Any]:
 
 def _run_task(task: _Task) -> _TaskResult:
     """Ingest some units of one log (in a worker process)."""
+    # A unit allocates many small objects (one per message) that all live until it finishes:
+    # the cyclic garbage collector would only rescan them, over and over.
+    gc.disable()
     try:
         profile, dbc = _profile_and_dbc(task.profile)
         out = Path(task.out)
@@ -112,6 +116,8 @@ def _run_task(task: _Task) -> _TaskResult:
             return _TaskResult(task.key, results, damage=log.damage)
     except DrivelogError as err:
         return _TaskResult(task.key, [], error=str(err))
+    finally:
+        gc.enable()
 
 
 def _worker_init() -> None:
@@ -204,10 +210,23 @@ class _IngestProgress:
         )
 
 
-def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int) -> tuple[list[Unit], bool]:
+MIN_UNIT_NS = 5_000_000_000
+
+
+def _plan_log(
+    path: Path, profile: VehicleProfile, unit_ns: int, workers: int
+) -> tuple[list[Unit], bool]:
+    """Check the log against the profile and cut it into units.
+
+    A short log gets shorter units (down to 5 s), at least two per worker, so that every worker
+    has work to the end.
+    """
     with open_log(path) as log:
         profile.check_topics(log.topics(), str(path))
-        return plan_units(log.time_span_ns(), unit_ns), log.indexed
+        span = log.time_span_ns()
+        if span is not None and workers > 1:
+            unit_ns = max(min(unit_ns, (span[1] - span[0]) // (2 * workers)), MIN_UNIT_NS)
+        return plan_units(span, unit_ns), log.indexed
 
 
 def run_ingest(
@@ -252,7 +271,7 @@ def run_ingest(
             skipped[key] = old
             continue
         atomic.remove(out / LOGS / key)
-        units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9))
+        units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9), cfg.workers)
         plan = _LogPlan(path, key, print_, units, ranged=indexed)
         plan.tasks_left = len(units) if indexed else 1
         plans.append(plan)
@@ -297,7 +316,10 @@ def _execute(tasks: list[_Task], workers: int) -> Any:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(_run_task, tasks)
         return
-    context = multiprocessing.get_context("spawn")
+    # Workers fork from a server that has imported drivelog once: no import cost per worker,
+    # and none of the parent's threads are inherited.
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["pipelines.ingest"])
     with context.Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
         yield from pool.imap_unordered(_run_task, tasks)
 

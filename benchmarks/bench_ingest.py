@@ -1,0 +1,102 @@
+"""Ingest throughput against the bare transcoding loop, in the same run, on the same log.
+
+The log: a synthetic drive with 1280x720 camera JPEGs. Ingest stores them at 320x180. The
+baseline does only the image work ingest cannot avoid: decode, resize and encode the same images
+(with the same reduced-size decoding), with the same number of worker processes, from bytes
+already in memory. Both include starting their process pool. Prints both rates and their ratio
+(the bar: 0.8), and the gain of reduced-size JPEG decoding over full decoding.
+
+    python benchmarks/bench_ingest.py [--minutes M] [--workers N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from drivelog.images import Transcoder
+from drivelog.logs import open_log
+from drivelog.synth.log import CAMERA_TOPICS, SynthConfig
+from pipelines.ingest import IngestConfig, _worker_init, run_ingest
+from pipelines.synth import run_synth
+
+TARGET = Transcoder(320, 180, 90)
+FULL = Transcoder(320, 180, 90, reduced_decoding=False)
+REQUIRED = 0.8
+
+
+def _transcode(data: bytes) -> int:
+    return len(TARGET.compressed(data))
+
+
+def bare_loop(images: list[bytes], workers: int) -> float:
+    """Seconds to transcode every image with `workers` processes (pool start included)."""
+    start = time.perf_counter()
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["pipelines.ingest"])
+    with context.Pool(workers, initializer=_worker_init) as pool:
+        for _ in pool.imap_unordered(_transcode, images, chunksize=16):
+            pass
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=0.75)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
+    try:
+        cfg = SynthConfig(minutes=args.minutes, seed=5, camera_width=1280, camera_height=720)
+        synth = run_synth(root / "hd.mcap", "mcap", cfg)
+        with open_log(synth.log) as log:
+            images = [bytes(m.message.data) for m in log.messages(list(CAMERA_TOPICS.values()))]
+        fronts = len(images) // 3
+
+        # Each twice, alternating, best of two: the first run of either also starts the
+        # process server, and the machine's other load comes and goes.
+        ingest_s = bare_s = float("inf")
+        for attempt in range(2):
+            start = time.perf_counter()
+            record = run_ingest(
+                [synth.log],
+                synth.profile,
+                root / f"ds{attempt}",
+                IngestConfig(workers=args.workers),
+            )
+            ingest_s = min(ingest_s, time.perf_counter() - start)
+            bare_s = min(bare_s, bare_loop(images, args.workers))
+        frames = record["counts"]["front_frames"]
+
+        sample = images[: min(len(images), 150)]
+        t0 = time.perf_counter()
+        for data in sample:
+            FULL.compressed(data)
+        full_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for data in sample:
+            TARGET.compressed(data)
+        reduced_s = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+    ingest_fps, bare_fps = frames / ingest_s, fronts / bare_s
+    ratio = ingest_fps / bare_fps
+    print(f"log: {frames} front frames, {len(images)} images of 1280x720 -> 320x180")
+    print(f"ingest ({args.workers} workers):    {ingest_fps:7.1f} frames/s ({ingest_s:.1f} s)")
+    print(f"bare loop ({args.workers} workers): {bare_fps:7.1f} frames/s ({bare_s:.1f} s)")
+    print(f"ratio ingest / bare loop: {ratio:.2f} (required: {REQUIRED})")
+    print(
+        f"reduced-size decoding: {len(sample) / reduced_s:.0f} images/s against "
+        f"{len(sample) / full_s:.0f} full decoding: {full_s / reduced_s:.1f}x faster"
+    )
+    return 0 if ratio >= REQUIRED else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -203,13 +203,17 @@ def test_a_changed_profile_redoes_the_log(
 ) -> None:
     out = tmp_path / "ds"
     run_ingest([synth_logs["mcap"].log], synth_logs["mcap"].profile, out, ONE)
+    before = open_dataset(out).image_bytes("front", 0, 3)
     profile = tmp_path / "p.toml"
-    text = synth_logs["mcap"].profile.read_text().replace("jpeg_quality = 90", "jpeg_quality = 50")
+    text = synth_logs["mcap"].profile.read_text().replace("width = 64", "width = 32")
+    text = text.replace("height = 36", "height = 18")
     profile.write_text(
         text.replace('dbc = "drivelog-synth.dbc"', f'dbc = "{synth_logs["mcap"].dbc}"')
     )
     record = run_ingest([synth_logs["mcap"].log], profile, out, ONE)
-    assert record["config"]["profile"]["images"]["jpeg_quality"] == 50
+    assert record["config"]["profile"]["images"]["width"] == 32
+    assert open_dataset(out).image_bytes("front", 0, 3) != before
+    assert open_dataset(out).image("front", 0, 3).shape == (18, 32, 3)
 
 
 def test_a_run_killed_halfway_finishes_with_no_duplicate(

@@ -12,6 +12,7 @@ from drivelog.can import load_dbc
 from drivelog.info import summarize_log
 from drivelog.progress import Progress
 from drivelog.synth.log import SynthConfig
+from pipelines.balance import REPORT, run_balance
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
 
@@ -21,8 +22,8 @@ def register(commands: Any) -> None:
         "demo",
         help="run drivelog end to end on a built-in synthetic sample",
         description="Write a synthetic sample drive (`drivelog synth`), show what it holds "
-        "(`drivelog info`) and ingest it into a dataset (`drivelog ingest`). Later stages join "
-        "the demo as they land.",
+        "(`drivelog info`), ingest it into a dataset (`drivelog ingest`) and weight its frames "
+        "(`drivelog balance`). Later stages join the demo as they land.",
     )
     parser.add_argument("--out", type=Path, default=Path("demo"), help="folder (default ./demo)")
     parser.add_argument("--minutes", type=float, default=1.0, help="sample length (default 1)")
@@ -46,5 +47,10 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"dataset:    {dataset}  ({counts['kept_frames']} of {counts['front_frames']} frames kept, "
         f"{counts['episodes']} episodes; dropped: {counts['dropped'] or 'none'})"
+    )
+    balance = run_balance(dataset)
+    print(
+        f"balance:    {dataset / REPORT}  (effective sample size "
+        f"{balance['effective_sample_size']:.0f} of {balance['frames']} frames)"
     )
     return 0

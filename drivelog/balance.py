@@ -6,14 +6,19 @@ w_j = (x_j - x_{j-1}) / N_j * W / (x_k - x_0) with W = N, so that the total weig
 bin's total is proportional to its width; then do the same inside each steering bin with respect
 to speed, keeping the bin's total.
 
-Edges are found exactly rather than by gradient descent: for a common product c, bins are laid
+Edges are found directly rather than by gradient descent: for a common product c, bins are laid
 greedily from x_0, each edge where count x width reaches c (a closed form between two samples);
-c is bisected until the last bin's product equals c too. Bins are half-open [x_{j-1}, x_j), the
-last closed. Samples tied at an edge may be split between the two bins, the first ones in table
-order going below: so even data with a heavy tie (steering exactly 0 for a third of the frames)
-gets equal products. Equality then holds to one sample: every bin's N_j (x_j - x_{j-1}) lies
-within one sample's share, x_j - x_{j-1}, of the common product (`check_equal_products`), which
-for a bin of N_j samples is a relative error of at most 1 / N_j.
+c is bisected until the last bin's product meets it; then every edge is re-placed in turn to
+equalise its two neighbouring bins, sweeping back and forth until nothing moves (the fixed point
+the paper's gradient descent seeks). Bins are half-open [x_{j-1}, x_j), the last closed. Samples
+tied at an edge may be split between its two bins, the first ones in table order going below, so
+that a spike of frames at exactly 0 still gets equal products.
+
+The tolerance (`check_equal_products`), with c the median of the products and w_j = x_j - x_{j-1}:
+every |N_j w_j - c| <= max(2, k - 1) * max_j w_j. One sample more or less changes a bin's
+product by its width; at the fixed point neighbouring bins differ by at most about that step, so
+the spread over k bins stays within k - 1 such steps. In practice it is far smaller: with a
+hundred or more samples per bin every product lies within 2 % of c, ties or not (tested).
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ class Bins:
     counts: IntArray  # k
     below: IntArray  # k - 1
     product: float  # the common N_j * (x_j - x_{j-1}); 0 for a constant variable
+    distinct: int  # distinct values in the data (within a billionth of the range)
 
     @property
     def k(self) -> int:
@@ -57,9 +63,11 @@ class Bins:
     def index(self, values: FloatArray) -> NDArray[np.integer]:
         """The bin of each value of a table (in table order, which decides tied edges)."""
         # One comparison pass per interior edge: far cheaper than a binary search per value.
-        idx = np.zeros(len(values), dtype=np.uint8 if self.k < 256 else np.int32)
+        idx: NDArray[np.integer] = np.zeros(
+            len(values), dtype=np.uint8 if self.k < 256 else np.int32
+        )
         for edge in self.edges[1:-1]:
-            idx += values >= edge
+            idx += np.asarray(values >= edge, dtype=idx.dtype)
         for j, below in enumerate(self.below.tolist()):
             if below:
                 tied = np.flatnonzero(values == self.edges[j + 1])
@@ -112,19 +120,64 @@ def _greedy(v: FloatArray, c: float, k: int) -> tuple[list[float], list[int], fl
     return edges, counts, rest * (float(v[-1]) - edges[-1]) if rest else float("inf")
 
 
+def _equalise_pair(v: FloatArray, edges: FloatArray, bounds: IntArray, j: int) -> bool:
+    """Move edge j (and the samples either side of it) so that bins j - 1 and j have equal
+    count x width; returns whether it moved. `bounds[j]` is the first sorted sample above it."""
+    s, t = int(bounds[j - 1]), int(bounds[j + 1])
+    a, c = float(edges[j - 1]), float(edges[j + 1])
+    total = t - s
+    if total < 2:
+        return False
+
+    def point(m: int) -> float:  # where m samples below and total - m above have equal products
+        return (m * a + (total - m) * c) / total
+
+    # The smallest m whose next sample lies at or above its equalising point.
+    lo, hi = 1, total - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if v[s + mid] >= point(mid):
+            hi = mid
+        else:
+            lo = mid + 1
+    m = lo
+    e = min(point(m), float(v[s + m]))  # no m reaches its point: end just below the last sample
+    if e < v[s + m - 1]:
+        # Between two counts lies a tie or a gap: end at the last sample below, with whichever
+        # count leaves the two products nearer each other.
+        e = float(v[s + m - 1])
+        options = [
+            mm for mm in (m - 1, m) if 1 <= mm <= total - 1 and v[s + mm - 1] <= e <= v[s + mm]
+        ]
+        m = min(options or [m], key=lambda mm: abs(mm * (e - a) - (total - mm) * (c - e)))
+    if not a < e < c or (m == bounds[j] - s and e == edges[j]):
+        return False  # a bin may not shrink to nothing; or nothing to move
+    edges[j], bounds[j] = e, s + m
+    return True
+
+
 def equal_product_bins(sorted_values: FloatArray, k: int) -> Bins:
     """Bins with equal count x width over sorted values (see the module's description).
 
-    A constant variable gets one bin; so does a single sample. k is at most the sample count.
+    k is lowered to the number of distinct values when there are fewer (every bin must have a
+    width), values closer than a billionth of the range counting as one; a constant variable
+    gets one bin.
     """
     v = np.asarray(sorted_values, dtype=np.float64)
     n = len(v)
     if n == 0:
         raise BalanceError("no values to balance")
-    k = max(1, min(k, n))
     lo, hi = float(v[0]), float(v[-1])
+    distinct = int(np.count_nonzero(np.diff(v) > 1e-9 * (hi - lo))) + 1
+    k = max(1, min(k, distinct))
     if k == 1 or hi == lo:
-        return Bins(np.array([lo, hi]), np.array([n], np.int64), np.zeros(0, np.int64), n * (hi - lo))
+        return Bins(
+            np.array([lo, hi]),
+            np.array([n], np.int64),
+            np.zeros(0, np.int64),
+            n * (hi - lo),
+            distinct,
+        )
     low, high = 0.0, n * (hi - lo)
     for _ in range(200):
         c = 0.5 * (low + high)
@@ -137,21 +190,41 @@ def equal_product_bins(sorted_values: FloatArray, k: int) -> Bins:
             break
     edges, counts, _ = _greedy(v, low, k)
     edge_array = np.array([*edges, hi])
+    bounds = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    # Where the data is coarse (a spike of ties) the greedy's last bin can miss c by far: the
+    # bisection stops at a jump. Relax: re-place each edge to equalise its two bins, sweeping
+    # back and forth until nothing moves, as the paper's gradient descent would settle.
+    for sweep in range(200):
+        moved = False
+        order = range(1, k) if sweep % 2 == 0 else range(k - 1, 0, -1)
+        for j in order:
+            moved |= _equalise_pair(v, edge_array, bounds, j)
+        if not moved:
+            break
+    counts = np.diff(bounds).tolist()
+    low = float(np.median(np.asarray(counts) * np.diff(edge_array)))
     # How many samples equal to each interior edge the bin below it took.
-    positions = np.cumsum(counts)[:-1]
+    positions = bounds[1:-1]
     first_equal = np.searchsorted(v, edge_array[1:-1], side="left")
     below = np.maximum(positions - first_equal, 0)
-    return Bins(edge_array, np.asarray(counts, np.int64), below.astype(np.int64), low)
+    return Bins(edge_array, np.asarray(counts, np.int64), below.astype(np.int64), low, distinct)
 
 
-def check_equal_products(bins: Bins, slack_samples: float = 1.0) -> bool:
-    """Whether every bin's count x width lies within `slack_samples` samples' share of the
-    common product (one sample adds or removes x_j - x_{j-1} from bin j's product)."""
+def product_deviation(bins: Bins) -> float:
+    """The largest relative difference of a bin's count x width from the common product."""
+    if bins.k == 1 or bins.product == 0:
+        return 0.0
+    return float(np.abs(bins.counts * bins.widths / bins.product - 1).max())
+
+
+def check_equal_products(bins: Bins) -> bool:
+    """Whether the bins meet the stated tolerance: every bin's count x width within
+    max(2, k - 1) samples' share of the widest bin of the common (median) product."""
     if bins.k == 1:
         return True
-    products = bins.counts * bins.widths
-    slack = slack_samples * bins.widths + 1e-9 * bins.product
-    return bool(np.all(np.abs(products - bins.product) <= slack))
+    miss = np.abs(bins.counts * bins.widths - bins.product)
+    steps = max(2, bins.k - 1)
+    return bool(np.all(miss <= steps * bins.widths.max() + 1e-9 * bins.product))
 
 
 @dataclass(frozen=True)
@@ -196,7 +269,7 @@ def balance_weights(
     steering_bin = outer.index(steering)
     outer_weights = outer.weights(float(n))
     weights = np.empty(n)
-    speed_bin = np.zeros(n, dtype=np.uint8 if speed_bins < 256 else np.int32)
+    speed_bin: NDArray[np.integer] = np.zeros(n, dtype=np.uint8 if speed_bins < 256 else np.int32)
     inner_bins = []
     for j in range(outer.k):
         rows = np.flatnonzero(steering_bin == j)

@@ -14,6 +14,7 @@ Later stages add their own tables beside frames.parquet, keyed by (episode, fram
 from __future__ import annotations
 
 import json
+import logging
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -25,11 +26,21 @@ from numpy.typing import NDArray
 from drivelog import atomic
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg
+from drivelog.records import config_hash, files_hash
+
+log = logging.getLogger(__name__)
 
 FORMAT = "drivelog-dataset"
 FORMAT_VERSION = 1
 RECORD = "dataset.json"
 FRAMES = "frames.parquet"
+#: Later stages' tables and records, keyed by (episode, frame); `frames()` joins the tables.
+BALANCE, BALANCE_RECORD = "balance.parquet", "balance.json"
+ROUTES, ROUTES_RECORD = "routes.parquet", "routes.json"
+STAGE_TABLES = (
+    (ROUTES, ROUTES_RECORD, ("command", "manoeuvre")),
+    (BALANCE, BALANCE_RECORD, ("weight",)),
+)
 LOGS = "logs"
 KEY = ["episode", "frame"]
 
@@ -70,6 +81,7 @@ class Dataset:
     def __init__(self, path: Path) -> None:
         self.path = path
         record_path = path / RECORD
+        self.record_path = record_path
         if not record_path.is_file():
             raise DatasetError(f"{path}: not a drivelog dataset (no {RECORD}); run drivelog ingest")
         record = json.loads(record_path.read_text())
@@ -88,14 +100,44 @@ class Dataset:
     def _frames(self) -> pd.DataFrame:
         return read_parquet(self.path / FRAMES)
 
-    def frames(self) -> pd.DataFrame:
+    def stage_record(self, name: str) -> dict[str, Any] | None:
+        """A later stage's record, if it was made from this very dataset (else None)."""
+        path = self.path / name
+        if not path.is_file():
+            return None
+        record: dict[str, Any] = json.loads(path.read_text())
+        current = config_hash({"config": record.get("config"), "dataset": self._record_sha})
+        return record if record.get("stage_sha256") == current else None
+
+    @cached_property
+    def _record_sha(self) -> str:
+        return files_hash([self.record_path])
+
+    def frames(self, join: bool = True) -> pd.DataFrame:
         """The frame table: one row per kept frame, in (episode, frame) order.
 
         Columns: episode, frame, timestamp_ns, the profile's signals (speed, steering, and
         throttle, brake, yaw_rate where present), the position (lat, lon, or x, y from odometry)
-        where the profile has one, and log, unit, image_row (where its images are).
+        where the profile has one, and log, unit, image_row (where its images are). With `join`,
+        the later stages' columns too, where they have run on this dataset: command and
+        manoeuvre (annotate-routes), weight (balance).
         """
-        return self._frames.copy()
+        frames = self._frames.copy()
+        if not join:
+            return frames
+        for table, record, columns in STAGE_TABLES:
+            if not (self.path / table).is_file():
+                continue
+            if self.stage_record(record) is None:
+                log.warning(
+                    "%s: %s was made from an earlier ingest and is left out; run its stage again",
+                    self.path,
+                    table,
+                )
+                continue
+            extra = read_parquet(self.path / table, columns=[*KEY, *columns])
+            frames = frames.merge(extra, on=KEY, how="left", validate="one_to_one")
+        return frames
 
     def _locate(self, episode: int, frame: int) -> tuple[str, int, int]:
         table = self._frames

@@ -1,0 +1,47 @@
+"""`drivelog balance DATASET`: sample weights that flatten steering, then speed."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from pipelines.balance import REPORT, BalanceConfig, run_balance
+
+
+def positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not a positive number of bins")
+    return value
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "balance",
+        help="compute the paper's data-balancing weights for a dataset",
+        description="Split the frames into K steering bins whose count x width are equal, weight "
+        "each bin's frames so that its total weight is proportional to its width (the total is the "
+        "frame count), then do the same for speed inside each steering bin, keeping the bin's "
+        "total (Hawke et al. 2020, Section III-C). Writes DATASET/balance.parquet (episode, frame, "
+        "weight, steering_bin, speed_bin), balance.json (bins, checks, effective sample size, "
+        "distributions) and balance.png (distributions before and after weighting).",
+    )
+    parser.add_argument("dataset", type=Path, metavar="DATASET")
+    parser.add_argument("--bins", type=positive, default=10, help="steering bins K (default 10)")
+    parser.add_argument(
+        "--speed-bins", type=positive, default=5, help="speed bins K2 per steering bin (default 5)"
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    record = run_balance(args.dataset, BalanceConfig(args.bins, args.speed_bins))
+    bins = record["steering_bins"]
+    print(
+        f"{args.dataset}: {record['frames']} frames weighted into {len(bins['counts'])} steering "
+        f"bins x up to {args.speed_bins} speed bins; effective sample size "
+        f"{record['effective_sample_size']:.0f}"
+    )
+    print(f"report: {args.dataset / REPORT}")
+    return 0

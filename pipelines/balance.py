@@ -1,0 +1,150 @@
+"""`drivelog balance DATASET`: the paper's sample weights, their table, report and record."""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from drivelog import __version__, atomic
+from drivelog.balance import (
+    Balance,
+    Bins,
+    balance_weights,
+    check_equal_products,
+    product_deviation,
+)
+from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset, write_parquet
+from drivelog.records import config_hash, files_hash
+
+REPORT = "balance.png"
+
+
+@dataclass(frozen=True)
+class BalanceConfig:
+    """The bin counts; see docs/balance.md for why these defaults."""
+
+    steering_bins: int = 10
+    speed_bins: int = 5
+
+
+def _bins_record(bins: Bins) -> dict[str, Any]:
+    return {
+        "edges": bins.edges.tolist(),
+        "counts": bins.counts.tolist(),
+        "tied_below_edge": bins.below.tolist(),
+        "product": bins.product,
+        "count_x_width": (bins.counts * bins.widths).tolist(),
+        "max_relative_deviation": product_deviation(bins),
+        "within_tolerance": check_equal_products(bins),
+    }
+
+
+def _histogram(values: np.ndarray, weights: np.ndarray, edges: np.ndarray) -> dict[str, Any]:
+    before, _ = np.histogram(values, edges)
+    after, _ = np.histogram(values, edges, weights=weights)
+    return {"edges": edges.tolist(), "before": before.tolist(), "after": after.round(6).tolist()}
+
+
+def distributions(frames: pd.DataFrame, weights: np.ndarray) -> dict[str, dict[str, Any]]:
+    """Histograms of steering, speed, throttle and time of day, before and after weighting."""
+    out = {
+        "steering": _histogram(frames["steering"].to_numpy(), weights, np.linspace(-1, 1, 41)),
+        "speed_kmh": _histogram(
+            frames["speed"].to_numpy() * 3.6,
+            weights,
+            np.linspace(0, max(float(frames["speed"].max()) * 3.6, 1.0), 31),
+        ),
+        "hour_utc": _histogram(
+            (frames["timestamp_ns"].to_numpy() // 1_000_000_000 % 86400) / 3600.0,
+            weights,
+            np.arange(25, dtype=float),
+        ),
+    }
+    if "throttle" in frames:
+        out["throttle"] = _histogram(frames["throttle"].to_numpy(), weights, np.linspace(0, 1, 21))
+    return out
+
+
+def plot_report(path: Path, hist: dict[str, dict[str, Any]], title: str) -> None:
+    """The distributions before and after weighting, as in the paper's Fig. 3 (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(hist)
+    fig, axes = plt.subplots(2, len(names), figsize=(4 * len(names), 6), squeeze=False)
+    for col, name in enumerate(names):
+        h = hist[name]
+        edges = np.asarray(h["edges"])
+        for row, which in enumerate(("before", "after")):
+            ax = axes[row][col]
+            ax.bar(
+                edges[:-1],
+                h[which],
+                width=np.diff(edges),
+                align="edge",
+                color="#4c72b0" if which == "before" else "#dd8452",
+            )
+            ax.set_title(f"{name} ({'unweighted' if which == 'before' else 'weighted'})")
+    fig.suptitle(title)
+    fig.tight_layout()
+    with atomic.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
+
+
+def run_balance(dataset_path: Path, cfg: BalanceConfig | None = None) -> dict[str, Any]:
+    """Compute the weights of a dataset and write balance.parquet, its record and report.
+
+    Skips the work when the record matches the dataset and the configuration.
+
+    Raises:
+        DatasetError: not a dataset. BalanceError: NaN in steering or speed (how many rows).
+    """
+    cfg = cfg or BalanceConfig()
+    dataset = open_dataset(dataset_path)
+    stage_sha = config_hash({"config": asdict(cfg), "dataset": files_hash([dataset.record_path])})
+    old = dataset.stage_record(BALANCE_RECORD)
+    if (
+        old is not None
+        and old.get("stage_sha256") == stage_sha
+        and (dataset.path / BALANCE).exists()
+    ):
+        return old
+    frames = dataset.frames(join=False)
+    steering, speed = frames["steering"].to_numpy(), frames["speed"].to_numpy()
+    result: Balance = balance_weights(steering, speed, cfg.steering_bins, cfg.speed_bins)
+    table = frames[KEY].copy()
+    table["weight"] = result.weights
+    table["steering_bin"] = result.steering_bin.astype(np.int16)
+    table["speed_bin"] = result.speed_bin.astype(np.int16)
+    hist = distributions(frames, result.weights)
+    record = {
+        "stage": "balance",
+        "drivelog_version": __version__,
+        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "config": asdict(cfg),
+        "stage_sha256": stage_sha,
+        "frames": len(frames),
+        "total_weight": float(result.weights.sum()),
+        "effective_sample_size": result.effective_sample_size,
+        "steering_bins": _bins_record(result.steering),
+        "speed_bins": [_bins_record(b) for b in result.speed],
+        "distributions": hist,
+        "report": REPORT,
+    }
+    write_parquet(dataset.path / BALANCE, table)
+    plot_report(
+        dataset.path / REPORT,
+        hist,
+        f"{dataset.path.name}: {len(frames)} frames, effective sample size "
+        f"{result.effective_sample_size:.0f}",
+    )
+    atomic.write_json(dataset.path / BALANCE_RECORD, record)
+    return record

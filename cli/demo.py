@@ -14,6 +14,7 @@ from drivelog.progress import Progress
 from drivelog.synth.log import SynthConfig
 from pipelines.balance import REPORT, run_balance
 from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 
 
@@ -22,8 +23,9 @@ def register(commands: Any) -> None:
         "demo",
         help="run drivelog end to end on a built-in synthetic sample",
         description="Write a synthetic sample drive (`drivelog synth`), show what it holds "
-        "(`drivelog info`), ingest it into a dataset (`drivelog ingest`) and weight its frames "
-        "(`drivelog balance`). Later stages join the demo as they land.",
+        "(`drivelog info`), ingest it into a dataset (`drivelog ingest`), annotate route commands "
+        "(`drivelog annotate-routes`) and weight its frames (`drivelog balance`). Later stages "
+        "join the demo as they land.",
     )
     parser.add_argument("--out", type=Path, default=Path("demo"), help="folder (default ./demo)")
     parser.add_argument("--minutes", type=float, default=1.0, help="sample length (default 1)")
@@ -47,6 +49,11 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"dataset:    {dataset}  ({counts['kept_frames']} of {counts['front_frames']} frames kept, "
         f"{counts['episodes']} episodes; dropped: {counts['dropped'] or 'none'})"
+    )
+    routes = run_routes(dataset)
+    print(
+        f"routes:     {dataset / 'routes.json'}  ({routes['turns']['left']} left, "
+        f"{routes['turns']['right']} right turns)"
     )
     balance = run_balance(dataset)
     print(

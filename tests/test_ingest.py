@@ -20,7 +20,7 @@ from drivelog.logs.write import RosLogWriter
 from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import SynthOutputs
-from tests.conftest import DBC, RAV4, REPO
+from tests.conftest import RAV4, REPO
 
 ONE = IngestConfig(workers=1)
 
@@ -321,56 +321,6 @@ def test_out_of_order_messages_are_put_back_in_order(tmp_path: Path) -> None:
     expected = steer[(t - 10**9) // 10_000_000]
     np.testing.assert_allclose(frames["steering"].to_numpy(), expected)
     assert len(frames) == 40
-
-
-@pytest.fixture(scope="module")
-def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """The real RAV4 segment packed into an MCAP log: CAN bus 0, GNSS, a 20 Hz front camera."""
-    root = tmp_path_factory.mktemp("rav4")
-    raw = RAV4 / "processed_log" / "CAN" / "raw_can"
-    t, address, src, data = (np.load(raw / n) for n in ("t", "address", "src", "data"))
-    gnss = RAV4 / "processed_log" / "GNSS" / "live_gnss_ublox"
-    gnss_t, fixes = np.load(gnss / "t"), np.load(gnss / "value")
-    frame_t = np.load(RAV4 / "global_pose" / "frame_times")
-    # preview.png, reduced to 160x120 so that 1200 copies stay small; still a real PNG.
-    preview = cv2.imread(str(RAV4 / "preview.png"))
-    png = cv2.imencode(".png", cv2.resize(preview, (160, 120), interpolation=cv2.INTER_AREA))[
-        1
-    ].tobytes()
-    ns = lambda seconds: np.round(np.asarray(seconds) * 1e9).astype(np.int64)  # noqa: E731
-    events = [(int(s), "/can", k) for k, s in enumerate(ns(t)) if src[k] == 0]
-    events += [(int(s), "/gnss", k) for k, s in enumerate(ns(gnss_t))]
-    events += [(int(s), "/camera", k) for k, s in enumerate(ns(frame_t))]
-    events.sort()
-    log = root / "rav4.mcap"
-    with RosLogWriter(log, "mcap") as writer:
-        writer.add_topic("/can", "can_msgs/msg/Frame")
-        writer.add_topic("/gnss", "sensor_msgs/msg/NavSatFix")
-        writer.add_topic("/camera", "sensor_msgs/msg/CompressedImage")
-        make = writer.messages
-        for time_ns, topic, k in events:
-            if topic == "/can":
-                payload = np.frombuffer(data[k].ljust(8, b"\0"), np.uint8)
-                msg = make.can_frame(time_ns, "can0", int(address[k]), payload)
-            elif topic == "/gnss":
-                msg = make.nav_sat_fix(
-                    time_ns, "gps", float(fixes[k, 0]), float(fixes[k, 1]), 0.0, 1.0
-                )
-            else:
-                msg = make.compressed_image(time_ns, "front", "png", png)
-            writer.write(topic, time_ns, msg)
-    profile = root / "rav4.toml"
-    profile.write_text(
-        '[images]\nwidth = 80\nheight = 60\n[cameras]\nfront = "/camera"\n'
-        f'[can]\ntopic = "/can"\ndbc = "{DBC / "toyota_nodsu_pt_generated.dbc"}"\n'
-        '[signals.speed]\ncan_message = "WHEEL_SPEEDS"\n'
-        'can_signals = ["WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR"]\n'
-        f'reduce = "mean"\nscale = {1 / 3.6!r}\n'
-        "[signals.steering]           # in degrees here, to compare with comma\n"
-        'can_message = "STEER_ANGLE_SENSOR"\ncan_signals = ["STEER_ANGLE", "STEER_FRACTION"]\n'
-        '[position]\ntopic = "/gnss"\n'
-    )
-    return log, profile
 
 
 @pytest.mark.shared_data

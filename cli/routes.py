@@ -1,0 +1,58 @@
+"""`drivelog annotate-routes DATASET`: route commands from the trajectory the driver took."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from drivelog.routes import RouteConfig
+from pipelines.routes import SOURCES, run_routes
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "annotate-routes",
+        help="annotate each frame with its route command (straight, left, right)",
+        description="Build each episode's trajectory (GNSS fixes, odometry, or dead reckoning "
+        "from speed and yaw rate or steering), find the junction turns the driver took, and give "
+        "every frame a route command: left or right from a look-ahead distance before a turn "
+        "through its end, straight elsewhere (lane following). Writes DATASET/routes.parquet "
+        "(episode, frame, command, manoeuvre) and routes.json (the turns). See docs/routes.md.",
+    )
+    parser.add_argument("dataset", type=Path, metavar="DATASET")
+    parser.add_argument(
+        "--source",
+        choices=SOURCES,
+        default=None,
+        help="trajectory source (default: gnss if the dataset has lat/lon, else odometry "
+        "if it has x/y, else dead-reckoning)",
+    )
+    parser.add_argument(
+        "--lookahead",
+        type=float,
+        default=RouteConfig.lookahead_m,
+        metavar="M",
+        help=f"metres before a turn where its command starts (default {RouteConfig.lookahead_m:g})",
+    )
+    parser.add_argument(
+        "--turn-angle",
+        type=float,
+        default=RouteConfig.turn_angle_deg,
+        metavar="DEG",
+        help=f"smallest heading change that is a turn (default {RouteConfig.turn_angle_deg:g})",
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = replace(RouteConfig(), lookahead_m=args.lookahead, turn_angle_deg=args.turn_angle)
+    record = run_routes(args.dataset, args.source, cfg)
+    turns, frames = record["turns"], record["frames"]
+    print(
+        f"{args.dataset}: {turns['left']} left and {turns['right']} right turns "
+        f"({record['config']['source']}); frames: {frames['straight']} straight, "
+        f"{frames['left']} left, {frames['right']} right"
+    )
+    return 0

@@ -1,0 +1,155 @@
+"""`drivelog annotate-routes DATASET`: route commands per frame, and the list of turns."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from drivelog import __version__, atomic
+from drivelog.dataset import KEY, ROUTES, ROUTES_RECORD, open_dataset, write_parquet
+from drivelog.records import config_hash, files_hash
+from drivelog.routes import (
+    COMMANDS,
+    RouteConfig,
+    RouteError,
+    Source,
+    bicycle_yaw_rate,
+    commands_for,
+    detect_turns,
+    heading_from_positions,
+    heading_from_yaw,
+    integrate_yaw,
+    to_local_metres,
+    travelled_distance,
+)
+
+log = logging.getLogger(__name__)
+SOURCES: tuple[Source, ...] = ("gnss", "odometry", "dead-reckoning")
+
+
+def default_source(columns: list[str]) -> Source:
+    """GNSS if the dataset has latitude/longitude, odometry if x/y, else dead reckoning."""
+    if {"lat", "lon"} <= set(columns):
+        return "gnss"
+    if {"x", "y"} <= set(columns):
+        return "odometry"
+    return "dead-reckoning"
+
+
+def _dead_reckoning_yaw(episode: pd.DataFrame, vehicle: dict[str, float]) -> np.ndarray:
+    t = episode["timestamp_ns"].to_numpy()
+    if "yaw_rate" in episode and episode["yaw_rate"].notna().all():
+        return integrate_yaw(t, episode["yaw_rate"].to_numpy())
+    rate = bicycle_yaw_rate(
+        episode["speed"].to_numpy(),
+        episode["steering"].to_numpy(),
+        vehicle["wheelbase_m"],
+        vehicle["steering_ratio"],
+        vehicle["steering_wheel_max_deg"],
+    )
+    return integrate_yaw(t, rate)
+
+
+def run_routes(
+    dataset_path: Path, source: Source | None = None, cfg: RouteConfig | None = None
+) -> dict[str, Any]:
+    """Annotate every frame of a dataset with its route command; write routes.parquet/.json.
+
+    Raises:
+        DatasetError: not a dataset. RouteError: the source needs columns the dataset lacks.
+    """
+    cfg = cfg or RouteConfig()
+    dataset = open_dataset(dataset_path)
+    frames = dataset.frames(join=False).sort_values(KEY, ignore_index=True)
+    source = source or default_source(list(frames.columns))
+    needs = {"gnss": ("lat", "lon"), "odometry": ("x", "y"), "dead-reckoning": ()}[source]
+    missing = [c for c in needs if c not in frames]
+    if missing:
+        raise RouteError(
+            f"{dataset_path}: --source {source} needs the columns {', '.join(needs)}; the "
+            f"dataset has {', '.join(frames.columns)} (give the profile a [position] topic)"
+        )
+    config = {"source": source, **asdict(cfg)}
+    stage_sha = config_hash({"config": config, "dataset": files_hash([dataset.record_path])})
+    old = dataset.stage_record(ROUTES_RECORD)
+    if (
+        old is not None
+        and old.get("stage_sha256") == stage_sha
+        and (dataset.path / ROUTES).exists()
+    ):
+        return old
+    vehicle = dataset.record["config"]["profile"]["vehicle"]
+    commands: list[np.ndarray] = []
+    manoeuvres: list[np.ndarray] = []
+    events: list[dict[str, Any]] = []
+    notes: list[str] = []
+    rejected = 0
+    for episode_id, episode in frames.groupby("episode", sort=True):
+        s = travelled_distance(episode["timestamp_ns"].to_numpy(), episode["speed"].to_numpy())
+        used = source
+        try:
+            if source == "dead-reckoning":
+                profile = heading_from_yaw(s, _dead_reckoning_yaw(episode, vehicle), cfg)
+            else:
+                if source == "gnss":
+                    x, y = to_local_metres(episode["lat"].to_numpy(), episode["lon"].to_numpy())
+                else:
+                    x, y = episode["x"].to_numpy(), episode["y"].to_numpy()
+                yaw = _dead_reckoning_yaw(episode, vehicle)  # bridges GNSS dropouts
+                profile = heading_from_positions(s, x, y, cfg, yaw)
+                rejected += profile.rejected_fixes
+        except RouteError as err:
+            used = "dead-reckoning"
+            notes.append(f"episode {episode_id}: {err}; used dead reckoning")
+            log.warning("%s: episode %s: %s; using dead reckoning", dataset_path, episode_id, err)
+            profile = heading_from_yaw(s, _dead_reckoning_yaw(episode, vehicle), cfg)
+        turns = detect_turns(profile, cfg)
+        command, manoeuvre = commands_for(s, turns, cfg, len(events))
+        commands.append(command)
+        manoeuvres.append(manoeuvre)
+        t = episode["timestamp_ns"].to_numpy()
+        for turn in turns:
+            start = int(np.searchsorted(s, turn.s_start))
+            end = min(int(np.searchsorted(s, turn.s_end)), len(s) - 1)
+            middle = (start + end) // 2
+            event = {
+                "manoeuvre": len(events),
+                "episode": int(episode_id),
+                "direction": COMMANDS[turn.command],
+                "angle_deg": round(turn.angle_deg, 2),
+                "start_ns": int(t[min(start, len(t) - 1)]),
+                "end_ns": int(t[end]),
+                "length_m": round(turn.s_end - turn.s_start, 2),
+                "source": used,
+            }
+            if "lat" in episode:
+                event["lat"] = float(episode["lat"].iloc[middle])
+                event["lon"] = float(episode["lon"].iloc[middle])
+            events.append(event)
+    table = frames[KEY].copy()
+    table["command"] = np.concatenate(commands) if commands else np.zeros(0, np.int8)
+    table["manoeuvre"] = np.concatenate(manoeuvres) if manoeuvres else np.zeros(0, np.int32)
+    counts = np.bincount(table["command"], minlength=3)
+    record = {
+        "stage": "annotate-routes",
+        "drivelog_version": __version__,
+        "config": config,
+        "stage_sha256": stage_sha,
+        "commands": dict(enumerate(COMMANDS)),
+        "frames": {name: int(counts[i]) for i, name in enumerate(COMMANDS)},
+        "turns": {
+            "left": sum(e["direction"] == "left" for e in events),
+            "right": sum(e["direction"] == "right" for e in events),
+        },
+        "rejected_fixes": rejected,
+        "notes": notes,
+        "events": events,
+    }
+    write_parquet(dataset.path / ROUTES, table)
+    atomic.write_json(dataset.path / ROUTES_RECORD, record)
+    return record

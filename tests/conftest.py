@@ -31,6 +31,22 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
                 item.add_marker(skip)
 
 
+def stamp(msg: object) -> int:
+    """The header stamp of a decoded ROS message, in ns."""
+    s = msg.header.stamp  # type: ignore[attr-defined]
+    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+
+
+def read_with_mcap(path: Path) -> list[tuple[str, object]]:
+    """Every message of an MCAP file, decoded by mcap itself (not by drivelog)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [(c.topic, m) for _, c, _, m in reader.iter_decoded_messages()]
+
+
 @pytest.fixture(scope="session")
 def synth_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SynthOutputs]:
     """The same small drive written in each of the three formats."""

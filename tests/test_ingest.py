@@ -20,23 +20,9 @@ from drivelog.logs.write import RosLogWriter
 from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import SynthOutputs
-from tests.conftest import RAV4, REPO
+from tests.conftest import RAV4, REPO, read_with_mcap, stamp
 
 ONE = IngestConfig(workers=1)
-
-
-def stamp(msg: object) -> int:
-    s = msg.header.stamp  # type: ignore[attr-defined]
-    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
-
-
-def read_with_mcap(path: Path) -> list[tuple[str, object]]:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        return [(c.topic, m) for _, c, _, m in reader.iter_decoded_messages()]
 
 
 @pytest.fixture(scope="module")

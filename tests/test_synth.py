@@ -16,23 +16,9 @@ from drivelog.profile import load_profile
 from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC, GNSS_TOPIC, SynthConfig, SyntheticDrive
 from drivelog.synth.route import LEFT, RIGHT, STRAIGHT
 from pipelines.synth import SynthOutputs, run_synth
-from tests.conftest import SMALL
+from tests.conftest import SMALL, read_with_mcap, stamp
 
 FRONT = CAMERA_TOPICS["front"]
-
-
-def stamp(msg: object) -> int:
-    s = msg.header.stamp  # type: ignore[attr-defined]
-    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
-
-
-def read_with_mcap(path: Path) -> list[tuple[str, object]]:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        return [(c.topic, m) for _, c, _, m in reader.iter_decoded_messages()]
 
 
 def read_with_rosbags(path: Path, ros1: bool) -> list[tuple[str, object]]:

@@ -7,7 +7,6 @@ import logging
 import struct
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from types import TracebackType
 from typing import IO, Any
 
 import numpy as np
@@ -18,7 +17,7 @@ from mcap.stream_reader import StreamReader
 from mcap.summary import Summary
 
 from drivelog.errors import LogError
-from drivelog.logs.base import LogMessage, TopicInfo, header_stamp_ns
+from drivelog.logs.base import Closeable, LogMessage, TopicInfo, header_stamp_ns
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +58,7 @@ def _indexed_summary(summary: Summary | None) -> Summary | None:
     return summary if complete else None
 
 
-class McapLog:
+class McapLog(Closeable):
     """Reads one `.mcap` file.
 
     A file with a usable chunk index is read through the index, chunk by chunk in time order.
@@ -238,17 +237,6 @@ class McapLog:
 
     def close(self) -> None:
         self._closed = True
-
-    def __enter__(self) -> McapLog:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 class _StreamScan:

@@ -6,7 +6,6 @@ import heapq
 import logging
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 from rosbags.interfaces import Connection, MessageDefinitionFormat
@@ -16,7 +15,7 @@ from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_
 from rosbags.typesys.store import Typestore
 
 from drivelog.errors import LogError
-from drivelog.logs.base import LogMessage, TopicInfo, header_stamp_ns
+from drivelog.logs.base import Closeable, LogMessage, TopicInfo, header_stamp_ns
 
 Reader = Reader1 | Reader2
 log = logging.getLogger(__name__)
@@ -35,7 +34,7 @@ def _storage_paths(path: Path) -> list[Path]:
     return files
 
 
-class RosbagLog:
+class RosbagLog(Closeable):
     """Reads a ROS 1 `.bag`, or a ROS 2 bag folder or storage file, through `rosbags`.
 
     Type definitions are compiled per message type on first decode, so a bag holding one type
@@ -156,17 +155,6 @@ class RosbagLog:
             if getattr(reader, "is_open", True):
                 reader.close()
         self._readers = []
-
-    def __enter__(self) -> RosbagLog:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 def _bind(store: Typestore, msgtype: str, ros1: bool) -> Callable[[bytes], Any]:

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from types import TracebackType
 from typing import Any, BinaryIO, Literal
 
 import numpy as np
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
+
+from drivelog.logs.base import Closeable
 
 LogFormat = Literal["mcap", "ros1", "ros2"]
 FORMATS: tuple[LogFormat, ...] = ("mcap", "ros1", "ros2")
@@ -102,7 +103,7 @@ class MessageFactory:
         return self._t["std_msgs/msg/Float32"](data=float(value))
 
 
-class RosLogWriter:
+class RosLogWriter(Closeable):
     """Writes typed ROS messages to one log of the chosen format; use as a context manager.
 
     Messages must be written in log-time order, as a recorder writes them.
@@ -177,14 +178,3 @@ class RosLogWriter:
 
     def close(self) -> None:
         self._close()
-
-    def __enter__(self) -> RosLogWriter:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -42,6 +42,8 @@ class RouteConfig:
     merge_gap_m: float = 6.0  # high-curvature stretches closer than this are one manoeuvre
     outlier_m: float = 15.0  # a fix this far from the fitted path is rejected
     grid_m: float = 1.0  # the distance step of the heading profile
+    fusion_m: float = 30.0  # GNSS corrects dead reckoning's heading over +- this much path
+    fusion_max_disagreement_deg: float = 8.0  # beyond this spread, dead reckoning is not used
     start_fraction: float = 0.1  # a turn starts where 10 % of its heading change is done
     end_fraction: float = 0.8  # and ends where 80 % is (the car lags the road: docs/routes.md)
 
@@ -103,6 +105,18 @@ def _box_linear_fit(
     return value, slope, span
 
 
+def _nan_box_mean(values: FloatArray, half: int) -> FloatArray:
+    """The mean of the finite values within +- half samples (NaN where there are none)."""
+    ok = np.isfinite(values)
+    sums = np.concatenate([[0.0], np.cumsum(np.where(ok, values, 0.0))])
+    counts = np.concatenate([[0], np.cumsum(ok)])
+    index = np.arange(len(values))
+    lo, hi = np.maximum(index - half, 0), np.minimum(index + half + 1, len(values))
+    n = counts[hi] - counts[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, (sums[hi] - sums[lo]) / n, np.nan)
+
+
 def _fill_nan(grid: FloatArray, values: FloatArray) -> FloatArray:
     ok = np.isfinite(values)
     if not ok.any():
@@ -118,6 +132,7 @@ class HeadingProfile:
     heading: FloatArray
     bridged: NDArray[np.bool_]
     rejected_fixes: int = 0
+    fused: bool = False  # dead reckoning gave the heading's shape, the fixes its drift
 
 
 def heading_from_positions(
@@ -125,10 +140,12 @@ def heading_from_positions(
 ) -> HeadingProfile:
     """Heading on a distance grid, from noisy positions at distances s.
 
-    Fixes far from a first fit are rejected and the path refitted. Where the fixes leave a gap
-    (a dropout) the stretch is marked as bridged and its heading follows dead reckoning (`yaw`,
-    a heading per frame from the yaw rate or steering), corrected linearly to meet the fixes'
-    heading at both ends; without `yaw`, the heading is interpolated across the gap.
+    Fixes far from a first fit are rejected and the path refitted. With `yaw` (a heading per
+    frame by dead reckoning from the yaw rate or steering) the two are fused: the shape of the
+    heading comes from dead reckoning, and the fixes correct its drift, their difference being
+    averaged over +- `fusion_m` of path, so that GNSS noise does not blur a turn and a dropout
+    (marked as bridged) is crossed on dead reckoning alone. Without `yaw`, the heading is the
+    fixes' own, interpolated across gaps.
     """
     ok = np.isfinite(x) & np.isfinite(y)
     grid = np.arange(0.0, max(float(s[-1]), 0.0) + cfg.grid_m, cfg.grid_m)
@@ -157,8 +174,16 @@ def heading_from_positions(
     if yaw is None:
         return HeadingProfile(grid, _fill_nan(grid, unwrapped), ~valid, rejected)
     reckoned = heading_from_yaw(s, yaw, cfg).heading
-    offset = _fill_nan(grid, unwrapped - reckoned)
-    return HeadingProfile(grid, reckoned + offset, ~valid, rejected)
+    residual = unwrapped - reckoned
+    offset = _nan_box_mean(residual, int(round(cfg.fusion_m / cfg.grid_m)))
+    # Dead reckoning that disagrees with the fixes beyond what drift explains (a wrongly scaled
+    # steering signal, a yaw rate of the wrong sign) is not used: the fixes alone decide. The
+    # residual is compared over a turn's length (+- 10 m), where GNSS noise has averaged out.
+    local = _nan_box_mean(residual, int(round(10.0 / cfg.grid_m)))
+    disagreement = float(np.nanstd(local - offset)) if valid.sum() > 1 else 0.0
+    if disagreement > np.radians(cfg.fusion_max_disagreement_deg):
+        return HeadingProfile(grid, _fill_nan(grid, unwrapped), ~valid, rejected)
+    return HeadingProfile(grid, reckoned + _fill_nan(grid, offset), ~valid, rejected, fused=True)
 
 
 def heading_from_yaw(s: FloatArray, yaw: FloatArray, cfg: RouteConfig) -> HeadingProfile:

@@ -88,7 +88,7 @@ def run_routes(
     manoeuvres: list[np.ndarray] = []
     events: list[dict[str, Any]] = []
     notes: list[str] = []
-    rejected = 0
+    rejected = fused = 0
     for episode_id, episode in frames.groupby("episode", sort=True):
         s = travelled_distance(episode["timestamp_ns"].to_numpy(), episode["speed"].to_numpy())
         used = source
@@ -103,6 +103,7 @@ def run_routes(
                 yaw = _dead_reckoning_yaw(episode, vehicle)  # bridges GNSS dropouts
                 profile = heading_from_positions(s, x, y, cfg, yaw)
                 rejected += profile.rejected_fixes
+                fused += profile.fused
         except RouteError as err:
             used = "dead-reckoning"
             notes.append(f"episode {episode_id}: {err}; used dead reckoning")
@@ -147,6 +148,7 @@ def run_routes(
             "right": sum(e["direction"] == "right" for e in events),
         },
         "rejected_fixes": rejected,
+        "episodes_fused_with_dead_reckoning": fused,
         "notes": notes,
         "events": events,
     }

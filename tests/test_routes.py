@@ -219,3 +219,19 @@ def test_a_gnss_dropout_on_a_straight_road_is_no_turn() -> None:
     gone = (s > 120) & (s < 190)
     x[gone] = y[gone] = np.nan
     assert detect_turns(heading_from_positions(s, x, y, CFG), CFG) == []
+
+
+def test_dead_reckoning_sharpens_noisy_gnss_and_a_wrong_one_is_refused() -> None:
+    s, x, y = path(("line", 100, 0), ("arc", 8, -90), ("line", 100, 0))
+    true_heading = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
+    rng = np.random.default_rng(4)
+    noisy_x, noisy_y = x + rng.normal(0, 3, len(x)), y + rng.normal(0, 3, len(y))
+    fused = heading_from_positions(s, noisy_x, noisy_y, CFG, yaw=true_heading + 0.3)
+    assert fused.fused
+    (turn,) = detect_turns(fused, CFG)
+    arc = (100.0, 100 + 8 * np.pi / 2)
+    assert turn.command == RIGHT
+    assert turn.s_start == pytest.approx(arc[0], abs=2) and turn.s_end <= arc[1] + 1
+    wrong = heading_from_positions(s, noisy_x, noisy_y, CFG, yaw=-5 * true_heading)
+    assert not wrong.fused
+    assert [t.command for t in detect_turns(wrong, CFG)] == [RIGHT]

@@ -175,11 +175,11 @@ def heading_from_positions(
         return HeadingProfile(grid, _fill_nan(grid, unwrapped), ~valid, rejected)
     reckoned = heading_from_yaw(s, yaw, cfg).heading
     residual = unwrapped - reckoned
-    offset = _nan_box_mean(residual, int(round(cfg.fusion_m / cfg.grid_m)))
+    offset = _nan_box_mean(residual, round(cfg.fusion_m / cfg.grid_m))
     # Dead reckoning that disagrees with the fixes beyond what drift explains (a wrongly scaled
     # steering signal, a yaw rate of the wrong sign) is not used: the fixes alone decide. The
     # residual is compared over a turn's length (+- 10 m), where GNSS noise has averaged out.
-    local = _nan_box_mean(residual, int(round(10.0 / cfg.grid_m)))
+    local = _nan_box_mean(residual, round(10.0 / cfg.grid_m))
     disagreement = float(np.nanstd(local - offset)) if valid.sum() > 1 else 0.0
     if disagreement > np.radians(cfg.fusion_max_disagreement_deg):
         return HeadingProfile(grid, _fill_nan(grid, unwrapped), ~valid, rejected)

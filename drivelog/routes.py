@@ -174,7 +174,12 @@ def heading_from_positions(
     if yaw is None:
         return HeadingProfile(grid, _fill_nan(grid, unwrapped), ~valid, rejected)
     reckoned = heading_from_yaw(s, yaw, cfg).heading
-    residual = unwrapped - reckoned
+    # The fixes' heading relative to dead reckoning is a slow drift: wrap it point by point and
+    # unwrap that, never the fixes' heading itself, which is ambiguous across a long dropout
+    # (two left turns in one gap look like a U-turn either way).
+    residual = np.full(len(grid), np.nan)
+    relative = np.angle(np.exp(1j * (heading[valid] - reckoned[valid])))
+    residual[valid] = np.unwrap(relative)
     offset = _nan_box_mean(residual, round(cfg.fusion_m / cfg.grid_m))
     # Dead reckoning that disagrees with the fixes beyond what drift explains (a wrongly scaled
     # steering signal, a yaw rate of the wrong sign) is not used: the fixes alone decide. The

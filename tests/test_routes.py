@@ -235,3 +235,15 @@ def test_dead_reckoning_sharpens_noisy_gnss_and_a_wrong_one_is_refused() -> None
     wrong = heading_from_positions(s, noisy_x, noisy_y, CFG, yaw=-5 * true_heading)
     assert not wrong.fused
     assert [t.command for t in detect_turns(wrong, CFG)] == [RIGHT]
+
+
+def test_two_left_turns_inside_one_long_dropout_are_two_lefts() -> None:
+    s, x, y = path(
+        ("line", 80, 0), ("arc", 10, 90), ("line", 25, 0), ("arc", 10, 90), ("line", 80, 0)
+    )
+    heading = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
+    x, y = x.copy(), y.copy()
+    gone = (s > 70) & (s < 150)  # both turns, and the stretch between, without fixes
+    x[gone] = y[gone] = np.nan
+    profile = heading_from_positions(s, x, y, CFG, yaw=heading)
+    assert [t.command for t in detect_turns(profile, CFG)] == [LEFT, LEFT]

@@ -67,6 +67,11 @@ def distributions(frames: pd.DataFrame, weights: np.ndarray) -> dict[str, dict[s
     }
     if "throttle" in frames:
         out["throttle"] = _histogram(frames["throttle"].to_numpy(), weights, np.linspace(0, 1, 21))
+    if "command" in frames and frames["command"].notna().all():
+        # Route commands (annotate-routes ran first): how the weighting shifts them.
+        out["command"] = _histogram(
+            frames["command"].to_numpy(dtype=float), weights, np.array([-0.5, 0.5, 1.5, 2.5])
+        )
     return out
 
 
@@ -117,7 +122,7 @@ def run_balance(dataset_path: Path, cfg: BalanceConfig | None = None) -> dict[st
         and (dataset.path / BALANCE).exists()
     ):
         return old
-    frames = dataset.frames(join=False)
+    frames = dataset.frames()
     steering, speed = frames["steering"].to_numpy(), frames["speed"].to_numpy()
     result: Balance = balance_weights(steering, speed, cfg.steering_bins, cfg.speed_bins)
     table = frames[KEY].copy()

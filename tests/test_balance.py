@@ -232,3 +232,14 @@ def test_weights_for_any_table(dataset: Path) -> None:
     again = balance_weights(frames["steering"], frames["speed"]).weights
     np.testing.assert_allclose(again, frames["weight"].to_numpy())
     assert isinstance(frames, pd.DataFrame)
+
+
+def test_the_report_shows_route_commands_when_they_are_annotated(dataset: Path) -> None:
+    from pipelines.routes import run_routes
+
+    run_routes(dataset)
+    (dataset / "balance.json").unlink()
+    record = run_balance(dataset)
+    commands = record["distributions"]["command"]
+    assert sum(commands["before"]) == record["frames"]
+    assert sum(commands["after"]) == pytest.approx(record["frames"])

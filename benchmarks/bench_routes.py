@@ -40,6 +40,8 @@ def _perturbed_copy(dataset: Path, truth: dict, out: Path, seed: int) -> Path:
     frames = read_parquet(dataset / FRAMES)
     t = frames["timestamp_ns"].to_numpy()
     for turn in truth["turns"]:
+        if not turn["complete"]:  # the drive ends inside it
+            continue
         middle = (turn["start_ns"] + turn["end_ns"]) // 2
         gone = np.abs(t - middle) <= 5_000_000_000
         frames.loc[gone, ["lat", "lon"]] = np.nan

@@ -1,0 +1,92 @@
+"""The shard loader's samples/s against the bare decode of the same JPEGs, in the same run.
+
+A one-minute synthetic drive at 320x180 is ingested and exported; then the loader (a
+DataLoader with 2 workers, weighted and shuffled, three cameras decoded per sample) is timed
+against a pool of 2 processes that only decode the same JPEGs from memory. Prints both rates
+and the ratio (the bar: 0.8).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import torch
+
+from drivelog.dataset import read_parquet
+from drivelog.export import ExportConfig
+from drivelog.loader import ShardDataset, decode_rgb
+from drivelog.synth.log import SynthConfig
+from pipelines.export import run_export
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.synth import run_synth
+
+WORKERS = 2
+REQUIRED = 0.8
+
+
+def _one_thread() -> None:
+    # As in DataLoader workers: one thread each, the processes being the parallelism.
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def _decode(row: tuple[bytes, ...]) -> int:
+    return int(torch.stack([torch.from_numpy(decode_rgb(b)) for b in row]).shape[0])
+
+
+def main() -> int:
+    root = Path(tempfile.mkdtemp(prefix="bench-loader-"))
+    try:
+        synth = run_synth(root / "drive.mcap", "mcap", SynthConfig(minutes=1.0, seed=4))
+        run_ingest([synth.log], synth.profile, root / "ds", IngestConfig(workers=2))
+        manifest = run_export(
+            [root / "ds"], root / "shards", cfg=ExportConfig(val_fraction=0, shard_mb=4)
+        )
+        cameras = manifest["cameras"]
+        rows = [
+            tuple(bytes(b) for b in values)
+            for name in manifest["splits"]["train"]["shards"]
+            for values in read_parquet(root / "shards" / name, cameras).itertuples(index=False)
+        ]
+        context = multiprocessing.get_context("forkserver")
+        loader_s = bare_s = float("inf")
+        samples = 0
+        with context.Pool(WORKERS, initializer=_one_thread) as pool:
+            pool.map(_decode, rows[:WORKERS])  # started and warm before the clock runs
+            for _ in range(2):  # best of two, alternating
+                # The loader's clock starts at its first batch: worker start-up is not its rate.
+                data = ShardDataset(
+                    root / "shards", "train", epoch_size=4 * len(rows), batch_size=64
+                )
+                loader = torch.utils.data.DataLoader(
+                    data, batch_size=None, num_workers=WORKERS, multiprocessing_context=context
+                )
+                batches = iter(loader)
+                first = next(batches)
+                start = time.perf_counter()
+                samples = sum(batch["speed"].shape[0] for batch in batches)
+                loader_s = min(loader_s, time.perf_counter() - start)
+                start = time.perf_counter()
+                for _ in pool.imap_unordered(_decode, rows * 4, chunksize=32):
+                    pass
+                bare_s = min(bare_s, time.perf_counter() - start)
+                del first
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    loader_rate, bare_rate = samples / loader_s, 4 * len(rows) / bare_s
+    ratio = loader_rate / bare_rate
+    print(f"{len(rows)} rows, {len(cameras)} cameras of 320x180 per sample, {WORKERS} workers")
+    print(f"loader:      {loader_rate:7.0f} samples/s ({samples} samples in {loader_s:.2f} s)")
+    print(f"bare decode: {bare_rate:7.0f} samples/s")
+    print(f"ratio: {ratio:.2f} (required: {REQUIRED})")
+    return 0 if ratio >= REQUIRED else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

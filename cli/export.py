@@ -1,0 +1,86 @@
+"""`drivelog export DATASET... --out SHARDS`: train/val/test shards for the trainer."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from drivelog.errors import DrivelogError
+from drivelog.export import ExportConfig
+from drivelog.progress import Progress
+from pipelines.export import run_export
+
+
+def register(commands: Any) -> None:
+    defaults = ExportConfig()
+    parser = commands.add_parser(
+        "export",
+        help="write training shards (Parquet) with motion-plan targets and a manifest",
+        description="Split the datasets' episodes into train and validation (by episode, never "
+        "by frame; seeded), take test from --test datasets (e.g. a held-out driver), give every "
+        "frame its targets (speed and steering over the horizon, from its own episode), and "
+        "write SHARDS/{train,val,test}/shard-NNNNN.parquet with the cameras' JPEGs, command, "
+        "weight and targets, plus SHARDS/manifest.json. See docs/shards.md.",
+    )
+    parser.add_argument(
+        "datasets", nargs="+", type=Path, metavar="DATASET", help="training datasets"
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="SHARDS")
+    parser.add_argument(
+        "--test",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="DATASET",
+        help="held-out datasets for the test split",
+    )
+    parser.add_argument(
+        "--val-fraction",
+        type=float,
+        default=defaults.val_fraction,
+        help=f"share of training episodes for validation (default {defaults.val_fraction:g})",
+    )
+    parser.add_argument(
+        "--shard-mb",
+        type=float,
+        default=defaults.shard_mb,
+        help=f"target shard size in MB (default {defaults.shard_mb:g})",
+    )
+    parser.add_argument(
+        "--horizon",
+        type=float,
+        default=defaults.horizon_s,
+        metavar="S",
+        help=f"motion-plan horizon in seconds (default {defaults.horizon_s:g})",
+    )
+    parser.add_argument(
+        "--data-fraction",
+        type=float,
+        default=defaults.data_fraction,
+        metavar="F",
+        help="keep only the earliest share of the training frames (SV75: 0.75)",
+    )
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="split seed (default 0)")
+    parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.force:
+        raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
+    cfg = ExportConfig(
+        horizon_s=args.horizon,
+        val_fraction=args.val_fraction,
+        shard_mb=args.shard_mb,
+        seed=args.seed,
+        data_fraction=args.data_fraction,
+    )
+    manifest = run_export(args.datasets, args.out, args.test, cfg, Progress(unit="rows"))
+    for split, info in manifest["splits"].items():
+        print(
+            f"{split:5s}: {info['rows']:7d} rows, {info['episodes']} episodes, "
+            f"{len(info['shards'])} shards"
+        )
+    print(f"manifest: {args.out / 'manifest.json'} (horizon {manifest['horizon_frames']} frames)")
+    return 0

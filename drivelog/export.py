@@ -1,0 +1,100 @@
+"""Training shards: each frame with its cameras, command, weight and motion-plan targets.
+
+A frame's targets are the expert speed and steering at the next N frames of its episode
+(n = 0 .. N-1, N frames spanning the horizon) with their time offsets Δ_n in seconds, as the
+paper's loss needs (DESIGN.md section 4). Targets never cross an episode boundary: a frame
+without N frames left in its episode is dropped (and counted).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from drivelog.dataset import KEY
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """What `drivelog export` makes."""
+
+    horizon_s: float = 1.0  # the motion plan's horizon (the paper: 1 s)
+    val_fraction: float = 0.1  # of the training datasets' episodes
+    shard_mb: float = 256.0  # target shard size
+    rows_per_group: int = 256  # Parquet row group: the unit a loader streams
+    seed: int = 0
+    data_fraction: float = 1.0  # keep only the earliest share of the training frames
+
+
+def horizon_frames(frames: pd.DataFrame, horizon_s: float) -> int:
+    """N: frames per horizon at the dataset's median frame rate (15 at 15 Hz for 1 s)."""
+    gaps = frames.groupby("episode")["timestamp_ns"].diff().dropna()
+    period = float(gaps.median()) / 1e9 if len(gaps) else 1 / 15
+    return max(round(horizon_s / period), 1)
+
+
+def add_targets(frames: pd.DataFrame, n: int) -> tuple[pd.DataFrame, int]:
+    """Frames with their targets: speed_k, steering_k and delta_k for k = 0 .. n-1.
+
+    Returns the frames that have a full horizon inside their episode, and how many did not.
+    """
+    frames = frames.sort_values(KEY, ignore_index=True)
+    episode = frames["episode"].to_numpy()
+    t = frames["timestamp_ns"].to_numpy()
+    rows = np.arange(len(frames))
+    ahead = rows[:, None] + np.arange(n)[None, :]  # (frames, n) row of t+k
+    inside = ahead < len(frames)
+    safe = np.minimum(ahead, len(frames) - 1)
+    full = (inside & (episode[safe] == episode[:, None])).all(axis=1)
+    keep = np.flatnonzero(full)
+    future = safe[keep]
+    out = frames.iloc[keep].reset_index(drop=True)
+    columns: dict[str, NDArray[np.float32]] = {}
+    for k in range(n):
+        columns[f"delta_{k}"] = ((t[future[:, k]] - t[keep]) / 1e9).astype(np.float32)
+    for name in ("speed", "steering"):
+        values = frames[name].to_numpy()
+        for k in range(n):
+            columns[f"{name}_{k}"] = values[future[:, k]].astype(np.float32)
+    return pd.concat([out, pd.DataFrame(columns)], axis=1), int(len(frames) - len(keep))
+
+
+def split_episodes(episodes: NDArray[np.int64], val_fraction: float, seed: int) -> set[int]:
+    """The episodes that go to validation: a seeded shuffle, never a frame-level split."""
+    unique = np.unique(episodes)
+    if len(unique) < 2 or val_fraction <= 0:
+        return set()
+    order = np.random.default_rng(seed).permutation(unique)
+    count = min(max(round(val_fraction * len(unique)), 1), len(unique) - 1)
+    return {int(e) for e in order[:count]}
+
+
+def earliest_fraction(frames: pd.DataFrame, fraction: float) -> pd.DataFrame:
+    """The earliest `fraction` of the frames in time (the paper's SV75, SV50, SV25)."""
+    if fraction >= 1.0:
+        return frames
+    cut = np.quantile(frames["timestamp_ns"].to_numpy(), fraction, method="lower")
+    return frames[frames["timestamp_ns"] <= cut]
+
+
+def feature_stats(table: pd.DataFrame, columns: list[str]) -> dict[str, dict[str, float]]:
+    """Mean, std, min, max and quantiles per numeric column."""
+    out = {}
+    for name in columns:
+        v = table[name].to_numpy(dtype=np.float64)
+        if len(v) == 0:
+            continue
+        q = np.quantile(v, [0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99])
+        out[name] = {
+            "mean": float(v.mean()),
+            "std": float(v.std()),
+            "min": float(v.min()),
+            "max": float(v.max()),
+            **{f"q{p:02d}": float(x) for p, x in zip((1, 5, 25, 50, 75, 95, 99), q, strict=True)},
+        }
+    return out

@@ -1,0 +1,240 @@
+"""A PyTorch dataset over SHARDS: weighted, shuffled, split across workers and ranks.
+
+Each (rank, DataLoader worker) reads its own shards: the shard list is shuffled with the epoch's
+seed (the same on every process) and dealt out round-robin, so no row is reachable by two of
+them. Inside a shard, row groups are read in a seeded random order; a row is emitted a Poisson-
+distributed number of times with mean weight * epoch_size / total_weight, which in expectation is
+weighted sampling with replacement (the paper samples frames in proportion to their weight);
+a shuffle buffer mixes rows across row groups and shards. Images are decoded in the workers.
+Evaluation reads the same shards in order, unweighted (`weighted=False, shuffle=False`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from drivelog.errors import DrivelogError
+
+SAMPLE_FIELDS = ("command", "speed", "steering", "targets", "delta", "weight", "episode", "frame")
+
+
+def _decode_bgr(jpeg: bytes) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DrivelogError("a stored image in the shards does not decode")
+    return np.asarray(bgr)
+
+
+def decode_rgb(jpeg: bytes) -> np.ndarray:
+    """A JPEG as an (H, W, 3) uint8 RGB array: channels last, as decoded (the model permutes)."""
+    return np.asarray(cv2.cvtColor(_decode_bgr(jpeg), cv2.COLOR_BGR2RGB))
+
+
+def deal_shards(shards: list[str], seed: int, epoch: int, slot: int, slots: int) -> list[str]:
+    """The shards of one reader slot (rank * workers + worker) out of `slots`, for an epoch."""
+    order = np.random.default_rng([seed, epoch]).permutation(len(shards))
+    return [shards[i] for i in order[slot::slots]]
+
+
+def _rank_and_world() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
+    """Samples of one split of SHARDS as tensors.
+
+    Each sample: `cameras` (C, H, W, 3) uint8 RGB (channels last, as decoded: the model
+    permutes and scales on its device), `command` one-hot (3,), `speed`, `steering`,
+    `targets` (2, N) (speed and steering at t + n), `delta` (N,) seconds, `weight`, and
+    `episode`, `frame`, `shard` (where the row came from).
+    """
+
+    def __init__(
+        self,
+        shards: str | Path,
+        split: str = "train",
+        *,
+        cameras: list[str] | None = None,
+        weighted: bool = True,
+        shuffle: bool = True,
+        seed: int = 0,
+        buffer_size: int = 1024,
+        epoch_size: int | None = None,
+        rank: int | None = None,
+        world_size: int | None = None,
+        batch_size: int | None = None,
+    ) -> None:
+        self.root = Path(shards)
+        manifest_path = self.root / "manifest.json"
+        if not manifest_path.is_file():
+            raise DrivelogError(f"{self.root}: no manifest.json; run drivelog export")
+        self.manifest = json.loads(manifest_path.read_text())
+        if split not in self.manifest["splits"]:
+            raise DrivelogError(
+                f"{self.root}: no split '{split}'; it has {', '.join(self.manifest['splits'])}"
+            )
+        self.split = split
+        info = self.manifest["splits"][split]
+        self.shards: list[str] = list(info["shards"])
+        self.cameras = list(self.manifest["cameras"] if cameras is None else cameras)
+        unknown = set(self.cameras) - set(self.manifest["cameras"])
+        if unknown:
+            raise DrivelogError(
+                f"{self.root}: no camera {sorted(unknown)[0]}; it has {self.manifest['cameras']}"
+            )
+        self.n = int(self.manifest["horizon_frames"])
+        self.weighted, self.shuffle, self.seed = weighted, shuffle, seed
+        self.buffer_size = buffer_size if shuffle else 1
+        self.epoch_size = epoch_size if epoch_size is not None else int(info["rows"])
+        stats = info["stats"].get("weight", {"mean": 1.0})
+        self.total_weight = float(stats["mean"]) * int(info["rows"])
+        self.rank, self.world_size = rank, world_size
+        self.batch_size = batch_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Reshuffle for a new epoch (call before iterating, like DistributedSampler)."""
+        self.epoch = epoch
+
+    def my_shards(self) -> list[str]:
+        """The shards this process (rank) and DataLoader worker read this epoch."""
+        rank, world = _rank_and_world()
+        rank = self.rank if self.rank is not None else rank
+        world = self.world_size if self.world_size is not None else world
+        worker = get_worker_info()
+        worker_id, workers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
+        slot = rank * workers + worker_id
+        if not self.shuffle:
+            return self.shards[slot :: world * workers]
+        return deal_shards(self.shards, self.seed, self.epoch, slot, world * workers)
+
+    def _columns(self) -> list[str]:
+        targets = [f"{k}_{i}" for k in ("delta", "speed", "steering") for i in range(self.n)]
+        base = ["episode", "frame", "command", "speed", "steering", "weight"]
+        return base + targets + self.cameras
+
+    def _group(self, table: Any) -> dict[str, Any]:
+        """A row group as tensors, indexed per sample later (no per-row conversion)."""
+        n = self.n
+
+        def block(prefix: str) -> np.ndarray:
+            return np.ascontiguousarray(
+                table[[f"{prefix}_{i}" for i in range(n)]].to_numpy(np.float32)
+            )
+
+        def column(name: str, dtype: type) -> torch.Tensor:
+            return torch.from_numpy(np.array(table[name].to_numpy(), dtype=dtype))
+
+        command = torch.zeros(len(table), 3)
+        command[torch.arange(len(table)), column("command", np.int64)] = 1.0
+        return {
+            "targets": torch.from_numpy(np.stack([block("speed"), block("steering")], axis=1)),
+            "delta": torch.from_numpy(block("delta")),
+            "command": command,
+            **{name: column(name, np.float32) for name in ("speed", "steering", "weight")},
+            **{name: column(name, np.int64) for name in ("episode", "frame")},
+            "images": {camera: table[camera].tolist() for camera in self.cameras},
+        }
+
+    def _rows(self, rng: np.random.Generator) -> Iterator[tuple[int, dict[str, Any], int]]:
+        import fastparquet
+
+        rate = self.epoch_size / self.total_weight if self.total_weight > 0 else 1.0
+        for shard in self.my_shards():
+            index = self.shards.index(shard)
+            pf = fastparquet.ParquetFile(str(self.root / shard))
+            groups = (
+                rng.permutation(len(pf.row_groups)) if self.shuffle else range(len(pf.row_groups))
+            )
+            for g in groups:
+                table = pf.read_row_group_file(
+                    pf.row_groups[int(g)], self._columns(), categories=None
+                )
+                group = self._group(table)
+                copies = (
+                    rng.poisson(group["weight"].numpy().astype(np.float64) * rate)
+                    if self.weighted
+                    else np.ones(len(table), dtype=np.int64)
+                )
+                for k in np.repeat(np.arange(len(table)), copies).tolist():
+                    yield index, group, k
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        if self.batch_size is None:
+            return self._samples()
+        return self._batches(self.batch_size)
+
+    def _batches(self, size: int) -> Iterator[dict[str, torch.Tensor]]:
+        """Whole batches made in the worker: each image is converted to RGB straight into the
+        batch's shared-memory tensor, so the one copy to the trainer is the colour conversion."""
+        in_worker = get_worker_info() is not None
+        items: list[tuple[int, dict[str, Any], int]] = []
+        for item in self._items():
+            items.append(item)
+            if len(items) == size:
+                yield self._collate(items, in_worker)
+                items = []
+        if items:
+            yield self._collate(items, in_worker)
+
+    def _collate(
+        self, items: list[tuple[int, dict[str, Any], int]], shared: bool
+    ) -> dict[str, torch.Tensor]:
+        batch = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
+        batch["shard"] = torch.tensor([shard for shard, _, _ in items])
+        if not self.cameras:
+            batch["cameras"] = torch.zeros((len(items), 0), dtype=torch.uint8)
+            return batch
+        first = _decode_bgr(items[0][1]["images"][self.cameras[0]][items[0][2]])
+        cameras = torch.empty((len(items), len(self.cameras), *first.shape), dtype=torch.uint8)
+        if shared:
+            cameras.share_memory_()
+        out = cameras.numpy()
+        for i, (_, group, k) in enumerate(items):
+            for c, camera in enumerate(self.cameras):
+                bgr = first if i == 0 and c == 0 else _decode_bgr(group["images"][camera][k])
+                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[i, c])
+        batch["cameras"] = cameras
+        return batch
+
+    def _samples(self) -> Iterator[dict[str, torch.Tensor]]:
+        for item in self._items():
+            yield self._tensors(*item)
+
+    def _items(self) -> Iterator[tuple[int, dict[str, Any], int]]:
+        """(shard, row group, row) in the sampled, shuffled order of this reader."""
+        worker = get_worker_info()
+        rank, _ = _rank_and_world()
+        rank = self.rank if self.rank is not None else rank
+        rng = np.random.default_rng([self.seed, self.epoch, rank, worker.id if worker else 0])
+        buffer: list[tuple[int, dict[str, Any], int]] = []
+        for item in self._rows(rng):
+            if len(buffer) < self.buffer_size:
+                buffer.append(item)
+                continue
+            j = int(rng.integers(len(buffer)))
+            buffer[j], item = item, buffer[j]
+            yield item
+        order = rng.permutation(len(buffer)) if self.shuffle else range(len(buffer))
+        for j in order:
+            yield buffer[int(j)]
+
+    def _tensors(self, shard: int, group: dict[str, Any], k: int) -> dict[str, torch.Tensor]:
+        images = [
+            torch.from_numpy(decode_rgb(group["images"][camera][k])) for camera in self.cameras
+        ]
+        sample = {name: group[name][k] for name in SAMPLE_FIELDS}
+        sample["cameras"] = torch.stack(images) if images else torch.zeros(0, dtype=torch.uint8)
+        sample["shard"] = torch.tensor(shard)
+        return sample

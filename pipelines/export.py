@@ -1,0 +1,237 @@
+"""`drivelog export`: datasets to train/val/test Parquet shards and a manifest."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from drivelog import __version__, atomic
+from drivelog.dataset import image_file, open_dataset, read_parquet
+from drivelog.errors import DrivelogError
+from drivelog.export import (
+    SPLITS,
+    ExportConfig,
+    add_targets,
+    earliest_fraction,
+    feature_stats,
+    horizon_frames,
+    split_episodes,
+)
+from drivelog.progress import Progress
+from drivelog.records import files_hash
+
+log = logging.getLogger("drivelog.export")
+
+FORMAT = "drivelog-shards"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+def _load(
+    paths: list[Path], first_episode: int, first_index: int = 0
+) -> tuple[list[Any], pd.DataFrame, dict[str, int]]:
+    """Datasets' frames with commands and weights, episodes renumbered to be unique."""
+    datasets, tables, filled = [], [], {"command": 0, "weight": 0}
+    for index, path in enumerate(paths, start=first_index):
+        dataset = open_dataset(path)
+        frames = dataset.frames()
+        for column, default in (("command", 0), ("weight", 1.0)):
+            if column not in frames:
+                frames[column] = default
+                filled[column] += len(frames)
+        frames["dataset"] = index
+        frames["episode"] = frames["episode"] + first_episode
+        first_episode = int(frames["episode"].max()) + 1 if len(frames) else first_episode
+        datasets.append(dataset)
+        tables.append(frames)
+    return datasets, pd.concat(tables, ignore_index=True), filled
+
+
+def _common_cameras(datasets: list[Any]) -> list[str]:
+    cameras = [c for c in ("front", "left", "right") if all(c in d.cameras for d in datasets)]
+    if "front" not in cameras:
+        raise DrivelogError("the datasets share no front camera")
+    return cameras
+
+
+class _ShardWriter:
+    """Writes one split's rows into shards of about the target size."""
+
+    def __init__(self, folder: Path, split: str, cfg: ExportConfig, cameras: list[str]) -> None:
+        self.folder, self.split, self.cfg, self.cameras = folder, split, cfg, cameras
+        self.rows: list[pd.DataFrame] = []
+        self.bytes = 0
+        self.shards: list[str] = []
+
+    def add(self, table: pd.DataFrame) -> None:
+        """Add rows, a row group at a time, starting a new shard once the size is reached."""
+        step = self.cfg.rows_per_group
+        for start in range(0, len(table), step):
+            chunk = table.iloc[start : start + step]
+            self.rows.append(chunk)
+            images = sum(int(chunk[c].map(len).sum()) for c in self.cameras)
+            self.bytes += images + 4 * chunk.shape[1] * len(chunk)
+            if self.bytes >= self.cfg.shard_mb * 1e6:
+                self.flush()
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        import fastparquet
+
+        table = pd.concat(self.rows, ignore_index=True)
+        name = f"{self.split}/shard-{len(self.shards):05d}.parquet"
+        path = self.folder / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fastparquet.write(
+            str(path),
+            table,
+            row_group_offsets=self.cfg.rows_per_group,
+            compression="UNCOMPRESSED",
+            object_encoding={c: "bytes" for c in self.cameras},
+            write_index=False,
+            stats=False,
+        )
+        self.shards.append(name)
+        self.rows, self.bytes = [], 0
+
+
+def _write_split(
+    folder: Path,
+    split: str,
+    rows: pd.DataFrame,
+    datasets: list[Any],
+    cameras: list[str],
+    cfg: ExportConfig,
+    progress: Progress | None,
+) -> list[str]:
+    """Attach each row's JPEGs (read once per ingest unit) and write the split's shards."""
+    writer = _ShardWriter(folder, split, cfg, cameras)
+    if progress is not None:
+        progress.start(f"export {split}", len(rows))
+    done = 0
+    for (index, log, unit), group in rows.groupby(["dataset", "log", "unit"], sort=False):
+        images = read_parquet(datasets[int(index)].path / image_file(str(log), int(unit)), cameras)
+        part = group.drop(columns=["log", "unit", "dataset"]).reset_index(drop=True)
+        picked = images.iloc[group["image_row"].to_numpy()].reset_index(drop=True)
+        for camera in cameras:
+            part[camera] = [bytes(b) for b in picked[camera]]
+        writer.add(part.drop(columns=["image_row"]))
+        done += len(group)
+        if progress is not None:
+            progress.update(done)
+    writer.flush()
+    if progress is not None:
+        progress.finish()
+    return writer.shards
+
+
+def run_export(
+    train: list[Path],
+    out: Path,
+    test: list[Path] | None = None,
+    cfg: ExportConfig | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Export datasets to SHARDS (train and val from `train`, test from `test`); the manifest.
+
+    Raises:
+        DrivelogError: no training dataset, a dataset that cannot be read, or nothing to export.
+    """
+    cfg = cfg or ExportConfig()
+    test = test or []
+    if not train:
+        raise DrivelogError("no training dataset given")
+    if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
+        raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
+    train_sets, train_frames, filled = _load(train, 0)
+    test_sets, test_frames, test_filled = (
+        _load(test, int(train_frames["episode"].max()) + 1, len(train))
+        if test
+        else ([], pd.DataFrame(), {})
+    )
+    cameras = _common_cameras(train_sets + test_sets)
+    n = horizon_frames(train_frames, cfg.horizon_s)
+    train_frames, dropped = add_targets(train_frames, n)
+    val = split_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
+    if cfg.val_fraction > 0 and not val:
+        log.warning(
+            "only one training episode: the validation split is empty (splits are by episode)"
+        )
+    is_val = train_frames["episode"].isin(val)
+    splits = {
+        "train": earliest_fraction(train_frames[~is_val], cfg.data_fraction),
+        "val": train_frames[is_val],
+    }
+    dropped_test = 0
+    if test:
+        splits["test"], dropped_test = add_targets(test_frames, n)
+    if len(splits["train"]) == 0:
+        raise DrivelogError("no training frame has a full horizon in its episode")
+    keep = ["episode", "frame", "timestamp_ns", "command", "speed", "steering", "weight"]
+    targets = [f"{k}_{i}" for k in ("delta", "speed", "steering") for i in range(n)]
+    manifest: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "drivelog_version": __version__,
+        "config": asdict(cfg),
+        "horizon_frames": n,
+        "cameras": cameras,
+        "datasets": {
+            "train": [
+                {"path": str(d.path.resolve()), "sha256": files_hash([d.record_path])}
+                for d in train_sets
+            ],
+            "test": [
+                {"path": str(d.path.resolve()), "sha256": files_hash([d.record_path])}
+                for d in test_sets
+            ],
+        },
+        "filled_defaults": {"train": filled, "test": test_filled},
+        "dropped_without_horizon": {"train_and_val": dropped, "test": dropped_test},
+        "splits": {},
+    }
+    with atomic.atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        for split in SPLITS:
+            if split not in splits:
+                continue
+            rows = splits[split][[*keep, *targets, "dataset", "log", "unit", "image_row"]]
+            rows = rows.astype(
+                {
+                    "command": np.int8,
+                    "weight": np.float32,
+                    "speed": np.float32,
+                    "steering": np.float32,
+                }
+            )
+            shards = (
+                _write_split(tmp, split, rows, train_sets + test_sets, cameras, cfg, progress)
+                if len(rows)
+                else []
+            )
+            manifest["splits"][split] = {
+                "rows": len(rows),
+                "episodes": int(rows["episode"].nunique()),
+                "shards": shards,
+                "stats": feature_stats(rows, ["speed", "steering", "weight", "command", *targets]),
+            }
+        manifest["schema"] = _schema(tmp, manifest)
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def _schema(folder: Path, manifest: dict[str, Any]) -> dict[str, str]:
+    import fastparquet
+
+    for split in manifest["splits"].values():
+        if split["shards"]:
+            pf = fastparquet.ParquetFile(str(folder / split["shards"][0]))
+            return {name: str(dtype) for name, dtype in pf.dtypes.items()}
+    return {}

@@ -1,0 +1,222 @@
+"""`drivelog export` and the shard loader: targets, splits, readers, sampling, partitioning."""
+
+from __future__ import annotations
+
+import functools
+import json
+import operator
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from drivelog import open_dataset
+from drivelog.dataset import read_parquet
+from drivelog.errors import DrivelogError
+from drivelog.export import ExportConfig
+from drivelog.loader import ShardDataset, deal_shards
+from pipelines.balance import run_balance
+from pipelines.export import run_export
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.routes import run_routes
+from pipelines.synth import SynthOutputs
+
+N = 15  # 1 s at 15 Hz
+
+
+@pytest.fixture(scope="module")
+def datasets(
+    synth_logs: dict[str, SynthOutputs], tmp_path_factory: pytest.TempPathFactory
+) -> list[Path]:
+    """Two ingested, annotated, balanced datasets (the same drive from two formats)."""
+    root = tmp_path_factory.mktemp("export")
+    out = []
+    for fmt in ("mcap", "ros1"):
+        path = root / fmt
+        run_ingest([synth_logs[fmt].log], synth_logs[fmt].profile, path, IngestConfig(workers=1))
+        run_routes(path)
+        run_balance(path)
+        out.append(path)
+    return out
+
+
+@pytest.fixture(scope="module")
+def shards(datasets: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("shards") / "shards"
+    run_export(
+        datasets[:1], out, test=datasets[1:], cfg=ExportConfig(shard_mb=0.05, rows_per_group=64)
+    )
+    return out
+
+
+def manifest(shards: Path) -> dict:
+    return json.loads((shards / "manifest.json").read_text())
+
+
+def all_rows(shards: Path, split: str) -> pd.DataFrame:
+    names = manifest(shards)["splits"][split]["shards"]
+    return pd.concat([read_parquet(shards / n) for n in names], ignore_index=True)
+
+
+def test_targets_are_the_next_frames_of_the_same_episode(
+    shards: Path, datasets: list[Path]
+) -> None:
+    frames = open_dataset(datasets[0]).frames()
+    rows = all_rows(shards, "train")
+    for k in (0, 5, 100, len(rows) - 1):
+        row = rows.iloc[k]
+        episode = frames[frames["episode"] == row["episode"]].set_index("frame")
+        for n in (0, 1, 7, N - 1):
+            later = episode.loc[int(row["frame"]) + n]
+            assert row[f"speed_{n}"] == pytest.approx(later["speed"], abs=1e-6)
+            assert row[f"steering_{n}"] == pytest.approx(later["steering"], abs=1e-6)
+            expected = (later["timestamp_ns"] - row["timestamp_ns"]) / 1e9
+            assert row[f"delta_{n}"] == pytest.approx(expected, abs=1e-6)
+    # N frames: about the 1 s horizon, a little more where a frame was dropped in between.
+    assert rows["delta_0"].eq(0).all() and rows[f"delta_{N - 1}"].between(0.85, 1.1).all()
+
+
+def test_the_end_of_an_episode_has_no_frames_without_a_full_horizon(
+    shards: Path, datasets: list[Path]
+) -> None:
+    frames = open_dataset(datasets[0]).frames()
+    rows = all_rows(shards, "train")
+    last = frames.groupby("episode")["frame"].max()
+    for episode, top in last.items():
+        kept = rows[rows["episode"] == episode]["frame"]
+        assert kept.max() == top - (N - 1)  # the last frame with 14 frames after it
+    assert manifest(shards)["dropped_without_horizon"]["train_and_val"] == (N - 1) * len(last)
+
+
+def test_pyarrow_polars_and_duckdb_read_every_shard_as_we_do(shards: Path) -> None:
+    import duckdb
+    import polars as pl
+    import pyarrow.parquet as pq
+
+    for split in ("train", "test"):
+        for name in manifest(shards)["splits"][split]["shards"]:
+            ours = read_parquet(shards / name)
+            for other in (
+                pq.read_table(shards / name).to_pandas(),
+                pl.read_parquet(shards / name).to_pandas(),
+                duckdb.sql(f"select * from '{shards / name}'").df(),
+            ):
+                pd.testing.assert_frame_equal(ours, other, check_dtype=False)
+
+
+def test_the_manifest_has_counts_stats_schema_and_fingerprints(shards: Path) -> None:
+    m = manifest(shards)
+    assert m["splits"]["train"]["rows"] == len(all_rows(shards, "train"))
+    assert set(m["splits"]["train"]["stats"]["speed"]) >= {"mean", "std", "min", "max", "q50"}
+    assert m["schema"]["front"] and m["schema"]["delta_14"]
+    assert all(d["sha256"] for d in m["datasets"]["train"] + m["datasets"]["test"])
+    assert len(m["splits"]["train"]["shards"]) > 3  # the size target cut several shards
+
+
+def test_splits_are_by_episode_and_seeded(datasets: list[Path], tmp_path: Path) -> None:
+    cfg = ExportConfig(val_fraction=0.5, shard_mb=1)
+    one = run_export(datasets, tmp_path / "a", cfg=cfg)
+    two = run_export(datasets, tmp_path / "b", cfg=cfg)
+    train, val = all_rows(tmp_path / "a", "train"), all_rows(tmp_path / "a", "val")
+    assert set(train["episode"]).isdisjoint(val["episode"]) and len(val) > 0
+    assert one["splits"] == two["splits"]
+
+
+def test_data_fraction_keeps_the_earliest_frames(datasets: list[Path], tmp_path: Path) -> None:
+    full = run_export(datasets[:1], tmp_path / "full", cfg=ExportConfig(val_fraction=0))
+    half = run_export(
+        datasets[:1], tmp_path / "half", cfg=ExportConfig(val_fraction=0, data_fraction=0.5)
+    )
+    assert half["splits"]["train"]["rows"] == pytest.approx(
+        full["splits"]["train"]["rows"] / 2, abs=2
+    )
+    early = all_rows(tmp_path / "half", "train")["timestamp_ns"].max()
+    assert early <= np.median(all_rows(tmp_path / "full", "train")["timestamp_ns"])
+
+
+def test_weighted_sampling_matches_each_steering_bins_weight_share(
+    shards: Path, datasets: list[Path]
+) -> None:
+    rows = all_rows(shards, "train")
+    bins = read_parquet(datasets[0] / "balance.parquet")
+    rows = rows.merge(bins[["episode", "frame", "steering_bin"]], on=["episode", "frame"])
+    share = rows.groupby("steering_bin")["weight"].sum() / rows["weight"].sum()
+    key = {
+        (e, f): b for e, f, b in rows[["episode", "frame", "steering_bin"]].itertuples(index=False)
+    }
+    counts: dict[int, int] = {}
+    loader = ShardDataset(shards, "train", cameras=[], buffer_size=64)
+    for epoch in range(40):
+        loader.set_epoch(epoch)
+        for sample in loader:
+            b = key[(int(sample["episode"]), int(sample["frame"]))]
+            counts[b] = counts.get(b, 0) + 1
+    total = sum(counts.values())
+    observed = pd.Series(counts).reindex(share.index, fill_value=0) / total
+    assert (observed - share).abs().max() < 0.02
+    from scipy.stats import chisquare
+
+    expected = share.to_numpy() * total
+    assert chisquare(observed.to_numpy() * total, expected).pvalue > 1e-3
+
+
+def test_two_ranks_and_two_workers_read_disjoint_rows(shards: Path) -> None:
+    names = manifest(shards)["splits"]["train"]["shards"]
+    dealt = [deal_shards(names, seed=3, epoch=1, slot=s, slots=4) for s in range(4)]
+    assert sorted(functools.reduce(operator.iadd, dealt, [])) == sorted(names)
+    assert all(set(a).isdisjoint(b) for i, a in enumerate(dealt) for b in dealt[i + 1 :])
+    ranks = []
+    for rank in (0, 1):
+        data = ShardDataset(shards, "train", cameras=[], weighted=False, rank=rank, world_size=2)
+        ranks.append({(int(s["episode"]), int(s["frame"])) for s in data})
+    assert ranks[0].isdisjoint(ranks[1])
+    assert len(ranks[0] | ranks[1]) == manifest(shards)["splits"]["train"]["rows"]
+    loader = torch.utils.data.DataLoader(
+        ShardDataset(shards, "train", cameras=[], weighted=False), batch_size=16, num_workers=2
+    )
+    seen = [
+        (int(e), int(f))
+        for batch in loader
+        for e, f in zip(batch["episode"], batch["frame"], strict=False)
+    ]
+    assert len(seen) == len(set(seen)) == manifest(shards)["splits"]["train"]["rows"]
+
+
+def test_samples_are_tensors_and_evaluation_reads_in_order(shards: Path) -> None:
+    data = ShardDataset(shards, "test", weighted=False, shuffle=False)
+    samples = list(data)
+    first = samples[0]
+    assert first["cameras"].shape == (3, 36, 64, 3) and first["cameras"].dtype == torch.uint8
+    assert first["targets"].shape == (2, N) and first["delta"].shape == (N,)
+    assert first["command"].sum() == 1
+    order = [(int(s["episode"]), int(s["frame"])) for s in samples]
+    assert order == sorted(order)
+    assert len(samples) == manifest(shards)["splits"]["test"]["rows"]
+
+
+def test_bad_inputs_are_one_line(
+    shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(DrivelogError, match="no split 'dev'; it has train, val, test"):
+        ShardDataset(shards, "dev")
+    with pytest.raises(DrivelogError, match=r"no manifest\.json"):
+        ShardDataset(tmp_path, "train")
+    from cli.main import main
+
+    assert main(["export", str(tmp_path / "nope"), "--out", str(tmp_path / "s")]) == 1
+    assert "not a drivelog dataset" in capsys.readouterr().err
+    assert main(["export", str(shards), "--out", str(shards)]) == 1
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_batches_made_in_the_workers_hold_the_same_rows(shards: Path) -> None:
+    single = list(ShardDataset(shards, "test", weighted=False, shuffle=False))
+    data = ShardDataset(shards, "test", weighted=False, shuffle=False, batch_size=32)
+    loader = torch.utils.data.DataLoader(data, batch_size=None, num_workers=1)
+    batches = list(loader)
+    assert batches[0]["cameras"].shape == (32, 3, 36, 64, 3)
+    assert sum(len(b["frame"]) for b in batches) == len(single)
+    assert torch.equal(batches[0]["cameras"][5], single[5]["cameras"])
+    assert torch.equal(batches[0]["targets"][5], single[5]["targets"])

@@ -31,8 +31,9 @@ test: lint
 test-all: lint
 	$(PY) -m pytest -q
 
+# Every benchmark runs and prints its figures; the target fails if any missed its bar.
 bench: $(STAMP)
-	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+	status=0; for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || status=1; done; exit $$status
 
 clean:
 	rm -rf $(VENV) demo .pytest_cache .mypy_cache .ruff_cache

@@ -187,6 +187,7 @@ class _IngestProgress:
         self.progress, self.plans = progress, plans
         self.t0 = time.monotonic()
         self.last = 0.0
+        self.first_seen: dict[str, float] = {}
 
     def update(self, plan: _LogPlan, final: bool = False) -> None:
         if self.progress is None:
@@ -199,10 +200,14 @@ class _IngestProgress:
         done_units = sum(len(p.results) for p in self.plans)
         all_units = sum(len(p.units) for p in self.plans)
         frames = sum(r.front_frames for p in self.plans for r in p.results)
+        per_unit = elapsed / max(done_units, 1)
+        left = per_unit * (all_units - done_units)
+        log_elapsed = max(now - self.first_seen.setdefault(plan.key, self.t0), 1e-9)
         log_frames = sum(r.front_frames for r in plan.results)
-        left = elapsed * (all_units - done_units) / max(done_units, 1)
+        log_left = per_unit * (len(plan.units) - len(plan.results))
         print(
-            f"{plan.path.name}: {log_frames} frames, {len(plan.results)}/{len(plan.units)} units"
+            f"{plan.path.name}: {log_frames} frames, {log_frames / log_elapsed:.0f} frames/s, "
+            f"{len(plan.results)}/{len(plan.units)} units, {log_left:.0f} s left"
             f" | all logs: {frames} frames, {frames / elapsed:.0f} frames/s, "
             f"{done_units}/{all_units} units, {left:.0f} s left",
             file=self.progress.stream,

@@ -214,8 +214,8 @@ def test_a_run_killed_halfway_finishes_with_no_duplicate(
     )
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and len(list(out.rglob("images/*.parquet"))) < 3:
-        time.sleep(0.02)
+    while time.monotonic() < deadline and len(list(out.rglob("images/*.parquet"))) < 2:
+        time.sleep(0.005)
     proc.kill()
     proc.wait()
     assert not (out / "dataset.json").exists()

@@ -58,17 +58,6 @@ class CanFrames:
             self.time_ns.take(rows), self.can_id.take(rows), words.view(np.uint8).reshape(-1, 8)
         )
 
-    @classmethod
-    def concat(cls, parts: Sequence[CanFrames]) -> CanFrames:
-        """Join batches of frames, in the given order."""
-        if not parts:
-            return cls.from_arrays([], [], np.zeros((0, PAYLOAD_BYTES), np.uint8))
-        return cls(
-            np.concatenate([p.time_ns for p in parts]),
-            np.concatenate([p.can_id for p in parts]),
-            np.concatenate([p.data for p in parts]),
-        )
-
 
 def load_dbc(path: str | Path) -> Any:
     """Parse a DBC file with `cantools`.

@@ -19,7 +19,6 @@ IntArray = NDArray[np.int64]
 
 # Surface classes; also the values of the segmentation images.
 SKY, ROAD, MARKING, KERB, SIDEWALK, TERRAIN, BUILDING, VEHICLE = range(8)
-CLASS_NAMES = ("sky", "road", "marking", "kerb", "sidewalk", "terrain", "building", "vehicle")
 
 
 #: The town repeats every TILE blocks each way (5 km at 80 m blocks): per-block randomness

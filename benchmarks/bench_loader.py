@@ -40,6 +40,10 @@ def _decode(row: tuple[bytes, ...]) -> int:
     return int(torch.stack([torch.from_numpy(decode_rgb(b)) for b in row]).shape[0])
 
 
+def _decode_and_return(row: tuple[bytes, ...]) -> torch.Tensor:
+    return torch.stack([torch.from_numpy(decode_rgb(b)) for b in row])
+
+
 def main() -> int:
     root = Path(tempfile.mkdtemp(prefix="bench-loader-"))
     try:
@@ -55,7 +59,7 @@ def main() -> int:
             for values in read_parquet(root / "shards" / name, cameras).itertuples(index=False)
         ]
         context = multiprocessing.get_context("forkserver")
-        loader_s = bare_s = float("inf")
+        loader_s = bare_s = returned_s = float("inf")
         samples = 0
         with context.Pool(WORKERS, initializer=_one_thread) as pool:
             pool.map(_decode, rows[:WORKERS])  # started and warm before the clock runs
@@ -76,6 +80,10 @@ def main() -> int:
                 for _ in pool.imap_unordered(_decode, rows * 4, chunksize=32):
                     pass
                 bare_s = min(bare_s, time.perf_counter() - start)
+                start = time.perf_counter()
+                for _ in pool.imap_unordered(_decode_and_return, rows * 4, chunksize=32):
+                    pass
+                returned_s = min(returned_s, time.perf_counter() - start)
                 del first
     finally:
         shutil.rmtree(root, ignore_errors=True)
@@ -83,7 +91,11 @@ def main() -> int:
     ratio = loader_rate / bare_rate
     print(f"{len(rows)} rows, {len(cameras)} cameras of 320x180 per sample, {WORKERS} workers")
     print(f"loader:      {loader_rate:7.0f} samples/s ({samples} samples in {loader_s:.2f} s)")
-    print(f"bare decode: {bare_rate:7.0f} samples/s")
+    print(f"bare decode: {bare_rate:7.0f} samples/s (images decoded and dropped)")
+    print(
+        f"for reference, the same decode handing its images back to the parent: "
+        f"{4 * len(rows) / returned_s:.0f} samples/s"
+    )
     print(f"ratio: {ratio:.2f} (required: {REQUIRED})")
     return 0 if ratio >= REQUIRED else 1
 

@@ -64,7 +64,7 @@ def add_targets(frames: pd.DataFrame, n: int) -> tuple[pd.DataFrame, int]:
     return pd.concat([out, pd.DataFrame(columns)], axis=1), int(len(frames) - len(keep))
 
 
-def split_episodes(episodes: NDArray[np.int64], val_fraction: float, seed: int) -> set[int]:
+def validation_episodes(episodes: NDArray[np.int64], val_fraction: float, seed: int) -> set[int]:
     """The episodes that go to validation: a seeded shuffle, never a frame-level split."""
     unique = np.unique(episodes)
     if len(unique) < 2 or val_fraction <= 0:

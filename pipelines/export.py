@@ -21,8 +21,9 @@ from drivelog.export import (
     earliest_fraction,
     feature_stats,
     horizon_frames,
-    split_episodes,
+    validation_episodes,
 )
+from drivelog.profile import CAMERA_ROLES
 from drivelog.progress import Progress
 from drivelog.records import files_hash
 
@@ -54,7 +55,7 @@ def _load(
 
 
 def _common_cameras(datasets: list[Any]) -> list[str]:
-    cameras = [c for c in ("front", "left", "right") if all(c in d.cameras for d in datasets)]
+    cameras = [c for c in CAMERA_ROLES if all(c in d.cameras for d in datasets)]
     if "front" not in cameras:
         raise DrivelogError("the datasets share no front camera")
     return cameras
@@ -159,7 +160,7 @@ def run_export(
     cameras = _common_cameras(train_sets + test_sets)
     n = horizon_frames(train_frames, cfg.horizon_s)
     train_frames, dropped = add_targets(train_frames, n)
-    val = split_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
+    val = validation_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
     if cfg.val_fraction > 0 and not val:
         log.warning(
             "only one training episode: the validation split is empty (splits are by episode)"

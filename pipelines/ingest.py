@@ -37,7 +37,7 @@ from drivelog.dataset import (
 from drivelog.errors import DrivelogError
 from drivelog.ingest import UNIT_NS, Unit, UnitAssembler, UnitResult, plan_units
 from drivelog.logs import open_log
-from drivelog.profile import VehicleProfile, load_profile
+from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
 from drivelog.progress import Progress
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
 from drivelog.sync import split_episodes
@@ -260,7 +260,7 @@ def run_ingest(
     out.mkdir(parents=True, exist_ok=True)
     _clean_partial_files(out)
     plans: list[_LogPlan] = []
-    skipped: dict[str, dict[str, Any]] = {}
+    records: dict[str, dict[str, Any]] = {}  # per log key: its record, old or new
     for path in logs:
         key = log_key(path)
         if not path.exists():
@@ -273,7 +273,7 @@ def run_ingest(
             and old.get("fingerprint") == print_
             and old.get("stage_sha256") == stage_sha
         ):
-            skipped[key] = old
+            records[key] = old
             continue
         atomic.remove(out / LOGS / key)
         units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9), cfg.workers)
@@ -305,16 +305,16 @@ def run_ingest(
             record["stage_sha256"] = stage_sha
             write_parquet(out / LOGS / plan.key / FRAMES, frames)
             atomic.write_json(out / LOGS / plan.key / LOG_RECORD, record)
-            skipped[plan.key] = record
+            records[plan.key] = record
             shown.update(plan, final=True)
     failed = {p.key: str(p.error) for p in plans if p.error is not None}
     for key in failed:
         atomic.remove(out / LOGS / key)
-    if not skipped:
+    if not records:
         raise DrivelogError(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )
-    return _write_dataset(out, logs, profile, stage_config, skipped, failed)
+    return _write_dataset(out, logs, profile, stage_config, records, failed)
 
 
 def _execute(tasks: list[_Task], workers: int) -> Any:
@@ -367,7 +367,7 @@ def _write_dataset(
         "drivelog_version": __version__,
         "stage": "ingest",
         "config": stage_config,
-        "cameras": [r for r in ("front", "left", "right") if getattr(profile.cameras, r)],
+        "cameras": [r for r in CAMERA_ROLES if getattr(profile.cameras, r)],
         "columns": list(frames.columns),
         "inputs": [records[k]["fingerprint"] for k in keys],
         "logs": {k: records[k] for k in keys},

@@ -92,15 +92,16 @@ def run_routes(
     for episode_id, episode in frames.groupby("episode", sort=True):
         s = travelled_distance(episode["timestamp_ns"].to_numpy(), episode["speed"].to_numpy())
         used = source
+        # Dead reckoning: the heading itself, or what shapes and bridges the fixes' heading.
+        yaw = _dead_reckoning_yaw(episode, vehicle)
         try:
             if source == "dead-reckoning":
-                profile = heading_from_yaw(s, _dead_reckoning_yaw(episode, vehicle), cfg)
+                profile = heading_from_yaw(s, yaw, cfg)
             else:
                 if source == "gnss":
                     x, y = to_local_metres(episode["lat"].to_numpy(), episode["lon"].to_numpy())
                 else:
                     x, y = episode["x"].to_numpy(), episode["y"].to_numpy()
-                yaw = _dead_reckoning_yaw(episode, vehicle)  # bridges GNSS dropouts
                 profile = heading_from_positions(s, x, y, cfg, yaw)
                 rejected += profile.rejected_fixes
                 fused += profile.fused
@@ -108,7 +109,7 @@ def run_routes(
             used = "dead-reckoning"
             notes.append(f"episode {episode_id}: {err}; used dead reckoning")
             log.warning("%s: episode %s: %s; using dead reckoning", dataset_path, episode_id, err)
-            profile = heading_from_yaw(s, _dead_reckoning_yaw(episode, vehicle), cfg)
+            profile = heading_from_yaw(s, yaw, cfg)
         turns = detect_turns(profile, cfg)
         command, manoeuvre = commands_for(s, turns, cfg, len(events))
         commands.append(command)

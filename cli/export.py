@@ -61,6 +61,11 @@ def register(commands: Any) -> None:
         metavar="F",
         help="keep only the earliest share of the training frames (SV75: 0.75)",
     )
+    parser.add_argument(
+        "--flow",
+        action="store_true",
+        help="also store each frame's previous front image, for the MVF model's optical flow",
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed, help="split seed (default 0)")
     parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
     parser.set_defaults(run=run)
@@ -75,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         shard_mb=args.shard_mb,
         seed=args.seed,
         data_fraction=args.data_fraction,
+        flow=args.flow,
     )
     manifest = run_export(args.datasets, args.out, args.test, cfg, Progress(unit="rows"))
     for split, info in manifest["splits"].items():

@@ -7,11 +7,11 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from cli import balance, demo, export, info, ingest, routes, synth
+from cli import balance, demo, export, info, ingest, pretrain, routes, synth, train
 from drivelog import __version__
 from drivelog.errors import DrivelogError
 
-COMMANDS = (ingest, routes, balance, export, info, synth, demo)
+COMMANDS = (ingest, routes, balance, export, pretrain, train, info, synth, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

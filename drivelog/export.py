@@ -9,6 +9,7 @@ without N frames left in its episode is dropped (and counted).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -29,6 +30,7 @@ class ExportConfig:
     rows_per_group: int = 256  # Parquet row group: the unit a loader streams
     seed: int = 0
     data_fraction: float = 1.0  # keep only the earliest share of the training frames
+    flow: bool = False  # also store each row's previous front frame (for MVF's optical flow)
 
 
 def horizon_frames(frames: pd.DataFrame, horizon_s: float) -> int:
@@ -36,6 +38,16 @@ def horizon_frames(frames: pd.DataFrame, horizon_s: float) -> int:
     gaps = frames.groupby("episode")["timestamp_ns"].diff().dropna()
     period = float(gaps.median()) / 1e9 if len(gaps) else 1 / 15
     return max(round(horizon_s / period), 1)
+
+
+def previous_frame(frames: pd.DataFrame) -> pd.DataFrame:
+    """Frames with previous_unit and previous_row: where the frame before in the same episode
+    has its images (an episode's first frame points at itself: zero optical flow)."""
+    frames = frames.sort_values(KEY, ignore_index=True)
+    first = frames["episode"].ne(frames["episode"].shift())
+    for name, source in (("previous_unit", "unit"), ("previous_row", "image_row")):
+        frames[name] = frames[source].shift().where(~first, frames[source]).astype(np.int64)
+    return frames
 
 
 def add_targets(frames: pd.DataFrame, n: int) -> tuple[pd.DataFrame, int]:
@@ -78,8 +90,12 @@ def earliest_fraction(frames: pd.DataFrame, fraction: float) -> pd.DataFrame:
     """The earliest `fraction` of the frames in time (the paper's SV75, SV50, SV25)."""
     if fraction >= 1.0:
         return frames
-    cut = np.quantile(frames["timestamp_ns"].to_numpy(), fraction, method="lower")
-    return frames[frames["timestamp_ns"] <= cut]
+    return frames[frames["timestamp_ns"] <= earliest_cut(frames["timestamp_ns"], fraction)]
+
+
+def earliest_cut(timestamps: Any, fraction: float) -> int:
+    """The last time of the earliest `fraction` of the frames."""
+    return int(np.quantile(np.asarray(timestamps), fraction, method="lower"))
 
 
 def feature_stats(table: pd.DataFrame, columns: list[str]) -> dict[str, dict[str, float]]:

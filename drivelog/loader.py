@@ -23,8 +23,20 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from drivelog.errors import DrivelogError
+from drivelog.export import earliest_cut
 
-SAMPLE_FIELDS = ("command", "speed", "steering", "targets", "delta", "weight", "episode", "frame")
+SAMPLE_FIELDS = (
+    "command",
+    "speed",
+    "steering",
+    "targets",
+    "delta",
+    "weight",
+    "episode",
+    "frame",
+    "manoeuvre",
+)
+FLOW_SOURCE = "front_previous"  # the JPEG of the front frame before, for optical flow
 
 
 def _decode_bgr(jpeg: bytes) -> np.ndarray:
@@ -56,8 +68,10 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     Each sample: `cameras` (C, H, W, 3) uint8 RGB (channels last, as decoded: the model
     permutes and scales on its device), `command` one-hot (3,), `speed`, `steering`,
-    `targets` (2, N) (speed and steering at t + n), `delta` (N,) seconds, `weight`, and
-    `episode`, `frame`, `shard` (where the row came from).
+    `targets` (2, N) (speed and steering at t + n), `delta` (N,) seconds, `weight`,
+    `manoeuvre` (-1 in lane following), `episode`, `frame`, `shard` (where the row came from);
+    with `flow`, `flow` (2, H, W): the front camera's optical flow from the frame before.
+    Batches (`batch_size`) also carry `worker`, the DataLoader worker that made them.
     """
 
     def __init__(
@@ -74,6 +88,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         rank: int | None = None,
         world_size: int | None = None,
         batch_size: int | None = None,
+        flow: bool = False,
+        data_fraction: float = 1.0,
+        skip_batches: dict[int, int] | None = None,
     ) -> None:
         self.root = Path(shards)
         manifest_path = self.root / "manifest.json"
@@ -99,9 +116,35 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         self.epoch_size = epoch_size if epoch_size is not None else int(info["rows"])
         stats = info["stats"].get("weight", {"mean": 1.0})
         self.total_weight = float(stats["mean"]) * int(info["rows"])
+        # The earliest share of the split in time (SV75...): later rows are never drawn.
+        self.until_ns: int | None = None
+        if data_fraction < 1:
+            times, weights = self.column_values(["timestamp_ns", "weight"])
+            self.until_ns = earliest_cut(times, data_fraction)
+            self.total_weight = float(weights[times <= self.until_ns].sum())
+            if epoch_size is None:
+                self.epoch_size = int((times <= self.until_ns).sum())
         self.rank, self.world_size = rank, world_size
         self.batch_size = batch_size
+        self.flow = flow
+        if flow and FLOW_SOURCE not in self.manifest.get("columns", []):
+            raise DrivelogError(
+                f"{self.root}: no previous front frames for optical flow; export with --flow"
+            )
+        # Batches each DataLoader worker has already delivered this epoch (to resume mid-epoch):
+        # they are drawn again, without decoding, so that every random stream is where it was.
+        self.skip_batches = dict(skip_batches or {})
         self.epoch = 0
+
+    def column_values(self, names: list[str]) -> list[np.ndarray]:
+        """Whole columns of the split, shard after shard (no images)."""
+        import fastparquet
+
+        tables = [
+            fastparquet.ParquetFile(str(self.root / shard)).to_pandas(columns=names)
+            for shard in self.shards
+        ]
+        return [np.concatenate([t[name].to_numpy() for t in tables]) for name in names]
 
     def set_epoch(self, epoch: int) -> None:
         """Reshuffle for a new epoch (call before iterating, like DistributedSampler)."""
@@ -121,8 +164,17 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def _columns(self) -> list[str]:
         targets = [f"{k}_{i}" for k in ("delta", "speed", "steering") for i in range(self.n)]
-        base = ["episode", "frame", "command", "speed", "steering", "weight"]
-        return base + targets + self.cameras
+        base = [
+            "episode",
+            "frame",
+            "timestamp_ns",
+            "command",
+            "manoeuvre",
+            "speed",
+            "steering",
+            "weight",
+        ]
+        return base + targets + self.cameras + ([FLOW_SOURCE] if self.flow else [])
 
     def _group(self, table: Any) -> dict[str, Any]:
         """A row group as tensors, indexed per sample later (no per-row conversion)."""
@@ -143,8 +195,11 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             "delta": torch.from_numpy(block("delta")),
             "command": command,
             **{name: column(name, np.float32) for name in ("speed", "steering", "weight")},
-            **{name: column(name, np.int64) for name in ("episode", "frame")},
-            "images": {camera: table[camera].tolist() for camera in self.cameras},
+            **{name: column(name, np.int64) for name in ("episode", "frame", "manoeuvre")},
+            "images": {
+                camera: table[camera].tolist()
+                for camera in self.cameras + ([FLOW_SOURCE] if self.flow else [])
+            },
         }
 
     def _rows(self, rng: np.random.Generator) -> Iterator[tuple[int, dict[str, Any], int]]:
@@ -167,6 +222,8 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                     if self.weighted
                     else np.ones(len(table), dtype=np.int64)
                 )
+                if self.until_ns is not None:
+                    copies[table["timestamp_ns"].to_numpy() > self.until_ns] = 0
                 for k in np.repeat(np.arange(len(table)), copies).tolist():
                     yield index, group, k
 
@@ -178,21 +235,29 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     def _batches(self, size: int) -> Iterator[dict[str, torch.Tensor]]:
         """Whole batches made in the worker: each image is converted to RGB straight into the
         batch's shared-memory tensor, so the one copy to the trainer is the colour conversion."""
-        in_worker = get_worker_info() is not None
+        worker = get_worker_info()
+        worker_id = worker.id if worker is not None else 0
+        skip = self.skip_batches.get(worker_id, 0) * size
         items: list[tuple[int, dict[str, Any], int]] = []
         for item in self._items():
+            if skip:
+                skip -= 1
+                continue
             items.append(item)
             if len(items) == size:
-                yield self._collate(items, in_worker)
+                yield self._collate(items, worker_id, worker is not None)
                 items = []
         if items:
-            yield self._collate(items, in_worker)
+            yield self._collate(items, worker_id, worker is not None)
 
     def _collate(
-        self, items: list[tuple[int, dict[str, Any], int]], shared: bool
+        self, items: list[tuple[int, dict[str, Any], int]], worker: int, shared: bool
     ) -> dict[str, torch.Tensor]:
         batch = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
         batch["shard"] = torch.tensor([shard for shard, _, _ in items])
+        batch["worker"] = torch.tensor(worker)
+        if self.flow:
+            batch["flow"] = torch.stack([_flow_of(g["images"], k) for _, g, k in items])
         if not self.cameras:
             batch["cameras"] = torch.zeros((len(items), 0), dtype=torch.uint8)
             return batch
@@ -237,4 +302,20 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         sample = {name: group[name][k] for name in SAMPLE_FIELDS}
         sample["cameras"] = torch.stack(images) if images else torch.zeros(0, dtype=torch.uint8)
         sample["shard"] = torch.tensor(shard)
+        if self.flow:
+            sample["flow"] = _flow_of(group["images"], k)
         return sample
+
+
+def optical_flow(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Dense optical flow (2, H, W) float32 in pixels from one RGB/BGR frame to the next
+    (OpenCV's DIS, fast preset: a few ms per frame on a CPU core)."""
+    dis = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+    a, b = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (previous, current))
+    flow = dis.calc(a, b, None)  # type: ignore[call-overload]
+    return np.ascontiguousarray(flow.transpose(2, 0, 1))
+
+
+def _flow_of(images: dict[str, list[bytes]], k: int) -> torch.Tensor:
+    previous, current = (_decode_bgr(images[c][k]) for c in (FLOW_SOURCE, "front"))
+    return torch.from_numpy(optical_flow(previous, current))

@@ -21,8 +21,10 @@ from drivelog.export import (
     earliest_fraction,
     feature_stats,
     horizon_frames,
+    previous_frame,
     validation_episodes,
 )
+from drivelog.loader import FLOW_SOURCE
 from drivelog.profile import CAMERA_ROLES
 from drivelog.progress import Progress
 from drivelog.records import files_hash
@@ -32,21 +34,23 @@ log = logging.getLogger("drivelog.export")
 FORMAT = "drivelog-shards"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+PREVIOUS = ("previous_unit", "previous_row")  # where each row's previous front frame is
 
 
 def _load(
     paths: list[Path], first_episode: int, first_index: int = 0
 ) -> tuple[list[Any], pd.DataFrame, dict[str, int]]:
     """Datasets' frames with commands and weights, episodes renumbered to be unique."""
-    datasets, tables, filled = [], [], {"command": 0, "weight": 0}
+    datasets, tables, filled = [], [], {"command": 0, "manoeuvre": 0, "weight": 0}
     for index, path in enumerate(paths, start=first_index):
         dataset = open_dataset(path)
         frames = dataset.frames()
-        for column, default in (("command", 0), ("weight", 1.0)):
+        for column, default in (("command", 0), ("manoeuvre", -1), ("weight", 1.0)):
             if column not in frames:
                 frames[column] = default
                 filled[column] += len(frames)
         frames["dataset"] = index
+        frames = previous_frame(frames)
         frames["episode"] = frames["episode"] + first_episode
         first_episode = int(frames["episode"].max()) + 1 if len(frames) else first_episode
         datasets.append(dataset)
@@ -112,18 +116,37 @@ def _write_split(
     cfg: ExportConfig,
     progress: Progress | None,
 ) -> list[str]:
-    """Attach each row's JPEGs (read once per ingest unit) and write the split's shards."""
-    writer = _ShardWriter(folder, split, cfg, cameras)
+    """Attach each row's JPEGs (read once per ingest unit) and write the split's shards.
+
+    With cfg.flow, also the front JPEG of the frame before (which may lie in the unit before).
+    """
+    writer = _ShardWriter(folder, split, cfg, [*cameras, *([FLOW_SOURCE] if cfg.flow else [])])
     if progress is not None:
         progress.start(f"export {split}", len(rows))
     done = 0
+    units: dict[tuple[int, str, int], pd.DataFrame] = {}
+
+    def unit_images(index: int, log: str, unit: int) -> pd.DataFrame:
+        if (index, log, unit) not in units:
+            if len(units) > 1:  # the current unit and the one before are all a row needs
+                units.pop(next(iter(units)))
+            path = datasets[index].path / image_file(log, unit)
+            units[index, log, unit] = read_parquet(path, cameras)
+        return units[index, log, unit]
+
+    extra = ["log", "unit", "dataset", "image_row", *PREVIOUS]
     for (index, log, unit), group in rows.groupby(["dataset", "log", "unit"], sort=False):
-        images = read_parquet(datasets[int(index)].path / image_file(str(log), int(unit)), cameras)
-        part = group.drop(columns=["log", "unit", "dataset"]).reset_index(drop=True)
+        images = unit_images(int(index), str(log), int(unit))
+        part = group.drop(columns=extra).reset_index(drop=True)
         picked = images.iloc[group["image_row"].to_numpy()].reset_index(drop=True)
         for camera in cameras:
             part[camera] = [bytes(b) for b in picked[camera]]
-        writer.add(part.drop(columns=["image_row"]))
+        if cfg.flow:
+            part[FLOW_SOURCE] = [
+                bytes(unit_images(int(index), str(log), int(u))["front"].iloc[int(r)])
+                for u, r in zip(group["previous_unit"], group["previous_row"], strict=True)
+            ]
+        writer.add(part)
         done += len(group)
         if progress is not None:
             progress.update(done)
@@ -175,7 +198,8 @@ def run_export(
         splits["test"], dropped_test = add_targets(test_frames, n)
     if len(splits["train"]) == 0:
         raise DrivelogError("no training frame has a full horizon in its episode")
-    keep = ["episode", "frame", "timestamp_ns", "command", "speed", "steering", "weight"]
+    keep = ["episode", "frame", "timestamp_ns", "command", "manoeuvre", "speed", "steering"]
+    keep += ["weight"]
     targets = [f"{k}_{i}" for k in ("delta", "speed", "steering") for i in range(n)]
     manifest: dict[str, Any] = {
         "format": FORMAT,
@@ -203,10 +227,13 @@ def run_export(
         for split in SPLITS:
             if split not in splits:
                 continue
-            rows = splits[split][[*keep, *targets, "dataset", "log", "unit", "image_row"]]
+            rows = splits[split][
+                [*keep, *targets, "dataset", "log", "unit", "image_row", *PREVIOUS]
+            ]
             rows = rows.astype(
                 {
                     "command": np.int8,
+                    "manoeuvre": np.int32,
                     "weight": np.float32,
                     "speed": np.float32,
                     "steering": np.float32,
@@ -224,6 +251,7 @@ def run_export(
                 "stats": feature_stats(rows, ["speed", "steering", "weight", "command", *targets]),
             }
         manifest["schema"] = _schema(tmp, manifest)
+        manifest["columns"] = list(manifest["schema"])
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
 

@@ -1,0 +1,52 @@
+"""`drivelog pretrain DATASET... --out WEIGHTS`: perception weights learnt from the logs' images."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from cli.train import positive
+from drivelog.errors import DrivelogError
+from pipelines.pretrain import PretrainConfig, run_pretrain
+
+
+def register(commands: Any) -> None:
+    d = PretrainConfig()
+    parser = commands.add_parser(
+        "pretrain",
+        help="pretrain the perception encoder by reconstructing the datasets' images",
+        description="Train the policy's perception encoder inside an encoder-decoder that "
+        "reconstructs every camera image of the datasets (no weights can be downloaded: the "
+        "logs teach it), and write the encoder's weights as safetensors for `drivelog train "
+        "--perception-weights`. --width must match the policy's. See docs/train.md.",
+    )
+    parser.add_argument("datasets", nargs="+", type=Path, metavar="DATASET")
+    parser.add_argument("--out", type=Path, required=True, metavar="WEIGHTS")
+    parser.add_argument("--steps", type=positive, default=d.steps, help=f"default {d.steps}")
+    parser.add_argument("--batch-size", type=positive, default=d.batch_size)
+    parser.add_argument("--lr", type=float, default=d.lr, help=f"AdamW (default {d.lr:g})")
+    parser.add_argument("--width", type=float, default=d.width, help="the policy's --width")
+    parser.add_argument("--workers", type=int, default=d.workers)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--force", action="store_true", help="replace WEIGHTS if it exists")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.force:
+        raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
+    cfg = PretrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        width=args.width,
+        workers=args.workers,
+        seed=args.seed,
+    )
+    summary = run_pretrain(args.datasets, args.out, cfg)
+    print(
+        f"weights: {args.out} (reconstruction L1 {summary['first_loss']:.3f} -> "
+        f"{summary['final_loss']:.3f})"
+    )
+    return 0

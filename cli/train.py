@@ -1,0 +1,149 @@
+"""`drivelog train SHARDS --model M --out RUN`: train the paper's SV, MV or MVF policy."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from drivelog.errors import DrivelogError
+from drivelog.model import MODELS, DrivingPolicy, ModelConfig
+from drivelog.train import TrainConfig
+
+
+def positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not a positive number")
+    return value
+
+
+def fraction(text: str) -> float:
+    value = float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"{value} is not in (0, 1]")
+    return value
+
+
+def register(commands: Any) -> None:
+    d = TrainConfig()
+    parser = commands.add_parser(
+        "train",
+        help="train the conditional imitation learning policy (SV, MV, MVF) on shards",
+        description="Train a policy of Hawke et al. (2020) on SHARDS (drivelog export): the "
+        "motion-plan loss over the horizon, frames sampled by their balance weight, SGD with "
+        "momentum and a linearly decaying learning rate (the paper's recipe by default). "
+        "Perception is frozen unless --e2e. Writes RUN/run.json, RUN/metrics.jsonl (loss, lr, "
+        "samples/s; validation MAE and balanced MAE), checkpoints and RUN/model.safetensors. "
+        "Runs on CUDA when present, else CPU; under torchrun, as distributed data parallel. "
+        "See docs/train.md.",
+    )
+    parser.add_argument("shards", type=Path, nargs="?", metavar="SHARDS")
+    parser.add_argument("--model", choices=MODELS, default=d.model, help="default sv")
+    parser.add_argument("--out", type=Path, metavar="RUN", help="the run folder")
+    parser.add_argument("--steps", type=positive, default=d.steps, help=f"default {d.steps}")
+    parser.add_argument(
+        "--batch-size", type=positive, default=d.batch_size, help=f"global (default {d.batch_size})"
+    )
+    parser.add_argument("--lr", type=float, default=d.lr, help=f"initial (default {d.lr:g})")
+    parser.add_argument(
+        "--gamma", type=float, default=d.gamma, help=f"loss discount per second ({d.gamma:g})"
+    )
+    parser.add_argument(
+        "--e2e", action="store_true", help="train perception too (end to end; SVE2E, SVE2EPT)"
+    )
+    parser.add_argument(
+        "--perception-weights",
+        type=Path,
+        metavar="FILE",
+        help="encoder weights: drivelog pretrain's output, a checkpoint, or your own file",
+    )
+    parser.add_argument(
+        "--from-run",
+        type=Path,
+        metavar="RUN",
+        help="start from another run's final model (e.g. the E2E fine-tune stage of SVE2EFT)",
+    )
+    parser.add_argument(
+        "--data-fraction",
+        type=fraction,
+        default=1.0,
+        metavar="F",
+        help="train on the earliest share F of the training data in time (SV75: 0.75)",
+    )
+    parser.add_argument(
+        "--width", type=float, default=d.width, help="channel multiplier (1: the paper's sizes)"
+    )
+    parser.add_argument("--workers", type=int, default=d.workers, help="loader workers (2)")
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument(
+        "--checkpoint-every", type=positive, default=d.checkpoint_every, metavar="K"
+    )
+    parser.add_argument("--val-every", type=positive, default=d.val_every, metavar="K")
+    parser.add_argument("--log-every", type=positive, default=d.log_every, metavar="K")
+    parser.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
+    parser.add_argument("--force", action="store_true", help="replace RUN if it exists")
+    parser.add_argument(
+        "--stop-after",
+        type=positive,
+        metavar="N",
+        help="stop after N steps of this invocation, with a checkpoint (continue with --resume)",
+    )
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="build the model and print its parameter counts per group; train nothing",
+    )
+    parser.add_argument("--json", action="store_true", help="with --dry-run: print JSON")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.dry_run:
+        counts = DrivingPolicy(ModelConfig(kind=args.model, width=args.width)).parameter_counts()
+        if args.json:
+            print(json.dumps(counts))
+        else:
+            for group, count in counts.items():
+                print(f"{group:10s} {count:>12,d}")
+        return 0
+    if args.shards is None or args.out is None:
+        raise DrivelogError("give SHARDS and --out RUN (or --dry-run)")
+    from pipelines.train import run_train
+
+    cfg = TrainConfig(
+        model=args.model,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        gamma=args.gamma,
+        e2e=args.e2e,
+        width=args.width,
+        workers=args.workers,
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+        val_every=args.val_every,
+        log_every=args.log_every,
+        data_fraction=args.data_fraction,
+    )
+    record = run_train(
+        args.shards,
+        args.out,
+        cfg,
+        resume=args.resume,
+        force=args.force,
+        perception_weights=args.perception_weights,
+        init_run=args.from_run,
+        stop_after=args.stop_after,
+    )
+    print(f"run: {args.out} ({record['status']}, {record['steps_done']} steps)")
+    if record["status"] == "complete":
+        print(f"model: {args.out / 'model.safetensors'}")
+    if "validation" in record:
+        v = record["validation"]
+        print(
+            f"validation balanced MAE: speed {v['speed']['balanced_mae']:.3f}, "
+            f"steering {v['steering']['balanced_mae']:.3f}"
+        )
+    return 0

@@ -1,0 +1,231 @@
+"""The training recipe (the paper's Appendix: SGD, batch 256, 200k steps, lr 0.01 decayed
+linearly, momentum 0.9, weight decay 1e-4) and checkpoints as safetensors.
+
+A checkpoint holds the model, the optimizer's state, the learning-rate schedule's step, the RNG
+states and where the data stream was (epoch, batches each loader worker had delivered), so that
+`--resume` continues exactly where a run stopped. Only tensors and a JSON string metadata go
+into the file: nothing is unpickled when it is read.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, safe_open, save_file
+from torch import Tensor, nn
+
+from drivelog import atomic
+from drivelog.errors import DrivelogError
+from drivelog.loader import ShardDataset
+from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, motion_plan_loss
+
+CHECKPOINT_FORMAT = "drivelog-checkpoint"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How `drivelog train` trains; the defaults are the paper's."""
+
+    model: str = "sv"
+    steps: int = 200_000
+    batch_size: int = 256  # global: divided between distributed ranks
+    lr: float = 0.01
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    gamma: float = 0.8  # the loss's discount per second of look-ahead (the paper gives none)
+    loss_weights: tuple[float, float] = (1.0, 1.0)  # speed, steering (standardised units)
+    e2e: bool = False  # train perception too (SVE2E, SVE2EPT, the fine-tune stage of SVE2EFT)
+    width: float = 1.0  # the model's channel multiplier (1: Table 2)
+    workers: int = 2  # DataLoader workers per process
+    seed: int = 0
+    checkpoint_every: int = 5000
+    val_every: int = 1000
+    log_every: int = 50
+    epoch_size: int | None = None  # samples per epoch (default: the training rows)
+    data_fraction: float = 1.0  # the earliest share of the training data in time (SV75...)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def trainable_groups(cfg: TrainConfig) -> tuple[str, ...]:
+    """Perception is frozen (pretrained, or at its initialisation) unless end to end."""
+    return GROUPS if cfg.e2e else ("fusion", "control")
+
+
+def make_optimizer(
+    model: DrivingPolicy, cfg: TrainConfig
+) -> tuple[torch.optim.SGD, torch.optim.lr_scheduler.LambdaLR]:
+    """SGD over the trainable groups, lr decayed linearly to 0 at cfg.steps."""
+    groups = trainable_groups(cfg)
+    for group in GROUPS:
+        for p in model.group_parameters(group):
+            p.requires_grad_(group in groups)
+    params = [p for g in groups for p in model.group_parameters(g)]
+    optimizer = torch.optim.SGD(
+        params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
+    )
+    steps = max(cfg.steps, 1)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: max(0.0, 1 - s / steps))
+    return optimizer, schedule
+
+
+def batch_loss(
+    model: nn.Module, policy: DrivingPolicy, batch: dict[str, Tensor], cfg: TrainConfig
+) -> tuple[Tensor, Tensor]:
+    """(total loss, per-signal losses) of one batch; `model` may be `policy` wrapped in DDP."""
+    device = policy.device
+    flow = batch["flow"].to(device, non_blocking=True) if "flow" in batch else None
+    plan = model(batch["cameras"].to(device, non_blocking=True), batch["command"].to(device), flow)
+    targets = policy.standardise(batch["targets"].to(device))
+    # The paper's sum over the horizon, divided by N: the same minimiser, and a learning rate
+    # that does not depend on how many frames the horizon holds.
+    delta = batch["delta"].to(device)
+    per_signal = motion_plan_loss(plan, targets, delta, cfg.gamma) / delta.shape[1]
+    weights = torch.tensor(cfg.loss_weights, device=device)
+    return (weights * per_signal).sum(), per_signal.detach()
+
+
+def _rng_tensors() -> dict[str, Tensor]:
+    out = {"rng.torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, state in enumerate(torch.cuda.get_rng_state_all()):
+            out[f"rng.cuda.{i}"] = state
+    return out
+
+
+def save_checkpoint(
+    path: Path,
+    policy: DrivingPolicy,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler,
+    step: int,
+    state: dict[str, Any],
+) -> None:
+    """Write a checkpoint atomically: model, optimizer, schedule, RNG, step, data position."""
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    opt = optimizer.state_dict()
+    for index, values in opt["state"].items():
+        for name, value in values.items():
+            if isinstance(value, Tensor):
+                tensors[f"optimizer.{index}.{name}"] = value.detach().cpu().contiguous()
+    tensors.update(_rng_tensors())
+    metadata = {
+        "format": CHECKPOINT_FORMAT,
+        "step": str(step),
+        "model_config": json.dumps(policy.cfg.to_dict()),
+        "param_groups": json.dumps(opt["param_groups"]),
+        "schedule": json.dumps(schedule.state_dict().get("last_epoch", step)),
+        "state": json.dumps(state),
+    }
+    with atomic.atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
+
+
+def read_metadata(path: Path) -> dict[str, str]:
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except Exception as err:  # safetensors raises its own error types for a damaged file
+        raise DrivelogError(f"{path}: not a readable safetensors file ({err})") from err
+
+
+def model_from_checkpoint(path: Path) -> DrivingPolicy:
+    """The policy stored in a checkpoint (for evaluation, viewing, fine-tuning)."""
+    from drivelog.model import ModelConfig
+
+    metadata = read_metadata(path)
+    if metadata.get("format") != CHECKPOINT_FORMAT:
+        raise DrivelogError(f"{path}: not a drivelog checkpoint")
+    policy = DrivingPolicy(ModelConfig.from_dict(json.loads(metadata["model_config"])))
+    tensors = load_file(str(path))
+    policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    return policy
+
+
+def load_checkpoint(
+    path: Path,
+    policy: DrivingPolicy,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler,
+) -> tuple[int, dict[str, Any]]:
+    """Restore everything `save_checkpoint` wrote; returns (step, data position)."""
+    metadata = read_metadata(path)
+    tensors = load_file(str(path))
+    policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    device = policy.device
+    state: dict[int, dict[str, Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optimizer."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value.to(device)
+    optimizer.load_state_dict(
+        {"state": state, "param_groups": json.loads(metadata["param_groups"])}
+    )
+    schedule.last_epoch = int(json.loads(metadata["schedule"]))
+    schedule._last_lr = [g["lr"] for g in optimizer.param_groups]
+    torch.set_rng_state(tensors["rng.torch"])
+    if torch.cuda.is_available():
+        states = [tensors[k] for k in sorted(tensors) if k.startswith("rng.cuda.")]
+        if states:
+            torch.cuda.set_rng_state_all(states)
+    return int(metadata["step"]), json.loads(metadata["state"])
+
+
+def load_perception(policy: DrivingPolicy, path: Path) -> int:
+    """Load encoder weights into the policy: from `drivelog pretrain` weights, a drivelog
+    checkpoint, or a user's own safetensors / torch state dict whose keys match the encoder's
+    (with or without an `encoder.` prefix). Returns the number of tensors loaded."""
+    if not path.is_file():
+        raise DrivelogError(f"{path}: no such perception weights file")
+    if path.suffix == ".safetensors":
+        read_metadata(path)
+        tensors = load_file(str(path))
+    else:
+        try:
+            tensors = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise DrivelogError(f"{path}: not a torch state dict ({err})") from err
+    wanted = policy.encoder.state_dict()
+    loaded = {}
+    for prefix in ("model.encoder.", "encoder.", ""):
+        loaded = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+        loaded = {k: v for k, v in loaded.items() if k in wanted}
+        if loaded:
+            break
+    missing = sorted(set(wanted) - set(loaded))
+    if missing:
+        raise DrivelogError(
+            f"{path}: the weights do not fit this encoder (missing {missing[0]} and "
+            f"{len(missing) - 1} more; was it made with another --width?)"
+        )
+    for key, value in loaded.items():
+        if value.shape != wanted[key].shape:
+            raise DrivelogError(
+                f"{path}: {key} has shape {tuple(value.shape)}, the encoder needs "
+                f"{tuple(wanted[key].shape)} (another --width?)"
+            )
+    policy.encoder.load_state_dict(loaded)
+    return len(loaded)
+
+
+def target_stats(data: ShardDataset) -> dict[str, tuple[float, float]]:
+    """Mean and std of speed and steering as the trainer sees them: over the training rows
+    weighted by their balance weights (the sampling makes turns common; unweighted statistics
+    would make their standardised steering large)."""
+    speed, steering, weight, times = data.column_values(
+        ["speed", "steering", "weight", "timestamp_ns"]
+    )
+    if data.until_ns is not None:
+        weight = np.where(times <= data.until_ns, weight, 0.0)
+    out = {}
+    for name, values in zip(SIGNALS, (speed, steering), strict=True):
+        v, w = values.astype(np.float64), weight.astype(np.float64)
+        mean = float(np.average(v, weights=w))
+        out[name] = (mean, float(np.sqrt(np.average((v - mean) ** 2, weights=w))))
+    return out

@@ -96,7 +96,7 @@ def run_pretrain(
             loss.backward()
             optimizer.step()
             step += 1
-            losses.append(float(loss))
+            losses.append(loss.item())
             if time.monotonic() - last >= 5 or step in (1, cfg.steps):
                 last = time.monotonic()
                 rate = step * cfg.batch_size / max(last - t0, 1e-9)

@@ -64,7 +64,7 @@ def final_model(run: Path) -> Path:
     return path
 
 
-def _distributed() -> tuple[int, int, torch.device]:
+def distributed() -> tuple[int, int, torch.device]:
     """(rank, world size, device); joins the process group when started by torchrun."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     cuda = torch.cuda.is_available()
@@ -177,7 +177,7 @@ def run_train(
     manifest = read_manifest(shards)
     if manifest["splits"].get("train", {}).get("rows", 0) == 0:
         raise DrivelogError(f"{shards}: the train split is empty")
-    rank, world, device = _distributed()
+    rank, world, device = distributed()
     if cfg.batch_size % world:
         raise DrivelogError(f"--batch-size {cfg.batch_size} does not split over {world} ranks")
     if len(manifest["splits"]["train"]["shards"]) < world:
@@ -219,7 +219,7 @@ def run_train(
     checkpoint = latest_checkpoint(out) if resume else None
     if resume and record_path.exists():
         saved = read_json(record_path)
-        if saved["config"] != record["config"]:
+        if saved["config"] != json.loads(json.dumps(record["config"])):
             raise DrivelogError(f"{out}: --resume with another configuration than the run's")
         if saved.get("status") == "complete":
             echo(f"{out}: already trained ({saved['steps_done']} steps)")

@@ -103,3 +103,41 @@ def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         '[position]\ntopic = "/gnss"\n'
     )
     return log, profile
+
+
+#: Drives for training: three for train/val, one held out (another town: another seed).
+TRAIN_SEEDS, TEST_SEED = (11, 12, 13), 14
+TRAINING = SynthConfig(minutes=1.0, camera_width=64, camera_height=36)
+
+
+@pytest.fixture(scope="session")
+def training_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Shards (with --flow) of three synth drives for train/val and a fourth for test."""
+    from dataclasses import replace
+
+    from drivelog.export import ExportConfig
+    from pipelines.balance import run_balance
+    from pipelines.export import run_export
+    from pipelines.ingest import IngestConfig, run_ingest
+    from pipelines.routes import run_routes
+
+    root = tmp_path_factory.mktemp("training")
+
+    def dataset(name: str, seeds: tuple[int, ...]) -> Path:
+        logs, profile = [], None
+        for seed in seeds:
+            outputs = run_synth(root / f"{seed}.mcap", "mcap", replace(TRAINING, seed=seed))
+            logs.append(outputs.log)
+            profile = outputs.profile
+        assert profile is not None
+        run_ingest(logs, profile, root / name, IngestConfig(workers=2))
+        run_routes(root / name)
+        run_balance(root / name)
+        return root / name
+
+    train, test = dataset("train", TRAIN_SEEDS), dataset("test", (TEST_SEED,))
+    out = root / "shards"
+    run_export(
+        [train], out, test=[test], cfg=ExportConfig(shard_mb=0.3, val_fraction=0.34, flow=True)
+    )
+    return out

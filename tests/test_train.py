@@ -1,0 +1,231 @@
+"""`drivelog train` and `drivelog pretrain`: learning, resume, checkpoints, weights, torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from torch.utils.data import DataLoader
+
+from cli.main import main
+from drivelog.errors import DrivelogError
+from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
+from drivelog.loader import ShardDataset
+from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.train import (
+    TrainConfig,
+    batch_loss,
+    load_perception,
+    make_optimizer,
+    model_from_checkpoint,
+)
+from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.train import METRICS, run_train
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = {"width": 0.125, "workers": 2, "checkpoint_every": 10**6, "val_every": 10**6}
+
+
+def losses(run: Path) -> dict[int, float]:
+    rows = [json.loads(line) for line in (run / METRICS).read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows if "loss" in r}
+
+
+def first_batch(shards: Path, size: int, split: str = "train") -> dict[str, torch.Tensor]:
+    data = ShardDataset(
+        shards, split, cameras=["front"], weighted=False, shuffle=False, batch_size=size
+    )
+    return next(iter(data))
+
+
+def test_a_tiny_model_overfits_a_small_batch(training_shards: Path) -> None:
+    torch.manual_seed(0)
+    batch = first_batch(training_shards, 16)
+    policy = DrivingPolicy(ModelConfig(width=0.125))
+    cfg = TrainConfig(steps=150, lr=0.02, e2e=True)
+    optimizer, schedule = make_optimizer(policy, cfg)
+    trace = []
+    for _ in range(cfg.steps):
+        loss, _ = batch_loss(policy, policy, batch, cfg)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        trace.append(loss.item())
+    assert trace[-1] < 0.05 * trace[0]
+
+
+def test_sv_beats_the_constant_predictor_on_held_out_episodes(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    cfg = TrainConfig(steps=300, batch_size=32, **{**TINY, "width": 0.25})
+    run_train(training_shards, tmp_path / "run", cfg, echo=lambda _: None)
+    policy = model_from_checkpoint(tmp_path / "run" / "model.safetensors")
+    test = ShardDataset(
+        training_shards, "test", cameras=["front"], weighted=False, shuffle=False, batch_size=64
+    )
+    table = predict(policy, DataLoader(test, batch_size=None), torch.device("cpu"))
+    manifest = json.loads((training_shards / "manifest.json").read_text())
+    stats = manifest["splits"]["train"]["stats"]
+    constant = constant_predictions(table, {s: stats[s]["mean"] for s in ("speed", "steering")})
+    model, baseline = open_loop_metrics(table), open_loop_metrics(constant)
+    assert model["frames"] == manifest["splits"]["test"]["rows"]
+    assert model["steering"]["balanced_mae"] <= 0.7 * baseline["steering"]["balanced_mae"]
+
+
+def test_two_halves_with_a_restart_equal_one_straight_run(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    # A small epoch, so that the restart and the run both cross epochs; two loader workers.
+    cfg = TrainConfig(steps=100, batch_size=8, log_every=1, epoch_size=240, **TINY)
+    quiet = {"echo": lambda _: None}
+    run_train(training_shards, tmp_path / "straight", cfg, **quiet)
+    first = run_train(training_shards, tmp_path / "halves", cfg, stop_after=50, **quiet)
+    assert first["status"] == "stopped" and first["steps_done"] == 50
+    second = run_train(training_shards, tmp_path / "halves", cfg, resume=True, **quiet)
+    assert second["status"] == "complete" and second["steps_this_run"] == 50
+    straight, halves = losses(tmp_path / "straight"), losses(tmp_path / "halves")
+    assert sorted(straight) == sorted(halves) == list(range(1, 101))
+    for step in straight:
+        assert halves[step] == pytest.approx(straight[step], abs=1e-6), step
+    a = load_file(str(tmp_path / "straight" / "model.safetensors"))
+    b = load_file(str(tmp_path / "halves" / "model.safetensors"))
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a if k.startswith("model."))
+
+
+def test_a_checkpoint_holds_the_model_optimizer_schedule_and_rng(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    cfg = TrainConfig(model="mvf", steps=4, batch_size=4, **TINY)
+    record = run_train(training_shards, tmp_path / "run", cfg, echo=lambda _: None)
+    assert record["parameters"] == DrivingPolicy(ModelConfig("mvf", 0.125)).parameter_counts()
+    tensors = load_file(str(tmp_path / "run" / "model.safetensors"))
+    assert "rng.torch" in tensors
+    assert any(k.startswith("optimizer.") and k.endswith("momentum_buffer") for k in tensors)
+    policy = model_from_checkpoint(tmp_path / "run" / "model.safetensors")
+    assert policy.cfg.kind == "mvf"
+    assert torch.equal(policy.state_dict()["target_std"], tensors["model.target_std"])
+
+
+def test_frozen_perception_stays_as_loaded_and_e2e_trains_it(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    dataset = training_shards.parent / "train"
+    weights = tmp_path / "perception.safetensors"
+    summary = run_pretrain(
+        [dataset], weights, PretrainConfig(steps=30, batch_size=8, width=0.125), lambda _: None
+    )
+    assert summary["final_loss"] < summary["first_loss"]
+    cfg = TrainConfig(steps=5, batch_size=8, **TINY)
+    quiet = {"echo": lambda _: None, "perception_weights": weights}
+    run_train(training_shards, tmp_path / "frozen", cfg, **quiet)
+    run_train(
+        training_shards, tmp_path / "e2e", TrainConfig(**{**cfg.to_dict(), "e2e": True}), **quiet
+    )
+    pretrained = load_file(str(weights))
+    frozen = model_from_checkpoint(tmp_path / "frozen" / "model.safetensors")
+    e2e = model_from_checkpoint(tmp_path / "e2e" / "model.safetensors")
+    for key, value in frozen.encoder.state_dict().items():
+        assert torch.equal(value, pretrained[f"encoder.{key}"])
+    moved = [
+        not torch.equal(v, pretrained[f"encoder.{k}"]) for k, v in e2e.encoder.state_dict().items()
+    ]
+    assert any(moved)
+
+
+def test_a_users_own_weights_load_and_bad_ones_are_refused(tmp_path: Path) -> None:
+    source = DrivingPolicy(ModelConfig(width=0.125))
+    torch.save(source.encoder.state_dict(), tmp_path / "mine.pt")
+    target = DrivingPolicy(ModelConfig(width=0.125))
+    assert load_perception(target, tmp_path / "mine.pt") == len(source.encoder.state_dict())
+    assert torch.equal(target.encoder.stem[0].weight, source.encoder.stem[0].weight)
+    wider = DrivingPolicy(ModelConfig(width=0.25))
+    with pytest.raises(DrivelogError, match=r"has shape .*another --width"):
+        load_perception(wider, tmp_path / "mine.pt")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(DrivelogError, match="not a readable safetensors file"):
+        load_perception(target, tmp_path / "junk.safetensors")
+    with pytest.raises(DrivelogError, match="no such perception weights file"):
+        load_perception(target, tmp_path / "missing.safetensors")
+
+
+def test_the_data_fraction_keeps_the_earliest_frames(training_shards: Path) -> None:
+    half = ShardDataset(
+        training_shards, "train", cameras=[], batch_size=64, seed=3, data_fraction=0.5
+    )
+    times, episodes, frames = half.column_values(["timestamp_ns", "episode", "frame"])
+    cut = np.quantile(times, 0.5, method="lower")
+    early = times <= cut
+    assert half.until_ns == cut and half.epoch_size == int(early.sum())
+    allowed = set(zip(episodes[early].tolist(), frames[early].tolist(), strict=True))
+    drawn = [
+        (int(e), int(f))
+        for batch in half
+        for e, f in zip(batch["episode"], batch["frame"], strict=True)
+    ]
+    assert len(drawn) > 0.8 * half.epoch_size
+    assert set(drawn) <= allowed
+
+
+def test_the_cli_refuses_what_it_cannot_do(
+    training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["train", str(training_shards), "--width", "0.125", "--batch-size", "4"]
+    assert main([*base, "--steps", "2", "--out", str(tmp_path / "run")]) == 0
+    assert main([*base, "--steps", "2", "--out", str(tmp_path / "run")]) == 1
+    assert "a run is there; pass --resume" in capsys.readouterr().err
+    assert main([*base, "--steps", "2", "--out", str(tmp_path / "run"), "--resume"]) == 0
+    assert "already trained" in capsys.readouterr().err
+    assert main([*base, "--steps", "3", "--out", str(tmp_path / "run"), "--resume"]) == 1
+    assert "another configuration" in capsys.readouterr().err
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "x")]) == 1
+    assert "no manifest.json" in capsys.readouterr().err
+
+
+def test_mvf_needs_shards_with_previous_frames(tmp_path: Path, training_shards: Path) -> None:
+    manifest = json.loads((training_shards / "manifest.json").read_text())
+    manifest["columns"].remove("front_previous")
+    copy = tmp_path / "shards"
+    copy.mkdir()
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DrivelogError, match="export with --flow"):
+        ShardDataset(copy, "train", flow=True)
+
+
+def test_two_processes_under_torchrun_match_one_process(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    """Gloo DDP: each rank takes half of a global batch; the first-step loss (averaged over
+    ranks) and the weights after the step equal one process's on the whole batch."""
+    script = REPO / "tests" / "ddp_step.py"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    single = subprocess.run(
+        [sys.executable, str(script), str(training_shards), str(tmp_path / "one.json")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert single.returncode == 0, single.stderr
+    launch = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
+    launch += ["--master-port", "29517", str(script)]
+    double = subprocess.run(
+        [*launch, str(training_shards), str(tmp_path / "two.json")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert double.returncode == 0, double.stderr
+    one = json.loads((tmp_path / "one.json").read_text())
+    two = json.loads((tmp_path / "two.json").read_text())
+    assert two["world"] == 2 and one["world"] == 1
+    assert two["loss"] == pytest.approx(one["loss"], abs=1e-5)
+    assert np.allclose(two["weights"], one["weights"], atol=1e-6)

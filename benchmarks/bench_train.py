@@ -1,0 +1,89 @@
+"""Training samples/s through the real data path against the same model fed ready tensors.
+
+A one-minute synthetic drive at 320x180 is ingested, balanced and exported; then `run_train`
+(the loader with 2 workers: weighted sampling, shuffling, JPEG decoding; the paper's SV model
+at full width, perception frozen) is timed against a loop that trains the same model on one
+ready-made batch of the same shape, in the same process. Warm-up steps are left out of both.
+Prints both rates and the ratio (the bar: the data path costs at most 10 %, ratio >= 0.9).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from drivelog.export import ExportConfig
+from drivelog.loader import ShardDataset
+from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.synth.log import SynthConfig
+from drivelog.train import TrainConfig, batch_loss, make_optimizer
+from pipelines.balance import run_balance
+from pipelines.export import run_export
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.synth import run_synth
+from pipelines.train import METRICS, run_train
+
+REQUIRED = 0.9
+BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5
+
+
+def ready_tensor_rate(shards: Path, cfg: TrainConfig) -> float:
+    """Samples/s of the same training step on one batch already in memory."""
+    batch = next(iter(ShardDataset(shards, "train", cameras=["front"], batch_size=BATCH)))
+    policy = DrivingPolicy(ModelConfig(kind=cfg.model, width=cfg.width))
+    optimizer, _ = make_optimizer(policy, cfg)
+    policy.train()
+    for step in range(WARMUP + STEPS):
+        if step == WARMUP:
+            t0 = time.perf_counter()
+        loss, _ = batch_loss(policy, policy, batch, cfg)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    return STEPS * BATCH / (time.perf_counter() - t0)
+
+
+def data_path_rate(shards: Path, out: Path, cfg: TrainConfig) -> float:
+    """Samples/s that run_train logs, over the steps after the warm-up."""
+    run_train(shards, out, cfg, echo=lambda _: None)
+    rows = [json.loads(line) for line in (out / METRICS).read_text().splitlines()]
+    timed = [r for r in rows if "samples_per_s" in r and r["step"] > WARMUP]
+    # Each row's rate covers the LOG_EVERY steps before it: average the time, not the rate.
+    seconds = sum(LOG_EVERY * BATCH / r["samples_per_s"] for r in timed)
+    return len(timed) * LOG_EVERY * BATCH / seconds
+
+
+def main() -> int:
+    root = Path(tempfile.mkdtemp(prefix="bench-train-"))
+    try:
+        synth = run_synth(root / "drive.mcap", "mcap", SynthConfig(minutes=1.0, seed=5))
+        run_ingest([synth.log], synth.profile, root / "ds", IngestConfig(workers=2))
+        run_balance(root / "ds")
+        run_export([root / "ds"], root / "shards", cfg=ExportConfig(val_fraction=0, shard_mb=4))
+        cfg = TrainConfig(
+            steps=WARMUP + STEPS,
+            batch_size=BATCH,
+            log_every=LOG_EVERY,
+            val_every=10**9,
+            checkpoint_every=10**9,
+        )
+        loaded = data_path_rate(root / "shards", root / "run", cfg)
+        ready = ready_tensor_rate(root / "shards", cfg)
+        ratio = loaded / ready
+        print(f"training, SV at 320x180, batch {BATCH}, perception frozen, CPU")
+        print(f"  ready tensors:  {ready:8.1f} samples/s")
+        print(f"  data path:      {loaded:8.1f} samples/s (2 loader workers)")
+        print(f"  ratio:          {ratio:8.3f} (required >= {REQUIRED})")
+        return 0 if ratio >= REQUIRED else 1
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -16,8 +16,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
-
 from drivelog.export import ExportConfig
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig

@@ -7,11 +7,23 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from cli import balance, demo, export, info, ingest, pretrain, routes, synth, train
+from cli import (
+    balance,
+    demo,
+    evaluate,
+    export,
+    info,
+    ingest,
+    pretrain,
+    routes,
+    synth,
+    train,
+    view,
+)
 from drivelog import __version__
 from drivelog.errors import DrivelogError
 
-COMMANDS = (ingest, routes, balance, export, pretrain, train, info, synth, demo)
+COMMANDS = (ingest, routes, balance, export, pretrain, train, evaluate, view, info, synth, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,73 @@
+"""`drivelog evaluate RUN... --shards SHARDS`: MAE and balanced MAE, runs side by side."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+from drivelog import atomic
+from drivelog.progress import Progress
+from pipelines.evaluate import BASELINE, rows, run_evaluate
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "evaluate",
+        help="open-loop MAE and balanced MAE of trained runs on a held-out split",
+        description="Predict every row of a split of SHARDS (default test) with each run's final "
+        "model and report, as in the paper's Table 1 (Open Loop), the MAE and the balanced MAE "
+        "(weighted by the split's own balance weights) of speed and steering, for all frames, "
+        "per route command and for lane following only; with the constant predictor (the "
+        "training mean) beside them. Writes RUN/eval/SPLIT.json and SPLIT-predictions.parquet. "
+        "See docs/evaluate.md.",
+    )
+    parser.add_argument("runs", nargs="+", type=Path, metavar="RUN")
+    parser.add_argument("--shards", type=Path, required=True, metavar="SHARDS")
+    parser.add_argument("--split", default="test", help="test (default), val or train")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.add_argument("--csv", type=Path, metavar="FILE", help="also write the rows as CSV")
+    parser.add_argument("--workers", type=int, default=2, help="loader workers (default 2)")
+    parser.set_defaults(run=run)
+
+
+def format_table(results: dict[str, Any]) -> str:
+    """Runs side by side: one line per run and subset."""
+    names = {name: name if name != BASELINE else "constant (train mean)" for name in results}
+    width = max(len(name) for name in names.values()) + 2
+    head = (
+        f"{'run':{width}s}{'subset':16s}{'frames':>7s}  {'speed MAE':>10s} {'balanced':>9s}  "
+        f"{'steer MAE':>10s} {'balanced':>9s}"
+    )
+    lines = [head, "-" * len(head)]
+    for row in rows(results):
+        name = names[row["run"]]
+        lines.append(
+            f"{name:{width}s}{row['subset']:16s}{row['frames']:7d}  {row['speed_mae']:10.4f} "
+            f"{row['speed_balanced_mae']:9.4f}  {row['steering_mae']:10.4f} "
+            f"{row['steering_balanced_mae']:9.4f}"
+        )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    results = run_evaluate(args.runs, args.shards, args.split, args.workers, Progress())
+    if args.csv is not None:
+        flat = rows(results)
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=list(flat[0]))
+        writer.writeheader()
+        writer.writerows(flat)
+        atomic.write_text(args.csv, text.getvalue())
+    if args.json:
+        runs = [str(r) for r in args.runs]
+        # One run: its metrics at the top level; several: keyed by run. The baseline beside.
+        body = results[runs[0]] if len(runs) == 1 else {r: results[r] for r in runs}
+        print(json.dumps({**body, BASELINE: results[BASELINE]}, indent=2))
+    else:
+        print(f"split {args.split} of {args.shards}")
+        print(format_table(results))
+    return 0

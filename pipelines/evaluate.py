@@ -1,0 +1,124 @@
+"""`drivelog evaluate RUN... --shards SHARDS`: open-loop metrics of trained runs on a split.
+
+Each run's final model predicts every row of the split, in order and unweighted; the metrics
+(`drivelog.evaluate`) are computed against the expert, and so are those of the constant predictor
+(the training split's weighted mean, what a model that learnt nothing would say). Each run gets
+RUN/eval/SPLIT.json (the metrics) and RUN/eval/SPLIT-predictions.parquet (per frame: expert,
+prediction and slope, for `drivelog view RUN`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader
+
+from drivelog import atomic
+from drivelog.dataset import write_parquet
+from drivelog.errors import DrivelogError
+from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
+from drivelog.loader import ShardDataset
+from drivelog.model import SIGNALS
+from drivelog.progress import Progress
+from drivelog.records import files_hash
+from drivelog.train import model_from_checkpoint, target_stats
+from pipelines.train import final_model, read_manifest
+
+EVAL = "eval"
+BASELINE = "constant"
+
+
+def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:
+    """Where `evaluate` writes a run's metrics and predictions for a split."""
+    return run / EVAL / f"{split}.json", run / EVAL / f"{split}-predictions.parquet"
+
+
+def run_evaluate(
+    runs: list[Path],
+    shards: Path,
+    split: str = "test",
+    workers: int = 2,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Metrics per run (keyed by the run's path as given) and for the constant predictor.
+
+    Raises:
+        DrivelogError: a run without a final model, shards without the split or an empty one.
+    """
+    manifest = read_manifest(shards)
+    if split not in manifest["splits"] or manifest["splits"][split]["rows"] == 0:
+        have = [s for s, v in manifest["splits"].items() if v["rows"]]
+        raise DrivelogError(f"{shards}: no rows in split '{split}'; it has {', '.join(have)}")
+    models = {str(run): model_from_checkpoint(final_model(run)) for run in runs}
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    results: dict[str, Any] = {}
+    table = None
+    for name, policy in models.items():
+        data = ShardDataset(
+            shards,
+            split,
+            cameras=list(policy.cfg.cameras),
+            weighted=False,
+            shuffle=False,
+            batch_size=64,
+            flow=policy.cfg.flow,
+        )
+        workers_used = min(workers, len(data.shards))
+        if progress is not None:
+            progress.start(f"evaluate {name}", manifest["splits"][split]["rows"])
+        batches = DataLoader(data, batch_size=None, num_workers=workers_used)
+        table = predict(policy.to(device), _counted(batches, progress), device)
+        if progress is not None:
+            progress.finish()
+        metrics = {
+            "run": name,
+            "split": split,
+            "shards": {
+                "path": str(shards.resolve()),
+                "sha256": files_hash([shards / "manifest.json"]),
+            },
+            **open_loop_metrics(table),
+        }
+        json_path, predictions_path = evaluation_files(Path(name), split)
+        write_parquet(predictions_path, table)
+        atomic.write_json(json_path, metrics)
+        results[name] = metrics
+    assert table is not None
+    train = ShardDataset(shards, "train", cameras=[])
+    means = {s: mean for s, (mean, _) in target_stats(train).items()}
+    results[BASELINE] = {
+        "run": BASELINE,
+        "split": split,
+        "mean": means,
+        **open_loop_metrics(constant_predictions(table, means)),
+    }
+    return results
+
+
+def _counted(batches: Any, progress: Progress | None) -> Any:
+    done = 0
+    for batch in batches:
+        done += len(batch["frame"])
+        if progress is not None:
+            progress.update(done)
+        yield batch
+
+
+def rows(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The results as flat rows: per run, all frames, each command, lane following."""
+    out = []
+    for name, metrics in results.items():
+        subsets = {
+            "all": metrics,
+            **metrics["commands"],
+            "lane_following": metrics["lane_following"],
+        }
+        for subset, values in subsets.items():
+            row: dict[str, Any] = {"run": name, "subset": subset, "frames": values["frames"]}
+            for signal in SIGNALS:
+                row[f"{signal}_mae"] = values[signal]["mae"]
+                row[f"{signal}_balanced_mae"] = values[signal]["balanced_mae"]
+            out.append(row)
+    return out

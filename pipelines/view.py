@@ -1,0 +1,255 @@
+"""`drivelog view LOG|DATASET|RUN`: a Rerun recording laid out for driving.
+
+Timelines: `log_time` (the front camera's time) and `frame` (the row of the frame table, or of the
+evaluated split, in order). Entities:
+
+- `cameras/{front,left,right}`: the JPEGs as they are stored (no re-encoding);
+- `signals/{speed,steering,throttle,brake,yaw_rate}`: time series (those the data has);
+- `route/command` (0 straight, 1 left, 2 right), `route/manoeuvre` (-1 lane following), and a
+  text entry `route/events` where a command starts;
+- `balance/weight`;
+- `map/track`: the GNSS track as a line, and `map/position` per frame;
+- for a run: `plan/{speed,steering}/{expert,predicted}` (the current value) and
+  `plan/{speed,steering}/horizon`: the predicted line y + m Δ against the expert's a_{t+n} over
+  the horizon, per frame, as 2D strips (x: seconds ahead).
+
+The blueprint puts the cameras side by side above the time series and the map.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from drivelog import atomic, open_dataset
+from drivelog.dataset import image_file, read_parquet
+from drivelog.errors import DrivelogError
+from drivelog.logs import open_log
+from drivelog.model import SIGNALS
+from drivelog.profile import CAMERA_ROLES
+from drivelog.routes import COMMANDS
+from pipelines.evaluate import evaluation_files
+from pipelines.train import RUN_RECORD, read_manifest
+
+SIGNAL_COLUMNS = ("speed", "steering", "throttle", "brake", "yaw_rate")
+IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/CompressedImage")
+GNSS_TYPES = ("sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix")
+
+
+def default_output(target: Path) -> Path:
+    """A folder's recording goes inside it (view.rrd); a file's beside it (NAME.rrd)."""
+    return target / "view.rrd" if target.is_dir() else target.with_suffix(".rrd")
+
+
+def _blueprint(cameras: list[str], series: list[str], has_map: bool, run: bool) -> Any:
+    import rerun.blueprint as rrb
+
+    views = [rrb.Spatial2DView(origin=f"cameras/{c}", name=c) for c in cameras]
+    lower: list[Any] = [rrb.TimeSeriesView(origin=f"signals/{s}", name=s) for s in series]
+    lower.append(rrb.TimeSeriesView(origin="route", name="route command"))
+    lower.append(rrb.TimeSeriesView(origin="balance", name="balance weight"))
+    if run:
+        for signal in SIGNALS:
+            lower.append(rrb.Spatial2DView(origin=f"plan/{signal}/horizon", name=f"{signal} plan"))
+    if has_map:
+        lower.append(rrb.MapView(origin="map", name="GNSS track"))
+    return rrb.Blueprint(
+        rrb.Vertical(rrb.Horizontal(*views), rrb.Grid(*lower), row_shares=[2, 3]),
+        collapse_panels=True,
+    )
+
+
+def _times(rr: Any, frames: np.ndarray, stamps: np.ndarray) -> list[Any]:
+    return [
+        rr.TimeColumn("frame", sequence=frames),
+        rr.TimeColumn("log_time", timestamp=stamps.astype("datetime64[ns]")),
+    ]
+
+
+def _series(rr: Any, rec: Any, path: str, times: list[Any], values: np.ndarray) -> None:
+    rec.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
+
+
+def _images(rr: Any, rec: Any, path: str, times: list[Any], jpegs: list[bytes]) -> None:
+    rec.send_columns(
+        path,
+        indexes=times,
+        columns=rr.EncodedImage.columns(blob=jpegs, media_type=["image/jpeg"] * len(jpegs)),
+    )
+
+
+def _route_and_track(rr: Any, rec: Any, table: pd.DataFrame, times: list[Any]) -> bool:
+    """Commands, manoeuvres, weights and the GNSS track; returns whether there is a map."""
+    if "command" in table:
+        _series(rr, rec, "route/command", times, table["command"].to_numpy(np.float64))
+        starts = table["command"].ne(table["command"].shift()) & table["command"].gt(0)
+        for _, row in table[starts].iterrows():
+            rec.set_time("frame", sequence=int(row["row"]))
+            rec.set_time("log_time", timestamp=np.datetime64(int(row["timestamp_ns"]), "ns"))
+            rec.log("route/events", rr.TextLog(f"turn {COMMANDS[int(row['command'])]} ahead"))
+    if "manoeuvre" in table:
+        _series(rr, rec, "route/manoeuvre", times, table["manoeuvre"].to_numpy(np.float64))
+    if "weight" in table:
+        _series(rr, rec, "balance/weight", times, table["weight"].to_numpy(np.float64))
+    if not {"lat", "lon"} <= set(table.columns):
+        return False
+    fixes = table[["lat", "lon"]].dropna().to_numpy(np.float64)
+    if len(fixes) == 0:
+        return False
+    rec.log("map/track", rr.GeoLineStrings(lat_lon=[fixes]), static=True)
+    known = table[["lat", "lon"]].notna().all(axis=1).to_numpy()
+    rec.send_columns(
+        "map/position",
+        indexes=_times(rr, *_index(table[known])),
+        columns=rr.GeoPoints.columns(positions=fixes),
+    )
+    return True
+
+
+def _index(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    return table["row"].to_numpy(np.int64), table["timestamp_ns"].to_numpy(np.int64)
+
+
+def _dataset(rr: Any, rec: Any, path: Path) -> Any:
+    dataset = open_dataset(path)
+    table = dataset.frames().reset_index(drop=True)
+    if len(table) == 0:
+        raise DrivelogError(f"{path}: the dataset has no frames")
+    table["row"] = np.arange(len(table))
+    times = _times(rr, *_index(table))
+    cameras = [c for c in CAMERA_ROLES if c in dataset.cameras]
+    jpegs: dict[str, list[bytes]] = {c: [] for c in cameras}
+    unit_key, images = None, pd.DataFrame()
+    for log, unit, row in zip(table["log"], table["unit"], table["image_row"], strict=True):
+        if (log, unit) != unit_key:  # rows come unit by unit: read each unit's images once
+            unit_key, images = (log, unit), read_parquet(path / image_file(log, int(unit)), cameras)
+        for camera in cameras:
+            jpegs[camera].append(bytes(images[camera].iloc[int(row)]))
+    for camera in cameras:
+        _images(rr, rec, f"cameras/{camera}", times, jpegs[camera])
+    series = [s for s in SIGNAL_COLUMNS if s in table]
+    for signal in series:
+        _series(rr, rec, f"signals/{signal}", times, table[signal].to_numpy(np.float64))
+    has_map = _route_and_track(rr, rec, table, times)
+    return _blueprint(cameras, series, has_map, run=False)
+
+
+def _run(rr: Any, rec: Any, path: Path) -> Any:
+    record = json.loads((path / RUN_RECORD).read_text())
+    shards = Path(record["shards"]["path"])
+    found = [s for s in ("test", "val") if evaluation_files(path, s)[1].is_file()]
+    if not found:
+        raise DrivelogError(f"{path}: no predictions; run drivelog evaluate {path} --shards ...")
+    split = found[0]
+    predictions = read_parquet(evaluation_files(path, split)[1])
+    manifest = read_manifest(shards)
+    n = int(manifest["horizon_frames"])
+    columns = ["episode", "frame", "timestamp_ns", "front"]
+    columns += [f"{k}_{i}" for k in ("delta", *SIGNALS) for i in range(n)]
+    shard_rows = pd.concat(
+        [read_parquet(shards / name, columns) for name in manifest["splits"][split]["shards"]],
+        ignore_index=True,
+    )
+    table = predictions.merge(shard_rows, on=["episode", "frame"], how="inner")
+    table["row"] = np.arange(len(table))
+    times = _times(rr, *_index(table))
+    _images(rr, rec, "cameras/front", times, [bytes(b) for b in table["front"]])
+    for signal in SIGNALS:
+        _series(rr, rec, f"plan/{signal}/expert", times, table[signal].to_numpy(np.float64))
+        predicted = table[f"predicted_{signal}"].to_numpy(np.float64)
+        _series(rr, rec, f"plan/{signal}/predicted", times, predicted)
+        _series(rr, rec, f"signals/{signal}", times, table[signal].to_numpy(np.float64))
+        delta = table[[f"delta_{i}" for i in range(n)]].to_numpy(np.float64)
+        expert = table[[f"{signal}_{i}" for i in range(n)]].to_numpy(np.float64)
+        slope = table[f"predicted_{signal}_slope"].to_numpy(np.float64)
+        for k in range(len(table)):
+            rec.set_time("frame", sequence=int(k))
+            rec.set_time("log_time", timestamp=np.datetime64(int(table["timestamp_ns"][k]), "ns"))
+            line = np.stack([delta[k], predicted[k] + slope[k] * delta[k]], axis=1)
+            rec.log(
+                f"plan/{signal}/horizon",
+                rr.LineStrips2D(
+                    [np.stack([delta[k], expert[k]], axis=1), line],
+                    colors=[(80, 160, 255), (255, 120, 40)],
+                    labels=["expert", "predicted"],
+                ),
+            )
+    _route_and_track(rr, rec, table, times)
+    return _blueprint(["front"], list(SIGNALS), False, run=True)
+
+
+def _log(rr: Any, rec: Any, path: Path) -> Any:
+    """A raw log: every compressed image topic, and the GNSS track."""
+    cameras: dict[str, str] = {}
+    fixes: list[tuple[float, float]] = []
+    with open_log(path) as log:
+        topics = {name: info.msgtype for name, info in log.topics().items()}
+        wanted = [t for t, m in topics.items() if m in IMAGE_TYPES or m in GNSS_TYPES]
+        if not wanted:
+            raise DrivelogError(f"{path}: no compressed image or NavSatFix topic to show")
+        for k, message in enumerate(log.messages(wanted)):
+            rec.set_time("frame", sequence=k)
+            rec.set_time("log_time", timestamp=np.datetime64(message.log_time_ns, "ns"))
+            msg = message.message
+            if topics[message.topic] in IMAGE_TYPES:
+                entity = cameras.setdefault(
+                    message.topic, "cameras/" + message.topic.strip("/").replace("/", "_")
+                )
+                rec.log(entity, rr.EncodedImage(contents=bytes(msg.data), media_type="image/jpeg"))
+            elif np.isfinite(msg.latitude) and np.isfinite(msg.longitude):
+                fixes.append((float(msg.latitude), float(msg.longitude)))
+                rec.log("map/position", rr.GeoPoints(lat_lon=[fixes[-1]]))
+    if fixes:
+        rec.log("map/track", rr.GeoLineStrings(lat_lon=[fixes]), static=True)
+    import rerun.blueprint as rrb
+
+    views: list[Any] = [rrb.Spatial2DView(origin=e, name=t) for t, e in cameras.items()]
+    if fixes:
+        views.append(rrb.MapView(origin="map", name="GNSS track"))
+    return rrb.Blueprint(rrb.Grid(*views), collapse_panels=True)
+
+
+def kind_of(target: Path) -> str:
+    if (target / RUN_RECORD).is_file():
+        return "run"
+    if (target / "dataset.json").is_file():
+        return "dataset"
+    if target.exists():
+        return "log"
+    raise DrivelogError(f"{target}: no such log, dataset or run")
+
+
+def run_view(target: Path, out: Path | None = None, serve: bool = False) -> Path | None:
+    """Write the recording of a log, dataset or run to `out` (atomically); with `serve`, also
+    serve it to a web viewer until interrupted. Returns the file written."""
+    import rerun as rr
+
+    kind = kind_of(target)
+    rec = rr.RecordingStream("drivelog", recording_id=f"{kind}:{target.resolve()}")
+    path = out if out is not None else default_output(target)
+    with atomic.atomic_path(path) as tmp:
+        rec.save(str(tmp))
+        blueprint = {"run": _run, "dataset": _dataset, "log": _log}[kind](rr, rec, target)
+        rec.send_blueprint(blueprint)
+        rec.flush()
+        rec.disconnect()
+    if serve:
+        _serve(rr, path)
+    return path
+
+
+def _serve(rr: Any, recording: Path) -> None:
+    """Serve a saved recording over gRPC to a web viewer, until Ctrl-C."""
+    import time
+
+    rec = rr.RecordingStream("drivelog")
+    uri = rec.serve_grpc()
+    rec.log_file_from_path(recording)
+    rr.serve_web_viewer(connect_to=uri, open_browser=False)
+    print(f"serving {recording}: open the web viewer printed above (Ctrl-C stops)", flush=True)
+    while True:
+        time.sleep(1)

@@ -1,0 +1,174 @@
+"""`drivelog evaluate` and `drivelog view`: the metrics by hand, the table, and the recordings."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cli.main import main
+from drivelog.evaluate import errors, open_loop_metrics
+from drivelog.train import TrainConfig
+from pipelines.evaluate import evaluation_files
+from pipelines.train import run_train
+
+RERUN = Path(sys.executable).parent / "rerun"
+QUIET = {"echo": lambda _: None}
+
+
+def table(**columns: list[float]) -> pd.DataFrame:
+    return pd.DataFrame(columns)
+
+
+def test_balanced_mae_by_hand() -> None:
+    # Four frames; steering errors 0.1, 0.2, 0.3, 0.4 with weights 1, 1, 2, 4:
+    # MAE = 1.0 / 4 = 0.25; balanced = (0.1 + 0.2 + 0.6 + 1.6) / 8 = 2.5 / 8 = 0.3125.
+    # Speed errors 1, 0, 0, 1 -> MAE 0.5; balanced (1 + 0 + 0 + 4) / 8 = 0.625.
+    t = table(
+        weight=[1, 1, 2, 4],
+        steering=[0.0, 0.0, 0.0, 0.0],
+        predicted_steering=[0.1, -0.2, 0.3, -0.4],
+        speed=[5.0, 5.0, 5.0, 5.0],
+        predicted_speed=[6.0, 5.0, 5.0, 4.0],
+    )
+    out = errors(t)
+    assert out["steering"]["mae"] == pytest.approx(0.25)
+    assert out["steering"]["balanced_mae"] == pytest.approx(0.3125)
+    assert out["speed"]["mae"] == pytest.approx(0.5)
+    assert out["speed"]["balanced_mae"] == pytest.approx(0.625)
+
+
+def test_metrics_per_command_and_for_lane_following() -> None:
+    t = table(
+        weight=[1, 1, 1, 3],
+        command=[0, 0, 1, 2],
+        manoeuvre=[-1, 4, 4, 5],
+        steering=[0.0, 0.0, 0.0, 0.0],
+        predicted_steering=[0.1, 0.3, 0.5, 0.7],
+        speed=[0.0] * 4,
+        predicted_speed=[0.0] * 4,
+    )
+    m = open_loop_metrics(t)
+    assert m["frames"] == 4
+    assert m["commands"]["straight"]["frames"] == 2
+    assert m["commands"]["straight"]["steering"]["mae"] == pytest.approx(0.2)
+    assert m["commands"]["left"]["steering"]["mae"] == pytest.approx(0.5)
+    assert m["commands"]["right"]["steering"]["balanced_mae"] == pytest.approx(0.7)
+    # Lane following: only the frame outside every manoeuvre (a straight-through junction
+    # frame, manoeuvre 4 with command straight, is not lane following).
+    assert m["lane_following"]["frames"] == 1
+    assert m["lane_following"]["steering"]["mae"] == pytest.approx(0.1)
+    assert m["steering"]["balanced_mae"] == pytest.approx((0.1 + 0.3 + 0.5 + 2.1) / 6)
+
+
+@pytest.fixture(scope="module")
+def runs(training_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    root = tmp_path_factory.mktemp("runs")
+    tiny = {"width": 0.125, "batch_size": 8, "checkpoint_every": 10**6, "val_every": 10**6}
+    run_train(training_shards, root / "sv", TrainConfig(steps=20, **tiny), **QUIET)
+    run_train(training_shards, root / "mvf", TrainConfig(model="mvf", steps=3, **tiny), **QUIET)
+    return [root / "sv", root / "mvf"]
+
+
+def test_evaluate_json_gives_table_1s_columns(
+    runs: list[Path], training_shards: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["evaluate", str(runs[0]), "--shards", str(training_shards), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for signal in ("speed", "steering"):
+        assert set(out[signal]) == {"mae", "balanced_mae"}
+        assert out["constant"][signal]["mae"] > 0
+    manifest = json.loads((training_shards / "manifest.json").read_text())
+    assert out["frames"] == manifest["splits"]["test"]["rows"]
+    assert set(out["commands"]) == {"straight", "left", "right"}
+    assert sum(c["frames"] for c in out["commands"].values()) == out["frames"]
+    # The numbers are recomputable from the predictions the run keeps.
+    metrics_path, predictions_path = evaluation_files(runs[0], "test")
+    predictions = pd.read_parquet(predictions_path)
+    assert open_loop_metrics(predictions)["steering"] == pytest.approx(out["steering"])
+    assert json.loads(metrics_path.read_text())["steering"] == out["steering"]
+
+
+def test_several_runs_side_by_side_with_csv(
+    runs: list[Path], training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    report = tmp_path / "table.csv"
+    args = ["evaluate", *map(str, runs), "--shards", str(training_shards), "--csv", str(report)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    for run in runs:
+        assert re.search(rf"^{re.escape(str(run))}\s+all\s+\d+", printed, re.M)
+    assert "constant (train mean)" in printed
+    rows = list(csv.DictReader(report.open()))
+    assert len(rows) == 3 * 5  # two runs and the baseline; all, 3 commands, lane following
+    assert {r["subset"] for r in rows} == {"all", "straight", "left", "right", "lane_following"}
+
+
+def test_evaluate_errors_are_one_line(
+    runs: list[Path], training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["evaluate", str(tmp_path), "--shards", str(training_shards)]) == 1
+    assert "no model.safetensors" in capsys.readouterr().err
+    assert main(["evaluate", str(runs[0]), "--shards", str(training_shards), "--split", "x"]) == 1
+    assert "no rows in split 'x'" in capsys.readouterr().err
+
+
+def entities(recording: Path) -> set[str]:
+    verify = subprocess.run([str(RERUN), "rrd", "verify", str(recording)], capture_output=True)
+    assert verify.returncode == 0, verify.stderr
+    stats = subprocess.run(
+        [str(RERUN), "rrd", "stats", str(recording)], capture_output=True, text=True, check=True
+    )
+    return set(re.findall(r"^(/[\w/]+): \d+", stats.stdout, re.M))
+
+
+def test_a_dataset_recording_verifies_and_holds_every_entity(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    dataset = training_shards.parent / "train"
+    out = tmp_path / "dataset.rrd"
+    assert main(["view", str(dataset), "--save", str(out)]) == 0
+    found = entities(out)
+    expected = {f"/cameras/{c}" for c in ("front", "left", "right")}
+    expected |= {f"/signals/{s}" for s in ("speed", "steering", "throttle", "brake")}
+    expected |= {"/route/command", "/route/manoeuvre", "/route/events", "/balance/weight"}
+    expected |= {"/map/track", "/map/position"}
+    assert expected <= found
+
+
+def test_a_run_recording_shows_the_plans_against_the_expert(
+    training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    cfg = TrainConfig(steps=2, width=0.125, batch_size=4, val_every=10**6)
+    run_train(training_shards, run, cfg, **QUIET)
+    assert main(["view", str(run)]) == 1
+    assert "run drivelog evaluate" in capsys.readouterr().err
+    assert main(["evaluate", str(run), "--shards", str(training_shards)]) == 0
+    assert main(["view", str(run)]) == 0
+    found = entities(run / "view.rrd")
+    for signal in ("speed", "steering"):
+        assert {f"/plan/{signal}/{k}" for k in ("expert", "predicted", "horizon")} <= found
+    assert "/cameras/front" in found
+
+
+def test_a_log_recording_shows_its_cameras_and_track(training_shards: Path, tmp_path: Path) -> None:
+    log = training_shards.parent / "11.mcap"
+    out = tmp_path / "log.rrd"
+    assert main(["view", str(log), "--save", str(out)]) == 0
+    found = entities(out)
+    assert {"/map/track", "/map/position"} <= found
+    assert len([e for e in found if e.startswith("/cameras/")]) == 3
+
+
+def test_view_of_nothing_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["view", str(tmp_path / "missing")]) == 1
+    assert "no such log, dataset or run" in capsys.readouterr().err
+    assert not np.any([p.suffix == ".rrd" for p in tmp_path.iterdir()])

@@ -1,63 +1,46 @@
-"""`drivelog demo`: the whole tool on a built-in sample, end to end."""
+"""`drivelog demo`: the whole tool on built-in synthetic drives, end to end."""
 
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 from typing import Any
 
+from cli.evaluate import format_table
 from cli.info import format_summary
-from drivelog.can import load_dbc
-from drivelog.info import summarize_log
-from drivelog.progress import Progress
-from drivelog.synth.log import SynthConfig
-from pipelines.balance import REPORT, run_balance
-from pipelines.ingest import IngestConfig, run_ingest
-from pipelines.routes import run_routes
-from pipelines.synth import run_synth
+from cli.train import positive
+from pipelines.demo import DemoConfig, run_demo
 
 
 def register(commands: Any) -> None:
+    d = DemoConfig()
     parser = commands.add_parser(
         "demo",
-        help="run drivelog end to end on a built-in synthetic sample",
-        description="Write a synthetic sample drive (`drivelog synth`), show what it holds "
-        "(`drivelog info`), ingest it into a dataset (`drivelog ingest`), annotate route commands "
-        "(`drivelog annotate-routes`) and weight its frames (`drivelog balance`). Later stages "
-        "join the demo as they land.",
+        help="run drivelog end to end on built-in synthetic drives",
+        description="Simulate three training drives and a held-out drive in another town "
+        "(`drivelog synth`), show what a log holds (`info`), ingest, annotate routes and balance "
+        "them, export shards with the held-out drive as the test split, pretrain perception, "
+        "train the SV model briefly, evaluate it on the held-out drive beside the constant "
+        "predictor, and write Rerun recordings of the dataset and the run (`view`). Prints "
+        "where each output is. About 4 minutes on two CPU cores with the defaults.",
     )
     parser.add_argument("--out", type=Path, default=Path("demo"), help="folder (default ./demo)")
-    parser.add_argument("--minutes", type=float, default=1.0, help="sample length (default 1)")
+    parser.add_argument(
+        "--minutes", type=float, default=d.minutes, help=f"each training drive ({d.minutes:g})"
+    )
+    parser.add_argument(
+        "--steps", type=positive, default=d.steps, help=f"training steps ({d.steps})"
+    )
+    parser.add_argument(
+        "--pretrain-steps",
+        type=positive,
+        default=d.pretrain_steps,
+        help=f"perception pretraining steps ({d.pretrain_steps})",
+    )
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    log = args.out / "sample.mcap"
-    outputs = run_synth(
-        log, "mcap", SynthConfig(minutes=args.minutes, seed=0), force=True, progress=Progress()
-    )
-    print(
-        f"sample log: {outputs.log}\nprofile:    {outputs.profile}\ntruth:      {outputs.truth}\n"
-    )
-    print(format_summary(summarize_log(log, load_dbc(outputs.dbc))) + "\n")
-    dataset = args.out / "dataset"
-    record = run_ingest(
-        [log], outputs.profile, dataset, IngestConfig(workers=os.cpu_count() or 1), Progress()
-    )
-    counts = record["counts"]
-    print(
-        f"dataset:    {dataset}  ({counts['kept_frames']} of {counts['front_frames']} frames kept, "
-        f"{counts['episodes']} episodes; dropped: {counts['dropped'] or 'none'})"
-    )
-    routes = run_routes(dataset)
-    print(
-        f"routes:     {dataset / 'routes.json'}  ({routes['turns']['left']} left, "
-        f"{routes['turns']['right']} right turns)"
-    )
-    balance = run_balance(dataset)
-    print(
-        f"balance:    {dataset / REPORT}  (effective sample size "
-        f"{balance['effective_sample_size']:.0f} of {balance['frames']} frames)"
-    )
+    cfg = DemoConfig(minutes=args.minutes, steps=args.steps, pretrain_steps=args.pretrain_steps)
+    run_demo(args.out, cfg, print, format_summary, format_table)
     return 0

@@ -25,8 +25,12 @@ def register(commands: Any) -> None:
         "training mean) beside them. Writes RUN/eval/SPLIT.json and SPLIT-predictions.parquet. "
         "See docs/evaluate.md.",
     )
-    parser.add_argument("runs", nargs="+", type=Path, metavar="RUN")
-    parser.add_argument("--shards", type=Path, required=True, metavar="SHARDS")
+    parser.add_argument(
+        "runs", nargs="+", type=Path, metavar="RUN", help="finished drivelog train runs"
+    )
+    parser.add_argument(
+        "--shards", type=Path, required=True, metavar="SHARDS", help="the shards to read"
+    )
     parser.add_argument("--split", default="test", help="test (default), val or train")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--csv", type=Path, metavar="FILE", help="also write the rows as CSV")

@@ -26,7 +26,9 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "datasets", nargs="+", type=Path, metavar="DATASET", help="training datasets"
     )
-    parser.add_argument("--out", type=Path, required=True, metavar="SHARDS")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="SHARDS", help="the shards folder to write"
+    )
     parser.add_argument(
         "--test",
         nargs="+",

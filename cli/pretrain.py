@@ -21,14 +21,22 @@ def register(commands: Any) -> None:
         "logs teach it), and write the encoder's weights as safetensors for `drivelog train "
         "--perception-weights`. --width must match the policy's. See docs/train.md.",
     )
-    parser.add_argument("datasets", nargs="+", type=Path, metavar="DATASET")
-    parser.add_argument("--out", type=Path, required=True, metavar="WEIGHTS")
+    parser.add_argument(
+        "datasets", nargs="+", type=Path, metavar="DATASET", help="ingested datasets"
+    )
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="WEIGHTS", help="the .safetensors to write"
+    )
     parser.add_argument("--steps", type=positive, default=d.steps, help=f"default {d.steps}")
-    parser.add_argument("--batch-size", type=positive, default=d.batch_size)
+    parser.add_argument(
+        "--batch-size", type=positive, default=d.batch_size, help=f"default {d.batch_size}"
+    )
     parser.add_argument("--lr", type=float, default=d.lr, help=f"AdamW (default {d.lr:g})")
     parser.add_argument("--width", type=float, default=d.width, help="the policy's --width")
-    parser.add_argument("--workers", type=int, default=d.workers)
-    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument(
+        "--workers", type=int, default=d.workers, help=f"loader workers ({d.workers})"
+    )
+    parser.add_argument("--seed", type=int, default=d.seed, help="random seed (default 0)")
     parser.add_argument("--force", action="store_true", help="replace WEIGHTS if it exists")
     parser.set_defaults(run=run)
 

@@ -21,7 +21,7 @@ def register(commands: Any) -> None:
         "through its end, straight elsewhere (lane following). Writes DATASET/routes.parquet "
         "(episode, frame, command, manoeuvre) and routes.json (the turns). See docs/routes.md.",
     )
-    parser.add_argument("dataset", type=Path, metavar="DATASET")
+    parser.add_argument("dataset", type=Path, metavar="DATASET", help="an ingested dataset folder")
     parser.add_argument(
         "--source",
         choices=SOURCES,

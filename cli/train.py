@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,9 @@ def register(commands: Any) -> None:
         "Runs on CUDA when present, else CPU; under torchrun, as distributed data parallel. "
         "See docs/train.md.",
     )
-    parser.add_argument("shards", type=Path, nargs="?", metavar="SHARDS")
+    parser.add_argument(
+        "shards", type=Path, nargs="?", metavar="SHARDS", help="made by drivelog export"
+    )
     parser.add_argument("--model", choices=MODELS, default=d.model, help="default sv")
     parser.add_argument("--out", type=Path, metavar="RUN", help="the run folder")
     parser.add_argument("--steps", type=positive, default=d.steps, help=f"default {d.steps}")
@@ -76,12 +79,30 @@ def register(commands: Any) -> None:
         "--width", type=float, default=d.width, help="channel multiplier (1: the paper's sizes)"
     )
     parser.add_argument("--workers", type=int, default=d.workers, help="loader workers (2)")
-    parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument(
-        "--checkpoint-every", type=positive, default=d.checkpoint_every, metavar="K"
+        "--seed", type=int, default=d.seed, help="model initialisation and sampling (0)"
     )
-    parser.add_argument("--val-every", type=positive, default=d.val_every, metavar="K")
-    parser.add_argument("--log-every", type=positive, default=d.log_every, metavar="K")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=positive,
+        default=d.checkpoint_every,
+        metavar="K",
+        help=f"write a checkpoint every K steps ({d.checkpoint_every})",
+    )
+    parser.add_argument(
+        "--val-every",
+        type=positive,
+        default=d.val_every,
+        metavar="K",
+        help=f"validation MAE every K steps ({d.val_every})",
+    )
+    parser.add_argument(
+        "--log-every",
+        type=positive,
+        default=d.log_every,
+        metavar="K",
+        help=f"progress line and metrics row every K steps ({d.log_every})",
+    )
     parser.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
     parser.add_argument("--force", action="store_true", help="replace RUN if it exists")
     parser.add_argument(
@@ -137,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
         init_run=args.from_run,
         stop_after=args.stop_after,
     )
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0  # under torchrun, rank 0 reports
     print(f"run: {args.out} ({record['status']}, {record['steps_done']} steps)")
     if record["status"] == "complete":
         print(f"model: {args.out / 'model.safetensors'}")

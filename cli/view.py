@@ -19,7 +19,7 @@ def register(commands: Any) -> None:
         "the predicted motion plans against the expert's over the horizon. Timelines: log_time "
         "and frame. Open the file with `rerun FILE.rrd`. See docs/view.md.",
     )
-    parser.add_argument("target", type=Path, metavar="LOG|DATASET|RUN")
+    parser.add_argument("target", type=Path, metavar="LOG|DATASET|RUN", help="what to record")
     parser.add_argument(
         "--save",
         type=Path,

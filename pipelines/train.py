@@ -322,17 +322,17 @@ def run_train(
             epoch, consumed = epoch + 1, {}
     checkpoint_now(out / CHECKPOINTS / f"step-{step:08d}.safetensors")
     complete = step >= cfg.steps
+    record.update(
+        status="complete" if complete else "stopped",
+        steps_done=step,
+        seconds=time.monotonic() - t0,
+        steps_this_run=step - first,
+    )
+    if validation is not None:
+        record["validation"] = validation
     if rank == 0:
         if complete:
             checkpoint_now(out / FINAL)
-        record.update(
-            status="complete" if complete else "stopped",
-            steps_done=step,
-            seconds=time.monotonic() - t0,
-            steps_this_run=step - first,
-        )
-        if validation is not None:
-            record["validation"] = validation
         atomic.write_json(record_path, record)
     if world > 1:
         torch.distributed.barrier()

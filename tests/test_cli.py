@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
+
 import json
 from pathlib import Path
 
 import pytest
 
-from cli.main import main
+from cli.main import COMMANDS, build_parser, main
 from tests.conftest import ROS1, ROSBAG2
 
 
@@ -111,8 +113,21 @@ def test_bad_camera_size_is_a_usage_error(
 
 
 def test_every_command_has_help(capsys: pytest.CaptureFixture[str]) -> None:
-    for command in ("info", "synth", "demo"):
+    for command in (m.__name__.split(".")[-1] for m in COMMANDS):
+        name = {"routes": "annotate-routes"}.get(command, command)
         with pytest.raises(SystemExit) as info:
-            main([command, "--help"])
+            main([name, "--help"])
         assert info.value.code == 0
-        assert "usage: drivelog " + command in capsys.readouterr().out
+        assert "usage: drivelog " + name in capsys.readouterr().out
+
+
+def test_every_option_and_argument_is_explained() -> None:
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert len(commands.choices) == len(COMMANDS)
+    for name, sub in commands.choices.items():
+        assert sub.description and len(sub.description) > 80, name
+        for action in sub._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, f"drivelog {name}: {action.dest} has no help"

@@ -229,3 +229,20 @@ def test_two_processes_under_torchrun_match_one_process(
     assert two["world"] == 2 and one["world"] == 1
     assert two["loss"] == pytest.approx(one["loss"], abs=1e-5)
     assert np.allclose(two["weights"], one["weights"], atol=1e-6)
+
+
+def test_drivelog_train_under_torchrun_writes_one_run(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    run = tmp_path / "run"
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
+    command += ["--master-port", "29518", "-m", "cli.main", "train", str(training_shards)]
+    command += ["--width", "0.125", "--batch-size", "8", "--steps", "4", "--log-every", "1"]
+    command += ["--workers", "1", "--out", str(run)]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    record = json.loads((run / "run.json").read_text())
+    assert record["status"] == "complete" and record["steps_done"] == 4
+    assert sorted(losses(run)) == [1, 2, 3, 4]  # one metrics file, one line per step
+    assert model_from_checkpoint(run / "model.safetensors").cfg.kind == "sv"

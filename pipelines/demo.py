@@ -1,0 +1,128 @@
+"""`drivelog demo`: every stage on built-in synthetic drives, end to end, on a CPU in minutes.
+
+Three training drives (one becomes the validation split) and one held-out drive (another town) are simulated, shown, ingested,
+annotated and balanced; the training datasets are exported with the held-out one as the test
+split; the perception encoder is pretrained on the training images; the SV model is trained
+briefly on top of it, evaluated on the held-out drive against the constant predictor, and
+recorded for the Rerun viewer. The model is the paper's at a quarter of its width, and the
+cameras a quarter of the synthetic default size, so that it all runs on two cores.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from drivelog.can import load_dbc
+from drivelog.export import ExportConfig
+from drivelog.info import summarize_log
+from drivelog.progress import Progress
+from drivelog.synth.log import SynthConfig
+from drivelog.train import TrainConfig
+from pipelines.balance import REPORT, run_balance
+from pipelines.evaluate import run_evaluate
+from pipelines.export import run_export
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.routes import run_routes
+from pipelines.synth import run_synth
+from pipelines.train import run_train
+from pipelines.view import run_view
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    minutes: float = 1.5  # each of the three training drives; the held-out drive is 1 minute
+    steps: int = 800  # training steps (batch 32)
+    pretrain_steps: int = 300
+    width: float = 0.25  # the model's channel multiplier
+    camera_width: int = 160
+    camera_height: int = 90
+
+
+TRAINING_SEEDS, HELD_OUT_SEED = (0, 2, 3), 1
+
+
+def run_demo(
+    out: Path,
+    cfg: DemoConfig,
+    echo: Callable[[str], None],
+    format_summary: Callable[[Any], str],
+    format_table: Callable[[dict[str, Any]], str],
+) -> dict[str, Any]:
+    """Run every stage into `out`; print where each output is; return the evaluation."""
+    workers = os.cpu_count() or 1
+    progress = Progress()
+    synth = SynthConfig(camera_width=cfg.camera_width, camera_height=cfg.camera_height)
+    drives: dict[str, list[Any]] = {"dataset": [], "heldout": []}
+    for seed in (*TRAINING_SEEDS, HELD_OUT_SEED):
+        held_out = seed == HELD_OUT_SEED
+        minutes = 1.0 if held_out else cfg.minutes
+        name = f"heldout-{seed}.mcap" if held_out else f"drive-{seed}.mcap"
+        outputs = run_synth(
+            out / name,
+            "mcap",
+            replace(synth, minutes=minutes, seed=seed),
+            force=True,
+            progress=progress,
+        )
+        drives["heldout" if held_out else "dataset"].append(outputs)
+    first = drives["dataset"][0]
+    echo(f"sample logs: {', '.join(str(d.log) for v in drives.values() for d in v)}")
+    echo(f"profile:     {first.profile}\ntruth:       {first.truth}\n")
+    echo(format_summary(summarize_log(first.log, load_dbc(first.dbc))) + "\n")
+    for name, outputs in drives.items():
+        dataset = out / name
+        logs = [o.log for o in outputs]
+        record = run_ingest(
+            logs, outputs[0].profile, dataset, IngestConfig(workers=workers), progress
+        )
+        counts = record["counts"]
+        routes = run_routes(dataset)
+        balance = run_balance(dataset)
+        echo(
+            f"dataset:     {dataset}  ({counts['kept_frames']} of {counts['front_frames']} "
+            f"frames kept, {counts['episodes']} episodes; {routes['turns']['left']} left, "
+            f"{routes['turns']['right']} right turns; balance report {dataset / REPORT}, "
+            f"effective sample size {balance['effective_sample_size']:.0f})"
+        )
+    shards = out / "shards"
+    manifest = run_export(
+        [out / "dataset"],
+        shards,
+        test=[out / "heldout"],
+        cfg=ExportConfig(shard_mb=4, val_fraction=0.34),  # one drive of three
+        progress=Progress(unit="rows"),
+    )
+    splits = ", ".join(f"{s} {v['rows']} rows" for s, v in manifest["splits"].items())
+    echo(f"shards:      {shards}  ({splits})")
+    weights = out / "perception.safetensors"
+    pretrained = run_pretrain(
+        [out / "dataset"],
+        weights,
+        PretrainConfig(steps=cfg.pretrain_steps, batch_size=16, width=cfg.width, workers=2),
+        echo,
+    )
+    echo(
+        f"perception:  {weights}  (reconstruction L1 {pretrained['first_loss']:.3f} -> "
+        f"{pretrained['final_loss']:.3f})"
+    )
+    run = out / "run-sv"
+    train = TrainConfig(
+        steps=cfg.steps,
+        batch_size=32,
+        width=cfg.width,
+        log_every=50,
+        val_every=max(cfg.steps // 2, 1),
+        checkpoint_every=max(cfg.steps // 2, 1),
+    )
+    run_train(shards, run, train, force=True, perception_weights=weights, echo=echo)
+    echo(f"run:         {run}  (model {run / 'model.safetensors'})")
+    results = run_evaluate([run], shards, "test", progress=progress)
+    echo(f"\nheld-out drive (test split), open loop:\n{format_table(results)}\n")
+    for target in (out / "dataset", run):
+        echo(f"recording:   {run_view(target)}  (open it with: rerun FILE)")
+    return results

@@ -1,0 +1,39 @@
+"""`drivelog demo`: every stage end to end on the built-in drives."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cli.evaluate import format_table
+from cli.info import format_summary
+from cli.main import main
+from pipelines.demo import DemoConfig, run_demo
+
+RERUN = Path(sys.executable).parent / "rerun"
+
+
+def test_a_short_demo_writes_every_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["demo", "--out", str(tmp_path), "--minutes", "0.4", "--steps", "4"]
+    assert main([*args, "--pretrain-steps", "2"]) == 0
+    printed = capsys.readouterr().out
+    for name in ("dataset", "heldout", "shards", "perception.safetensors", "run-sv"):
+        assert str(tmp_path / name) in printed
+    assert "constant (train mean)" in printed and "lane_following" in printed
+    for recording in (tmp_path / "dataset" / "view.rrd", tmp_path / "run-sv" / "view.rrd"):
+        verify = subprocess.run([str(RERUN), "rrd", "verify", str(recording)], capture_output=True)
+        assert verify.returncode == 0, verify.stderr
+
+
+@pytest.mark.slow
+def test_the_demo_model_beats_the_constant_predictor(tmp_path: Path) -> None:
+    results = run_demo(tmp_path, DemoConfig(), lambda _: None, format_summary, format_table)
+    model, constant = results[str(tmp_path / "run-sv")], results["constant"]
+    for signal in ("speed", "steering"):
+        assert model[signal]["balanced_mae"] < constant[signal]["balanced_mae"], signal
+        assert model[signal]["mae"] < constant[signal]["mae"], signal

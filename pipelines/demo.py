@@ -1,8 +1,8 @@
 """`drivelog demo`: every stage on built-in synthetic drives, end to end, on a CPU in minutes.
 
-Three training drives (one becomes the validation split) and one held-out drive (another town) are simulated, shown, ingested,
-annotated and balanced; the training datasets are exported with the held-out one as the test
-split; the perception encoder is pretrained on the training images; the SV model is trained
+Three training drives (one becomes the validation split) and one held-out drive (another
+town) are simulated, shown, ingested, annotated and balanced; the training dataset is exported
+with the held-out one as the test split; the perception encoder is pretrained on the training images; the SV model is trained
 briefly on top of it, evaluated on the held-out drive against the constant predictor, and
 recorded for the Rerun viewer. The model is the paper's at a quarter of its width, and the
 cameras a quarter of the synthetic default size, so that it all runs on two cores.
@@ -74,11 +74,11 @@ def run_demo(
     echo(f"sample logs: {', '.join(str(d.log) for v in drives.values() for d in v)}")
     echo(f"profile:     {first.profile}\ntruth:       {first.truth}\n")
     echo(format_summary(summarize_log(first.log, load_dbc(first.dbc))) + "\n")
-    for name, outputs in drives.items():
+    for name, drive_outputs in drives.items():
         dataset = out / name
-        logs = [o.log for o in outputs]
+        logs = [o.log for o in drive_outputs]
         record = run_ingest(
-            logs, outputs[0].profile, dataset, IngestConfig(workers=workers), progress
+            logs, drive_outputs[0].profile, dataset, IngestConfig(workers=workers), progress
         )
         counts = record["counts"]
         routes = run_routes(dataset)

@@ -4,8 +4,9 @@ Three training drives (one becomes the validation split) and one held-out drive 
 town) are simulated, shown, ingested, annotated and balanced; the training dataset is exported
 with the held-out one as the test split; the perception encoder is pretrained on the training
 images; the SV model is trained briefly on top of it, evaluated on the held-out drive against
-the constant predictor, and recorded for the Rerun viewer. The model is the paper's at a quarter of its width, and the
-cameras a quarter of the synthetic default size, so that it all runs on two cores.
+the constant predictor, and recorded for the Rerun viewer. The model is the paper's at a
+quarter of its width, and the cameras half the synthetic default size in each direction, so
+that it all runs on two cores.
 """
 
 from __future__ import annotations

@@ -53,8 +53,8 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     summary = run_pretrain(args.datasets, args.out, cfg)
-    print(
-        f"weights: {args.out} (reconstruction L1 {summary['first_loss']:.3f} -> "
-        f"{summary['final_loss']:.3f})"
+    heads = ", ".join(
+        f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in summary["heads"].items()
     )
+    print(f"weights: {args.out} (losses: {heads})")
     return 0

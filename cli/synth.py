@@ -50,6 +50,11 @@ def register(commands: Any) -> None:
         metavar="WxH",
         help="camera image size (default 320x180)",
     )
+    parser.add_argument(
+        "--labels",
+        action="store_true",
+        help="also write the front camera's depth and segmentation (for drivelog pretrain)",
+    )
     parser.add_argument("--force", action="store_true", help="replace OUT if it exists")
     parser.set_defaults(run=run)
 
@@ -57,7 +62,11 @@ def register(commands: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     width, height = args.camera_size
     cfg = SynthConfig(
-        minutes=args.minutes, seed=args.seed, camera_width=width, camera_height=height
+        minutes=args.minutes,
+        seed=args.seed,
+        camera_width=width,
+        camera_height=height,
+        labels=args.labels,
     )
     if not args.out.name:
         raise DrivelogError("OUT needs a name")

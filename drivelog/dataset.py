@@ -96,6 +96,15 @@ class Dataset:
     def cameras(self) -> list[str]:
         return list(self.record["cameras"])
 
+    @property
+    def labels(self) -> list[str]:
+        """The front camera's label kinds the dataset holds (depth, segmentation)."""
+        return list(self.record.get("labels", {}).get("kinds", []))
+
+    @property
+    def segmentation_classes(self) -> int:
+        return int(self.record.get("labels", {}).get("segmentation_classes", 0))
+
     @cached_property
     def _frames(self) -> pd.DataFrame:
         return read_parquet(self.path / FRAMES)

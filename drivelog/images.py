@@ -149,3 +149,45 @@ def decode_jpeg(data: bytes) -> NDArray[np.uint8]:
     if bgr is None:
         raise ImageError("the stored image does not decode")
     return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+
+
+#: Raw encodings a label image may have, and its dtype.
+_LABEL_ENCODINGS = {"16UC1": "<u2", "mono16": "<u2", "32FC1": "<f4", "mono8": "u1", "8UC1": "u1"}
+
+
+def label_png(message: Any, kind: str, width: int, height: int) -> bytes:
+    """A depth or segmentation image message (sensor_msgs/Image) as a PNG of the dataset size:
+    depth as 16-bit millimetres (32FC1 metres are converted), segmentation as 8-bit class ids;
+    resized by nearest neighbour (a class or a distance is never blended with its neighbour)."""
+    encoding = str(message.encoding)
+    if encoding not in _LABEL_ENCODINGS:
+        raise ImageError(
+            f"{kind} image encoding '{encoding}' is not supported; drivelog reads "
+            + ", ".join(_LABEL_ENCODINGS)
+        )
+    dtype = np.dtype(_LABEL_ENCODINGS[encoding])
+    w, h, step = int(message.width), int(message.height), int(message.step)
+    buf = np.frombuffer(bytes(message.data), dtype=np.uint8)
+    if len(buf) < h * step or step < w * dtype.itemsize:
+        raise ImageError(f"{kind} image of {w}x{h} has too few bytes")
+    values = buf[: h * step].reshape(h, step)[:, : w * dtype.itemsize].copy().view(dtype)
+    if kind == "depth":
+        if dtype.kind == "f":
+            values = np.nan_to_num(values * 1000.0, nan=0.0, posinf=0.0)
+        values = np.clip(values, 0, 65535).astype(np.uint16)
+    elif dtype != np.uint8:
+        raise ImageError(f"segmentation image encoding '{encoding}' is not 8-bit class ids")
+    if (w, h) != (width, height):
+        values = cv2.resize(values, (width, height), interpolation=cv2.INTER_NEAREST)
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(values))
+    if not ok:
+        raise ImageError(f"PNG encoding of a {kind} image failed")
+    return bytes(png.tobytes())
+
+
+def decode_label(data: bytes) -> NDArray[Any]:
+    """A stored label PNG as an (H, W) array: uint16 millimetres or uint8 class ids."""
+    values = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if values is None:
+        raise ImageError("the stored label image does not decode")
+    return np.asarray(values)

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from drivelog.can import CanFrames, decode_signals, find_message
 from drivelog.errors import DrivelogError
-from drivelog.images import ImageError, Transcoder
+from drivelog.images import ImageError, Transcoder, label_png
 from drivelog.logs import LogMessage, get_field
 from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile
 from drivelog.sync import latest_at_or_before, nearest_within
@@ -74,6 +74,7 @@ class UnitResult:
     front_frames: int
     drops: Counter[str] = field(default_factory=Counter)
     nan_samples: Counter[str] = field(default_factory=Counter)
+    missing_labels: Counter[str] = field(default_factory=Counter)  # kept frames without one
 
     @property
     def kept(self) -> int:
@@ -125,6 +126,8 @@ class UnitAssembler:
             if getattr(profile.cameras, role)
         }
         self.camera_topic = {topic: role for role, topic in self.cameras.items()}
+        self.label_topic = {topic: kind for kind, topic in profile.label_topics().items()}
+        self._labels: dict[str, list[tuple[int, Any]]] = {k: [] for k in self.label_topic.values()}
         self.topic_signals: dict[str, list[str]] = {}
         for name, sig in profile.signals.items():
             if sig.topic:
@@ -175,6 +178,9 @@ class UnitAssembler:
         role = self.camera_topic.get(topic)
         if role is not None:
             self._frames[role].append((t, message.log_time_ns, message.message))
+        kind = self.label_topic.get(topic)
+        if kind is not None:
+            self._labels[kind].append((t, message.message))
         if self.profile.can is not None and topic == self.profile.can.topic:
             can_id = int(message.message.id)
             if can_id in self.can_ids:
@@ -281,6 +287,7 @@ class UnitAssembler:
         keep = reason == ""
         for r in reason[~keep]:
             result.drops[str(r)] += 1
+        images.update(self._label_images(frame_t[keep], result))
         columns = {name: col[keep] for name, col in columns.items()}
         columns.update(self._positions(columns["timestamp_ns"]))
         result.columns = columns
@@ -288,6 +295,31 @@ class UnitAssembler:
             self.write_images(unit, columns["timestamp_ns"], images)
         self._trim(unit.end_ns)
         return result
+
+    def _label_images(
+        self, frame_t: NDArray[np.int64], result: UnitResult
+    ) -> dict[str, list[bytes]]:
+        """Per kept frame, each label kind's PNG (nearest within the camera tolerance).
+
+        A frame without a label keeps its place with empty bytes, counted as missing: labels
+        serve pretraining only, so they never cost a frame.
+        """
+        out: dict[str, list[bytes]] = {}
+        width, height = self.transcoder.target
+        for kind, found in self._labels.items():
+            labels = sorted(found, key=lambda f: f[0])
+            times = np.asarray([f[0] for f in labels], dtype=np.int64)
+            index = nearest_within(times, frame_t, self.tolerance_ns)
+            column = []
+            for i in index.tolist():
+                try:
+                    column.append(label_png(labels[i][1], kind, width, height) if i >= 0 else b"")
+                except ImageError:
+                    column.append(b"")
+                if not column[-1]:
+                    result.missing_labels[kind] += 1
+            out[f"front_{kind}"] = column
+        return out
 
     def _positions(self, frame_t: NDArray[np.int64]) -> dict[str, NDArray[np.float64]]:
         if self.position_kind is None:
@@ -323,6 +355,8 @@ class UnitAssembler:
         keep_from = boundary_ns - self.lookback_ns
         for role, frames in self._frames.items():
             self._frames[role] = [f for f in frames if f[0] >= boundary_ns - self.tolerance_ns]
+        for kind, labels in self._labels.items():
+            self._labels[kind] = [f for f in labels if f[0] >= boundary_ns - self.tolerance_ns]
         self._can = [f for f in self._can if f[0] >= keep_from]
         for name, samples in self._signals.items():
             self._signals[name] = [s for s in samples if s[0] >= keep_from]

@@ -61,6 +61,19 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class LabelConfig:
+    """Per-pixel labels of the front camera, for perception pretraining (all optional).
+
+    Raw `sensor_msgs/Image` topics stamped like the front camera: depth as 16UC1 in millimetres
+    (or 32FC1 in metres), segmentation as mono8 class ids below `segmentation_classes`.
+    """
+
+    depth: str | None = None
+    segmentation: str | None = None
+    segmentation_classes: int = 0
+
+
+@dataclass(frozen=True)
 class CanConfig:
     """The raw CAN topic (`can_msgs/msg/Frame`) and the DBC that describes it."""
 
@@ -126,6 +139,12 @@ class VehicleProfile:
     can: CanConfig | None = None
     position: PositionConfig | None = None
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    labels: LabelConfig = field(default_factory=LabelConfig)
+
+    def label_topics(self) -> dict[str, str]:
+        """The front camera's label topics by kind (depth, segmentation), where given."""
+        kinds = {"depth": self.labels.depth, "segmentation": self.labels.segmentation}
+        return {kind: topic for kind, topic in kinds.items() if topic}
 
     def topics(self) -> dict[str, str]:
         """Every topic the profile reads, mapped to the key that names it."""
@@ -141,6 +160,8 @@ class VehicleProfile:
                 out[sig.topic] = f"signals.{name}.topic"
         if self.position is not None:
             out[self.position.topic] = "position.topic"
+        for kind, topic in self.label_topics().items():
+            out[topic] = f"labels.{kind}"
         return out
 
     def check_topics(self, log_topics: Iterable[str], log_name: str) -> None:
@@ -226,7 +247,7 @@ def _check_signal(name: str, sig: SignalConfig, has_can: bool, source: Path) -> 
         raise ProfileError(f"{where} full_scale must not be 0")
 
 
-_SECTIONS = ("clock", "images", "cameras", "can", "signals", "position", "vehicle")
+_SECTIONS = ("clock", "images", "cameras", "can", "signals", "position", "vehicle", "labels")
 
 
 def load_profile(path: str | Path) -> VehicleProfile:
@@ -279,7 +300,13 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
         if "position" in data
         else None,
         vehicle=_build(VehicleConfig, data.get("vehicle", {}), "vehicle", path),
+        labels=_build(LabelConfig, data.get("labels", {}), "labels", path),
     )
+    labels = profile.labels
+    if labels.segmentation and not 2 <= labels.segmentation_classes <= 256:
+        raise ProfileError(
+            f"{path}: [labels] segmentation needs segmentation_classes, from 2 to 256"
+        )
     images = profile.images
     if images.width <= 0 or images.height <= 0 or not 1 <= images.jpeg_quality <= 100:
         raise ProfileError(f"{path}: [images] needs positive width/height and jpeg_quality 1-100")

@@ -57,7 +57,7 @@ def run_demo(
     """Run every stage into `out`; print where each output is; return the evaluation."""
     workers = os.cpu_count() or 1
     progress = Progress()
-    synth = SynthConfig(camera_width=cfg.camera_width, camera_height=cfg.camera_height)
+    synth = SynthConfig(camera_width=cfg.camera_width, camera_height=cfg.camera_height, labels=True)
     drives: dict[str, list[Any]] = {"dataset": [], "heldout": []}
     for seed in (*TRAINING_SEEDS, HELD_OUT_SEED):
         held_out = seed == HELD_OUT_SEED

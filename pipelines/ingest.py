@@ -162,9 +162,11 @@ def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str
     frames.insert(1, "frame", frame.astype(np.int32))
     drops: Counter[str] = Counter()
     nans: Counter[str] = Counter()
+    missing: Counter[str] = Counter()
     for r in results:
         drops.update(r.drops)
         nans.update(r.nan_samples)
+        missing.update(r.missing_labels)
     record = {
         "log": str(plan.path),
         "key": plan.key,
@@ -174,6 +176,7 @@ def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str
         "episodes": int(episode.max() + 1) if len(episode) else 0,
         "dropped": dict(sorted(drops.items())),
         "nan_samples": dict(sorted(nans.items())),
+        "missing_labels": dict(sorted(missing.items())),
         "units": len(results),
         "damage": plan.damage,
     }
@@ -368,6 +371,10 @@ def _write_dataset(
         "stage": "ingest",
         "config": stage_config,
         "cameras": [r for r in CAMERA_ROLES if getattr(profile.cameras, r)],
+        "labels": {
+            "kinds": list(profile.label_topics()),
+            "segmentation_classes": profile.labels.segmentation_classes,
+        },
         "columns": list(frames.columns),
         "inputs": [records[k]["fingerprint"] for k in keys],
         "logs": {k: records[k] for k in keys},

@@ -1,7 +1,8 @@
 """`drivelog pretrain DATASET... --out WEIGHTS`: the perception encoder, learnt from the logs.
 
 Streams every camera image of the datasets (each worker its own ingest units, in a seeded
-order), trains the encoder-decoder of `drivelog.pretrain` to reconstruct them, and writes the
+order), trains the encoder-decoder of `drivelog.pretrain` to reconstruct them and, where the
+datasets hold the front camera's depth and segmentation, to predict those too; writes the
 encoder's weights as safetensors, with the model configuration in the file's metadata.
 """
 
@@ -23,9 +24,10 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from drivelog import __version__, atomic
 from drivelog.dataset import open_dataset, read_parquet
 from drivelog.errors import DrivelogError
+from drivelog.images import decode_label
 from drivelog.loader import decode_rgb
 from drivelog.model import ModelConfig
-from drivelog.pretrain import Autoencoder, reconstruction_loss
+from drivelog.pretrain import Autoencoder, pretrain_losses
 
 WEIGHTS_FORMAT = "drivelog-perception"
 
@@ -40,30 +42,60 @@ class PretrainConfig:
     seed: int = 0
 
 
-class CameraImages(IterableDataset[torch.Tensor]):
-    """Every stored camera image of some datasets, as (H, W, 3) uint8 RGB, shuffled per epoch."""
+class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
+    """Every stored camera image of some datasets, shuffled per epoch, each with its labels:
+    `image` (H, W, 3) uint8 RGB, `depth` (H, W) metres and `has_depth`, `segmentation` (H, W)
+    class ids (-1 where the image has none). Only front images carry labels."""
 
     def __init__(self, datasets: list[Path], seed: int) -> None:
-        self.files: list[tuple[Path, list[str]]] = []
+        self.files: list[tuple[Path, list[str], list[str]]] = []
+        self.depth, self.classes = False, 0
         for path in datasets:
             dataset = open_dataset(path)
+            labels = [f"front_{kind}" for kind in dataset.labels]
+            self.depth |= "depth" in dataset.labels
+            self.classes = max(self.classes, dataset.segmentation_classes if labels else 0)
             for image_file in sorted((dataset.path / "logs").glob("*/images/*.parquet")):
-                self.files.append((image_file, dataset.cameras))
+                self.files.append((image_file, dataset.cameras, labels))
         if not self.files:
             raise DrivelogError(f"{', '.join(map(str, datasets))}: no images to pretrain on")
         self.seed, self.epoch = seed, 0
 
-    def __iter__(self) -> Iterator[torch.Tensor]:
+    def _sample(self, jpeg: bytes, depth: bytes, classes: bytes) -> dict[str, torch.Tensor]:
+        image = decode_rgb(jpeg)
+        h, w = image.shape[:2]
+        depth_m = decode_label(depth).astype(np.float32) / 1000 if depth else np.zeros((h, w))
+        seg = decode_label(classes).astype(np.int64) if classes else np.full((h, w), -1)
+        return {
+            "image": torch.from_numpy(image),
+            "depth": torch.from_numpy(np.asarray(depth_m, dtype=np.float32)),
+            "has_depth": torch.tensor(bool(depth)),
+            "segmentation": torch.from_numpy(np.asarray(seg, dtype=np.int64)),
+        }
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         worker = get_worker_info()
         wid, workers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
         rng = np.random.default_rng([self.seed, self.epoch, wid])
         order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.files))
         for index in order[wid::workers]:
-            path, cameras = self.files[int(index)]
-            table = read_parquet(path, cameras)
-            jpegs = [bytes(b) for camera in cameras for b in table[camera]]
-            for k in rng.permutation(len(jpegs)):
-                yield torch.from_numpy(decode_rgb(jpegs[int(k)]))
+            path, cameras, labels = self.files[int(index)]
+            table = read_parquet(path, cameras + labels)
+            items = []
+            for camera in cameras:
+                for row, jpeg in enumerate(table[camera]):
+                    front = camera == "front"
+                    depth = (
+                        table["front_depth"].iloc[row] if front and "front_depth" in table else b""
+                    )
+                    seg = (
+                        table["front_segmentation"].iloc[row]
+                        if front and "front_segmentation" in table
+                        else b""
+                    )
+                    items.append((bytes(jpeg), bytes(depth), bytes(seg)))
+            for k in rng.permutation(len(items)):
+                yield self._sample(*items[int(k)])
 
 
 def run_pretrain(
@@ -78,10 +110,11 @@ def run_pretrain(
     torch.manual_seed(cfg.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model_cfg = ModelConfig(width=cfg.width)
-    model = Autoencoder(model_cfg).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     images = CameraImages(datasets, cfg.seed)
+    model = Autoencoder(model_cfg, images.depth, images.classes).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     step, losses, t0, last = 0, [], time.monotonic(), time.monotonic()
+    head_losses: dict[str, list[float]] = {}
     model.train()
     while step < cfg.steps:
         loader = DataLoader(
@@ -90,20 +123,21 @@ def run_pretrain(
         got = 0
         for batch in loader:
             got += 1
-            out_rgb, target = model(batch.to(device))
-            loss = reconstruction_loss(out_rgb, target)
+            batch = {k: v.to(device) for k, v in batch.items()}
+            parts = pretrain_losses(model(batch["image"]), batch)
+            loss = torch.stack(list(parts.values())).sum()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             step += 1
-            losses.append(loss.item())
+            losses.append(parts["rgb"].item())
+            for name, value in parts.items():
+                head_losses.setdefault(name, []).append(value.item())
             if time.monotonic() - last >= 5 or step in (1, cfg.steps):
                 last = time.monotonic()
                 rate = step * cfg.batch_size / max(last - t0, 1e-9)
-                echo(
-                    f"pretrain step {step}/{cfg.steps}: L1 {np.mean(losses[-50:]):.4f}, "
-                    f"{rate:.0f} images/s"
-                )
+                recent = ", ".join(f"{k} {np.mean(v[-50:]):.4f}" for k, v in head_losses.items())
+                echo(f"pretrain step {step}/{cfg.steps}: {recent}, {rate:.0f} images/s")
             if step >= cfg.steps:
                 break
         if got == 0:
@@ -117,6 +151,9 @@ def run_pretrain(
         "datasets": [str(p.resolve()) for p in datasets],
         "first_loss": losses[0],
         "final_loss": float(np.mean(losses[-50:])),
+        "heads": {
+            k: {"first": v[0], "final": float(np.mean(v[-50:]))} for k, v in head_losses.items()
+        },
     }
     tensors = {
         f"encoder.{k}": v.detach().cpu().contiguous() for k, v in model.encoder.state_dict().items()

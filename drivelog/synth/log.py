@@ -24,12 +24,14 @@ from numpy.typing import NDArray
 from drivelog.can import encode_signals, load_dbc
 from drivelog.logs.write import LogFormat, RosLogWriter
 from drivelog.synth.drive import CAN_HZ, STEERING_RATIO, WHEELBASE_M, DriveTrace, simulate_drive
-from drivelog.synth.render import RIG, CameraRenderer, Frame, render_size, to_size
+from drivelog.synth.render import PALETTE, RIG, CameraRenderer, Frame, render_size, to_size
 from drivelog.synth.route import STRAIGHT, RoutePath, build_route
 from drivelog.synth.world import StreetGrid
 
 DBC_NAME = "drivelog-synth.dbc"
 CAMERA_TOPICS = {c.name: f"/camera/{c.name}/image/compressed" for c in RIG}
+#: The front camera's per-pixel labels (written with `labels`): sensor_msgs/Image topics.
+LABEL_TOPICS = {"depth": "/camera/front/depth", "segmentation": "/camera/front/segmentation"}
 CAN_TOPIC = "/can/rx"
 GNSS_TOPIC = "/gnss/fix"
 CAMERA_HZ = 15.0
@@ -55,6 +57,7 @@ class SynthConfig:
     side_offset_ms: float = 3.0
     gnss_noise_m: float = 0.5  # white noise per fix
     gnss_bias_m: float = 1.0  # slowly wandering bias (20 s correlation)
+    labels: bool = False  # also write the front camera's depth and segmentation
 
 
 def dbc_path() -> Path:
@@ -240,13 +243,18 @@ class SyntheticDrive:
                 if not self.camera_kept[name][k]:
                     continue
                 t = float(self.front_t[k] if name == "front" else self.side_t[name][k])
-                ok, jpeg = cv2.imencode(".jpg", self.render(renderers, name, t).bgr, params)
+                frame = self.render(renderers, name, t)
+                ok, jpeg = cv2.imencode(".jpg", frame.bgr, params)
                 assert ok, "OpenCV failed to encode a JPEG"
                 stamp = self.stamp_ns(t)
                 log_time = stamp + int(self.camera_delay_s[row, k] * 1e9)
                 batch.append(
                     _Event(log_time, 2 + row, CAMERA_TOPICS[name], (stamp, name, jpeg.tobytes()))
                 )
+                if name == "front" and cfg.labels:
+                    depth_mm = np.clip(frame.depth_m * 1000, 0, 65535).astype(np.uint16)
+                    for kind, values in (("depth", depth_mm), ("segmentation", frame.segmentation)):
+                        batch.append(_Event(log_time, 5, LABEL_TOPICS[kind], (stamp, kind, values)))
             yield from sorted(batch, key=lambda e: (e.log_time_ns, e.order))
 
     def events(self) -> Iterator[_Event]:
@@ -329,6 +337,9 @@ def write_log(
     with RosLogWriter(path, fmt) as writer:
         for topic in CAMERA_TOPICS.values():
             writer.add_topic(topic, "sensor_msgs/msg/CompressedImage")
+        if drive.cfg.labels:
+            for topic in LABEL_TOPICS.values():
+                writer.add_topic(topic, "sensor_msgs/msg/Image")
         writer.add_topic(CAN_TOPIC, "can_msgs/msg/Frame")
         writer.add_topic(GNSS_TOPIC, "sensor_msgs/msg/NavSatFix")
         make = writer.messages
@@ -340,6 +351,10 @@ def write_log(
             elif event.topic == GNSS_TOPIC:
                 stamp, lat, lon = event.payload
                 message = make.nav_sat_fix(stamp, "gnss", lat, lon, 35.0, sigma)
+            elif event.topic in LABEL_TOPICS.values():
+                stamp, kind, values = event.payload
+                encoding = "16UC1" if kind == "depth" else "mono8"
+                message = make.image(stamp, "camera_front", encoding, values)
             else:
                 stamp, name, jpeg = event.payload
                 message = make.compressed_image(stamp, f"camera_{name}", "jpeg", jpeg)
@@ -408,4 +423,12 @@ topic = "{GNSS_TOPIC}"
 wheelbase_m = {WHEELBASE_M}
 steering_ratio = {STEERING_RATIO}
 steering_wheel_max_deg = {STEERING_FULL_SCALE_DEG}
+''' + (_LABELS_TOML if cfg.labels else "")
+
+
+_LABELS_TOML = f'''
+[labels]                     # the front camera's depth (mm) and surface classes, for pretraining
+depth = "{LABEL_TOPICS["depth"]}"
+segmentation = "{LABEL_TOPICS["segmentation"]}"
+segmentation_classes = {len(PALETTE)}
 '''

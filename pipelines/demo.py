@@ -107,10 +107,10 @@ def run_demo(
         PretrainConfig(steps=cfg.pretrain_steps, batch_size=16, width=cfg.width, workers=2),
         echo,
     )
-    echo(
-        f"perception:  {weights}  (reconstruction L1 {pretrained['first_loss']:.3f} -> "
-        f"{pretrained['final_loss']:.3f})"
+    heads = ", ".join(
+        f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in pretrained["heads"].items()
     )
+    echo(f"perception:  {weights}  (pretraining losses: {heads})")
     run = out / "run-sv"
     train = TrainConfig(
         steps=cfg.steps,

@@ -47,12 +47,16 @@ def format_table(results: dict[str, Any]) -> str:
         f"{'steer MAE':>10s} {'balanced':>9s}"
     )
     lines = [head, "-" * len(head)]
+
+    def number(value: float | None, width: int) -> str:
+        return f"{value:{width}.4f}" if value is not None else f"{'-':>{width}s}"
+
     for row in rows(results):
         name = names[row["run"]]
         lines.append(
-            f"{name:{width}s}{row['subset']:16s}{row['frames']:7d}  {row['speed_mae']:10.4f} "
-            f"{row['speed_balanced_mae']:9.4f}  {row['steering_mae']:10.4f} "
-            f"{row['steering_balanced_mae']:9.4f}"
+            f"{name:{width}s}{row['subset']:16s}{row['frames']:7d}  "
+            f"{number(row['speed_mae'], 10)} {number(row['speed_balanced_mae'], 9)}  "
+            f"{number(row['steering_mae'], 10)} {number(row['steering_balanced_mae'], 9)}"
         )
     return "\n".join(lines)
 

@@ -11,6 +11,7 @@ from cli import (
     balance,
     demo,
     evaluate,
+    experiment,
     export,
     info,
     ingest,
@@ -23,7 +24,20 @@ from cli import (
 from drivelog import __version__
 from drivelog.errors import DrivelogError
 
-COMMANDS = (ingest, routes, balance, export, pretrain, train, evaluate, view, info, synth, demo)
+COMMANDS = (
+    ingest,
+    routes,
+    balance,
+    export,
+    pretrain,
+    train,
+    evaluate,
+    experiment,
+    view,
+    info,
+    synth,
+    demo,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

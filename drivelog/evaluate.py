@@ -31,17 +31,18 @@ PREDICTION_COLUMNS = (
 )
 
 
-def errors(table: pd.DataFrame) -> dict[str, dict[str, float]]:
+def errors(table: pd.DataFrame) -> dict[str, dict[str, float | None]]:
     """MAE and balanced MAE per signal over a prediction table's rows."""
     weight = table["weight"].to_numpy(np.float64)
-    out: dict[str, dict[str, float]] = {}
+    out: dict[str, dict[str, float | None]] = {}
     for signal in SIGNALS:
         error = np.abs(table[f"predicted_{signal}"].to_numpy(np.float64) - table[signal])
         error = np.asarray(error, dtype=np.float64)
         total = weight.sum()
         out[signal] = {
-            "mae": float(error.mean()) if len(error) else float("nan"),
-            "balanced_mae": float((weight * error).sum() / total) if total > 0 else float("nan"),
+            # None (JSON null) where a subset has no frames: there is nothing to score.
+            "mae": float(error.mean()) if len(error) else None,
+            "balanced_mae": float((weight * error).sum() / total) if total > 0 else None,
         }
     return out
 

@@ -1,0 +1,32 @@
+"""`drivelog experiment PLAN.toml --out DIR`: the paper's tables from a user's own data."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from pipelines.experiment import PLANS, run_experiment
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "experiment",
+        help="run the paper's study (every variant, Table 1, Table 2, the data trend)",
+        description="Train the paper's variants (SV, MV, MVF, SV75, SV50, SV25, SVE2E, "
+        "SVE2EFT, SVE2EPT) as a plan says, evaluate each on the test split and write "
+        "DIR/table1.json, table2.json, trend.json, trend.png and report.md. Resumable: run it "
+        f"again and it finishes only what is missing. Plans: {PLANS}/small.toml (synthetic "
+        "drives, CPU) and paper.toml (your datasets, GPU). See docs/experiment.md.",
+    )
+    parser.add_argument("plan", type=Path, metavar="PLAN.toml", help="the plan to run")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="DIR", help="where the runs and report go"
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    run_experiment(args.plan, args.out)
+    print(f"report: {args.out / 'report.md'}")
+    return 0

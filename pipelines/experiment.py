@@ -1,0 +1,341 @@
+"""`drivelog experiment PLAN.toml --out DIR`: the paper's study as one resumable pipeline.
+
+A plan names the data (datasets, or synthetic drives to make), the training budget and the
+seeds of the data-quantity trend. The pipeline exports the shards once (with the previous front
+frames, for MVF), pretrains perception once, trains every variant of the paper's Section V
+(SV, MV, MVF, SV75, SV50, SV25, SVE2E, SVE2EFT, SVE2EPT), evaluates each on the test split with
+`drivelog evaluate`'s own code, and writes Table 1 (open loop), Table 2 (parameters per group),
+the data-quantity trend (balanced MAE against data fraction, mean and spread over seeds) and a
+Markdown report. A finished run is never trained again: an interrupted plan continues with the
+variants it has not finished.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomllib
+
+from drivelog import atomic
+from drivelog.errors import DrivelogError
+from drivelog.export import ExportConfig
+from drivelog.model import GROUPS, MODELS, SIGNALS, DrivingPolicy, ModelConfig
+from drivelog.synth.log import SynthConfig
+from drivelog.train import TrainConfig
+from pipelines.balance import run_balance
+from pipelines.evaluate import BASELINE, run_evaluate
+from pipelines.export import run_export
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.routes import run_routes
+from pipelines.synth import run_synth
+from pipelines.train import RUN_RECORD, run_train
+
+PLANS = Path(__file__).parent / "plans"
+#: The paper's variants: the TrainConfig fields each sets, and what its perception starts from.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "SV": {"model": "sv"},
+    "MV": {"model": "mv"},
+    "MVF": {"model": "mvf"},
+    "SV75": {"model": "sv", "data_fraction": 0.75},
+    "SV50": {"model": "sv", "data_fraction": 0.5},
+    "SV25": {"model": "sv", "data_fraction": 0.25},
+    "SVE2E": {"model": "sv", "e2e": True, "perception": "random"},
+    "SVE2EFT": {"model": "sv", "e2e": True, "perception": "SV"},
+    "SVE2EPT": {"model": "sv", "e2e": True},
+}
+TREND = {"SV": 1.0, "SV75": 0.75, "SV50": 0.5, "SV25": 0.25}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan file, checked."""
+
+    path: Path
+    train: list[Path] = field(default_factory=list)  # datasets (or made from [data.synth])
+    test: list[Path] = field(default_factory=list)
+    synth: dict[str, Any] | None = None
+    steps: int = 200_000
+    batch_size: int = 256
+    width: float = 1.0
+    pretrain_steps: int = 5000
+    fine_tune_steps: int = 50_000
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+
+
+def load_plan(path: Path) -> Plan:
+    """Read a plan; one clear error for a missing file, bad TOML, or an unknown key/variant."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise DrivelogError(f"{path}: no such plan") from None
+    except tomllib.TOMLDecodeError as err:
+        raise DrivelogError(f"{path}: not valid TOML: {err}") from None
+    known = {"data", "training", "trend", "variants"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise DrivelogError(f"{path}: unknown key '{unknown[0]}'; a plan has {sorted(known)}")
+    data_table = data.get("data", {})
+    training = data.get("training", {})
+    allowed = {"steps", "batch_size", "width", "pretrain_steps", "fine_tune_steps"}
+    if set(training) - allowed:
+        bad = sorted(set(training) - allowed)[0]
+        raise DrivelogError(f"{path}: unknown [training] key '{bad}'; allowed: {sorted(allowed)}")
+    variants = list(data.get("variants", VARIANTS))
+    for name in variants:
+        if name not in VARIANTS:
+            raise DrivelogError(f"{path}: unknown variant {name}; known: {', '.join(VARIANTS)}")
+    if "SVE2EFT" in variants and "SV" not in variants:
+        raise DrivelogError(f"{path}: SVE2EFT fine-tunes SV: add SV to the variants")
+    plan = Plan(
+        path=path,
+        train=[Path(p) for p in data_table.get("train", [])],
+        test=[Path(p) for p in data_table.get("test", [])],
+        synth=data_table.get("synth"),
+        seeds=list(data.get("trend", {}).get("seeds", [0, 1, 2])),
+        variants=variants,
+    )
+    plan = replace(plan, **training)
+    if plan.synth is None and (not plan.train or not plan.test):
+        raise DrivelogError(f"{path}: [data] needs train and test datasets (or [data.synth])")
+    if not plan.seeds:
+        raise DrivelogError(f"{path}: [trend] seeds is empty")
+    return plan
+
+
+def _synth_data(plan: Plan, out: Path, echo: Callable[[str], None]) -> tuple[Path, Path]:
+    """Make the plan's synthetic training and test datasets (once)."""
+    spec = dict(plan.synth or {})
+    width, height = spec.get("camera_size", [160, 90])
+    base = SynthConfig(
+        minutes=float(spec.get("minutes", 1.5)),
+        camera_width=int(width),
+        camera_height=int(height),
+        labels=True,
+    )
+    folders = {}
+    for name, seeds, minutes in (
+        ("train", spec.get("train_seeds", [0, 2, 3]), base.minutes),
+        ("test", [spec.get("test_seed", 1)], float(spec.get("test_minutes", 1.0))),
+    ):
+        dataset = out / "data" / name
+        folders[name] = dataset
+        if (dataset / "balance.json").is_file():
+            continue
+        logs, profile = [], None
+        for seed in seeds:
+            made = run_synth(
+                out / "data" / f"{name}-{seed}.mcap",
+                "mcap",
+                replace(base, minutes=minutes, seed=int(seed)),
+                force=True,
+            )
+            logs.append(made.log)
+            profile = made.profile
+        assert profile is not None
+        run_ingest(logs, profile, dataset, IngestConfig())
+        run_routes(dataset)
+        run_balance(dataset)
+        echo(f"data: {dataset}")
+    return folders["train"], folders["test"]
+
+
+def _runs(plan: Plan) -> list[tuple[str, int]]:
+    """(variant, seed) of every run: the trend's variants once per seed, the others once."""
+    out = []
+    for name in plan.variants:
+        seeds = plan.seeds if name in TREND else plan.seeds[:1]
+        out += [(name, seed) for seed in seeds]
+    return out
+
+
+def run_name(variant: str, seed: int) -> str:
+    return f"{variant}-seed{seed}"
+
+
+def _train_variant(
+    plan: Plan, out: Path, shards: Path, weights: Path, variant: str, seed: int
+) -> Path:
+    spec = dict(VARIANTS[variant])
+    perception = spec.pop("perception", "pretrained")
+    run = out / "runs" / run_name(variant, seed)
+    steps = plan.fine_tune_steps if perception == "SV" else plan.steps
+    cfg = TrainConfig(
+        **spec,
+        steps=steps,
+        batch_size=plan.batch_size,
+        width=plan.width,
+        seed=seed,
+        val_every=max(steps // 2, 1),
+        checkpoint_every=max(steps // 4, 1),
+        log_every=max(steps // 10, 1),
+    )
+    resume = (run / RUN_RECORD).is_file()
+    run_train(
+        shards,
+        run,
+        cfg,
+        resume=resume,
+        perception_weights=weights if perception == "pretrained" else None,
+        init_run=out / "runs" / run_name("SV", seed) if perception == "SV" else None,
+        echo=lambda line: None,
+    )
+    return run
+
+
+def parameter_table(width: float = 1.0) -> dict[str, dict[str, int]]:
+    """Table 2: parameters per group for each model (all groups, as the paper counts them)."""
+    return {
+        kind.upper(): DrivingPolicy(ModelConfig(kind=kind, width=width)).parameter_counts()
+        for kind in MODELS
+    }
+
+
+def _trend(metrics: dict[str, Any], plan: Plan) -> dict[str, Any]:
+    """Balanced MAE against data fraction: per fraction, the values over seeds, mean and std."""
+    out: dict[str, Any] = {}
+    for variant, fraction in TREND.items():
+        if variant not in plan.variants:
+            continue
+        row: dict[str, Any] = {"fraction": fraction}
+        for signal in SIGNALS:
+            values = [metrics[run_name(variant, s)][signal]["balanced_mae"] for s in plan.seeds]
+            row[signal] = {
+                "values": values,
+                "mean": float(np.mean(values)),
+                "std": float(np.std(values)),
+            }
+        out[variant] = row
+    return out
+
+
+def _plot_trend(trend: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    rows = sorted(trend.values(), key=lambda r: r["fraction"])
+    x = [100 * r["fraction"] for r in rows]
+    for ax, signal in zip(axes, SIGNALS, strict=True):
+        mean = np.array([r[signal]["mean"] for r in rows])
+        std = np.array([r[signal]["std"] for r in rows])
+        ax.errorbar(x, mean, yerr=std, marker="o", capsize=4)
+        ax.set_xlabel("training data used (%)")
+        ax.set_ylabel(f"{signal} balanced MAE")
+        ax.set_title(f"{signal}: mean and s.d. over seeds")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+
+
+def _report(
+    plan: Plan,
+    table1: dict[str, Any],
+    table2: dict[str, dict[str, int]],
+    trend: dict[str, Any],
+) -> str:
+    def cell(m: dict[str, Any], signal: str) -> str:
+        values = (m[signal]["mae"], m[signal]["balanced_mae"])
+        return " | ".join(f"{v:.4f}" if v is not None else "-" for v in values)
+
+    lines = [
+        f"# Experiment report: {plan.path.name}",
+        "",
+        f"Training: {plan.steps} steps, batch {plan.batch_size}, width {plan.width:g}; "
+        f"perception pretrained for {plan.pretrain_steps} steps; SVE2EFT fine-tuned for "
+        f"{plan.fine_tune_steps} steps. Table 1 uses seed {plan.seeds[0]}; the trend all "
+        f"seeds ({', '.join(map(str, plan.seeds))}).",
+        "",
+        "## Table 1: open loop on the test split",
+        "",
+        "| model | subset | frames | speed MAE | speed balanced MAE | steering MAE | "
+        "steering balanced MAE |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, m in table1.items():
+        subsets = {"all": m, **m["commands"], "lane following": m["lane_following"]}
+        for subset, values in subsets.items():
+            lines.append(
+                f"| {name} | {subset} | {values['frames']} | {cell(values, 'speed')} | "
+                f"{cell(values, 'steering')} |"
+            )
+    lines += [
+        "",
+        "## Table 2: parameters per group",
+        "",
+        "| model | perception | sensor fusion | control | total |",
+        "|---|---|---|---|---|",
+    ]
+    for model, counts in table2.items():
+        cells = " | ".join(f"{counts[g]:,}" for g in (*GROUPS, "total"))
+        lines.append(f"| {model} | {cells} |")
+    lines += ["", "## Data quantity (Fig. 5a, open loop)", "", "![trend](trend.png)", ""]
+    lines += ["| data | speed balanced MAE | steering balanced MAE |", "|---|---|---|"]
+    for row in sorted(trend.values(), key=lambda r: -r["fraction"]):
+        cells = " | ".join(f"{row[s]['mean']:.4f} ± {row[s]['std']:.4f}" for s in SIGNALS)
+        lines.append(f"| {100 * row['fraction']:.0f} % | {cells} |")
+    if "SV" in table1 and "SVE2E" in table1:
+        sv, e2e = (table1[n]["steering"]["balanced_mae"] for n in ("SV", "SVE2E"))
+        verdict = "beats" if sv < e2e else "does not beat"
+        lines += [
+            "",
+            "## SV against SVE2E",
+            "",
+            f"SV (pretrained, frozen perception) {verdict} SVE2E (random initialisation, end "
+            f"to end) on steering balanced MAE: {sv:.4f} against {e2e:.4f} "
+            f"({100 * (e2e - sv) / e2e:+.1f} % of SVE2E's).",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def run_experiment(
+    plan_path: Path, out: Path, echo: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Run a plan into OUT (resumable); return Table 1, Table 2 and the trend."""
+    echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    plan = load_plan(plan_path)
+    out.mkdir(parents=True, exist_ok=True)
+    if plan.synth is not None:
+        train, test = _synth_data(plan, out, echo)
+        plan = replace(plan, train=[train], test=[test])
+    shards = out / "shards"
+    if not (shards / "manifest.json").is_file():
+        run_export(plan.train, shards, test=plan.test, cfg=ExportConfig(flow=True))
+    echo(f"shards: {shards}")
+    weights = out / "perception.safetensors"
+    if not weights.is_file():
+        run_pretrain(
+            plan.train,
+            weights,
+            PretrainConfig(steps=plan.pretrain_steps, width=plan.width),
+            echo=lambda line: None,
+        )
+    echo(f"perception: {weights}")
+    runs = {}
+    for k, (variant, seed) in enumerate(_runs(plan), start=1):
+        runs[run_name(variant, seed)] = _train_variant(plan, out, shards, weights, variant, seed)
+        echo(f"[{k}/{len(_runs(plan))}] trained {run_name(variant, seed)}")
+    results = run_evaluate(list(runs.values()), shards, "test")
+    metrics = {name: results[str(path)] for name, path in runs.items()}
+    table1 = {v: metrics[run_name(v, plan.seeds[0])] for v in plan.variants}
+    table1["constant"] = results[BASELINE]
+    table2 = parameter_table(plan.width)
+    trend = _trend(metrics, plan)
+    atomic.write_json(out / "table1.json", table1)
+    atomic.write_json(out / "table2.json", {"width": plan.width, "models": table2})
+    atomic.write_json(out / "trend.json", trend)
+    if trend:
+        _plot_trend(trend, out / "trend.png")
+    atomic.write_text(out / "report.md", _report(plan, table1, table2, trend))
+    echo(f"report: {out / 'report.md'}")
+    return {"table1": table1, "table2": table2, "trend": trend, "runs": metrics}

@@ -85,3 +85,15 @@ def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None
     (tmp_path / "ft.toml").write_text('variants = ["SVE2EFT"]\n[data.synth]\n')
     with pytest.raises(DrivelogError, match="add SV"):
         load_plan(tmp_path / "ft.toml")
+
+
+@pytest.mark.slow
+def test_the_small_plan_runs_end_to_end(tmp_path: Path) -> None:
+    """The CPU plan as shipped: about 8.5 minutes on two cores."""
+    result = run_experiment(PLANS / "small.toml", tmp_path, lambda _: None)
+    assert list(result["table1"]) == [*VARIANTS, "constant"]
+    report = (tmp_path / "report.md").read_text()
+    assert all(f"| {variant} | all |" in report for variant in VARIANTS)
+    assert "## SV against SVE2E" in report
+    sv, e2e = (result["table1"][v]["steering"]["balanced_mae"] for v in ("SV", "SVE2E"))
+    assert sv < e2e

@@ -8,7 +8,6 @@ table, and list what the table accepts.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -20,11 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivelog.errors import ProfileError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
+from drivelog.records import read_toml
 
 #: The roles a signal can fill; each becomes a column of the frame table.
 SIGNAL_ROLES = ("speed", "steering", "throttle", "brake", "yaw_rate")
@@ -258,13 +253,7 @@ def load_profile(path: str | Path) -> VehicleProfile:
             the message names the file and the key.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ProfileError(f"{path}: no such profile") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ProfileError(f"{path}: not valid TOML: {err}") from None
-    return profile_from_dict(data, path)
+    return profile_from_dict(read_toml(path, "profile", ProfileError), path)
 
 
 def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:

@@ -1,11 +1,20 @@
-"""Records of what made an output: fingerprints of inputs and hashes of configuration."""
+"""Records of what made an output: fingerprints of inputs and hashes of configuration; the
+TOML files users write (profiles, plans)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from pathlib import Path
 from typing import Any
+
+from drivelog.errors import DrivelogError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 
 SAMPLE_BYTES = 1 << 20
 
@@ -58,3 +67,13 @@ def read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+def read_toml(path: Path, what: str, error: type[DrivelogError] = DrivelogError) -> dict[str, Any]:
+    """A TOML file as a dict; one line naming the file when it is missing or not TOML."""
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise error(f"{path}: not valid TOML: {err}") from None

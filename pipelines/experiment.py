@@ -19,12 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from drivelog import atomic
 from drivelog.errors import DrivelogError
 from drivelog.export import ExportConfig
 from drivelog.model import GROUPS, MODELS, SIGNALS, DrivingPolicy, ModelConfig
+from drivelog.records import read_toml
 from drivelog.synth.log import SynthConfig
 from drivelog.train import TrainConfig
 from pipelines.balance import run_balance
@@ -71,12 +71,7 @@ class Plan:
 
 def load_plan(path: Path) -> Plan:
     """Read a plan; one clear error for a missing file, bad TOML, or an unknown key/variant."""
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise DrivelogError(f"{path}: no such plan") from None
-    except tomllib.TOMLDecodeError as err:
-        raise DrivelogError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path, "plan")
     known = {"data", "training", "trend", "variants"}
     unknown = sorted(set(data) - known)
     if unknown:

@@ -50,7 +50,7 @@ class Bins:
     counts: IntArray  # k
     below: IntArray  # k - 1
     product: float  # the common N_j * (x_j - x_{j-1}); 0 for a constant variable
-    distinct: int  # distinct values in the data (within a billionth of the range)
+    distinct: int  # distinct values in the data (see distinct_count)
 
     @property
     def k(self) -> int:
@@ -156,19 +156,31 @@ def _equalise_pair(v: FloatArray, edges: FloatArray, bounds: IntArray, j: int) -
     return True
 
 
+def distinct_count(sorted_values: FloatArray) -> int:
+    """Distinct values of sorted data: neighbours closer than a billionth of the range, or than
+    a few units in the last place of their magnitude (floating-point noise: no edge fits
+    between them), count as one."""
+    v = np.asarray(sorted_values, dtype=np.float64)
+    if len(v) == 0:
+        return 0
+    lo, hi = float(v[0]), float(v[-1])
+    resolution = max(1e-9 * (hi - lo), 8 * np.finfo(np.float64).eps * max(abs(lo), abs(hi)))
+    return int(np.count_nonzero(np.diff(v) > resolution)) + 1
+
+
 def equal_product_bins(sorted_values: FloatArray, k: int) -> Bins:
     """Bins with equal count x width over sorted values (see the module's description).
 
     k is lowered to the number of distinct values when there are fewer (every bin must have a
-    width), values closer than a billionth of the range counting as one; a constant variable
-    gets one bin.
+    width), values closer than a billionth of the range (or than floating-point noise) counting
+    as one; a constant variable gets one bin.
     """
     v = np.asarray(sorted_values, dtype=np.float64)
     n = len(v)
     if n == 0:
         raise BalanceError("no values to balance")
     lo, hi = float(v[0]), float(v[-1])
-    distinct = int(np.count_nonzero(np.diff(v) > 1e-9 * (hi - lo))) + 1
+    distinct = distinct_count(v)
     k = max(1, min(k, distinct))
     if k == 1 or hi == lo:
         return Bins(

@@ -16,6 +16,7 @@ from drivelog.balance import (
     BalanceError,
     balance_weights,
     check_equal_products,
+    distinct_count,
     equal_product_bins,
     product_deviation,
 )
@@ -82,9 +83,8 @@ def test_weights_keep_the_papers_properties(table: tuple[np.ndarray, np.ndarray,
 @given(st.lists(finite, min_size=2, max_size=300, unique=True), st.integers(2, 10))
 def test_untied_data_gets_k_bins_within_the_tolerance(values: list[float], k: int) -> None:
     v = np.sort(np.asarray(values))
-    distinct = 1 + int(np.count_nonzero(np.diff(v) > 1e-9 * (v[-1] - v[0])))
     bins = equal_product_bins(v, k)
-    assert bins.k == min(k, distinct)
+    assert bins.k == min(k, distinct_count(v))
     assert (bins.counts > 0).all() and (bins.widths > 0).all()
     assert check_equal_products(bins)
 
@@ -243,3 +243,13 @@ def test_the_report_shows_route_commands_when_they_are_annotated(dataset: Path) 
     commands = record["distributions"]["command"]
     assert sum(commands["before"]) == record["frames"]
     assert sum(commands["after"]) == pytest.approx(record["frames"])
+
+
+def test_values_a_rounding_error_apart_are_one_value() -> None:
+    # Found by hypothesis: no edge fits between two floats one unit in the last place apart.
+    v = np.array([-1.0, -0.9999999999999999])
+    assert distinct_count(v) == 1
+    bins = equal_product_bins(v, 2)
+    assert bins.k == 1 and (bins.widths > 0).all() and bins.counts.tolist() == [2]
+    assert distinct_count(np.array([0.0, 1e-12, 1.0])) == 2  # a billionth of the range
+    assert distinct_count(np.array([0.0, 1e-300])) == 2  # tiny values are still distinct

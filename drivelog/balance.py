@@ -164,7 +164,7 @@ def distinct_count(sorted_values: FloatArray) -> int:
     if len(v) == 0:
         return 0
     lo, hi = float(v[0]), float(v[-1])
-    resolution = max(1e-9 * (hi - lo), 8 * np.finfo(np.float64).eps * max(abs(lo), abs(hi)))
+    resolution = max(1e-9 * (hi - lo), 8 * float(np.spacing(max(abs(lo), abs(hi)))))
     return int(np.count_nonzero(np.diff(v) > resolution)) + 1
 
 

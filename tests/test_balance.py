@@ -253,3 +253,4 @@ def test_values_a_rounding_error_apart_are_one_value() -> None:
     assert bins.k == 1 and (bins.widths > 0).all() and bins.counts.tolist() == [2]
     assert distinct_count(np.array([0.0, 1e-12, 1.0])) == 2  # a billionth of the range
     assert distinct_count(np.array([0.0, 1e-300])) == 2  # tiny values are still distinct
+    assert distinct_count(np.array([0.0, 5e-324])) == 1  # but not the smallest subnormal

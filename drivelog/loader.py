@@ -280,10 +280,6 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     def _items(self) -> Iterator[tuple[int, dict[str, Any], int]]:
         """(shard, row group, row) in the sampled, shuffled order of this reader."""
         worker = get_worker_info()
-        if worker is not None:
-            # The workers are the parallelism: PyTorch gives each one thread, OpenCV would give
-            # each a pool as large as the machine (and they would fight over the cores).
-            cv2.setNumThreads(1)
         rank, _ = _rank_and_world()
         rank = self.rank if self.rank is not None else rank
         rng = np.random.default_rng([self.seed, self.epoch, rank, worker.id if worker else 0])

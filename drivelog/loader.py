@@ -256,7 +256,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         batch = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
         batch["shard"] = torch.tensor([shard for shard, _, _ in items])
         batch["worker"] = torch.tensor(worker)
-        if self.flow:
+        if self.flow and "front" not in self.cameras:
             batch["flow"] = torch.stack([_flow_of(g["images"], k) for _, g, k in items])
         if not self.cameras:
             batch["cameras"] = torch.zeros((len(items), 0), dtype=torch.uint8)
@@ -266,11 +266,16 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         if shared:
             cameras.share_memory_()
         out = cameras.numpy()
+        flows = []
         for i, (_, group, k) in enumerate(items):
             for c, camera in enumerate(self.cameras):
                 bgr = first if i == 0 and c == 0 else _decode_bgr(group["images"][camera][k])
                 cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[i, c])
+                if self.flow and camera == "front":  # the front frame just decoded serves both
+                    flows.append(_flow_of(group["images"], k, bgr))
         batch["cameras"] = cameras
+        if flows:
+            batch["flow"] = torch.stack(flows)
         return batch
 
     def _samples(self) -> Iterator[dict[str, torch.Tensor]]:
@@ -316,6 +321,10 @@ def optical_flow(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(flow.transpose(2, 0, 1))
 
 
-def _flow_of(images: dict[str, list[bytes]], k: int) -> torch.Tensor:
-    previous, current = (_decode_bgr(images[c][k]) for c in (FLOW_SOURCE, "front"))
-    return torch.from_numpy(optical_flow(previous, current))
+def _flow_of(
+    images: dict[str, list[bytes]], k: int, current: np.ndarray | None = None
+) -> torch.Tensor:
+    """Row k's front flow; `current` is its front frame (BGR) where already decoded."""
+    if current is None:
+        current = _decode_bgr(images["front"][k])
+    return torch.from_numpy(optical_flow(_decode_bgr(images[FLOW_SOURCE][k]), current))

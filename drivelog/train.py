@@ -143,9 +143,13 @@ def model_from_checkpoint(path: Path) -> DrivingPolicy:
     if metadata.get("format") != CHECKPOINT_FORMAT:
         raise DrivelogError(f"{path}: not a drivelog checkpoint")
     policy = DrivingPolicy(ModelConfig.from_dict(json.loads(metadata["model_config"])))
-    tensors = load_file(str(path))
-    policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    policy.load_state_dict(_model_state(load_file(str(path))))
     return policy
+
+
+def _model_state(tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The model's state dict inside a checkpoint's tensors (keys `model.*`)."""
+    return {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
 
 
 def load_checkpoint(
@@ -157,7 +161,7 @@ def load_checkpoint(
     """Restore everything `save_checkpoint` wrote; returns (step, data position)."""
     metadata = read_metadata(path)
     tensors = load_file(str(path))
-    policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    policy.load_state_dict(_model_state(tensors))
     device = policy.device
     state: dict[int, dict[str, Tensor]] = {}
     for key, value in tensors.items():

@@ -317,9 +317,10 @@ def run_experiment(
         )
     echo(f"perception: {weights}")
     runs = {}
-    for k, (variant, seed) in enumerate(_runs(plan), start=1):
+    planned = _runs(plan)
+    for k, (variant, seed) in enumerate(planned, start=1):
         runs[run_name(variant, seed)] = _train_variant(plan, out, shards, weights, variant, seed)
-        echo(f"[{k}/{len(_runs(plan))}] trained {run_name(variant, seed)}")
+        echo(f"[{k}/{len(planned)}] trained {run_name(variant, seed)}")
     results = run_evaluate(list(runs.values()), shards, "test")
     metrics = {name: results[str(path)] for name, path in runs.items()}
     table1 = {v: metrics[run_name(v, plan.seeds[0])] for v in plan.variants}

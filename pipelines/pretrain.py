@@ -81,19 +81,22 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
         for index in order[wid::workers]:
             path, cameras, labels = self.files[int(index)]
             table = read_parquet(path, cameras + labels)
+            none = [b""] * len(table)
             items = []
             for camera in cameras:
-                for row, jpeg in enumerate(table[camera]):
-                    front = camera == "front"
-                    depth = (
-                        table["front_depth"].iloc[row] if front and "front_depth" in table else b""
+                # Only the front camera has labels; the others get none of either kind.
+                columns = {
+                    kind: table[f"front_{kind}"]
+                    if camera == "front" and f"front_{kind}" in table
+                    else none
+                    for kind in ("depth", "segmentation")
+                }
+                items += [
+                    (bytes(j), bytes(d), bytes(g))
+                    for j, d, g in zip(
+                        table[camera], columns["depth"], columns["segmentation"], strict=True
                     )
-                    seg = (
-                        table["front_segmentation"].iloc[row]
-                        if front and "front_segmentation" in table
-                        else b""
-                    )
-                    items.append((bytes(jpeg), bytes(depth), bytes(seg)))
+                ]
             for k in rng.permutation(len(items)):
                 yield self._sample(*items[int(k)])
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
+from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
+from pipelines.executor import EXECUTORS
 from pipelines.ingest import IngestConfig, run_ingest
 
 
@@ -30,15 +31,42 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--workers",
         type=int,
-        default=os.cpu_count() or 1,
-        help="worker processes (default: one per core)",
+        help="units at once: worker processes (default: one per core), or with --executor ray, "
+        "Ray tasks (default: the cluster's CPUs)",
+    )
+    parser.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help="run the units in processes here (local) or as Ray tasks on a cluster (ray; "
+        "pip install 'drivelog[ray]'); docs/scale.md",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDRESS",
+        help="the Ray cluster (host:port or ray://host:port); default: RAY_ADDRESS, the cluster "
+        "`ray start` made on this machine, or else a new one here",
+    )
+    parser.add_argument(
+        "--retries",
+        type=int,
+        default=3,
+        help="extra tries for a unit whose worker process dies (default: 3)",
     )
     parser.add_argument("--force", action="store_true", help="redo logs that are already ingested")
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = IngestConfig(workers=max(args.workers, 1), force=args.force)
+    if args.ray_address and args.executor != "ray":
+        raise DrivelogError("--ray-address needs --executor ray")
+    cfg = IngestConfig(
+        workers=None if args.workers is None else max(args.workers, 1),
+        force=args.force,
+        executor=args.executor,
+        ray_address=args.ray_address,
+        retries=max(args.retries, 0),
+    )
     record = run_ingest(args.logs, args.profile, args.out, cfg, Progress())
     counts = record["counts"]
     print(

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import gc
 import hashlib
-import multiprocessing
-import os
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -41,6 +39,7 @@ from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
 from drivelog.progress import Progress
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
 from drivelog.sync import split_episodes
+from pipelines.executor import Executor, ExecutorConfig, Failure, open_executor
 
 LOG_RECORD = "record.json"
 
@@ -49,9 +48,17 @@ LOG_RECORD = "record.json"
 class IngestConfig:
     """How `drivelog ingest` runs."""
 
-    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    # Units at once: local worker processes (default one per core), or Ray tasks (default the
+    # cluster's CPUs). The same count gives the same units, so the same bytes, on either executor.
+    workers: int | None = None
     unit_s: float = UNIT_NS / 1e9  # front-camera seconds per unit of work
     force: bool = False  # redo every log, even those whose record matches
+    executor: str = "local"  # "local" or "ray" (pipelines.executor)
+    ray_address: str | None = None
+    retries: int = 3  # extra tries for a unit whose worker process died
+
+    def executor_config(self) -> ExecutorConfig:
+        return ExecutorConfig(self.executor, self.workers, self.ray_address, self.retries)
 
 
 @dataclass(frozen=True)
@@ -253,6 +260,18 @@ def run_ingest(
     cfg = cfg or IngestConfig()
     if not logs:
         raise DrivelogError("no logs given")
+    with open_executor(cfg.executor_config(), ["pipelines.ingest"], _worker_init) as executor:
+        return _ingest(logs, profile_path, out, cfg, executor, progress)
+
+
+def _ingest(
+    logs: list[Path],
+    profile_path: Path,
+    out: Path,
+    cfg: IngestConfig,
+    executor: Executor,
+    progress: Progress | None,
+) -> dict[str, Any]:
     if len({log_key(p) for p in logs}) != len(logs):
         raise DrivelogError("a log is given twice")
     profile, _ = _profile_and_dbc(str(profile_path))
@@ -279,7 +298,7 @@ def run_ingest(
             records[key] = old
             continue
         atomic.remove(out / LOGS / key)
-        units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9), cfg.workers)
+        units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9), executor.workers)
         plan = _LogPlan(path, key, print_, units, ranged=indexed)
         plan.tasks_left = len(units) if indexed else 1
         plans.append(plan)
@@ -296,7 +315,9 @@ def run_ingest(
     by_key = {p.key: p for p in plans}
     shown = _IngestProgress(progress, plans)
     max_gap_ns = int(profile.clock.max_gap_s * 1e9)
-    for result in _execute(tasks, cfg.workers):
+    for index, result in executor.map(_run_task, tasks):
+        if isinstance(result, Failure):
+            result = _TaskResult(tasks[index].key, [], error=result.error)
         plan = by_key[result.key]
         plan.results += result.results
         plan.damage = plan.damage or result.damage
@@ -310,6 +331,7 @@ def run_ingest(
             atomic.write_json(out / LOGS / plan.key / LOG_RECORD, record)
             records[plan.key] = record
             shown.update(plan, final=True)
+    _clean_partial_files(out)  # what workers that were killed (and retried) left
     failed = {p.key: str(p.error) for p in plans if p.error is not None}
     for key in failed:
         atomic.remove(out / LOGS / key)
@@ -318,18 +340,6 @@ def run_ingest(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )
     return _write_dataset(out, logs, profile, stage_config, records, failed)
-
-
-def _execute(tasks: list[_Task], workers: int) -> Any:
-    if workers <= 1 or len(tasks) <= 1:
-        yield from map(_run_task, tasks)
-        return
-    # Workers fork from a server that has imported drivelog once: no import cost per worker,
-    # and none of the parent's threads are inherited.
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["pipelines.ingest"])
-    with context.Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
-        yield from pool.imap_unordered(_run_task, tasks)
 
 
 def _write_dataset(

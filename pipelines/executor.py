@@ -1,0 +1,216 @@
+"""Where a stage's tasks run: worker processes on this machine, or Ray tasks on a cluster.
+
+Both executors give the same contract. Tasks run in any order and each result comes back
+once, with its task's index. A task whose process dies (killed, out of memory, a crash in
+native code) runs again, up to `retries` more times. A task that raises, or that dies every
+time, comes back as a `Failure` carrying a one-line error. The other tasks go on either way.
+Only the driver (the caller) writes records; tasks write nothing but their own files.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivelog.errors import DrivelogError
+
+EXECUTORS = ("local", "ray")
+log = logging.getLogger("drivelog.executor")
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Which executor runs a stage's tasks, and how many at once."""
+
+    kind: str = "local"  # "local" (processes here) or "ray"
+    # Tasks at once. Local: worker processes, default one per core. Ray: default the cluster's CPUs.
+    workers: int | None = None
+    ray_address: str | None = None  # None: RAY_ADDRESS, the latest `ray start` here, or a new one
+    retries: int = 3  # extra tries for a task whose process died
+
+
+@dataclass(frozen=True)
+class Failure:
+    """A task that raised, or whose process died on every try."""
+
+    error: str
+
+
+def describe(err: BaseException) -> str:
+    """One line for an exception: its type and its first line."""
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
+
+
+@dataclass
+class Executor:
+    """An open executor: `workers` tasks run at once; `map` runs tasks and yields results."""
+
+    cfg: ExecutorConfig
+    workers: int
+    preload: list[str] = field(default_factory=list)  # modules the local workers import once
+    initializer: Callable[[], None] | None = None  # run once in each worker process
+
+    def map(self, fn: Callable[[Any], Any], tasks: list[Any]) -> Iterator[tuple[int, Any]]:
+        """Run fn on every task; yield (index, result or Failure) as each finishes."""
+        if not tasks:
+            return iter(())
+        if self.cfg.kind == "ray":
+            return self._map_ray(fn, tasks)
+        if self.workers <= 1 or len(tasks) <= 1:
+            return self._map_here(fn, tasks)
+        return self._map_processes(fn, tasks)
+
+    def _map_here(self, fn: Callable[[Any], Any], tasks: list[Any]) -> Iterator[tuple[int, Any]]:
+        for index, task in enumerate(tasks):
+            try:
+                yield index, fn(task)
+            except Exception as err:
+                log.debug("task %d failed", index, exc_info=err)
+                yield index, Failure(describe(err))
+
+    def _map_processes(
+        self, fn: Callable[[Any], Any], tasks: list[Any]
+    ) -> Iterator[tuple[int, Any]]:
+        # Workers fork from a server that has imported the stage once: no import cost per
+        # worker, and none of the parent's threads are inherited.
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload(self.preload)
+        tries = [0] * len(tasks)
+        left = set(range(len(tasks)))
+        while left:
+            # A worker that dies breaks the whole pool. The tasks that had started then each
+            # count a try, and every unfinished task runs again in a fresh pool.
+            started = context.Array("b", len(tasks), lock=False)
+            with ProcessPoolExecutor(
+                min(self.workers, len(left)),
+                context,
+                initializer=_start_worker,
+                initargs=(started, self.initializer),
+            ) as pool:
+                futures: dict[Future[Any], int] = {
+                    pool.submit(_tracked, fn, i, tasks[i]): i for i in sorted(left)
+                }
+                broken = False
+                while futures:
+                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                    for future in done:
+                        index = futures.pop(future)
+                        err = future.exception()
+                        if isinstance(err, BrokenProcessPool):
+                            broken = True
+                            tries[index] += started[index]
+                            if tries[index] <= self.cfg.retries:
+                                continue
+                            err = DrivelogError(
+                                f"its worker process died {tries[index]} times; giving up"
+                            )
+                        left.discard(index)
+                        yield index, (Failure(describe(err)) if err else future.result())
+                if broken:
+                    log.warning("a worker process died; running its tasks again")
+
+    def _map_ray(self, fn: Callable[[Any], Any], tasks: list[Any]) -> Iterator[tuple[int, Any]]:
+        import ray
+
+        remote = ray.remote(num_cpus=1, max_retries=self.cfg.retries, retry_exceptions=False)(
+            _ray_task
+        )
+        pending: dict[Any, int] = {}
+        queue = iter(enumerate(tasks))
+        for index, task in queue:
+            pending[remote.remote(self.initializer, fn, task)] = index
+            if len(pending) >= 2 * self.workers:  # submit as tasks finish: bounded driver memory
+                break
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                index = pending.pop(ref)
+                try:
+                    yield index, ray.get(ref)
+                except ray.exceptions.RayTaskError as err:
+                    yield index, Failure(describe(err.cause or err))
+                except ray.exceptions.RayError as err:
+                    yield index, Failure(describe(err))
+                for next_index, task in queue:
+                    pending[remote.remote(self.initializer, fn, task)] = next_index
+                    break
+
+
+_STARTED: Any = None  # in a local worker: the pool's shared flags, one per task
+
+
+def _start_worker(started: Any, initializer: Callable[[], None] | None) -> None:
+    global _STARTED
+    _STARTED = started
+    if initializer is not None:
+        initializer()
+
+
+def _tracked(fn: Callable[[Any], Any], index: int, task: Any) -> Any:
+    """One task in a local worker; it flags itself started, so a death is put down to it."""
+    _STARTED[index] = 1
+    return fn(task)
+
+
+_INITIALISED: set[Any] = set()
+
+
+def _ray_task(initializer: Callable[[], None] | None, fn: Callable[[Any], Any], task: Any) -> Any:
+    """One task in a Ray worker: the stage's initializer runs once per worker process."""
+    if initializer is not None and initializer not in _INITIALISED:
+        initializer()
+        _INITIALISED.add(initializer)
+    return fn(task)
+
+
+@contextmanager
+def open_executor(
+    cfg: ExecutorConfig,
+    preload: list[str] | None = None,
+    initializer: Callable[[], None] | None = None,
+) -> Iterator[Executor]:
+    """Start the executor (connect to Ray for kind "ray"); stop what was started on exit.
+
+    Raises:
+        DrivelogError: an unknown kind, Ray not installed, or no cluster at the address.
+    """
+    if cfg.kind == "local":
+        workers = cfg.workers or os.cpu_count() or 1
+        yield Executor(cfg, max(workers, 1), preload or [], initializer)
+        return
+    if cfg.kind != "ray":
+        raise DrivelogError(f"unknown executor '{cfg.kind}'; choose {' or '.join(EXECUTORS)}")
+    try:
+        import ray
+    except ImportError:
+        raise DrivelogError("--executor ray needs Ray: pip install 'drivelog[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        try:
+            ray.init(
+                address=cfg.ray_address,
+                include_dashboard=False,
+                logging_level=logging.WARNING,
+                configure_logging=False,
+            )
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            raise DrivelogError(
+                f"no Ray cluster at {cfg.ray_address or 'the default address'}: {describe(err)}"
+            ) from None
+    try:
+        workers = cfg.workers or int(ray.cluster_resources().get("CPU", 1))
+        yield Executor(cfg, max(workers, 1), preload or [], initializer)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+__all__ = ["EXECUTORS", "Executor", "ExecutorConfig", "Failure", "describe", "open_executor"]

@@ -1,0 +1,217 @@
+"""Scale-out: the executors' contract (retries, failures), and ingest on a local Ray cluster."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from drivelog.synth.log import SynthConfig
+from pipelines import ingest as ingest_pipeline
+from pipelines.executor import ExecutorConfig, Failure, open_executor
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.synth import run_synth
+
+ray = pytest.importorskip("ray")
+BIN = Path(sys.executable).parent
+LOGS = 3
+#: Short drives: each ingest unit takes a fraction of a second.
+DRIVE = SynthConfig(minutes=0.4, camera_width=64, camera_height=36)
+
+
+@pytest.fixture(scope="module")
+def ray_address() -> Iterator[str]:
+    """A local Ray cluster of 2 CPUs, started with `ray start` as a user would."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = ["start", "--head", f"--port={port}", "--num-cpus=2", "--node-ip-address=127.0.0.1"]
+    subprocess.run(
+        [BIN / "ray", *start, "--include-dashboard=false", "--disable-usage-stats"],
+        check=True,
+        capture_output=True,
+    )
+    # The test functions below run in the cluster's workers: send them by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([BIN / "ray", "stop", "--force"], capture_output=True)
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[Path], Path]:
+    root = tmp_path_factory.mktemp("drives")
+    outputs = [
+        run_synth(root / f"drive{i}.mcap", "mcap", SynthConfig(**{**DRIVE.__dict__, "seed": i}))
+        for i in range(LOGS)
+    ]
+    return [o.log for o in outputs], outputs[0].profile
+
+
+@pytest.fixture(scope="module")
+def local_dataset(
+    drives: tuple[list[Path], Path], tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    logs, profile = drives
+    out = tmp_path_factory.mktemp("local") / "ds"
+    run_ingest(logs, profile, out, IngestConfig(workers=2))
+    return out
+
+
+def tree(folder: Path) -> dict[str, bytes]:
+    """Every file under a folder, hidden ones included, by relative path."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+# Tasks for the executors. Each gets (marker folder, name) and returns its name.
+def _double(task: tuple[str, int]) -> int:
+    return task[1] * 2
+
+
+def _raise_on_three(task: tuple[str, int]) -> int:
+    if task[1] == 3:
+        raise ValueError("three is not allowed\nsecond line")
+    return task[1]
+
+
+def _die_once_on_three(task: tuple[str, int]) -> int:
+    marker = Path(task[0]) / f"died-{task[1]}"
+    if task[1] == 3 and not marker.exists():
+        marker.touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(0.05)
+    return task[1]
+
+
+def _always_die_on_three(task: tuple[str, int]) -> int:
+    if task[1] == 3:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return task[1]
+
+
+def _executor(kind: str, address: str | None, retries: int = 3) -> ExecutorConfig:
+    return ExecutorConfig(kind, workers=2, ray_address=address, retries=retries)
+
+
+@pytest.fixture(params=["local", "ray"])
+def kind(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+@pytest.fixture
+def address(kind: str, request: pytest.FixtureRequest) -> str | None:
+    return request.getfixturevalue("ray_address") if kind == "ray" else None
+
+
+def test_every_task_comes_back_once_with_its_index(
+    kind: str, address: str | None, tmp_path: Path
+) -> None:
+    with open_executor(_executor(kind, address)) as executor:
+        results = list(executor.map(_double, [(str(tmp_path), i) for i in range(8)]))
+    assert sorted(results) == [(i, 2 * i) for i in range(8)]
+
+
+def test_a_task_that_raises_fails_alone_with_a_one_line_error(
+    kind: str, address: str | None, tmp_path: Path
+) -> None:
+    with open_executor(_executor(kind, address)) as executor:
+        results = dict(executor.map(_raise_on_three, [(str(tmp_path), i) for i in range(6)]))
+    assert results[3] == Failure("ValueError: three is not allowed")
+    assert {i: r for i, r in results.items() if i != 3} == {0: 0, 1: 1, 2: 2, 4: 4, 5: 5}
+
+
+def test_a_task_whose_process_is_killed_runs_again(
+    kind: str, address: str | None, tmp_path: Path
+) -> None:
+    with open_executor(_executor(kind, address)) as executor:
+        results = list(executor.map(_die_once_on_three, [(str(tmp_path), i) for i in range(6)]))
+    assert (tmp_path / "died-3").exists()  # it did die once
+    assert sorted(results) == [(i, i) for i in range(6)]  # each result once, none lost
+
+
+def test_a_task_that_always_dies_fails_after_its_retries_and_the_rest_finish(
+    kind: str, address: str | None, tmp_path: Path
+) -> None:
+    with open_executor(_executor(kind, address, retries=1)) as executor:
+        results = dict(executor.map(_always_die_on_three, [(str(tmp_path), i) for i in range(6)]))
+    assert isinstance(results.pop(3), Failure)
+    assert results == {0: 0, 1: 1, 2: 2, 4: 4, 5: 5}
+
+
+def test_ray_ingest_is_byte_for_byte_the_local_ingest(
+    drives: tuple[list[Path], Path], local_dataset: Path, ray_address: str, tmp_path: Path
+) -> None:
+    logs, profile = drives
+    cfg = IngestConfig(workers=2, executor="ray", ray_address=ray_address)
+    record = run_ingest(logs, profile, tmp_path / "ds", cfg)
+    assert record["counts"]["logs"] == LOGS and not record["failed"]
+    assert tree(tmp_path / "ds") == tree(local_dataset)
+
+
+def _ray_task_pids() -> list[int]:
+    """Ray workers running a task now (Ray titles them ray::FUNCTION while they run it)."""
+    pids = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if cmdline.read_bytes().split(b"\0")[0] == b"ray::_ray_task":
+                pids.append(int(cmdline.parent.name))
+        except OSError:
+            continue
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds Ray's workers through /proc")
+def test_a_ray_worker_killed_mid_ingest_is_retried_with_no_duplicate(
+    drives: tuple[list[Path], Path], local_dataset: Path, ray_address: str, tmp_path: Path
+) -> None:
+    logs, profile = drives
+    out = tmp_path / "ds"
+    command = [BIN / "drivelog", "ingest", *logs, "--profile", profile, "--out", out]
+    command += ["--executor", "ray", "--ray-address", ray_address, "--workers", "2"]
+    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    killed = None
+    while killed is None and run.poll() is None:
+        for pid in _ray_task_pids():
+            os.kill(pid, signal.SIGKILL)
+            killed = pid
+            break
+        time.sleep(0.002)
+    _, stderr = run.communicate(timeout=300)
+    assert killed is not None, "the ingest finished before a worker could be killed"
+    assert run.returncode == 0, stderr.decode()
+    assert tree(out) == tree(local_dataset)  # complete, no duplicate, no leftover partial file
+
+
+def test_a_log_that_fails_for_good_is_reported_and_a_rerun_does_only_it(
+    drives: tuple[list[Path], Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    logs, profile = drives
+    out = tmp_path / "ds"
+    run_task = ingest_pipeline._run_task
+    bad = ingest_pipeline.log_key(logs[1])
+
+    def failing(task: ingest_pipeline._Task) -> ingest_pipeline._TaskResult:
+        if task.key == bad:
+            raise OSError("the disk went away")
+        return run_task(task)
+
+    monkeypatch.setattr(ingest_pipeline, "_run_task", failing)
+    record = run_ingest(logs, profile, out, IngestConfig(workers=1))
+    assert record["failed"] == {bad: "OSError: the disk went away"}
+    assert record["counts"]["logs"] == LOGS - 1
+    assert not (out / "logs" / bad).exists()  # nothing half-done is left of it
+    good = [out / "logs" / ingest_pipeline.log_key(p) / "record.json" for p in (logs[0], logs[2])]
+    mtimes = [p.stat().st_mtime_ns for p in good]
+
+    monkeypatch.setattr(ingest_pipeline, "_run_task", run_task)
+    record = run_ingest(logs, profile, out, IngestConfig(workers=1))
+    assert not record["failed"] and record["counts"]["logs"] == LOGS
+    assert [p.stat().st_mtime_ns for p in good] == mtimes  # the finished logs were not redone

@@ -127,7 +127,7 @@ class Executor:
         queue = iter(enumerate(tasks))
         for index, task in queue:
             pending[remote.remote(self.initializer, fn, task)] = index
-            if len(pending) >= 2 * self.workers:  # submit as tasks finish: bounded driver memory
+            if len(pending) >= self.workers:  # the rest are submitted as these finish
                 break
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
+from drivelog.storage import as_path
 from pipelines.balance import REPORT, BalanceConfig, run_balance
 
 
@@ -27,7 +27,9 @@ def register(commands: Any) -> None:
         "weight, steering_bin, speed_bin), balance.json (bins, checks, effective sample size, "
         "distributions) and balance.png (distributions before and after weighting).",
     )
-    parser.add_argument("dataset", type=Path, metavar="DATASET", help="an ingested dataset folder")
+    parser.add_argument(
+        "dataset", type=as_path, metavar="DATASET", help="an ingested dataset folder or URL"
+    )
     parser.add_argument("--bins", type=positive, default=10, help="steering bins K (default 10)")
     parser.add_argument(
         "--speed-bins", type=positive, default=5, help="speed bins K2 per steering bin (default 5)"

@@ -11,6 +11,7 @@ from typing import Any
 
 from drivelog import atomic
 from drivelog.progress import Progress
+from drivelog.storage import as_path
 from pipelines.evaluate import BASELINE, rows, run_evaluate
 
 
@@ -29,7 +30,7 @@ def register(commands: Any) -> None:
         "runs", nargs="+", type=Path, metavar="RUN", help="finished drivelog train runs"
     )
     parser.add_argument(
-        "--shards", type=Path, required=True, metavar="SHARDS", help="the shards to read"
+        "--shards", type=as_path, required=True, metavar="SHARDS", help="the shards (folder or URL)"
     )
     parser.add_argument("--split", default="test", help="test (default), val or train")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")

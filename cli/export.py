@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from drivelog.errors import DrivelogError
 from drivelog.export import ExportConfig
 from drivelog.progress import Progress
+from drivelog.storage import as_path
 from pipelines.export import run_export
 
 
@@ -24,15 +24,23 @@ def register(commands: Any) -> None:
         "weight and targets, plus SHARDS/manifest.json. See docs/shards.md.",
     )
     parser.add_argument(
-        "datasets", nargs="+", type=Path, metavar="DATASET", help="training datasets"
+        "datasets",
+        nargs="+",
+        type=as_path,
+        metavar="DATASET",
+        help="training datasets (folders or URLs)",
     )
     parser.add_argument(
-        "--out", type=Path, required=True, metavar="SHARDS", help="the shards folder to write"
+        "--out",
+        type=as_path,
+        required=True,
+        metavar="SHARDS",
+        help="the shards folder or URL to write",
     )
     parser.add_argument(
         "--test",
         nargs="+",
-        type=Path,
+        type=as_path,
         default=[],
         metavar="DATASET",
         help="held-out datasets for the test split",

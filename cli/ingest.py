@@ -9,6 +9,7 @@ from typing import Any
 
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
+from drivelog.storage import as_path
 from pipelines.executor import EXECUTORS
 from pipelines.ingest import IngestConfig, run_ingest
 
@@ -27,7 +28,9 @@ def register(commands: Any) -> None:
         "logs", nargs="+", type=Path, metavar="LOG", help="log files or bag folders"
     )
     parser.add_argument("--profile", type=Path, required=True, help="vehicle profile (TOML)")
-    parser.add_argument("--out", type=Path, required=True, metavar="DATASET", help="dataset folder")
+    parser.add_argument(
+        "--out", type=as_path, required=True, metavar="DATASET", help="dataset folder or URL"
+    )
     parser.add_argument(
         "--workers",
         type=int,

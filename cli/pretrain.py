@@ -8,6 +8,7 @@ from typing import Any
 
 from cli.train import positive
 from drivelog.errors import DrivelogError
+from drivelog.storage import as_path
 from pipelines.pretrain import PretrainConfig, run_pretrain
 
 
@@ -22,7 +23,11 @@ def register(commands: Any) -> None:
         "--perception-weights`. --width must match the policy's. See docs/train.md.",
     )
     parser.add_argument(
-        "datasets", nargs="+", type=Path, metavar="DATASET", help="ingested datasets"
+        "datasets",
+        nargs="+",
+        type=as_path,
+        metavar="DATASET",
+        help="ingested datasets (folders or URLs)",
     )
     parser.add_argument(
         "--out", type=Path, required=True, metavar="WEIGHTS", help="the .safetensors to write"

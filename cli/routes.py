@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 from drivelog.routes import RouteConfig
+from drivelog.storage import as_path
 from pipelines.routes import SOURCES, run_routes
 
 
@@ -21,7 +21,9 @@ def register(commands: Any) -> None:
         "through its end, straight elsewhere (lane following). Writes DATASET/routes.parquet "
         "(episode, frame, command, manoeuvre) and routes.json (the turns). See docs/routes.md.",
     )
-    parser.add_argument("dataset", type=Path, metavar="DATASET", help="an ingested dataset folder")
+    parser.add_argument(
+        "dataset", type=as_path, metavar="DATASET", help="an ingested dataset folder or URL"
+    )
     parser.add_argument(
         "--source",
         choices=SOURCES,

@@ -10,6 +10,7 @@ from typing import Any
 
 from drivelog.errors import DrivelogError
 from drivelog.model import MODELS, DrivingPolicy, ModelConfig
+from drivelog.storage import as_path
 from drivelog.train import TrainConfig
 
 
@@ -41,7 +42,11 @@ def register(commands: Any) -> None:
         "See docs/train.md.",
     )
     parser.add_argument(
-        "shards", type=Path, nargs="?", metavar="SHARDS", help="made by drivelog export"
+        "shards",
+        type=as_path,
+        nargs="?",
+        metavar="SHARDS",
+        help="made by drivelog export (folder or URL)",
     )
     parser.add_argument("--model", choices=MODELS, default=d.model, help="default sv")
     parser.add_argument("--out", type=Path, metavar="RUN", help="the run folder")

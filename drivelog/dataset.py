@@ -27,6 +27,7 @@ from drivelog import atomic
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg
 from drivelog.records import config_hash, files_hash
+from drivelog.storage import StoragePath, as_path, parquet_file, write_parquet_file
 
 log = logging.getLogger(__name__)
 
@@ -49,13 +50,11 @@ class DatasetError(DrivelogError):
     """A dataset folder is missing, incomplete or of another format version."""
 
 
-def write_parquet(path: Path, table: pd.DataFrame, *, binary: tuple[str, ...] = ()) -> None:
+def write_parquet(path: StoragePath, table: pd.DataFrame, *, binary: tuple[str, ...] = ()) -> None:
     """Write a table atomically with fastparquet; `binary` columns hold bytes (JPEGs)."""
-    import fastparquet
-
     with atomic.atomic_path(path) as tmp:
-        fastparquet.write(
-            str(tmp),
+        write_parquet_file(
+            tmp,
             table,
             compression="UNCOMPRESSED" if binary else "ZSTD",
             object_encoding={c: "bytes" for c in binary} or "infer",
@@ -64,10 +63,8 @@ def write_parquet(path: Path, table: pd.DataFrame, *, binary: tuple[str, ...] = 
         )
 
 
-def read_parquet(path: Path, columns: list[str] | None = None) -> pd.DataFrame:
-    import fastparquet
-
-    return fastparquet.ParquetFile(str(path)).to_pandas(columns=columns)
+def read_parquet(path: StoragePath, columns: list[str] | None = None) -> pd.DataFrame:
+    return parquet_file(path).to_pandas(columns=columns)
 
 
 def image_file(log_key: str, unit: int) -> str:
@@ -78,7 +75,7 @@ def image_file(log_key: str, unit: int) -> str:
 class Dataset:
     """A dataset written by `drivelog ingest`; open one with `open_dataset`."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: StoragePath) -> None:
         self.path = path
         record_path = path / RECORD
         self.record_path = record_path
@@ -173,10 +170,10 @@ class Dataset:
         return decode_jpeg(self.image_bytes(camera, episode, frame))
 
 
-def open_dataset(path: str | Path) -> Dataset:
-    """Open a dataset folder.
+def open_dataset(path: str | Path | StoragePath) -> Dataset:
+    """Open a dataset folder, local or at an fsspec URL (drivelog.storage).
 
     Raises:
         DatasetError: the folder is not a complete dataset of this format version.
     """
-    return Dataset(Path(path))
+    return Dataset(as_path(path))

@@ -24,6 +24,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from drivelog.errors import DrivelogError
 from drivelog.export import earliest_cut
+from drivelog.storage import StoragePath, as_path, parquet_file
 
 SAMPLE_FIELDS = (
     "command",
@@ -76,7 +77,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def __init__(
         self,
-        shards: str | Path,
+        shards: str | Path | StoragePath,
         split: str = "train",
         *,
         cameras: list[str] | None = None,
@@ -92,7 +93,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         data_fraction: float = 1.0,
         skip_batches: dict[int, int] | None = None,
     ) -> None:
-        self.root = Path(shards)
+        self.root = as_path(shards)
         manifest_path = self.root / "manifest.json"
         if not manifest_path.is_file():
             raise DrivelogError(f"{self.root}: no manifest.json; run drivelog export")
@@ -138,12 +139,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def column_values(self, names: list[str]) -> list[np.ndarray]:
         """Whole columns of the split, shard after shard (no images)."""
-        import fastparquet
-
-        tables = [
-            fastparquet.ParquetFile(str(self.root / shard)).to_pandas(columns=names)
-            for shard in self.shards
-        ]
+        tables = [parquet_file(self.root / shard).to_pandas(columns=names) for shard in self.shards]
         return [np.concatenate([t[name].to_numpy() for t in tables]) for name in names]
 
     def set_epoch(self, epoch: int) -> None:
@@ -203,12 +199,10 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         }
 
     def _rows(self, rng: np.random.Generator) -> Iterator[tuple[int, dict[str, Any], int]]:
-        import fastparquet
-
         rate = self.epoch_size / self.total_weight if self.total_weight > 0 else 1.0
         for shard in self.my_shards():
             index = self.shards.index(shard)
-            pf = fastparquet.ParquetFile(str(self.root / shard))
+            pf = parquet_file(self.root / shard)
             groups = (
                 rng.permutation(len(pf.row_groups)) if self.shuffle else range(len(pf.row_groups))
             )

@@ -6,10 +6,12 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from drivelog.errors import DrivelogError
+from drivelog.storage import StoragePath
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -53,7 +55,7 @@ def config_hash(data: Any) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def files_hash(paths: list[Path]) -> str:
+def files_hash(paths: Sequence[StoragePath]) -> str:
     """SHA-256 over the whole contents of small files (a profile and its DBC)."""
     digest = hashlib.sha256()
     for path in paths:
@@ -61,7 +63,7 @@ def files_hash(paths: list[Path]) -> str:
     return digest.hexdigest()
 
 
-def read_json(path: Path) -> Any:
+def read_json(path: StoragePath) -> Any:
     """A JSON record, or None if missing or unreadable (a record is then rebuilt)."""
     try:
         return json.loads(path.read_text())

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime as dt
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +19,7 @@ from drivelog.balance import (
 )
 from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset, write_parquet
 from drivelog.records import config_hash, files_hash
+from drivelog.storage import StoragePath
 
 REPORT = "balance.png"
 
@@ -75,7 +75,7 @@ def distributions(frames: pd.DataFrame, weights: np.ndarray) -> dict[str, dict[s
     return out
 
 
-def plot_report(path: Path, hist: dict[str, dict[str, Any]], title: str) -> None:
+def plot_report(path: StoragePath, hist: dict[str, dict[str, Any]], title: str) -> None:
     """The distributions before and after weighting, as in the paper's Fig. 3 (PNG)."""
     import matplotlib
 
@@ -99,12 +99,12 @@ def plot_report(path: Path, hist: dict[str, dict[str, Any]], title: str) -> None
             ax.set_title(f"{name} ({'unweighted' if which == 'before' else 'weighted'})")
     fig.suptitle(title)
     fig.tight_layout()
-    with atomic.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=80)
+    with atomic.atomic_path(path) as tmp, tmp.open("wb") as file:
+        fig.savefig(file, format="png", dpi=80)
     plt.close(fig)
 
 
-def run_balance(dataset_path: Path, cfg: BalanceConfig | None = None) -> dict[str, Any]:
+def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> dict[str, Any]:
     """Compute the weights of a dataset and write balance.parquet, its record and report.
 
     Skips the work when the record matches the dataset and the configuration.

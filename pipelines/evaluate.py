@@ -23,6 +23,7 @@ from drivelog.loader import ShardDataset
 from drivelog.model import SIGNALS
 from drivelog.progress import Progress
 from drivelog.records import files_hash
+from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.train import final_model, read_manifest
 
@@ -37,7 +38,7 @@ def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:
 
 def run_evaluate(
     runs: list[Path],
-    shards: Path,
+    shards: StoragePath,
     split: str = "test",
     workers: int = 2,
     progress: Progress | None = None,

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +28,7 @@ from drivelog.loader import FLOW_SOURCE
 from drivelog.profile import CAMERA_ROLES
 from drivelog.progress import Progress
 from drivelog.records import files_hash
+from drivelog.storage import StoragePath, parquet_file, write_parquet_file
 
 log = logging.getLogger("drivelog.export")
 
@@ -38,7 +39,7 @@ PREVIOUS = ("previous_unit", "previous_row")  # where each row's previous front 
 
 
 def _load(
-    paths: list[Path], first_episode: int, first_index: int = 0
+    paths: Sequence[StoragePath], first_episode: int, first_index: int = 0
 ) -> tuple[list[Any], pd.DataFrame, dict[str, int]]:
     """Datasets' frames with commands and weights, episodes renumbered to be unique."""
     datasets, tables, filled = [], [], {"command": 0, "manoeuvre": 0, "weight": 0}
@@ -68,7 +69,9 @@ def _common_cameras(datasets: list[Any]) -> list[str]:
 class _ShardWriter:
     """Writes one split's rows into shards of about the target size."""
 
-    def __init__(self, folder: Path, split: str, cfg: ExportConfig, cameras: list[str]) -> None:
+    def __init__(
+        self, folder: StoragePath, split: str, cfg: ExportConfig, cameras: list[str]
+    ) -> None:
         self.folder, self.split, self.cfg, self.cameras = folder, split, cfg, cameras
         self.rows: list[pd.DataFrame] = []
         self.bytes = 0
@@ -88,14 +91,12 @@ class _ShardWriter:
     def flush(self) -> None:
         if not self.rows:
             return
-        import fastparquet
-
         table = pd.concat(self.rows, ignore_index=True)
         name = f"{self.split}/shard-{len(self.shards):05d}.parquet"
         path = self.folder / name
         path.parent.mkdir(parents=True, exist_ok=True)
-        fastparquet.write(
-            str(path),
+        write_parquet_file(
+            path,
             table,
             row_group_offsets=self.cfg.rows_per_group,
             compression="UNCOMPRESSED",
@@ -108,7 +109,7 @@ class _ShardWriter:
 
 
 def _write_split(
-    folder: Path,
+    folder: StoragePath,
     split: str,
     rows: pd.DataFrame,
     datasets: list[Any],
@@ -157,9 +158,9 @@ def _write_split(
 
 
 def run_export(
-    train: list[Path],
-    out: Path,
-    test: list[Path] | None = None,
+    train: Sequence[StoragePath],
+    out: StoragePath,
+    test: Sequence[StoragePath] | None = None,
     cfg: ExportConfig | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
@@ -256,11 +257,9 @@ def run_export(
     return manifest
 
 
-def _schema(folder: Path, manifest: dict[str, Any]) -> dict[str, str]:
-    import fastparquet
-
+def _schema(folder: StoragePath, manifest: dict[str, Any]) -> dict[str, str]:
     for split in manifest["splits"].values():
         if split["shards"]:
-            pf = fastparquet.ParquetFile(str(folder / split["shards"][0]))
+            pf = parquet_file(folder / split["shards"][0])
             return {name: str(dtype) for name, dtype in pf.dtypes.items()}
     return {}

@@ -9,6 +9,7 @@ so a run killed halfway and started again finishes with no duplicate and no half
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import hashlib
 import time
@@ -38,6 +39,7 @@ from drivelog.logs import open_log
 from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
 from drivelog.progress import Progress
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
+from drivelog.storage import StoragePath, as_path, in_this_process
 from drivelog.sync import split_episodes
 from pipelines.executor import Executor, ExecutorConfig, Failure, open_executor
 
@@ -105,7 +107,7 @@ def _run_task(task: _Task) -> _TaskResult:
     gc.disable()
     try:
         profile, dbc = _profile_and_dbc(task.profile)
-        out = Path(task.out)
+        out = as_path(task.out)
 
         def write_images(unit: Unit, stamps: np.ndarray, images: dict[str, list[bytes]]) -> None:
             table = pd.DataFrame({"timestamp_ns": stamps, **images})
@@ -133,9 +135,10 @@ def _worker_init() -> None:
     cv2.setNumThreads(1)  # one process per core already
 
 
-def _clean_partial_files(out: Path) -> None:
+def _clean_partial_files(out: StoragePath) -> None:
     """Remove what a killed run left: hidden temporary files and folders."""
-    for path in sorted(out.rglob(".*"), reverse=True):
+    found: list[StoragePath] = list(out.rglob(".*"))
+    for path in sorted(found, key=lambda p: tuple(p.parts), reverse=True):
         if ".partial-" in path.name or ".old-" in path.name:
             atomic.remove(path)
 
@@ -247,7 +250,7 @@ def _plan_log(
 def run_ingest(
     logs: list[Path],
     profile_path: Path,
-    out: Path,
+    out: StoragePath,
     cfg: IngestConfig | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
@@ -260,6 +263,10 @@ def run_ingest(
     cfg = cfg or IngestConfig()
     if not logs:
         raise DrivelogError("no logs given")
+    if in_this_process(out):  # workers would write into their own memory, and it would be lost
+        if cfg.executor != "local":
+            raise DrivelogError(f"{out}: a memory:// dataset cannot be written by Ray workers")
+        cfg = dataclasses.replace(cfg, workers=1)
     with open_executor(cfg.executor_config(), ["pipelines.ingest"], _worker_init) as executor:
         return _ingest(logs, profile_path, out, cfg, executor, progress)
 
@@ -267,7 +274,7 @@ def run_ingest(
 def _ingest(
     logs: list[Path],
     profile_path: Path,
-    out: Path,
+    out: StoragePath,
     cfg: IngestConfig,
     executor: Executor,
     progress: Progress | None,
@@ -343,7 +350,7 @@ def _ingest(
 
 
 def _write_dataset(
-    out: Path,
+    out: StoragePath,
     logs: list[Path],
     profile: VehicleProfile,
     stage_config: dict[str, Any],

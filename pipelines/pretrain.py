@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +28,7 @@ from drivelog.images import decode_label
 from drivelog.loader import decode_rgb
 from drivelog.model import ModelConfig
 from drivelog.pretrain import Autoencoder, pretrain_losses
+from drivelog.storage import StoragePath
 
 WEIGHTS_FORMAT = "drivelog-perception"
 
@@ -47,15 +48,16 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
     `image` (H, W, 3) uint8 RGB, `depth` (H, W) metres and `has_depth`, `segmentation` (H, W)
     class ids (-1 where the image has none). Only front images carry labels."""
 
-    def __init__(self, datasets: list[Path], seed: int) -> None:
-        self.files: list[tuple[Path, list[str], list[str]]] = []
+    def __init__(self, datasets: Sequence[StoragePath], seed: int) -> None:
+        self.files: list[tuple[StoragePath, list[str], list[str]]] = []
         self.depth, self.classes = False, 0
         for path in datasets:
             dataset = open_dataset(path)
             labels = [f"front_{kind}" for kind in dataset.labels]
             self.depth |= "depth" in dataset.labels
             self.classes = max(self.classes, dataset.segmentation_classes if labels else 0)
-            for image_file in sorted((dataset.path / "logs").glob("*/images/*.parquet")):
+            found: list[StoragePath] = list((dataset.path / "logs").glob("*/images/*.parquet"))
+            for image_file in sorted(found, key=lambda p: tuple(p.parts)):
                 self.files.append((image_file, dataset.cameras, labels))
         if not self.files:
             raise DrivelogError(f"{', '.join(map(str, datasets))}: no images to pretrain on")
@@ -102,7 +104,7 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
 
 
 def run_pretrain(
-    datasets: list[Path],
+    datasets: Sequence[StoragePath],
     out: Path,
     cfg: PretrainConfig | None = None,
     echo: Callable[[str], None] | None = None,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,6 +26,7 @@ from drivelog.routes import (
     to_local_metres,
     travelled_distance,
 )
+from drivelog.storage import StoragePath
 
 log = logging.getLogger(__name__)
 SOURCES: tuple[Source, ...] = ("gnss", "odometry", "dead-reckoning")
@@ -56,7 +56,7 @@ def _dead_reckoning_yaw(episode: pd.DataFrame, vehicle: dict[str, float]) -> np.
 
 
 def run_routes(
-    dataset_path: Path, source: Source | None = None, cfg: RouteConfig | None = None
+    dataset_path: StoragePath, source: Source | None = None, cfg: RouteConfig | None = None
 ) -> dict[str, Any]:
     """Annotate every frame of a dataset with its route command; write routes.parquet/.json.
 

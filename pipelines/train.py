@@ -27,6 +27,7 @@ from drivelog.evaluate import open_loop_metrics, predict
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash, read_json
+from drivelog.storage import StoragePath
 from drivelog.train import (
     TrainConfig,
     batch_loss,
@@ -48,7 +49,7 @@ FINAL = "model.safetensors"
 CHECKPOINTS = "checkpoints"
 
 
-def read_manifest(shards: Path) -> dict[str, Any]:
+def read_manifest(shards: StoragePath) -> dict[str, Any]:
     path = shards / "manifest.json"
     if not path.is_file():
         raise DrivelogError(f"{shards}: no manifest.json; make shards with drivelog export")
@@ -102,7 +103,7 @@ class _Metrics:
 
 
 def _validate(
-    policy: DrivingPolicy, shards: Path, cfg: TrainConfig, device: torch.device
+    policy: DrivingPolicy, shards: StoragePath, cfg: TrainConfig, device: torch.device
 ) -> dict[str, Any] | None:
     manifest = read_manifest(shards)
     if manifest["splits"].get("val", {}).get("rows", 0) == 0:
@@ -130,7 +131,7 @@ def _duration(seconds: float) -> str:
 
 
 def _record(
-    shards: Path, cfg: TrainConfig, policy: DrivingPolicy, perception: str
+    shards: StoragePath, cfg: TrainConfig, policy: DrivingPolicy, perception: str
 ) -> dict[str, Any]:
     trainable = trainable_groups(cfg)
     counts = policy.parameter_counts()
@@ -151,7 +152,7 @@ def _record(
 
 
 def run_train(
-    shards: Path,
+    shards: StoragePath,
     out: Path,
     cfg: TrainConfig | None = None,
     *,
@@ -327,6 +328,7 @@ def run_train(
         steps_done=step,
         seconds=time.monotonic() - t0,
         steps_this_run=step - first,
+        world_size=world,
     )
     if validation is not None:
         record["validation"] = validation

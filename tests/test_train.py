@@ -231,6 +231,30 @@ def test_two_processes_under_torchrun_match_one_process(
     assert np.allclose(two["weights"], one["weights"], atol=1e-6)
 
 
+def test_two_nodes_under_torchrun_train_one_run_from_shards_at_a_url(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    """The multi-node command line of docs/scale.md, with both "nodes" on this machine: one
+    torchrun per node, static rendezvous at node 0; the shards are read through fsspec."""
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    run = tmp_path / "run"
+    nodes = []
+    for node in (0, 1):
+        command = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2"]
+        command += ["--nproc-per-node", "1", "--node-rank", str(node)]
+        command += ["--master-addr", "127.0.0.1", "--master-port", "29519"]
+        command += ["-m", "cli.main", "train", f"file://{training_shards}", "--out", str(run)]
+        command += ["--width", "0.125", "--batch-size", "8", "--steps", "3", "--log-every", "1"]
+        command += ["--workers", "1"]
+        nodes.append(subprocess.Popen(command, env=env, stderr=subprocess.PIPE, text=True))
+    for node in nodes:
+        _, stderr = node.communicate(timeout=300)
+        assert node.returncode == 0, stderr
+    record = json.loads((run / "run.json").read_text())
+    assert record["status"] == "complete" and record["world_size"] == 2
+    assert sorted(losses(run)) == [1, 2, 3]  # rank 0 alone wrote the metrics
+
+
 def test_drivelog_train_under_torchrun_writes_one_run(
     training_shards: Path, tmp_path: Path
 ) -> None:

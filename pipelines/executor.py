@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import socket
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -171,6 +172,18 @@ def _ray_task(initializer: Callable[[], None] | None, fn: Callable[[Any], Any], 
     return fn(task)
 
 
+def _check_reachable(address: str) -> None:
+    """Fail fast on an address where nothing listens: Ray itself would wait for minutes."""
+    host_port = address.removeprefix("ray://")
+    if host_port in ("auto", "local") or ":" not in host_port:
+        return
+    host, port = host_port.rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), timeout=10).close()
+    except (OSError, ValueError) as err:
+        raise DrivelogError(f"no Ray cluster at {address}: {describe(err)}") from None
+
+
 @contextmanager
 def open_executor(
     cfg: ExecutorConfig,
@@ -194,6 +207,8 @@ def open_executor(
         raise DrivelogError("--executor ray needs Ray: pip install 'drivelog[ray]'") from None
     started = not ray.is_initialized()
     if started:
+        if cfg.ray_address:
+            _check_reachable(cfg.ray_address)
         try:
             ray.init(
                 address=cfg.ray_address,

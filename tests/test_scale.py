@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from drivelog.errors import DrivelogError
 from drivelog.synth.log import SynthConfig
 from pipelines import ingest as ingest_pipeline
 from pipelines.executor import ExecutorConfig, Failure, open_executor
@@ -215,3 +216,38 @@ def test_a_log_that_fails_for_good_is_reported_and_a_rerun_does_only_it(
     record = run_ingest(logs, profile, out, IngestConfig(workers=1))
     assert not record["failed"] and record["counts"]["logs"] == LOGS
     assert [p.stat().st_mtime_ns for p in good] == mtimes  # the finished logs were not redone
+
+
+def test_ray_that_is_not_installed_is_one_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now fails
+    with (
+        pytest.raises(DrivelogError, match=r"needs Ray: pip install 'drivelog\[ray\]'"),
+        open_executor(ExecutorConfig("ray")),
+    ):
+        pass
+
+
+def test_an_address_where_no_cluster_listens_fails_at_once(
+    drives: tuple[list[Path], Path], tmp_path: Path
+) -> None:
+    logs, profile = drives
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    command = [BIN / "drivelog", "ingest", logs[0], "--profile", profile, "--out", tmp_path / "d"]
+    done = subprocess.run(
+        [*command, "--executor", "ray", "--ray-address", f"127.0.0.1:{port}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        f"drivelog ingest: error: no Ray cluster at 127.0.0.1:{port}: "
+        "ConnectionRefusedError: [Errno 111] Connection refused"
+    ]
+    assert not (tmp_path / "d").exists()
+    wrong = subprocess.run(
+        [*command, "--ray-address", f"127.0.0.1:{port}"], capture_output=True, text=True
+    )
+    assert wrong.returncode == 1 and "--ray-address needs --executor ray" in wrong.stderr

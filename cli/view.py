@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
+from drivelog.storage import as_path
 from pipelines.view import run_view
 
 
@@ -19,10 +19,15 @@ def register(commands: Any) -> None:
         "the predicted motion plans against the expert's over the horizon. Timelines: log_time "
         "and frame. Open the file with `rerun FILE.rrd`. See docs/view.md.",
     )
-    parser.add_argument("target", type=Path, metavar="LOG|DATASET|RUN", help="what to record")
+    parser.add_argument(
+        "target",
+        type=as_path,
+        metavar="LOG|DATASET|RUN",
+        help="what to record (a dataset may be at a URL)",
+    )
     parser.add_argument(
         "--save",
-        type=Path,
+        type=as_path,
         metavar="FILE.rrd",
         help="where to write (default: DATASET/view.rrd, RUN/view.rrd, or LOG.rrd)",
     )

@@ -19,6 +19,8 @@ The blueprint puts the cameras side by side above the time series and the map.
 from __future__ import annotations
 
 import json
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,7 @@ from drivelog.logs import open_log
 from drivelog.model import SIGNALS
 from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
+from drivelog.storage import StoragePath, as_path
 from pipelines.evaluate import evaluation_files
 from pipelines.train import RUN_RECORD, read_manifest
 
@@ -40,7 +43,7 @@ IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/CompressedImage")
 GNSS_TYPES = ("sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix")
 
 
-def default_output(target: Path) -> Path:
+def default_output(target: StoragePath) -> StoragePath:
     """A folder's recording goes inside it (view.rrd); a file's beside it (NAME.rrd)."""
     return target / "view.rrd" if target.is_dir() else target.with_suffix(".rrd")
 
@@ -114,7 +117,7 @@ def _index(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return table["row"].to_numpy(np.int64), table["timestamp_ns"].to_numpy(np.int64)
 
 
-def _dataset(rr: Any, rec: Any, path: Path) -> Any:
+def _dataset(rr: Any, rec: Any, path: StoragePath) -> Any:
     dataset = open_dataset(path)
     table = dataset.frames().reset_index(drop=True)
     if len(table) == 0:
@@ -140,7 +143,7 @@ def _dataset(rr: Any, rec: Any, path: Path) -> Any:
 
 def _run(rr: Any, rec: Any, path: Path) -> Any:
     record = json.loads((path / RUN_RECORD).read_text())
-    shards = Path(record["shards"]["path"])
+    shards = as_path(record["shards"]["path"])
     found = [s for s in ("test", "val") if evaluation_files(path, s)[1].is_file()]
     if not found:
         raise DrivelogError(f"{path}: no predictions; run drivelog evaluate {path} --shards ...")
@@ -213,7 +216,7 @@ def _log(rr: Any, rec: Any, path: Path) -> Any:
     return rrb.Blueprint(rrb.Grid(*views), collapse_panels=True)
 
 
-def kind_of(target: Path) -> str:
+def kind_of(target: StoragePath) -> str:
     if (target / RUN_RECORD).is_file():
         return "run"
     if (target / "dataset.json").is_file():
@@ -223,23 +226,45 @@ def kind_of(target: Path) -> str:
     raise DrivelogError(f"{target}: no such log, dataset or run")
 
 
-def run_view(target: Path, out: Path | None = None, serve: bool = False) -> Path | None:
+def run_view(
+    target: StoragePath, out: StoragePath | None = None, serve: bool = False
+) -> StoragePath:
     """Write the recording of a log, dataset or run to `out` (atomically); with `serve`, also
-    serve it to a web viewer until interrupted. Returns the file written."""
+    serve it to a web viewer until interrupted. Returns the file written.
+
+    A dataset may be at an fsspec URL, and so may `out`: the recording is then made in a local
+    temporary file and copied there.
+    """
     import rerun as rr
 
     kind = kind_of(target)
-    rec = rr.RecordingStream("drivelog", recording_id=f"{kind}:{target.resolve()}")
+    if kind != "dataset" and not isinstance(target, Path):
+        raise DrivelogError(f"{target}: logs and runs are viewed from local paths")
     path = out if out is not None else default_output(target)
+    if isinstance(path, Path):
+        _record(rr, kind, target, path)
+        if serve:
+            _serve(rr, path)
+        return path
+    with tempfile.TemporaryDirectory() as local:
+        recording = Path(local) / path.name
+        _record(rr, kind, target, recording)
+        with atomic.atomic_path(path) as tmp:
+            tmp.fs.put_file(str(recording), tmp.path)
+        if serve:
+            _serve(rr, recording)
+    return path
+
+
+def _record(rr: Any, kind: str, target: StoragePath, path: Path) -> None:
+    rec = rr.RecordingStream("drivelog", recording_id=f"{kind}:{target.resolve()}")
     with atomic.atomic_path(path) as tmp:
         rec.save(str(tmp))
-        blueprint = {"run": _run, "dataset": _dataset, "log": _log}[kind](rr, rec, target)
+        makers: dict[str, Callable[..., Any]] = {"run": _run, "dataset": _dataset, "log": _log}
+        blueprint = makers[kind](rr, rec, target)
         rec.send_blueprint(blueprint)
         rec.flush()
         rec.disconnect()
-    if serve:
-        _serve(rr, path)
-    return path
 
 
 def _serve(rr: Any, recording: Path) -> None:

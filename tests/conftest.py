@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -18,6 +21,24 @@ ROSBAG2 = SHARED_DATA / "rosbag2-test-resources"
 ROS1 = SHARED_DATA / "ros1-bags"
 RAV4 = SHARED_DATA / "comma2k19-rav4-seg40"
 DBC = SHARED_DATA / "dbc"
+
+RERUN = Path(sys.executable).parent / "rerun"
+
+
+def verify_recording(recording: Path) -> None:
+    """`rerun rrd verify`: Rerun's own check of a recording we wrote."""
+    verify = subprocess.run([str(RERUN), "rrd", "verify", str(recording)], capture_output=True)
+    assert verify.returncode == 0, verify.stderr
+
+
+def entities(recording: Path) -> set[str]:
+    """The entity paths of a recording that verifies, as `rerun rrd stats` lists them."""
+    verify_recording(recording)
+    stats = subprocess.run(
+        [str(RERUN), "rrd", "stats", str(recording)], capture_output=True, text=True, check=True
+    )
+    return set(re.findall(r"^(/[\w/]+): \d+", stats.stdout, re.M))
+
 
 #: A short, small synthetic drive: enough for every topic and a few turns.
 SMALL = SynthConfig(minutes=0.5, seed=7, camera_width=64, camera_height=36)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -12,8 +10,7 @@ from cli.evaluate import format_table
 from cli.info import format_summary
 from cli.main import main
 from pipelines.demo import DemoConfig, run_demo
-
-RERUN = Path(sys.executable).parent / "rerun"
+from tests.conftest import verify_recording
 
 
 def test_a_short_demo_writes_every_output(
@@ -26,8 +23,7 @@ def test_a_short_demo_writes_every_output(
         assert str(tmp_path / name) in printed
     assert "constant (train mean)" in printed and "lane_following" in printed
     for recording in (tmp_path / "dataset" / "view.rrd", tmp_path / "run-sv" / "view.rrd"):
-        verify = subprocess.run([str(RERUN), "rrd", "verify", str(recording)], capture_output=True)
-        assert verify.returncode == 0, verify.stderr
+        verify_recording(recording)
 
 
 @pytest.mark.slow

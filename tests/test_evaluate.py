@@ -5,8 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +16,8 @@ from drivelog.evaluate import errors, open_loop_metrics
 from drivelog.train import TrainConfig
 from pipelines.evaluate import evaluation_files
 from pipelines.train import run_train
+from tests.conftest import entities
 
-RERUN = Path(sys.executable).parent / "rerun"
 QUIET = {"echo": lambda _: None}
 
 
@@ -118,15 +116,6 @@ def test_evaluate_errors_are_one_line(
     assert "no model.safetensors" in capsys.readouterr().err
     assert main(["evaluate", str(runs[0]), "--shards", str(training_shards), "--split", "x"]) == 1
     assert "no rows in split 'x'" in capsys.readouterr().err
-
-
-def entities(recording: Path) -> set[str]:
-    verify = subprocess.run([str(RERUN), "rrd", "verify", str(recording)], capture_output=True)
-    assert verify.returncode == 0, verify.stderr
-    stats = subprocess.run(
-        [str(RERUN), "rrd", "stats", str(recording)], capture_output=True, text=True, check=True
-    )
-    return set(re.findall(r"^(/[\w/]+): \d+", stats.stdout, re.M))
 
 
 def test_a_dataset_recording_verifies_and_holds_every_entity(

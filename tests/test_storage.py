@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 from upath import UPath
 
+from cli.main import main
 from drivelog.dataset import open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.loader import ShardDataset
@@ -20,6 +21,7 @@ from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
 from pipelines.synth import SynthOutputs
+from tests.conftest import entities
 
 ONE = IngestConfig(workers=1)
 INGEST = ("dataset.json", "frames.parquet", "logs/")  # what ingest writes
@@ -131,3 +133,15 @@ def test_a_rerun_on_a_url_skips_the_unchanged_log(
     first = record.fs.info(record.path)["created"]
     run_ingest([drive.log], drive.profile, ds, ONE)
     assert record.fs.info(record.path)["created"] == first  # not written again
+
+
+def test_a_dataset_at_a_url_is_viewed_into_a_recording_beside_it(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    drive = synth_logs["mcap"]
+    ds = as_path(f"memory://{tmp_path.name}/ds")
+    run_ingest([drive.log], drive.profile, ds, ONE)
+    assert main(["view", str(ds)]) == 0
+    local = tmp_path / "view.rrd"
+    local.write_bytes((ds / "view.rrd").read_bytes())
+    assert "/cameras/front" in entities(local)  # `rerun rrd verify` passes on it too

@@ -123,12 +123,19 @@ def test_a_memory_dataset_is_ingested_in_this_process_whatever_the_workers(
         run_ingest([drive.log], drive.profile, ds, IngestConfig(executor="ray"))
 
 
-def test_a_rerun_on_a_url_skips_the_unchanged_log(
-    synth_logs: dict[str, SynthOutputs], tmp_path: Path
-) -> None:
+@pytest.fixture
+def memory_dataset(synth_logs: dict[str, SynthOutputs], tmp_path: Path) -> StoragePath:
+    """The small drive ingested into fsspec's memory filesystem."""
     drive = synth_logs["mcap"]
     ds = as_path(f"memory://{tmp_path.name}/ds")
     run_ingest([drive.log], drive.profile, ds, ONE)
+    return ds
+
+
+def test_a_rerun_on_a_url_skips_the_unchanged_log(
+    synth_logs: dict[str, SynthOutputs], memory_dataset: StoragePath
+) -> None:
+    drive, ds = synth_logs["mcap"], memory_dataset
     record = next((ds / "logs").iterdir()) / "record.json"
     first = record.fs.info(record.path)["created"]
     run_ingest([drive.log], drive.profile, ds, ONE)
@@ -136,11 +143,9 @@ def test_a_rerun_on_a_url_skips_the_unchanged_log(
 
 
 def test_a_dataset_at_a_url_is_viewed_into_a_recording_beside_it(
-    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+    memory_dataset: StoragePath, tmp_path: Path
 ) -> None:
-    drive = synth_logs["mcap"]
-    ds = as_path(f"memory://{tmp_path.name}/ds")
-    run_ingest([drive.log], drive.profile, ds, ONE)
+    ds = memory_dataset
     assert main(["view", str(ds)]) == 0
     local = tmp_path / "view.rrd"
     local.write_bytes((ds / "view.rrd").read_bytes())

@@ -2,8 +2,9 @@
 
 A one-minute synthetic drive at 320x180 is ingested and exported; then the loader (a
 DataLoader with 2 workers, weighted and shuffled, three cameras decoded per sample) is timed
-against a pool of 2 processes that only decode the same JPEGs from memory. Prints both rates
-and the ratio (the bar: 0.8).
+against a pool of 2 processes that only decode the same JPEGs from memory (with the loader's
+own decoder, `decode_rgb`). The two alternate, best of 4 rounds each. Prints both rates and the
+ratio (the bar: 0.8).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pipelines.synth import run_synth
 
 WORKERS = 2
 REQUIRED = 0.8
+ROUNDS = 4
 
 
 def _one_thread() -> None:
@@ -63,7 +65,7 @@ def main() -> int:
         samples = 0
         with context.Pool(WORKERS, initializer=_one_thread) as pool:
             pool.map(_decode, rows[:WORKERS])  # started and warm before the clock runs
-            for _ in range(2):  # best of two, alternating
+            for _ in range(ROUNDS):  # best of each, alternating: the machine's load varies
                 # The loader's clock starts at its first batch: worker start-up is not its rate.
                 data = ShardDataset(
                     root / "shards", "train", epoch_size=4 * len(rows), batch_size=64

@@ -12,6 +12,7 @@ Evaluation reads the same shards in order, unweighted (`weighted=False, shuffle=
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import simplejpeg
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
@@ -40,16 +42,55 @@ SAMPLE_FIELDS = (
 FLOW_SOURCE = "front_previous"  # the JPEG of the front frame before, for optical flow
 
 
-def _decode_bgr(jpeg: bytes) -> np.ndarray:
-    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DrivelogError("a stored image in the shards does not decode")
-    return np.asarray(bgr)
+def decode_rgb(jpeg: bytes, out: np.ndarray | None = None) -> np.ndarray:
+    """A JPEG as an (H, W, 3) uint8 RGB array: channels last, as decoded (the model permutes).
+
+    With `out` (a C-contiguous uint8 array of the image's shape) the image is decoded straight
+    into it, with no copy. libjpeg-turbo through simplejpeg: the same pixels as OpenCV's decoder,
+    a fifth faster, and it writes RGB itself.
+    """
+    try:
+        image = simplejpeg.decode_jpeg(jpeg, "RGB", buffer=out)
+    except ValueError as err:
+        raise DrivelogError(f"a stored image in the shards does not decode: {err}") from None
+    if out is not None and image.shape != out.shape:
+        raise DrivelogError(f"the cameras' images differ in size: {image.shape} and {out.shape}")
+    return np.asarray(image)
 
 
-def decode_rgb(jpeg: bytes) -> np.ndarray:
-    """A JPEG as an (H, W, 3) uint8 RGB array: channels last, as decoded (the model permutes)."""
-    return np.asarray(cv2.cvtColor(_decode_bgr(jpeg), cv2.COLOR_BGR2RGB))
+def image_shape(jpeg: bytes) -> tuple[int, int, int]:
+    """(H, W, 3) of a JPEG, from its header alone."""
+    try:
+        height, width, _, _ = simplejpeg.decode_jpeg_header(jpeg)
+    except ValueError as err:
+        raise DrivelogError(f"a stored image in the shards does not decode: {err}") from None
+    return int(height), int(width), 3
+
+
+Shapes = dict[str, tuple[tuple[int, ...], torch.dtype]]
+
+
+def _empty(shapes: Shapes) -> dict[str, torch.Tensor]:
+    return {name: torch.empty(shape, dtype=dtype) for name, (shape, dtype) in shapes.items()}
+
+
+def _one_block(shapes: Shapes) -> dict[str, torch.Tensor]:
+    """Empty tensors that are all views of one shared-memory block.
+
+    A DataLoader worker hands each tensor's storage to the trainer with a file-descriptor
+    round trip of its own, and the trainer's process pays for each one. A batch whose tensors
+    share one storage crosses in a single round trip.
+    """
+    sizes = {name: math.prod(shape) * dtype.itemsize for name, (shape, dtype) in shapes.items()}
+    offsets, total = {}, 0
+    for name, size in sizes.items():
+        offsets[name] = total
+        total += -(-size // 64) * 64  # each view aligned for any dtype
+    block = torch.empty(total, dtype=torch.uint8).share_memory_()
+    return {
+        name: block[offsets[name] : offsets[name] + sizes[name]].view(dtype).view(shape)
+        for name, (shape, dtype) in shapes.items()
+    }
 
 
 def deal_shards(shards: list[str], seed: int, epoch: int, slot: int, slots: int) -> list[str]:
@@ -247,27 +288,25 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     def _collate(
         self, items: list[tuple[int, dict[str, Any], int]], worker: int, shared: bool
     ) -> dict[str, torch.Tensor]:
-        batch = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
-        batch["shard"] = torch.tensor([shard for shard, _, _ in items])
-        batch["worker"] = torch.tensor(worker)
-        if self.flow and "front" not in self.cameras:
-            batch["flow"] = torch.stack([_flow_of(g["images"], k) for _, g, k in items])
-        if not self.cameras:
-            batch["cameras"] = torch.zeros((len(items), 0), dtype=torch.uint8)
-            return batch
-        first = _decode_bgr(items[0][1]["images"][self.cameras[0]][items[0][2]])
-        cameras = torch.empty((len(items), len(self.cameras), *first.shape), dtype=torch.uint8)
-        if shared:
-            cameras.share_memory_()
-        out = cameras.numpy()
+        small = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
+        small["shard"] = torch.tensor([shard for shard, _, _ in items])
+        small["worker"] = torch.tensor(worker)
+        _, group, k = items[0]
+        shape = image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
+        shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
+        shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
+        batch = _one_block(shapes) if shared else _empty(shapes)
+        for name, values in small.items():
+            batch[name].copy_(values)
+        out = batch["cameras"].numpy()
         flows = []
+        if self.flow and "front" not in self.cameras:
+            flows = [_flow_of(g["images"], k) for _, g, k in items]
         for i, (_, group, k) in enumerate(items):
             for c, camera in enumerate(self.cameras):
-                bgr = first if i == 0 and c == 0 else _decode_bgr(group["images"][camera][k])
-                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[i, c])
+                rgb = decode_rgb(group["images"][camera][k], out[i, c])
                 if self.flow and camera == "front":  # the front frame just decoded serves both
-                    flows.append(_flow_of(group["images"], k, bgr))
-        batch["cameras"] = cameras
+                    flows.append(_flow_of(group["images"], k, rgb))
         if flows:
             batch["flow"] = torch.stack(flows)
         return batch
@@ -307,10 +346,10 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
 
 def optical_flow(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """Dense optical flow (2, H, W) float32 in pixels from one RGB/BGR frame to the next
+    """Dense optical flow (2, H, W) float32 in pixels from one RGB frame to the next
     (OpenCV's DIS, fast preset: a few ms per frame on a CPU core)."""
     dis = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
-    a, b = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (previous, current))
+    a, b = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (previous, current))
     flow = dis.calc(a, b, None)  # type: ignore[call-overload]
     return np.ascontiguousarray(flow.transpose(2, 0, 1))
 
@@ -318,7 +357,7 @@ def optical_flow(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
 def _flow_of(
     images: dict[str, list[bytes]], k: int, current: np.ndarray | None = None
 ) -> torch.Tensor:
-    """Row k's front flow; `current` is its front frame (BGR) where already decoded."""
+    """Row k's front flow; `current` is its front frame (RGB) where already decoded."""
     if current is None:
-        current = _decode_bgr(images["front"][k])
-    return torch.from_numpy(optical_flow(_decode_bgr(images[FLOW_SOURCE][k]), current))
+        current = decode_rgb(images["front"][k])
+    return torch.from_numpy(optical_flow(decode_rgb(images[FLOW_SOURCE][k]), current))

@@ -16,7 +16,8 @@ from drivelog import open_dataset
 from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.export import ExportConfig
-from drivelog.loader import ShardDataset, deal_shards
+from drivelog.images import decode_jpeg
+from drivelog.loader import ShardDataset, deal_shards, decode_rgb, image_shape
 from pipelines.balance import run_balance
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
@@ -182,6 +183,32 @@ def test_two_ranks_and_two_workers_read_disjoint_rows(shards: Path) -> None:
         for e, f in zip(batch["episode"], batch["frame"], strict=False)
     ]
     assert len(seen) == len(set(seen)) == manifest(shards)["splits"]["train"]["rows"]
+
+
+def test_a_workers_batch_reaches_the_trainer_as_views_of_one_shared_block(shards: Path) -> None:
+    loader = torch.utils.data.DataLoader(
+        ShardDataset(shards, "train", batch_size=8, epoch_size=16), batch_size=None, num_workers=1
+    )
+    batch = next(iter(loader))
+    blocks = {t.untyped_storage().data_ptr() for t in batch.values()}
+    assert len(blocks) == 1 and batch["cameras"].is_shared()  # one hand-off per batch
+    assert batch["cameras"].shape == (8, 3, 36, 64, 3) and batch["targets"].shape == (8, 2, N)
+    assert (batch["command"].sum(dim=1) == 1).all()
+    # The same rows as the in-process path, which makes plain tensors.
+    again = next(iter(ShardDataset(shards, "train", batch_size=8, epoch_size=16)))
+    for name, values in batch.items():
+        assert torch.equal(values, again[name]), name
+
+
+def test_the_loader_decodes_the_same_pixels_as_opencv(shards: Path) -> None:
+    jpeg = bytes(all_rows(shards, "test")["front"].iloc[0])
+    into = np.empty(image_shape(jpeg), np.uint8)
+    assert decode_rgb(jpeg, into) is not None
+    np.testing.assert_array_equal(into, decode_jpeg(jpeg))
+    with pytest.raises(DrivelogError, match="differ in size"):
+        decode_rgb(jpeg, np.empty((36, 64 * 2, 3), np.uint8))
+    with pytest.raises(DrivelogError, match="does not decode"):
+        decode_rgb(b"not a jpeg")
 
 
 def test_samples_are_tensors_and_evaluation_reads_in_order(shards: Path) -> None:

@@ -5,15 +5,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cli.argtypes import positive
 from drivelog.storage import as_path
 from pipelines.balance import REPORT, BalanceConfig, run_balance
-
-
-def positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is not a positive number of bins")
-    return value
 
 
 def register(commands: Any) -> None:

@@ -6,9 +6,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from cli.argtypes import positive
 from cli.evaluate import format_table
 from cli.info import format_summary
-from cli.train import positive
 from pipelines.demo import DemoConfig, run_demo
 
 

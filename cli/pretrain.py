@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cli.train import positive
+from cli.argtypes import positive
 from drivelog.errors import DrivelogError
 from drivelog.storage import as_path
 from pipelines.pretrain import PretrainConfig, run_pretrain

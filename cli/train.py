@@ -8,24 +8,11 @@ import os
 from pathlib import Path
 from typing import Any
 
+from cli.argtypes import fraction, positive
 from drivelog.errors import DrivelogError
 from drivelog.model import MODELS, DrivingPolicy, ModelConfig
 from drivelog.storage import as_path
 from drivelog.train import TrainConfig
-
-
-def positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is not a positive number")
-    return value
-
-
-def fraction(text: str) -> float:
-    value = float(text)
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"{value} is not in (0, 1]")
-    return value
 
 
 def register(commands: Any) -> None:

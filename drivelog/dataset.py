@@ -72,6 +72,27 @@ def image_file(log_key: str, unit: int) -> str:
     return f"{LOGS}/{log_key}/images/{unit:05d}.parquet"
 
 
+class UnitImages:
+    """The stored images of ingest units, read a whole unit file at a time.
+
+    Readers walk frames in (episode, frame) order, so rows come unit by unit: each unit's file
+    is read once. The last `keep` units stay in memory (2: a row's previous frame may lie in
+    the unit before).
+    """
+
+    def __init__(self, cameras: list[str], keep: int = 2) -> None:
+        self.cameras, self.keep = cameras, keep
+        self.units: dict[tuple[str, str, int], pd.DataFrame] = {}
+
+    def __call__(self, dataset: StoragePath, log_key: str, unit: int) -> pd.DataFrame:
+        key = (str(dataset), log_key, unit)
+        if key not in self.units:
+            if len(self.units) >= self.keep:
+                self.units.pop(next(iter(self.units)))
+            self.units[key] = read_parquet(dataset / image_file(log_key, unit), self.cameras)
+        return self.units[key]
+
+
 class Dataset:
     """A dataset written by `drivelog ingest`; open one with `open_dataset`."""
 

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from drivelog import __version__, atomic
-from drivelog.dataset import image_file, open_dataset, read_parquet
+from drivelog.dataset import UnitImages, open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.export import (
     SPLITS,
@@ -125,15 +125,10 @@ def _write_split(
     if progress is not None:
         progress.start(f"export {split}", len(rows))
     done = 0
-    units: dict[tuple[int, str, int], pd.DataFrame] = {}
+    images_of = UnitImages(cameras)
 
     def unit_images(index: int, log: str, unit: int) -> pd.DataFrame:
-        if (index, log, unit) not in units:
-            if len(units) > 1:  # the current unit and the one before are all a row needs
-                units.pop(next(iter(units)))
-            path = datasets[index].path / image_file(log, unit)
-            units[index, log, unit] = read_parquet(path, cameras)
-        return units[index, log, unit]
+        return images_of(datasets[index].path, log, unit)
 
     extra = ["log", "unit", "dataset", "image_row", *PREVIOUS]
     for (index, log, unit), group in rows.groupby(["dataset", "log", "unit"], sort=False):

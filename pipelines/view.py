@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from drivelog import atomic, open_dataset
-from drivelog.dataset import image_file, read_parquet
+from drivelog.dataset import UnitImages, read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.logs import open_log
 from drivelog.model import SIGNALS
@@ -126,10 +126,9 @@ def _dataset(rr: Any, rec: Any, path: StoragePath) -> Any:
     times = _times(rr, *_index(table))
     cameras = [c for c in CAMERA_ROLES if c in dataset.cameras]
     jpegs: dict[str, list[bytes]] = {c: [] for c in cameras}
-    unit_key, images = None, pd.DataFrame()
+    images_of = UnitImages(cameras, keep=1)
     for log, unit, row in zip(table["log"], table["unit"], table["image_row"], strict=True):
-        if (log, unit) != unit_key:  # rows come unit by unit: read each unit's images once
-            unit_key, images = (log, unit), read_parquet(path / image_file(log, int(unit)), cameras)
+        images = images_of(path, str(log), int(unit))
         for camera in cameras:
             jpegs[camera].append(bytes(images[camera].iloc[int(row)]))
     for camera in cameras:

@@ -247,3 +247,18 @@ def test_batches_made_in_the_workers_hold_the_same_rows(shards: Path) -> None:
     assert sum(len(b["frame"]) for b in batches) == len(single)
     assert torch.equal(batches[0]["cameras"][5], single[5]["cameras"])
     assert torch.equal(batches[0]["targets"][5], single[5]["targets"])
+
+
+def test_each_rows_previous_front_image_is_the_frame_before_even_across_units(
+    training_shards: Path,
+) -> None:
+    units = open_dataset(training_shards.parent / "train").frames().groupby("episode")["unit"]
+    assert units.nunique().min() > 1  # every episode crosses from one unit file to the next
+    rows = all_rows(training_shards, "train")
+    front = {(e, f): bytes(j) for e, f, j in rows[["episode", "frame", "front"]].itertuples(False)}
+    checked = 0
+    for episode, frame, previous in rows[["episode", "frame", "front_previous"]].itertuples(False):
+        before = (episode, frame - 1) if frame > 0 else (episode, frame)  # its own at the start
+        assert bytes(previous) == front[before]
+        checked += 1
+    assert checked == len(rows) > 100

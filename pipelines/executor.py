@@ -107,7 +107,8 @@ class Executor:
                         err = future.exception()
                         if isinstance(err, BrokenProcessPool):
                             broken = True
-                            tries[index] += started[index]
+                            # None had started (the initializer failed): each counts a try.
+                            tries[index] += 1 if started[index] or not any(started) else 0
                             if tries[index] <= self.cfg.retries:
                                 continue
                             err = DrivelogError(

@@ -251,3 +251,17 @@ def test_an_address_where_no_cluster_listens_fails_at_once(
         [*command, "--ray-address", f"127.0.0.1:{port}"], capture_output=True, text=True
     )
     assert wrong.returncode == 1 and "--ray-address needs --executor ray" in wrong.stderr
+
+
+def _exit_at_start() -> None:
+    os._exit(3)  # a worker that cannot start: a stage whose initializer crashes
+
+
+def test_local_workers_that_cannot_start_fail_every_task_instead_of_looping(
+    tmp_path: Path,
+) -> None:
+    cfg = ExecutorConfig("local", workers=2, retries=1)
+    with open_executor(cfg, initializer=_exit_at_start) as executor:
+        results = dict(executor.map(_double, [(str(tmp_path), i) for i in range(4)]))
+    assert sorted(results) == [0, 1, 2, 3]
+    assert all(isinstance(r, Failure) and "died 2 times" in r.error for r in results.values())

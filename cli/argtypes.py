@@ -13,6 +13,14 @@ def positive(text: str) -> int:
     return value
 
 
+def non_negative(text: str) -> int:
+    """An integer of at least 0 (retries)."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative")
+    return value
+
+
 def fraction(text: str) -> float:
     """A share in (0, 1]."""
     value = float(text)

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from cli.argtypes import non_negative, positive
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 from drivelog.storage import as_path
@@ -33,7 +34,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--workers",
-        type=int,
+        type=positive,
         help="units at once: worker processes (default: one per core), or with --executor ray, "
         "Ray tasks (default: the cluster's CPUs)",
     )
@@ -52,7 +53,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--retries",
-        type=int,
+        type=non_negative,
         default=3,
         help="extra tries for a unit whose worker process dies (default: 3)",
     )
@@ -64,11 +65,11 @@ def run(args: argparse.Namespace) -> int:
     if args.ray_address and args.executor != "ray":
         raise DrivelogError("--ray-address needs --executor ray")
     cfg = IngestConfig(
-        workers=None if args.workers is None else max(args.workers, 1),
+        workers=args.workers,
         force=args.force,
         executor=args.executor,
         ray_address=args.ray_address,
-        retries=max(args.retries, 0),
+        retries=args.retries,
     )
     record = run_ingest(args.logs, args.profile, args.out, cfg, Progress())
     counts = record["counts"]

@@ -3,7 +3,7 @@
 A one-minute synthetic drive at 320x180 is ingested and exported; then the loader (a
 DataLoader with 2 workers, weighted and shuffled, three cameras decoded per sample) is timed
 against a pool of 2 processes that only decode the same JPEGs from memory (with the loader's
-own decoder, `decode_rgb`). The two alternate, best of 4 rounds each. Prints both rates and the
+own decoder, `decode_jpeg`). The two alternate, best of 4 rounds each. Prints both rates and the
 ratio (the bar: 0.8).
 """
 
@@ -21,7 +21,8 @@ import torch
 
 from drivelog.dataset import read_parquet
 from drivelog.export import ExportConfig
-from drivelog.loader import ShardDataset, decode_rgb
+from drivelog.images import decode_jpeg
+from drivelog.loader import ShardDataset
 from drivelog.synth.log import SynthConfig
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
@@ -39,11 +40,11 @@ def _one_thread() -> None:
 
 
 def _decode(row: tuple[bytes, ...]) -> int:
-    return int(torch.stack([torch.from_numpy(decode_rgb(b)) for b in row]).shape[0])
+    return int(torch.stack([torch.from_numpy(decode_jpeg(b)) for b in row]).shape[0])
 
 
 def _decode_and_return(row: tuple[bytes, ...]) -> torch.Tensor:
-    return torch.stack([torch.from_numpy(decode_rgb(b)) for b in row])
+    return torch.stack([torch.from_numpy(decode_jpeg(b)) for b in row])
 
 
 def main() -> int:

@@ -20,12 +20,12 @@ from typing import Any
 
 import cv2
 import numpy as np
-import simplejpeg
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from drivelog.errors import DrivelogError
 from drivelog.export import earliest_cut
+from drivelog.images import decode_jpeg, jpeg_size
 from drivelog.storage import StoragePath, as_path, parquet_file
 
 SAMPLE_FIELDS = (
@@ -42,32 +42,15 @@ SAMPLE_FIELDS = (
 FLOW_SOURCE = "front_previous"  # the JPEG of the front frame before, for optical flow
 
 
-def decode_rgb(jpeg: bytes, out: np.ndarray | None = None) -> np.ndarray:
-    """A JPEG as an (H, W, 3) uint8 RGB array: channels last, as decoded (the model permutes).
-
-    With `out` (a C-contiguous uint8 array of the image's shape) the image is decoded straight
-    into it, with no copy. libjpeg-turbo through simplejpeg: the same pixels as OpenCV's decoder,
-    a fifth faster, and it writes RGB itself.
-    """
-    try:
-        image = simplejpeg.decode_jpeg(jpeg, "RGB", buffer=out)
-    except ValueError as err:
-        raise DrivelogError(f"a stored image in the shards does not decode: {err}") from None
-    if out is not None and image.shape != out.shape:
-        raise DrivelogError(f"the cameras' images differ in size: {image.shape} and {out.shape}")
-    return np.asarray(image)
-
-
-def image_shape(jpeg: bytes) -> tuple[int, int, int]:
-    """(H, W, 3) of a JPEG, from its header alone."""
-    try:
-        height, width, _, _ = simplejpeg.decode_jpeg_header(jpeg)
-    except ValueError as err:
-        raise DrivelogError(f"a stored image in the shards does not decode: {err}") from None
-    return int(height), int(width), 3
-
-
 Shapes = dict[str, tuple[tuple[int, ...], torch.dtype]]
+
+
+def _image_shape(jpeg: bytes) -> tuple[int, int, int]:
+    """(H, W, 3) of a stored JPEG, from its header alone."""
+    size = jpeg_size(jpeg)
+    if size is None:
+        raise DrivelogError("a stored image in the shards is not a JPEG")
+    return size[1], size[0], 3
 
 
 def _empty(shapes: Shapes) -> dict[str, torch.Tensor]:
@@ -268,8 +251,8 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         return self._batches(self.batch_size)
 
     def _batches(self, size: int) -> Iterator[dict[str, torch.Tensor]]:
-        """Whole batches made in the worker: each image is converted to RGB straight into the
-        batch's shared-memory tensor, so the one copy to the trainer is the colour conversion."""
+        """Whole batches made in the worker: each image is decoded straight into the batch's
+        shared-memory block, and the block crosses to the trainer in one hand-off."""
         worker = get_worker_info()
         worker_id = worker.id if worker is not None else 0
         skip = self.skip_batches.get(worker_id, 0) * size
@@ -292,7 +275,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         small["shard"] = torch.tensor([shard for shard, _, _ in items])
         small["worker"] = torch.tensor(worker)
         _, group, k = items[0]
-        shape = image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
+        shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
         shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
         shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
         batch = _one_block(shapes) if shared else _empty(shapes)
@@ -304,7 +287,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             flows = [_flow_of(g["images"], k) for _, g, k in items]
         for i, (_, group, k) in enumerate(items):
             for c, camera in enumerate(self.cameras):
-                rgb = decode_rgb(group["images"][camera][k], out[i, c])
+                rgb = decode_jpeg(group["images"][camera][k], out[i, c])
                 if self.flow and camera == "front":  # the front frame just decoded serves both
                     flows.append(_flow_of(group["images"], k, rgb))
         if flows:
@@ -335,7 +318,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def _tensors(self, shard: int, group: dict[str, Any], k: int) -> dict[str, torch.Tensor]:
         images = [
-            torch.from_numpy(decode_rgb(group["images"][camera][k])) for camera in self.cameras
+            torch.from_numpy(decode_jpeg(group["images"][camera][k])) for camera in self.cameras
         ]
         sample = {name: group[name][k] for name in SAMPLE_FIELDS}
         sample["cameras"] = torch.stack(images) if images else torch.zeros(0, dtype=torch.uint8)
@@ -359,5 +342,5 @@ def _flow_of(
 ) -> torch.Tensor:
     """Row k's front flow; `current` is its front frame (RGB) where already decoded."""
     if current is None:
-        current = decode_rgb(images["front"][k])
-    return torch.from_numpy(optical_flow(decode_rgb(images[FLOW_SOURCE][k]), current))
+        current = decode_jpeg(images["front"][k])
+    return torch.from_numpy(optical_flow(decode_jpeg(images[FLOW_SOURCE][k]), current))

@@ -82,16 +82,12 @@ def _fs_args(path: StoragePath) -> dict[str, Any]:
     return {"open_with": fs.open, "mkdirs": lambda p, exist_ok=True: fs.makedirs(p, exist_ok)}
 
 
-def parquet_name(path: StoragePath) -> str:
-    """The name fastparquet is given for a path: the local path, or the path within its fs."""
-    return str(path) if isinstance(path, Path) else path.path
-
-
 def write_parquet_file(path: StoragePath, table: pd.DataFrame, **options: Any) -> None:
     """fastparquet.write on any filesystem (not atomic: see drivelog.dataset.write_parquet)."""
     import fastparquet
 
-    fastparquet.write(parquet_name(path), table, **options, **_fs_args(path))
+    name = str(path) if isinstance(path, Path) else path.path
+    fastparquet.write(name, table, **options, **_fs_args(path))
 
 
 def parquet_file(path: StoragePath) -> Any:
@@ -109,7 +105,6 @@ __all__ = [
     "in_this_process",
     "move",
     "parquet_file",
-    "parquet_name",
     "remove",
     "write_parquet_file",
 ]

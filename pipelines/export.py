@@ -194,8 +194,10 @@ def run_export(
         splits["test"], dropped_test = add_targets(test_frames, n)
     if len(splits["train"]) == 0:
         raise DrivelogError("no training frame has a full horizon in its episode")
-    keep = ["episode", "frame", "timestamp_ns", "command", "manoeuvre", "speed", "steering"]
-    keep += ["weight"]
+    keep = [
+        *("episode", "frame", "timestamp_ns", "command", "manoeuvre"),
+        *("speed", "steering", "weight"),
+    ]
     targets = [f"{k}_{i}" for k in ("delta", "speed", "steering") for i in range(n)]
     manifest: dict[str, Any] = {
         "format": FORMAT,

@@ -24,8 +24,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from drivelog import __version__, atomic
 from drivelog.dataset import open_dataset, read_parquet
 from drivelog.errors import DrivelogError
-from drivelog.images import decode_label
-from drivelog.loader import decode_rgb
+from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
 from drivelog.pretrain import Autoencoder, pretrain_losses
 from drivelog.storage import StoragePath
@@ -64,7 +63,7 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
         self.seed, self.epoch = seed, 0
 
     def _sample(self, jpeg: bytes, depth: bytes, classes: bytes) -> dict[str, torch.Tensor]:
-        image = decode_rgb(jpeg)
+        image = decode_jpeg(jpeg)
         h, w = image.shape[:2]
         depth_m = decode_label(depth).astype(np.float32) / 1000 if depth else np.zeros((h, w))
         seg = decode_label(classes).astype(np.int64) if classes else np.full((h, w), -1)

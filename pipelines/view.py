@@ -240,16 +240,12 @@ def run_view(
     if kind != "dataset" and not isinstance(target, Path):
         raise DrivelogError(f"{target}: logs and runs are viewed from local paths")
     path = out if out is not None else default_output(target)
-    if isinstance(path, Path):
-        _record(rr, kind, target, path)
-        if serve:
-            _serve(rr, path)
-        return path
     with tempfile.TemporaryDirectory() as local:
-        recording = Path(local) / path.name
+        recording = path if isinstance(path, Path) else Path(local) / path.name
         _record(rr, kind, target, recording)
-        with atomic.atomic_path(path) as tmp:
-            tmp.fs.put_file(str(recording), tmp.path)
+        if not isinstance(path, Path):
+            with atomic.atomic_path(path) as tmp:
+                tmp.fs.put_file(str(recording), tmp.path)
         if serve:
             _serve(rr, recording)
     return path

@@ -8,10 +8,12 @@ import sys
 from pathlib import Path
 
 import cv2
+import fsspec
 import numpy as np
 import pytest
 
 from drivelog.logs.write import RosLogWriter
+from drivelog.storage import StoragePath
 from drivelog.synth.log import SynthConfig
 from pipelines.synth import SynthOutputs, run_synth
 
@@ -38,6 +40,16 @@ def entities(recording: Path) -> set[str]:
         [str(RERUN), "rrd", "stats", str(recording)], capture_output=True, text=True, check=True
     )
     return set(re.findall(r"^(/[\w/]+): \d+", stats.stdout, re.M))
+
+
+def files(root: StoragePath) -> dict[str, bytes]:
+    """Every file under a folder on any filesystem, hidden ones included, by relative path."""
+    fs, base = fsspec.url_to_fs(str(root))
+    return {
+        name[len(base.rstrip("/")) + 1 :]: fs.cat_file(name)
+        for name in fs.find(base)
+        if not fs.isdir(name)
+    }
 
 
 #: A short, small synthetic drive: enough for every topic and a few turns.

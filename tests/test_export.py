@@ -7,6 +7,7 @@ import json
 import operator
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -16,8 +17,8 @@ from drivelog import open_dataset
 from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.export import ExportConfig
-from drivelog.images import decode_jpeg
-from drivelog.loader import ShardDataset, deal_shards, decode_rgb, image_shape
+from drivelog.images import decode_jpeg, jpeg_size
+from drivelog.loader import ShardDataset, deal_shards
 from pipelines.balance import run_balance
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
@@ -202,13 +203,15 @@ def test_a_workers_batch_reaches_the_trainer_as_views_of_one_shared_block(shards
 
 def test_the_loader_decodes_the_same_pixels_as_opencv(shards: Path) -> None:
     jpeg = bytes(all_rows(shards, "test")["front"].iloc[0])
-    into = np.empty(image_shape(jpeg), np.uint8)
-    assert decode_rgb(jpeg, into) is not None
-    np.testing.assert_array_equal(into, decode_jpeg(jpeg))
+    width, height = jpeg_size(jpeg) or (0, 0)
+    into = np.empty((height, width, 3), np.uint8)
+    assert decode_jpeg(jpeg, into) is not None
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(into, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     with pytest.raises(DrivelogError, match="differ in size"):
-        decode_rgb(jpeg, np.empty((36, 64 * 2, 3), np.uint8))
+        decode_jpeg(jpeg, np.empty((36, 64 * 2, 3), np.uint8))
     with pytest.raises(DrivelogError, match="does not decode"):
-        decode_rgb(b"not a jpeg")
+        decode_jpeg(b"not a jpeg")
 
 
 def test_samples_are_tensors_and_evaluation_reads_in_order(shards: Path) -> None:

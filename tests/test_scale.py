@@ -19,6 +19,7 @@ from pipelines import ingest as ingest_pipeline
 from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
+from tests.conftest import files
 
 ray = pytest.importorskip("ray")
 BIN = Path(sys.executable).parent
@@ -27,12 +28,17 @@ LOGS = 3
 DRIVE = SynthConfig(minutes=0.4, camera_width=64, camera_height=36)
 
 
+def free_port() -> int:
+    """A port that nothing listens on (bound once, then closed)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 @pytest.fixture(scope="module")
 def ray_address() -> Iterator[str]:
     """A local Ray cluster of 2 CPUs, started with `ray start` as a user would."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     start = ["start", "--head", f"--port={port}", "--num-cpus=2", "--node-ip-address=127.0.0.1"]
     subprocess.run(
         [BIN / "ray", *start, "--include-dashboard=false", "--disable-usage-stats"],
@@ -65,11 +71,6 @@ def local_dataset(
     out = tmp_path_factory.mktemp("local") / "ds"
     run_ingest(logs, profile, out, IngestConfig(workers=2))
     return out
-
-
-def tree(folder: Path) -> dict[str, bytes]:
-    """Every file under a folder, hidden ones included, by relative path."""
-    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
 
 # Tasks for the executors. Each gets (marker folder, name) and returns its name.
@@ -154,7 +155,7 @@ def test_ray_ingest_is_byte_for_byte_the_local_ingest(
     cfg = IngestConfig(workers=2, executor="ray", ray_address=ray_address)
     record = run_ingest(logs, profile, tmp_path / "ds", cfg)
     assert record["counts"]["logs"] == LOGS and not record["failed"]
-    assert tree(tmp_path / "ds") == tree(local_dataset)
+    assert files(tmp_path / "ds") == files(local_dataset)
 
 
 def _ray_task_pids() -> list[int]:
@@ -188,7 +189,7 @@ def test_a_ray_worker_killed_mid_ingest_is_retried_with_no_duplicate(
     _, stderr = run.communicate(timeout=300)
     assert killed is not None, "the ingest finished before a worker could be killed"
     assert run.returncode == 0, stderr.decode()
-    assert tree(out) == tree(local_dataset)  # complete, no duplicate, no leftover partial file
+    assert files(out) == files(local_dataset)  # complete, no duplicate, no leftover partial file
 
 
 def test_a_log_that_fails_for_good_is_reported_and_a_rerun_does_only_it(
@@ -231,9 +232,7 @@ def test_an_address_where_no_cluster_listens_fails_at_once(
     drives: tuple[list[Path], Path], tmp_path: Path
 ) -> None:
     logs, profile = drives
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]  # closed again: nothing listens there
+    port = free_port()  # nothing listens there
     command = [BIN / "drivelog", "ingest", logs[0], "--profile", profile, "--out", tmp_path / "d"]
     done = subprocess.run(
         [*command, "--executor", "ray", "--ray-address", f"127.0.0.1:{port}"],

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import fsspec
 import numpy as np
 import pandas as pd
 import pytest
@@ -21,7 +20,7 @@ from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
 from pipelines.synth import SynthOutputs
-from tests.conftest import entities
+from tests.conftest import entities, files
 
 ONE = IngestConfig(workers=1)
 INGEST = ("dataset.json", "frames.parquet", "logs/")  # what ingest writes
@@ -36,16 +35,6 @@ def test_a_plain_path_stays_a_pathlib_path_and_a_url_becomes_a_upath() -> None:
 def test_a_url_whose_filesystem_is_not_installed_is_one_clear_error() -> None:
     with pytest.raises(DrivelogError, match="no filesystem for 'nosuchfs://'"):
         as_path("nosuchfs://bucket/ds")
-
-
-def files(root: StoragePath) -> dict[str, bytes]:
-    """Every file under a folder on any filesystem, by path relative to it."""
-    fs, base = fsspec.url_to_fs(str(root))
-    return {
-        name[len(base.rstrip("/")) + 1 :]: fs.cat_file(name)
-        for name in fs.find(base)
-        if not fs.isdir(name)
-    }
 
 
 def files_of_ingest(dataset: Path) -> dict[str, bytes]:

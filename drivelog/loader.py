@@ -11,10 +11,14 @@ Evaluation reads the same shards in order, unweighted (`weighted=False, shuffle=
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
+import uuid
+import weakref
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +44,8 @@ SAMPLE_FIELDS = (
     "manoeuvre",
 )
 FLOW_SOURCE = "front_previous"  # the JPEG of the front frame before, for optical flow
+REUSED_BLOCKS = 6  # batch blocks a DataLoader worker keeps: the queued ones and those in use
+LEASE_ROWS = 64  # DataLoader worker processes per dataset that can reuse blocks at once
 
 
 Shapes = dict[str, tuple[tuple[int, ...], torch.dtype]]
@@ -53,27 +59,136 @@ def _image_shape(jpeg: bytes) -> tuple[int, int, int]:
     return size[1], size[0], 3
 
 
-def _empty(shapes: Shapes) -> dict[str, torch.Tensor]:
-    return {name: torch.empty(shape, dtype=dtype) for name, (shape, dtype) in shapes.items()}
+def _layout(shapes: Shapes) -> tuple[dict[str, int], int]:
+    """Byte offsets of each tensor in one block, each aligned for any dtype, and its size."""
+    offsets, total = {}, 0
+    for name, (shape, dtype) in shapes.items():
+        offsets[name] = total
+        total += -(-math.prod(shape) * dtype.itemsize // 64) * 64
+    return offsets, total
 
 
-def _one_block(shapes: Shapes) -> dict[str, torch.Tensor]:
-    """Empty tensors that are all views of one shared-memory block.
+def _views(block: torch.Tensor, shapes: Shapes) -> dict[str, torch.Tensor]:
+    """The tensors of `shapes` as views of one uint8 block laid out by `_layout`.
 
     A DataLoader worker hands each tensor's storage to the trainer with a file-descriptor
     round trip of its own, and the trainer's process pays for each one. A batch whose tensors
     share one storage crosses in a single round trip.
     """
-    sizes = {name: math.prod(shape) * dtype.itemsize for name, (shape, dtype) in shapes.items()}
-    offsets, total = {}, 0
-    for name, size in sizes.items():
-        offsets[name] = total
-        total += -(-size // 64) * 64  # each view aligned for any dtype
-    block = torch.empty(total, dtype=torch.uint8).share_memory_()
+    offsets, _ = _layout(shapes)
     return {
-        name: block[offsets[name] : offsets[name] + sizes[name]].view(dtype).view(shape)
+        name: block[offsets[name] : offsets[name] + math.prod(shape) * dtype.itemsize]
+        .view(dtype)
+        .view(shape)
         for name, (shape, dtype) in shapes.items()
     }
+
+
+@dataclass(frozen=True)
+class Lease:
+    """Which lease word of which table a batch's block was sent under."""
+
+    table: str  # the dataset's token
+    row: int  # the worker process's row
+    slot: int  # the block's slot in that row
+    generation: int  # the word's value while the block is out
+    owner: int  # the worker's pid
+
+
+class Batch(dict[str, torch.Tensor]):
+    """A batch of tensors. From a DataLoader worker, they are all views of one shared-memory
+    block that the worker fills again once every tensor of this batch has been freed in the
+    process that received it (see `_BlockRing`). To hand a batch's tensors on to yet another
+    process, clone them first."""
+
+    lease: Lease | None = None
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return _rebuild_batch, (dict(self), self.lease)
+
+
+# The lease tables of the datasets in this process, by token (the datasets hold them).
+_LEASE_TABLES: weakref.WeakValueDictionary[str, torch.Tensor] = weakref.WeakValueDictionary()
+
+
+def _rebuild_batch(tensors: dict[str, torch.Tensor], lease: Lease | None) -> Batch:
+    batch = Batch(tensors)
+    if lease is None or not tensors:
+        return batch
+    if lease.owner == os.getpid():  # a copy made in the worker itself (DataLoader's convert)
+        batch.lease = lease
+        return batch
+    table = _LEASE_TABLES.get(lease.table)
+    if table is not None:  # the first tensor is a view of the block, as are all but `flow`
+        storage = next(iter(tensors.values())).untyped_storage()
+        done = weakref.finalize(storage, _release, table, lease.row, lease.slot, lease.generation)
+        done.atexit = False
+    return batch
+
+
+def _release(table: torch.Tensor, row: int, slot: int, generation: int) -> None:
+    # Only the exact generation is cleared: a word the worker has since stamped again stays.
+    if int(table[row, slot]) == generation:
+        table[row, slot] = 0
+
+
+class _BlockRing:
+    """A DataLoader worker's shared-memory blocks, each reused once the trainer frees it.
+
+    A fresh block per batch costs the kernel a fault and a zeroed page for every 4 KiB of
+    it (about a third of the decode time on a VM). So a worker keeps REUSED_BLOCKS of them.
+    The dataset's lease table (shared memory, made where the dataset was made) has a row per
+    worker process and a word per block: the worker owns its row by a lock on the row's byte
+    of the table's file, released when the process ends however it ends; it stamps a block's
+    word with a new generation when it sends the block, and the receiving process zeroes the
+    word when the block's storage is freed there (a finalizer on the storage, which outlives
+    every view of it). Only the row's owner stamps words and only the exact generation is
+    zeroed, so a stale word from an earlier owner is never mistaken for a release. Where no
+    row can be had (a table that is not shared, every row taken), each batch gets a fresh block.
+    """
+
+    def __init__(self, table: torch.Tensor, token: str) -> None:
+        self.table, self.token = table, token
+        self.blocks: list[torch.Tensor | None] = [None] * REUSED_BLOCKS
+        self.sent = [0] * REUSED_BLOCKS  # the generation each block went out with
+        self.count = 0
+        self.row = self._own_row()
+
+    def _own_row(self) -> int | None:
+        if not self.table.is_shared():
+            return None
+        try:
+            fd, _ = self.table.untyped_storage()._share_fd_cpu_()
+        except (AttributeError, RuntimeError):  # a torch without it, or shared another way
+            return None
+        for row in range(self.table.shape[0]):
+            try:
+                fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, 1, row)
+            except OSError:
+                continue
+            return row
+        return None
+
+    def block(self, size: int) -> tuple[torch.Tensor, Lease | None]:
+        if self.row is not None:
+            words = self.table[self.row]
+            for slot, block in enumerate(self.blocks):
+                if self.sent[slot] and int(words[slot]) == self.sent[slot]:
+                    continue  # still held where it was sent
+                if block is None or block.numel() != size:
+                    block = self.blocks[slot] = _shared_block(size)
+                self.count += 1
+                generation = (os.getpid() << 32) | self.count
+                words[slot] = self.sent[slot] = generation
+                return block, Lease(self.token, self.row, slot, generation, os.getpid())
+        return _shared_block(size), None
+
+
+def _shared_block(size: int) -> torch.Tensor:
+    return torch.empty(size, dtype=torch.uint8).share_memory_()
+
+
+_RINGS: dict[str, _BlockRing] = {}  # in a DataLoader worker: its blocks, per dataset
 
 
 def deal_shards(shards: list[str], seed: int, epoch: int, slot: int, slots: int) -> list[str]:
@@ -160,6 +275,15 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         # they are drawn again, without decoding, so that every random stream is where it was.
         self.skip_batches = dict(skip_batches or {})
         self.epoch = 0
+        # Where DataLoader workers' batch blocks are leased (see _BlockRing).
+        self._token = uuid.uuid4().hex
+        self._leases = torch.zeros(LEASE_ROWS, REUSED_BLOCKS, dtype=torch.int64).share_memory_()
+        _LEASE_TABLES[self._token] = self._leases
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # A dataset made in one process and iterated in another releases leases there.
+        self.__dict__.update(state)
+        _LEASE_TABLES.setdefault(self._token, self._leases)
 
     def column_values(self, names: list[str]) -> list[np.ndarray]:
         """Whole columns of the split, shard after shard (no images)."""
@@ -270,7 +394,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def _collate(
         self, items: list[tuple[int, dict[str, Any], int]], worker: int, shared: bool
-    ) -> dict[str, torch.Tensor]:
+    ) -> Batch:
         small = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
         small["shard"] = torch.tensor([shard for shard, _, _ in items])
         small["worker"] = torch.tensor(worker)
@@ -278,7 +402,15 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
         shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
         shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
-        batch = _one_block(shapes) if shared else _empty(shapes)
+        _, size = _layout(shapes)
+        if shared:
+            if self._token not in _RINGS:
+                _RINGS[self._token] = _BlockRing(self._leases, self._token)
+            block, lease = _RINGS[self._token].block(size)
+        else:
+            block, lease = torch.empty(size, dtype=torch.uint8), None
+        batch = Batch(_views(block, shapes))
+        batch.lease = lease
         for name, values in small.items():
             batch[name].copy_(values)
         out = batch["cameras"].numpy()

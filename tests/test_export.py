@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import gc
 import json
 import operator
 from pathlib import Path
@@ -18,7 +19,7 @@ from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.export import ExportConfig
 from drivelog.images import decode_jpeg, jpeg_size
-from drivelog.loader import ShardDataset, deal_shards
+from drivelog.loader import REUSED_BLOCKS, ShardDataset, deal_shards
 from pipelines.balance import run_balance
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
@@ -199,6 +200,51 @@ def test_a_workers_batch_reaches_the_trainer_as_views_of_one_shared_block(shards
     again = next(iter(ShardDataset(shards, "train", batch_size=8, epoch_size=16)))
     for name, values in batch.items():
         assert torch.equal(values, again[name]), name
+
+
+@pytest.mark.parametrize("context", ["fork", "forkserver"])
+def test_a_worker_fills_a_block_again_only_once_the_trainer_has_freed_it(
+    shards: Path, context: str
+) -> None:
+    def loader(data: ShardDataset) -> torch.utils.data.DataLoader:
+        return torch.utils.data.DataLoader(
+            data, batch_size=None, num_workers=1, multiprocessing_context=context
+        )
+
+    expected = list(ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30))
+    data = ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30)
+    words = data._leases[0]  # the worker's row of lease words, one per block it keeps
+    # Every batch held: none is overwritten, and the worker's blocks all stay leased.
+    held = list(loader(data))
+    for batch, again in zip(held, expected, strict=True):
+        assert all(torch.equal(batch[name], again[name]) for name in again)
+    assert int(words.count_nonzero()) == REUSED_BLOCKS
+    del held, batch
+    gc.collect()
+    assert int(words.count_nonzero()) == 0  # freed here, so released to the worker
+    # Each batch dropped before the next: the worker sends its blocks again and again.
+    sends = set()
+    for batch, again in zip(loader(data), expected, strict=True):
+        assert all(torch.equal(batch[name], again[name]) for name in again)
+        sends |= {int(w) & 0xFFFFFFFF for w in words if w}
+        del batch
+    assert max(sends) > 2 * REUSED_BLOCKS
+
+
+def test_two_loaders_over_one_dataset_lease_blocks_apart(shards: Path) -> None:
+    expected = list(ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30))
+    data = ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30)
+    one, two = (
+        iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=1)) for _ in "ab"
+    )
+    held: list[tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]] = []
+    for again in expected:
+        held += [(next(one), again), (next(two), again)]
+        if len(held) > 4:  # each loader's batch is checked again after the other has gone on
+            for batch, same in held[:2]:
+                assert all(torch.equal(batch[name], same[name]) for name in same)
+            del held[:2]
+    assert int(data._leases.any(dim=1).sum()) == 2  # a row of lease words each
 
 
 def test_the_loader_decodes_the_same_pixels_as_opencv(shards: Path) -> None:

@@ -3,8 +3,9 @@
 A one-minute synthetic drive at 320x180 is ingested, balanced and exported; then `run_train`
 (the loader with 2 workers: weighted sampling, shuffling, JPEG decoding; the paper's SV model
 at full width, perception frozen) is timed against a loop that trains the same model on one
-ready-made batch of the same shape, in the same process. Warm-up steps are left out of both.
-Prints both rates and the ratio (the bar: the data path costs at most 10 %, ratio >= 0.9).
+ready-made batch of the same shape, in the same process. Warm-up steps are left out of both;
+the two alternate, best of 2 rounds each (the machine's load varies). Prints both rates and
+the ratio (the bar: the data path costs at most 10 %, ratio >= 0.9).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from pipelines.train import METRICS, run_train
 
 REQUIRED = 0.9
 BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5
+ROUNDS = 2
 
 
 def ready_tensor_rate(shards: Path, cfg: TrainConfig) -> float:
@@ -71,8 +73,10 @@ def main() -> int:
             val_every=10**9,
             checkpoint_every=10**9,
         )
-        loaded = data_path_rate(root / "shards", root / "run", cfg)
-        ready = ready_tensor_rate(root / "shards", cfg)
+        loaded = ready = 0.0
+        for k in range(ROUNDS):
+            loaded = max(loaded, data_path_rate(root / "shards", root / f"run{k}", cfg))
+            ready = max(ready, ready_tensor_rate(root / "shards", cfg))
         ratio = loaded / ready
         print(f"training, SV at 320x180, batch {BATCH}, perception frozen, CPU")
         print(f"  ready tensors:  {ready:8.1f} samples/s")

@@ -6,6 +6,7 @@ import functools
 import gc
 import json
 import operator
+import pickle
 from pathlib import Path
 
 import cv2
@@ -218,8 +219,11 @@ def test_a_worker_fills_a_block_again_only_once_the_trainer_has_freed_it(
     held = list(loader(data))
     for batch, again in zip(held, expected, strict=True):
         assert all(torch.equal(batch[name], again[name]) for name in again)
+    assert held[0].lease is None  # a received batch carries no lease on to another process
+    copied = pickle.loads(pickle.dumps(held[0]))
+    assert all(torch.equal(copied[name], values) for name, values in held[0].items())
     assert int(words.count_nonzero()) == REUSED_BLOCKS
-    del held, batch
+    del held, batch, copied
     gc.collect()
     assert int(words.count_nonzero()) == 0  # freed here, so released to the worker
     # Each batch dropped before the next: the worker sends its blocks again and again.

@@ -5,7 +5,9 @@ seed (the same on every process) and dealt out round-robin, so no row is reachab
 them. Inside a shard, row groups are read in a seeded random order; a row is emitted a Poisson-
 distributed number of times with mean weight * epoch_size / total_weight, which in expectation is
 weighted sampling with replacement (the paper samples frames in proportion to their weight);
-a shuffle buffer mixes rows across row groups and shards. Images are decoded in the workers.
+a shuffle buffer mixes rows across row groups and shards. Images are decoded in the workers,
+straight into shared-memory batch blocks that each worker reuses once the receiving process has
+freed them (`_BlockRing`).
 Evaluation reads the same shards in order, unweighted (`weighted=False, shuffle=False`).
 """
 

@@ -39,12 +39,12 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def _decode(row: tuple[bytes, ...]) -> int:
-    return int(torch.stack([torch.from_numpy(decode_jpeg(b)) for b in row]).shape[0])
-
-
 def _decode_and_return(row: tuple[bytes, ...]) -> torch.Tensor:
     return torch.stack([torch.from_numpy(decode_jpeg(b)) for b in row])
+
+
+def _decode(row: tuple[bytes, ...]) -> int:
+    return int(_decode_and_return(row).shape[0])
 
 
 def main() -> int:

@@ -70,14 +70,13 @@ def _layout(shapes: Shapes) -> tuple[dict[str, int], int]:
     return offsets, total
 
 
-def _views(block: torch.Tensor, shapes: Shapes) -> dict[str, torch.Tensor]:
-    """The tensors of `shapes` as views of one uint8 block laid out by `_layout`.
+def _views(block: torch.Tensor, shapes: Shapes, offsets: dict[str, int]) -> dict[str, torch.Tensor]:
+    """The tensors of `shapes` as views of one uint8 block, at the offsets of `_layout`.
 
     A DataLoader worker hands each tensor's storage to the trainer with a file-descriptor
     round trip of its own, and the trainer's process pays for each one. A batch whose tensors
     share one storage crosses in a single round trip.
     """
-    offsets, _ = _layout(shapes)
     return {
         name: block[offsets[name] : offsets[name] + math.prod(shape) * dtype.itemsize]
         .view(dtype)
@@ -93,8 +92,12 @@ class Lease:
     table: str  # the dataset's token
     row: int  # the worker process's row
     slot: int  # the block's slot in that row
-    generation: int  # the word's value while the block is out
-    owner: int  # the worker's pid
+    generation: int  # the word's value while the block is out: the worker's pid << 32 | count
+
+    @property
+    def owner(self) -> int:
+        """The pid of the worker that sent the block."""
+        return self.generation >> 32
 
 
 class Batch(dict[str, torch.Tensor]):
@@ -182,7 +185,7 @@ class _BlockRing:
                 self.count += 1
                 generation = (os.getpid() << 32) | self.count
                 words[slot] = self.sent[slot] = generation
-                return block, Lease(self.token, self.row, slot, generation, os.getpid())
+                return block, Lease(self.token, self.row, slot, generation)
         return _shared_block(size), None
 
 
@@ -404,14 +407,14 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
         shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
         shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
-        _, size = _layout(shapes)
+        offsets, size = _layout(shapes)
         if shared:
             if self._token not in _RINGS:
                 _RINGS[self._token] = _BlockRing(self._leases, self._token)
             block, lease = _RINGS[self._token].block(size)
         else:
             block, lease = torch.empty(size, dtype=torch.uint8), None
-        batch = Batch(_views(block, shapes))
+        batch = Batch(_views(block, shapes, offsets))
         batch.lease = lease
         for name, values in small.items():
             batch[name].copy_(values)

@@ -3,19 +3,40 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
-# The CPU build of torch: pinned here so that CI never pulls a multi-GB CUDA build.
+# Every package the venv holds, at an exact version with its hashes (pip-tools; docs/install.md).
+LOCK := requirements.lock
+# The installer, and the tool that writes the lock, at exact versions too.
+PIP_PIN := pip==26.3.1
+PIP_TOOLS_PIN := pip-tools==7.7.0
+# The CPU build of torch: pinned here so that CI never pulls a multi-GB CUDA build. It stays
+# out of the lock (pip finds the CPU file here by this pin; docs/install.md).
 TORCH_PIN := torch==2.13.0
 
-.PHONY: venv demo test test-all lint bench clean
+.PHONY: venv demo test test-all lint bench lock clean
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile
-	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q $(TORCH_PIN)
-	$(PY) -m pip install -q -e '.[dev,ray]'
+# A new venv each time, so that it holds the lock and nothing else.
+$(STAMP): pyproject.toml Makefile $(LOCK)
+	$(PYTHON) -m venv --clear $(VENV)
+	$(PY) -m pip install -q $(PIP_PIN)
+	$(PY) -m pip install -q --no-deps $(TORCH_PIN)
+	$(PY) -m pip install -q --no-deps --require-hashes -r $(LOCK)
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	$(PY) -m pip check
 	touch $(STAMP)
+
+# Refresh the lock: the newest versions that pyproject.toml's ranges allow, torch at its pin.
+lock:
+	$(PYTHON) -m venv --clear .venv-lock
+	.venv-lock/bin/python -m pip install -q $(PIP_PIN) $(PIP_TOOLS_PIN)
+	echo '$(TORCH_PIN)' > .venv-lock/torch-pin.txt
+	CUSTOM_COMPILE_COMMAND="make lock" .venv-lock/bin/pip-compile --quiet --upgrade \
+		--generate-hashes --strip-extras --no-emit-index-url --no-emit-find-links \
+		--extra dev --extra ray --build-deps-for editable \
+		--unsafe-package torch --constraint .venv-lock/torch-pin.txt \
+		--output-file $(LOCK) pyproject.toml
+	rm -rf .venv-lock
 
 demo: $(STAMP)
 	$(VENV)/bin/drivelog demo --out demo
@@ -36,4 +57,4 @@ bench: $(STAMP)
 	status=0; for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || status=1; done; exit $$status
 
 clean:
-	rm -rf $(VENV) demo .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .venv-lock demo .pytest_cache .mypy_cache .ruff_cache

@@ -19,9 +19,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from drivelog.config import SynthConfig
 from drivelog.images import Transcoder
 from drivelog.logs import open_log
-from drivelog.synth.log import CAMERA_TOPICS, SynthConfig
+from drivelog.synth.log import CAMERA_TOPICS
 from pipelines.ingest import IngestConfig, _worker_init, run_ingest
 from pipelines.synth import run_synth
 

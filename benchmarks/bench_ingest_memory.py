@@ -16,7 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from drivelog.synth.log import SynthConfig
+from drivelog.config import SynthConfig
 from pipelines.synth import run_synth
 
 REPO = Path(__file__).resolve().parents[1]

@@ -19,11 +19,10 @@ from pathlib import Path
 import cv2
 import torch
 
+from drivelog.config import ExportConfig, SynthConfig
 from drivelog.dataset import read_parquet
-from drivelog.export import ExportConfig
 from drivelog.images import decode_jpeg
 from drivelog.loader import ShardDataset
-from drivelog.synth.log import SynthConfig
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import ray
 
-from drivelog.synth.log import SynthConfig
+from drivelog.config import SynthConfig
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
 

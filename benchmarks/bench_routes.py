@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from drivelog.config import SynthConfig
 from drivelog.dataset import FRAMES, RECORD, open_dataset, read_parquet, write_parquet
-from drivelog.synth.log import SynthConfig
 from drivelog.synth.truth import RouteScore, score_routes
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes

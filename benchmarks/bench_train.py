@@ -17,11 +17,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from drivelog.export import ExportConfig
+from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
-from drivelog.synth.log import SynthConfig
-from drivelog.train import TrainConfig, batch_loss, make_optimizer
+from drivelog.train import batch_loss, make_optimizer
 from pipelines.balance import run_balance
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest

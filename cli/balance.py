@@ -7,7 +7,7 @@ from typing import Any
 
 from cli.argtypes import positive
 from drivelog.storage import as_path
-from pipelines.balance import REPORT, BalanceConfig, run_balance
+from pipelines.config import REPORT, BalanceConfig
 
 
 def register(commands: Any) -> None:
@@ -32,6 +32,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.balance import run_balance
+
     record = run_balance(args.dataset, BalanceConfig(args.bins, args.speed_bins))
     bins = record["steering_bins"]
     print(

@@ -12,7 +12,7 @@ from typing import Any
 from drivelog import atomic
 from drivelog.progress import Progress
 from drivelog.storage import as_path
-from pipelines.evaluate import BASELINE, rows, run_evaluate
+from pipelines.config import BASELINE
 
 
 def register(commands: Any) -> None:
@@ -41,6 +41,8 @@ def register(commands: Any) -> None:
 
 def format_table(results: dict[str, Any]) -> str:
     """Runs side by side: one line per run and subset."""
+    from pipelines.evaluate import rows
+
     names = {name: name if name != BASELINE else "constant (train mean)" for name in results}
     width = max(len(name) for name in names.values()) + 2
     head = (
@@ -63,6 +65,8 @@ def format_table(results: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.evaluate import rows, run_evaluate
+
     results = run_evaluate(args.runs, args.shards, args.split, args.workers, Progress())
     if args.csv is not None:
         flat = rows(results)

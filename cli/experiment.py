@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from pipelines.experiment import PLANS, run_experiment
+from pipelines.config import PLANS
 
 
 def register(commands: Any) -> None:
@@ -27,6 +27,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.experiment import run_experiment
+
     run_experiment(args.plan, args.out)
     print(f"report: {args.out / 'report.md'}")
     return 0

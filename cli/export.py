@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from drivelog.config import ExportConfig
 from drivelog.errors import DrivelogError
-from drivelog.export import ExportConfig
 from drivelog.progress import Progress
 from drivelog.storage import as_path
-from pipelines.export import run_export
 
 
 def register(commands: Any) -> None:
@@ -82,6 +81,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.export import run_export
+
     if args.out.exists() and not args.force:
         raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
     cfg = ExportConfig(

@@ -7,11 +7,12 @@ import datetime as dt
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from drivelog.can import load_dbc
 from drivelog.errors import DrivelogError
-from drivelog.info import LogSummary, summarize_log
+
+if TYPE_CHECKING:
+    from drivelog.info import LogSummary
 
 
 def register(commands: Any) -> None:
@@ -83,6 +84,9 @@ def format_summary(summary: LogSummary) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from drivelog.can import load_dbc
+    from drivelog.info import summarize_log
+
     summaries, failed = [], 0
     dbc = load_dbc(args.dbc) if args.dbc else None
     for path in args.logs:

@@ -12,7 +12,6 @@ from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 from drivelog.storage import as_path
 from pipelines.executor import EXECUTORS
-from pipelines.ingest import IngestConfig, run_ingest
 
 
 def register(commands: Any) -> None:
@@ -62,6 +61,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.ingest import IngestConfig, run_ingest
+
     if args.ray_address and args.executor != "ray":
         raise DrivelogError("--ray-address needs --executor ray")
     cfg = IngestConfig(

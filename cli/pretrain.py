@@ -9,7 +9,7 @@ from typing import Any
 from cli.argtypes import positive
 from drivelog.errors import DrivelogError
 from drivelog.storage import as_path
-from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.config import PretrainConfig
 
 
 def register(commands: Any) -> None:
@@ -47,6 +47,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.pretrain import run_pretrain
+
     if args.out.exists() and not args.force:
         raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
     cfg = PretrainConfig(

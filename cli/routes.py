@@ -6,9 +6,8 @@ import argparse
 from dataclasses import replace
 from typing import Any
 
-from drivelog.routes import RouteConfig
+from drivelog.config import SOURCES, RouteConfig
 from drivelog.storage import as_path
-from pipelines.routes import SOURCES, run_routes
 
 
 def register(commands: Any) -> None:
@@ -49,6 +48,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.routes import run_routes
+
     cfg = replace(RouteConfig(), lookahead_m=args.lookahead, turn_angle_deg=args.turn_angle)
     record = run_routes(args.dataset, args.source, cfg)
     turns, frames = record["turns"], record["frames"]

@@ -6,11 +6,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from drivelog.config import FORMATS, SynthConfig
 from drivelog.errors import DrivelogError
-from drivelog.logs.write import FORMATS
 from drivelog.progress import Progress
-from drivelog.synth.log import SynthConfig
-from pipelines.synth import run_synth
 
 
 def camera_size(text: str) -> tuple[int, int]:
@@ -60,6 +58,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.synth import run_synth
+
     width, height = args.camera_size
     cfg = SynthConfig(
         minutes=args.minutes,

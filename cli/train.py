@@ -9,10 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from cli.argtypes import fraction, positive
+from drivelog.config import MODELS, TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.model import MODELS, DrivingPolicy, ModelConfig
 from drivelog.storage import as_path
-from drivelog.train import TrainConfig
 
 
 def register(commands: Any) -> None:
@@ -113,6 +112,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from drivelog.model import DrivingPolicy, ModelConfig
+
     if args.dry_run:
         counts = DrivingPolicy(ModelConfig(kind=args.model, width=args.width)).parameter_counts()
         if args.json:

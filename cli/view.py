@@ -6,7 +6,6 @@ import argparse
 from typing import Any
 
 from drivelog.storage import as_path
-from pipelines.view import run_view
 
 
 def register(commands: Any) -> None:
@@ -38,6 +37,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.view import run_view
+
     path = run_view(args.target, args.save, args.serve)
     print(f"recording: {path} (open it with: rerun {path})")
     return 0

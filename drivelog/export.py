@@ -8,7 +8,6 @@ without N frames left in its episode is dropped (and counted).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -18,19 +17,6 @@ from numpy.typing import NDArray
 from drivelog.dataset import KEY
 
 SPLITS = ("train", "val", "test")
-
-
-@dataclass(frozen=True)
-class ExportConfig:
-    """What `drivelog export` makes."""
-
-    horizon_s: float = 1.0  # the motion plan's horizon (the paper: 1 s)
-    val_fraction: float = 0.1  # of the training datasets' episodes
-    shard_mb: float = 256.0  # target shard size
-    rows_per_group: int = 256  # Parquet row group: the unit a loader streams
-    seed: int = 0
-    data_fraction: float = 1.0  # keep only the earliest share of the training frames
-    flow: bool = False  # also store each row's previous front frame (for MVF's optical flow)
 
 
 def horizon_frames(frames: pd.DataFrame, horizon_s: float) -> int:

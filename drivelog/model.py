@@ -21,7 +21,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 from torch import Tensor, nn
 
-MODELS = ("sv", "mv", "mvf")
+from drivelog.config import MODELS
+
 GROUPS = ("perception", "fusion", "control")
 SIGNALS = ("speed", "steering")
 # Where the parameters of each group live, by attribute name (the keys of `parameter_counts`).

@@ -12,40 +12,21 @@ fitted over several metres of path rather than differenced fix to fix.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.config import RouteConfig
 from drivelog.errors import DrivelogError
 
 FloatArray = NDArray[np.float64]
 STRAIGHT, LEFT, RIGHT = 0, 1, 2
 COMMANDS = ("straight", "left", "right")
-Source = Literal["gnss", "odometry", "dead-reckoning"]
 EARTH_RADIUS_M = 6_378_137.0
 
 
 class RouteError(DrivelogError):
     """A trajectory cannot be built from what the dataset holds."""
-
-
-@dataclass(frozen=True)
-class RouteConfig:
-    """Thresholds of turn detection; docs/routes.md justifies the defaults."""
-
-    turn_angle_deg: float = 45.0  # a manoeuvre turning less than this is not a turn
-    curvature_per_m: float = 1 / 30  # path curvature that marks a manoeuvre (radius < 30 m)
-    lookahead_m: float = 20.0  # the command starts this far before the turn
-    smoothing_m: float = 8.0  # positions are fitted over +- this much path
-    heading_pad_m: float = 8.0  # heading change is measured this far beyond each end
-    merge_gap_m: float = 6.0  # high-curvature stretches closer than this are one manoeuvre
-    outlier_m: float = 15.0  # a fix this far from the fitted path is rejected
-    grid_m: float = 1.0  # the distance step of the heading profile
-    fusion_m: float = 30.0  # GNSS corrects dead reckoning's heading over +- this much path
-    fusion_max_disagreement_deg: float = 8.0  # beyond this spread, dead reckoning is not used
-    start_fraction: float = 0.1  # a turn starts where 10 % of its heading change is done
-    end_fraction: float = 0.8  # and ends where 80 % is (the car lags the road: docs/routes.md)
 
 
 @dataclass(frozen=True)

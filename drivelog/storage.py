@@ -10,16 +10,25 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 from pathlib import Path
-from typing import Any, TypeAlias
-
-import pandas as pd
-from upath import UPath
+from typing import TYPE_CHECKING, Any, TypeAlias, TypeGuard, cast
 
 from drivelog.errors import DrivelogError
 
+if TYPE_CHECKING:
+    import pandas as pd
+    from upath import UPath
+
 #: A dataset or shards location: a local path, or a path on an fsspec filesystem.
-StoragePath: TypeAlias = Path | UPath
+StoragePath: TypeAlias = "Path | UPath"
+
+
+def _is_url_path(location: object) -> TypeGuard[UPath]:
+    """Whether this is a UPath: one exists only once upath is imported, which as_path defers
+    (fsspec takes a fifth of a second to import, and most runs never need it)."""
+    upath = sys.modules.get("upath")
+    return upath is not None and isinstance(location, upath.UPath)
 
 
 def as_path(location: str | os.PathLike[str] | StoragePath) -> StoragePath:
@@ -28,12 +37,14 @@ def as_path(location: str | os.PathLike[str] | StoragePath) -> StoragePath:
     Raises:
         DrivelogError: the URL's protocol has no fsspec filesystem installed here.
     """
-    if isinstance(location, UPath | Path):
+    if isinstance(location, Path) or _is_url_path(location):
         return location
-    text = os.fspath(location)
+    text = os.fspath(cast("str | os.PathLike[str]", location))
     if "://" not in text:
         return Path(text)
     try:
+        from upath import UPath
+
         return UPath(text)
     except (ImportError, ValueError) as err:
         protocol = text.split("://", 1)[0]
@@ -45,7 +56,7 @@ def as_path(location: str | os.PathLike[str] | StoragePath) -> StoragePath:
 
 def in_this_process(path: StoragePath) -> bool:
     """Whether a path lives in this process's memory (memory://), out of other processes' reach."""
-    return isinstance(path, UPath) and "memory" in path.fs.protocol
+    return _is_url_path(path) and "memory" in path.fs.protocol
 
 
 def remove(path: StoragePath) -> None:
@@ -68,7 +79,7 @@ def move(source: StoragePath, target: StoragePath) -> None:
     """
     if isinstance(source, Path) and isinstance(target, Path):
         source.replace(target)
-    elif isinstance(source, UPath) and isinstance(target, UPath):
+    elif _is_url_path(source) and _is_url_path(target):
         source.fs.mv(source.path, target.path, recursive=source.is_dir())
     else:
         raise ValueError(f"cannot move {source} to {target}: another filesystem")

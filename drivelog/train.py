@@ -10,7 +10,6 @@ into the file: nothing is unpickled when it is read.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,37 +19,12 @@ from safetensors.torch import load_file, safe_open, save_file
 from torch import Tensor, nn
 
 from drivelog import atomic
+from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.loader import ShardDataset
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, motion_plan_loss
 
 CHECKPOINT_FORMAT = "drivelog-checkpoint"
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """How `drivelog train` trains; the defaults are the paper's."""
-
-    model: str = "sv"
-    steps: int = 200_000
-    batch_size: int = 256  # global: divided between distributed ranks
-    lr: float = 0.01
-    momentum: float = 0.9
-    weight_decay: float = 1e-4
-    gamma: float = 0.8  # the loss's discount per second of look-ahead (the paper gives none)
-    loss_weights: tuple[float, float] = (1.0, 1.0)  # speed, steering (standardised units)
-    e2e: bool = False  # train perception too (SVE2E, SVE2EPT, the fine-tune stage of SVE2EFT)
-    width: float = 1.0  # the model's channel multiplier (1: Table 2)
-    workers: int = 2  # DataLoader workers per process
-    seed: int = 0
-    checkpoint_every: int = 5000
-    val_every: int = 1000
-    log_every: int = 50
-    epoch_size: int | None = None  # samples per epoch (default: the training rows)
-    data_fraction: float = 1.0  # the earliest share of the training data in time (SV75...)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def trainable_groups(cfg: TrainConfig) -> tuple[str, ...]:

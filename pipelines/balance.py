@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -20,16 +20,7 @@ from drivelog.balance import (
 from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset, write_parquet
 from drivelog.records import config_hash, files_hash
 from drivelog.storage import StoragePath
-
-REPORT = "balance.png"
-
-
-@dataclass(frozen=True)
-class BalanceConfig:
-    """The bin counts; see docs/balance.md for why these defaults."""
-
-    steering_bins: int = 10
-    speed_bins: int = 5
+from pipelines.config import REPORT, BalanceConfig
 
 
 def _bins_record(bins: Bins) -> dict[str, Any]:

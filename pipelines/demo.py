@@ -13,36 +13,24 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from drivelog.can import load_dbc
-from drivelog.export import ExportConfig
+from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.info import summarize_log
 from drivelog.progress import Progress
-from drivelog.synth.log import SynthConfig
-from drivelog.train import TrainConfig
-from pipelines.balance import REPORT, run_balance
+from pipelines.balance import run_balance
+from pipelines.config import REPORT, DemoConfig, PretrainConfig
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
-from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.pretrain import run_pretrain
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import run_train
 from pipelines.view import run_view
-
-
-@dataclass(frozen=True)
-class DemoConfig:
-    minutes: float = 1.5  # each of the three training drives; the held-out drive is 1 minute
-    steps: int = 800  # training steps (batch 32)
-    pretrain_steps: int = 300
-    width: float = 0.25  # the model's channel multiplier
-    camera_width: int = 160
-    camera_height: int = 90
-
 
 TRAINING_SEEDS, HELD_OUT_SEED = (0, 2, 3), 1
 

@@ -21,22 +21,20 @@ from typing import Any
 import numpy as np
 
 from drivelog import atomic
+from drivelog.config import MODELS, ExportConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.export import ExportConfig
-from drivelog.model import GROUPS, MODELS, SIGNALS, DrivingPolicy, ModelConfig
+from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
-from drivelog.synth.log import SynthConfig
-from drivelog.train import TrainConfig
 from pipelines.balance import run_balance
-from pipelines.evaluate import BASELINE, run_evaluate
+from pipelines.config import BASELINE, PretrainConfig
+from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
-from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.pretrain import run_pretrain
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import RUN_RECORD, run_train
 
-PLANS = Path(__file__).parent / "plans"
 #: The paper's variants: the TrainConfig fields each sets, and what its perception starts from.
 VARIANTS: dict[str, dict[str, Any]] = {
     "SV": {"model": "sv"},

@@ -12,11 +12,11 @@ import numpy as np
 import pandas as pd
 
 from drivelog import __version__, atomic
+from drivelog.config import ExportConfig
 from drivelog.dataset import UnitImages, open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.export import (
     SPLITS,
-    ExportConfig,
     add_targets,
     earliest_fraction,
     feature_stats,

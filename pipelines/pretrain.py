@@ -12,7 +12,7 @@ import json
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -28,18 +28,9 @@ from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
 from drivelog.pretrain import Autoencoder, pretrain_losses
 from drivelog.storage import StoragePath
+from pipelines.config import PretrainConfig
 
 WEIGHTS_FORMAT = "drivelog-perception"
-
-
-@dataclass(frozen=True)
-class PretrainConfig:
-    steps: int = 5000
-    batch_size: int = 32
-    lr: float = 1e-3  # AdamW: reconstruction trains faster with it than with SGD
-    width: float = 1.0  # must match the policy's --width
-    workers: int = 2
-    seed: int = 0
 
 
 class CameraImages(IterableDataset[dict[str, torch.Tensor]]):

@@ -10,13 +10,12 @@ import numpy as np
 import pandas as pd
 
 from drivelog import __version__, atomic
+from drivelog.config import RouteConfig, Source
 from drivelog.dataset import KEY, ROUTES, ROUTES_RECORD, open_dataset, write_parquet
 from drivelog.records import config_hash, files_hash
 from drivelog.routes import (
     COMMANDS,
-    RouteConfig,
     RouteError,
-    Source,
     bicycle_yaw_rate,
     commands_for,
     detect_turns,
@@ -29,7 +28,6 @@ from drivelog.routes import (
 from drivelog.storage import StoragePath
 
 log = logging.getLogger(__name__)
-SOURCES: tuple[Source, ...] = ("gnss", "odometry", "dead-reckoning")
 
 
 def default_source(columns: list[str]) -> Source:

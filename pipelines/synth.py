@@ -6,8 +6,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from drivelog import __version__, atomic
+from drivelog.config import FORMATS, LogFormat
 from drivelog.errors import DrivelogError
-from drivelog.logs.write import FORMATS, SUFFIXES, LogFormat
+from drivelog.logs.write import SUFFIXES
 from drivelog.progress import Progress
 from drivelog.synth.log import (
     DBC_NAME,

@@ -12,9 +12,9 @@ import fsspec
 import numpy as np
 import pytest
 
+from drivelog.config import SynthConfig
 from drivelog.logs.write import RosLogWriter
 from drivelog.storage import StoragePath
-from drivelog.synth.log import SynthConfig
 from pipelines.synth import SynthOutputs, run_synth
 
 REPO = Path(__file__).resolve().parents[1]
@@ -148,7 +148,7 @@ def training_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Shards (with --flow) of three synth drives for train/val and a fourth for test."""
     from dataclasses import replace
 
-    from drivelog.export import ExportConfig
+    from drivelog.config import ExportConfig
     from pipelines.balance import run_balance
     from pipelines.export import run_export
     from pipelines.ingest import IngestConfig, run_ingest

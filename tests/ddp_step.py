@@ -13,9 +13,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from drivelog.config import TrainConfig
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
-from drivelog.train import TrainConfig, batch_loss, make_optimizer
+from drivelog.train import batch_loss, make_optimizer
 from pipelines.train import distributed
 
 GLOBAL_BATCH = 16

@@ -20,7 +20,8 @@ from drivelog.balance import (
     equal_product_bins,
     product_deviation,
 )
-from pipelines.balance import BalanceConfig, run_balance
+from pipelines.balance import run_balance
+from pipelines.config import BalanceConfig
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import SynthOutputs
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -130,3 +132,42 @@ def test_every_option_and_argument_is_explained() -> None:
             if isinstance(action, argparse._HelpAction):
                 continue
             assert action.help, f"drivelog {name}: {action.dest} has no help"
+
+
+HEAVY = ("torch", "cv2", "pandas")
+
+
+def _heavy_modules_after(code: str) -> list[str]:
+    """Run `code` in a fresh interpreter; return the heavy modules it left imported."""
+    check = f"{code}\nimport sys\nprint(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
+    done = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True)
+    return done.stdout.split()
+
+
+def test_importing_the_command_line_loads_no_torch_cv2_or_pandas() -> None:
+    assert _heavy_modules_after("import cli.main") == []
+
+
+def test_every_commands_help_loads_no_torch_cv2_or_pandas() -> None:
+    code = (
+        "import contextlib, io\n"
+        "import argparse\n"
+        "from cli.main import build_parser\n"
+        "parser = build_parser()\n"
+        "(commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]\n"
+        "assert len(commands.choices) == 12\n"
+        "for args in [['--help']] + [[name, '--help'] for name in commands.choices]:\n"
+        "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
+        "        parser.parse_args(args)\n"
+    )
+    assert _heavy_modules_after(code) == []
+
+
+def test_info_on_a_log_loads_no_torch_cv2_or_pandas(synth_logs: dict) -> None:
+    code = (
+        "import contextlib, io\n"
+        "from cli.main import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        f"    assert main(['info', {str(synth_logs['mcap'].log)!r}]) == 0\n"
+    )
+    assert _heavy_modules_after(code) == []

@@ -9,7 +9,8 @@ import pytest
 from cli.evaluate import format_table
 from cli.info import format_summary
 from cli.main import main
-from pipelines.demo import DemoConfig, run_demo
+from pipelines.config import DemoConfig
+from pipelines.demo import run_demo
 from tests.conftest import verify_recording
 
 

@@ -12,8 +12,8 @@ import pandas as pd
 import pytest
 
 from cli.main import main
+from drivelog.config import TrainConfig
 from drivelog.evaluate import errors, open_loop_metrics
-from drivelog.train import TrainConfig
 from pipelines.evaluate import evaluation_files
 from pipelines.train import run_train
 from tests.conftest import entities

@@ -9,7 +9,8 @@ import pytest
 
 from cli.main import main
 from drivelog.errors import DrivelogError
-from pipelines.experiment import PLANS, VARIANTS, load_plan, run_experiment, run_name
+from pipelines.config import PLANS
+from pipelines.experiment import VARIANTS, load_plan, run_experiment, run_name
 
 MICRO = """
 variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]

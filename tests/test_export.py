@@ -16,9 +16,9 @@ import pytest
 import torch
 
 from drivelog import open_dataset
+from drivelog.config import ExportConfig
 from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
-from drivelog.export import ExportConfig
 from drivelog.images import decode_jpeg, jpeg_size
 from drivelog.loader import REUSED_BLOCKS, ShardDataset, deal_shards
 from pipelines.balance import run_balance

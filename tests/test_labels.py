@@ -16,8 +16,9 @@ from drivelog.images import ImageError, decode_label, label_png
 from drivelog.profile import load_profile
 from drivelog.synth.log import LABEL_TOPICS
 from drivelog.synth.render import PALETTE
+from pipelines.config import PretrainConfig
 from pipelines.ingest import IngestConfig, run_ingest
-from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.pretrain import run_pretrain
 from pipelines.synth import SynthOutputs, run_synth
 from tests.conftest import SMALL, read_with_mcap, stamp
 

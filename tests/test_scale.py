@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from drivelog.config import SynthConfig
 from drivelog.errors import DrivelogError
-from drivelog.synth.log import SynthConfig
 from pipelines import ingest as ingest_pipeline
 from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.ingest import IngestConfig, run_ingest

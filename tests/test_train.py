@@ -26,7 +26,8 @@ from drivelog.train import (
     make_optimizer,
     model_from_checkpoint,
 )
-from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.config import PretrainConfig
+from pipelines.pretrain import run_pretrain
 from pipelines.train import METRICS, run_train
 
 REPO = Path(__file__).resolve().parents[1]

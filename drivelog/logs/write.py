@@ -8,16 +8,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO, Literal
+from typing import Any, BinaryIO
 
 import numpy as np
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from drivelog.config import LogFormat
 from drivelog.logs.base import Closeable
 
-LogFormat = Literal["mcap", "ros1", "ros2"]
-FORMATS: tuple[LogFormat, ...] = ("mcap", "ros1", "ros2")
 #: The file name ending each format gets (a ROS 2 bag is a folder).
 SUFFIXES: dict[str, str] = {"mcap": ".mcap", "ros1": ".bag", "ros2": ""}
 

@@ -22,7 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivelog.can import encode_signals, load_dbc
-from drivelog.logs.write import LogFormat, RosLogWriter
+from drivelog.config import LogFormat, SynthConfig
+from drivelog.logs.write import RosLogWriter
 from drivelog.synth.drive import CAN_HZ, STEERING_RATIO, WHEELBASE_M, DriveTrace, simulate_drive
 from drivelog.synth.render import PALETTE, RIG, CameraRenderer, Frame, render_size, to_size
 from drivelog.synth.route import STRAIGHT, RoutePath, build_route
@@ -40,24 +41,6 @@ ORIGIN_LAT_LON = (51.5200, -0.1000)
 EARTH_RADIUS_M = 6_378_137.0
 STEERING_FULL_SCALE_DEG = 450.0
 COMMAND_NAMES = ("straight", "left", "right")
-
-
-@dataclass(frozen=True)
-class SynthConfig:
-    """What `drivelog synth` makes."""
-
-    minutes: float = 2.0
-    seed: int = 0
-    camera_width: int = 320
-    camera_height: int = 180
-    jpeg_quality: int = 90
-    command_lookahead_m: float = 20.0  # a turn's command starts this far before its arc
-    frame_drop_share: float = 0.004
-    camera_jitter_ms: float = 1.5
-    side_offset_ms: float = 3.0
-    gnss_noise_m: float = 0.5  # white noise per fix
-    gnss_bias_m: float = 1.0  # slowly wandering bias (20 s correlation)
-    labels: bool = False  # also write the front camera's depth and segmentation
 
 
 def dbc_path() -> Path:

@@ -1,0 +1,44 @@
+"""The settings of the stages that pipelines/ adds, and the names the command line shows.
+
+Standard library only, like drivelog.config: `drivelog COMMAND --help` loads no heavy module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+#: The balance report's file name in a dataset.
+REPORT = "balance.png"
+#: The bundled experiment plans (`drivelog experiment`).
+PLANS = Path(__file__).parent / "plans"
+#: The name of the constant predictor beside the evaluated runs.
+BASELINE = "constant"
+
+
+@dataclass(frozen=True)
+class BalanceConfig:
+    """The bin counts; see docs/balance.md for why these defaults."""
+
+    steering_bins: int = 10
+    speed_bins: int = 5
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    steps: int = 5000
+    batch_size: int = 32
+    lr: float = 1e-3  # AdamW: reconstruction trains faster with it than with SGD
+    width: float = 1.0  # must match the policy's --width
+    workers: int = 2
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    minutes: float = 1.5  # each of the three training drives; the held-out drive is 1 minute
+    steps: int = 800  # training steps (batch 32)
+    pretrain_steps: int = 300
+    width: float = 0.25  # the model's channel multiplier
+    camera_width: int = 160
+    camera_height: int = 90

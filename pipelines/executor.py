@@ -13,11 +13,14 @@ import logging
 import multiprocessing
 import os
 import socket
+import sys
+import tempfile
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from drivelog.errors import DrivelogError
@@ -185,6 +188,78 @@ def _check_reachable(address: str) -> None:
         raise DrivelogError(f"no Ray cluster at {address}: {describe(err)}") from None
 
 
+def _token_source() -> str | None:
+    """Where Ray takes this driver's authentication token from, in Ray's own order."""
+    if os.environ.get("RAY_AUTH_TOKEN"):
+        return "RAY_AUTH_TOKEN"
+    if os.environ.get("RAY_AUTH_TOKEN_PATH"):
+        return f"RAY_AUTH_TOKEN_PATH ({os.environ['RAY_AUTH_TOKEN_PATH']})"
+    default = Path.home() / ".ray" / "auth_token"
+    return str(default) if default.is_file() else None
+
+
+def _token_refused(address: str) -> str:
+    """The one line for a cluster that wants a token this driver lacks, or does not match."""
+    source = _token_source()
+    fix = (
+        "the token is what `ray get-auth-token` prints on the cluster's head node; put it in "
+        "~/.ray/auth_token here, or point RAY_AUTH_TOKEN_PATH at a file that holds it "
+        "(docs/scale.md)"
+    )
+    if source is None:
+        return f"the Ray cluster at {address} wants an authentication token and none is set: {fix}"
+    return (
+        f"the Ray cluster at {address} refused the authentication token from {source} "
+        f"(not its token, or the cluster has token authentication off): {fix}"
+    )
+
+
+@contextmanager
+def _native_stderr_held() -> Iterator[list[bytes]]:
+    """Hold what is written to file descriptor 2 inside the block; the caller may replay it.
+
+    Ray's core prints a warning of its own straight to fd 2 before it raises an
+    authentication error, which drivelog reports as one line.
+    """
+    held: list[bytes] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield held
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            held.append(capture.read())
+
+
+def _connect(ray: Any, address: str | None) -> None:
+    """ray.init; a cluster that is not there, or that refuses this driver, is one line."""
+    where = address or "the default address"
+    auth_error = getattr(ray.exceptions, "AuthenticationError", ())  # Ray >= 2.52
+    refused, failure = False, None
+    with _native_stderr_held() as held:
+        try:
+            ray.init(
+                address=address,
+                include_dashboard=False,
+                logging_level=logging.WARNING,
+                configure_logging=False,
+            )
+        except auth_error:
+            refused = True
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            failure = describe(err)
+    if refused:
+        raise DrivelogError(_token_refused(where))
+    os.write(2, held[0])  # what Ray said, for anything but a refused token
+    if failure is not None:
+        raise DrivelogError(f"no Ray cluster at {where}: {failure}")
+
+
 @contextmanager
 def open_executor(
     cfg: ExecutorConfig,
@@ -210,17 +285,7 @@ def open_executor(
     if started:
         if cfg.ray_address:
             _check_reachable(cfg.ray_address)
-        try:
-            ray.init(
-                address=cfg.ray_address,
-                include_dashboard=False,
-                logging_level=logging.WARNING,
-                configure_logging=False,
-            )
-        except (ConnectionError, RuntimeError, ValueError) as err:
-            raise DrivelogError(
-                f"no Ray cluster at {cfg.ray_address or 'the default address'}: {describe(err)}"
-            ) from None
+        _connect(ray, cfg.ray_address)
     try:
         workers = cfg.workers or int(ray.cluster_resources().get("CPU", 1))
         yield Executor(cfg, max(workers, 1), preload or [], initializer)

@@ -36,8 +36,27 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def ray_address() -> Iterator[str]:
-    """A local Ray cluster of 2 CPUs, started with `ray start` as a user would."""
+def ray_token(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A token from `ray get-auth-token --generate`, given to this process and the processes it
+    starts by RAY_AUTH_TOKEN_PATH, as a user gives it to every node (token authentication on).
+    """
+    home = tmp_path_factory.mktemp("ray-home")  # Ray writes the token to HOME/.ray/auth_token
+    env = {**os.environ, "HOME": str(home), "RAY_AUTH_MODE": "token"}
+    subprocess.run(
+        [BIN / "ray", "get-auth-token", "--generate"], env=env, check=True, capture_output=True
+    )
+    token = home / ".ray" / "auth_token"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("RAY_AUTH_MODE", "token")
+        patch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
+        patch.delenv("RAY_AUTH_TOKEN", raising=False)
+        yield token
+
+
+@pytest.fixture(scope="module")
+def ray_address(ray_token: Path) -> Iterator[str]:
+    """A local Ray cluster of 2 CPUs that wants the token, started with `ray start` as a user
+    would."""
     port = free_port()
     start = ["start", "--head", f"--port={port}", "--num-cpus=2", "--node-ip-address=127.0.0.1"]
     subprocess.run(
@@ -250,6 +269,40 @@ def test_an_address_where_no_cluster_listens_fails_at_once(
         [*command, "--ray-address", f"127.0.0.1:{port}"], capture_output=True, text=True
     )
     assert wrong.returncode == 1 and "--ray-address needs --executor ray" in wrong.stderr
+
+
+@pytest.mark.parametrize(
+    ("token", "says"),
+    [(None, "wants an authentication token and none is set"), ("not-the-token", "refused")],
+)
+def test_a_cluster_that_refuses_the_drivers_token_fails_at_once_with_one_line(
+    drives: tuple[list[Path], Path],
+    ray_address: str,
+    tmp_path: Path,
+    token: str | None,
+    says: str,
+) -> None:
+    logs, profile = drives
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH_TOKEN")}
+    env["HOME"] = str(tmp_path / "home")  # no ~/.ray/auth_token there
+    if token is not None:
+        env["RAY_AUTH_TOKEN"] = token
+    command = [BIN / "drivelog", "ingest", logs[0], "--profile", profile, "--out", tmp_path / "d"]
+    done = subprocess.run(
+        [*command, "--executor", "ray", "--ray-address", ray_address],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert lines[0].startswith(f"drivelog ingest: error: the Ray cluster at {ray_address} {says}")
+    assert "RAY_AUTH_TOKEN_PATH" in lines[0] and "docs/scale.md" in lines[0]
+    if token is not None:
+        assert "from RAY_AUTH_TOKEN " in lines[0]
+    assert not (tmp_path / "d").exists()
 
 
 def _exit_at_start() -> None:

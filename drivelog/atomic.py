@@ -6,12 +6,15 @@ an fsspec filesystem the rename is a move (drivelog.storage.move).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
+from drivelog.errors import DrivelogError
 from drivelog.storage import StoragePath, move, remove
 
 P = TypeVar("P", bound=StoragePath)
@@ -54,3 +57,32 @@ def write_text(path: StoragePath, text: str) -> None:
 def write_json(path: StoragePath, data: Any) -> None:
     """Write JSON atomically, indented, keys in the order given."""
     write_text(path, json.dumps(data, indent=2) + "\n")
+
+
+@contextmanager
+def sole_writer(folder: StoragePath, stage: str) -> Iterator[None]:
+    """Hold an exclusive lock on an output folder for the block; a second writer is refused.
+
+    The lock is flock(2) on the folder itself, so no file is added to it, and it goes when the
+    process ends, however it ends. A folder at an fsspec URL cannot be locked: writers there
+    must not overlap (docs/scale.md).
+
+    Raises:
+        DrivelogError: another process holds the folder.
+    """
+    if not isinstance(folder, Path):
+        yield
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DrivelogError(
+                f"{folder}: another drivelog process is writing to it; wait until it ends, "
+                f"or give {stage} another output"
+            ) from None
+        yield
+    finally:
+        os.close(fd)

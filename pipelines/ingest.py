@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import hashlib
+import re
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -44,6 +45,8 @@ from drivelog.sync import split_episodes
 from pipelines.executor import Executor, ExecutorConfig, Failure, open_executor
 
 LOG_RECORD = "record.json"
+#: The names drivelog.atomic writes under before a rename: `.TARGET.partial-PID`, `.TARGET.old-PID`.
+TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?:partial|old)-\d+$")
 
 
 @dataclass(frozen=True)
@@ -135,12 +138,36 @@ def _worker_init() -> None:
     cv2.setNumThreads(1)  # one process per core already
 
 
-def _clean_partial_files(out: StoragePath) -> None:
-    """Remove what a killed run left: hidden temporary files and folders."""
-    found: list[StoragePath] = list(out.rglob(".*"))
+def _owned_logs(out: StoragePath) -> set[str]:
+    """The folders under DATASET/logs that this stage wrote, by its records: those the dataset
+    record lists, and those that hold a log record of this stage. Nothing else is touched."""
+    previous = read_json(out / RECORD) or {}
+    owned = {*previous.get("logs", {}), *previous.get("failed", {})}
+    if (out / LOGS).is_dir():
+        for folder in (out / LOGS).iterdir():
+            record = read_json(folder / LOG_RECORD)
+            if isinstance(record, dict) and {"fingerprint", "stage_sha256"} <= record.keys():
+                owned.add(folder.name)
+    return owned
+
+
+def _clean_partial_files(out: StoragePath, keys: set[str]) -> None:
+    """Remove what a killed run left: the atomic writer's temporary files and folders beside
+    the dataset's own files and in the log folders `keys`, and nowhere else."""
+    beside: list[tuple[StoragePath, set[str]]] = [(out, {FRAMES, RECORD}), (out / LOGS, keys)]
+    found: list[StoragePath] = []
+    for folder, targets in beside:
+        if folder.is_dir():
+            found += [
+                p
+                for p in folder.iterdir()
+                if (m := TEMPORARY.match(p.name)) and m["target"] in targets
+            ]
+    for key in keys:
+        if (out / LOGS / key).is_dir():
+            found += [p for p in (out / LOGS / key).rglob(".*") if TEMPORARY.match(p.name)]
     for path in sorted(found, key=lambda p: tuple(p.parts), reverse=True):
-        if ".partial-" in path.name or ".old-" in path.name:
-            atomic.remove(path)
+        atomic.remove(path)
 
 
 @dataclass
@@ -267,7 +294,10 @@ def run_ingest(
         if cfg.executor != "local":
             raise DrivelogError(f"{out}: a memory:// dataset cannot be written by Ray workers")
         cfg = dataclasses.replace(cfg, workers=1)
-    with open_executor(cfg.executor_config(), ["pipelines.ingest"], _worker_init) as executor:
+    with (
+        open_executor(cfg.executor_config(), ["pipelines.ingest"], _worker_init) as executor,
+        atomic.sole_writer(out, "ingest"),
+    ):
         return _ingest(logs, profile_path, out, cfg, executor, progress)
 
 
@@ -287,7 +317,8 @@ def _ingest(
     profile_sha = files_hash([profile.path, *dbc_files])
     stage_sha = config_hash({"stage": stage_config, "files": profile_sha, "format": FORMAT_VERSION})
     out.mkdir(parents=True, exist_ok=True)
-    _clean_partial_files(out)
+    owned = _owned_logs(out) | {log_key(p) for p in logs}
+    _clean_partial_files(out, owned)
     plans: list[_LogPlan] = []
     records: dict[str, dict[str, Any]] = {}  # per log key: its record, old or new
     for path in logs:
@@ -338,7 +369,7 @@ def _ingest(
             atomic.write_json(out / LOGS / plan.key / LOG_RECORD, record)
             records[plan.key] = record
             shown.update(plan, final=True)
-    _clean_partial_files(out)  # what workers that were killed (and retried) left
+    _clean_partial_files(out, owned)  # what workers that were killed (and retried) left
     failed = {p.key: str(p.error) for p in plans if p.error is not None}
     for key in failed:
         atomic.remove(out / LOGS / key)
@@ -346,7 +377,7 @@ def _ingest(
         raise DrivelogError(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )
-    return _write_dataset(out, logs, profile, stage_config, records, failed)
+    return _write_dataset(out, logs, profile, stage_config, records, failed, owned)
 
 
 def _write_dataset(
@@ -356,8 +387,10 @@ def _write_dataset(
     stage_config: dict[str, Any],
     records: dict[str, dict[str, Any]],
     failed: dict[str, str],
+    owned: set[str],
 ) -> dict[str, Any]:
-    """Join the logs' frame tables (in the order given) and write the dataset record."""
+    """Join the logs' frame tables (in the order given) and write the dataset record; remove
+    the log folders of earlier runs (`owned`) whose logs this run was not given."""
     keys = [log_key(p) for p in logs if log_key(p) in records]
     tables, offset = [], 0
     for key in keys:
@@ -375,9 +408,8 @@ def _write_dataset(
         + ["log", "unit", "image_row"]
     ]
     write_parquet(out / FRAMES, frames)
-    for stale in (out / LOGS).iterdir():
-        if stale.name not in keys:
-            atomic.remove(stale)
+    for stale in owned - set(keys):
+        atomic.remove(out / LOGS / stale)
     dropped: Counter[str] = Counter()
     for key in keys:
         dropped.update(records[key]["dropped"])

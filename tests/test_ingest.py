@@ -14,11 +14,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from drivelog import atomic
 from drivelog.dataset import open_dataset
 from drivelog.errors import DrivelogError, ProfileError
 from drivelog.logs.write import RosLogWriter
 from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC
-from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.ingest import IngestConfig, log_key, run_ingest
 from pipelines.synth import SynthOutputs
 from tests.conftest import RAV4, REPO, read_with_mcap, stamp
 
@@ -370,3 +371,44 @@ def test_copy_of_a_log_under_another_name_is_its_own_log(
     assert record["counts"]["logs"] == 2
     frames = open_dataset(tmp_path / "ds").frames()
     assert frames["episode"].nunique() == 2 * record["logs"][next(iter(record["logs"]))]["episodes"]
+
+
+def test_ingest_into_a_folder_that_holds_the_users_logs_keeps_every_file_of_theirs(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    """`--out .` beside the user's own logs/ folder: the dataset's logs/ is the same folder."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for name in ("drive1.mcap", "drive2.mcap"):
+        shutil.copyfile(synth_logs["mcap"].log, logs / name)
+    (logs / "README.txt").write_text("my drives")
+    (logs / ".notes.partial-1").write_text("a name like a temporary file's, but mine")
+    (logs / "old-run").mkdir()
+    (logs / "old-run" / "record.json").write_text('{"mine": true}')
+    theirs = {p: p.read_bytes() for p in logs.rglob("*") if p.is_file()}
+
+    profile = synth_logs["mcap"].profile
+    run_ingest([logs / "drive1.mcap"], profile, tmp_path, ONE)
+    run_ingest([logs / "drive2.mcap"], profile, tmp_path, ONE)  # the dataset is now drive2 only
+
+    assert {p: p.read_bytes() for p in theirs} == theirs
+    assert len(open_dataset(tmp_path).frames()["log"].unique()) == 1
+    ours = {p.name for p in logs.iterdir()} - {p.name for p in theirs} - {"old-run"}
+    assert ours == {log_key(logs / "drive2.mcap")}  # drive1's folder went, as the record said
+
+
+def test_a_second_ingest_into_the_same_dataset_at_once_is_refused_with_one_line(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    out = tmp_path / "ds"
+    command = [sys.executable, "-m", "cli.main", "ingest", str(synth_logs["mcap"].log)]
+    command += ["--profile", str(synth_logs["mcap"].profile), "--out", str(out)]
+    with atomic.sole_writer(out, "ingest"):  # as a first ingest holds it while it runs
+        second = subprocess.run(command, capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert second.returncode == 1
+    assert second.stderr.splitlines() == [
+        f"drivelog ingest: error: {out}: another drivelog process is writing to it; wait until "
+        "it ends, or give ingest another output"
+    ]
+    assert list(out.iterdir()) == []  # it wrote nothing
+    assert subprocess.run(command, capture_output=True, timeout=300, cwd=REPO).returncode == 0

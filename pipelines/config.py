@@ -14,6 +14,9 @@ REPORT = "balance.png"
 PLANS = Path(__file__).parent / "plans"
 #: The name of the constant predictor beside the evaluated runs.
 BASELINE = "constant"
+#: What later stages add to a folder: evaluations of a run, and a Rerun recording.
+EVAL = "eval"
+RECORDING = "view.rrd"
 
 
 @dataclass(frozen=True)

@@ -25,10 +25,8 @@ from drivelog.progress import Progress
 from drivelog.records import files_hash
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
-from pipelines.config import BASELINE
+from pipelines.config import BASELINE, EVAL
 from pipelines.train import final_model, read_manifest
-
-EVAL = "eval"
 
 
 def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:

@@ -39,6 +39,7 @@ from drivelog.train import (
     target_stats,
     trainable_groups,
 )
+from pipelines.config import EVAL, RECORDING
 
 log = logging.getLogger("drivelog.train")
 
@@ -63,6 +64,27 @@ def final_model(run: Path) -> Path:
     if not path.is_file():
         raise DrivelogError(f"{run}: no {FINAL}; is it a finished drivelog train run?")
     return path
+
+
+def _remove_run(out: Path) -> None:
+    """What --force replaces: the files of the drivelog run in `out` (its run.json says it is
+    one), and what evaluate and view added to it; anything else of the user's stays there.
+
+    Raises:
+        DrivelogError: `out` holds something that is not a drivelog run.
+    """
+    if not out.exists():
+        return
+    record = read_json(out / RUN_RECORD)
+    if not (isinstance(record, dict) and record.get("format") == RUN_FORMAT):
+        if out.is_dir() and not any(out.iterdir()):
+            return
+        raise DrivelogError(
+            f"{out}: not a drivelog run (no {RUN_RECORD} of one); --force replaces only a run, "
+            "so give another --out"
+        )
+    for name in (CHECKPOINTS, METRICS, FINAL, EVAL, RECORDING, RUN_RECORD):  # the record last
+        atomic.remove(out / name)
 
 
 def distributed() -> tuple[int, int, torch.device]:
@@ -190,7 +212,7 @@ def run_train(
     if record_path.exists() and not (resume or force):
         raise DrivelogError(f"{out}: a run is there; pass --resume to continue or --force")
     if force and not resume and rank == 0:
-        atomic.remove(out)
+        _remove_run(out)
 
     torch.manual_seed(cfg.seed)
     train_rows = ShardDataset(shards, "train", cameras=[], data_fraction=cfg.data_fraction)

@@ -35,6 +35,7 @@ from drivelog.model import SIGNALS
 from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
 from drivelog.storage import StoragePath, as_path
+from pipelines.config import RECORDING
 from pipelines.evaluate import evaluation_files
 from pipelines.train import RUN_RECORD, read_manifest
 
@@ -45,7 +46,7 @@ GNSS_TYPES = ("sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix")
 
 def default_output(target: StoragePath) -> StoragePath:
     """A folder's recording goes inside it (view.rrd); a file's beside it (NAME.rrd)."""
-    return target / "view.rrd" if target.is_dir() else target.with_suffix(".rrd")
+    return target / RECORDING if target.is_dir() else target.with_suffix(".rrd")
 
 
 def _blueprint(cameras: list[str], series: list[str], has_map: bool, run: bool) -> Any:

@@ -190,6 +190,26 @@ def test_the_cli_refuses_what_it_cannot_do(
     assert "no manifest.json" in capsys.readouterr().err
 
 
+def test_force_replaces_a_run_and_keeps_the_users_files_and_any_other_folder(
+    training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["train", str(training_shards), "--width", "0.125", "--batch-size", "4", "--steps"]
+    run = tmp_path / "run"
+    assert main([*base, "3", "--out", str(run)]) == 0
+    (run / "notes.md").write_text("what I tried")
+    assert main([*base, "2", "--out", str(run), "--force"]) == 0
+    assert (run / "notes.md").read_text() == "what I tried"
+    assert json.loads((run / "run.json").read_text())["steps_done"] == 2
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step-00000002.safetensors"]
+
+    thesis = tmp_path / "thesis"
+    thesis.mkdir()
+    (thesis / "chapter1.tex").write_text("\\chapter{Driving}")
+    assert main([*base, "2", "--out", str(thesis), "--force"]) == 1
+    assert "not a drivelog run" in capsys.readouterr().err
+    assert [p.name for p in thesis.iterdir()] == ["chapter1.tex"]
+
+
 def test_mvf_needs_shards_with_previous_frames(tmp_path: Path, training_shards: Path) -> None:
     manifest = json.loads((training_shards / "manifest.json").read_text())
     manifest["columns"].remove("front_previous")

@@ -9,12 +9,16 @@ Only the driver (the caller) writes records; tasks write nothing but their own f
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
+import select
 import socket
 import sys
 import tempfile
+import threading
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -97,7 +101,7 @@ class Executor:
                 min(self.workers, len(left)),
                 context,
                 initializer=_start_worker,
-                initargs=(started, self.initializer),
+                initargs=(started, os.getpid(), self.initializer),
             ) as pool:
                 futures: dict[Future[Any], int] = {
                     pool.submit(_tracked, fn, i, tasks[i]): i for i in sorted(left)
@@ -152,9 +156,38 @@ class Executor:
 _STARTED: Any = None  # in a local worker: the pool's shared flags, one per task
 
 
-def _start_worker(started: Any, initializer: Callable[[], None] | None) -> None:
+def _exit_with(driver: int) -> None:
+    """Make this worker exit the moment the driver process ends, however it ends.
+
+    Nothing else would stop it: the pool's queues stay open in the worker itself, and the
+    forkserver lives as long as any worker does. Without this, the workers of a killed
+    driver go on writing their units' files into the output.
+    """
+
+    def watch() -> None:
+        if hasattr(os, "pidfd_open"):  # Linux: wait on the driver itself, no polling
+            with contextlib.suppress(OSError):  # an OSError: it had already ended
+                select.select([os.pidfd_open(driver)], [], [])
+        else:
+            while _running(driver):
+                time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="drivelog-driver-watch", daemon=True).start()
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _start_worker(started: Any, driver: int, initializer: Callable[[], None] | None) -> None:
     global _STARTED
     _STARTED = started
+    _exit_with(driver)
     if initializer is not None:
         initializer()
 

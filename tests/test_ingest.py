@@ -412,3 +412,55 @@ def test_a_second_ingest_into_the_same_dataset_at_once_is_refused_with_one_line(
     ]
     assert list(out.iterdir()) == []  # it wrote nothing
     assert subprocess.run(command, capture_output=True, timeout=300, cwd=REPO).returncode == 0
+
+
+def _descendants(pid: int) -> set[int]:
+    """The processes below `pid`, from /proc (children, their children, ...)."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="workers die with the driver on Linux")
+def test_workers_die_with_a_killed_driver_and_write_nothing_more(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    out = tmp_path / "ds"
+    log, profile = synth_logs["mcap"].log, synth_logs["mcap"].profile
+    script = (
+        "from pathlib import Path; from pipelines.ingest import IngestConfig, run_ingest; "
+        f"run_ingest([Path({str(log)!r})], Path({str(profile)!r}), Path({str(out)!r}), "
+        "IngestConfig(workers=2, unit_s=1.0))"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list(out.rglob("images/*.parquet")):
+        time.sleep(0.005)
+    workers = _descendants(proc.pid)
+    assert len(workers) >= 3  # the forkserver and two workers
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and any(_alive(p) for p in workers):
+        time.sleep(0.05)
+    assert not [p for p in workers if _alive(p)]
+    written = sorted(out.rglob("*"))
+    time.sleep(1)
+    assert sorted(out.rglob("*")) == written

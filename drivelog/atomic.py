@@ -25,12 +25,20 @@ def _temporary(path: P) -> P:
 
 
 @contextmanager
-def atomic_path(path: P) -> Iterator[P]:
-    """Yield a temporary path to write a file or folder at; rename it to `path` on success."""
+def atomic_path(path: P, *, same_name: bool = False) -> Iterator[P]:
+    """Yield a temporary path to write a file or folder at; rename it to `path` on success.
+
+    With `same_name`, the temporary path bears the target's own name, inside a hidden
+    temporary folder: for writers that name what is inside their output after it (rosbag2
+    names its storage file after the bag's folder).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temporary(path)
-    remove(tmp)
+    staging = _temporary(path)
+    remove(staging)
+    tmp = cast(P, staging / path.name) if same_name else staging
     try:
+        if same_name:
+            staging.mkdir()
         yield tmp
         if path.is_dir() and not path.is_symlink():
             # A folder cannot be renamed over another: move the old one aside first.
@@ -41,7 +49,7 @@ def atomic_path(path: P) -> Iterator[P]:
         else:
             move(tmp, path)
     finally:
-        remove(tmp)
+        remove(staging)
 
 
 def write_bytes(path: StoragePath, data: bytes) -> None:

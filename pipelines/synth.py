@@ -74,7 +74,7 @@ def run_synth(
     drive = SyntheticDrive(cfg)
     if progress is not None:
         progress.start(out.name, drive.front_frame_count)
-    with atomic.atomic_path(out) as tmp:
+    with atomic.atomic_path(out, same_name=log_format == "ros2") as tmp:
         messages = write_log(drive, tmp, log_format, progress.update if progress else None)
     if progress is not None:
         progress.finish()

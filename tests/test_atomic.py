@@ -36,3 +36,15 @@ def test_a_folder_replaces_a_folder(tmp_path: Path) -> None:
         (tmp / "new.db3").write_text("new")
     assert [p.name for p in target.iterdir()] == ["new.db3"]
     assert [p.name for p in tmp_path.iterdir()] == ["bag"]
+
+
+def test_same_name_writes_under_the_targets_own_name_and_leaves_nothing_else(
+    tmp_path: Path,
+) -> None:
+    target = tmp_path / "bag"
+    with atomic.atomic_path(target, same_name=True) as tmp:
+        assert tmp.name == "bag" and tmp.parent.name.startswith(".bag.partial-")
+        tmp.mkdir()
+        (tmp / "bag.db3").write_text("rows")
+    assert [p.name for p in tmp_path.iterdir()] == ["bag"]
+    assert (target / "bag.db3").read_text() == "rows"

@@ -94,6 +94,10 @@ def test_the_ros2_bag_is_seeded_to_the_byte_too(tmp_path: Path) -> None:
     one = run_synth(tmp_path / "one" / "bag", "ros2", cfg)
     two = run_synth(tmp_path / "two" / "bag", "ros2", cfg)
     files = sorted(p.name for p in one.log.iterdir())
+    # Named after the bag, not after the temporary name it was written under (which holds the
+    # process id, so two runs in two processes would differ).
+    assert files == ["bag.db3", "metadata.yaml"]
+    assert ".partial-" not in (one.log / "metadata.yaml").read_text()
     assert files == sorted(p.name for p in two.log.iterdir())
     for name in files:
         assert (one.log / name).read_bytes() == (two.log / name).read_bytes(), name

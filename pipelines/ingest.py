@@ -322,9 +322,10 @@ def _ingest(
     plans: list[_LogPlan] = []
     records: dict[str, dict[str, Any]] = {}  # per log key: its record, old or new
     for path in logs:
-        key = log_key(path)
         if not path.exists():
             raise DrivelogError(f"{path}: no such file or folder")
+    for path in logs:
+        key = log_key(path)
         print_ = fingerprint(path)
         old = read_json(out / LOGS / key / LOG_RECORD)
         if (
@@ -335,8 +336,14 @@ def _ingest(
         ):
             records[key] = old
             continue
+        try:
+            units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9), executor.workers)
+        except DrivelogError as err:
+            if len(logs) == 1:
+                raise  # nothing else to ingest; the dataset is left as it was
+            plans.append(_LogPlan(path, key, print_, [], ranged=True, error=str(err)))
+            continue  # the others go on; its old folder goes with the failed ones below
         atomic.remove(out / LOGS / key)
-        units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9), executor.workers)
         plan = _LogPlan(path, key, print_, units, ranged=indexed)
         plan.tasks_left = len(units) if indexed else 1
         plans.append(plan)
@@ -374,6 +381,8 @@ def _ingest(
     for key in failed:
         atomic.remove(out / LOGS / key)
     if not records:
+        for name in (RECORD, FRAMES):  # the logs they describe are gone: no dataset is left
+            atomic.remove(out / name)
         raise DrivelogError(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )

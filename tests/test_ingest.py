@@ -464,3 +464,22 @@ def test_workers_die_with_a_killed_driver_and_write_nothing_more(
     written = sorted(out.rglob("*"))
     time.sleep(1)
     assert sorted(out.rglob("*")) == written
+
+
+def test_a_log_that_breaks_on_a_rerun_fails_alone_and_the_dataset_stays_whole(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    good, bad = tmp_path / "a.mcap", tmp_path / "b.bag"
+    shutil.copyfile(synth_logs["mcap"].log, good)
+    shutil.copyfile(synth_logs["ros1"].log, bad)
+    out, profile = tmp_path / "ds", synth_logs["mcap"].profile
+    assert not run_ingest([good, bad], profile, out, ONE)["failed"]
+    bad.write_bytes(bad.read_bytes()[:100])  # the bag is replaced by a truncated copy
+
+    record = run_ingest([good, bad], profile, out, ONE)
+    assert list(record["failed"]) == [log_key(bad)] and record["counts"]["logs"] == 1
+    dataset = open_dataset(out)
+    frames = dataset.frames()
+    assert set(frames["log"]) == {log_key(good)}
+    for row in frames.iloc[[0, len(frames) // 2, -1]].itertuples():
+        assert dataset.image("front", row.episode, row.frame).shape[2] == 3

@@ -203,20 +203,28 @@ def test_a_changed_profile_redoes_the_log(
     assert open_dataset(out).image("front", 0, 3).shape == (18, 32, 3)
 
 
+def _ingest_until_images(
+    drive: SynthOutputs, out: Path, workers: int, unit_s: float, images: int
+) -> subprocess.Popen[bytes]:
+    """Start an ingest of `drive` in another process; return once it wrote `images` files."""
+    script = (
+        "from pathlib import Path; from pipelines.ingest import IngestConfig, run_ingest; "
+        f"run_ingest([Path({str(drive.log)!r})], Path({str(drive.profile)!r}), "
+        f"Path({str(out)!r}), IngestConfig(workers={workers}, unit_s={unit_s}))"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(list(out.rglob("images/*.parquet"))) < images:
+        time.sleep(0.005)
+    return proc
+
+
 def test_a_run_killed_halfway_finishes_with_no_duplicate(
     synth_logs: dict[str, SynthOutputs], ingested: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "ds"
     log, profile = synth_logs["mcap"].log, synth_logs["mcap"].profile
-    script = (
-        "from pathlib import Path; from pipelines.ingest import IngestConfig, run_ingest; "
-        f"run_ingest([Path({str(log)!r})], Path({str(profile)!r}), Path({str(out)!r}), "
-        "IngestConfig(workers=1, unit_s=2.0))"
-    )
-    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and len(list(out.rglob("images/*.parquet"))) < 2:
-        time.sleep(0.005)
+    proc = _ingest_until_images(synth_logs["mcap"], out, workers=1, unit_s=2.0, images=2)
     proc.kill()
     proc.wait()
     assert not (out / "dataset.json").exists()
@@ -443,16 +451,7 @@ def test_workers_die_with_a_killed_driver_and_write_nothing_more(
     synth_logs: dict[str, SynthOutputs], tmp_path: Path
 ) -> None:
     out = tmp_path / "ds"
-    log, profile = synth_logs["mcap"].log, synth_logs["mcap"].profile
-    script = (
-        "from pathlib import Path; from pipelines.ingest import IngestConfig, run_ingest; "
-        f"run_ingest([Path({str(log)!r})], Path({str(profile)!r}), Path({str(out)!r}), "
-        "IngestConfig(workers=2, unit_s=1.0))"
-    )
-    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not list(out.rglob("images/*.parquet")):
-        time.sleep(0.005)
+    proc = _ingest_until_images(synth_logs["mcap"], out, workers=2, unit_s=1.0, images=1)
     workers = _descendants(proc.pid)
     assert len(workers) >= 3  # the forkserver and two workers
     proc.kill()

@@ -381,8 +381,10 @@ def _ingest(
     for key in failed:
         atomic.remove(out / LOGS / key)
     if not records:
-        for name in (RECORD, FRAMES):  # the logs they describe are gone: no dataset is left
-            atomic.remove(out / name)
+        previous = read_json(out / RECORD)
+        if isinstance(previous, dict) and previous.get("format") == FORMAT:
+            for name in (RECORD, FRAMES):  # the logs they describe are gone: no dataset is left
+                atomic.remove(out / name)
         raise DrivelogError(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )

@@ -482,3 +482,15 @@ def test_a_log_that_breaks_on_a_rerun_fails_alone_and_the_dataset_stays_whole(
     assert set(frames["log"]) == {log_key(good)}
     for row in frames.iloc[[0, len(frames) // 2, -1]].itertuples():
         assert dataset.image("front", row.episode, row.frame).shape[2] == 3
+
+
+def test_a_run_where_every_log_fails_removes_only_a_dataset_record_of_drivelogs(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    bad = [tmp_path / "a.bag", tmp_path / "b.bag"]
+    for path in bad:
+        path.write_bytes(synth_logs["ros1"].log.read_bytes()[:100])
+    (tmp_path / "dataset.json").write_text('{"mine": true}')  # a user's file of that name
+    with pytest.raises(DrivelogError, match="no log could be ingested"):
+        run_ingest(bad, synth_logs["mcap"].profile, tmp_path, ONE)
+    assert (tmp_path / "dataset.json").read_text() == '{"mine": true}'

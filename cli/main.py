@@ -55,16 +55,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _show_warnings() -> None:
-    """Print the library's warnings (salvaged logs, dropped data) as `warning: ...` lines."""
-    logger = logging.getLogger("drivelog")
-    for handler in [h for h in logger.handlers if getattr(h, "drivelog_cli", False)]:
-        logger.removeHandler(handler)
+    """Print the warnings of the library and the stages (salvaged logs, dropped data) as
+    `warning: ...` lines."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("warning: %(message)s"))
     handler.drivelog_cli = True  # type: ignore[attr-defined]
-    logger.addHandler(handler)
-    logger.setLevel(logging.WARNING)
-    logger.propagate = False
+    for name in ("drivelog", "pipelines"):
+        logger = logging.getLogger(name)
+        for old in [h for h in logger.handlers if getattr(h, "drivelog_cli", False)]:
+            logger.removeHandler(old)
+        logger.addHandler(handler)
+        logger.setLevel(logging.WARNING)
+        logger.propagate = False
+
+
+def _one_line(err: Exception) -> str:
+    """An error in one line. An OSError (a read-only or full disk, a file where a folder must
+    be) names the path and the reason, as the system gives them."""
+    if isinstance(err, OSError) and err.strerror:
+        paths = [str(p) for p in (err.filename, err.filename2) if p is not None]
+        return ": ".join([*paths, err.strerror])
+    return " ".join(str(err).split()) if isinstance(err, OSError) else str(err)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -73,10 +84,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     _show_warnings()
     try:
         code: int = args.run(args)
-    except DrivelogError as err:
+    except (DrivelogError, OSError) as err:
         if args.debug:
             raise
-        print(f"drivelog {args.command}: error: {err}", file=sys.stderr)
+        print(f"drivelog {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"drivelog {args.command}: interrupted", file=sys.stderr)

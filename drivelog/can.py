@@ -131,16 +131,11 @@ def decode_signals(
     Raises:
         CanError: the message or a signal is not in the DBC (the error lists what is).
     """
-    message = find_message(db, message_name)
+    message, signals = find_signals(db, message_name, signal_names)
     selected = frames.select(message.frame_id)
     by_name = {s.name: s for s in message.signals}
     values: dict[str, NDArray[np.float64]] = {}
-    for name in signal_names:
-        signal = by_name.get(name)
-        if signal is None:
-            raise CanError(
-                f"DBC message {message_name} has no signal {name}; it has {', '.join(by_name)}"
-            )
+    for name, signal in zip(signal_names, signals, strict=True):
         physical = extract_raw(selected.data, signal).astype(np.float64) * float(
             signal.scale
         ) + float(signal.offset)
@@ -162,6 +157,18 @@ def find_message(db: Any, name: str) -> Any:
         raise CanError(
             f"the DBC has no message {name}; similar: {', '.join(near)} ({len(names)} in all)"
         ) from None
+
+
+def find_signals(db: Any, message_name: str, signal_names: Sequence[str]) -> tuple[Any, list[Any]]:
+    """A DBC message and the signals named, or a CanError that lists what the DBC has."""
+    message = find_message(db, message_name)
+    by_name = {s.name: s for s in message.signals}
+    for name in signal_names:
+        if name not in by_name:
+            raise CanError(
+                f"DBC message {message_name} has no signal {name}; it has {', '.join(by_name)}"
+            )
+    return message, [by_name[name] for name in signal_names]
 
 
 def encode_signals(

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from drivelog.logs import LogReader, log_size_bytes, open_log
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,8 @@ def summarize_log(path: str | Path, dbc: Any = None) -> LogSummary:
         can_topics = [t for t, info in declared.items() if is_can_type(info.msgtype)]
         per_id = _can_ids(log, can_topics, dbc) if can_topics else {}
         damage = log.damage
+    if damage:
+        logger.warning("%s", damage)
     stats = [
         _stats(topic, declared[topic].msgtype if topic in declared else "", running[topic])
         for topic in sorted(running)

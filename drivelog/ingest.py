@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from drivelog.can import CanFrames, decode_signals, find_message
-from drivelog.errors import DrivelogError
+from drivelog.can import CanFrames, decode_signals, find_message, find_signals
+from drivelog.errors import CanError, DrivelogError, ProfileError
 from drivelog.images import ImageError, Transcoder, label_png
 from drivelog.logs import LogMessage, get_field
 from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile
@@ -106,6 +106,20 @@ def _position(kind: str, message: Any) -> tuple[float, float]:
     return float(pose.position.x), float(pose.position.y)
 
 
+def check_can_names(profile: VehicleProfile, dbc: Any) -> None:
+    """Fail before any log is read if a CAN signal of the profile names what the DBC lacks.
+
+    Raises:
+        ProfileError: naming the profile, the key and what the DBC has.
+    """
+    for name, sig in profile.signals.items():
+        if sig.from_can:
+            try:
+                find_signals(dbc, str(sig.can_message), sig.can_signals)
+            except CanError as err:
+                raise ProfileError(f"{profile.path}: [signals.{name}] {err}") from None
+
+
 class UnitAssembler:
     """Collects a log's messages for a sequence of units and finishes each unit in turn."""
 
@@ -186,10 +200,25 @@ class UnitAssembler:
             if can_id in self.can_ids:
                 self._can.append((t, can_id, bytes(message.message.data)))
         for name in self.topic_signals.get(topic, ()):
-            sig = self.profile.signals[name]
-            self._signals[name].append((t, float(get_field(message.message, str(sig.field)))))
+            self._signals[name].append((t, self._signal_value(name, message)))
         if self.profile.position is not None and topic == self.profile.position.topic:
             self._position.append((t, *_position(str(self.position_kind), message.message)))
+
+    def _signal_value(self, name: str, message: LogMessage) -> float:
+        field_path = str(self.profile.signals[name].field)
+        try:
+            value = get_field(message.message, field_path)
+        except (AttributeError, KeyError, TypeError):
+            found = f"has no field '{field_path}'"
+        else:
+            try:
+                return float(value)
+            except (TypeError, ValueError):
+                found = f"holds a {type(value).__name__} at '{field_path}', not a number"
+        raise ProfileError(
+            f"{self.profile.path}: signals.{name}.field: the {message.msgtype} messages of "
+            f"{message.topic} {found}"
+        )
 
     def run(self, messages: Iterable[LogMessage]) -> Iterator[UnitResult]:
         """Feed messages in log-time order; yield each unit's result as soon as it is complete."""

@@ -8,12 +8,13 @@ table, and list what the table accepts.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,23 +28,44 @@ REQUIRED_SIGNALS = ("speed", "steering")
 CAMERA_ROLES = ("front", "left", "right")
 
 
+class _Range(NamedTuple):
+    """The values a number key accepts, and how an error says so."""
+
+    words: str
+    holds: Callable[[float], bool]
+
+
+POSITIVE = _Range("above 0", lambda v: v > 0)
+NOT_NEGATIVE = _Range("0 or more", lambda v: v >= 0)
+NOT_ZERO = _Range("other than 0", lambda v: v != 0)
+PERCENT = _Range("from 1 to 100", lambda v: 1 <= v <= 100)
+
+
+def _number(default: Any, accepts: _Range) -> Any:
+    """A number key with its default and the range `load_profile` checks it against."""
+    return field(default=default, metadata={"range": accepts})
+
+
 @dataclass(frozen=True)
 class ClockConfig:
     """How frames are timed and which frames are kept."""
 
     source: Literal["header", "log"] = "header"  # header stamps where present, else log time
-    camera_tolerance_ms: float = 5.0  # side camera vs front frame (the paper's rig: 5 ms)
-    max_signal_age_ms: float = 50.0  # an older signal value drops the frame (5 periods at 100 Hz)
-    max_gap_s: float = 1.0  # a longer front-camera gap starts a new episode (15 frames at 15 Hz)
+    # Side camera vs front frame (the paper's rig: 5 ms).
+    camera_tolerance_ms: float = _number(5.0, NOT_NEGATIVE)
+    # An older signal value drops the frame (5 periods at 100 Hz).
+    max_signal_age_ms: float = _number(50.0, NOT_NEGATIVE)
+    # A longer front-camera gap starts a new episode (15 frames at 15 Hz).
+    max_gap_s: float = _number(1.0, POSITIVE)
 
 
 @dataclass(frozen=True)
 class ImageConfig:
     """The size and quality of the images the dataset stores."""
 
-    width: int = 320
-    height: int = 180
-    jpeg_quality: int = 90
+    width: int = _number(320, POSITIVE)
+    height: int = _number(180, POSITIVE)
+    jpeg_quality: int = _number(90, PERCENT)
 
 
 @dataclass(frozen=True)
@@ -92,10 +114,12 @@ class SignalConfig:
     can_message: str | None = None
     can_signals: tuple[str, ...] = ()
     reduce: Literal["sum", "mean"] = "sum"
-    scale: float = 1.0
+    scale: float = _number(1.0, NOT_ZERO)
     offset: float = 0.0
-    full_scale: float = 1.0  # this value maps to 1 (steering: the lock-to-centre angle)
-    max_age_ms: float | None = None  # overrides clock.max_signal_age_ms for this signal
+    # This value maps to 1 (steering: the lock-to-centre angle).
+    full_scale: float = _number(1.0, NOT_ZERO)
+    # Overrides clock.max_signal_age_ms for this signal.
+    max_age_ms: float | None = _number(None, NOT_NEGATIVE)
 
     @property
     def from_can(self) -> bool:
@@ -117,9 +141,10 @@ class PositionConfig:
 class VehicleConfig:
     """Vehicle geometry for dead reckoning (bicycle model)."""
 
-    wheelbase_m: float = 2.7
-    steering_ratio: float = 15.0  # steering-wheel angle / road-wheel angle
-    steering_wheel_max_deg: float = 450.0  # steering = 1 at this steering-wheel angle
+    wheelbase_m: float = _number(2.7, POSITIVE)
+    steering_ratio: float = _number(15.0, POSITIVE)  # steering-wheel angle / road-wheel angle
+    # Steering = 1 at this steering-wheel angle.
+    steering_wheel_max_deg: float = _number(450.0, POSITIVE)
 
 
 @dataclass(frozen=True)
@@ -176,6 +201,12 @@ class VehicleProfile:
         return out
 
 
+def _shown(value: Any, limit: int = 60) -> str:
+    """A value as an error shows it: its repr, cut short."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _check_type(value: Any, hint: Any, where: str) -> Any:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
@@ -185,24 +216,26 @@ def _check_type(value: Any, hint: Any, where: str) -> Any:
         allowed = typing.get_args(hint)
         if value not in allowed:
             raise ProfileError(
-                f"{where} must be one of {', '.join(map(repr, allowed))}, got {value!r}"
+                f"{where} must be one of {', '.join(map(repr, allowed))}, got {_shown(value)}"
             )
         return value
     if origin is tuple:
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ProfileError(f"{where} must be a list of strings, got {value!r}")
+            raise ProfileError(f"{where} must be a list of strings, got {_shown(value)}")
         return tuple(value)
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ProfileError(f"{where} must be a number, got {value!r}")
+            raise ProfileError(f"{where} must be a number, got {_shown(value)}")
+        if not math.isfinite(value):
+            raise ProfileError(f"{where} must be a finite number, got {_shown(value)}")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ProfileError(f"{where} must be a whole number, got {value!r}")
+            raise ProfileError(f"{where} must be a whole number, got {_shown(value)}")
         return value
     if hint is str:
         if not isinstance(value, str) or not value:
-            raise ProfileError(f"{where} must be a non-empty string, got {value!r}")
+            raise ProfileError(f"{where} must be a non-empty string, got {_shown(value)}")
         return value
     raise TypeError(f"unsupported field type {hint}")  # a bug in a config dataclass
 
@@ -221,7 +254,11 @@ def _build(cls: type[Any], table: Any, where: str, source: Path) -> Any:
     values = {}
     for name, f in fields.items():
         if name in table:
-            values[name] = _check_type(table[name], hints[name], f"{source}: {where}.{name}")
+            key = f"{source}: {where}.{name}"
+            values[name] = _check_type(table[name], hints[name], key)
+            accepts: _Range | None = f.metadata.get("range")
+            if accepts is not None and not accepts.holds(values[name]):
+                raise ProfileError(f"{key} must be {accepts.words}, got {_shown(values[name])}")
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ProfileError(f"{source}: [{where}] missing required key '{name}'")
     return cls(**values)
@@ -238,8 +275,6 @@ def _check_signal(name: str, sig: SignalConfig, has_can: bool, source: Path) -> 
             raise ProfileError(f"{where} reads CAN but the profile has no [can] table")
     elif sig.field is None:
         raise ProfileError(f"{where} topic needs field (a dotted path, e.g. 'data')")
-    if sig.full_scale == 0:
-        raise ProfileError(f"{where} full_scale must not be 0")
 
 
 _SECTIONS = ("clock", "images", "cameras", "can", "signals", "position", "vehicle", "labels")
@@ -296,7 +331,19 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
         raise ProfileError(
             f"{path}: [labels] segmentation needs segmentation_classes, from 2 to 256"
         )
-    images = profile.images
-    if images.width <= 0 or images.height <= 0 or not 1 <= images.jpeg_quality <= 100:
-        raise ProfileError(f"{path}: [images] needs positive width/height and jpeg_quality 1-100")
+    _check_cameras(profile.cameras, path)
     return profile
+
+
+def _check_cameras(cameras: CameraConfig, source: Path) -> None:
+    """Each camera role needs a topic of its own: one topic in two roles keeps no frame."""
+    seen: dict[str, str] = {}
+    for role in CAMERA_ROLES:
+        topic = getattr(cameras, role)
+        if topic in seen:
+            raise ProfileError(
+                f"{source}: cameras.{role} = '{topic}' is also cameras.{seen[topic]}; "
+                "each camera needs a topic of its own"
+            )
+        if topic:
+            seen[topic] = role

@@ -77,5 +77,9 @@ def read_toml(path: Path, what: str, error: type[DrivelogError] = DrivelogError)
         return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise error(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: a folder, not a {what} (a TOML file)") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file, so not a {what} (a TOML file)") from None
     except tomllib.TOMLDecodeError as err:
         raise error(f"{path}: not valid TOML: {err}") from None

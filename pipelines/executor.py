@@ -91,6 +91,7 @@ class Executor:
         # worker, and none of the parent's threads are inherited.
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload(self.preload)
+        _start_forkserver()
         tries = [0] * len(tasks)
         left = set(range(len(tasks)))
         while left:
@@ -151,6 +152,27 @@ class Executor:
                 for next_index, task in queue:
                     pending[remote.remote(self.initializer, fn, task)] = next_index
                     break
+
+
+def _start_forkserver() -> None:
+    """Start the forkserver (once per driver) without the working directory on its sys.path.
+
+    It is started as `python -c ...`, which puts the working directory first on sys.path, and
+    its preload imports the stages: a user's `concurrent.py` or `numpy/` in the folder where
+    they run drivelog would be imported by every worker. PYTHONSAFEPATH (Python 3.11+) stops
+    that; it is set only while the server starts.
+    """
+    from multiprocessing import forkserver
+
+    saved = os.environ.get("PYTHONSAFEPATH")
+    os.environ["PYTHONSAFEPATH"] = "1"
+    try:
+        forkserver.ensure_running()
+    finally:
+        if saved is None:
+            del os.environ["PYTHONSAFEPATH"]
+        else:
+            os.environ["PYTHONSAFEPATH"] = saved
 
 
 _STARTED: Any = None  # in a local worker: the pool's shared flags, one per task

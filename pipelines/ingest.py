@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import hashlib
+import logging
 import re
 import time
 from collections import Counter
@@ -35,7 +36,14 @@ from drivelog.dataset import (
     write_parquet,
 )
 from drivelog.errors import DrivelogError
-from drivelog.ingest import UNIT_NS, Unit, UnitAssembler, UnitResult, plan_units
+from drivelog.ingest import (
+    UNIT_NS,
+    Unit,
+    UnitAssembler,
+    UnitResult,
+    check_can_names,
+    plan_units,
+)
 from drivelog.logs import open_log
 from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
 from drivelog.progress import Progress
@@ -43,6 +51,8 @@ from drivelog.records import config_hash, files_hash, fingerprint, read_json
 from drivelog.storage import StoragePath, as_path, in_this_process
 from drivelog.sync import split_episodes
 from pipelines.executor import Executor, ExecutorConfig, Failure, open_executor
+
+logger = logging.getLogger(__name__)
 
 LOG_RECORD = "record.json"
 #: The names drivelog.atomic writes under before a rename: `.TARGET.partial-PID`, `.TARGET.old-PID`.
@@ -99,6 +109,8 @@ def _profile_and_dbc(path: str) -> tuple[VehicleProfile, Any]:
     if path not in _PROFILES:
         profile = load_profile(path)
         dbc = load_dbc(profile.can.dbc_path(profile.path)) if profile.can else None
+        if dbc is not None:
+            check_can_names(profile, dbc)
         _PROFILES[path] = (profile, dbc)
     return _PROFILES[path]
 
@@ -218,6 +230,15 @@ def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str
         "damage": plan.damage,
     }
     return frames, record
+
+
+def _drop_summary(record: dict[str, Any]) -> str:
+    """Why a log's frames were dropped, largest count first, in words."""
+    front = record["front_frames"]
+    if not front:
+        return "its front camera has no frame"
+    reasons = sorted(record["dropped"].items(), key=lambda item: -item[1])
+    return f"{front} front frames; dropped: " + ", ".join(f"{n} {why}" for why, n in reasons)
 
 
 class _IngestProgress:
@@ -371,6 +392,16 @@ def _ingest(
         shown.update(plan)
         if plan.tasks_left == 0 and plan.error is None:
             frames, record = _log_frames(plan, max_gap_ns)
+            if plan.damage:
+                logger.warning(
+                    "%s; %d of %d front frames kept",
+                    plan.damage,
+                    record["kept_frames"],
+                    record["front_frames"],
+                )
+            if not len(frames):
+                plan.error = f"{plan.path}: no frame was kept ({_drop_summary(record)})"
+                continue
             record["stage_sha256"] = stage_sha
             write_parquet(out / LOGS / plan.key / FRAMES, frames)
             atomic.write_json(out / LOGS / plan.key / LOG_RECORD, record)

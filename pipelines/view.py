@@ -19,6 +19,7 @@ The blueprint puts the cameras side by side above the time series and the map.
 from __future__ import annotations
 
 import json
+import logging
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +39,8 @@ from drivelog.storage import StoragePath, as_path
 from pipelines.config import RECORDING
 from pipelines.evaluate import evaluation_files
 from pipelines.train import RUN_RECORD, read_manifest
+
+logger = logging.getLogger(__name__)
 
 SIGNAL_COLUMNS = ("speed", "steering", "throttle", "brake", "yaw_rate")
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/CompressedImage")
@@ -206,6 +209,8 @@ def _log(rr: Any, rec: Any, path: Path) -> Any:
             elif np.isfinite(msg.latitude) and np.isfinite(msg.longitude):
                 fixes.append((float(msg.latitude), float(msg.longitude)))
                 rec.log("map/position", rr.GeoPoints(lat_lon=[fixes[-1]]))
+        if log.damage:
+            logger.warning("%s", log.damage)
     if fixes:
         rec.log("map/track", rr.GeoLineStrings(lat_lon=[fixes]), static=True)
     import rerun.blueprint as rrb

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import logging
 import re
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -54,6 +56,19 @@ def files(root: StoragePath) -> dict[str, bytes]:
 
 #: A short, small synthetic drive: enough for every topic and a few turns.
 SMALL = SynthConfig(minutes=0.5, seed=7, camera_width=64, camera_height=36)
+
+
+@pytest.fixture(autouse=True)
+def _cli_logging_undone() -> Iterator[None]:
+    """Undo what `cli.main` does to the library's loggers, so that a later test's caplog sees
+    their records."""
+    yield
+    for name in ("drivelog", "pipelines"):
+        logger = logging.getLogger(name)
+        for handler in [h for h in logger.handlers if getattr(h, "drivelog_cli", False)]:
+            logger.removeHandler(handler)
+        logger.setLevel(logging.NOTSET)
+        logger.propagate = True
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -494,3 +494,109 @@ def test_a_run_where_every_log_fails_removes_only_a_dataset_record_of_drivelogs(
     with pytest.raises(DrivelogError, match="no log could be ingested"):
         run_ingest(bad, synth_logs["mcap"].profile, tmp_path, ONE)
     assert (tmp_path / "dataset.json").read_text() == '{"mine": true}'
+
+
+def _profile(synth: SynthOutputs, tmp_path: Path, *edits: tuple[str, str]) -> Path:
+    """The synth profile with its DBC path made absolute and `edits` made to its text."""
+    text = synth.profile.read_text().replace('dbc = "drivelog-synth.dbc"', f'dbc = "{synth.dbc}"')
+    for old, new in edits:
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path / "edited.toml"
+    path.write_text(text)
+    return path
+
+
+def _cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    from cli.main import main
+
+    code = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_damage_found_in_a_ros_bag_is_printed_once_with_what_was_kept(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Damage in a bag's chunks is found by the workers; the driver prints it, once per log,
+    as a warning with the frames kept (it was only written into dataset.json)."""
+    data = bytearray(synth_logs["ros1"].log.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 4096] = bytes(4096)
+    bag = tmp_path / "damaged.bag"
+    bag.write_bytes(bytes(data))
+    out = tmp_path / "ds"
+    code, _, err = _cli(
+        capsys, "ingest", bag, "--profile", synth_logs["ros1"].profile, "--out", out,
+        "--workers", "2",
+    )  # fmt: skip
+    warnings = [line for line in err.splitlines() if line.startswith("warning: ")]
+    assert code == 0 and len(warnings) == 1, err
+    (record,) = json.loads((out / "dataset.json").read_text())["logs"].values()
+    kept, front = record["kept_frames"], record["front_frames"]
+    assert f"{bag}: damaged, reading stopped there" in warnings[0]
+    assert warnings[0].endswith(f"; {kept} of {front} front frames kept") and kept < 440
+
+
+def test_a_log_that_keeps_no_frame_fails_with_the_reasons_and_no_traceback(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A signal age of 0 ms keeps no frame (CAN never shares a camera's stamp): one line that
+    gives the counts, exit 1, no dataset (it raised KeyError: ['unit', 'image_row'])."""
+    synth = synth_logs["mcap"]
+    profile = _profile(synth, tmp_path, ("max_signal_age_ms = 50", "max_signal_age_ms = 0"))
+    code, _, err = _cli(capsys, "ingest", synth.log, "--profile", profile, "--out", tmp_path / "ds")
+    (line,) = [line for line in err.splitlines() if line.startswith("drivelog ")]  # no progress
+    assert code == 1 and "Traceback" not in err and f"{synth.log}: no frame was kept (" in line
+    assert "front frames; dropped: " in line and "stale" in line
+    assert not (tmp_path / "ds" / "dataset.json").exists()
+
+
+def test_a_dbc_name_the_profile_gets_wrong_fails_before_any_log_is_read(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    """The message and the signal names are checked when the profile is loaded, naming the
+    profile and the key (they were found only after the whole log was decoded)."""
+    synth = synth_logs["mcap"]
+    for old, new, message in (
+        ('"STEER_ANGLE_SENSOR"', '"STEER_ANGLE_SENSR"', "the DBC has no message STEER_ANGLE_SENSR"),
+        ('"STEER_FRACTION"', '"STEER_FRACTON"', "message STEER_ANGLE_SENSOR has no signal"),
+    ):
+        profile = _profile(synth, tmp_path, (old, new))
+        started = time.monotonic()
+        with pytest.raises(ProfileError, match=rf"edited\.toml: \[signals\.steering\] .*{message}"):
+            run_ingest([synth.log], profile, tmp_path / "ds", ONE)
+        assert time.monotonic() - started < 5
+        assert not (tmp_path / "ds" / "logs").exists()
+
+
+def test_a_signal_field_that_is_not_a_number_names_the_key_in_one_short_line(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    """`field = "data"` on an image topic printed 14.7 KB of JPEG bytes as its one line."""
+    synth = synth_logs["mcap"]
+    front = "/camera/front/image/compressed"
+    brake = 'can_message = "BRAKE_MODULE"\ncan_signals = ["BRAKE_PEDAL"]'
+    profile = _profile(synth, tmp_path, (brake, f'topic = "{front}"\nfield = "data"'))
+    with pytest.raises(DrivelogError) as info:
+        run_ingest([synth.log], profile, tmp_path / "ds", ONE)
+    message = str(info.value)
+    assert "signals.brake.field: the sensor_msgs/msg/CompressedImage messages of " in message
+    assert "holds a bytes at 'data', not a number" in message
+    assert front in message and len(message) < 400 and "\\x" not in message
+
+
+def test_a_module_in_the_working_folder_is_not_imported_by_the_workers(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    """The forkserver starts as `python -c`, which put the working folder first on sys.path:
+    a user's `concurrent.py` there was imported by every worker, and every worker died."""
+    (tmp_path / "concurrent.py").write_text("open('imported', 'w').close()\nraise SystemExit(3)\n")
+    synth = synth_logs["mcap"]
+    done = subprocess.run(
+        [str(Path(sys.executable).parent / "drivelog"), "ingest", str(synth.log),
+         "--profile", str(synth.profile), "--out", "ds", "--workers", "2"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert not (tmp_path / "imported").exists()

@@ -135,3 +135,72 @@ def test_json_messages_decode_to_dicts(tmp_path: Path) -> None:
         got = list(log.messages())
     assert [m.message["data"] for m in got] == [0.0, 1.5]
     assert [m.header_stamp_ns for m in got] == [7 * 10**9, 7 * 10**9 + 1]
+
+
+def _chunks(path: Path) -> list:
+    """The chunk index of an MCAP file, as mcap itself reads it."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return list(summary.chunk_indexes)
+
+
+def _with_damaged_chunk(clean: Path, out: Path, which: int) -> tuple[int, int]:
+    """Copy `clean` to `out` with 64 bytes in the middle of one chunk's data zeroed; return
+    that chunk's log-time span, [start, end]."""
+    chunk = _chunks(clean)[which]
+    data = bytearray(clean.read_bytes())
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[middle : middle + 64] = bytes(64)
+    out.write_bytes(bytes(data))
+    return chunk.message_start_time, chunk.message_end_time
+
+
+def _times(path: Path) -> tuple[list[tuple[str, int]], str | None]:
+    with open_log(path) as log:
+        return [(m.topic, m.log_time_ns) for m in log.messages(decode=False)], log.damage
+
+
+@pytest.mark.parametrize("index", ["indexed", "streamed"])
+def test_a_damaged_chunk_costs_only_its_own_messages(
+    synth_logs: dict, tmp_path: Path, index: str
+) -> None:
+    """A chunk that fails its CRC (or its zstd frame) is skipped and said so; every message of
+    every other chunk is read, in order. Streamed: the same file without its summary."""
+    clean = synth_logs["mcap"].log
+    assert len(_chunks(clean)) >= 4
+    damaged = tmp_path / "damaged.mcap"
+    start, end = _with_damaged_chunk(clean, damaged, which=1)
+    if index == "streamed":  # cut the footer: no summary, read as a stream
+        damaged.write_bytes(damaged.read_bytes()[:-40])
+    expected, _ = _times(clean)
+    got, damage = _times(damaged)
+    assert damage is not None and "1 damaged chunk skipped" in damage
+    assert f"{(end - start) / 1e9:.1f} s of log lost" in damage
+    kept = set(got)
+    lost = [m for m in expected if m not in kept]
+    assert lost and all(start <= t <= end for _, t in lost)
+    assert got == [m for m in expected if m in kept]  # the rest, in the same order
+    assert len(got) > 0.5 * len(expected)
+
+
+def test_a_summary_that_fails_its_crc_is_not_trusted(synth_logs: dict, tmp_path: Path) -> None:
+    """A flipped bit in the chunk index would send the reader to wrong offsets or times: the
+    file is read as a stream instead, every message exactly."""
+    clean = synth_logs["mcap"].log
+    data = bytearray(clean.read_bytes())
+    chunk = _chunks(clean)[2]
+    at = data.rindex(chunk.chunk_start_offset.to_bytes(8, "little"))  # in its chunk index record
+    data[at] ^= 0x10
+    flipped = tmp_path / "flipped.mcap"
+    flipped.write_bytes(bytes(data))
+    with McapLog(flipped) as log:
+        assert not log.indexed
+        got = [(c.topic, m.log_time, bytes(m.data)) for _, c, m in log.records()]
+        damage = log.damage
+    with McapLog(clean) as log:
+        expected = [(c.topic, m.log_time, bytes(m.data)) for _, c, m in log.records()]
+    assert got == expected
+    assert damage is not None and "summary fails its CRC" in damage

@@ -99,7 +99,40 @@ def test_defaults_fill_what_is_left_out(tmp_path: Path) -> None:
         (('field = "data"', ""), r"\[signals\.throttle\] topic needs field"),
         (
             ("full_scale = 450.0", "full_scale = 0"),
-            r"\[signals\.steering\] full_scale must not be 0",
+            r"signals\.steering\.full_scale must be other than 0, got 0\.0",
+        ),
+        # Out of range: each of these loaded and silently spoilt the dataset.
+        (("full_scale = 450.0", "full_scale = inf"), r"steering\.full_scale must be a finite"),
+        (("max_gap_s = 1.0", "max_gap_s = -1"), r"clock\.max_gap_s must be above 0, got -1\.0"),
+        (("max_gap_s = 1.0", "max_gap_s = nan"), r"clock\.max_gap_s must be a finite number"),
+        (
+            ("camera_tolerance_ms = 5", "camera_tolerance_ms = -5"),
+            r"clock\.camera_tolerance_ms must be 0 or more, got -5\.0",
+        ),
+        (
+            ("max_signal_age_ms = 50", "max_signal_age_ms = -1"),
+            r"clock\.max_signal_age_ms must be 0 or more",
+        ),
+        (("scale = 0.2777778", "scale = 0"), r"signals\.speed\.scale must be other than 0"),
+        (("width = 320", "width = 0"), r"images\.width must be above 0, got 0"),
+        (("jpeg_quality = 90", "jpeg_quality = 101"), r"jpeg_quality must be from 1 to 100"),
+        (
+            ("[position]", "[vehicle]\nwheelbase_m = -2.7\n[position]"),
+            r"vehicle\.wheelbase_m must be above 0",
+        ),
+        (
+            (
+                "[position]",
+                "[signals.brake]\ntopic = '/b'\nfield = 'data'\nmax_age_ms = -3\n[position]",
+            ),
+            r"signals\.brake\.max_age_ms must be 0 or more",
+        ),
+        # A long value is cut short, never printed whole.
+        (('topic = "/gnss/fix"', f"topic = {list(range(500))}"), r"got \[0, 1, 2, .{30,50}\.\.\.$"),
+        (
+            ('left = "/camera/left/image/compressed"', 'left = "/camera/front/image/compressed"'),
+            r"cameras\.left = '/camera/front/image/compressed' is also cameras\.front; each "
+            "camera needs a topic of its own",
         ),
     ],
 )
@@ -126,6 +159,15 @@ def test_speed_and_steering_are_required(tmp_path: Path) -> None:
 def test_bad_toml_is_one_line(tmp_path: Path) -> None:
     with pytest.raises(ProfileError, match="not valid TOML"):
         load_profile(write(tmp_path, "[clock\nsource="))
+
+
+def test_a_profile_that_is_a_folder_or_binary_is_one_line(tmp_path: Path) -> None:
+    (tmp_path / "folder.toml").mkdir()
+    with pytest.raises(ProfileError, match=r"folder\.toml: a folder, not a profile"):
+        load_profile(tmp_path / "folder.toml")
+    (tmp_path / "photo.toml").write_bytes(b"\xff\xd8\xff\xe0 JFIF")
+    with pytest.raises(ProfileError, match=r"photo\.toml: not a text file"):
+        load_profile(tmp_path / "photo.toml")
 
 
 def test_a_missing_profile_is_one_line(tmp_path: Path) -> None:

@@ -54,8 +54,14 @@ class LogReader(Protocol):
     """What every container reader offers; open one with `drivelog.open_log`."""
 
     path: Path
-    #: Set once a read stopped early at damage in the file: what was lost, in words.
-    damage: str | None
+
+    @property
+    def damage(self) -> str | None:
+        """Set once a read skipped or stopped at damage in the file: what was lost, in words.
+
+        Readers only record it; whoever reads a log for a user reports it (info, ingest, view).
+        """
+        ...
 
     def topics(self) -> dict[str, TopicInfo]:
         """Map each topic to its type and encoding."""

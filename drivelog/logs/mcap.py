@@ -2,30 +2,34 @@
 
 from __future__ import annotations
 
+import heapq
+import io
 import json
-import logging
-import struct
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.summary import Summary
 
 from drivelog.errors import LogError
 from drivelog.logs.base import Closeable, LogMessage, TopicInfo, header_stamp_ns
 
-log = logging.getLogger(__name__)
-
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
-#: What a damaged file raises from inside the mcap library: bad records, bad lengths, bad
-#: compression. Any of them ends the salvage at the damage.
-_DAMAGE_ERRORS: tuple[type[Exception], ...] = (McapError, struct.error, ValueError, EOFError)
+# Damage: every read of the container catches Exception. Besides the mcap library's own errors
+# and a chunk or data section that fails its CRC (CRCValidationError, checked on every read),
+# damaged bytes surface as whatever the parser meets first: a short struct, a zstd or lz4 frame
+# that fails its own check (zstandard.ZstdError, RuntimeError), a length too large to allocate
+# (OverflowError, MemoryError), a record on a channel never declared (KeyError). Any of them
+# ends the salvage at the damage. Decoding a message is not reading the container: its errors
+# are LogErrors that name the topic (McapLog._decode).
 
 
 def _json_decoder(data: bytes) -> Any:
@@ -69,7 +73,7 @@ class McapLog(Closeable):
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.damage: str | None = None
+        self._losses = _Losses(path)
         self._closed = False
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
         self._factories: list[Any] | None = None
@@ -80,9 +84,17 @@ class McapLog(Closeable):
                 raise LogError(f"{path}: not a readable MCAP file (it does not start as one)")
             stream.seek(0)
             try:
-                self._summary = _indexed_summary(SeekingReader(stream).get_summary())
-            except _DAMAGE_ERRORS:  # no footer or summary: truncated or still being written
-                self._summary = None
+                summary = SeekingReader(stream).get_summary()
+            except Exception:  # no footer or summary: truncated, still being written, or damaged
+                summary = None
+            if summary is not None and not _summary_intact(stream):
+                self._losses.note("its summary fails its CRC, so the file was read as a stream")
+                summary = None
+            self._summary = _indexed_summary(summary)
+
+    @property
+    def damage(self) -> str | None:
+        return self._losses.text()
 
     def _open(self) -> IO[bytes]:
         """A handle of its own for each pass, so that two iterations never share a position."""
@@ -99,10 +111,7 @@ class McapLog(Closeable):
     def _stream_scan(self) -> _StreamScan:
         if self._scan is None:
             with self._open() as stream:
-                self._scan = _StreamScan(self.path, stream)
-            self.damage = self._scan.damage
-            if self.damage:
-                log.warning("%s", self.damage)
+                self._scan = _StreamScan(stream, self._losses)
         return self._scan
 
     def topics(self) -> dict[str, TopicInfo]:
@@ -163,14 +172,48 @@ class McapLog(Closeable):
     def _indexed(
         self, wanted: set[str] | None, start_ns: int | None, end_ns: int | None
     ) -> Iterator[tuple[Schema | None, Channel, Message]]:
-        try:
-            with self._open() as stream:
-                yield from SeekingReader(stream).iter_messages(
-                    topics=wanted, log_time_order=True, starting_at=start_ns, ending_before=end_ns
-                )
-        except _DAMAGE_ERRORS as err:
-            self.damage = f"{self.path}: damaged chunk, reading stopped there ({err})"
-            log.warning("%s", self.damage)
+        """Read chunk by chunk through the index, merging chunks that overlap in time.
+
+        A chunk is read only when the merge reaches its first log time, so memory holds the
+        chunks that overlap, not the file. A damaged chunk is skipped: its messages are lost,
+        those of every other chunk are read.
+        """
+        summary = self._summary
+        assert summary is not None
+        # (log time, 0 for a chunk / 1 for a message, chunk, place in chunk, item): a chunk sorts
+        # before the messages of its first time, and ties keep file order, as mcap orders them.
+        queue: list[tuple[int, int, int, int, Any]] = []
+        for n, chunk_index in enumerate(summary.chunk_indexes):
+            if start_ns is not None and chunk_index.message_end_time < start_ns:
+                continue
+            if end_ns is not None and chunk_index.message_start_time >= end_ns:
+                continue
+            topics = {summary.channels[c].topic for c in chunk_index.message_index_offsets}
+            if wanted is not None and topics and not topics & wanted:
+                continue
+            queue.append((chunk_index.message_start_time, 0, n, -1, chunk_index))
+        heapq.heapify(queue)
+        with self._open() as stream:
+            while queue:
+                _, kind, n, _, item = heapq.heappop(queue)
+                if kind == 1:
+                    yield item
+                    continue
+                try:
+                    stream.seek(item.chunk_start_offset + 1 + 8, io.SEEK_SET)
+                    chunk = Chunk.read(ReadDataStream(stream))
+                    records = _chunk_messages(chunk, summary.channels, summary.schemas)
+                except Exception as err:  # damage (see the top of this module)
+                    self._losses.skip(item.chunk_start_offset, item, err)
+                    continue
+                for k, (schema, channel, message) in enumerate(records):
+                    if wanted is not None and channel.topic not in wanted:
+                        continue
+                    if start_ns is not None and message.log_time < start_ns:
+                        continue
+                    if end_ns is not None and message.log_time >= end_ns:
+                        continue
+                    heapq.heappush(queue, (message.log_time, 1, n, k, (schema, channel, message)))
 
     def _streamed(
         self, wanted: set[str] | None, start_ns: int | None, end_ns: int | None
@@ -239,18 +282,101 @@ class McapLog(Closeable):
         self._closed = True
 
 
-class _StreamScan:
-    """One streaming pass over a file: its channels, and each message's time and channel."""
+class _Losses:
+    """What reads of one file skipped or stopped at: the `damage` of its log, in words."""
 
-    def __init__(self, path: Path, stream: IO[bytes]) -> None:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.chunks: dict[int, tuple[float, str]] = {}  # chunk offset: (seconds lost, reason)
+        self.notes: list[str] = []
+
+    def skip(self, offset: int, chunk: Any, err: Exception) -> None:
+        """A damaged chunk (a Chunk or ChunkIndex record) whose messages are lost."""
+        span = (chunk.message_end_time - chunk.message_start_time) / 1e9
+        self.chunks.setdefault(offset, (span, _reason(err)))
+
+    def note(self, text: str) -> None:
+        if text not in self.notes:
+            self.notes.append(text)
+
+    def text(self) -> str | None:
+        parts = list(self.notes)
+        if self.chunks:
+            lost = sum(span for span, _ in self.chunks.values())
+            reasons = sorted({reason for _, reason in self.chunks.values()})
+            parts.append(
+                f"{len(self.chunks)} damaged chunk{'s' if len(self.chunks) > 1 else ''} "
+                f"skipped ({'; '.join(reasons[:2])}): {lost:.1f} s of log lost"
+            )
+        return f"{self.path}: " + "; ".join(parts) if parts else None
+
+
+def _reason(err: BaseException) -> str:
+    return str(err).splitlines()[0] if str(err) else type(err).__name__
+
+
+def _summary_intact(stream: IO[bytes]) -> bool:
+    """Whether the summary section matches its CRC in the footer (0: none was written).
+
+    The CRC covers the summary and the footer up to the CRC field: a flipped bit in the chunk
+    index would otherwise send the reader to the wrong bytes or skip a chunk silently.
+    """
+    footer_at = stream.seek(0, io.SEEK_END) - len(MCAP_MAGIC) - (1 + 8 + 8 + 8 + 4)
+    stream.seek(footer_at + 1 + 8)
+    footer = Footer.read(ReadDataStream(stream))
+    if footer.summary_crc == 0 or not 0 < footer.summary_start < footer_at:
+        return footer.summary_crc == 0
+    stream.seek(footer.summary_start)
+    covered = stream.read(footer_at + 1 + 8 + 8 + 8 - footer.summary_start)
+    return zlib.crc32(covered) == footer.summary_crc
+
+
+def _chunk_messages(
+    chunk: Chunk, channels: dict[int, Channel], schemas: dict[int, Schema]
+) -> list[tuple[Schema | None, Channel, Message]]:
+    """A chunk's messages, after its CRC is checked; Schema and Channel records in it are added
+    to `channels` and `schemas`. Raises on damage (the caller skips the chunk)."""
+    out = []
+    for record in breakup_chunk(chunk, validate_crc=True):
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is None:
+                raise McapError(f"message on unknown channel {record.channel_id}")
+            out.append((schemas.get(channel.schema_id), channel, record))
+    return out
+
+
+class _StreamScan:
+    """One streaming pass over a file: its channels, and each message's time and channel.
+
+    A chunk that fails its CRC or cannot be decompressed is skipped (its messages are lost);
+    damage to the framing between records ends the scan, keeping what came before.
+    """
+
+    def __init__(self, stream: IO[bytes], losses: _Losses) -> None:
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
-        self.damage: str | None = None
+        self.skipped: set[int] = set()  # the chunks skipped, by their place among the chunks
         times: list[int] = []
         channel_ids: list[int] = []
+        chunks = 0
         try:
-            for record in StreamReader(stream, skip_magic=False).records:
-                if isinstance(record, Schema):
+            for record in _stream_records(stream, validate_crcs=True):
+                if isinstance(record, Chunk):
+                    chunks += 1
+                    try:
+                        messages = _chunk_messages(record, self.channels, self.schemas)
+                    except Exception as err:  # damage (see the top of this module)
+                        losses.skip(chunks, record, err)
+                        self.skipped.add(chunks)
+                        continue
+                    times += [m.log_time for _, _, m in messages]
+                    channel_ids += [m.channel_id for _, _, m in messages]
+                elif isinstance(record, Schema):
                     self.schemas[record.id] = record
                 elif isinstance(record, Channel):
                     self.channels[record.id] = record
@@ -259,11 +385,13 @@ class _StreamScan:
                         raise McapError(f"message on unknown channel {record.channel_id}")
                     times.append(record.log_time)
                     channel_ids.append(record.channel_id)
-        except _DAMAGE_ERRORS as err:
-            reason = str(err) or type(err).__name__
+        except CRCValidationError as err:
+            if isinstance(err.record, DataEnd) and not self.skipped:  # a skipped chunk fails it too
+                losses.note(f"its data section fails its CRC ({err}): a message may be altered")
+        except Exception as err:  # damage (see the top of this module)
             span = (max(times) - min(times)) / 1e9 if times else 0.0
-            self.damage = (
-                f"{path}: truncated or damaged ({reason}); salvaged {len(times)} messages "
+            losses.note(
+                f"truncated or damaged ({_reason(err)}); salvaged {len(times)} messages "
                 f"({span:.1f} s of log), what followed the damage is lost"
             )
         self.log_times = np.asarray(times, dtype=np.int64)
@@ -276,14 +404,33 @@ class _StreamScan:
             return
         channels: dict[int, Channel] = {}
         schemas: dict[int, Schema] = {}
-        for record in StreamReader(stream, skip_magic=False).records:
-            if isinstance(record, Schema):
+        chunks = 0
+        for record in _stream_records(stream, validate_crcs=False):
+            if isinstance(record, Chunk):
+                chunks += 1
+                if chunks in self.skipped:
+                    continue
+                messages = _chunk_messages(record, channels, schemas)
+            elif isinstance(record, Schema):
                 schemas[record.id] = record
+                continue
             elif isinstance(record, Channel):
                 channels[record.id] = record
+                continue
             elif isinstance(record, Message):
                 channel = channels[record.channel_id]
-                yield schemas.get(channel.schema_id), channel, record
+                messages = [(schemas.get(channel.schema_id), channel, record)]
+            else:
+                continue
+            for item in messages:
+                yield item
                 remaining -= 1
                 if remaining == 0:
                     return
+
+
+def _stream_records(stream: IO[bytes], *, validate_crcs: bool) -> Iterator[Any]:
+    """The file's records in order, chunks whole (each is broken up by the caller)."""
+    return StreamReader(
+        stream, skip_magic=False, emit_chunks=True, validate_crcs=validate_crcs
+    ).records

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import heapq
-import logging
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,6 @@ from drivelog.errors import LogError
 from drivelog.logs.base import Closeable, LogMessage, TopicInfo, header_stamp_ns
 
 Reader = Reader1 | Reader2
-log = logging.getLogger(__name__)
 
 
 def _first_line(err: BaseException) -> str:
@@ -113,7 +111,6 @@ class RosbagLog(Closeable):
             yield from stream
         except Exception as err:  # a damaged chunk or database page, from any of the storages
             self.damage = f"{self.path}: damaged, reading stopped there ({_first_line(err)})"
-            log.warning("%s", self.damage)
 
     def _deserialize(self, conn: Connection, raw: bytes) -> Any:
         deserialize = self._deserializers.get(conn.msgtype)

@@ -69,13 +69,17 @@ def _show_warnings() -> None:
         logger.propagate = False
 
 
-def _one_line(err: Exception) -> str:
-    """An error in one line. An OSError (a read-only or full disk, a file where a folder must
-    be) names the path and the reason, as the system gives them."""
-    if isinstance(err, OSError) and err.strerror:
-        paths = [str(p) for p in (err.filename, err.filename2) if p is not None]
-        return ": ".join([*paths, err.strerror])
-    return " ".join(str(err).split()) if isinstance(err, OSError) else str(err)
+def _one_line(err: Exception, args: argparse.Namespace) -> str:
+    """An error in one line. An OSError (a read-only or full disk) names the path and the
+    reason, as the system gives them; a failed write names no path, so the command's output is
+    named instead."""
+    if not isinstance(err, OSError):
+        return str(err)
+    paths = [str(p) for p in (err.filename, err.filename2) if p is not None]
+    output = getattr(args, "out", None) or getattr(args, "dataset", None)
+    if not paths and output is not None:
+        paths = [f"cannot write {output}"]
+    return ": ".join([*paths, err.strerror or " ".join(str(err).split())])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -87,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DrivelogError, OSError) as err:
         if args.debug:
             raise
-        print(f"drivelog {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        print(f"drivelog {args.command}: error: {_one_line(err, args)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"drivelog {args.command}: interrupted", file=sys.stderr)

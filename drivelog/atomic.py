@@ -7,21 +7,41 @@ an fsspec filesystem the rename is a move (drivelog.storage.move).
 from __future__ import annotations
 
 import fcntl
+import functools
+import inspect
 import json
 import os
-from collections.abc import Iterator
+import re
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
 from drivelog.errors import DrivelogError
-from drivelog.storage import StoragePath, move, remove
+from drivelog.storage import StoragePath, as_path, move, remove
 
 P = TypeVar("P", bound=StoragePath)
+F = TypeVar("F", bound=Callable[..., Any])
 
 
-def _temporary(path: P) -> P:
-    return cast(P, path.with_name(f".{path.name}.partial-{os.getpid()}"))
+#: The names written under before a rename: `.TARGET.partial-PID`, and `.TARGET.old-PID` for a
+#: folder moved aside. A stage cleaning up after a killed run matches only these.
+TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?:partial|old)-\d+$")
+
+
+def _temporary(path: P, kind: str = "partial") -> P:
+    return cast(P, path.with_name(f".{path.name}.{kind}-{os.getpid()}"))
+
+
+def make_folder(folder: StoragePath) -> None:
+    """Make a folder and those above it, failing in one line where a file stands in the way."""
+    for above in [folder, *folder.parents]:
+        if above.exists():
+            if not above.is_dir():
+                holds = f" to hold {folder}" if above != folder else ""
+                raise DrivelogError(f"{above}: a file, where a folder must be{holds}")
+            break
+    folder.mkdir(parents=True, exist_ok=True)
 
 
 @contextmanager
@@ -32,7 +52,7 @@ def atomic_path(path: P, *, same_name: bool = False) -> Iterator[P]:
     temporary folder: for writers that name what is inside their output after it (rosbag2
     names its storage file after the bag's folder).
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent)
     staging = _temporary(path)
     remove(staging)
     tmp = cast(P, staging / path.name) if same_name else staging
@@ -42,7 +62,7 @@ def atomic_path(path: P, *, same_name: bool = False) -> Iterator[P]:
         yield tmp
         if path.is_dir() and not path.is_symlink():
             # A folder cannot be renamed over another: move the old one aside first.
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            old = _temporary(path, "old")
             move(path, old)
             move(tmp, path)
             remove(old)
@@ -50,6 +70,24 @@ def atomic_path(path: P, *, same_name: bool = False) -> Iterator[P]:
             move(tmp, path)
     finally:
         remove(staging)
+
+
+def refuse_unless_own(path: P, what: str, is_own: Callable[[P], bool]) -> None:
+    """Before an output is replaced: refuse unless nothing is at `path`, or an empty folder, or
+    what `is_own` recognises (by its record) as drivelog's; `what` names that in the error
+    ("a drivelog run (no run.json of one)").
+
+    This is what `--force` may replace, and nothing else: a user's folder or file given as an
+    output by mistake is never deleted.
+
+    Raises:
+        DrivelogError: `path` holds something else.
+    """
+    if not path.exists() or (path.is_dir() and not any(path.iterdir())) or is_own(path):
+        return
+    raise DrivelogError(
+        f"{path}: not {what}; drivelog replaces only what it wrote, so give another output"
+    )
 
 
 def write_bytes(path: StoragePath, data: bytes) -> None:
@@ -68,29 +106,60 @@ def write_json(path: StoragePath, data: Any) -> None:
 
 
 @contextmanager
-def sole_writer(folder: StoragePath, stage: str) -> Iterator[None]:
-    """Hold an exclusive lock on an output folder for the block; a second writer is refused.
+def sole_writer(output: StoragePath, stage: str, *, folder: bool = True) -> Iterator[None]:
+    """Hold an exclusive lock on an output for the block; a second writer is refused.
 
-    The lock is flock(2) on the folder itself, so no file is added to it, and it goes when the
-    process ends, however it ends. A folder at an fsspec URL cannot be locked: writers there
-    must not overlap (docs/scale.md).
+    The lock is flock(2) on the output folder itself (made if missing, and removed again if the
+    block leaves it empty), so no file is added to it, and it goes when the process ends,
+    however it ends. An output that is a file (`folder=False`) is locked only if it exists: two
+    writers of a new file each write it whole, by rename, and the last one wins. An output at an
+    fsspec URL cannot be locked: writers there must not overlap (docs/scale.md). The ranks of a
+    torchrun job other than 0 write nothing of their own and take no lock.
 
     Raises:
-        DrivelogError: another process holds the folder.
+        DrivelogError: another process holds the output.
     """
-    if not isinstance(folder, Path):
+    if not isinstance(output, Path) or os.environ.get("RANK", "0") != "0":
         yield
         return
-    folder.mkdir(parents=True, exist_ok=True)
-    fd = os.open(folder, os.O_RDONLY)
+    made = folder and not output.exists()
+    if folder:
+        make_folder(output)
+    where = output if folder else output.parent
+    if where.is_dir() and not os.access(where, os.W_OK):  # before any work: a read-only disk
+        raise DrivelogError(f"{where}: read-only here, so {stage} cannot write its output")
+    if not folder and not output.is_file():
+        yield
+        return
+    fd = os.open(output, os.O_RDONLY)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise DrivelogError(
-                f"{folder}: another drivelog process is writing to it; wait until it ends, "
+                f"{output}: another drivelog process is writing to it; wait until it ends, "
                 f"or give {stage} another output"
             ) from None
         yield
     finally:
         os.close(fd)
+        if made and output.is_dir() and not any(output.iterdir()):
+            output.rmdir()
+
+
+def writes_to(argument: str, stage: str, *, folder: bool = True) -> Callable[[F], F]:
+    """Decorate a stage's run function: it holds `sole_writer` on the output it is given as
+    `argument` while it runs."""
+
+    def decorate(run: F) -> F:
+        signature = inspect.signature(run)
+
+        @functools.wraps(run)
+        def locked(*args: Any, **kwargs: Any) -> Any:
+            output = signature.bind(*args, **kwargs).arguments[argument]
+            with sole_writer(as_path(output), stage, folder=folder):
+                return run(*args, **kwargs)
+
+        return cast(F, locked)
+
+    return decorate

@@ -236,6 +236,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         flow: bool = False,
         data_fraction: float = 1.0,
         skip_batches: dict[int, int] | None = None,
+        first_worker: int = 0,
     ) -> None:
         self.root = as_path(shards)
         manifest_path = self.root / "manifest.json"
@@ -279,6 +280,10 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         # Batches each DataLoader worker has already delivered this epoch (to resume mid-epoch):
         # they are drawn again, without decoding, so that every random stream is where it was.
         self.skip_batches = dict(skip_batches or {})
+        # The reader that DataLoader worker 0 plays, the others following in turn. The loader
+        # takes batches from its workers round-robin from worker 0: resuming mid-epoch, worker 0
+        # must be the reader whose batch was next, or the order (and the losses) would differ.
+        self.first_worker = first_worker
         self.epoch = 0
         # Where DataLoader workers' batch blocks are leased (see _BlockRing).
         self._token = uuid.uuid4().hex
@@ -295,6 +300,13 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         tables = [parquet_file(self.root / shard).to_pandas(columns=names) for shard in self.shards]
         return [np.concatenate([t[name].to_numpy() for t in tables]) for name in names]
 
+    def _reader(self) -> tuple[int, int]:
+        """(which reader this DataLoader worker is, how many there are); (0, 1) in-process."""
+        worker = get_worker_info()
+        if worker is None:
+            return 0, 1
+        return (worker.id + self.first_worker) % worker.num_workers, worker.num_workers
+
     def set_epoch(self, epoch: int) -> None:
         """Reshuffle for a new epoch (call before iterating, like DistributedSampler)."""
         self.epoch = epoch
@@ -304,8 +316,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         rank, world = _rank_and_world()
         rank = self.rank if self.rank is not None else rank
         world = self.world_size if self.world_size is not None else world
-        worker = get_worker_info()
-        worker_id, workers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
+        worker_id, workers = self._reader()
         slot = rank * workers + worker_id
         if not self.shuffle:
             return self.shards[slot :: world * workers]
@@ -383,7 +394,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         """Whole batches made in the worker: each image is decoded straight into the batch's
         shared-memory block, and the block crosses to the trainer in one hand-off."""
         worker = get_worker_info()
-        worker_id = worker.id if worker is not None else 0
+        worker_id, _ = self._reader()
         skip = self.skip_batches.get(worker_id, 0) * size
         items: list[tuple[int, dict[str, Any], int]] = []
         for item in self._items():
@@ -437,10 +448,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def _items(self) -> Iterator[tuple[int, dict[str, Any], int]]:
         """(shard, row group, row) in the sampled, shuffled order of this reader."""
-        worker = get_worker_info()
         rank, _ = _rank_and_world()
         rank = self.rank if self.rank is not None else rank
-        rng = np.random.default_rng([self.seed, self.epoch, rank, worker.id if worker else 0])
+        rng = np.random.default_rng([self.seed, self.epoch, rank, self._reader()[0]])
         buffer: list[tuple[int, dict[str, Any], int]] = []
         for item in self._rows(rng):
             if len(buffer) < self.buffer_size:

@@ -97,8 +97,22 @@ def save_checkpoint(
         "schedule": json.dumps(schedule.state_dict().get("last_epoch", step)),
         "state": json.dumps(state),
     }
+    write_safetensors(path, tensors, metadata)
+
+
+def write_safetensors(path: Path, tensors: dict[str, Tensor], metadata: dict[str, str]) -> None:
+    """Write a safetensors file atomically.
+
+    Raises:
+        DrivelogError: it cannot be written (a full or read-only disk): safetensors raises
+            its own error type for what is an OSError elsewhere.
+    """
     with atomic.atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=metadata)
+        try:
+            save_file(tensors, str(tmp), metadata=metadata)
+        except Exception as err:  # SafetensorError: "Error while serializing: I/O error: ..."
+            reason = str(err).split("I/O error: ")[-1].split(" (os error")[0]
+            raise DrivelogError(f"cannot write {path}: {reason}") from err
 
 
 def read_metadata(path: Path) -> dict[str, str]:
@@ -169,6 +183,12 @@ def load_perception(policy: DrivingPolicy, path: Path) -> int:
             tensors = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as err:
             raise DrivelogError(f"{path}: not a torch state dict ({err})") from err
+        if not isinstance(tensors, dict) or not all(
+            isinstance(v, torch.Tensor) for v in tensors.values()
+        ):
+            raise DrivelogError(
+                f"{path}: holds a {type(tensors).__name__}, not a state dict of tensors"
+            )
     wanted = policy.encoder.state_dict()
     loaded = {}
     for prefix in ("model.encoder.", "encoder.", ""):

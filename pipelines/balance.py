@@ -95,6 +95,7 @@ def plot_report(path: StoragePath, hist: dict[str, dict[str, Any]], title: str) 
     plt.close(fig)
 
 
+@atomic.writes_to("dataset_path", "balance")
 def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> dict[str, Any]:
     """Compute the weights of a dataset and write balance.parquet, its record and report.
 

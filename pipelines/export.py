@@ -27,7 +27,7 @@ from drivelog.export import (
 from drivelog.loader import FLOW_SOURCE
 from drivelog.profile import CAMERA_ROLES
 from drivelog.progress import Progress
-from drivelog.records import files_hash
+from drivelog.records import files_hash, read_json
 from drivelog.storage import StoragePath, parquet_file, write_parquet_file
 
 log = logging.getLogger("drivelog.export")
@@ -152,6 +152,13 @@ def _write_split(
     return writer.shards
 
 
+def is_shards(folder: StoragePath) -> bool:
+    """Whether a folder is shards that drivelog exported (its manifest says so)."""
+    manifest = read_json(folder / MANIFEST)
+    return isinstance(manifest, dict) and manifest.get("format") == FORMAT
+
+
+@atomic.writes_to("out", "export")
 def run_export(
     train: Sequence[StoragePath],
     out: StoragePath,
@@ -170,6 +177,7 @@ def run_export(
         raise DrivelogError("no training dataset given")
     if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
         raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
+    atomic.refuse_unless_own(out, f"drivelog shards (no {MANIFEST} of them)", is_shards)
     train_sets, train_frames, filled = _load(train, 0)
     test_sets, test_frames, test_filled = (
         _load(test, int(train_frames["episode"].max()) + 1, len(train))

@@ -13,7 +13,6 @@ import dataclasses
 import gc
 import hashlib
 import logging
-import re
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -55,8 +54,6 @@ from pipelines.executor import Executor, ExecutorConfig, Failure, open_executor
 logger = logging.getLogger(__name__)
 
 LOG_RECORD = "record.json"
-#: The names drivelog.atomic writes under before a rename: `.TARGET.partial-PID`, `.TARGET.old-PID`.
-TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?:partial|old)-\d+$")
 
 
 @dataclass(frozen=True)
@@ -140,6 +137,9 @@ def _run_task(task: _Task) -> _TaskResult:
             return _TaskResult(task.key, results, damage=log.damage)
     except DrivelogError as err:
         return _TaskResult(task.key, [], error=str(err))
+    except OSError as err:  # a full or read-only disk, a log that cannot be read
+        where = err.filename or f"cannot write {task.out}"
+        return _TaskResult(task.key, [], error=f"{where}: {err.strerror or err}")
     finally:
         gc.enable()
 
@@ -163,6 +163,20 @@ def _owned_logs(out: StoragePath) -> set[str]:
     return owned
 
 
+def _refuse_foreign_dataset_files(out: StoragePath) -> None:
+    """Ingest writes DATASET/dataset.json and frames.parquet: refuse, before any work, if
+    either is there and the dataset record there is not drivelog's."""
+    previous = read_json(out / RECORD)
+    if isinstance(previous, dict) and previous.get("format") == FORMAT:
+        return
+    for name in (RECORD, FRAMES):
+        if (out / name).exists():
+            raise DrivelogError(
+                f"{out / name}: not drivelog's (no dataset record of drivelog's beside it); "
+                "ingest writes its dataset there, so give another --out"
+            )
+
+
 def _clean_partial_files(out: StoragePath, keys: set[str]) -> None:
     """Remove what a killed run left: the atomic writer's temporary files and folders beside
     the dataset's own files and in the log folders `keys`, and nowhere else."""
@@ -173,11 +187,11 @@ def _clean_partial_files(out: StoragePath, keys: set[str]) -> None:
             found += [
                 p
                 for p in folder.iterdir()
-                if (m := TEMPORARY.match(p.name)) and m["target"] in targets
+                if (m := atomic.TEMPORARY.match(p.name)) and m["target"] in targets
             ]
     for key in keys:
         if (out / LOGS / key).is_dir():
-            found += [p for p in (out / LOGS / key).rglob(".*") if TEMPORARY.match(p.name)]
+            found += [p for p in (out / LOGS / key).rglob(".*") if atomic.TEMPORARY.match(p.name)]
     for path in sorted(found, key=lambda p: tuple(p.parts), reverse=True):
         atomic.remove(path)
 
@@ -338,6 +352,7 @@ def _ingest(
     profile_sha = files_hash([profile.path, *dbc_files])
     stage_sha = config_hash({"stage": stage_config, "files": profile_sha, "format": FORMAT_VERSION})
     out.mkdir(parents=True, exist_ok=True)
+    _refuse_foreign_dataset_files(out)
     owned = _owned_logs(out) | {log_key(p) for p in logs}
     _clean_partial_files(out, owned)
     plans: list[_LogPlan] = []
@@ -412,10 +427,10 @@ def _ingest(
     for key in failed:
         atomic.remove(out / LOGS / key)
     if not records:
-        previous = read_json(out / RECORD)
-        if isinstance(previous, dict) and previous.get("format") == FORMAT:
-            for name in (RECORD, FRAMES):  # the logs they describe are gone: no dataset is left
-                atomic.remove(out / name)
+        # The logs they describe are gone: no dataset is left. Both are drivelog's: a user's
+        # file of either name was refused before any work.
+        for name in (RECORD, FRAMES):
+            atomic.remove(out / name)
         raise DrivelogError(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )

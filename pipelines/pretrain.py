@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from drivelog import __version__, atomic
@@ -28,6 +27,7 @@ from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
 from drivelog.pretrain import Autoencoder, pretrain_losses
 from drivelog.storage import StoragePath
+from drivelog.train import read_metadata, write_safetensors
 from pipelines.config import PretrainConfig
 
 WEIGHTS_FORMAT = "drivelog-perception"
@@ -93,6 +93,15 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
                 yield self._sample(*items[int(k)])
 
 
+def is_weights(path: Path) -> bool:
+    """Whether a file is perception weights that `drivelog pretrain` wrote."""
+    try:
+        return path.is_file() and read_metadata(path).get("format") == json.dumps(WEIGHTS_FORMAT)
+    except DrivelogError:  # not a safetensors file
+        return False
+
+
+@atomic.writes_to("out", "pretrain", folder=False)
 def run_pretrain(
     datasets: Sequence[StoragePath],
     out: Path,
@@ -101,6 +110,7 @@ def run_pretrain(
 ) -> dict[str, Any]:
     """Pretrain the encoder on the datasets' images; write WEIGHTS; return a summary."""
     cfg = cfg or PretrainConfig()
+    atomic.refuse_unless_own(out, "drivelog perception weights", is_weights)
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     torch.manual_seed(cfg.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -153,6 +163,5 @@ def run_pretrain(
     tensors = {
         f"encoder.{k}": v.detach().cpu().contiguous() for k, v in model.encoder.state_dict().items()
     }
-    with atomic.atomic_path(out) as tmp:
-        save_file(tensors, str(tmp), metadata={k: json.dumps(v) for k, v in summary.items()})
+    write_safetensors(out, tensors, {k: json.dumps(v) for k, v in summary.items()})
     return summary

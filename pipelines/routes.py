@@ -53,6 +53,7 @@ def _dead_reckoning_yaw(episode: pd.DataFrame, vehicle: dict[str, float]) -> np.
     return integrate_yaw(t, rate)
 
 
+@atomic.writes_to("dataset_path", "annotate-routes")
 def run_routes(
     dataset_path: StoragePath, source: Source | None = None, cfg: RouteConfig | None = None
 ) -> dict[str, Any]:

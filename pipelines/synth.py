@@ -10,6 +10,7 @@ from drivelog.config import FORMATS, LogFormat
 from drivelog.errors import DrivelogError
 from drivelog.logs.write import SUFFIXES
 from drivelog.progress import Progress
+from drivelog.records import read_json
 from drivelog.synth.log import (
     DBC_NAME,
     SynthConfig,
@@ -57,6 +58,15 @@ def side_paths(out: Path) -> tuple[Path, Path, Path]:
     )
 
 
+def is_synth(out: Path) -> bool:
+    """Whether a log is one `drivelog synth` wrote: its ground truth lies beside it."""
+    truth = read_json(side_paths(out)[1])
+    return (
+        isinstance(truth, dict) and "drivelog_version" in truth and truth.get("format") in FORMATS
+    )
+
+
+@atomic.writes_to("out", "synth", folder=False)
 def run_synth(
     out: Path,
     fmt: str | None,
@@ -69,6 +79,7 @@ def run_synth(
     log_format = format_for(out, fmt)
     if out.exists() and not force:
         raise DrivelogError(f"{out}: already exists; pass --force to replace it")
+    atomic.refuse_unless_own(out, f"a drivelog synth log (no {side_paths(out)[1].name})", is_synth)
     if cfg.minutes <= 0 or cfg.camera_width < 16 or cfg.camera_height < 16:
         raise DrivelogError("--minutes must be positive and --camera-size at least 16x16")
     drive = SyntheticDrive(cfg)

@@ -66,6 +66,11 @@ def final_model(run: Path) -> Path:
     return path
 
 
+def _is_run(out: Path) -> bool:
+    record = read_json(out / RUN_RECORD)
+    return isinstance(record, dict) and record.get("format") == RUN_FORMAT
+
+
 def _remove_run(out: Path) -> None:
     """What --force replaces: the files of the drivelog run in `out` (its run.json says it is
     one), and what evaluate and view added to it; anything else of the user's stays there.
@@ -73,16 +78,9 @@ def _remove_run(out: Path) -> None:
     Raises:
         DrivelogError: `out` holds something that is not a drivelog run.
     """
+    atomic.refuse_unless_own(out, f"a drivelog run (no {RUN_RECORD} of one)", _is_run)
     if not out.exists():
         return
-    record = read_json(out / RUN_RECORD)
-    if not (isinstance(record, dict) and record.get("format") == RUN_FORMAT):
-        if out.is_dir() and not any(out.iterdir()):
-            return
-        raise DrivelogError(
-            f"{out}: not a drivelog run (no {RUN_RECORD} of one); --force replaces only a run, "
-            "so give another --out"
-        )
     for name in (CHECKPOINTS, METRICS, FINAL, EVAL, RECORDING, RUN_RECORD):  # the record last
         atomic.remove(out / name)
 
@@ -106,17 +104,33 @@ def latest_checkpoint(run: Path) -> Path | None:
     return found[-1] if found else None
 
 
+def _logged_step(line: str) -> int | None:
+    """The step of a metrics line; None for a line that is not a whole record."""
+    try:
+        row = json.loads(line)
+    except ValueError:
+        return None
+    step = row.get("step") if isinstance(row, dict) else None
+    return step if isinstance(step, int) else None
+
+
 class _Metrics:
     """RUN/metrics.jsonl, appended to line by line (only rank 0 holds one)."""
 
     def __init__(self, path: Path, start_step: int) -> None:
         self.path = path
-        # A resumed run drops what was logged after its checkpoint: the steps are redone.
-        kept = []
+        # A resumed run drops what was logged after its checkpoint: the steps are redone. A line
+        # that does not parse was torn by a kill in mid-write; it goes too.
+        kept, torn = [], 0
         if path.is_file():
-            for line in path.read_text().splitlines():
-                if line.strip() and json.loads(line)["step"] <= start_step:
+            for line in path.read_text(errors="replace").splitlines():
+                step = _logged_step(line)
+                if step is None:
+                    torn += line.strip() != ""
+                elif step <= start_step:
                     kept.append(line + "\n")
+        if torn:
+            log.warning("%s: %d unreadable lines dropped (torn by a kill)", path, torn)
         atomic.write_text(path, "".join(kept))
 
     def write(self, row: dict[str, Any]) -> None:
@@ -173,6 +187,7 @@ def _record(
     }
 
 
+@atomic.writes_to("out", "train")
 def run_train(
     shards: StoragePath,
     out: Path,
@@ -238,10 +253,15 @@ def run_train(
     record = _record(shards, cfg, policy, perception)
 
     # Where the data stream is: the epoch, and the batches each loader worker has delivered.
-    step, epoch, consumed = 0, 0, {}
+    step, epoch, consumed, next_worker = 0, 0, {}, 0
     checkpoint = latest_checkpoint(out) if resume else None
     if resume and record_path.exists():
         saved = read_json(record_path)
+        if not _is_run(out):
+            raise DrivelogError(
+                f"{record_path}: damaged (not a drivelog run record), so the run cannot be "
+                "resumed; move the folder aside and train again"
+            )
         if saved["config"] != json.loads(json.dumps(record["config"])):
             raise DrivelogError(f"{out}: --resume with another configuration than the run's")
         if saved.get("status") == "complete":
@@ -251,6 +271,7 @@ def run_train(
         step, position = load_checkpoint(checkpoint, policy, optimizer, schedule)
         epoch = int(position["epoch"])
         consumed = {int(k): int(v) for k, v in position["consumed"].items()}
+        next_worker = int(position.get("next_worker", 0))
         echo(f"resuming {out} at step {step}")
     model: nn.Module = policy
     if world > 1:
@@ -264,7 +285,7 @@ def run_train(
 
     def checkpoint_now(path: Path) -> None:
         if rank == 0:
-            position = {"epoch": epoch, "consumed": consumed}
+            position = {"epoch": epoch, "consumed": consumed, "next_worker": next_worker}
             save_checkpoint(path, policy, optimizer, schedule, step, position)
 
     stop = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
@@ -282,6 +303,7 @@ def run_train(
             flow=policy.cfg.flow,
             data_fraction=cfg.data_fraction,
             skip_batches=consumed,
+            first_worker=next_worker,
         )
         data.set_epoch(epoch)
         # No more workers than this rank has shards (the same count on resume: it keys the skip).
@@ -293,6 +315,7 @@ def run_train(
         for delivered, batch in enumerate(loader, start=1):  # noqa: B007 (read after the loop)
             worker = int(batch["worker"])
             consumed[worker] = consumed.get(worker, 0) + 1
+            next_worker = (worker + 1) % max(workers, 1)
             loss, per_signal = batch_loss(model, policy, batch, cfg)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -342,7 +365,7 @@ def run_train(
         else:
             if delivered == 0 and not consumed:
                 raise DrivelogError(f"{shards}: an epoch of the train split gave no batch")
-            epoch, consumed = epoch + 1, {}
+            epoch, consumed, next_worker = epoch + 1, {}, 0
     checkpoint_now(out / CHECKPOINTS / f"step-{step:08d}.safetensors")
     complete = step >= cfg.steps
     record.update(

@@ -47,6 +47,15 @@ IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/CompressedImage")
 GNSS_TYPES = ("sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix")
 
 
+def is_recording(path: StoragePath) -> bool:
+    """Whether a file is a Rerun recording (an .rrd starts with the magic `RRF` and a digit)."""
+    if not path.is_file():
+        return False
+    with path.open("rb") as f:
+        head = f.read(4)
+    return head[:3] == b"RRF" and head[3:4].isdigit()
+
+
 def default_output(target: StoragePath) -> StoragePath:
     """A folder's recording goes inside it (view.rrd); a file's beside it (NAME.rrd)."""
     return target / RECORDING if target.is_dir() else target.with_suffix(".rrd")
@@ -246,6 +255,7 @@ def run_view(
     if kind != "dataset" and not isinstance(target, Path):
         raise DrivelogError(f"{target}: logs and runs are viewed from local paths")
     path = out if out is not None else default_output(target)
+    atomic.refuse_unless_own(path, "a Rerun recording (it does not start as one)", is_recording)
     with tempfile.TemporaryDirectory() as local:
         recording = path if isinstance(path, Path) else Path(local) / path.name
         _record(rr, kind, target, recording)

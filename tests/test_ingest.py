@@ -418,7 +418,7 @@ def test_a_second_ingest_into_the_same_dataset_at_once_is_refused_with_one_line(
         f"drivelog ingest: error: {out}: another drivelog process is writing to it; wait until "
         "it ends, or give ingest another output"
     ]
-    assert list(out.iterdir()) == []  # it wrote nothing
+    assert not out.exists()  # it wrote nothing (the holder made the folder, and removed it)
     assert subprocess.run(command, capture_output=True, timeout=300, cwd=REPO).returncode == 0
 
 
@@ -484,16 +484,33 @@ def test_a_log_that_breaks_on_a_rerun_fails_alone_and_the_dataset_stays_whole(
         assert dataset.image("front", row.episode, row.frame).shape[2] == 3
 
 
-def test_a_run_where_every_log_fails_removes_only_a_dataset_record_of_drivelogs(
+def test_a_users_dataset_json_or_frames_parquet_is_never_written_over(
     synth_logs: dict[str, SynthOutputs], tmp_path: Path
 ) -> None:
-    bad = [tmp_path / "a.bag", tmp_path / "b.bag"]
+    """A successful ingest overwrote them; a failed one could remove them."""
+    for name, content in (("dataset.json", b'{"mine": true}'), ("frames.parquet", b"PAR1 mine")):
+        out = tmp_path / name.split(".")[0]
+        out.mkdir()
+        (out / name).write_bytes(content)
+        with pytest.raises(DrivelogError, match=rf"{name}: not drivelog's .*give another --out"):
+            run_ingest([synth_logs["mcap"].log], synth_logs["mcap"].profile, out, ONE)
+        assert [p.name for p in out.iterdir()] == [name]
+        assert (out / name).read_bytes() == content
+
+
+def test_a_run_where_every_log_fails_leaves_no_dataset(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    good, bad = tmp_path / "a.mcap", [tmp_path / "b.bag", tmp_path / "c.bag"]
+    shutil.copyfile(synth_logs["mcap"].log, good)
+    out, profile = tmp_path / "ds", synth_logs["mcap"].profile
+    run_ingest([good], profile, out, ONE)
     for path in bad:
         path.write_bytes(synth_logs["ros1"].log.read_bytes()[:100])
-    (tmp_path / "dataset.json").write_text('{"mine": true}')  # a user's file of that name
     with pytest.raises(DrivelogError, match="no log could be ingested"):
-        run_ingest(bad, synth_logs["mcap"].profile, tmp_path, ONE)
-    assert (tmp_path / "dataset.json").read_text() == '{"mine": true}'
+        run_ingest(bad, profile, out, ONE)
+    assert not (out / "dataset.json").exists() and not (out / "frames.parquet").exists()
+    assert [p.name for p in (out / "logs").iterdir()] == [log_key(good)]  # for the next run
 
 
 def _profile(synth: SynthOutputs, tmp_path: Path, *edits: tuple[str, str]) -> Path:

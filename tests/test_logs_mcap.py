@@ -204,3 +204,28 @@ def test_a_summary_that_fails_its_crc_is_not_trusted(synth_logs: dict, tmp_path:
         expected = [(c.topic, m.log_time, bytes(m.data)) for _, c, m in log.records()]
     assert got == expected
     assert damage is not None and "summary fails its CRC" in damage
+
+
+@pytest.mark.parametrize("index", ["indexed", "streamed"])
+def test_a_chunk_whose_header_is_zeroed_is_not_lost_silently(
+    synth_logs: dict, tmp_path: Path, index: str
+) -> None:
+    """Zeroing a chunk's header zeroes its CRC too ("none written"): it parsed as an empty
+    chunk. Indexed, its header differs from its index entry; streamed, from its message
+    indexes, which list the messages it no longer holds."""
+    clean = synth_logs["mcap"].log
+    chunk = _chunks(clean)[1]
+    data = bytearray(clean.read_bytes())
+    header = chunk.chunk_start_offset + 1 + 8  # after the record's opcode and length
+    data[header : header + 48] = bytes(48)
+    if index == "streamed":
+        data = data[:-40]
+    damaged = tmp_path / "zeroed.mcap"
+    damaged.write_bytes(bytes(data))
+    got, damage = _times(damaged)
+    expected, _ = _times(clean)
+    assert len(got) < len(expected)
+    assert damage is not None
+    assert (
+        "does not match its chunk index" if index == "indexed" else "where its index lists"
+    ) in (damage)

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -84,21 +85,28 @@ def test_sv_beats_the_constant_predictor_on_held_out_episodes(
 def test_two_halves_with_a_restart_equal_one_straight_run(
     training_shards: Path, tmp_path: Path
 ) -> None:
-    # A small epoch, so that the restart and the run both cross epochs; two loader workers.
+    """A small epoch, so that the restart and the run both cross epochs; two loader workers.
+    After 5 steps (worker 0's 3 batches and worker 1's 2, both still delivering) worker 1's
+    batch is next, but a new loader begins with worker 0: it used to take worker 0's and
+    diverge from step 6."""
     cfg = TrainConfig(steps=100, batch_size=8, log_every=1, epoch_size=240, **TINY)
     quiet = {"echo": lambda _: None}
     run_train(training_shards, tmp_path / "straight", cfg, **quiet)
-    first = run_train(training_shards, tmp_path / "halves", cfg, stop_after=50, **quiet)
-    assert first["status"] == "stopped" and first["steps_done"] == 50
-    second = run_train(training_shards, tmp_path / "halves", cfg, resume=True, **quiet)
-    assert second["status"] == "complete" and second["steps_this_run"] == 50
-    straight, halves = losses(tmp_path / "straight"), losses(tmp_path / "halves")
-    assert sorted(straight) == sorted(halves) == list(range(1, 101))
-    for step in straight:
-        assert halves[step] == pytest.approx(straight[step], abs=1e-6), step
+    straight = losses(tmp_path / "straight")
+    assert sorted(straight) == list(range(1, 101))
     a = load_file(str(tmp_path / "straight" / "model.safetensors"))
-    b = load_file(str(tmp_path / "halves" / "model.safetensors"))
-    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a if k.startswith("model."))
+    for first_part in (50, 5):
+        halves = tmp_path / f"halves-{first_part}"
+        first = run_train(training_shards, halves, cfg, stop_after=first_part, **quiet)
+        assert first["status"] == "stopped" and first["steps_done"] == first_part
+        second = run_train(training_shards, halves, cfg, resume=True, **quiet)
+        assert second["status"] == "complete" and second["steps_this_run"] == 100 - first_part
+        resumed = losses(halves)
+        assert sorted(resumed) == list(range(1, 101))
+        for step in straight:
+            assert resumed[step] == pytest.approx(straight[step], abs=1e-6), (first_part, step)
+        b = load_file(str(halves / "model.safetensors"))
+        assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a if k.startswith("model."))
 
 
 def test_a_checkpoint_holds_the_model_optimizer_schedule_and_rng(
@@ -291,3 +299,51 @@ def test_drivelog_train_under_torchrun_writes_one_run(
     assert record["status"] == "complete" and record["steps_done"] == 4
     assert sorted(losses(run)) == [1, 2, 3, 4]  # one metrics file, one line per step
     assert model_from_checkpoint(run / "model.safetensors").cfg.kind == "sv"
+
+
+def test_perception_weights_that_hold_no_state_dict_are_one_line(tmp_path: Path) -> None:
+    """A torch file of a list (or of a dict of strings) raised AttributeError."""
+    policy = DrivingPolicy(ModelConfig("sv", 0.125))
+    for name, content in (("list.pt", [torch.zeros(3)]), ("strings.pt", {"encoder.x": "y"})):
+        torch.save(content, tmp_path / name)
+        kind = type(content).__name__
+        with pytest.raises(DrivelogError, match=rf"{name}: holds a {kind}, not a state dict"):
+            load_perception(policy, tmp_path / name)
+
+
+def test_resume_drops_a_torn_metrics_line_and_refuses_a_damaged_record(
+    training_shards: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A kill in mid-append leaves half a line in metrics.jsonl: resume drops it with a
+    warning (json.loads raised). A run.json that is not a record is one line, not TypeError."""
+    cfg = TrainConfig(steps=6, batch_size=4, log_every=1, **TINY)
+    quiet = {"echo": lambda _: None}
+    run = tmp_path / "run"
+    run_train(training_shards, run, cfg, stop_after=3, **quiet)
+    with (run / METRICS).open("a") as f:
+        f.write('{"step": 4, "loss": 0.2')  # torn
+    record = run_train(training_shards, run, cfg, resume=True, **quiet)
+    assert record["status"] == "complete"
+    assert sorted(losses(run)) == list(range(1, 7))
+    assert any("1 unreadable lines dropped (torn by a kill)" in r.message for r in caplog.records)
+
+    (run / "run.json").write_text('{"format": "drivelog-run", "con')
+    with pytest.raises(DrivelogError, match=r"run\.json: damaged \(not a drivelog run record\)"):
+        run_train(training_shards, run, cfg, resume=True, **quiet)
+
+
+def test_a_disk_that_fills_up_during_training_is_one_line_and_no_torn_checkpoint(
+    training_shards: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    small_disk: Callable[[str, bool], Path],
+) -> None:
+    run = small_disk("100k", False) / "run"
+    argv = ["train", str(training_shards), "--out", str(run), "--steps", "3", "--width", "0.125"]
+    assert main([*argv, "--batch-size", "4", "--workers", "0"]) == 1
+    (line,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("drivelog ")]
+    assert line == (
+        f"drivelog train: error: cannot write {run}/checkpoints/step-00000003.safetensors: "
+        "No space left on device"
+    )
+    assert list((run / "checkpoints").iterdir()) == []  # nothing half-written

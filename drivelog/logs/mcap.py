@@ -6,6 +6,7 @@ import heapq
 import io
 import json
 import zlib
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -14,7 +15,7 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.summary import Summary
 
@@ -202,6 +203,7 @@ class McapLog(Closeable):
                 try:
                     stream.seek(item.chunk_start_offset + 1 + 8, io.SEEK_SET)
                     chunk = Chunk.read(ReadDataStream(stream))
+                    _check_against_index(chunk, item)
                     records = _chunk_messages(chunk, summary.channels, summary.schemas)
                 except Exception as err:  # damage (see the top of this module)
                     self._losses.skip(item.chunk_start_offset, item, err)
@@ -331,6 +333,30 @@ def _summary_intact(stream: IO[bytes]) -> bool:
     return zlib.crc32(covered) == footer.summary_crc
 
 
+def _check_against_index(chunk: Chunk, index: Any) -> None:
+    """Raise if a chunk's header differs from its entry in the chunk index.
+
+    A zeroed header also zeroes the chunk's CRC, which then reads as "none written": the
+    chunk would parse as empty, and its messages would be lost without a word.
+    """
+    header = (
+        chunk.message_start_time,
+        chunk.message_end_time,
+        chunk.compression,
+        len(chunk.data),
+        chunk.uncompressed_size,
+    )
+    indexed = (
+        index.message_start_time,
+        index.message_end_time,
+        index.compression,
+        index.compressed_size,
+        index.uncompressed_size,
+    )
+    if header != indexed:
+        raise McapError("the chunk's header does not match its chunk index entry")
+
+
 def _chunk_messages(
     chunk: Chunk, channels: dict[int, Channel], schemas: dict[int, Schema]
 ) -> list[tuple[Schema | None, Channel, Message]]:
@@ -364,10 +390,12 @@ class _StreamScan:
         times: list[int] = []
         channel_ids: list[int] = []
         chunks = 0
+        in_chunk: Counter[int] | None = None  # the last chunk read: its messages per channel
         try:
             for record in _stream_records(stream, validate_crcs=True):
                 if isinstance(record, Chunk):
                     chunks += 1
+                    in_chunk = None
                     try:
                         messages = _chunk_messages(record, self.channels, self.schemas)
                     except Exception as err:  # damage (see the top of this module)
@@ -376,6 +404,15 @@ class _StreamScan:
                         continue
                     times += [m.log_time for _, _, m in messages]
                     channel_ids += [m.channel_id for _, _, m in messages]
+                    in_chunk = Counter(m.channel_id for _, _, m in messages)
+                elif isinstance(record, MessageIndex):
+                    # Each chunk is followed by its message indexes: a chunk whose damaged
+                    # header parsed as shorter (or empty) holds fewer messages than they list.
+                    if in_chunk is not None and in_chunk[record.channel_id] != len(record.records):
+                        losses.note(
+                            f"a chunk holds {in_chunk[record.channel_id]} messages of channel "
+                            f"{record.channel_id} where its index lists {len(record.records)}"
+                        )
                 elif isinstance(record, Schema):
                     self.schemas[record.id] = record
                 elif isinstance(record, Channel):

@@ -140,8 +140,10 @@ class RosLogWriter(Closeable):
         self._schemas: dict[str, int] = {}
 
         def close() -> None:
-            self._mcap.finish()
-            self._file.close()
+            try:
+                self._mcap.finish()
+            finally:  # a full disk fails the finish: the file is closed all the same
+                self._file.close()
 
         self._close = close
 

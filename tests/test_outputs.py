@@ -1,0 +1,182 @@
+"""What each stage may replace and when it must refuse (docs/outputs.md).
+
+`--force` replaces only an output that drivelog recognises as its own, by its record; a second
+writer of an output that one stage holds is refused with one line. Each case puts a user's
+files where the output goes, and checks that they are still there, byte for byte.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from cli.main import main
+from drivelog import atomic
+from tests.conftest import files
+
+
+def run(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, list[str]]:
+    code = main([str(a) for a in args])
+    return code, capsys.readouterr().err.splitlines()
+
+
+def users_folder(path: Path) -> dict[str, bytes]:
+    """A folder of a user's own, given as an output by mistake; what it holds."""
+    path.mkdir(parents=True)
+    (path / "thesis.tex").write_text("\\chapter{Driving}")
+    (path / "figures").mkdir()
+    (path / "figures" / "route.png").write_bytes(b"\x89PNG not really")
+    return files(path)
+
+
+def test_export_force_replaces_shards_but_not_a_users_folder(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    mine = users_folder(tmp_path / "mine")
+    code, err = run(
+        capsys, "export", tmp_path / "any-dataset", "--out", tmp_path / "mine", "--force"
+    )
+    assert code == 1
+    assert err == [
+        f"drivelog export: error: {tmp_path / 'mine'}: not drivelog shards (no manifest.json of "
+        "them); drivelog replaces only what it wrote, so give another output"
+    ]
+    assert files(tmp_path / "mine") == mine
+
+
+def test_pretrain_force_replaces_its_weights_but_not_a_users_file(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    mine = tmp_path / "resnet.safetensors"
+    mine.write_bytes(b"weights of my own, from elsewhere")
+    code, err = run(capsys, "pretrain", tmp_path / "any-dataset", "--out", mine, "--force")
+    assert code == 1 and len(err) == 1
+    assert f"{mine}: not drivelog perception weights; drivelog replaces only" in err[0]
+    assert mine.read_bytes() == b"weights of my own, from elsewhere"
+
+
+def test_synth_force_replaces_its_log_but_not_a_users_recording(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    recording = tmp_path / "drive.mcap"
+    recording.write_bytes(b"\x89MCAP0\r\n a real drive of mine")
+    code, err = run(capsys, "synth", recording, "--minutes", "0.05", "--force")
+    assert code == 1 and len(err) == 1
+    assert f"{recording}: not a drivelog synth log (no drive.truth.json)" in err[0]
+    assert recording.read_bytes() == b"\x89MCAP0\r\n a real drive of mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["drive.mcap"]
+
+    ours = tmp_path / "ours.mcap"
+    for _ in range(2):  # its own log it replaces
+        code, err = run(
+            capsys, "synth", ours, "--minutes", "0.05", "--camera-size", "32x18", "--force"
+        )
+        assert code == 0, err
+
+
+@pytest.mark.parametrize(
+    ("stage", "args"),
+    [
+        ("annotate-routes", ["{out}"]),
+        ("balance", ["{out}"]),
+        ("export", ["{tmp}/any-dataset", "--out", "{out}"]),
+        ("pretrain", ["{tmp}/any-dataset", "--out", "{out}"]),
+        ("train", ["{tmp}/any-shards", "--out", "{out}"]),
+    ],
+)
+def test_a_second_writer_of_an_output_is_refused_with_one_line(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, stage: str, args: list[str]
+) -> None:
+    """As a first run holds the output while it runs (as ingest's test does it); the second
+    is refused before it reads anything, and leaves the output as it was."""
+    out = tmp_path / ("weights.safetensors" if stage == "pretrain" else "out")
+    if stage == "pretrain":
+        out.write_bytes(b"being written")
+    else:
+        out.mkdir()
+    before = out.read_bytes() if out.is_file() else files(out)
+    argv = [a.format(out=out, tmp=tmp_path) for a in args]
+    if stage in ("export", "pretrain"):
+        argv.append("--force")  # past the cli's own "already exists"
+    with atomic.sole_writer(out, stage, folder=out.is_dir()):
+        code, err = run(capsys, stage, *argv)
+    assert code == 1
+    assert err == [
+        f"drivelog {stage}: error: {out}: another drivelog process is writing to it; wait "
+        f"until it ends, or give {stage} another output"
+    ]
+    assert (out.read_bytes() if out.is_file() else files(out)) == before
+
+
+def test_a_lock_leaves_no_folder_where_the_stage_made_none(tmp_path: Path) -> None:
+    with atomic.sole_writer(tmp_path / "new", "export"):
+        assert (tmp_path / "new").is_dir()
+    assert not (tmp_path / "new").exists()
+    with atomic.sole_writer(tmp_path / "kept", "export"):
+        (tmp_path / "kept" / "manifest.json").write_text("{}")
+    assert (tmp_path / "kept" / "manifest.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("stage", "args"),
+    [
+        ("export", ["{tmp}/any-dataset", "--out", "{file}/shards"]),
+        ("ingest", ["{tmp}/log.mcap", "--profile", "{tmp}/p.toml", "--out", "{file}/ds"]),
+        ("synth", ["{file}/drive.mcap"]),
+        ("train", ["{tmp}/any-shards", "--out", "{file}/run"]),
+    ],
+)
+def test_an_output_under_a_file_is_one_line(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, stage: str, args: list[str]
+) -> None:
+    """An --out whose parent is a file: the system's reason, with the path, in one line."""
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    code, err = run(capsys, stage, *[a.format(tmp=tmp_path, file=a_file) for a in args])
+    assert code == 1 and len(err) == 1 and err[0].startswith(f"drivelog {stage}: error: ")
+    assert err[0].startswith(f"drivelog {stage}: error: {a_file}: a file, where a folder must be")
+    assert a_file.read_text() == "mine"
+
+
+def test_view_replaces_a_recording_but_not_a_users_file(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, synth_logs: dict
+) -> None:
+    thesis = tmp_path / "thesis.tex"
+    thesis.write_text("\\chapter{Driving}")
+    code, err = run(capsys, "view", synth_logs["mcap"].log, "--save", thesis)
+    assert code == 1 and len(err) == 1
+    assert f"{thesis}: not a Rerun recording (it does not start as one)" in err[0]
+    assert thesis.read_text() == "\\chapter{Driving}"
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(
+    capsys: pytest.CaptureFixture[str], small_disk: Callable[[str, bool], Path]
+) -> None:
+    disk = small_disk("200k", False)
+    code, err = run(capsys, "synth", disk / "drive.mcap", "--minutes", "0.2")
+    assert code == 1
+    assert [line for line in err if not line.startswith("drive.mcap: ")] == [
+        f"drivelog synth: error: cannot write {disk / 'drive.mcap'}: No space left on device"
+    ]
+    assert sorted(p.name for p in disk.iterdir()) == ["inside"]  # no temporary is left
+
+
+def test_a_read_only_output_is_refused_before_any_work(
+    capsys: pytest.CaptureFixture[str], small_disk: Callable[[str, bool], Path], synth_logs: dict
+) -> None:
+    disk = small_disk("1m", True)
+    synth = synth_logs["mcap"]
+    for stage, argv in (
+        ("ingest", [synth.log, "--profile", synth.profile, "--out", disk / "inside"]),
+        ("pretrain", [disk / "any-dataset", "--out", disk / "w.safetensors"]),
+        ("synth", [disk / "drive.mcap"]),
+    ):
+        code, err = run(capsys, stage, *argv)
+        assert code == 1 and len(err) == 1, err
+        assert "read-only here, so" in err[0] and f"{stage} cannot write its output" in err[0]
+    code, err = run(capsys, "export", disk / "any-dataset", "--out", disk / "shards")
+    assert code == 1 and err == [
+        f"drivelog export: error: {disk / 'shards'}: Read-only file system"
+    ]

@@ -54,18 +54,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _show_warnings() -> None:
+class _LevelPrefix(logging.Formatter):
+    """`warning: MESSAGE`, `debug: MESSAGE`."""
+
+    def formatMessage(self, record: logging.LogRecord) -> str:  # noqa: N802 (logging's name)
+        return f"{record.levelname.lower()}: {record.message}"
+
+
+def _show_warnings(debug: bool) -> None:
     """Print the warnings of the library and the stages (salvaged logs, dropped data) as
-    `warning: ...` lines."""
+    `warning: ...` lines; with --debug, their debug records too (a bug's traceback)."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("warning: %(message)s"))
+    handler.setFormatter(_LevelPrefix())
     handler.drivelog_cli = True  # type: ignore[attr-defined]
     for name in ("drivelog", "pipelines"):
         logger = logging.getLogger(name)
         for old in [h for h in logger.handlers if getattr(h, "drivelog_cli", False)]:
             logger.removeHandler(old)
         logger.addHandler(handler)
-        logger.setLevel(logging.WARNING)
+        logger.setLevel(logging.DEBUG if debug else logging.WARNING)
         logger.propagate = False
 
 
@@ -85,7 +92,7 @@ def _one_line(err: Exception, args: argparse.Namespace) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _show_warnings()
+    _show_warnings(args.debug)
     try:
         code: int = args.run(args)
     except (DrivelogError, OSError) as err:

@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -46,9 +47,22 @@ class ExecutorConfig:
 
 @dataclass(frozen=True)
 class Failure:
-    """A task that raised, or whose process died on every try."""
+    """A task that raised, or whose process died on every try.
+
+    `error` is one line. A task that raised anything but a DrivelogError hit a bug, not bad
+    input: `traceback` keeps where (from a worker process, the worker's own traceback).
+    """
 
     error: str
+    traceback: str | None = None
+
+
+def failure(err: BaseException, remote_traceback: str | None = None) -> Failure:
+    """The Failure of a task that raised `err` (a Ray task's traceback comes as text)."""
+    if isinstance(err, DrivelogError):
+        return Failure(describe(err))
+    text = remote_traceback or "".join(traceback.format_exception(err))
+    return Failure(describe(err), text)
 
 
 def describe(err: BaseException) -> str:
@@ -81,8 +95,7 @@ class Executor:
             try:
                 yield index, fn(task)
             except Exception as err:
-                log.debug("task %d failed", index, exc_info=err)
-                yield index, Failure(describe(err))
+                yield index, failure(err)
 
     def _map_processes(
         self, fn: Callable[[Any], Any], tasks: list[Any]
@@ -123,7 +136,8 @@ class Executor:
                                 f"its worker process died {tries[index]} times; giving up"
                             )
                         left.discard(index)
-                        yield index, (Failure(describe(err)) if err else future.result())
+                        # A task's own exception carries the worker's traceback as its cause.
+                        yield index, (failure(err) if err else future.result())
                 if broken:
                     log.warning("a worker process died; running its tasks again")
 
@@ -146,7 +160,7 @@ class Executor:
                 try:
                     yield index, ray.get(ref)
                 except ray.exceptions.RayTaskError as err:
-                    yield index, Failure(describe(err.cause or err))
+                    yield index, failure(err.cause or err, str(err))
                 except ray.exceptions.RayError as err:
                     yield index, Failure(describe(err))
                 for next_index, task in queue:
@@ -349,4 +363,12 @@ def open_executor(
             ray.shutdown()
 
 
-__all__ = ["EXECUTORS", "Executor", "ExecutorConfig", "Failure", "describe", "open_executor"]
+__all__ = [
+    "EXECUTORS",
+    "Executor",
+    "ExecutorConfig",
+    "Failure",
+    "describe",
+    "failure",
+    "open_executor",
+]

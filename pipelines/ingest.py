@@ -206,6 +206,7 @@ class _LogPlan:
     results: list[UnitResult] = field(default_factory=list)
     damage: str | None = None
     error: str | None = None
+    traceback: str | None = None  # the error was a bug in drivelog, raised here
     tasks_left: int = 0
 
 
@@ -397,9 +398,15 @@ def _ingest(
     shown = _IngestProgress(progress, plans)
     max_gap_ns = int(profile.clock.max_gap_s * 1e9)
     for index, result in executor.map(_run_task, tasks):
+        plan = by_key[tasks[index].key]
         if isinstance(result, Failure):
-            result = _TaskResult(tasks[index].key, [], error=result.error)
-        plan = by_key[result.key]
+            error = result.error
+            if result.traceback is not None:  # not bad input: the record keeps where it was
+                error += " (a bug in drivelog; --debug prints its traceback)"
+                if plan.traceback is None:
+                    plan.traceback = result.traceback
+                    logger.debug("%s: a bug in drivelog:\n%s", plan.path, result.traceback)
+            result = _TaskResult(tasks[index].key, [], error=error)
         plan.results += result.results
         plan.damage = plan.damage or result.damage
         plan.error = plan.error or result.error
@@ -434,7 +441,8 @@ def _ingest(
         raise DrivelogError(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )
-    return _write_dataset(out, logs, profile, stage_config, records, failed, owned)
+    tracebacks = {p.key: p.traceback for p in plans if p.traceback is not None}
+    return _write_dataset(out, logs, profile, stage_config, records, failed, tracebacks, owned)
 
 
 def _write_dataset(
@@ -444,6 +452,7 @@ def _write_dataset(
     stage_config: dict[str, Any],
     records: dict[str, dict[str, Any]],
     failed: dict[str, str],
+    tracebacks: dict[str, str],
     owned: set[str],
 ) -> dict[str, Any]:
     """Join the logs' frame tables (in the order given) and write the dataset record; remove
@@ -485,6 +494,7 @@ def _write_dataset(
         "inputs": [records[k]["fingerprint"] for k in keys],
         "logs": {k: records[k] for k in keys},
         "failed": failed,
+        "tracebacks": tracebacks,
         "counts": {
             "logs": len(keys),
             "front_frames": sum(int(records[k]["front_frames"]) for k in keys),

@@ -213,5 +213,6 @@ def small_disk(tmp_path: Path) -> Iterator[Callable[[str, bool], Path]]:
         return point
 
     yield mount
-    for point in mounted:
-        subprocess.run(["umount", str(point)], check=False)
+    for point in mounted:  # lazily if a file there is still open: never leave a mount behind
+        if subprocess.run(["umount", str(point)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(point)], check=False)

@@ -90,13 +90,15 @@ def _deadline(seconds: int) -> Iterator[None]:
 
 def run_cli(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> Outcome:
     crashes: list[str] = []
-    describe = pipelines.executor.describe
+    failure = pipelines.executor.failure
 
-    def describe_and_note(err: BaseException) -> str:
-        crashes.append(describe(err))  # a task raised what no stage turned into a LogError
-        return describe(err)
+    def failure_noted(err: BaseException, remote: str | None = None) -> Any:
+        made = failure(err, remote)
+        if made.traceback is not None:  # a task raised what is not a DrivelogError: a bug
+            crashes.append(made.error)
+        return made
 
-    monkeypatch.setattr(pipelines.executor, "describe", describe_and_note)
+    monkeypatch.setattr(pipelines.executor, "failure", failure_noted)
     err, out = io.StringIO(), io.StringIO()
     code: int | str
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):

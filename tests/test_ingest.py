@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -617,3 +618,47 @@ def test_a_module_in_the_working_folder_is_not_imported_by_the_workers(
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert not (tmp_path / "imported").exists()
+
+
+def test_a_bug_in_a_unit_keeps_its_traceback_and_bad_input_stays_one_line(
+    synth_logs: dict[str, SynthOutputs],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A unit that raises what is not a DrivelogError is a bug: its log fails as any log that
+    fails, but the line says so, dataset.json keeps the traceback, and --debug prints it (it
+    was a one-line "failed log" with the traceback lost)."""
+    import pipelines.ingest
+
+    good, buggy = tmp_path / "good.mcap", tmp_path / "buggy.mcap"
+    shutil.copyfile(synth_logs["mcap"].log, good)
+    shutil.copyfile(synth_logs["mcap"].log, buggy)
+    run_task = pipelines.ingest._run_task
+
+    def run_task_with_a_bug(task: Any) -> Any:
+        if task.log == str(buggy):
+            return {}["a key that is not there"]
+        return run_task(task)
+
+    monkeypatch.setattr(pipelines.ingest, "_run_task", run_task_with_a_bug)
+    record = run_ingest([good, buggy], synth_logs["mcap"].profile, tmp_path / "ds", ONE)
+    error = record["failed"][log_key(buggy)]
+    assert error == (
+        "KeyError: 'a key that is not there' (a bug in drivelog; --debug prints its traceback)"
+    )
+    trace = record["tracebacks"][log_key(buggy)]
+    assert trace.startswith("Traceback") and "in run_task_with_a_bug" in trace
+    assert list(record["tracebacks"]) == [log_key(buggy)]
+
+    from cli.main import main
+
+    argv = ["ingest", str(buggy), "--profile", str(synth_logs["mcap"].profile)]
+    argv += ["--out", str(tmp_path / "ds2"), "--workers", "1"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "a bug in drivelog; --debug prints its traceback" in err
+    with pytest.raises(DrivelogError):
+        main(["--debug", *argv])
+    err = capsys.readouterr().err
+    assert "debug: " in err and "in run_task_with_a_bug" in err

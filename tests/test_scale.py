@@ -145,8 +145,23 @@ def test_a_task_that_raises_fails_alone_with_a_one_line_error(
 ) -> None:
     with open_executor(_executor(kind, address)) as executor:
         results = dict(executor.map(_raise_on_three, [(str(tmp_path), i) for i in range(6)]))
-    assert results[3] == Failure("ValueError: three is not allowed")
+    failure = results[3]
+    assert isinstance(failure, Failure) and failure.error == "ValueError: three is not allowed"
+    # Not a DrivelogError: a bug, whose traceback comes back from the worker.
+    assert failure.traceback is not None and "in _raise_on_three" in failure.traceback
     assert {i: r for i, r in results.items() if i != 3} == {0: 0, 1: 1, 2: 2, 4: 4, 5: 5}
+
+
+def _bad_input_on_three(task: tuple[str, int]) -> int:
+    if task[1] == 3:
+        raise DrivelogError(f"{task[0]}: three is bad input")
+    return task[1]
+
+
+def test_a_task_that_meets_bad_input_fails_with_one_line_and_no_traceback(tmp_path: Path) -> None:
+    with open_executor(_executor("local", None)) as executor:
+        results = dict(executor.map(_bad_input_on_three, [(str(tmp_path), i) for i in range(6)]))
+    assert results[3] == Failure(f"DrivelogError: {tmp_path}: three is bad input", None)
 
 
 def test_a_task_whose_process_is_killed_runs_again(

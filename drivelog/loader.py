@@ -14,7 +14,6 @@ Evaluation reads the same shards in order, unweighted (`weighted=False, shuffle=
 from __future__ import annotations
 
 import fcntl
-import json
 import math
 import os
 import uuid
@@ -32,6 +31,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from drivelog.errors import DrivelogError
 from drivelog.export import earliest_cut
 from drivelog.images import decode_jpeg, jpeg_size
+from drivelog.shards import FLOW_SOURCE, ROW_COLUMNS, read_manifest, target_columns
 from drivelog.storage import StoragePath, as_path, parquet_file
 
 SAMPLE_FIELDS = (
@@ -45,7 +45,6 @@ SAMPLE_FIELDS = (
     "frame",
     "manoeuvre",
 )
-FLOW_SOURCE = "front_previous"  # the JPEG of the front frame before, for optical flow
 REUSED_BLOCKS = 6  # batch blocks a DataLoader worker keeps: the queued ones and those in use
 LEASE_ROWS = 64  # DataLoader worker processes per dataset that can reuse blocks at once
 
@@ -239,10 +238,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         first_worker: int = 0,
     ) -> None:
         self.root = as_path(shards)
-        manifest_path = self.root / "manifest.json"
-        if not manifest_path.is_file():
-            raise DrivelogError(f"{self.root}: no manifest.json; run drivelog export")
-        self.manifest = json.loads(manifest_path.read_text())
+        self.manifest = read_manifest(self.root)
         if split not in self.manifest["splits"]:
             raise DrivelogError(
                 f"{self.root}: no split '{split}'; it has {', '.join(self.manifest['splits'])}"
@@ -323,18 +319,8 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         return deal_shards(self.shards, self.seed, self.epoch, slot, world * workers)
 
     def _columns(self) -> list[str]:
-        targets = [f"{k}_{i}" for k in ("delta", "speed", "steering") for i in range(self.n)]
-        base = [
-            "episode",
-            "frame",
-            "timestamp_ns",
-            "command",
-            "manoeuvre",
-            "speed",
-            "steering",
-            "weight",
-        ]
-        return base + targets + self.cameras + ([FLOW_SOURCE] if self.flow else [])
+        flow = [FLOW_SOURCE] if self.flow else []
+        return [*ROW_COLUMNS, *target_columns(self.n), *self.cameras, *flow]
 
     def _group(self, table: Any) -> dict[str, Any]:
         """A row group as tensors, indexed per sample later (no per-row conversion)."""

@@ -23,10 +23,11 @@ from drivelog.loader import ShardDataset
 from drivelog.model import SIGNALS
 from drivelog.progress import Progress
 from drivelog.records import files_hash
+from drivelog.shards import MANIFEST, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE, EVAL
-from pipelines.train import final_model, read_manifest
+from pipelines.train import final_model
 
 
 def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:
@@ -76,7 +77,7 @@ def run_evaluate(
             "split": split,
             "shards": {
                 "path": str(shards.resolve()),
-                "sha256": files_hash([shards / "manifest.json"]),
+                "sha256": files_hash([shards / MANIFEST]),
             },
             **open_loop_metrics(table),
         }

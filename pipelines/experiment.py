@@ -25,6 +25,7 @@ from drivelog.config import MODELS, ExportConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
+from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, PretrainConfig
 from pipelines.evaluate import run_evaluate
@@ -302,7 +303,7 @@ def run_experiment(
         train, test = _synth_data(plan, out, echo)
         plan = replace(plan, train=[train], test=[test])
     shards = out / "shards"
-    if not (shards / "manifest.json").is_file():
+    if not is_shards(shards):
         run_export(plan.train, shards, test=plan.test, cfg=ExportConfig(flow=True))
     echo(f"shards: {shards}")
     weights = out / "perception.safetensors"

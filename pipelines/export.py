@@ -24,17 +24,23 @@ from drivelog.export import (
     previous_frame,
     validation_episodes,
 )
-from drivelog.loader import FLOW_SOURCE
 from drivelog.profile import CAMERA_ROLES
 from drivelog.progress import Progress
-from drivelog.records import files_hash, read_json
-from drivelog.storage import StoragePath, parquet_file, write_parquet_file
+from drivelog.records import files_hash
+from drivelog.shards import (
+    FLOW_SOURCE,
+    FORMAT,
+    FORMAT_VERSION,
+    MANIFEST,
+    ROW_COLUMNS,
+    ShardWriter,
+    is_shards,
+    target_columns,
+)
+from drivelog.storage import StoragePath, parquet_file
 
 log = logging.getLogger("drivelog.export")
 
-FORMAT = "drivelog-shards"
-FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
 PREVIOUS = ("previous_unit", "previous_row")  # where each row's previous front frame is
 
 
@@ -66,48 +72,6 @@ def _common_cameras(datasets: list[Any]) -> list[str]:
     return cameras
 
 
-class _ShardWriter:
-    """Writes one split's rows into shards of about the target size."""
-
-    def __init__(
-        self, folder: StoragePath, split: str, cfg: ExportConfig, cameras: list[str]
-    ) -> None:
-        self.folder, self.split, self.cfg, self.cameras = folder, split, cfg, cameras
-        self.rows: list[pd.DataFrame] = []
-        self.bytes = 0
-        self.shards: list[str] = []
-
-    def add(self, table: pd.DataFrame) -> None:
-        """Add rows, a row group at a time, starting a new shard once the size is reached."""
-        step = self.cfg.rows_per_group
-        for start in range(0, len(table), step):
-            chunk = table.iloc[start : start + step]
-            self.rows.append(chunk)
-            images = sum(int(chunk[c].map(len).sum()) for c in self.cameras)
-            self.bytes += images + 4 * chunk.shape[1] * len(chunk)
-            if self.bytes >= self.cfg.shard_mb * 1e6:
-                self.flush()
-
-    def flush(self) -> None:
-        if not self.rows:
-            return
-        table = pd.concat(self.rows, ignore_index=True)
-        name = f"{self.split}/shard-{len(self.shards):05d}.parquet"
-        path = self.folder / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_parquet_file(
-            path,
-            table,
-            row_group_offsets=self.cfg.rows_per_group,
-            compression="UNCOMPRESSED",
-            object_encoding={c: "bytes" for c in self.cameras},
-            write_index=False,
-            stats=False,
-        )
-        self.shards.append(name)
-        self.rows, self.bytes = [], 0
-
-
 def _write_split(
     folder: StoragePath,
     split: str,
@@ -121,7 +85,8 @@ def _write_split(
 
     With cfg.flow, also the front JPEG of the frame before (which may lie in the unit before).
     """
-    writer = _ShardWriter(folder, split, cfg, [*cameras, *([FLOW_SOURCE] if cfg.flow else [])])
+    jpeg_columns = [*cameras, *([FLOW_SOURCE] if cfg.flow else [])]
+    writer = ShardWriter(folder, split, jpeg_columns, cfg.shard_mb, cfg.rows_per_group)
     if progress is not None:
         progress.start(f"export {split}", len(rows))
     done = 0
@@ -150,12 +115,6 @@ def _write_split(
     if progress is not None:
         progress.finish()
     return writer.shards
-
-
-def is_shards(folder: StoragePath) -> bool:
-    """Whether a folder is shards that drivelog exported (its manifest says so)."""
-    manifest = read_json(folder / MANIFEST)
-    return isinstance(manifest, dict) and manifest.get("format") == FORMAT
 
 
 @atomic.writes_to("out", "export")
@@ -202,11 +161,8 @@ def run_export(
         splits["test"], dropped_test = add_targets(test_frames, n)
     if len(splits["train"]) == 0:
         raise DrivelogError("no training frame has a full horizon in its episode")
-    keep = [
-        *("episode", "frame", "timestamp_ns", "command", "manoeuvre"),
-        *("speed", "steering", "weight"),
-    ]
-    targets = [f"{k}_{i}" for k in ("delta", "speed", "steering") for i in range(n)]
+    keep = list(ROW_COLUMNS)
+    targets = target_columns(n)
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,

@@ -27,6 +27,7 @@ from drivelog.evaluate import open_loop_metrics, predict
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash, read_json
+from drivelog.shards import MANIFEST, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import (
     TrainConfig,
@@ -48,14 +49,6 @@ RUN_RECORD = "run.json"
 METRICS = "metrics.jsonl"
 FINAL = "model.safetensors"
 CHECKPOINTS = "checkpoints"
-
-
-def read_manifest(shards: StoragePath) -> dict[str, Any]:
-    path = shards / "manifest.json"
-    if not path.is_file():
-        raise DrivelogError(f"{shards}: no manifest.json; make shards with drivelog export")
-    manifest: dict[str, Any] = read_json(path)
-    return manifest
 
 
 def final_model(run: Path) -> Path:
@@ -182,7 +175,7 @@ def _record(
         "perception": perception,
         "shards": {
             "path": str(shards.resolve()),
-            "sha256": files_hash([shards / "manifest.json"]),
+            "sha256": files_hash([shards / MANIFEST]),
         },
     }
 

@@ -35,10 +35,11 @@ from drivelog.logs import open_log
 from drivelog.model import SIGNALS
 from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
+from drivelog.shards import read_manifest
 from drivelog.storage import StoragePath, as_path
 from pipelines.config import RECORDING
 from pipelines.evaluate import evaluation_files
-from pipelines.train import RUN_RECORD, read_manifest
+from pipelines.train import RUN_RECORD
 
 logger = logging.getLogger(__name__)
 

@@ -7,6 +7,8 @@ import gc
 import json
 import operator
 import pickle
+import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -274,6 +276,27 @@ def test_samples_are_tensors_and_evaluation_reads_in_order(shards: Path) -> None
     order = [(int(s["episode"]), int(s["frame"])) for s in samples]
     assert order == sorted(order)
     assert len(samples) == manifest(shards)["splits"]["test"]["rows"]
+
+
+def test_shards_of_another_format_version_are_refused_by_every_reader(
+    shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The version was written and never checked: a reader took any manifest as its own."""
+    newer = tmp_path / "newer"
+    shutil.copytree(shards, newer)
+    record = json.loads((newer / "manifest.json").read_text())
+    (newer / "manifest.json").write_text(json.dumps({**record, "format_version": 2}))
+    message = f"{newer}: shards of format version 2; this drivelog reads version 1"
+    with pytest.raises(DrivelogError, match=re.escape(message)):
+        ShardDataset(newer, "train")
+    from cli.main import main
+
+    assert main(["train", str(newer), "--out", str(tmp_path / "run")]) == 1
+    expected = f"drivelog train: error: {message}: export them again with it"
+    assert capsys.readouterr().err.splitlines() == [expected]
+    (newer / "manifest.json").write_text(json.dumps({"format": "someone-elses"}))
+    with pytest.raises(DrivelogError, match="not the manifest of drivelog shards"):
+        ShardDataset(newer, "train")
 
 
 def test_bad_inputs_are_one_line(

@@ -1,0 +1,113 @@
+"""The shard format: what `drivelog export` writes and every reader of SHARDS reads.
+
+    SHARDS/
+      manifest.json                the record: format, format_version, config, horizon_frames N,
+                                   cameras, datasets, splits, schema, columns (docs/shards.md)
+      train/shard-00000.parquet    one row per frame, in row groups of `rows_per_group`:
+      val/shard-00000.parquet        ROW_COLUMNS, target_columns(N), one JPEG column per camera,
+      test/shard-00000.parquet       and FLOW_SOURCE when exported with --flow
+
+Each split's shards are listed in `manifest["splits"][split]["shards"]`, with its row count,
+episode count and feature statistics. Only this module spells the names; readers go through
+`read_manifest`, which refuses shards of another format version in one line.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pandas as pd
+
+from drivelog.errors import DrivelogError
+from drivelog.records import read_json
+from drivelog.storage import StoragePath, write_parquet_file
+
+FORMAT = "drivelog-shards"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+#: Every row's frame, command, weight and expert values, before its targets and images.
+ROW_COLUMNS = (
+    *("episode", "frame", "timestamp_ns", "command", "manoeuvre"),
+    *("speed", "steering", "weight"),
+)
+FLOW_SOURCE = "front_previous"  # the JPEG of the front frame before, for optical flow
+
+
+def target_columns(n: int) -> list[str]:
+    """The motion-plan targets of a horizon of `n` frames: delta_k, speed_k, steering_k."""
+    return [f"{name}_{k}" for name in ("delta", "speed", "steering") for k in range(n)]
+
+
+def is_shards(folder: StoragePath) -> bool:
+    """Whether a folder is shards that drivelog exported (its manifest says so)."""
+    manifest = read_json(folder / MANIFEST)
+    return isinstance(manifest, dict) and manifest.get("format") == FORMAT
+
+
+def read_manifest(shards: StoragePath) -> dict[str, Any]:
+    """The manifest of SHARDS.
+
+    Raises:
+        DrivelogError: no manifest, one that is not drivelog's, or another format version.
+    """
+    path = shards / MANIFEST
+    if not path.is_file():
+        raise DrivelogError(f"{shards}: no {MANIFEST}; make shards with drivelog export")
+    manifest = read_json(path)
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DrivelogError(f"{path}: not the manifest of drivelog shards")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DrivelogError(
+            f"{shards}: shards of format version {version}; this drivelog reads version "
+            f"{FORMAT_VERSION}: export them again with it"
+        )
+    return manifest
+
+
+class ShardWriter:
+    """Writes one split's rows into shards of about `shard_mb` each."""
+
+    def __init__(
+        self,
+        folder: StoragePath,
+        split: str,
+        images: list[str],
+        shard_mb: float,
+        rows_per_group: int,
+    ) -> None:
+        self.folder, self.split, self.images = folder, split, images
+        self.shard_bytes, self.rows_per_group = shard_mb * 1e6, rows_per_group
+        self.rows: list[pd.DataFrame] = []
+        self.bytes = 0
+        self.shards: list[str] = []
+
+    def add(self, table: pd.DataFrame) -> None:
+        """Add rows, a row group at a time, starting a new shard once the size is reached."""
+        step = self.rows_per_group
+        for start in range(0, len(table), step):
+            chunk = table.iloc[start : start + step]
+            self.rows.append(chunk)
+            images = sum(int(chunk[c].map(len).sum()) for c in self.images)
+            self.bytes += images + 4 * chunk.shape[1] * len(chunk)
+            if self.bytes >= self.shard_bytes:
+                self.flush()
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        table = pd.concat(self.rows, ignore_index=True)
+        name = f"{self.split}/shard-{len(self.shards):05d}.parquet"
+        path = self.folder / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_parquet_file(
+            path,
+            table,
+            row_group_offsets=self.rows_per_group,
+            compression="UNCOMPRESSED",
+            object_encoding={c: "bytes" for c in self.images},
+            write_index=False,
+            stats=False,
+        )
+        self.shards.append(name)
+        self.rows, self.bytes = [], 0

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from drivelog import atomic
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg
-from drivelog.records import config_hash, files_hash
+from drivelog.records import config_hash, files_hash, read_json
 from drivelog.storage import StoragePath, as_path, parquet_file, write_parquet_file
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,8 @@ STAGE_TABLES = (
 )
 LOGS = "logs"
 KEY = ["episode", "frame"]
+#: Where a frame's images are: its log's folder, the ingest unit's image file, the row in it.
+IMAGE_LOCATION = ("log", "unit", "image_row")
 
 
 class DatasetError(DrivelogError):
@@ -127,14 +129,32 @@ class Dataset:
     def _frames(self) -> pd.DataFrame:
         return read_parquet(self.path / FRAMES)
 
+    def stage_sha(self, config: Any) -> str:
+        """What ties a later stage's outputs to its configuration and to this very dataset."""
+        return config_hash({"config": config, "dataset": self._record_sha})
+
     def stage_record(self, name: str) -> dict[str, Any] | None:
         """A later stage's record, if it was made from this very dataset (else None)."""
-        path = self.path / name
-        if not path.is_file():
+        record = read_json(self.path / name)
+        if not isinstance(record, dict):
             return None
-        record: dict[str, Any] = json.loads(path.read_text())
-        current = config_hash({"config": record.get("config"), "dataset": self._record_sha})
-        return record if record.get("stage_sha256") == current else None
+        return (
+            record if record.get("stage_sha256") == self.stage_sha(record.get("config")) else None
+        )
+
+    def current_stage(self, table: str, record: str, config: Any) -> dict[str, Any] | None:
+        """A later stage's record if its table is there and it was made with `config` from this
+        dataset: the stage need not run again. Else None."""
+        old = self.stage_record(record)
+        if old is None or old["stage_sha256"] != self.stage_sha(config):
+            return None
+        return old if (self.path / table).is_file() else None
+
+    def write_stage(self, table: str, frames: pd.DataFrame, record: str, data: Any) -> None:
+        """Write a later stage's table, then its record: a record is there only for a whole
+        table, and both are written atomically."""
+        write_parquet(self.path / table, frames)
+        atomic.write_json(self.path / record, data)
 
     @cached_property
     def _record_sha(self) -> str:
@@ -174,7 +194,8 @@ class Dataset:
         if len(rows) == 0:
             raise DatasetError(f"{self.path}: no frame {frame} in episode {episode}")
         row = table.iloc[int(rows[0])]
-        return str(row["log"]), int(row["unit"]), int(row["image_row"])
+        log_key, unit, image_row = (row[c] for c in IMAGE_LOCATION)
+        return str(log_key), int(unit), int(image_row)
 
     def image_bytes(self, camera: str, episode: int, frame: int) -> bytes:
         """One stored image as JPEG bytes."""

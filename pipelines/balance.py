@@ -17,8 +17,7 @@ from drivelog.balance import (
     check_equal_products,
     product_deviation,
 )
-from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset, write_parquet
-from drivelog.records import config_hash, files_hash
+from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset
 from drivelog.storage import StoragePath
 from pipelines.config import REPORT, BalanceConfig
 
@@ -106,13 +105,8 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
     """
     cfg = cfg or BalanceConfig()
     dataset = open_dataset(dataset_path)
-    stage_sha = config_hash({"config": asdict(cfg), "dataset": files_hash([dataset.record_path])})
-    old = dataset.stage_record(BALANCE_RECORD)
-    if (
-        old is not None
-        and old.get("stage_sha256") == stage_sha
-        and (dataset.path / BALANCE).exists()
-    ):
+    old = dataset.current_stage(BALANCE, BALANCE_RECORD, asdict(cfg))
+    if old is not None:
         return old
     frames = dataset.frames()
     steering, speed = frames["steering"].to_numpy(), frames["speed"].to_numpy()
@@ -127,7 +121,7 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
         "drivelog_version": __version__,
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "config": asdict(cfg),
-        "stage_sha256": stage_sha,
+        "stage_sha256": dataset.stage_sha(asdict(cfg)),
         "frames": len(frames),
         "total_weight": float(result.weights.sum()),
         "effective_sample_size": result.effective_sample_size,
@@ -136,12 +130,11 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
         "distributions": hist,
         "report": REPORT,
     }
-    write_parquet(dataset.path / BALANCE, table)
     plot_report(
         dataset.path / REPORT,
         hist,
         f"{dataset.path.name}: {len(frames)} frames, effective sample size "
         f"{result.effective_sample_size:.0f}",
     )
-    atomic.write_json(dataset.path / BALANCE_RECORD, record)
+    dataset.write_stage(BALANCE, table, BALANCE_RECORD, record)
     return record

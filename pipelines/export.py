@@ -13,7 +13,7 @@ import pandas as pd
 
 from drivelog import __version__, atomic
 from drivelog.config import ExportConfig
-from drivelog.dataset import UnitImages, open_dataset
+from drivelog.dataset import IMAGE_LOCATION, UnitImages, open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.export import (
     SPLITS,
@@ -95,7 +95,7 @@ def _write_split(
     def unit_images(index: int, log: str, unit: int) -> pd.DataFrame:
         return images_of(datasets[index].path, log, unit)
 
-    extra = ["log", "unit", "dataset", "image_row", *PREVIOUS]
+    extra = [*IMAGE_LOCATION, "dataset", *PREVIOUS]
     for (index, log, unit), group in rows.groupby(["dataset", "log", "unit"], sort=False):
         images = unit_images(int(index), str(log), int(unit))
         part = group.drop(columns=extra).reset_index(drop=True)
@@ -189,9 +189,7 @@ def run_export(
         for split in SPLITS:
             if split not in splits:
                 continue
-            rows = splits[split][
-                [*keep, *targets, "dataset", "log", "unit", "image_row", *PREVIOUS]
-            ]
+            rows = splits[split][[*keep, *targets, "dataset", *IMAGE_LOCATION, *PREVIOUS]]
             rows = rows.astype(
                 {
                     "command": np.int8,

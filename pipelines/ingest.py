@@ -28,6 +28,7 @@ from drivelog.dataset import (
     FORMAT,
     FORMAT_VERSION,
     FRAMES,
+    IMAGE_LOCATION,
     LOGS,
     RECORD,
     image_file,
@@ -98,18 +99,21 @@ def log_key(path: Path) -> str:
     return f"{stem}-{digest}"
 
 
-_PROFILES: dict[str, tuple[VehicleProfile, Any]] = {}
+_DBCS: dict[str, Any] = {}  # parsed DBC files by their content's hash: parsing is the cost
 
 
 def _profile_and_dbc(path: str) -> tuple[VehicleProfile, Any]:
-    """Load a profile (and its DBC) once per process."""
-    if path not in _PROFILES:
-        profile = load_profile(path)
-        dbc = load_dbc(profile.can.dbc_path(profile.path)) if profile.can else None
-        if dbc is not None:
-            check_can_names(profile, dbc)
-        _PROFILES[path] = (profile, dbc)
-    return _PROFILES[path]
+    """Load a profile and its DBC (parsed once per process for the same content), and check
+    the profile's CAN names against the DBC."""
+    profile = load_profile(path)
+    if profile.can is None:
+        return profile, None
+    dbc_file = profile.can.dbc_path(profile.path)
+    key = files_hash([dbc_file]) if dbc_file.is_file() else str(dbc_file)
+    if key not in _DBCS:
+        _DBCS[key] = load_dbc(dbc_file)
+    check_can_names(profile, _DBCS[key])
+    return profile, _DBCS[key]
 
 
 def _run_task(task: _Task) -> _TaskResult:
@@ -470,8 +474,8 @@ def _write_dataset(
     ordered = ["episode", "frame", "timestamp_ns"]
     frames = frames[
         ordered
-        + [c for c in frames.columns if c not in (*ordered, "log", "unit", "image_row")]
-        + ["log", "unit", "image_row"]
+        + [c for c in frames.columns if c not in (*ordered, *IMAGE_LOCATION)]
+        + list(IMAGE_LOCATION)
     ]
     write_parquet(out / FRAMES, frames)
     for stale in owned - set(keys):

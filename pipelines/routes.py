@@ -11,8 +11,7 @@ import pandas as pd
 
 from drivelog import __version__, atomic
 from drivelog.config import RouteConfig, Source
-from drivelog.dataset import KEY, ROUTES, ROUTES_RECORD, open_dataset, write_parquet
-from drivelog.records import config_hash, files_hash
+from drivelog.dataset import KEY, ROUTES, ROUTES_RECORD, open_dataset
 from drivelog.routes import (
     COMMANDS,
     RouteError,
@@ -74,13 +73,8 @@ def run_routes(
             f"dataset has {', '.join(frames.columns)} (give the profile a [position] topic)"
         )
     config = {"source": source, **asdict(cfg)}
-    stage_sha = config_hash({"config": config, "dataset": files_hash([dataset.record_path])})
-    old = dataset.stage_record(ROUTES_RECORD)
-    if (
-        old is not None
-        and old.get("stage_sha256") == stage_sha
-        and (dataset.path / ROUTES).exists()
-    ):
+    old = dataset.current_stage(ROUTES, ROUTES_RECORD, config)
+    if old is not None:
         return old
     vehicle = dataset.record["config"]["profile"]["vehicle"]
     commands: list[np.ndarray] = []
@@ -140,7 +134,7 @@ def run_routes(
         "stage": "annotate-routes",
         "drivelog_version": __version__,
         "config": config,
-        "stage_sha256": stage_sha,
+        "stage_sha256": dataset.stage_sha(config),
         "commands": dict(enumerate(COMMANDS)),
         "frames": {name: int(counts[i]) for i, name in enumerate(COMMANDS)},
         "turns": {
@@ -152,6 +146,5 @@ def run_routes(
         "notes": notes,
         "events": events,
     }
-    write_parquet(dataset.path / ROUTES, table)
-    atomic.write_json(dataset.path / ROUTES_RECORD, record)
+    dataset.write_stage(ROUTES, table, ROUTES_RECORD, record)
     return record

@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from drivelog import atomic, open_dataset
-from drivelog.dataset import UnitImages, read_parquet
+from drivelog.dataset import IMAGE_LOCATION, UnitImages, read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.logs import open_log
 from drivelog.model import SIGNALS
@@ -141,7 +141,7 @@ def _dataset(rr: Any, rec: Any, path: StoragePath) -> Any:
     cameras = [c for c in CAMERA_ROLES if c in dataset.cameras]
     jpegs: dict[str, list[bytes]] = {c: [] for c in cameras}
     images_of = UnitImages(cameras, keep=1)
-    for log, unit, row in zip(table["log"], table["unit"], table["image_row"], strict=True):
+    for log, unit, row in table[list(IMAGE_LOCATION)].itertuples(index=False):
         images = images_of(path, str(log), int(unit))
         for camera in cameras:
             jpegs[camera].append(bytes(images[camera].iloc[int(row)]))

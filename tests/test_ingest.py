@@ -662,3 +662,22 @@ def test_a_bug_in_a_unit_keeps_its_traceback_and_bad_input_stays_one_line(
         main(["--debug", *argv])
     err = capsys.readouterr().err
     assert "debug: " in err and "in run_task_with_a_bug" in err
+
+
+def test_a_profile_edited_in_place_is_read_again_by_the_same_process(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    """Profiles were cached per process by path: a notebook that edited its profile and
+    ingested again got the old one. Now only the parsed DBC is cached, by its content."""
+    synth = synth_logs["mcap"]
+    profile = _profile(synth, tmp_path)
+    assert (
+        run_ingest([synth.log], profile, tmp_path / "a", ONE)["config"]["profile"]["images"][
+            "width"
+        ]
+        == 64
+    )
+    profile.write_text(profile.read_text().replace("width = 64", "width = 32"))
+    record = run_ingest([synth.log], profile, tmp_path / "b", ONE)
+    assert record["config"]["profile"]["images"]["width"] == 32
+    assert open_dataset(tmp_path / "b").image("front", 0, 3).shape[1] == 32

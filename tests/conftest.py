@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import re
+import shutil
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -200,6 +201,8 @@ def small_disk(tmp_path: Path) -> Iterator[Callable[[str, bool], Path]]:
     def mount(size: str, read_only: bool = False) -> Path:
         point = tmp_path / f"disk{len(mounted)}"
         point.mkdir()
+        if shutil.which("mount") is None:
+            pytest.skip("no mount command here")
         made = subprocess.run(
             ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(point)],
             capture_output=True,

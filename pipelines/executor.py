@@ -49,8 +49,9 @@ class ExecutorConfig:
 class Failure:
     """A task that raised, or whose process died on every try.
 
-    `error` is one line. A task that raised anything but a DrivelogError hit a bug, not bad
-    input: `traceback` keeps where (from a worker process, the worker's own traceback).
+    `error` is one line. A task that raised anything but a DrivelogError (bad input) or an
+    OSError (a full disk, a file that went away) hit a bug: `traceback` keeps where (from a
+    worker process, the worker's own traceback).
     """
 
     error: str
@@ -59,7 +60,7 @@ class Failure:
 
 def failure(err: BaseException, remote_traceback: str | None = None) -> Failure:
     """The Failure of a task that raised `err` (a Ray task's traceback comes as text)."""
-    if isinstance(err, DrivelogError):
+    if isinstance(err, DrivelogError | OSError):
         return Failure(describe(err))
     text = remote_traceback or "".join(traceback.format_exception(err))
     return Failure(describe(err), text)

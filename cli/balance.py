@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from cli.argtypes import positive
+from drivelog.settings import from_args
 from drivelog.storage import as_path
 from pipelines.config import REPORT, BalanceConfig
 
@@ -34,7 +35,7 @@ def register(commands: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from pipelines.balance import run_balance
 
-    record = run_balance(args.dataset, BalanceConfig(args.bins, args.speed_bins))
+    record = run_balance(args.dataset, from_args(BalanceConfig, args, steering_bins="bins"))
     bins = record["steering_bins"]
     print(
         f"{args.dataset}: {record['frames']} frames weighted into {len(bins['counts'])} steering "

@@ -9,6 +9,7 @@ from typing import Any
 from cli.argtypes import positive
 from cli.evaluate import format_table
 from cli.info import format_summary
+from drivelog.settings import from_args
 from pipelines.config import DemoConfig
 
 
@@ -43,6 +44,5 @@ def register(commands: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from pipelines.demo import run_demo
 
-    cfg = DemoConfig(minutes=args.minutes, steps=args.steps, pretrain_steps=args.pretrain_steps)
-    run_demo(args.out, cfg, print, format_summary, format_table)
+    run_demo(args.out, from_args(DemoConfig, args), print, format_summary, format_table)
     return 0

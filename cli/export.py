@@ -8,6 +8,7 @@ from typing import Any
 from drivelog.config import ExportConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
+from drivelog.settings import from_args
 from drivelog.storage import as_path
 
 
@@ -85,14 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out.exists() and not args.force:
         raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
-    cfg = ExportConfig(
-        horizon_s=args.horizon,
-        val_fraction=args.val_fraction,
-        shard_mb=args.shard_mb,
-        seed=args.seed,
-        data_fraction=args.data_fraction,
-        flow=args.flow,
-    )
+    cfg = from_args(ExportConfig, args, horizon_s="horizon")
     manifest = run_export(args.datasets, args.out, args.test, cfg, Progress(unit="rows"))
     for split, info in manifest["splits"].items():
         print(

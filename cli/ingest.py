@@ -10,6 +10,7 @@ from typing import Any
 from cli.argtypes import non_negative, positive
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
+from drivelog.settings import from_args
 from drivelog.storage import as_path
 from pipelines.executor import EXECUTORS
 
@@ -65,13 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.ray_address and args.executor != "ray":
         raise DrivelogError("--ray-address needs --executor ray")
-    cfg = IngestConfig(
-        workers=args.workers,
-        force=args.force,
-        executor=args.executor,
-        ray_address=args.ray_address,
-        retries=args.retries,
-    )
+    cfg = from_args(IngestConfig, args)
     record = run_ingest(args.logs, args.profile, args.out, cfg, Progress())
     counts = record["counts"]
     print(

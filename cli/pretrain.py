@@ -8,6 +8,7 @@ from typing import Any
 
 from cli.argtypes import positive
 from drivelog.errors import DrivelogError
+from drivelog.settings import from_args
 from drivelog.storage import as_path
 from pipelines.config import PretrainConfig
 
@@ -51,15 +52,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out.exists() and not args.force:
         raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
-    cfg = PretrainConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        width=args.width,
-        workers=args.workers,
-        seed=args.seed,
-    )
-    summary = run_pretrain(args.datasets, args.out, cfg)
+    summary = run_pretrain(args.datasets, args.out, from_args(PretrainConfig, args))
     heads = ", ".join(
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in summary["heads"].items()
     )

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from typing import Any
 
 from drivelog.config import SOURCES, RouteConfig
+from drivelog.settings import from_args
 from drivelog.storage import as_path
 
 
@@ -50,7 +50,7 @@ def register(commands: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from pipelines.routes import run_routes
 
-    cfg = replace(RouteConfig(), lookahead_m=args.lookahead, turn_angle_deg=args.turn_angle)
+    cfg = from_args(RouteConfig, args, lookahead_m="lookahead", turn_angle_deg="turn_angle")
     record = run_routes(args.dataset, args.source, cfg)
     turns, frames = record["turns"], record["frames"]
     print(

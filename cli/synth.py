@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from drivelog.config import FORMATS, SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
+from drivelog.settings import from_args
 
 
 def camera_size(text: str) -> tuple[int, int]:
@@ -61,13 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from pipelines.synth import run_synth
 
     width, height = args.camera_size
-    cfg = SynthConfig(
-        minutes=args.minutes,
-        seed=args.seed,
-        camera_width=width,
-        camera_height=height,
-        labels=args.labels,
-    )
+    cfg = replace(from_args(SynthConfig, args), camera_width=width, camera_height=height)
     if not args.out.name:
         raise DrivelogError("OUT needs a name")
     outputs = run_synth(args.out, args.format, cfg, force=args.force, progress=Progress())

@@ -11,6 +11,7 @@ from typing import Any
 from cli.argtypes import fraction, positive
 from drivelog.config import MODELS, TrainConfig
 from drivelog.errors import DrivelogError
+from drivelog.settings import from_args
 from drivelog.storage import as_path
 
 
@@ -126,25 +127,10 @@ def run(args: argparse.Namespace) -> int:
         raise DrivelogError("give SHARDS and --out RUN (or --dry-run)")
     from pipelines.train import run_train
 
-    cfg = TrainConfig(
-        model=args.model,
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        gamma=args.gamma,
-        e2e=args.e2e,
-        width=args.width,
-        workers=args.workers,
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
-        val_every=args.val_every,
-        log_every=args.log_every,
-        data_fraction=args.data_fraction,
-    )
     record = run_train(
         args.shards,
         args.out,
-        cfg,
+        from_args(TrainConfig, args),
         resume=args.resume,
         force=args.force,
         perception_weights=args.perception_weights,

@@ -8,42 +8,22 @@ table, and list what the table accepts.
 from __future__ import annotations
 
 import dataclasses
-import math
-import types
-import typing
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from drivelog.errors import ProfileError
 from drivelog.records import read_toml
+from drivelog.settings import NOT_NEGATIVE, NOT_ZERO, PERCENT, POSITIVE, build, number
 
 #: The roles a signal can fill; each becomes a column of the frame table.
 SIGNAL_ROLES = ("speed", "steering", "throttle", "brake", "yaw_rate")
 REQUIRED_SIGNALS = ("speed", "steering")
 CAMERA_ROLES = ("front", "left", "right")
-
-
-class _Range(NamedTuple):
-    """The values a number key accepts, and how an error says so."""
-
-    words: str
-    holds: Callable[[float], bool]
-
-
-POSITIVE = _Range("above 0", lambda v: v > 0)
-NOT_NEGATIVE = _Range("0 or more", lambda v: v >= 0)
-NOT_ZERO = _Range("other than 0", lambda v: v != 0)
-PERCENT = _Range("from 1 to 100", lambda v: 1 <= v <= 100)
-
-
-def _number(default: Any, accepts: _Range) -> Any:
-    """A number key with its default and the range `load_profile` checks it against."""
-    return field(default=default, metadata={"range": accepts})
 
 
 @dataclass(frozen=True)
@@ -52,20 +32,20 @@ class ClockConfig:
 
     source: Literal["header", "log"] = "header"  # header stamps where present, else log time
     # Side camera vs front frame (the paper's rig: 5 ms).
-    camera_tolerance_ms: float = _number(5.0, NOT_NEGATIVE)
+    camera_tolerance_ms: float = number(5.0, NOT_NEGATIVE)
     # An older signal value drops the frame (5 periods at 100 Hz).
-    max_signal_age_ms: float = _number(50.0, NOT_NEGATIVE)
+    max_signal_age_ms: float = number(50.0, NOT_NEGATIVE)
     # A longer front-camera gap starts a new episode (15 frames at 15 Hz).
-    max_gap_s: float = _number(1.0, POSITIVE)
+    max_gap_s: float = number(1.0, POSITIVE)
 
 
 @dataclass(frozen=True)
 class ImageConfig:
     """The size and quality of the images the dataset stores."""
 
-    width: int = _number(320, POSITIVE)
-    height: int = _number(180, POSITIVE)
-    jpeg_quality: int = _number(90, PERCENT)
+    width: int = number(320, POSITIVE)
+    height: int = number(180, POSITIVE)
+    jpeg_quality: int = number(90, PERCENT)
 
 
 @dataclass(frozen=True)
@@ -114,12 +94,12 @@ class SignalConfig:
     can_message: str | None = None
     can_signals: tuple[str, ...] = ()
     reduce: Literal["sum", "mean"] = "sum"
-    scale: float = _number(1.0, NOT_ZERO)
+    scale: float = number(1.0, NOT_ZERO)
     offset: float = 0.0
     # This value maps to 1 (steering: the lock-to-centre angle).
-    full_scale: float = _number(1.0, NOT_ZERO)
+    full_scale: float = number(1.0, NOT_ZERO)
     # Overrides clock.max_signal_age_ms for this signal.
-    max_age_ms: float | None = _number(None, NOT_NEGATIVE)
+    max_age_ms: float | None = number(None, NOT_NEGATIVE)
 
     @property
     def from_can(self) -> bool:
@@ -141,10 +121,10 @@ class PositionConfig:
 class VehicleConfig:
     """Vehicle geometry for dead reckoning (bicycle model)."""
 
-    wheelbase_m: float = _number(2.7, POSITIVE)
-    steering_ratio: float = _number(15.0, POSITIVE)  # steering-wheel angle / road-wheel angle
+    wheelbase_m: float = number(2.7, POSITIVE)
+    steering_ratio: float = number(15.0, POSITIVE)  # steering-wheel angle / road-wheel angle
     # Steering = 1 at this steering-wheel angle.
-    steering_wheel_max_deg: float = _number(450.0, POSITIVE)
+    steering_wheel_max_deg: float = number(450.0, POSITIVE)
 
 
 @dataclass(frozen=True)
@@ -201,67 +181,9 @@ class VehicleProfile:
         return out
 
 
-def _shown(value: Any, limit: int = 60) -> str:
-    """A value as an error shows it: its repr, cut short."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _check_type(value: Any, hint: Any, where: str) -> Any:
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        options = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _check_type(value, options[0], where)
-    if origin is Literal:
-        allowed = typing.get_args(hint)
-        if value not in allowed:
-            raise ProfileError(
-                f"{where} must be one of {', '.join(map(repr, allowed))}, got {_shown(value)}"
-            )
-        return value
-    if origin is tuple:
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ProfileError(f"{where} must be a list of strings, got {_shown(value)}")
-        return tuple(value)
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ProfileError(f"{where} must be a number, got {_shown(value)}")
-        if not math.isfinite(value):
-            raise ProfileError(f"{where} must be a finite number, got {_shown(value)}")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ProfileError(f"{where} must be a whole number, got {_shown(value)}")
-        return value
-    if hint is str:
-        if not isinstance(value, str) or not value:
-            raise ProfileError(f"{where} must be a non-empty string, got {_shown(value)}")
-        return value
-    raise TypeError(f"unsupported field type {hint}")  # a bug in a config dataclass
-
-
-def _build(cls: type[Any], table: Any, where: str, source: Path) -> Any:
+def _table(cls: type[Any], table: Any, where: str, source: Path) -> Any:
     """Make `cls` from a TOML table, naming the file and key in every error."""
-    if not isinstance(table, dict):
-        raise ProfileError(f"{source}: [{where}] must be a table")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(table) - set(fields))
-    if unknown:
-        raise ProfileError(
-            f"{source}: [{where}] unknown key '{unknown[0]}'; allowed: {', '.join(fields)}"
-        )
-    values = {}
-    for name, f in fields.items():
-        if name in table:
-            key = f"{source}: {where}.{name}"
-            values[name] = _check_type(table[name], hints[name], key)
-            accepts: _Range | None = f.metadata.get("range")
-            if accepts is not None and not accepts.holds(values[name]):
-                raise ProfileError(f"{key} must be {accepts.words}, got {_shown(values[name])}")
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise ProfileError(f"{source}: [{where}] missing required key '{name}'")
-    return cls(**values)
+    return build(cls, table, where, source, ProfileError)
 
 
 def _check_signal(name: str, sig: SignalConfig, has_can: bool, source: Path) -> None:
@@ -298,7 +220,7 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
         raise ProfileError(f"{path}: unknown table [{unknown[0]}]; allowed: {', '.join(_SECTIONS)}")
     if "cameras" not in data:
         raise ProfileError(f"{path}: missing table [cameras] (front is required)")
-    can = _build(CanConfig, data["can"], "can", path) if "can" in data else None
+    can = _table(CanConfig, data["can"], "can", path) if "can" in data else None
     signal_tables = data.get("signals", {})
     if not isinstance(signal_tables, dict):
         raise ProfileError(f"{path}: [signals] must hold tables such as [signals.speed]")
@@ -308,23 +230,23 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
             raise ProfileError(
                 f"{path}: unknown signal [signals.{name}]; allowed: {', '.join(SIGNAL_ROLES)}"
             )
-        signals[name] = _build(SignalConfig, table, f"signals.{name}", path)
+        signals[name] = _table(SignalConfig, table, f"signals.{name}", path)
         _check_signal(name, signals[name], can is not None, path)
     for name in REQUIRED_SIGNALS:
         if name not in signals:
             raise ProfileError(f"{path}: missing required signal [signals.{name}]")
     profile = VehicleProfile(
         path=path,
-        cameras=_build(CameraConfig, data["cameras"], "cameras", path),
+        cameras=_table(CameraConfig, data["cameras"], "cameras", path),
         signals=signals,
-        clock=_build(ClockConfig, data.get("clock", {}), "clock", path),
-        images=_build(ImageConfig, data.get("images", {}), "images", path),
+        clock=_table(ClockConfig, data.get("clock", {}), "clock", path),
+        images=_table(ImageConfig, data.get("images", {}), "images", path),
         can=can,
-        position=_build(PositionConfig, data["position"], "position", path)
+        position=_table(PositionConfig, data["position"], "position", path)
         if "position" in data
         else None,
-        vehicle=_build(VehicleConfig, data.get("vehicle", {}), "vehicle", path),
-        labels=_build(LabelConfig, data.get("labels", {}), "labels", path),
+        vehicle=_table(VehicleConfig, data.get("vehicle", {}), "vehicle", path),
+        labels=_table(LabelConfig, data.get("labels", {}), "labels", path),
     )
     labels = profile.labels
     if labels.segmentation and not 2 <= labels.segmentation_classes <= 256:

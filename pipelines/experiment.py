@@ -25,6 +25,7 @@ from drivelog.config import MODELS, ExportConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
+from drivelog.settings import POSITIVE, build, number
 from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, PretrainConfig
@@ -52,71 +53,78 @@ TREND = {"SV": 1.0, "SV75": 0.75, "SV50": 0.5, "SV25": 0.25}
 
 
 @dataclass(frozen=True)
-class Plan:
-    """A plan file, checked."""
+class SynthData:
+    """[data.synth]: synthetic drives that the plan makes instead of naming datasets."""
 
-    path: Path
-    train: list[Path] = field(default_factory=list)  # datasets (or made from [data.synth])
-    test: list[Path] = field(default_factory=list)
-    synth: dict[str, Any] | None = None
-    steps: int = 200_000
-    batch_size: int = 256
-    width: float = 1.0
-    pretrain_steps: int = 5000
-    fine_tune_steps: int = 50_000
-    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    train_seeds: tuple[int, ...] = (0, 2, 3)
+    test_seed: int = 1  # another town than the training drives'
+    minutes: float = number(1.5, POSITIVE)  # each training drive
+    test_minutes: float = number(1.0, POSITIVE)
+    camera_size: tuple[int, ...] = (160, 90)  # width, height
+
+
+@dataclass(frozen=True)
+class Data:
+    """[data]: ingested, annotated and balanced datasets (or [data.synth])."""
+
+    train: tuple[str, ...] = ()
+    test: tuple[str, ...] = ()
+    synth: SynthData | None = None
+
+
+@dataclass(frozen=True)
+class Training:
+    """[training]: the budget of every variant."""
+
+    steps: int = number(200_000, POSITIVE)
+    batch_size: int = number(256, POSITIVE)
+    width: float = number(1.0, POSITIVE)
+    pretrain_steps: int = number(5000, POSITIVE)
+    fine_tune_steps: int = number(50_000, POSITIVE)  # SVE2EFT's end-to-end stage
+
+
+@dataclass(frozen=True)
+class Trend:
+    """[trend]: the seeds that SV, SV75, SV50 and SV25 are trained with."""
+
+    seeds: tuple[int, ...] = (0, 1, 2)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan file, checked: its fields are the file's tables and keys."""
+
+    data: Data = field(default_factory=Data)
+    training: Training = field(default_factory=Training)
+    trend: Trend = field(default_factory=Trend)
+    variants: tuple[str, ...] = tuple(VARIANTS)
 
 
 def load_plan(path: Path) -> Plan:
     """Read a plan; one clear error for a missing file, bad TOML, or an unknown key/variant."""
-    data = read_toml(path, "plan")
-    known = {"data", "training", "trend", "variants"}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise DrivelogError(f"{path}: unknown key '{unknown[0]}'; a plan has {sorted(known)}")
-    data_table = data.get("data", {})
-    training = data.get("training", {})
-    allowed = {"steps", "batch_size", "width", "pretrain_steps", "fine_tune_steps"}
-    if set(training) - allowed:
-        bad = sorted(set(training) - allowed)[0]
-        raise DrivelogError(f"{path}: unknown [training] key '{bad}'; allowed: {sorted(allowed)}")
-    variants = list(data.get("variants", VARIANTS))
-    for name in variants:
+    plan: Plan = build(Plan, read_toml(path, "plan"), "", path)
+    for name in plan.variants:
         if name not in VARIANTS:
             raise DrivelogError(f"{path}: unknown variant {name}; known: {', '.join(VARIANTS)}")
-    if "SVE2EFT" in variants and "SV" not in variants:
+    if "SVE2EFT" in plan.variants and "SV" not in plan.variants:
         raise DrivelogError(f"{path}: SVE2EFT fine-tunes SV: add SV to the variants")
-    plan = Plan(
-        path=path,
-        train=[Path(p) for p in data_table.get("train", [])],
-        test=[Path(p) for p in data_table.get("test", [])],
-        synth=data_table.get("synth"),
-        seeds=list(data.get("trend", {}).get("seeds", [0, 1, 2])),
-        variants=variants,
-    )
-    plan = replace(plan, **training)
-    if plan.synth is None and (not plan.train or not plan.test):
+    if plan.data.synth is None and (not plan.data.train or not plan.data.test):
         raise DrivelogError(f"{path}: [data] needs train and test datasets (or [data.synth])")
-    if not plan.seeds:
+    if plan.data.synth is not None and len(plan.data.synth.camera_size) != 2:
+        raise DrivelogError(f"{path}: data.synth.camera_size must be [width, height]")
+    if not plan.trend.seeds:
         raise DrivelogError(f"{path}: [trend] seeds is empty")
     return plan
 
 
-def _synth_data(plan: Plan, out: Path, echo: Callable[[str], None]) -> tuple[Path, Path]:
+def _synth_data(spec: SynthData, out: Path, echo: Callable[[str], None]) -> tuple[Path, Path]:
     """Make the plan's synthetic training and test datasets (once)."""
-    spec = dict(plan.synth or {})
-    width, height = spec.get("camera_size", [160, 90])
-    base = SynthConfig(
-        minutes=float(spec.get("minutes", 1.5)),
-        camera_width=int(width),
-        camera_height=int(height),
-        labels=True,
-    )
+    width, height = spec.camera_size
+    base = SynthConfig(minutes=spec.minutes, camera_width=width, camera_height=height, labels=True)
     folders = {}
     for name, seeds, minutes in (
-        ("train", spec.get("train_seeds", [0, 2, 3]), base.minutes),
-        ("test", [spec.get("test_seed", 1)], float(spec.get("test_minutes", 1.0))),
+        ("train", spec.train_seeds, spec.minutes),
+        ("test", (spec.test_seed,), spec.test_minutes),
     ):
         dataset = out / "data" / name
         folders[name] = dataset
@@ -144,7 +152,7 @@ def _runs(plan: Plan) -> list[tuple[str, int]]:
     """(variant, seed) of every run: the trend's variants once per seed, the others once."""
     out = []
     for name in plan.variants:
-        seeds = plan.seeds if name in TREND else plan.seeds[:1]
+        seeds = plan.trend.seeds if name in TREND else plan.trend.seeds[:1]
         out += [(name, seed) for seed in seeds]
     return out
 
@@ -159,12 +167,12 @@ def _train_variant(
     spec = dict(VARIANTS[variant])
     perception = spec.pop("perception", "pretrained")
     run = out / "runs" / run_name(variant, seed)
-    steps = plan.fine_tune_steps if perception == "SV" else plan.steps
+    steps = plan.training.fine_tune_steps if perception == "SV" else plan.training.steps
     cfg = TrainConfig(
         **spec,
         steps=steps,
-        batch_size=plan.batch_size,
-        width=plan.width,
+        batch_size=plan.training.batch_size,
+        width=plan.training.width,
         seed=seed,
         val_every=max(steps // 2, 1),
         checkpoint_every=max(steps // 4, 1),
@@ -199,7 +207,9 @@ def _trend(metrics: dict[str, Any], plan: Plan) -> dict[str, Any]:
             continue
         row: dict[str, Any] = {"fraction": fraction}
         for signal in SIGNALS:
-            values = [metrics[run_name(variant, s)][signal]["balanced_mae"] for s in plan.seeds]
+            values = [
+                metrics[run_name(variant, s)][signal]["balanced_mae"] for s in plan.trend.seeds
+            ]
             row[signal] = {
                 "values": values,
                 "mean": float(np.mean(values)),
@@ -234,6 +244,7 @@ def _plot_trend(trend: dict[str, Any], path: Path) -> None:
 
 def _report(
     plan: Plan,
+    plan_path: Path,
     table1: dict[str, Any],
     table2: dict[str, dict[str, int]],
     trend: dict[str, Any],
@@ -242,13 +253,13 @@ def _report(
         values = (m[signal]["mae"], m[signal]["balanced_mae"])
         return " | ".join(f"{v:.4f}" if v is not None else "-" for v in values)
 
+    t, seeds = plan.training, plan.trend.seeds
     lines = [
-        f"# Experiment report: {plan.path.name}",
+        f"# Experiment report: {plan_path.name}",
         "",
-        f"Training: {plan.steps} steps, batch {plan.batch_size}, width {plan.width:g}; "
-        f"perception pretrained for {plan.pretrain_steps} steps; SVE2EFT fine-tuned for "
-        f"{plan.fine_tune_steps} steps. Table 1 uses seed {plan.seeds[0]}; the trend all "
-        f"seeds ({', '.join(map(str, plan.seeds))}).",
+        f"Training: {t.steps} steps, batch {t.batch_size}, width {t.width:g}; perception "
+        f"pretrained for {t.pretrain_steps} steps; SVE2EFT fine-tuned for {t.fine_tune_steps} "
+        f"steps. Table 1 uses seed {seeds[0]}; the trend all seeds ({', '.join(map(str, seeds))}).",
         "",
         "## Table 1: open loop on the test split",
         "",
@@ -299,19 +310,21 @@ def run_experiment(
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     plan = load_plan(plan_path)
     out.mkdir(parents=True, exist_ok=True)
-    if plan.synth is not None:
-        train, test = _synth_data(plan, out, echo)
-        plan = replace(plan, train=[train], test=[test])
+    if plan.data.synth is not None:
+        made = _synth_data(plan.data.synth, out, echo)
+        train, test = [made[0]], [made[1]]
+    else:
+        train, test = [Path(p) for p in plan.data.train], [Path(p) for p in plan.data.test]
     shards = out / "shards"
     if not is_shards(shards):
-        run_export(plan.train, shards, test=plan.test, cfg=ExportConfig(flow=True))
+        run_export(train, shards, test=test, cfg=ExportConfig(flow=True))
     echo(f"shards: {shards}")
     weights = out / "perception.safetensors"
     if not weights.is_file():
         run_pretrain(
-            plan.train,
+            train,
             weights,
-            PretrainConfig(steps=plan.pretrain_steps, width=plan.width),
+            PretrainConfig(steps=plan.training.pretrain_steps, width=plan.training.width),
             echo=lambda line: None,
         )
     echo(f"perception: {weights}")
@@ -322,15 +335,15 @@ def run_experiment(
         echo(f"[{k}/{len(planned)}] trained {run_name(variant, seed)}")
     results = run_evaluate(list(runs.values()), shards, "test")
     metrics = {name: results[str(path)] for name, path in runs.items()}
-    table1 = {v: metrics[run_name(v, plan.seeds[0])] for v in plan.variants}
+    table1 = {v: metrics[run_name(v, plan.trend.seeds[0])] for v in plan.variants}
     table1["constant"] = results[BASELINE]
-    table2 = parameter_table(plan.width)
+    table2 = parameter_table(plan.training.width)
     trend = _trend(metrics, plan)
     atomic.write_json(out / "table1.json", table1)
-    atomic.write_json(out / "table2.json", {"width": plan.width, "models": table2})
+    atomic.write_json(out / "table2.json", {"width": plan.training.width, "models": table2})
     atomic.write_json(out / "trend.json", trend)
     if trend:
         _plot_trend(trend, out / "trend.png")
-    atomic.write_text(out / "report.md", _report(plan, table1, table2, trend))
+    atomic.write_text(out / "report.md", _report(plan, plan_path, table1, table2, trend))
     echo(f"report: {out / 'report.md'}")
     return {"table1": table1, "table2": table2, "trend": trend, "runs": metrics}

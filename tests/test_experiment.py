@@ -78,8 +78,8 @@ def test_a_second_run_trains_nothing_again(experiment: tuple[Path, dict]) -> Non
 
 def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None:
     small, paper = load_plan(PLANS / "small.toml"), load_plan(PLANS / "paper.toml")
-    assert small.variants == paper.variants == list(VARIANTS)
-    assert paper.steps == 200_000 and paper.batch_size == 256
+    assert small.variants == paper.variants == tuple(VARIANTS)
+    assert paper.training.steps == 200_000 and paper.training.batch_size == 256
     (tmp_path / "bad.toml").write_text('variants = ["SV", "XL"]\n[data.synth]\n')
     with pytest.raises(DrivelogError, match="unknown variant XL"):
         load_plan(tmp_path / "bad.toml")

@@ -13,24 +13,25 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from drivelog import __version__, atomic
+from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import open_loop_metrics, predict
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash, read_json
 from drivelog.shards import MANIFEST, read_manifest
-from drivelog.storage import StoragePath
+from drivelog.storage import StoragePath, remove
 from drivelog.train import (
-    TrainConfig,
     batch_loss,
     load_checkpoint,
     load_perception,
@@ -75,7 +76,7 @@ def _remove_run(out: Path) -> None:
     if not out.exists():
         return
     for name in (CHECKPOINTS, METRICS, FINAL, EVAL, RECORDING, RUN_RECORD):  # the record last
-        atomic.remove(out / name)
+        remove(out / name)
 
 
 def distributed() -> tuple[int, int, torch.device]:
@@ -90,6 +91,20 @@ def distributed() -> tuple[int, int, torch.device]:
         torch.distributed.init_process_group("nccl" if cuda else "gloo")
     rank = torch.distributed.get_rank() if world > 1 else 0
     return rank, world, device
+
+
+def _checkpoint_path(run: Path, pos: _Position) -> Path:
+    return run / CHECKPOINTS / f"step-{pos.step:08d}.safetensors"
+
+
+def _save(
+    path: Path,
+    policy: DrivingPolicy,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler,
+    pos: _Position,
+) -> None:
+    save_checkpoint(path, policy, optimizer, schedule, pos.step, pos.data_state())
 
 
 def latest_checkpoint(run: Path) -> Path | None:
@@ -180,6 +195,211 @@ def _record(
     }
 
 
+@dataclass
+class _Position:
+    """Where a run is: its optimizer step, and where the data stream is (the epoch, the batches
+    each loader worker has delivered in it, the worker whose batch comes next), all of which a
+    checkpoint keeps so that a resumed run sees the very batches it would have seen."""
+
+    step: int = 0
+    epoch: int = 0
+    consumed: dict[int, int] = field(default_factory=dict)
+    next_worker: int = 0
+
+    def took(self, worker: int, workers: int) -> None:
+        self.consumed[worker] = self.consumed.get(worker, 0) + 1
+        self.next_worker = (worker + 1) % max(workers, 1)
+
+    def next_epoch(self) -> None:
+        self.epoch, self.consumed, self.next_worker = self.epoch + 1, {}, 0
+
+    def data_state(self) -> dict[str, Any]:
+        return {"epoch": self.epoch, "consumed": self.consumed, "next_worker": self.next_worker}
+
+
+def _check_shards(shards: StoragePath, cfg: TrainConfig, world: int) -> None:
+    manifest = read_manifest(shards)
+    if manifest["splits"].get("train", {}).get("rows", 0) == 0:
+        raise DrivelogError(f"{shards}: the train split is empty")
+    if cfg.batch_size % world:
+        raise DrivelogError(f"--batch-size {cfg.batch_size} does not split over {world} ranks")
+    if len(manifest["splits"]["train"]["shards"]) < world:
+        raise DrivelogError(
+            f"{shards}: {len(manifest['splits']['train']['shards'])} training shards for "
+            f"{world} ranks; export with a smaller --shard-mb"
+        )
+
+
+def _build_policy(
+    shards: StoragePath,
+    cfg: TrainConfig,
+    perception_weights: Path | None,
+    init_run: Path | None,
+    master_process: bool,
+) -> tuple[DrivingPolicy, str]:
+    """The policy to train, standardised on the training split, and where its perception's
+    weights came from."""
+    train_rows = ShardDataset(shards, "train", cameras=[], data_fraction=cfg.data_fraction)
+    policy = DrivingPolicy(ModelConfig(kind=cfg.model, width=cfg.width), target_stats(train_rows))
+    perception = "random initialisation"
+    if init_run is not None:
+        source = model_from_checkpoint(final_model(init_run))
+        if source.cfg != policy.cfg:
+            raise DrivelogError(f"{init_run}: a {source.cfg.kind} model of another shape")
+        policy.load_state_dict(source.state_dict())
+        perception = f"from run {init_run}"
+    if perception_weights is not None:
+        load_perception(policy, perception_weights)
+        perception = str(perception_weights)
+    if perception == "random initialisation" and not cfg.e2e and master_process:
+        log.warning(
+            "perception is frozen at its random initialisation; give --perception-weights "
+            "(drivelog pretrain) or train end to end with --e2e"
+        )
+    return policy, perception
+
+
+def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
+    """The saved record of a run that --resume finds complete; None where there is more to do.
+
+    Raises:
+        DrivelogError: the saved record is damaged or has another configuration.
+    """
+    if not (out / RUN_RECORD).exists():
+        return None
+    saved = read_json(out / RUN_RECORD)
+    if not _is_run(out):
+        raise DrivelogError(
+            f"{out / RUN_RECORD}: damaged (not a drivelog run record), so the run cannot be "
+            "resumed; move the folder aside and train again"
+        )
+    if saved["config"] != json.loads(json.dumps(record["config"])):
+        raise DrivelogError(f"{out}: --resume with another configuration than the run's")
+    return dict(saved) if saved.get("status") == "complete" else None
+
+
+def _resume(
+    out: Path,
+    policy: DrivingPolicy,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler,
+    echo: Callable[[str], None],
+) -> _Position:
+    """The position of the run's latest checkpoint, with everything else it holds restored."""
+    checkpoint = latest_checkpoint(out)
+    if checkpoint is None:
+        return _Position()
+    step, data = load_checkpoint(checkpoint, policy, optimizer, schedule)
+    echo(f"resuming {out} at step {step}")
+    consumed = {int(k): int(v) for k, v in data["consumed"].items()}
+    return _Position(step, int(data["epoch"]), consumed, int(data.get("next_worker", 0)))
+
+
+def _epoch_loader(
+    shards: StoragePath, cfg: TrainConfig, policy: DrivingPolicy, pos: _Position, world: int
+) -> tuple[DataLoader[Any], int]:
+    """The loader of this rank for the epoch at `pos`, past the batches already consumed in
+    it, and its worker count."""
+    data = ShardDataset(
+        shards,
+        "train",
+        cameras=list(policy.cfg.cameras),
+        seed=cfg.seed,
+        batch_size=cfg.batch_size // world,
+        epoch_size=cfg.epoch_size,
+        flow=policy.cfg.flow,
+        data_fraction=cfg.data_fraction,
+        skip_batches=pos.consumed,
+        first_worker=pos.next_worker,
+    )
+    data.set_epoch(pos.epoch)
+    # No more workers than this rank has shards (the same count on resume: it keys the skip).
+    workers = min(cfg.workers, max(len(data.shards) // world, 1))
+    pin = policy.device.type == "cuda"
+    return DataLoader(data, batch_size=None, num_workers=workers, pin_memory=pin), workers
+
+
+def _train_steps(
+    model: nn.Module,
+    policy: DrivingPolicy,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler,
+    shards: StoragePath,
+    cfg: TrainConfig,
+    pos: _Position,
+    stop: int,
+    world: int,
+) -> Iterator[tuple[Tensor, float]]:
+    """Optimizer steps up to step `stop`, epoch after epoch, advancing `pos`; yields after each
+    step its per-signal losses (averaged over the ranks) and the learning rate it used."""
+    while pos.step < stop:
+        loader, workers = _epoch_loader(shards, cfg, policy, pos, world)
+        delivered = False
+        for batch in loader:
+            delivered = True
+            pos.took(int(batch["worker"]), workers)
+            loss, per_signal = batch_loss(model, policy, batch, cfg)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            lr = float(schedule.get_last_lr()[0])
+            schedule.step()
+            pos.step += 1
+            if world > 1:
+                torch.distributed.all_reduce(per_signal)
+                per_signal /= world
+            yield per_signal, lr
+            if pos.step >= stop:
+                return
+        if not delivered and not pos.consumed:
+            raise DrivelogError(f"{shards}: an epoch of the train split gave no batch")
+        pos.next_epoch()
+
+
+class _Log:
+    """What the master process reports: a metrics row and a progress line every
+    `cfg.log_every` steps (and at the first and last), with the rate since the last one."""
+
+    def __init__(
+        self, metrics: _Metrics, cfg: TrainConfig, stop: int, step: int, echo: Callable[[str], None]
+    ) -> None:
+        self.metrics, self.cfg, self.stop, self.echo = metrics, cfg, stop, echo
+        self.last_t, self.last_step = time.monotonic(), step
+
+    def step(self, pos: _Position, per_signal: Tensor, lr: float) -> None:
+        cfg, step = self.cfg, pos.step
+        if not (step % cfg.log_every == 0 or step in (1, self.stop)):
+            return
+        now = time.monotonic()
+        rate = (step - self.last_step) * cfg.batch_size / max(now - self.last_t, 1e-9)
+        left = (self.stop - step) * cfg.batch_size / rate if rate > 0 else float("inf")
+        self.last_t, self.last_step = now, step
+        speed_loss, steering_loss = (float(x) for x in per_signal)
+        total = speed_loss * cfg.loss_weights[0] + steering_loss * cfg.loss_weights[1]
+        self.metrics.write(
+            {
+                "step": step,
+                "loss": total,
+                "loss_speed": speed_loss,
+                "loss_steering": steering_loss,
+                "lr": lr,
+                "samples_per_s": rate,
+                "epoch": pos.epoch,
+            }
+        )
+        self.echo(
+            f"step {step}/{cfg.steps}: loss {total:.4f} (speed {speed_loss:.4f}, steering "
+            f"{steering_loss:.4f}), lr {lr:.5f}, {rate:.0f} samples/s, {_duration(left)} left"
+        )
+
+    def validation(self, step: int, validation: dict[str, Any]) -> None:
+        self.metrics.write({"step": step, "split": "val", **validation})
+        self.echo(
+            f"step {step}: val balanced MAE speed {validation['speed']['balanced_mae']:.3f}, "
+            f"steering {validation['steering']['balanced_mae']:.3f}"
+        )
+
+
 @atomic.writes_to("out", "train")
 def run_train(
     shards: StoragePath,
@@ -205,175 +425,69 @@ def run_train(
     """
     cfg = cfg or TrainConfig()
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
-    manifest = read_manifest(shards)
-    if manifest["splits"].get("train", {}).get("rows", 0) == 0:
-        raise DrivelogError(f"{shards}: the train split is empty")
     rank, world, device = distributed()
-    if cfg.batch_size % world:
-        raise DrivelogError(f"--batch-size {cfg.batch_size} does not split over {world} ranks")
-    if len(manifest["splits"]["train"]["shards"]) < world:
-        raise DrivelogError(
-            f"{shards}: {len(manifest['splits']['train']['shards'])} training shards for "
-            f"{world} ranks; export with a smaller --shard-mb"
-        )
-    record_path = out / RUN_RECORD
-    if record_path.exists() and not (resume or force):
+    master_process = rank == 0  # it alone writes: the record, metrics, checkpoints
+    _check_shards(shards, cfg, world)
+    if (out / RUN_RECORD).exists() and not (resume or force):
         raise DrivelogError(f"{out}: a run is there; pass --resume to continue or --force")
-    if force and not resume and rank == 0:
+    if force and not resume and master_process:
         _remove_run(out)
 
     torch.manual_seed(cfg.seed)
-    train_rows = ShardDataset(shards, "train", cameras=[], data_fraction=cfg.data_fraction)
-    stats = target_stats(train_rows)
-    policy = DrivingPolicy(ModelConfig(kind=cfg.model, width=cfg.width), stats)
-    perception = "random initialisation"
-    if init_run is not None:
-        source = model_from_checkpoint(final_model(init_run))
-        if source.cfg != policy.cfg:
-            raise DrivelogError(f"{init_run}: a {source.cfg.kind} model of another shape")
-        policy.load_state_dict(source.state_dict())
-        perception = f"from run {init_run}"
-    if perception_weights is not None:
-        load_perception(policy, perception_weights)
-        perception = str(perception_weights)
-    if perception == "random initialisation" and not cfg.e2e and rank == 0:
-        log.warning(
-            "perception is frozen at its random initialisation; give --perception-weights "
-            "(drivelog pretrain) or train end to end with --e2e"
-        )
+    policy, perception = _build_policy(shards, cfg, perception_weights, init_run, master_process)
     policy.to(device)
     optimizer, schedule = make_optimizer(policy, cfg)
     record = _record(shards, cfg, policy, perception)
-
-    # Where the data stream is: the epoch, and the batches each loader worker has delivered.
-    step, epoch, consumed, next_worker = 0, 0, {}, 0
-    checkpoint = latest_checkpoint(out) if resume else None
-    if resume and record_path.exists():
-        saved = read_json(record_path)
-        if not _is_run(out):
-            raise DrivelogError(
-                f"{record_path}: damaged (not a drivelog run record), so the run cannot be "
-                "resumed; move the folder aside and train again"
-            )
-        if saved["config"] != json.loads(json.dumps(record["config"])):
-            raise DrivelogError(f"{out}: --resume with another configuration than the run's")
-        if saved.get("status") == "complete":
-            echo(f"{out}: already trained ({saved['steps_done']} steps)")
-            return dict(saved)
-    if checkpoint is not None:
-        step, position = load_checkpoint(checkpoint, policy, optimizer, schedule)
-        epoch = int(position["epoch"])
-        consumed = {int(k): int(v) for k, v in position["consumed"].items()}
-        next_worker = int(position.get("next_worker", 0))
-        echo(f"resuming {out} at step {step}")
+    if resume:
+        finished = _finished_run(out, record)
+        if finished is not None:
+            echo(f"{out}: already trained ({finished['steps_done']} steps)")
+            return finished
+    pos = _resume(out, policy, optimizer, schedule, echo) if resume else _Position()
     model: nn.Module = policy
     if world > 1:
         model = nn.parallel.DistributedDataParallel(
             policy, device_ids=[device.index] if device.type == "cuda" else None
         )
-    metrics = _Metrics(out / METRICS, step) if rank == 0 else None
-    if rank == 0:
+    stop = cfg.steps if stop_after is None else min(cfg.steps, pos.step + stop_after)
+    report = None  # the master process's
+    if master_process:
+        report = _Log(_Metrics(out / METRICS, pos.step), cfg, stop, pos.step, echo)
         (out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
-        atomic.write_json(record_path, {**record, "status": "running", "steps_done": step})
+        atomic.write_json(out / RUN_RECORD, {**record, "status": "running", "steps_done": pos.step})
 
-    def checkpoint_now(path: Path) -> None:
-        if rank == 0:
-            position = {"epoch": epoch, "consumed": consumed, "next_worker": next_worker}
-            save_checkpoint(path, policy, optimizer, schedule, step, position)
-
-    stop = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
-    policy.train()
-    last_t, last_step, t0, first = time.monotonic(), step, time.monotonic(), step
+    t0, first = time.monotonic(), pos.step
     validation: dict[str, Any] | None = None
-    while step < stop:
-        data = ShardDataset(
-            shards,
-            "train",
-            cameras=list(policy.cfg.cameras),
-            seed=cfg.seed,
-            batch_size=cfg.batch_size // world,
-            epoch_size=cfg.epoch_size,
-            flow=policy.cfg.flow,
-            data_fraction=cfg.data_fraction,
-            skip_batches=consumed,
-            first_worker=next_worker,
-        )
-        data.set_epoch(epoch)
-        # No more workers than this rank has shards (the same count on resume: it keys the skip).
-        workers = min(cfg.workers, max(len(data.shards) // world, 1))
-        loader = DataLoader(
-            data, batch_size=None, num_workers=workers, pin_memory=device.type == "cuda"
-        )
-        delivered = 0
-        for delivered, batch in enumerate(loader, start=1):  # noqa: B007 (read after the loop)
-            worker = int(batch["worker"])
-            consumed[worker] = consumed.get(worker, 0) + 1
-            next_worker = (worker + 1) % max(workers, 1)
-            loss, per_signal = batch_loss(model, policy, batch, cfg)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            lr = schedule.get_last_lr()[0]
-            schedule.step()
-            step += 1
-            if world > 1:
-                torch.distributed.all_reduce(per_signal)
-                per_signal /= world
-            if metrics is not None and (step % cfg.log_every == 0 or step in (1, stop)):
-                now = time.monotonic()
-                rate = (step - last_step) * cfg.batch_size / max(now - last_t, 1e-9)
-                left = (stop - step) * cfg.batch_size / rate if rate > 0 else float("inf")
-                last_t, last_step = now, step
-                speed_loss, steering_loss = (float(x) for x in per_signal)
-                total = speed_loss * cfg.loss_weights[0] + steering_loss * cfg.loss_weights[1]
-                metrics.write(
-                    {
-                        "step": step,
-                        "loss": total,
-                        "loss_speed": speed_loss,
-                        "loss_steering": steering_loss,
-                        "lr": lr,
-                        "samples_per_s": rate,
-                        "epoch": epoch,
-                    }
-                )
-                echo(
-                    f"step {step}/{cfg.steps}: loss {total:.4f} (speed "
-                    f"{speed_loss:.4f}, steering {steering_loss:.4f}), lr {lr:.5f}, "
-                    f"{rate:.0f} samples/s, {_duration(left)} left"
-                )
-            if metrics is not None and (step % cfg.val_every == 0 or step == cfg.steps):
-                validation = _validate(policy, shards, cfg, device)
-                if validation is not None:
-                    metrics.write({"step": step, "split": "val", **validation})
-                    echo(
-                        f"step {step}: val balanced MAE speed "
-                        f"{validation['speed']['balanced_mae']:.3f}, steering "
-                        f"{validation['steering']['balanced_mae']:.3f}"
-                    )
-            if step % cfg.checkpoint_every == 0 and step < stop:
-                checkpoint_now(out / CHECKPOINTS / f"step-{step:08d}.safetensors")
-            if step >= stop:
-                break
-        else:
-            if delivered == 0 and not consumed:
-                raise DrivelogError(f"{shards}: an epoch of the train split gave no batch")
-            epoch, consumed, next_worker = epoch + 1, {}, 0
-    checkpoint_now(out / CHECKPOINTS / f"step-{step:08d}.safetensors")
-    complete = step >= cfg.steps
+    policy.train()
+    for per_signal, lr in _train_steps(
+        model, policy, optimizer, schedule, shards, cfg, pos, stop, world
+    ):
+        if report is None:
+            continue  # the other ranks only train
+        report.step(pos, per_signal, lr)
+        if pos.step % cfg.val_every == 0 or pos.step == cfg.steps:
+            validation = _validate(policy, shards, cfg, device)
+            if validation is not None:
+                report.validation(pos.step, validation)
+        if pos.step % cfg.checkpoint_every == 0 and pos.step < stop:
+            _save(_checkpoint_path(out, pos), policy, optimizer, schedule, pos)
+
+    if master_process:
+        _save(_checkpoint_path(out, pos), policy, optimizer, schedule, pos)
+    complete = pos.step >= cfg.steps
     record.update(
         status="complete" if complete else "stopped",
-        steps_done=step,
+        steps_done=pos.step,
         seconds=time.monotonic() - t0,
-        steps_this_run=step - first,
+        steps_this_run=pos.step - first,
         world_size=world,
     )
     if validation is not None:
         record["validation"] = validation
-    if rank == 0:
+    if master_process:
         if complete:
-            checkpoint_now(out / FINAL)
-        atomic.write_json(record_path, record)
+            _save(out / FINAL, policy, optimizer, schedule, pos)
+        atomic.write_json(out / RUN_RECORD, record)
     if world > 1:
         torch.distributed.barrier()
     return record

@@ -3,8 +3,9 @@
 A one-minute synthetic drive at 320x180 is ingested and exported; then the loader (a
 DataLoader with 2 workers, weighted and shuffled, three cameras decoded per sample) is timed
 against a pool of 2 processes that only decode the same JPEGs from memory (with the loader's
-own decoder, `decode_jpeg`). The two alternate, best of 4 rounds each. Prints both rates and the
-ratio (the bar: 0.8).
+own decoder, `decode_jpeg`). The two alternate, best of 4 rounds each, and so does the loader
+with its block reuse off (drivelog.blocks), for reference. Prints the rates and the ratio of
+the loader as it ships to the bare decode (the bar: 0.8).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import torch
@@ -46,6 +48,26 @@ def _decode(row: tuple[bytes, ...]) -> int:
     return int(_decode_and_return(row).shape[0])
 
 
+def _loader_run(
+    shards: Path, epoch_size: int, context: Any, reuse_blocks: bool
+) -> tuple[int, float]:
+    """(samples, seconds) of one epoch through the loader, timed from its first batch on (the
+    workers' start-up is not its rate)."""
+    data = ShardDataset(
+        shards, "train", epoch_size=epoch_size, batch_size=64, reuse_blocks=reuse_blocks
+    )
+    loader = torch.utils.data.DataLoader(
+        data, batch_size=None, num_workers=WORKERS, multiprocessing_context=context
+    )
+    batches = iter(loader)
+    first = next(batches)
+    start = time.perf_counter()
+    samples = sum(batch["speed"].shape[0] for batch in batches)
+    seconds = time.perf_counter() - start
+    del first
+    return samples, seconds
+
+
 def main() -> int:
     root = Path(tempfile.mkdtemp(prefix="bench-loader-"))
     try:
@@ -61,23 +83,16 @@ def main() -> int:
             for values in read_parquet(root / "shards" / name, cameras).itertuples(index=False)
         ]
         context = multiprocessing.get_context("forkserver")
-        loader_s = bare_s = returned_s = float("inf")
+        loader_s = bare_s = returned_s = fresh_s = float("inf")
         samples = 0
         with context.Pool(WORKERS, initializer=_one_thread) as pool:
             pool.map(_decode, rows[:WORKERS])  # started and warm before the clock runs
             for _ in range(ROUNDS):  # best of each, alternating: the machine's load varies
-                # The loader's clock starts at its first batch: worker start-up is not its rate.
-                data = ShardDataset(
-                    root / "shards", "train", epoch_size=4 * len(rows), batch_size=64
+                samples, seconds = _loader_run(root / "shards", 4 * len(rows), context, True)
+                loader_s = min(loader_s, seconds)
+                fresh_s = min(
+                    fresh_s, _loader_run(root / "shards", 4 * len(rows), context, False)[1]
                 )
-                loader = torch.utils.data.DataLoader(
-                    data, batch_size=None, num_workers=WORKERS, multiprocessing_context=context
-                )
-                batches = iter(loader)
-                first = next(batches)
-                start = time.perf_counter()
-                samples = sum(batch["speed"].shape[0] for batch in batches)
-                loader_s = min(loader_s, time.perf_counter() - start)
                 start = time.perf_counter()
                 for _ in pool.imap_unordered(_decode, rows * 4, chunksize=32):
                     pass
@@ -86,7 +101,6 @@ def main() -> int:
                 for _ in pool.imap_unordered(_decode_and_return, rows * 4, chunksize=32):
                     pass
                 returned_s = min(returned_s, time.perf_counter() - start)
-                del first
     finally:
         shutil.rmtree(root, ignore_errors=True)
     loader_rate, bare_rate = samples / loader_s, 4 * len(rows) / bare_s
@@ -94,6 +108,7 @@ def main() -> int:
     print(f"{len(rows)} rows, {len(cameras)} cameras of 320x180 per sample, {WORKERS} workers")
     print(f"loader:      {loader_rate:7.0f} samples/s ({samples} samples in {loader_s:.2f} s)")
     print(f"bare decode: {bare_rate:7.0f} samples/s (images decoded and dropped)")
+    print(f"loader without block reuse: {samples / fresh_s:7.0f} samples/s (a fresh block a batch)")
     print(
         f"for reference, the same decode handing its images back to the parent: "
         f"{4 * len(rows) / returned_s:.0f} samples/s"

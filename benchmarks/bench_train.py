@@ -4,19 +4,23 @@ A one-minute synthetic drive at 320x180 is ingested, balanced and exported; then
 (the loader with 2 workers: weighted sampling, shuffling, JPEG decoding; the paper's SV model
 at full width, perception frozen) is timed against a loop that trains the same model on one
 ready-made batch of the same shape, in the same process. Warm-up steps are left out of both;
-the two alternate, best of 2 rounds each (the machine's load varies). Prints both rates and
-the ratio (the bar: the data path costs at most 10 %, ratio >= 0.9).
+the two alternate, best of 2 rounds each (the machine's load varies), and so does the data path
+with the loader's block reuse off (drivelog.blocks), for reference. Prints the rates and the
+ratio of the data path as it ships to the ready tensors (the bar: the data path costs at most
+10 %, ratio >= 0.9).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from drivelog.blocks import REUSE_SWITCH
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
@@ -72,14 +76,20 @@ def main() -> int:
             val_every=10**9,
             checkpoint_every=10**9,
         )
-        loaded = ready = 0.0
+        loaded = ready = fresh = 0.0
         for k in range(ROUNDS):
             loaded = max(loaded, data_path_rate(root / "shards", root / f"run{k}", cfg))
             ready = max(ready, ready_tensor_rate(root / "shards", cfg))
+            os.environ[REUSE_SWITCH] = "0"
+            try:
+                fresh = max(fresh, data_path_rate(root / "shards", root / f"fresh{k}", cfg))
+            finally:
+                del os.environ[REUSE_SWITCH]
         ratio = loaded / ready
         print(f"training, SV at 320x180, batch {BATCH}, perception frozen, CPU")
         print(f"  ready tensors:  {ready:8.1f} samples/s")
         print(f"  data path:      {loaded:8.1f} samples/s (2 loader workers)")
+        print(f"  without reuse:  {fresh:8.1f} samples/s (the loader's block reuse off)")
         print(f"  ratio:          {ratio:8.3f} (required >= {REQUIRED})")
         return 0 if ratio >= REQUIRED else 1
     finally:

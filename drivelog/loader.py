@@ -6,20 +6,15 @@ them. Inside a shard, row groups are read in a seeded random order; a row is emi
 distributed number of times with mean weight * epoch_size / total_weight, which in expectation is
 weighted sampling with replacement (the paper samples frames in proportion to their weight);
 a shuffle buffer mixes rows across row groups and shards. Images are decoded in the workers,
-straight into shared-memory batch blocks that each worker reuses once the receiving process has
-freed them (`_BlockRing`).
+straight into the batch's shared-memory block (drivelog.blocks: one hand-off per batch, blocks
+reused once the receiving process has freed them).
 Evaluation reads the same shards in order, unweighted (`weighted=False, shuffle=False`).
 """
 
 from __future__ import annotations
 
-import fcntl
-import math
 import os
-import uuid
-import weakref
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from drivelog.blocks import BlockPool, Shapes, new_batch
 from drivelog.errors import DrivelogError
 from drivelog.export import earliest_cut
 from drivelog.images import decode_jpeg, jpeg_size
@@ -45,11 +41,6 @@ SAMPLE_FIELDS = (
     "frame",
     "manoeuvre",
 )
-REUSED_BLOCKS = 6  # batch blocks a DataLoader worker keeps: the queued ones and those in use
-LEASE_ROWS = 64  # DataLoader worker processes per dataset that can reuse blocks at once
-
-
-Shapes = dict[str, tuple[tuple[int, ...], torch.dtype]]
 
 
 def _image_shape(jpeg: bytes) -> tuple[int, int, int]:
@@ -58,141 +49,6 @@ def _image_shape(jpeg: bytes) -> tuple[int, int, int]:
     if size is None:
         raise DrivelogError("a stored image in the shards is not a JPEG")
     return size[1], size[0], 3
-
-
-def _layout(shapes: Shapes) -> tuple[dict[str, int], int]:
-    """Byte offsets of each tensor in one block, each aligned for any dtype, and its size."""
-    offsets, total = {}, 0
-    for name, (shape, dtype) in shapes.items():
-        offsets[name] = total
-        total += -(-math.prod(shape) * dtype.itemsize // 64) * 64
-    return offsets, total
-
-
-def _views(block: torch.Tensor, shapes: Shapes, offsets: dict[str, int]) -> dict[str, torch.Tensor]:
-    """The tensors of `shapes` as views of one uint8 block, at the offsets of `_layout`.
-
-    A DataLoader worker hands each tensor's storage to the trainer with a file-descriptor
-    round trip of its own, and the trainer's process pays for each one. A batch whose tensors
-    share one storage crosses in a single round trip.
-    """
-    return {
-        name: block[offsets[name] : offsets[name] + math.prod(shape) * dtype.itemsize]
-        .view(dtype)
-        .view(shape)
-        for name, (shape, dtype) in shapes.items()
-    }
-
-
-@dataclass(frozen=True)
-class Lease:
-    """Which lease word of which table a batch's block was sent under."""
-
-    table: str  # the dataset's token
-    row: int  # the worker process's row
-    slot: int  # the block's slot in that row
-    generation: int  # the word's value while the block is out: the worker's pid << 32 | count
-
-    @property
-    def owner(self) -> int:
-        """The pid of the worker that sent the block."""
-        return self.generation >> 32
-
-
-class Batch(dict[str, torch.Tensor]):
-    """A batch of tensors. From a DataLoader worker, they are all views of one shared-memory
-    block that the worker fills again once every tensor of this batch has been freed in the
-    process that received it (see `_BlockRing`). To hand a batch's tensors on to yet another
-    process, clone them first."""
-
-    lease: Lease | None = None
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        return _rebuild_batch, (dict(self), self.lease)
-
-
-# The lease tables of the datasets in this process, by token (the datasets hold them).
-_LEASE_TABLES: weakref.WeakValueDictionary[str, torch.Tensor] = weakref.WeakValueDictionary()
-
-
-def _rebuild_batch(tensors: dict[str, torch.Tensor], lease: Lease | None) -> Batch:
-    batch = Batch(tensors)
-    if lease is None or not tensors:
-        return batch
-    if lease.owner == os.getpid():  # a copy made in the worker itself (DataLoader's convert)
-        batch.lease = lease
-        return batch
-    table = _LEASE_TABLES.get(lease.table)
-    if table is not None:  # the first tensor is a view of the block, as are all but `flow`
-        storage = next(iter(tensors.values())).untyped_storage()
-        done = weakref.finalize(storage, _release, table, lease.row, lease.slot, lease.generation)
-        done.atexit = False
-    return batch
-
-
-def _release(table: torch.Tensor, row: int, slot: int, generation: int) -> None:
-    # Only the exact generation is cleared: a word the worker has since stamped again stays.
-    if int(table[row, slot]) == generation:
-        table[row, slot] = 0
-
-
-class _BlockRing:
-    """A DataLoader worker's shared-memory blocks, each reused once the trainer frees it.
-
-    A fresh block per batch costs the kernel a fault and a zeroed page for every 4 KiB of
-    it (about a third of the decode time on a VM). So a worker keeps REUSED_BLOCKS of them.
-    The dataset's lease table (shared memory, made where the dataset was made) has a row per
-    worker process and a word per block: the worker owns its row by a lock on the row's byte
-    of the table's file, released when the process ends however it ends; it stamps a block's
-    word with a new generation when it sends the block, and the receiving process zeroes the
-    word when the block's storage is freed there (a finalizer on the storage, which outlives
-    every view of it). Only the row's owner stamps words and only the exact generation is
-    zeroed, so a stale word from an earlier owner is never mistaken for a release. Where no
-    row can be had (a table that is not shared, every row taken), each batch gets a fresh block.
-    """
-
-    def __init__(self, table: torch.Tensor, token: str) -> None:
-        self.table, self.token = table, token
-        self.blocks: list[torch.Tensor | None] = [None] * REUSED_BLOCKS
-        self.sent = [0] * REUSED_BLOCKS  # the generation each block went out with
-        self.count = 0
-        self.row = self._own_row()
-
-    def _own_row(self) -> int | None:
-        if not self.table.is_shared():
-            return None
-        try:
-            fd, _ = self.table.untyped_storage()._share_fd_cpu_()
-        except (AttributeError, RuntimeError):  # a torch without it, or shared another way
-            return None
-        for row in range(self.table.shape[0]):
-            try:
-                fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, 1, row)
-            except OSError:
-                continue
-            return row
-        return None
-
-    def block(self, size: int) -> tuple[torch.Tensor, Lease | None]:
-        if self.row is not None:
-            words = self.table[self.row]
-            for slot, block in enumerate(self.blocks):
-                if self.sent[slot] and int(words[slot]) == self.sent[slot]:
-                    continue  # still held where it was sent
-                if block is None or block.numel() != size:
-                    block = self.blocks[slot] = _shared_block(size)
-                self.count += 1
-                generation = (os.getpid() << 32) | self.count
-                words[slot] = self.sent[slot] = generation
-                return block, Lease(self.token, self.row, slot, generation)
-        return _shared_block(size), None
-
-
-def _shared_block(size: int) -> torch.Tensor:
-    return torch.empty(size, dtype=torch.uint8).share_memory_()
-
-
-_RINGS: dict[str, _BlockRing] = {}  # in a DataLoader worker: its blocks, per dataset
 
 
 def deal_shards(shards: list[str], seed: int, epoch: int, slot: int, slots: int) -> list[str]:
@@ -215,7 +71,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     `targets` (2, N) (speed and steering at t + n), `delta` (N,) seconds, `weight`,
     `manoeuvre` (-1 in lane following), `episode`, `frame`, `shard` (where the row came from);
     with `flow`, `flow` (2, H, W): the front camera's optical flow from the frame before.
-    Batches (`batch_size`) also carry `worker`, the DataLoader worker that made them.
+    Batches (`batch_size`) also carry `worker`, the DataLoader worker that made them; from a
+    worker, a batch is a `drivelog.blocks.Batch` in one shared-memory block, reused once freed
+    (`reuse_blocks=False` or DRIVELOG_REUSE_BLOCKS=0: a fresh block each).
     """
 
     def __init__(
@@ -236,6 +94,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         data_fraction: float = 1.0,
         skip_batches: dict[int, int] | None = None,
         first_worker: int = 0,
+        reuse_blocks: bool | None = None,
     ) -> None:
         self.root = as_path(shards)
         self.manifest = read_manifest(self.root)
@@ -281,15 +140,8 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         # must be the reader whose batch was next, or the order (and the losses) would differ.
         self.first_worker = first_worker
         self.epoch = 0
-        # Where DataLoader workers' batch blocks are leased (see _BlockRing).
-        self._token = uuid.uuid4().hex
-        self._leases = torch.zeros(LEASE_ROWS, REUSED_BLOCKS, dtype=torch.int64).share_memory_()
-        _LEASE_TABLES[self._token] = self._leases
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        # A dataset made in one process and iterated in another releases leases there.
-        self.__dict__.update(state)
-        _LEASE_TABLES.setdefault(self._token, self._leases)
+        # Where the DataLoader workers' batch blocks come from (drivelog.blocks: reused unless off).
+        self.blocks = BlockPool(reuse_blocks)
 
     def column_values(self, names: list[str]) -> list[np.ndarray]:
         """Whole columns of the split, shard after shard (no images)."""
@@ -361,15 +213,24 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                     pf.row_groups[int(g)], self._columns(), categories=None
                 )
                 group = self._group(table)
-                copies = (
-                    rng.poisson(group["weight"].numpy().astype(np.float64) * rate)
-                    if self.weighted
-                    else np.ones(len(table), dtype=np.int64)
-                )
-                if self.until_ns is not None:
-                    copies[table["timestamp_ns"].to_numpy() > self.until_ns] = 0
+                copies = self._draws(group["weight"].numpy(), table["timestamp_ns"], rate, rng)
                 for k in np.repeat(np.arange(len(table)), copies).tolist():
                     yield index, group, k
+
+    def _draws(
+        self, weights: np.ndarray, times: Any, rate: float, rng: np.random.Generator
+    ) -> np.ndarray:
+        """How many times each row of a row group is drawn this epoch: a Poisson number with
+        mean weight * rate (weighted sampling with replacement, in expectation), or once
+        unweighted; never a row past the data fraction's cut."""
+        copies = (
+            rng.poisson(weights.astype(np.float64) * rate)
+            if self.weighted
+            else np.ones(len(weights), dtype=np.int64)
+        )
+        if self.until_ns is not None:
+            copies[times.to_numpy() > self.until_ns] = 0
+        return copies
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         if self.batch_size is None:
@@ -396,23 +257,15 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def _collate(
         self, items: list[tuple[int, dict[str, Any], int]], worker: int, shared: bool
-    ) -> Batch:
+    ) -> dict[str, torch.Tensor]:
         small = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
         small["shard"] = torch.tensor([shard for shard, _, _ in items])
         small["worker"] = torch.tensor(worker)
         _, group, k = items[0]
         shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
-        shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
+        shapes: Shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
         shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
-        offsets, size = _layout(shapes)
-        if shared:
-            if self._token not in _RINGS:
-                _RINGS[self._token] = _BlockRing(self._leases, self._token)
-            block, lease = _RINGS[self._token].block(size)
-        else:
-            block, lease = torch.empty(size, dtype=torch.uint8), None
-        batch = Batch(_views(block, shapes, offsets))
-        batch.lease = lease
+        batch = new_batch(shapes, self.blocks if shared else None)
         for name, values in small.items():
             batch[name].copy_(values)
         out = batch["cameras"].numpy()

@@ -18,11 +18,12 @@ import pytest
 import torch
 
 from drivelog import open_dataset
+from drivelog.blocks import REUSED_BLOCKS
 from drivelog.config import ExportConfig
 from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg, jpeg_size
-from drivelog.loader import REUSED_BLOCKS, ShardDataset, deal_shards
+from drivelog.loader import ShardDataset, deal_shards
 from pipelines.balance import run_balance
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
@@ -216,7 +217,7 @@ def test_a_worker_fills_a_block_again_only_once_the_trainer_has_freed_it(
 
     expected = list(ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30))
     data = ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30)
-    words = data._leases[0]  # the worker's row of lease words, one per block it keeps
+    words = data.blocks.leases[0]  # the worker's row of lease words, one per block it keeps
     # Every batch held: none is overwritten, and the worker's blocks all stay leased.
     held = list(loader(data))
     for batch, again in zip(held, expected, strict=True):
@@ -237,6 +238,17 @@ def test_a_worker_fills_a_block_again_only_once_the_trainer_has_freed_it(
     assert max(sends) > 2 * REUSED_BLOCKS
 
 
+def test_with_reuse_off_each_batch_gets_a_fresh_block_of_its_own(shards: Path) -> None:
+    expected = list(ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 12))
+    data = ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 12, reuse_blocks=False)
+    held = list(torch.utils.data.DataLoader(data, batch_size=None, num_workers=1))
+    for batch, again in zip(held, expected, strict=True):
+        assert all(torch.equal(batch[name], again[name]) for name in again)
+        assert len({t.untyped_storage().data_ptr() for t in batch.values()}) == 1
+    assert len({batch["cameras"].untyped_storage().data_ptr() for batch in held}) == len(held)
+    assert int(data.blocks.leases.count_nonzero()) == 0  # no block was leased
+
+
 def test_two_loaders_over_one_dataset_lease_blocks_apart(shards: Path) -> None:
     expected = list(ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30))
     data = ShardDataset(shards, "train", batch_size=8, epoch_size=8 * 30)
@@ -250,7 +262,7 @@ def test_two_loaders_over_one_dataset_lease_blocks_apart(shards: Path) -> None:
             for batch, same in held[:2]:
                 assert all(torch.equal(batch[name], same[name]) for name in same)
             del held[:2]
-    assert int(data._leases.any(dim=1).sum()) == 2  # a row of lease words each
+    assert int(data.blocks.leases.any(dim=1).sum()) == 2  # a row of lease words each
 
 
 def test_the_loader_decodes_the_same_pixels_as_opencv(shards: Path) -> None:

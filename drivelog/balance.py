@@ -79,7 +79,8 @@ class Bins:
         span = self.edges[-1] - self.edges[0]
         if span == 0:
             return np.full(self.k, total / max(int(self.counts.sum()), 1))
-        return self.widths / self.counts * total / span
+        weights: NDArray[np.float64] = self.widths / self.counts * total / span
+        return weights
 
 
 def _greedy(v: FloatArray, c: float, k: int) -> tuple[list[float], list[int], float]:

@@ -116,7 +116,8 @@ class Encoder(nn.Module):
         self.stage_channels = tuple(channels)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.stages(self.stem(x))
+        features: Tensor = self.stages(self.stem(x))
+        return features
 
 
 class SelfAttention(nn.Module):
@@ -139,7 +140,8 @@ class SelfAttention(nn.Module):
         attention = torch.softmax(q @ k, dim=-1)  # (b, hw, hw)
         v = self.value(x).flatten(2)  # (b, c, hw)
         out = (v @ attention.transpose(1, 2)).view(b, c, h, w)
-        return x + self.gamma * out
+        attended: Tensor = x + self.gamma * out
+        return attended
 
 
 def noise_dropout(x: Tensor, p_drop: float, scale: float, training: bool) -> Tensor:
@@ -179,7 +181,8 @@ class Branch(nn.Module):
         self.out_features = b * pool[0] * pool[1]
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.layers(x)
+        y: Tensor = self.layers(x)
+        return y
 
 
 class Control(nn.Module):
@@ -194,7 +197,8 @@ class Control(nn.Module):
     def forward(self, x: Tensor, command: Tensor) -> Tensor:
         for layer in self.hidden:
             x = F.relu(layer(torch.cat([x, command], dim=1)))
-        return self.out(torch.cat([x, command], dim=1))
+        plan: Tensor = self.out(torch.cat([x, command], dim=1))
+        return plan
 
 
 class DrivingPolicy(nn.Module):
@@ -286,7 +290,7 @@ class DrivingPolicy(nn.Module):
                 g = noise_dropout(g, self.cfg.noise_drop, self.cfg.noise_scale, self.training)
                 f = torch.cat([f, g], dim=1)
             parts.append(self.branches[i](f))
-        out = self.control(self.fuse(torch.cat(parts, dim=1)), command)
+        out: Tensor = self.control(self.fuse(torch.cat(parts, dim=1)), command)
         return out.view(b, 2, 2)
 
     def denormalise(self, plan: Tensor) -> Tensor:

@@ -48,7 +48,7 @@ from drivelog.logs import open_log
 from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
 from drivelog.progress import Progress
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
-from drivelog.storage import StoragePath, as_path, in_this_process
+from drivelog.storage import StoragePath, as_path, in_this_process, remove
 from drivelog.sync import split_episodes
 from pipelines.executor import Executor, ExecutorConfig, Failure, open_executor
 
@@ -197,7 +197,7 @@ def _clean_partial_files(out: StoragePath, keys: set[str]) -> None:
         if (out / LOGS / key).is_dir():
             found += [p for p in (out / LOGS / key).rglob(".*") if atomic.TEMPORARY.match(p.name)]
     for path in sorted(found, key=lambda p: tuple(p.parts), reverse=True):
-        atomic.remove(path)
+        remove(path)
 
 
 @dataclass
@@ -384,7 +384,7 @@ def _ingest(
                 raise  # nothing else to ingest; the dataset is left as it was
             plans.append(_LogPlan(path, key, print_, [], ranged=True, error=str(err)))
             continue  # the others go on; its old folder goes with the failed ones below
-        atomic.remove(out / LOGS / key)
+        remove(out / LOGS / key)
         plan = _LogPlan(path, key, print_, units, ranged=indexed)
         plan.tasks_left = len(units) if indexed else 1
         plans.append(plan)
@@ -436,12 +436,12 @@ def _ingest(
     _clean_partial_files(out, owned)  # what workers that were killed (and retried) left
     failed = {p.key: str(p.error) for p in plans if p.error is not None}
     for key in failed:
-        atomic.remove(out / LOGS / key)
+        remove(out / LOGS / key)
     if not records:
         # The logs they describe are gone: no dataset is left. Both are drivelog's: a user's
         # file of either name was refused before any work.
         for name in (RECORD, FRAMES):
-            atomic.remove(out / name)
+            remove(out / name)
         raise DrivelogError(
             "no log could be ingested: " + "; ".join(str(e) for e in failed.values())
         )
@@ -479,7 +479,7 @@ def _write_dataset(
     ]
     write_parquet(out / FRAMES, frames)
     for stale in owned - set(keys):
-        atomic.remove(out / LOGS / stale)
+        remove(out / LOGS / stale)
     dropped: Counter[str] = Counter()
     for key in keys:
         dropped.update(records[key]["dropped"])

@@ -6,14 +6,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from drivelog import __version__, atomic
-from drivelog.config import FORMATS, LogFormat
+from drivelog.config import FORMATS, LogFormat, SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.logs.write import SUFFIXES
 from drivelog.progress import Progress
 from drivelog.records import read_json
 from drivelog.synth.log import (
     DBC_NAME,
-    SynthConfig,
     SyntheticDrive,
     dbc_path,
     profile_toml,

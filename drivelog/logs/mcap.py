@@ -272,7 +272,7 @@ class McapLog(Closeable):
                     f"{schema.name if schema else '?'} ({err})"
                 ) from err
             if decoder is not None:
-                return decoder
+                return decoder  # type: ignore[no-any-return]  # mcap's factories are untyped
         schema_note = f"schema encoding '{schema.encoding}'" if schema else "no schema"
         raise LogError(
             f"{self.path}: topic {channel.topic}: cannot decode message encoding "
@@ -327,10 +327,10 @@ def _summary_intact(stream: IO[bytes]) -> bool:
     stream.seek(footer_at + 1 + 8)
     footer = Footer.read(ReadDataStream(stream))
     if footer.summary_crc == 0 or not 0 < footer.summary_start < footer_at:
-        return footer.summary_crc == 0
+        return bool(footer.summary_crc == 0)
     stream.seek(footer.summary_start)
     covered = stream.read(footer_at + 1 + 8 + 8 + 8 - footer.summary_start)
-    return zlib.crc32(covered) == footer.summary_crc
+    return bool(zlib.crc32(covered) == footer.summary_crc)
 
 
 def _check_against_index(chunk: Chunk, index: Any) -> None:

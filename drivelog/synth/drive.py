@@ -69,7 +69,8 @@ def _speed_envelope(path: RoutePath, cfg: DriveConfig, rng: np.random.Generator)
     step = path.step_m
     for i in range(len(env) - 2, -1, -1):
         env[i] = min(env[i], np.sqrt(env[i + 1] ** 2 + 2 * cfg.brake_mps2 * step))
-    return env
+    envelope: FloatArray = env
+    return envelope
 
 
 def simulate_drive(

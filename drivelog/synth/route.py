@@ -139,7 +139,8 @@ def _arc_points(
     r0 = start - centre
     cos, sin = np.cos(sign * theta), np.sin(sign * theta)
     pts = np.stack([r0[0] * cos - r0[1] * sin, r0[0] * sin + r0[1] * cos], axis=1)
-    return centre + pts
+    arc: FloatArray = centre + pts
+    return arc
 
 
 def _resample(points: FloatArray, junctions: list[Junction], step: float) -> RoutePath:

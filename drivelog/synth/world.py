@@ -9,7 +9,7 @@ Everything is a pure function of the seed and world coordinates, so any camera c
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +39,10 @@ class StreetGrid:
     bend_share: float = 0.35  # share of street blocks that bend
     bend_amplitude_m: float = 3.0  # peak sideways shift of a bent block (about 10 degrees)
     junction_clear_m: float = 15.0
+    # Per-tile tables, drawn from the seed in __post_init__.
+    _bends: FloatArray = field(init=False, repr=False, compare=False)
+    _heights: FloatArray = field(init=False, repr=False, compare=False)
+    _tints: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         rng = np.random.default_rng([self.seed, 0x5EED])
@@ -54,8 +58,10 @@ class StreetGrid:
 
     def bend_amplitude(self, axis: int, street: IntArray, block: IntArray) -> FloatArray:
         """Signed peak shift of street `street` (on `axis`) between junctions `block`, `block+1`."""
-        table: FloatArray = self._bends[axis]  # type: ignore[attr-defined]
-        return table[np.asarray(street) & (TILE - 1), np.asarray(block) & (TILE - 1)]
+        shift: FloatArray = self._bends[axis][
+            np.asarray(street) & (TILE - 1), np.asarray(block) & (TILE - 1)
+        ]
+        return shift
 
     def _bump(self, along: FloatArray) -> tuple[IntArray, FloatArray, FloatArray]:
         """Block index, bump shape (0..1) and its slope (per metre) at `along`."""
@@ -104,11 +110,13 @@ class StreetGrid:
 
     def building_height(self, i: IntArray, j: IntArray) -> FloatArray:
         """Height of the building on block (i, j) (between streets i, i+1 and j, j+1)."""
-        return self._heights[i & (TILE - 1), j & (TILE - 1)]  # type: ignore[attr-defined]
+        height: FloatArray = self._heights[i & (TILE - 1), j & (TILE - 1)]
+        return height
 
     def building_tint(self, i: IntArray, j: IntArray) -> FloatArray:
         """A 0..1 tint per block, so that neighbouring buildings differ in colour."""
-        return self._tints[i & (TILE - 1), j & (TILE - 1)]  # type: ignore[attr-defined]
+        tint: FloatArray = self._tints[i & (TILE - 1), j & (TILE - 1)]
+        return tint
 
     def cast_to_buildings(
         self, px: float, py: float, angle: FloatArray, max_m: float

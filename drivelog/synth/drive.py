@@ -1,7 +1,8 @@
 """A human-like driver on the route: pure-pursuit steering with weave, speed from curvature,
 stops at some junctions, a lead car to follow and stop behind, starts from standstill.
 
-The vehicle is a kinematic bicycle simulated at 100 Hz, the CAN rate.
+The vehicle is drivelog.drive.car's kinematic bicycle at 100 Hz, the CAN rate: the car a
+policy drives closed loop.
 """
 
 from __future__ import annotations
@@ -11,13 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.drive.car import CAN_HZ, STEERING_RATIO, WHEELBASE_M, Car, CarLimits
 from drivelog.synth.route import STRAIGHT, RoutePath
 
 FloatArray = NDArray[np.float64]
 
-CAN_HZ = 100.0
-WHEELBASE_M = 2.7
-STEERING_RATIO = 15.0
 LEAD_LENGTH_M = 4.5
 
 
@@ -91,8 +90,8 @@ def simulate_drive(
         if rng.random() < cfg.junction_stop_share
     ]
     out = {name: np.zeros(n) for name in DriveTrace.__dataclass_fields__}
-    x, y, yaw = float(path.x[0]), float(path.y[0]), float(path.heading[0])
-    v = accel = delta = 0.0
+    car = Car(float(path.x[0]), float(path.y[0]), float(path.heading[0]))
+    limits = CarLimits(max_accel_mps2=cfg.max_accel_mps2)
     s_idx = 0
     weave = 0.0
     stop_k, dwell = 0, 0.0
@@ -102,6 +101,7 @@ def simulate_drive(
     last = len(path.s) - 1
     for k in range(n):
         t = k * dt
+        x, y, yaw, v = car.x, car.y, car.yaw, car.v
         # Where the car is on the path: nearest sample in a window ahead of the last one.
         window = slice(s_idx, min(s_idx + search, last + 1))
         d2 = (path.x[window] - x) ** 2 + (path.y[window] - y) ** 2
@@ -120,8 +120,7 @@ def simulate_drive(
         alpha = np.arctan2(ty - y, tx - x) - yaw
         alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
         want = np.arctan2(2 * WHEELBASE_M * np.sin(alpha), look)
-        delta += np.clip(want - delta, -0.6 * dt, 0.6 * dt) + 0.0004 * rng.normal()
-        delta = float(np.clip(delta, -0.55, 0.55))
+        tremor = 0.0004 * rng.normal()
         # Speed: the envelope, the next stop line, and the lead car.
         target = env[s_idx]
         if stop_k < len(stops):
@@ -160,20 +159,13 @@ def simulate_drive(
             if (t > lead_until and gap > 35.0) or lead_s > path.s[-1]:
                 lead_s = np.nan
                 next_lead_t = t + rng.exponential(40.0 * (1 - cfg.lead_share) / cfg.lead_share)
-        a_cmd = float(np.clip(a_cmd, -4.0, cfg.max_accel_mps2))
-        accel += (a_cmd - accel) * dt / 0.3
-        v = max(v + accel * dt, 0.0)
-        if v == 0.0:
-            accel = max(accel, 0.0)
-        yaw_rate = v / WHEELBASE_M * np.tan(delta)
-        x += v * np.cos(yaw) * dt
-        y += v * np.sin(yaw) * dt
-        yaw += yaw_rate * dt
+        a_cmd = car.step(want, a_cmd, limits, dt, tremor)
+        v = car.v
         drag = 0.04 + 0.012 * v
         out["t"][k] = t
-        out["x"][k], out["y"][k], out["yaw"][k] = x, y, yaw
-        out["speed"][k], out["accel"][k], out["yaw_rate"][k] = v, accel, yaw_rate
-        out["steering_wheel_deg"][k] = np.degrees(delta) * STEERING_RATIO
+        out["x"][k], out["y"][k], out["yaw"][k] = car.x, car.y, car.yaw
+        out["speed"][k], out["accel"][k], out["yaw_rate"][k] = v, car.accel, car.yaw_rate
+        out["steering_wheel_deg"][k] = np.degrees(car.delta) * STEERING_RATIO
         out["throttle"][k] = np.clip((a_cmd + drag * 2.0) / 3.0, 0.0, 1.0) if a_cmd > -0.2 else 0.0
         out["brake"][k] = np.clip(-a_cmd / 4.0, 0.0, 1.0) if a_cmd < -0.2 or v == 0.0 else 0.0
         if v == 0.0:

@@ -23,8 +23,9 @@ from numpy.typing import NDArray
 
 from drivelog.can import encode_signals, load_dbc
 from drivelog.config import LogFormat, SynthConfig
+from drivelog.drive.car import CAN_HZ, STEERING_RATIO, WHEELBASE_M
 from drivelog.logs.write import RosLogWriter
-from drivelog.synth.drive import CAN_HZ, STEERING_RATIO, WHEELBASE_M, DriveTrace, simulate_drive
+from drivelog.synth.drive import DriveTrace, simulate_drive
 from drivelog.synth.render import PALETTE, RIG, CameraRenderer, Frame, render_size, to_size
 from drivelog.synth.route import STRAIGHT, RoutePath, build_route
 from drivelog.synth.world import StreetGrid

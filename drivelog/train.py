@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 from torch import Tensor, nn
 
 from drivelog import atomic
@@ -105,15 +105,13 @@ def write_safetensors(path: Path, tensors: dict[str, Tensor], metadata: dict[str
     """Write a safetensors file atomically.
 
     Raises:
-        DrivelogError: it cannot be written (a full or read-only disk): safetensors raises
-            its own error type for what is an OSError elsewhere.
+        DrivelogError: it cannot be written (a full or read-only disk), naming the file.
     """
-    with atomic.atomic_path(path) as tmp:
-        try:
-            save_file(tensors, str(tmp), metadata=metadata)
-        except Exception as err:  # SafetensorError: "Error while serializing: I/O error: ..."
-            reason = str(err).split("I/O error: ")[-1].split(" (os error")[0]
-            raise DrivelogError(f"cannot write {path}: {reason}") from err
+    data = save(tensors, metadata=metadata)  # serialised here, written by Python: an OSError
+    try:
+        atomic.write_bytes(path, data)
+    except OSError as err:
+        raise DrivelogError(f"cannot write {path}: {err.strerror or err}") from err
 
 
 def read_metadata(path: Path) -> dict[str, str]:

@@ -309,7 +309,6 @@ def _native_stderr_held() -> Iterator[list[bytes]]:
 def _connect(ray: Any, address: str | None) -> None:
     """ray.init; a cluster that is not there, or that refuses this driver, is one line."""
     where = address or "the default address"
-    auth_error = getattr(ray.exceptions, "AuthenticationError", ())  # Ray >= 2.52
     refused, failure = False, None
     with _native_stderr_held() as held:
         try:
@@ -319,7 +318,7 @@ def _connect(ray: Any, address: str | None) -> None:
                 logging_level=logging.WARNING,
                 configure_logging=False,
             )
-        except auth_error:
+        except ray.exceptions.AuthenticationError:  # Ray >= 2.52, the least pyproject allows
             refused = True
         except (ConnectionError, RuntimeError, ValueError) as err:
             failure = describe(err)

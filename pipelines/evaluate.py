@@ -9,6 +9,7 @@ prediction and slope, for `drivelog view RUN`).
 
 from __future__ import annotations
 
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,7 @@ from drivelog.dataset import write_parquet
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
 from drivelog.loader import ShardDataset
-from drivelog.model import SIGNALS
+from drivelog.model import SIGNALS, DrivingPolicy
 from drivelog.progress import Progress
 from drivelog.records import files_hash
 from drivelog.shards import MANIFEST, read_manifest
@@ -45,13 +46,29 @@ def run_evaluate(
     """Metrics per run (keyed by the run's path as given) and for the constant predictor.
 
     Raises:
-        DrivelogError: a run without a final model, shards without the split or an empty one.
+        DrivelogError: a run without a final model, shards without the split or an empty one,
+            a run that another drivelog process is writing (training it, evaluating it).
     """
     manifest = read_manifest(shards)
     if split not in manifest["splits"] or manifest["splits"][split]["rows"] == 0:
         have = [s for s, v in manifest["splits"].items() if v["rows"]]
         raise DrivelogError(f"{shards}: no rows in split '{split}'; it has {', '.join(have)}")
-    models = {str(run): model_from_checkpoint(final_model(run)) for run in runs}
+    finals = {str(run): final_model(run) for run in runs}
+    with ExitStack() as held:  # each run's eval/ is written by this process alone
+        for run in {run.resolve(): run for run in runs}.values():
+            held.enter_context(atomic.sole_writer(run, "evaluate"))
+        models = {name: model_from_checkpoint(path) for name, path in finals.items()}
+        return _evaluate(models, shards, manifest, split, workers, progress)
+
+
+def _evaluate(
+    models: dict[str, DrivingPolicy],
+    shards: StoragePath,
+    manifest: dict[str, Any],
+    split: str,
+    workers: int,
+    progress: Progress | None,
+) -> dict[str, Any]:
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     results: dict[str, Any] = {}
     table = None

@@ -54,6 +54,9 @@ def main(shards: Path, out: Path) -> None:
         weights = policy.control.out.weight.detach().flatten().tolist()
         out.write_text(json.dumps({"world": world, "loss": float(value), "weights": weights}))
     if world > 1:
+        # Both ranks reach the teardown together: a rank that tore down while the other was
+        # still writing was once seen to abort ("terminate called without an active exception").
+        torch.distributed.barrier()
         torch.distributed.destroy_process_group()
 
 

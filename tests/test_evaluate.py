@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 
 from cli.main import main
+from drivelog import atomic
 from drivelog.config import TrainConfig
 from drivelog.evaluate import errors, open_loop_metrics
 from pipelines.evaluate import evaluation_files
@@ -116,6 +117,20 @@ def test_evaluate_errors_are_one_line(
     assert "no model.safetensors" in capsys.readouterr().err
     assert main(["evaluate", str(runs[0]), "--shards", str(training_shards), "--split", "x"]) == 1
     assert "no rows in split 'x'" in capsys.readouterr().err
+
+
+def test_a_run_that_another_process_writes_is_not_evaluated(
+    runs: list[Path], training_shards: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = sorted((runs[1] / "eval").glob("*")) if (runs[1] / "eval").exists() else []
+    with atomic.sole_writer(runs[1], "train"):  # as while `drivelog train --resume` runs
+        assert main(["evaluate", *map(str, runs), "--shards", str(training_shards)]) == 1
+    assert capsys.readouterr().err.splitlines() == [
+        f"drivelog evaluate: error: {runs[1]}: another drivelog process is writing to it; "
+        "wait until it ends, or give evaluate another output"
+    ]
+    after = sorted((runs[1] / "eval").glob("*")) if (runs[1] / "eval").exists() else []
+    assert after == before
 
 
 def test_a_dataset_recording_verifies_and_holds_every_entity(

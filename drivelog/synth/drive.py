@@ -72,6 +72,37 @@ def _speed_envelope(path: RoutePath, cfg: DriveConfig, rng: np.random.Generator)
     return envelope
 
 
+def nearest_index(path: RoutePath, x: float, y: float, start: int, window_m: float = 4.0) -> int:
+    """The path sample nearest (x, y) within `window_m` ahead of sample `start`: where a car
+    that was at `start` a moment ago is now."""
+    last = len(path.s) - 1
+    window = slice(start, min(start + int(window_m / path.step_m), last + 1))
+    d2 = (path.x[window] - x) ** 2 + (path.y[window] - y) ** 2
+    return window.start + int(np.argmin(d2))
+
+
+def pursuit_angle(path: RoutePath, i: int, car: Car, offset_m: float = 0.0) -> float:
+    """Pure pursuit: the road-wheel angle that arcs the car at path sample `i` onto the point
+    3 m + 0.6 s x speed ahead, shifted `offset_m` to the left of the path."""
+    look = 3.0 + 0.6 * car.v
+    i_t = min(i + int(look / path.step_m), len(path.s) - 1)
+    h_t = path.heading[i_t]
+    tx = path.x[i_t] - np.sin(h_t) * offset_m
+    ty = path.y[i_t] + np.cos(h_t) * offset_m
+    alpha = np.arctan2(ty - car.y, tx - car.x) - car.yaw
+    alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+    return float(np.arctan2(2 * WHEELBASE_M * np.sin(alpha), look))
+
+
+def follow_accel(v: float, lead_v: float, gap_m: float, target: float, max_accel: float) -> float:
+    """The intelligent driver model's acceleration behind a car `gap_m` ahead (bumper to
+    bumper) going `lead_v`, for a wanted speed `target`: 3 m standstill gap, 1.4 s headway."""
+    s_star = 3.0 + v * 1.4 + v * (v - lead_v) / (2 * np.sqrt(1.5 * 2.0))
+    return float(
+        max_accel * (1 - (v / max(target, 0.5)) ** 4 - (max(s_star, 0) / max(gap_m, 0.1)) ** 2)
+    )
+
+
 def simulate_drive(
     path: RoutePath, duration_s: float, rng: np.random.Generator, cfg: DriveConfig | None = None
 ) -> DriveTrace:
@@ -101,25 +132,15 @@ def simulate_drive(
     last = len(path.s) - 1
     for k in range(n):
         t = k * dt
-        x, y, yaw, v = car.x, car.y, car.yaw, car.v
-        # Where the car is on the path: nearest sample in a window ahead of the last one.
-        window = slice(s_idx, min(s_idx + search, last + 1))
-        d2 = (path.x[window] - x) ** 2 + (path.y[window] - y) ** 2
-        s_idx = window.start + int(np.argmin(d2))
+        v = car.v
+        s_idx = nearest_index(path, car.x, car.y, s_idx)
         s = path.s[s_idx]
         # Steering: pure pursuit to a point ahead, offset by a slow human weave.
         weave += (
             -weave / cfg.weave_tau_s * dt
             + cfg.weave_m * np.sqrt(2 * dt / cfg.weave_tau_s) * rng.normal()
         )
-        look = 3.0 + 0.6 * v
-        i_t = min(s_idx + int(look / path.step_m), last)
-        h_t = path.heading[i_t]
-        tx = path.x[i_t] - np.sin(h_t) * weave
-        ty = path.y[i_t] + np.cos(h_t) * weave
-        alpha = np.arctan2(ty - y, tx - x) - yaw
-        alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
-        want = np.arctan2(2 * WHEELBASE_M * np.sin(alpha), look)
+        want = pursuit_angle(path, s_idx, car, weave)
         tremor = 0.0004 * rng.normal()
         # Speed: the envelope, the next stop line, and the lead car.
         target = env[s_idx]
@@ -151,11 +172,7 @@ def simulate_drive(
             lead_v = max(lead_v + float(np.clip(lead_target - lead_v, -3.0, 1.2)) * dt, 0.0)
             lead_s += lead_v * dt
             gap = lead_s - s - LEAD_LENGTH_M
-            s_star = 3.0 + v * 1.4 + v * (v - lead_v) / (2 * np.sqrt(1.5 * 2.0))
-            a_idm = cfg.max_accel_mps2 * (
-                1 - (v / max(target, 0.5)) ** 4 - (max(s_star, 0) / max(gap, 0.1)) ** 2
-            )
-            a_cmd = min(a_cmd, a_idm)
+            a_cmd = min(a_cmd, follow_accel(v, lead_v, gap, target, cfg.max_accel_mps2))
             if (t > lead_until and gap > 35.0) or lead_s > path.s[-1]:
                 lead_s = np.nan
                 next_lead_t = t + rng.exponential(40.0 * (1 - cfg.lead_share) / cfg.lead_share)

@@ -89,38 +89,110 @@ def build_route(
     right_radius_m: float = 7.0,
 ) -> RoutePath:
     """A route of at least `length_m`, starting at junction (0, 0) heading east."""
-    half = grid.lane_width_m / 2
-    b = grid.block_m
-    pieces: list[FloatArray] = []
-    junctions: list[Junction] = []
-    heading, jx, jy = 0, 0.0, 0.0
-    start_along = 0.0
-    total = 0.0
-    k = 0
-    while total < length_m:
-        nx, ny = jx + HEADINGS[heading][0] * b, jy + HEADINGS[heading][1] * b
-        action = int(rng.choice(3, p=ACTION_PROBABILITIES))
-        radius = left_radius_m if action == LEFT else right_radius_m
+    walk = _Walk(grid, step_m, left_radius_m, right_radius_m)
+    while walk.total < length_m:
+        walk.through(int(rng.choice(3, p=ACTION_PROBABILITIES)))
+    return walk.path()
+
+
+def route_through(
+    grid: StreetGrid,
+    start: tuple[int, int],
+    heading: int,
+    actions: list[int],
+    *,
+    margin_m: float = 15.0,
+    step_m: float = 0.25,
+) -> RoutePath:
+    """The route from junction `start` (grid indices) along `heading` (0 E, 1 N, 2 W, 3 S)
+    that does `actions[k]` at the k-th junction it reaches, and ends on the street after the
+    last one. It starts and ends `margin_m` away from a junction centre, so that
+    `reverse_actions` gives the same streets driven the other way."""
+    walk = _Walk(grid, step_m, 10.0, 7.0, start, heading, margin_m)
+    for action in actions:
+        walk.through(action)
+    walk.leg(grid.block_m - margin_m)
+    return walk.path()
+
+
+def reverse_actions(
+    start: tuple[int, int], heading: int, actions: list[int]
+) -> tuple[tuple[int, int], int, list[int]]:
+    """(start, heading, actions) of the route that `route_through` makes from these, driven
+    the other way: from its last junction back to its first, every left a right."""
+    i, j = start
+    h = heading
+    for action in actions:
+        i, j = i + int(HEADINGS[h][0]), j + int(HEADINGS[h][1])
+        h = _turned(h, action)
+    i, j = i + int(HEADINGS[h][0]), j + int(HEADINGS[h][1])
+    mirrored = {STRAIGHT: STRAIGHT, LEFT: RIGHT, RIGHT: LEFT}
+    return (i, j), (h + 2) % 4, [mirrored[a] for a in reversed(actions)]
+
+
+def _turned(heading: int, action: int) -> int:
+    return heading if action == STRAIGHT else (heading + (1 if action == LEFT else -1)) % 4
+
+
+class _Walk:
+    """A lane path built junction by junction: the leg to the next junction, then its arc."""
+
+    def __init__(
+        self,
+        grid: StreetGrid,
+        step_m: float,
+        left_radius_m: float,
+        right_radius_m: float,
+        start: tuple[int, int] = (0, 0),
+        heading: int = 0,
+        start_along: float = 0.0,
+    ) -> None:
+        self.grid, self.step = grid, step_m
+        self.radius = {LEFT: left_radius_m, RIGHT: right_radius_m}
+        self.heading = heading
+        self.jx, self.jy = start[0] * grid.block_m, start[1] * grid.block_m
+        self.start_along = start_along
+        self.pieces: list[FloatArray] = []
+        self.junctions: list[Junction] = []
+        self.total = 0.0
+
+    def leg(self, end_along: float) -> None:
+        """The lane from the last junction (past its arc) to `end_along` along the heading."""
+        leg = _lane_points(
+            self.grid, self.jx, self.jy, self.heading, self.start_along, end_along, self.step
+        )
+        self.pieces.append(leg)
+        self.total += len(leg) * self.step
+
+    def through(self, action: int) -> None:
+        """On to the next junction, and through it doing `action`."""
+        half, b = self.grid.lane_width_m / 2, self.grid.block_m
+        nx, ny = self.jx + HEADINGS[self.heading][0] * b, self.jy + HEADINGS[self.heading][1] * b
         entry, exit_along = (
-            (0.0, 0.0) if action == STRAIGHT else _turn_geometry(action, half, radius)
+            (0.0, 0.0) if action == STRAIGHT else _turn_geometry(action, half, self.radius[action])
         )
-        leg = _lane_points(grid, jx, jy, heading, start_along, b + entry, step_m)
-        pieces.append(leg)
-        total += len(leg) * step_m
-        s_start = total
-        new_heading = heading
+        self.leg(b + entry)
+        s_start = self.total
         if action != STRAIGHT:
-            new_heading = (heading + (1 if action == LEFT else -1)) % 4
-            arc = _arc_points(nx, ny, heading, action, half, radius, step_m)
-            pieces.append(arc)
-            total += len(arc) * step_m
-        junctions.append(
-            Junction(k, nx, ny, action, s_start, total, {0: 0.0, 1: 90.0, 2: -90.0}[action])
+            arc = _arc_points(nx, ny, self.heading, action, half, self.radius[action], self.step)
+            self.pieces.append(arc)
+            self.total += len(arc) * self.step
+        self.junctions.append(
+            Junction(
+                len(self.junctions),
+                nx,
+                ny,
+                action,
+                s_start,
+                self.total,
+                {0: 0.0, 1: 90.0, 2: -90.0}[action],
+            )
         )
-        heading, jx, jy, start_along = new_heading, nx, ny, exit_along
-        k += 1
-    points = np.concatenate(pieces)
-    return _resample(points, junctions, step_m)
+        self.heading, self.jx, self.jy = _turned(self.heading, action), nx, ny
+        self.start_along = exit_along
+
+    def path(self) -> RoutePath:
+        return _resample(np.concatenate(self.pieces), self.junctions, self.step)
 
 
 def _arc_points(

@@ -3,14 +3,25 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from drivelog.config import RouteConfig
 from drivelog.drive.car import CAN_HZ, WHEELBASE_M, Car, CarLimits
-from drivelog.drive.town import route_commands, town_attempts
-from drivelog.synth.route import LEFT, RIGHT, STRAIGHT, reverse_actions, route_through
+from drivelog.drive.loop import Expert, LoopConfig, Plan, View, drive_attempt
+from drivelog.drive.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
+from drivelog.drive.town import Attempt, route_commands, town_attempts
+from drivelog.synth.drive import nearest_index
+from drivelog.synth.route import (
+    LEFT,
+    RIGHT,
+    STRAIGHT,
+    RoutePath,
+    reverse_actions,
+    route_through,
+)
 from drivelog.synth.world import StreetGrid
 
 DT = 1 / CAN_HZ
@@ -101,3 +112,155 @@ def test_route_commands_follow_annotate_routes_rule_on_the_routes_turns() -> Non
         before = np.abs(path.s - (junction.s_start - cfg.lookahead_m + 3)).argmin()
         assert command[before] == junction.action  # and from its look-ahead on
     assert command[0] == command[-1] == STRAIGHT
+
+
+# The referee: the safety driver and the loop, before any policy's score means anything.
+
+
+class ExpertPolicy:
+    """The synth driver through the loop, as a policy (plans at 15 Hz, with the latency); on
+    `path` if given, else on the attempt's route."""
+
+    def __init__(self, path: RoutePath, own_path: bool = False, ignore_standing_car: bool = False):
+        self.expert, self.path, self.own, self.i = Expert(path, 0), path, own_path, 0
+        self.ignore = ignore_standing_car
+
+    def plan(self, view: View) -> Plan:
+        if self.own:
+            self.i = nearest_index(self.path, view.car.x, view.car.y, self.i)
+            view = replace(view, index=self.i)
+        if self.ignore and view.lead_v < 0.05:
+            view = replace(view, lead_gap_m=float("inf"))
+        return self.expert.plan(view)
+
+
+class SteerStraight:
+    def plan(self, view: View) -> Plan:
+        return Plan(7.0, 0.0, 0.0, 0.0)
+
+
+class Bias(ExpertPolicy):
+    """The expert, with the steering wheel held `bias` to one side between two distances."""
+
+    def __init__(self, path: RoutePath, between_m: tuple[float, float], bias: float) -> None:
+        super().__init__(path)
+        self.between, self.bias = between_m, bias
+
+    def plan(self, view: View) -> Plan:
+        plan = super().plan(view)
+        inside = self.between[0] <= self.path.s[view.index] <= self.between[1]
+        return replace(plan, steering=plan.steering + self.bias) if inside else plan
+
+
+class Switching:
+    """One policy until the safety driver first takes over, then another."""
+
+    def __init__(self, first: ExpertPolicy, then: ExpertPolicy) -> None:
+        self.first, self.then, self.last_t = first, then, 0.0
+
+    def plan(self, view: View) -> Plan:
+        if view.t - self.last_t > 0.2:  # frames stopped: the safety driver drove meanwhile
+            self.first = self.then
+        self.last_t = view.t
+        return self.first.plan(view)
+
+
+@pytest.mark.parametrize("traffic", [False, True], ids=["manoeuvres", "traffic"])
+def test_the_synth_driver_through_the_loop_completes_every_attempt_untouched(
+    traffic: bool,
+) -> None:
+    for attempt in town_attempts():
+        result = drive_attempt(attempt, ExpertPolicy(attempt.path), LoopConfig(traffic=traffic))
+        assert result.completed and result.interventions == [], attempt.name
+        assert result.distance_m > 900
+        turns = [j for j in attempt.path.junctions if j.action != STRAIGHT]
+        assert result.turns == [(j.action, True) for j in turns]
+        assert (len(result.stops) > 0 and all(result.stops)) if traffic else not result.stops
+
+
+def test_steering_straight_fails_early_on_the_road_and_at_turns() -> None:
+    for attempt in town_attempts():
+        result = drive_attempt(attempt, SteerStraight())
+        kinds = {INTERVENTIONS[i.kind] for i in result.interventions}
+        assert len(result.interventions) == 5 and not result.completed, attempt.name
+        assert kinds <= {"road_position", "disobeyed_navigation", "failed_manoeuvre"}
+        assert result.distance_m < 300
+
+
+TEST_ROUTE = [STRAIGHT, STRAIGHT, LEFT, STRAIGHT, STRAIGHT]
+
+
+def test_a_car_steered_over_the_kerb_is_one_road_position_intervention() -> None:
+    path = route_through(StreetGrid(seed=7), (0, 0), 0, TEST_ROUTE)
+    between = (30.0, 40.0)  # in the first block, away from any junction
+    result = drive_attempt(Attempt("T", "forward", path), Bias(path, between, -0.2))
+    assert [INTERVENTIONS[i.kind] for i in result.interventions] == ["road_position"]
+    assert 30 < result.interventions[0].s_m < 50 and result.completed
+
+
+def test_a_right_turn_on_a_left_command_is_one_disobeyed_navigation() -> None:
+    grid = StreetGrid(seed=7)
+    path = route_through(grid, (0, 0), 0, TEST_ROUTE)
+    wrong = route_through(grid, (0, 0), 0, [STRAIGHT, STRAIGHT, RIGHT, STRAIGHT, STRAIGHT])
+    policy = Switching(ExpertPolicy(wrong, own_path=True), ExpertPolicy(path))
+    result = drive_attempt(Attempt("T", "forward", path), policy)
+    assert [INTERVENTIONS[i.kind] for i in result.interventions] == ["disobeyed_navigation"]
+    left = path.junctions[2]
+    assert left.s_start - 15 < result.interventions[0].s_m < left.s_end
+    assert result.turns == [(LEFT, False)] and result.completed
+
+
+def test_not_braking_behind_the_standing_pace_car_is_a_dynamic_vehicle_intervention() -> None:
+    attempt = town_attempts()[0]
+    policy = ExpertPolicy(attempt.path, ignore_standing_car=True)
+    result = drive_attempt(attempt, policy, LoopConfig(traffic=True))
+    kinds = [INTERVENTIONS[i.kind] for i in result.interventions]
+    assert kinds and set(kinds) == {"dynamic_vehicle"}
+    assert result.stops and not any(result.stops)
+
+
+def test_the_same_attempt_gives_the_same_result_bit_for_bit() -> None:
+    attempt = town_attempts()[2]
+    one, two = (drive_attempt(attempt, SteerStraight(), LoopConfig(traffic=True)) for _ in "ab")
+    assert one == two
+
+
+@pytest.mark.parametrize(
+    ("lateral", "turned_deg", "action", "expected"),
+    [
+        (0.5, 0.0, None, None),
+        (-1.0, 0.0, None, "road_position"),  # a wheel over the kerb
+        (1.0, 0.0, None, "road_position"),  # over the centre line
+        (1.0, 0.0, STRAIGHT, "road_position"),  # through a junction, off the lane
+        (1.0, 40.0, STRAIGHT, "disobeyed_navigation"),  # turned on straight
+        (-1.0, -40.0, LEFT, "disobeyed_navigation"),  # right on left
+        (-1.0, 0.0, LEFT, "disobeyed_navigation"),  # straight on at a left turn (outside)
+        (1.0, 0.0, LEFT, "failed_manoeuvre"),  # cut the left turn's corner (inside)
+        (-1.0, 50.0, LEFT, "failed_manoeuvre"),  # turned left, too wide
+        (1.0, -30.0, RIGHT, "failed_manoeuvre"),
+    ],
+)
+def test_each_situation_gets_its_intervention(
+    lateral: float, turned_deg: float, action: int | None, expected: str | None
+) -> None:
+    s = Situation(lateral, 0.0, np.radians(turned_deg), action, float("inf"), 0.0, False)
+    kind = takeover(s, SafetyConfig())
+    assert (INTERVENTIONS[kind] if kind is not None else None) == expected
+
+
+@pytest.mark.parametrize(
+    ("gap", "closing", "standing", "expected"),
+    [
+        (10.0, 5.0, False, None),  # 2 s to collision
+        (6.0, 5.0, False, "obstacle"),  # 1.2 s
+        (6.0, 5.0, True, "dynamic_vehicle"),  # not stopping behind the standing car
+        (0.5, 0.0, False, "obstacle"),  # too close
+        (45.0, 0.0, False, "dynamic_vehicle"),  # fell behind
+        (45.0, 0.0, True, None),  # stopping well behind a standing car is fine
+    ],
+)
+def test_the_pace_car_gives_obstacle_and_dynamic_vehicle_interventions(
+    gap: float, closing: float, standing: bool, expected: str | None
+) -> None:
+    kind = takeover(Situation(0.0, 0.0, 0.0, None, gap, closing, standing), SafetyConfig())
+    assert (INTERVENTIONS[kind] if kind is not None else None) == expected

@@ -54,7 +54,7 @@ class DriveTrace:
     lead_s: FloatArray  # route distance of the lead car's rear, NaN when there is none
 
 
-def _speed_envelope(path: RoutePath, cfg: DriveConfig, rng: np.random.Generator) -> FloatArray:
+def speed_envelope(path: RoutePath, cfg: DriveConfig, rng: np.random.Generator) -> FloatArray:
     """Speed the driver would like at each path sample, braking in time for every curve."""
     block = np.floor(path.s / 80.0).astype(np.int64)
     cruise = rng.uniform(*cfg.cruise_mps, size=block.max() + 1)[block]
@@ -110,7 +110,7 @@ def simulate_drive(
     cfg = cfg or DriveConfig()
     dt = 1.0 / CAN_HZ
     n = round(duration_s * CAN_HZ)
-    env = _speed_envelope(path, cfg, rng)
+    env = speed_envelope(path, cfg, rng)
     # Stop lines: before the junction box; a turn's arc already begins about there.
     stops = [
         (

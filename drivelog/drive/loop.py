@@ -1,0 +1,303 @@
+"""One closed-loop attempt: a policy drives a route of the test town, a scripted safety driver
+takes over when it must and hands back when the car is on its lane again.
+
+Time runs at 100 Hz (the car, the pace car, the safety driver). The policy is asked for a plan at
+each front-camera frame (15 Hz); a plan takes `latency_s` to reach the actuators. A plan is the
+model's output: value and slope (per second) of speed (m/s) and of steering (the profile's unit,
+1 at 450 degrees of steering wheel). The low-level controller follows the plan's line in time
+from its frame: the steering wheel to the plan's steering, and the acceleration asked is the
+plan's speed slope plus `speed_gain` times the gap between the plan's speed and the car's.
+
+While the safety driver drives, it drives as the synth driver does (pure pursuit on the route's
+lane, the speed envelope, the IDM behind the pace car), without the policy's latency. Distance
+counts for the policy only while it drives. An attempt ends at the route's end, at
+`max_interventions`, or at `timeout_s` (a car that does not move).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import numpy as np
+
+from drivelog.drive.car import CAN_HZ, STEERING_RATIO, Car, CarLimits
+from drivelog.drive.safety import SafetyConfig, Situation, junction_zone, takeover
+from drivelog.drive.town import Attempt, route_commands
+from drivelog.synth.drive import (
+    LEAD_LENGTH_M,
+    DriveConfig,
+    follow_accel,
+    nearest_index,
+    pursuit_angle,
+    speed_envelope,
+)
+from drivelog.synth.log import STEERING_FULL_SCALE_DEG
+from drivelog.synth.route import STRAIGHT, RoutePath
+
+FRAME_HZ, TICK_HZ = 15, 100  # a frame on the ticks k with (15 k mod 100) < 15
+PACE_CAR_MAX_MPS = 15 / 3.6  # the paper's pace car: up to 15 km/h
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The loop's settings (docs/drive.md)."""
+
+    latency_s: float = 0.1  # from a frame to its plan reaching the actuators
+    speed_gain: float = 1.2  # 1/s: the speed controller's proportional gain (the synth driver's)
+    max_interventions: int = 5  # the paper ends an attempt at five
+    timeout_s: float = 600.0  # a 1 km route at 1.7 m/s
+    traffic: bool = False  # a pace car ahead, which stops now and then
+    pace_car_gap_m: float = 20.0  # where it starts, ahead of the car
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    limits: CarLimits = field(default_factory=CarLimits)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A policy's motion plan at a frame: values and slopes per second."""
+
+    speed: float
+    speed_slope: float
+    steering: float
+    steering_slope: float
+
+
+@dataclass(frozen=True)
+class View:
+    """What a policy is given at a frame. A learned policy uses the command and what its cameras
+    see at the car's pose; the baselines read the rest."""
+
+    t: float
+    command: int
+    car: Car
+    index: int  # the car's sample on the route
+    lead_gap_m: float  # bumper to bumper to the pace car; inf without one
+    lead_v: float
+
+
+class Policy(Protocol):
+    def plan(self, view: View) -> Plan: ...
+
+
+@dataclass(frozen=True)
+class Intervention:
+    t: float
+    s_m: float  # route distance where it happened
+    kind: int  # drivelog.drive.safety's code
+    x: float
+    y: float
+
+
+@dataclass
+class AttemptResult:
+    """What one attempt did: distances driven by the policy, its interventions, its turns."""
+
+    name: str
+    traffic: bool
+    distance_m: float = 0.0  # by the policy
+    lane_following_m: float = 0.0  # the part with command straight
+    interventions: list[Intervention] = field(default_factory=list)
+    turns: list[tuple[int, bool]] = field(default_factory=list)  # (LEFT/RIGHT, succeeded)
+    stops: list[bool] = field(default_factory=list)  # behind the standing pace car: succeeded
+    completed: bool = False  # reached the route's end
+    timed_out: bool = False
+    trace: dict[str, list[float]] = field(default_factory=dict)  # 100 Hz: t, x, y, engaged
+
+
+def steering_to_wheel(steering: float) -> float:
+    """Road-wheel angle (rad) of a steering value in the profile's unit."""
+    return float(np.radians(steering * STEERING_FULL_SCALE_DEG / STEERING_RATIO))
+
+
+def wheel_to_steering(delta: float) -> float:
+    return float(np.degrees(delta) * STEERING_RATIO / STEERING_FULL_SCALE_DEG)
+
+
+class Expert:
+    """The synth driver's controls for a route, as a function of the moment (no weave, no
+    junction stops): what the safety driver does, and the `expert` baseline's plan."""
+
+    def __init__(self, path: RoutePath, seed: int, cfg: DriveConfig | None = None) -> None:
+        self.path, self.cfg = path, cfg or DriveConfig()
+        self.envelope = speed_envelope(path, self.cfg, np.random.default_rng([seed, 0xE7]))
+
+    def controls(self, car: Car, i: int, gap_m: float, lead_v: float) -> tuple[float, float]:
+        """(road-wheel angle, acceleration) wanted now."""
+        target = float(self.envelope[i])
+        accel = 1.2 * (target - car.v)
+        if np.isfinite(gap_m):
+            accel = min(accel, follow_accel(car.v, lead_v, gap_m, target, self.cfg.max_accel_mps2))
+        return pursuit_angle(self.path, i, car), accel
+
+    def plan(self, view: View) -> Plan:
+        delta, accel = self.controls(view.car, view.index, view.lead_gap_m, view.lead_v)
+        return Plan(view.car.v, accel, wheel_to_steering(delta), 0.0)
+
+
+class PaceCar:
+    """The car ahead in the traffic test: the route's speed envelope up to 15 km/h, stopping
+    now and then for 2 to 6 s (on average every 25 s), gone at the route's end."""
+
+    def __init__(self, s_m: float, envelope: np.ndarray, step_m: float, seed: int) -> None:
+        self.s, self.v, self.pause = s_m, 0.0, 0.0
+        self.envelope, self.step_m = envelope, step_m
+        self.rng = np.random.default_rng([seed, 0x9ACE])
+        self.stops = 0
+
+    def step(self, dt: float) -> None:
+        i = min(int(self.s / self.step_m), len(self.envelope) - 1)
+        target = min(float(self.envelope[i]), PACE_CAR_MAX_MPS)
+        if self.pause > 0:
+            target = 0.0
+            if self.v < 0.05:
+                self.pause -= dt
+        elif self.rng.random() < dt / 25.0:
+            self.pause = float(self.rng.uniform(2.0, 6.0))
+            self.stops += 1
+        self.v = max(self.v + float(np.clip(target - self.v, -3.0, 1.2)) * dt, 0.0)
+        self.s += self.v * dt
+
+    @property
+    def standing(self) -> bool:
+        return self.pause > 0 and self.v < 0.05
+
+
+def drive_attempt(
+    attempt: Attempt, policy: Policy, cfg: LoopConfig | None = None, seed: int = 0
+) -> AttemptResult:
+    """Drive one attempt with `policy`; the same inputs give the same result, bit for bit."""
+    cfg = cfg or LoopConfig()
+    path = attempt.path
+    dt = 1.0 / CAN_HZ
+    commands = route_commands(path)
+    expert = Expert(path, seed)
+    pace = (
+        PaceCar(cfg.pace_car_gap_m + LEAD_LENGTH_M, expert.envelope, path.step_m, seed)
+        if cfg.traffic
+        else None
+    )
+    car = Car(float(path.x[0]), float(path.y[0]), float(path.heading[0]))
+    result = AttemptResult(attempt.name, cfg.traffic)
+    trace: dict[str, list[float]] = {"t": [], "x": [], "y": [], "engaged": []}
+    pending: deque[tuple[float, float, Plan]] = deque()  # (applies from, frame time, plan)
+    active: tuple[float, Plan] | None = None
+    engaged, takeover_s = True, 0.0
+    zone: int | None = None
+    zone_yaw = 0.0
+    turn_failed: dict[int, bool] = {}  # per junction zone entered with the policy driving
+    stop: int | None = None  # the stop behind the pace car being scored, in result.stops
+    i, last = 0, len(path.s) - 1
+    end_i = last - int(4.0 / path.step_m)
+    for k in range(int(cfg.timeout_s * CAN_HZ)):
+        t = k * dt
+        i = nearest_index(path, car.x, car.y, i)
+        if i >= end_i:
+            result.completed = True
+            break
+        gap, lead_v = _gap(pace, path.s[i])
+        if engaged and (k * FRAME_HZ) % TICK_HZ < FRAME_HZ:  # a front-camera frame
+            view = View(t, int(commands[i]), replace(car), i, gap, lead_v)
+            pending.append((t + cfg.latency_s, t, policy.plan(view)))
+        while pending and pending[0][0] <= t + 1e-9:
+            _, frame_t, plan = pending.popleft()
+            active = (frame_t, plan)
+        if engaged and active is not None:
+            delta, accel = _track(active, t, car, cfg.speed_gain)
+        else:
+            delta, accel = expert.controls(car, i, gap, lead_v)
+        before = (car.x, car.y)
+        car.step(delta, accel, cfg.limits, dt)
+        moved = float(np.hypot(car.x - before[0], car.y - before[1]))
+        if pace is not None:
+            pace.step(dt)
+        # Where the car is against its lane, and in which junction's zone.
+        heading = path.heading[i]
+        lateral = float(
+            (car.y - path.y[i]) * np.cos(heading) - (car.x - path.x[i]) * np.sin(heading)
+        )
+        heading_error = _wrap(car.yaw - heading)
+        now_zone = junction_zone(path, float(path.s[i]), cfg.safety)
+        if now_zone != zone:
+            zone, zone_yaw = now_zone, car.yaw
+            if zone is not None and engaged:
+                turn_failed.setdefault(zone, False)
+        action = path.junctions[zone].action if zone is not None else None
+        if engaged:
+            result.distance_m += moved
+            if commands[i] == STRAIGHT:
+                result.lane_following_m += moved
+            standing = pace is not None and pace.standing
+            turned = _wrap(car.yaw - zone_yaw)
+            situation = Situation(
+                lateral, heading_error, turned, action, gap, car.v - lead_v, standing
+            )
+            kind = takeover(situation, cfg.safety)
+            if kind is not None:
+                result.interventions.append(Intervention(t, float(path.s[i]), kind, car.x, car.y))
+                engaged, takeover_s, active = False, float(path.s[i]), None
+                pending.clear()
+                if zone in turn_failed:
+                    turn_failed[zone] = True
+                if stop is not None:
+                    result.stops[stop] = False
+                if len(result.interventions) >= cfg.max_interventions:
+                    break
+        elif (
+            abs(lateral) < cfg.safety.back_on_lane_m
+            and abs(np.degrees(heading_error)) < cfg.safety.back_heading_deg
+            and path.s[i] >= takeover_s + cfg.safety.hand_back_after_m
+            and zone is None
+            and not (pace is not None and pace.standing and gap < cfg.safety.max_follow_gap_m)
+        ):
+            engaged = True
+        if pace is not None:
+            stop = _scored_stop(result, pace, gap, stop, engaged)
+        trace["t"].append(t)
+        trace["x"].append(car.x)
+        trace["y"].append(car.y)
+        trace["engaged"].append(float(engaged))
+    else:
+        result.timed_out = True
+    # A turn counts where the policy drove into its zone and the car got past its end.
+    result.turns = [
+        (j.action, not turn_failed[k])
+        for k, j in enumerate(path.junctions)
+        if j.action != STRAIGHT and k in turn_failed and path.s[i] > j.s_end
+    ]
+    result.trace = trace
+    return result
+
+
+def _gap(pace: PaceCar | None, s_m: float) -> tuple[float, float]:
+    """Bumper-to-bumper gap to the pace car and its speed; inf once it has left the route."""
+    if pace is None or pace.s >= pace.envelope.size * pace.step_m:
+        return float("inf"), 0.0
+    return pace.s - s_m - LEAD_LENGTH_M, pace.v
+
+
+def _scored_stop(
+    result: AttemptResult, pace: PaceCar, gap: float, stop: int | None, engaged: bool
+) -> int | None:
+    """The stop behind the pace car being scored: one opens when the pace car stands within
+    30 m ahead of the policy's car (a success unless a takeover comes before the pace car drives
+    on), and closes when it drives on."""
+    if stop is None and engaged and pace.standing and gap < 30.0:
+        result.stops.append(True)
+        return len(result.stops) - 1
+    if stop is not None and not pace.standing:
+        return None
+    return stop
+
+
+def _track(active: tuple[float, Plan], t: float, car: Car, gain: float) -> tuple[float, float]:
+    frame_t, plan = active
+    since = t - frame_t
+    steering = plan.steering + plan.steering_slope * since
+    speed = plan.speed + plan.speed_slope * since
+    return steering_to_wheel(steering), plan.speed_slope + gain * (speed - car.v)
+
+
+def _wrap(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)

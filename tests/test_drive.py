@@ -12,6 +12,7 @@ from drivelog.config import RouteConfig
 from drivelog.drive.car import CAN_HZ, WHEELBASE_M, Car, CarLimits
 from drivelog.drive.loop import Expert, LoopConfig, Plan, View, drive_attempt
 from drivelog.drive.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
+from drivelog.drive.scores import per_intervention, scores, success_rate
 from drivelog.drive.town import Attempt, route_commands, town_attempts
 from drivelog.synth.drive import nearest_index
 from drivelog.synth.route import (
@@ -264,3 +265,52 @@ def test_the_pace_car_gives_obstacle_and_dynamic_vehicle_interventions(
 ) -> None:
     kind = takeover(Situation(0.0, 0.0, 0.0, None, gap, closing, standing), SafetyConfig())
     assert (INTERVENTIONS[kind] if kind is not None else None) == expected
+
+
+def test_metres_per_intervention_and_its_interval_by_hand() -> None:
+    ten = per_intervention(1000.0, 10)
+    assert ten["value"] == 100.0
+    assert ten["low"] == pytest.approx(2000 / 36.7807, rel=1e-4)  # chi2(0.975; 22)
+    assert ten["high"] == pytest.approx(2000 / 9.59078, rel=1e-4)  # chi2(0.025; 20)
+    none = per_intervention(1000.0, 0)
+    assert none["value"] is None and none["high"] is None
+    assert none["low"] == pytest.approx(1000 / 3.68888, rel=1e-4)  # the rule of three
+    assert per_intervention(0.0, 0)["low"] is None
+
+
+def test_the_interval_covers_the_true_rate_95_times_in_100() -> None:
+    rng = np.random.default_rng(0)
+    true_m, distance = 150.0, 2000.0
+    covered = []
+    for count in rng.poisson(distance / true_m, size=4000):
+        m = per_intervention(distance, int(count))
+        covered.append(m["low"] <= true_m <= (m["high"] or np.inf))
+    assert np.mean(covered) >= 0.95  # exact intervals are conservative
+
+
+def test_success_rates_carry_their_n_and_wilson_interval() -> None:
+    eight = success_rate([True] * 8 + [False] * 2)
+    assert eight["rate"] == 0.8 and eight["n"] == 10
+    assert eight["low"] == pytest.approx(0.4902, abs=1e-4)
+    assert eight["high"] == pytest.approx(0.9433, abs=1e-4)
+    assert success_rate([])["rate"] is None
+
+
+def test_the_expert_scores_perfectly_and_steering_straight_badly() -> None:
+    attempts = town_attempts()
+    expert = scores(
+        [
+            drive_attempt(a, ExpertPolicy(a.path), LoopConfig(traffic=traffic))
+            for traffic in (False, True)
+            for a in attempts
+        ]
+    )
+    assert expert["attempts"] == {"A": 4, "B": 4}
+    assert expert["interventions"]["total"] == 0
+    assert all(m["value"] is None for m in expert["m_per_intervention"].values())
+    assert expert["m_per_intervention"]["manoeuvres"]["low"] > 1000
+    assert all(s["rate"] == 1.0 and s["n"] > 5 for s in expert["success"].values())
+    straight = scores([drive_attempt(a, SteerStraight()) for a in attempts])
+    assert straight["interventions"]["total"] == 20
+    assert straight["m_per_intervention"]["manoeuvres"]["value"] < 40
+    assert straight["m_per_intervention"]["manoeuvres"]["high"] < 80

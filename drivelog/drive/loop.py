@@ -75,6 +75,7 @@ class View:
     index: int  # the car's sample on the route
     lead_gap_m: float  # bumper to bumper to the pace car; inf without one
     lead_v: float
+    lead_pose: tuple[float, float, float] | None  # the pace car's rear: x, y, heading
 
 
 class Policy(Protocol):
@@ -88,6 +89,7 @@ class Intervention:
     kind: int  # drivelog.drive.safety's code
     x: float
     y: float
+    command: int  # the route command there
 
 
 @dataclass
@@ -198,7 +200,7 @@ def drive_attempt(
             break
         gap, lead_v = _gap(pace, path.s[i])
         if engaged and (k * FRAME_HZ) % TICK_HZ < FRAME_HZ:  # a front-camera frame
-            view = View(t, int(commands[i]), replace(car), i, gap, lead_v)
+            view = View(t, int(commands[i]), replace(car), i, gap, lead_v, _pose(pace, path))
             pending.append((t + cfg.latency_s, t, policy.plan(view)))
         while pending and pending[0][0] <= t + 1e-9:
             _, frame_t, plan = pending.popleft()
@@ -235,7 +237,9 @@ def drive_attempt(
             )
             kind = takeover(situation, cfg.safety)
             if kind is not None:
-                result.interventions.append(Intervention(t, float(path.s[i]), kind, car.x, car.y))
+                result.interventions.append(
+                    Intervention(t, float(path.s[i]), kind, car.x, car.y, int(commands[i]))
+                )
                 engaged, takeover_s, active = False, float(path.s[i]), None
                 pending.clear()
                 if zone in turn_failed:
@@ -275,6 +279,13 @@ def _gap(pace: PaceCar | None, s_m: float) -> tuple[float, float]:
     if pace is None or pace.s >= pace.envelope.size * pace.step_m:
         return float("inf"), 0.0
     return pace.s - s_m - LEAD_LENGTH_M, pace.v
+
+
+def _pose(pace: PaceCar | None, path: RoutePath) -> tuple[float, float, float] | None:
+    if pace is None or pace.s >= path.s[-1]:
+        return None
+    j = int(path.index_at(pace.s))
+    return float(path.x[j]), float(path.y[j]), float(path.heading[j])
 
 
 def _scored_stop(

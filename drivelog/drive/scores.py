@@ -1,0 +1,85 @@
+"""Table 1's closed-loop columns from a policy's attempts, each rate with a 95 % interval.
+
+- Distance: what the policy drove (the safety driver's metres do not count). *Manoeuvres* is
+  all of it on the attempts without the pace car, *lane following* the part of that with the
+  command straight, *traffic follow* all of it on the attempts with the pace car (the paper's
+  "Manoeuvres (LF only)" and "Traffic follow").
+- Metres per intervention: that distance over the interventions in it. A few kilometres give
+  few interventions, so the interval is the exact (Garwood) Poisson interval of the count,
+  turned into metres: [2D / chi2(0.975; 2N + 2), 2D / chi2(0.025; 2N)]. With no intervention
+  the value and the upper end are None (JSON null): at least `low` metres per intervention.
+- Success rates of left turns, right turns (a turn the policy drove into, and no takeover until
+  its end) and stops behind the pace car, each with its N and a Wilson interval.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from drivelog.drive.loop import AttemptResult
+from drivelog.drive.safety import INTERVENTIONS
+from drivelog.synth.route import LEFT, RIGHT, STRAIGHT
+
+Z95 = 1.959963984540054
+
+
+def per_intervention(distance_m: float, count: int) -> dict[str, float | None]:
+    """Metres per intervention with its 95 % interval."""
+    if distance_m <= 0:
+        return {"value": None, "low": None, "high": None}
+    low = 2 * distance_m / float(chi2.ppf(0.975, 2 * count + 2))
+    if count == 0:
+        return {"value": None, "low": low, "high": None}
+    high = 2 * distance_m / float(chi2.ppf(0.025, 2 * count))
+    return {"value": distance_m / count, "low": low, "high": high}
+
+
+def success_rate(outcomes: list[bool]) -> dict[str, float | int | None]:
+    """The share of successes, its N and its Wilson 95 % interval."""
+    n = len(outcomes)
+    if n == 0:
+        return {"rate": None, "n": 0, "low": None, "high": None}
+    p = sum(outcomes) / n
+    centre = (p + Z95**2 / (2 * n)) / (1 + Z95**2 / n)
+    half = Z95 * np.sqrt(p * (1 - p) / n + Z95**2 / (4 * n**2)) / (1 + Z95**2 / n)
+    return {"rate": p, "n": n, "low": float(centre - half), "high": float(centre + half)}
+
+
+def scores(results: list[AttemptResult]) -> dict[str, Any]:
+    """The closed-loop scores of one policy's attempts."""
+    routes: dict[str, int] = {}
+    for r in results:
+        routes[r.name.split("-")[0]] = routes.get(r.name.split("-")[0], 0) + 1
+    static = [r for r in results if not r.traffic]
+    traffic = [r for r in results if r.traffic]
+    distance = {
+        "manoeuvres": sum(r.distance_m for r in static),
+        "lane_following": sum(r.lane_following_m for r in static),
+        "traffic_follow": sum(r.distance_m for r in traffic),
+    }
+    counts = {
+        "manoeuvres": sum(len(r.interventions) for r in static),
+        "lane_following": sum(sum(i.command == STRAIGHT for i in r.interventions) for r in static),
+        "traffic_follow": sum(len(r.interventions) for r in traffic),
+    }
+    every = [i for r in results for i in r.interventions]
+    turns = [t for r in results for t in r.turns]
+    return {
+        "attempts": routes,
+        "distance_m": distance,
+        "m_per_intervention": {k: per_intervention(distance[k], counts[k]) for k in distance},
+        "interventions": {
+            "total": len(every),
+            "by_type": {
+                name: sum(i.kind == k for i in every) for k, name in enumerate(INTERVENTIONS)
+            },
+        },
+        "success": {
+            "left": success_rate([ok for action, ok in turns if action == LEFT]),
+            "right": success_rate([ok for action, ok in turns if action == RIGHT]),
+            "stop_car": success_rate([ok for r in traffic for ok in r.stops]),
+        },
+    }

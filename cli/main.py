@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from cli import (
     balance,
     demo,
+    drive,
     evaluate,
     experiment,
     export,
@@ -32,6 +33,7 @@ COMMANDS = (
     pretrain,
     train,
     evaluate,
+    drive,
     experiment,
     view,
     info,

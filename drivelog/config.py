@@ -92,3 +92,16 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """How `drivelog drive` drives (docs/drive.md)."""
+
+    town: int = 1000  # the test town's seed; synth drives use their own seed's town
+    attempts: int = 1  # drives of each route direction, each with its own seed
+    traffic: bool = False  # also drive every attempt behind a pace car
+    camera_size: tuple[int, ...] | None = None  # width, height; default: the run's images
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

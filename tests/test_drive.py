@@ -314,3 +314,13 @@ def test_the_expert_scores_perfectly_and_steering_straight_badly() -> None:
     assert straight["interventions"]["total"] == 20
     assert straight["m_per_intervention"]["manoeuvres"]["value"] < 40
     assert straight["m_per_intervention"]["manoeuvres"]["high"] < 80
+
+
+def test_a_policy_that_never_moves_the_car_ends_its_attempt_as_stalled() -> None:
+    class Parked:
+        def plan(self, view: View) -> Plan:
+            return Plan(0.0, 0.0, 0.0, 0.0)
+
+    result = drive_attempt(town_attempts()[0], Parked())
+    assert result.stalled and not result.completed and result.interventions == []
+    assert result.trace["t"][-1] == pytest.approx(LoopConfig().stall_s, abs=0.1)

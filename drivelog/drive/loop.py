@@ -11,7 +11,8 @@ plan's speed slope plus `speed_gain` times the gap between the plan's speed and 
 While the safety driver drives, it drives as the synth driver does (pure pursuit on the route's
 lane, the speed envelope, the IDM behind the pace car), without the policy's latency. Distance
 counts for the policy only while it drives. An attempt ends at the route's end, at
-`max_interventions`, or at `timeout_s` (a car that does not move).
+`max_interventions`, or when the policy has kept the car within a metre for `stall_s` with no
+standing pace car ahead (`stalled`: a car that does not move, which no takeover would help).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ class LoopConfig:
     latency_s: float = 0.1  # from a frame to its plan reaching the actuators
     speed_gain: float = 1.2  # 1/s: the speed controller's proportional gain (the synth driver's)
     max_interventions: int = 5  # the paper ends an attempt at five
-    timeout_s: float = 600.0  # a 1 km route at 1.7 m/s
+    stall_s: float = 30.0
     traffic: bool = False  # a pace car ahead, which stops now and then
     pace_car_gap_m: float = 20.0  # where it starts, ahead of the car
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -104,7 +105,7 @@ class AttemptResult:
     turns: list[tuple[int, bool]] = field(default_factory=list)  # (LEFT/RIGHT, succeeded)
     stops: list[bool] = field(default_factory=list)  # behind the standing pace car: succeeded
     completed: bool = False  # reached the route's end
-    timed_out: bool = False
+    stalled: bool = False  # the policy did not move the car
     trace: dict[str, list[float]] = field(default_factory=dict)  # 100 Hz: t, x, y, engaged
 
 
@@ -192,7 +193,9 @@ def drive_attempt(
     stop: int | None = None  # the stop behind the pace car being scored, in result.stops
     i, last = 0, len(path.s) - 1
     end_i = last - int(4.0 / path.step_m)
-    for k in range(int(cfg.timeout_s * CAN_HZ)):
+    anchor = (car.x, car.y, 0.0)  # where the car last was a metre away from, and when
+    # However slow the policy, the attempt ends: at 0.5 m/s on average it has stalled.
+    for k in range(int(path.s[-1] / 0.5 * CAN_HZ)):
         t = k * dt
         i = nearest_index(path, car.x, car.y, i)
         if i >= end_i:
@@ -262,8 +265,14 @@ def drive_attempt(
         trace["x"].append(car.x)
         trace["y"].append(car.y)
         trace["engaged"].append(float(engaged))
+        if np.hypot(car.x - anchor[0], car.y - anchor[1]) > 1.0:
+            anchor = (car.x, car.y, t)
+        blocked = pace is not None and pace.standing and gap < 30.0
+        if engaged and not blocked and t - anchor[2] > cfg.stall_s:
+            result.stalled = True
+            break
     else:
-        result.timed_out = True
+        result.stalled = True
     # A turn counts where the policy drove into its zone and the car got past its end.
     result.turns = [
         (j.action, not turn_failed[k])

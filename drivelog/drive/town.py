@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivelog.config import RouteConfig
+from drivelog.config import ClosedLoopConfig, RouteConfig
 from drivelog.routes import commands_for, detect_turns, heading_from_yaw
 from drivelog.synth.route import (
     HEADINGS,
@@ -30,8 +30,8 @@ from drivelog.synth.world import StreetGrid
 ROUTE_M = 1000.0
 #: Straight, left, right at a junction of a test route.
 TEST_ACTION_PROBABILITIES = (0.4, 0.3, 0.3)
-#: The town seed the training drives of `drivelog synth` never use by default (they use 0-99).
-DEFAULT_TOWN = 1000
+#: The test town's seed, which no training drive of `drivelog synth` uses by default.
+DEFAULT_TOWN = ClosedLoopConfig().town
 
 
 @dataclass(frozen=True)

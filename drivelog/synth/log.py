@@ -55,6 +55,12 @@ def start_time_ns(seed: int) -> int:
     return int(start.timestamp()) * 1_000_000_000
 
 
+def daylight(seed: int) -> float:
+    """The brightness of a seed's drive, by the hour it starts: dimmer early and late."""
+    hour = 7 + seed % 12
+    return float(0.75 + 0.25 * np.sin(np.pi * (hour - 6) / 13))
+
+
 def to_lat_lon(x: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[Any, Any]:
     """Local east/north metres to latitude/longitude (equirectangular, about the origin)."""
     lat0, lon0 = ORIGIN_LAT_LON
@@ -201,9 +207,7 @@ class SyntheticDrive:
         return int(self.camera_kept["front"].sum())
 
     def brightness(self) -> float:
-        """Daylight by the hour of the start: dimmer early and late."""
-        hour = 7 + self.cfg.seed % 12
-        return float(0.75 + 0.25 * np.sin(np.pi * (hour - 6) / 13))
+        return daylight(self.cfg.seed)
 
     def render(self, renderers: dict[str, CameraRenderer], name: str, t: float) -> Frame:
         at = self.timeline.at

@@ -1,0 +1,76 @@
+"""`drivelog drive RUN... --out DRIVES`: closed-loop driving in the test town, scored as Table 1."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from cli.argtypes import positive
+from cli.synth import camera_size
+from drivelog.config import ClosedLoopConfig
+from drivelog.settings import from_args
+from drivelog.storage import as_path
+
+
+def register(commands: Any) -> None:
+    d = ClosedLoopConfig()
+    parser = commands.add_parser(
+        "drive",
+        help="drive trained policies closed loop in a synthetic town, with a safety driver",
+        description="Drive each policy through the test town's routes A and B (about 1 km "
+        "each, dense junctions, both directions; the town is not one synth trains on), seeing "
+        "what its training showed it, with a scripted safety driver that takes over and hands "
+        "back; score it as the paper's Table 1 (metres per intervention for manoeuvres, lane "
+        "following and traffic follow, with 95 %% intervals; turn and stop success rates; "
+        "interventions by type). In place of a RUN: expert (the synth driver) or constant (the "
+        "training mean of --shards). Writes DRIVES/results.json, results.md and one record per "
+        "attempt; an interrupted run goes on where it stopped. See docs/drive.md.",
+    )
+    parser.add_argument(
+        "runs", nargs="+", metavar="RUN", help="finished drivelog train runs, expert or constant"
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="DRIVES", help="the folder")
+    parser.add_argument("--town", type=int, default=d.town, help=f"test town seed ({d.town})")
+    parser.add_argument(
+        "--attempts",
+        type=positive,
+        default=d.attempts,
+        metavar="N",
+        help="drives of each route direction, each with its own seed (default 1)",
+    )
+    parser.add_argument(
+        "--traffic",
+        action="store_true",
+        help="also drive every attempt behind a pace car that stops now and then",
+    )
+    parser.add_argument(
+        "--camera-size",
+        type=camera_size,
+        metavar="WxH",
+        help="the policy's image size (default: the size its run was trained on)",
+    )
+    parser.add_argument(
+        "--shards", type=as_path, metavar="SHARDS", help="for constant: its training mean"
+    )
+    parser.add_argument("--json", action="store_true", help="print the scores as JSON")
+    parser.add_argument("--force", action="store_true", help="replace DRIVES' earlier drives")
+    parser.set_defaults(run=run)
+
+
+def format_scores(results: dict[str, Any]) -> str:
+    from pipelines.drive import results_table
+
+    return results_table(results)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipelines.drive import run_drive
+
+    cfg = from_args(ClosedLoopConfig, args)
+    results = run_drive(args.runs, args.out, cfg, shards=args.shards, force=args.force)
+    print(json.dumps(results, indent=2) if args.json else format_scores(results), end="")
+    if args.json:
+        print()
+    return 0

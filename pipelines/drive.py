@@ -1,0 +1,238 @@
+"""`drivelog drive`: policies driven closed loop in the test town, scored as the paper scores them.
+
+DRIVES/drive.json (the record: format, settings, policies, status),
+DRIVES/attempts/POLICY/ATTEMPT.json (one per attempt, written when it is done: an interrupted
+run goes on from the attempts it has not finished), DRIVES/results.json (the scores per policy)
+and DRIVES/results.md (Table 1's closed-loop columns). docs/drive.md.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from drivelog import __version__, atomic
+from drivelog.config import ClosedLoopConfig
+from drivelog.drive.loop import AttemptResult, Intervention, LoopConfig, drive_attempt
+from drivelog.drive.policies import policy_for
+from drivelog.drive.safety import INTERVENTIONS
+from drivelog.drive.scores import scores
+from drivelog.drive.town import Attempt, town_attempts
+from drivelog.errors import DrivelogError
+from drivelog.images import jpeg_size
+from drivelog.loader import ShardDataset
+from drivelog.model import DrivingPolicy
+from drivelog.records import files_hash, read_json
+from drivelog.shards import MANIFEST, read_manifest
+from drivelog.storage import as_path, parquet_file, remove
+from drivelog.train import model_from_checkpoint, target_stats
+from pipelines.config import BASELINE
+from pipelines.train import RUN_RECORD, final_model
+
+FORMAT = "drivelog-drive"
+RECORD = "drive.json"
+ATTEMPTS = "attempts"
+RESULTS, TABLE = "results.json", "results.md"
+EXPERT = "expert"
+
+
+def _is_drives(out: Path) -> bool:
+    record = read_json(out / RECORD)
+    return isinstance(record, dict) and record.get("format") == FORMAT
+
+
+class _Driver:
+    """One policy as it drives: its name in the outputs, and how to make it for an attempt."""
+
+    def __init__(self, given: str, cfg: ClosedLoopConfig, shards: Path | None) -> None:
+        self.given, self.means = given, (0.0, 0.0)
+        self.model: DrivingPolicy | None = None
+        self.size = tuple(cfg.camera_size) if cfg.camera_size else None
+        if given == EXPERT:
+            self.name, self.identity = EXPERT, EXPERT
+        elif given == BASELINE:
+            if shards is None:
+                raise DrivelogError("the constant baseline needs --shards (its training mean)")
+            stats = target_stats(ShardDataset(as_path(shards), "train", cameras=[]))
+            self.means = (stats["speed"][0], stats["steering"][0])
+            self.name = BASELINE
+            self.identity = f"{BASELINE}:{files_hash([as_path(shards) / MANIFEST])}"
+        else:
+            run = Path(given)
+            weights = final_model(run)
+            self.model = model_from_checkpoint(weights)
+            self.name = run.resolve().name
+            self.identity = f"run:{files_hash([weights])}"
+            self.size = self.size or _training_size(run)
+
+    def record(self) -> dict[str, Any]:
+        size = list(self.size) if self.size else None
+        return {"given": self.given, "name": self.name, "identity": self.identity, "size": size}
+
+    def drive(
+        self, attempt: Attempt, seed: int, cfg: ClosedLoopConfig, traffic: bool
+    ) -> AttemptResult:
+        policy = policy_for(
+            self.name if self.model is None else "run",
+            attempt,
+            cfg.town,
+            seed,
+            model=self.model,
+            size=(int(self.size[0]), int(self.size[1])) if self.size else (320, 180),
+            means=self.means,
+        )
+        return drive_attempt(attempt, policy, LoopConfig(traffic=traffic), seed)
+
+
+def _training_size(run: Path) -> tuple[int, int]:
+    """The image size a run was trained on: its shards' front camera images."""
+    record = read_json(run / RUN_RECORD)
+    shards = Path(record["shards"]["path"]) if isinstance(record, dict) else None
+    try:
+        assert shards is not None
+        first = read_manifest(shards)["splits"]["train"]["shards"][0]
+        jpeg = parquet_file(shards / first).to_pandas(columns=["front"])["front"].iloc[0]
+        size = jpeg_size(bytes(jpeg))
+        assert size is not None
+        return size
+    except (AssertionError, DrivelogError, OSError, KeyError, IndexError):
+        raise DrivelogError(
+            f"{run}: its training images cannot be read to learn their size; give --camera-size"
+        ) from None
+
+
+def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
+    out = asdict(result)
+    out.pop("trace")
+    out["seed"] = seed
+    return out
+
+
+def _from_json(data: dict[str, Any]) -> AttemptResult:
+    data = dict(data)
+    data.pop("seed")
+    data["interventions"] = [Intervention(**i) for i in data["interventions"]]
+    data["turns"] = [tuple(t) for t in data["turns"]]
+    return AttemptResult(**data)
+
+
+@atomic.writes_to("out", "drive")
+def run_drive(
+    policies: list[str],
+    out: Path,
+    cfg: ClosedLoopConfig | None = None,
+    *,
+    shards: Path | None = None,
+    force: bool = False,
+    echo: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Drive each policy (a run folder, `expert` or `constant`) through every attempt of the
+    test town; returns the scores per policy name. Resumes where an earlier run stopped.
+
+    Raises:
+        DrivelogError: a run without a final model, `constant` without shards, DRIVES holding
+            something else than drivelog drives, or drives with other settings without --force.
+    """
+    cfg = cfg or ClosedLoopConfig()
+    echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    drivers = [_Driver(given, cfg, shards) for given in policies]
+    names = [d.name for d in drivers]
+    if len(set(names)) != len(names):
+        twice = next(n for n in names if names.count(n) > 1)
+        raise DrivelogError(f"two policies share the name {twice}; rename a run folder")
+    record = {
+        "format": FORMAT,
+        "format_version": 1,
+        "drivelog_version": __version__,
+        "config": cfg.to_dict(),
+        "policies": [d.record() for d in drivers],
+    }
+    if force:
+        atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", _is_drives)
+        for name in (ATTEMPTS, RESULTS, TABLE, RECORD):
+            remove(out / name)
+    elif (out / RECORD).exists():
+        saved = read_json(out / RECORD)
+        if not _is_drives(out):
+            raise DrivelogError(f"{out / RECORD}: not a drivelog drive record; give another --out")
+        if saved["config"] != json.loads(json.dumps(record["config"])):
+            raise DrivelogError(f"{out}: drives with other settings are there; pass --force")
+    atomic.write_json(out / RECORD, {**record, "status": "running"})
+    plan = [
+        (attempt, seed, traffic)
+        for seed in range(cfg.attempts)
+        for traffic in ((False, True) if cfg.traffic else (False,))
+        for attempt in town_attempts(cfg.town)
+    ]
+    results = {}
+    for driver in drivers:
+        done: list[AttemptResult] = []
+        for k, (attempt, seed, traffic) in enumerate(plan, start=1):
+            label = f"{attempt.name}-seed{seed}" + ("-traffic" if traffic else "")
+            path = out / ATTEMPTS / driver.name / f"{label}.json"
+            saved = read_json(path)
+            if isinstance(saved, dict) and saved.get("identity") == driver.identity:
+                done.append(_from_json(saved["result"]))
+                continue
+            result = driver.drive(attempt, seed, cfg, traffic)
+            atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, seed)})
+            done.append(result)
+            kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"
+            echo(
+                f"[{k}/{len(plan)}] {driver.name} {label}: {result.distance_m:.0f} m, "
+                f"interventions: {kinds}"
+            )
+        results[driver.name] = scores(done)
+    atomic.write_json(out / RESULTS, results)
+    atomic.write_text(out / TABLE, results_table(results))
+    atomic.write_json(out / RECORD, {**record, "status": "complete"})
+    return results
+
+
+def _m(value: dict[str, Any]) -> str:
+    if value["low"] is None:
+        return "-"
+    if value["value"] is None:
+        return f"> {value['low']:.0f} (none)"
+    return f"{value['value']:.0f} [{value['low']:.0f}, {value['high']:.0f}]"
+
+
+def _rate(value: dict[str, Any]) -> str:
+    return "-" if value["rate"] is None else f"{100 * value['rate']:.0f} % (n={value['n']})"
+
+
+def results_table(results: dict[str, Any]) -> str:
+    """Table 1's closed-loop columns in Markdown, one row per policy."""
+    lines = [
+        "| policy | attempts A | attempts B | distance (m): manoeuvres (LF only) | traffic follow "
+        "| m/int: manoeuvres | m/int: LF only | m/int: traffic follow | turn left | turn right "
+        "| stop: car |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, s in results.items():
+        d, m, ok = s["distance_m"], s["m_per_intervention"], s["success"]
+        cells = [
+            name,
+            str(s["attempts"].get("A", 0)),
+            str(s["attempts"].get("B", 0)),
+            f"{d['manoeuvres']:.0f} ({d['lane_following']:.0f})",
+            f"{d['traffic_follow']:.0f}",
+            _m(m["manoeuvres"]),
+            _m(m["lane_following"]),
+            _m(m["traffic_follow"]),
+            _rate(ok["left"]),
+            _rate(ok["right"]),
+            _rate(ok["stop_car"]),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Interventions by type:", ""]
+    lines += ["| policy | " + " | ".join(INTERVENTIONS) + " | total |"]
+    lines += ["|---|" + "---|" * (len(INTERVENTIONS) + 1)]
+    for name, s in results.items():
+        counts = [str(s["interventions"]["by_type"][k]) for k in INTERVENTIONS]
+        lines.append(f"| {name} | " + " | ".join(counts) + f" | {s['interventions']['total']} |")
+    return "\n".join(lines) + "\n"

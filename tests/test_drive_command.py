@@ -1,0 +1,94 @@
+"""`drivelog drive`: the command, its outputs, resuming and what it refuses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from cli.main import main
+from drivelog.config import TrainConfig
+from drivelog.drive.safety import INTERVENTIONS
+from pipelines.train import run_train
+
+SCORE_KEYS = {"attempts", "distance_m", "m_per_intervention", "interventions", "success"}
+
+
+@pytest.fixture(scope="module")
+def run(training_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("drive-run") / "sv"
+    tiny = TrainConfig(steps=10, width=0.125, batch_size=8, checkpoint_every=10**6)
+    run_train(training_shards, out, tiny, echo=lambda _: None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def drives(
+    run: Path, training_shards: Path, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("drives") / "drives"
+    args = ["drive", "expert", "constant", str(run), "--out", str(out)]
+    args += ["--shards", str(training_shards), "--json"]
+    import contextlib
+    import io
+
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(args) == 0
+    return out, json.loads(printed.getvalue())
+
+
+def test_the_scores_have_table_1s_closed_loop_columns_per_policy(drives: tuple[Path, dict]) -> None:
+    out, results = drives
+    assert list(results) == ["expert", "constant", "sv"]
+    for s in results.values():
+        assert set(s) == SCORE_KEYS
+        assert set(s["distance_m"]) == {"manoeuvres", "lane_following", "traffic_follow"}
+        assert set(s["m_per_intervention"]) == set(s["distance_m"])
+        for m in s["m_per_intervention"].values():
+            assert set(m) == {"value", "low", "high"}
+        assert set(s["interventions"]["by_type"]) == set(INTERVENTIONS)
+        assert set(s["success"]) == {"left", "right", "stop_car"}
+        assert s["attempts"] == {"A": 2, "B": 2}
+    assert results["expert"]["interventions"]["total"] == 0
+    assert results["constant"]["interventions"]["total"] >= 5
+    assert json.loads((out / "results.json").read_text()) == results
+    table = (out / "results.md").read_text()
+    assert all(f"| {name} |" in table for name in results)
+    assert len(list((out / "attempts" / "sv").glob("*.json"))) == 4
+
+
+def test_a_second_run_drives_nothing_again(
+    drives: tuple[Path, dict], run: Path, training_shards: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, results = drives
+    files = {p: p.stat().st_mtime_ns for p in (out / "attempts").rglob("*.json")}
+    args = ["drive", "expert", "constant", str(run), "--out", str(out)]
+    assert main([*args, "--shards", str(training_shards), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == results
+    assert {p: p.stat().st_mtime_ns for p in (out / "attempts").rglob("*.json")} == files
+
+
+def test_other_settings_need_force_and_force_keeps_the_users_files(
+    drives: tuple[Path, dict], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, _ = drives
+    assert main(["drive", "expert", "--out", str(out), "--town", "5"]) == 1
+    assert "drives with other settings are there; pass --force" in capsys.readouterr().err
+    (out / "notes.txt").write_text("mine")
+    assert main(["drive", "expert", "--out", str(out), "--town", "5", "--force"]) == 0
+    assert (out / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in (out / "attempts").iterdir()) == ["expert"]
+
+
+def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["drive", "constant", "--out", str(tmp_path / "d")]) == 1
+    assert "needs --shards" in capsys.readouterr().err
+    assert main(["drive", str(tmp_path), "--out", str(tmp_path / "d")]) == 1
+    assert "no model.safetensors" in capsys.readouterr().err
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "drive.json").write_text("{}")
+    assert main(["drive", "expert", "--out", str(tmp_path / "mine"), "--force"]) == 1
+    assert "not drivelog drives" in capsys.readouterr().err
+    assert (tmp_path / "mine" / "drive.json").read_text() == "{}"

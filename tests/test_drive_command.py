@@ -2,14 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cli.main import main
-from drivelog.config import TrainConfig
+from drivelog import open_log
+from drivelog.config import SynthConfig, TrainConfig
+from drivelog.drive.car import Car
+from drivelog.drive.loop import View
+from drivelog.drive.policies import Cameras
 from drivelog.drive.safety import INTERVENTIONS
+from drivelog.images import decode_jpeg
+from drivelog.synth.log import CAMERA_TOPICS, SyntheticDrive
+from pipelines.synth import run_synth
 from pipelines.train import run_train
 
 SCORE_KEYS = {"attempts", "distance_m", "m_per_intervention", "interventions", "success"}
@@ -30,9 +40,6 @@ def drives(
     out = tmp_path_factory.mktemp("drives") / "drives"
     args = ["drive", "expert", "constant", str(run), "--out", str(out)]
     args += ["--shards", str(training_shards), "--json"]
-    import contextlib
-    import io
-
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
         assert main(args) == 0
@@ -92,3 +99,18 @@ def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert main(["drive", "expert", "--out", str(tmp_path / "mine"), "--force"]) == 1
     assert "not drivelog drives" in capsys.readouterr().err
     assert (tmp_path / "mine" / "drive.json").read_text() == "{}"
+
+
+def test_a_policy_sees_the_very_pixels_that_synth_logs_hold(tmp_path: Path) -> None:
+    """The loop's cameras against drivelog synth's front image at the same pose and time."""
+    cfg = SynthConfig(minutes=0.05, seed=4, camera_width=160, camera_height=90)
+    made = run_synth(tmp_path / "d.mcap", "mcap", cfg)
+    with open_log(made.log) as log:
+        first = next(iter(log.messages([CAMERA_TOPICS["front"]])))
+    drive = SyntheticDrive(cfg)
+    t = (first.header_stamp_ns - drive.t0_ns) / 1e9
+    car = Car(*(float(drive.timeline.at(t, name)) for name in ("x", "y", "yaw")))
+    view = View(t, 0, car, 0, float("inf"), 0.0, drive.lead_pose(t))
+    (seen,) = Cameras(cfg.seed, ("front",), (160, 90)).images(view)
+    logged = decode_jpeg(bytes(first.message.data))
+    assert np.array_equal(seen, logged)

@@ -9,6 +9,8 @@ takeover has no previous frame and gets zero flow, as an episode's first frame d
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import torch
@@ -77,10 +79,13 @@ class RunPolicy:
     def __init__(self, model: DrivingPolicy, cameras: Cameras, device: torch.device) -> None:
         self.model, self.cameras, self.device = model.to(device).eval(), cameras, device
         self.previous: tuple[float, NDArray[np.uint8]] | None = None  # (t, front RGB)
+        self.seconds = {"render": 0.0, "policy": 0.0}  # wall time spent, for the benchmark
 
     @torch.no_grad()
     def plan(self, view: View) -> Plan:
+        start = time.perf_counter()
         images = self.cameras.images(view)
+        rendered = time.perf_counter()
         cameras = torch.from_numpy(np.stack(images))[None].to(self.device)
         command = torch.zeros(1, 3, device=self.device)
         command[0, view.command] = 1.0
@@ -93,6 +98,8 @@ class RunPolicy:
             self.previous = (view.t, front)
         plan = self.model.denormalise(self.model(cameras, command, flow))[0].cpu().numpy()
         (speed, speed_slope), (steering, steering_slope) = plan.astype(float)
+        self.seconds["render"] += rendered - start
+        self.seconds["policy"] += time.perf_counter() - rendered
         return Plan(float(speed), float(speed_slope), float(steering), float(steering_slope))
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -38,6 +38,7 @@ from drivelog.synth.log import STEERING_FULL_SCALE_DEG
 from drivelog.synth.route import STRAIGHT, RoutePath
 
 FRAME_HZ, TICK_HZ = 15, 100  # a frame on the ticks k with (15 k mod 100) < 15
+DT = 1.0 / CAN_HZ
 PACE_CAR_MAX_MPS = 15 / 3.6  # the paper's pace car: up to 15 km/h
 
 
@@ -171,116 +172,166 @@ def drive_attempt(
     attempt: Attempt, policy: Policy, cfg: LoopConfig | None = None, seed: int = 0
 ) -> AttemptResult:
     """Drive one attempt with `policy`; the same inputs give the same result, bit for bit."""
-    cfg = cfg or LoopConfig()
-    path = attempt.path
-    dt = 1.0 / CAN_HZ
-    commands = route_commands(path)
-    expert = Expert(path, seed)
-    pace = (
-        PaceCar(cfg.pace_car_gap_m + LEAD_LENGTH_M, expert.envelope, path.step_m, seed)
-        if cfg.traffic
-        else None
-    )
-    car = Car(float(path.x[0]), float(path.y[0]), float(path.heading[0]))
-    result = AttemptResult(attempt.name, cfg.traffic)
-    trace: dict[str, list[float]] = {"t": [], "x": [], "y": [], "engaged": []}
-    pending: deque[tuple[float, float, Plan]] = deque()  # (applies from, frame time, plan)
-    active: tuple[float, Plan] | None = None
-    engaged, takeover_s = True, 0.0
-    zone: int | None = None
-    zone_yaw = 0.0
-    turn_failed: dict[int, bool] = {}  # per junction zone entered with the policy driving
-    stop: int | None = None  # the stop behind the pace car being scored, in result.stops
-    i, last = 0, len(path.s) - 1
-    end_i = last - int(4.0 / path.step_m)
-    anchor = (car.x, car.y, 0.0)  # where the car last was a metre away from, and when
+    run = _Run(attempt, policy, cfg or LoopConfig(), seed)
     # However slow the policy, the attempt ends: at 0.5 m/s on average it has stalled.
-    for k in range(int(path.s[-1] / 0.5 * CAN_HZ)):
-        t = k * dt
-        i = nearest_index(path, car.x, car.y, i)
-        if i >= end_i:
-            result.completed = True
+    for k in range(int(attempt.path.s[-1] / 0.5 * CAN_HZ)):
+        if not run.tick(k):
             break
-        gap, lead_v = _gap(pace, path.s[i])
-        if engaged and (k * FRAME_HZ) % TICK_HZ < FRAME_HZ:  # a front-camera frame
-            view = View(t, int(commands[i]), replace(car), i, gap, lead_v, _pose(pace, path))
-            pending.append((t + cfg.latency_s, t, policy.plan(view)))
-        while pending and pending[0][0] <= t + 1e-9:
-            _, frame_t, plan = pending.popleft()
-            active = (frame_t, plan)
-        if engaged and active is not None:
-            delta, accel = _track(active, t, car, cfg.speed_gain)
+    else:
+        run.result.stalled = True
+    return run.finish()
+
+
+class _Where(NamedTuple):
+    """Where the car is against its lane, and which junction's zone it is in."""
+
+    lateral_m: float
+    heading_error: float
+    action: int | None  # the route's action at that junction
+
+
+class _Run:
+    """One attempt as it is driven, tick by tick at 100 Hz."""
+
+    def __init__(self, attempt: Attempt, policy: Policy, cfg: LoopConfig, seed: int) -> None:
+        path = self.path = attempt.path
+        self.policy, self.cfg = policy, cfg
+        self.commands = route_commands(path)
+        self.expert = Expert(path, seed)
+        self.pace = (
+            PaceCar(cfg.pace_car_gap_m + LEAD_LENGTH_M, self.expert.envelope, path.step_m, seed)
+            if cfg.traffic
+            else None
+        )
+        self.car = Car(float(path.x[0]), float(path.y[0]), float(path.heading[0]))
+        self.result = AttemptResult(attempt.name, cfg.traffic)
+        self.result.trace = {"t": [], "x": [], "y": [], "engaged": []}
+        self.pending: deque[tuple[float, float, Plan]] = deque()  # (applies at, frame t, plan)
+        self.active: tuple[float, Plan] | None = None  # (frame t, plan) the controller tracks
+        self.engaged, self.takeover_s = True, 0.0
+        self.zone: int | None = None  # the junction zone the car is in
+        self.zone_yaw = 0.0  # the car's heading as it entered it
+        self.turn_failed: dict[int, bool] = {}  # per junction zone entered with the policy driving
+        self.stop: int | None = None  # the stop behind the pace car being scored
+        self.i = 0  # the car's sample on the route
+        self.end_i = len(path.s) - 1 - int(4.0 / path.step_m)
+        self.anchor = (self.car.x, self.car.y, 0.0)  # where it was a metre from, and when
+
+    def tick(self, k: int) -> bool:
+        """One 100 Hz step; False once the attempt is over."""
+        t, car, path = k * DT, self.car, self.path
+        self.i = nearest_index(path, car.x, car.y, self.i)
+        if self.i >= self.end_i:
+            self.result.completed = True
+            return False
+        gap, lead_v = _gap(self.pace, path.s[self.i])
+        if self.engaged and (k * FRAME_HZ) % TICK_HZ < FRAME_HZ:  # a front-camera frame
+            self._ask(t, gap, lead_v)
+        while self.pending and self.pending[0][0] <= t + 1e-9:
+            _, frame_t, plan = self.pending.popleft()
+            self.active = (frame_t, plan)
+        if self.engaged and self.active is not None:
+            delta, accel = _track(self.active, t, car, self.cfg.speed_gain)
         else:
-            delta, accel = expert.controls(car, i, gap, lead_v)
+            delta, accel = self.expert.controls(car, self.i, gap, lead_v)
         before = (car.x, car.y)
-        car.step(delta, accel, cfg.limits, dt)
+        car.step(delta, accel, self.cfg.limits, DT)
         moved = float(np.hypot(car.x - before[0], car.y - before[1]))
-        if pace is not None:
-            pace.step(dt)
-        # Where the car is against its lane, and in which junction's zone.
+        if self.pace is not None:
+            self.pace.step(DT)
+        where = self._where()
+        if self.engaged:
+            if not self._watch(t, moved, where, gap, lead_v):
+                return False
+        elif self._may_hand_back(where, gap):
+            self.engaged = True
+        if self.pace is not None:
+            self.stop = _scored_stop(self.result, self.pace, gap, self.stop, self.engaged)
+        for name, value in (("t", t), ("x", car.x), ("y", car.y), ("engaged", self.engaged)):
+            self.result.trace[name].append(float(value))
+        return not self._stalled(t, gap)
+
+    def _ask(self, t: float, gap: float, lead_v: float) -> None:
+        """The policy's plan for this frame, to reach the actuators after the latency."""
+        car, i = self.car, self.i
+        pose = _pose(self.pace, self.path)
+        view = View(t, int(self.commands[i]), replace(car), i, gap, lead_v, pose)
+        self.pending.append((t + self.cfg.latency_s, t, self.policy.plan(view)))
+
+    def _where(self) -> _Where:
+        car, path, i = self.car, self.path, self.i
         heading = path.heading[i]
         lateral = float(
             (car.y - path.y[i]) * np.cos(heading) - (car.x - path.x[i]) * np.sin(heading)
         )
-        heading_error = _wrap(car.yaw - heading)
-        now_zone = junction_zone(path, float(path.s[i]), cfg.safety)
-        if now_zone != zone:
-            zone, zone_yaw = now_zone, car.yaw
-            if zone is not None and engaged:
-                turn_failed.setdefault(zone, False)
+        zone = junction_zone(path, float(path.s[i]), self.cfg.safety)
+        if zone != self.zone:
+            self.zone, self.zone_yaw = zone, car.yaw
+            if zone is not None and self.engaged:
+                self.turn_failed.setdefault(zone, False)
         action = path.junctions[zone].action if zone is not None else None
-        if engaged:
-            result.distance_m += moved
-            if commands[i] == STRAIGHT:
-                result.lane_following_m += moved
-            standing = pace is not None and pace.standing
-            turned = _wrap(car.yaw - zone_yaw)
-            situation = Situation(
-                lateral, heading_error, turned, action, gap, car.v - lead_v, standing
-            )
-            kind = takeover(situation, cfg.safety)
-            if kind is not None:
-                result.interventions.append(
-                    Intervention(t, float(path.s[i]), kind, car.x, car.y, int(commands[i]))
-                )
-                engaged, takeover_s, active = False, float(path.s[i]), None
-                pending.clear()
-                if zone in turn_failed:
-                    turn_failed[zone] = True
-                if stop is not None:
-                    result.stops[stop] = False
-                if len(result.interventions) >= cfg.max_interventions:
-                    break
-        elif (
-            abs(lateral) < cfg.safety.back_on_lane_m
-            and abs(np.degrees(heading_error)) < cfg.safety.back_heading_deg
-            and path.s[i] >= takeover_s + cfg.safety.hand_back_after_m
-            and zone is None
-            and not (pace is not None and pace.standing and gap < cfg.safety.max_follow_gap_m)
-        ):
-            engaged = True
-        if pace is not None:
-            stop = _scored_stop(result, pace, gap, stop, engaged)
-        trace["t"].append(t)
-        trace["x"].append(car.x)
-        trace["y"].append(car.y)
-        trace["engaged"].append(float(engaged))
-        if np.hypot(car.x - anchor[0], car.y - anchor[1]) > 1.0:
-            anchor = (car.x, car.y, t)
-        blocked = pace is not None and pace.standing and gap < 30.0
-        if engaged and not blocked and t - anchor[2] > cfg.stall_s:
-            result.stalled = True
-            break
-    else:
-        result.stalled = True
-    # A turn counts where the policy drove into its zone and the car got past its end.
-    result.turns = [
-        (j.action, not turn_failed[k])
-        for k, j in enumerate(path.junctions)
-        if j.action != STRAIGHT and k in turn_failed and path.s[i] > j.s_end
-    ]
-    result.trace = trace
-    return result
+        return _Where(lateral, _wrap(car.yaw - heading), action)
+
+    def _watch(self, t: float, moved: float, where: _Where, gap: float, lead_v: float) -> bool:
+        """The policy drove this tick: count its metres, and let the safety driver judge;
+        False once the attempt is over."""
+        result, car, i = self.result, self.car, self.i
+        result.distance_m += moved
+        if self.commands[i] == STRAIGHT:
+            result.lane_following_m += moved
+        standing = self.pace is not None and self.pace.standing
+        turned = _wrap(car.yaw - self.zone_yaw)
+        situation = Situation(
+            where.lateral_m,
+            where.heading_error,
+            turned,
+            where.action,
+            gap,
+            car.v - lead_v,
+            standing,
+        )
+        kind = takeover(situation, self.cfg.safety)
+        if kind is None:
+            return True
+        s_m = float(self.path.s[i])
+        result.interventions.append(Intervention(t, s_m, kind, car.x, car.y, int(self.commands[i])))
+        self.engaged, self.takeover_s, self.active = False, s_m, None
+        self.pending.clear()
+        if self.zone in self.turn_failed:
+            self.turn_failed[self.zone] = True
+        if self.stop is not None:
+            result.stops[self.stop] = False
+        return len(result.interventions) < self.cfg.max_interventions
+
+    def _may_hand_back(self, where: _Where, gap: float) -> bool:
+        safety, pace = self.cfg.safety, self.pace
+        return (
+            abs(where.lateral_m) < safety.back_on_lane_m
+            and abs(np.degrees(where.heading_error)) < safety.back_heading_deg
+            and self.path.s[self.i] >= self.takeover_s + safety.hand_back_after_m
+            and self.zone is None
+            and not (pace is not None and pace.standing and gap < safety.max_follow_gap_m)
+        )
+
+    def _stalled(self, t: float, gap: float) -> bool:
+        """The policy has kept the car within a metre for `stall_s`, with no reason to."""
+        car = self.car
+        if np.hypot(car.x - self.anchor[0], car.y - self.anchor[1]) > 1.0:
+            self.anchor = (car.x, car.y, t)
+        blocked = self.pace is not None and self.pace.standing and gap < 30.0
+        if self.engaged and not blocked and t - self.anchor[2] > self.cfg.stall_s:
+            self.result.stalled = True
+        return self.result.stalled
+
+    def finish(self) -> AttemptResult:
+        # A turn counts where the policy drove into its zone and the car got past its end.
+        path, reached = self.path, self.path.s[self.i]
+        self.result.turns = [
+            (j.action, not self.turn_failed[k])
+            for k, j in enumerate(path.junctions)
+            if j.action != STRAIGHT and k in self.turn_failed and reached > j.s_end
+        ]
+        return self.result
 
 
 def _gap(pace: PaceCar | None, s_m: float) -> tuple[float, float]:

@@ -54,6 +54,12 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--shards", type=as_path, metavar="SHARDS", help="for constant: its training mean"
     )
+    parser.add_argument(
+        "--logs",
+        action="store_true",
+        help="also write each attempt's MCAP log, which drivelog ingest reads with the "
+        "drive.profile.toml beside it",
+    )
     parser.add_argument("--json", action="store_true", help="print the scores as JSON")
     parser.add_argument("--force", action="store_true", help="replace DRIVES' earlier drives")
     parser.set_defaults(run=run)
@@ -69,7 +75,9 @@ def run(args: argparse.Namespace) -> int:
     from pipelines.drive import run_drive
 
     cfg = from_args(ClosedLoopConfig, args)
-    results = run_drive(args.runs, args.out, cfg, shards=args.shards, force=args.force)
+    results = run_drive(
+        args.runs, args.out, cfg, shards=args.shards, force=args.force, logs=args.logs
+    )
     print(json.dumps(results, indent=2) if args.json else format_scores(results), end="")
     if args.json:
         print()

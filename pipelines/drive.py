@@ -2,8 +2,9 @@
 
 DRIVES/drive.json (the record: format, settings, policies, status),
 DRIVES/attempts/POLICY/ATTEMPT.json (one per attempt, written when it is done: an interrupted
-run goes on from the attempts it has not finished), DRIVES/results.json (the scores per policy)
-and DRIVES/results.md (Table 1's closed-loop columns). docs/drive.md.
+run goes on from the attempts it has not finished), with `logs` ATTEMPT.mcap beside it (and the
+profile that reads it, drive.profile.toml, with its DBC), DRIVES/results.json (the scores per
+policy) and DRIVES/results.md (Table 1's closed-loop columns). docs/drive.md.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from drivelog import __version__, atomic
-from drivelog.config import ClosedLoopConfig
+from drivelog.config import ClosedLoopConfig, SynthConfig
+from drivelog.drive.logs import write_attempt_log
 from drivelog.drive.loop import AttemptResult, Intervention, LoopConfig, drive_attempt
 from drivelog.drive.policies import policy_for
 from drivelog.drive.safety import INTERVENTIONS
@@ -29,6 +31,7 @@ from drivelog.model import DrivingPolicy
 from drivelog.records import files_hash, read_json
 from drivelog.shards import MANIFEST, read_manifest
 from drivelog.storage import as_path, parquet_file, remove
+from drivelog.synth.log import DBC_NAME, dbc_path, profile_toml
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
 from pipelines.train import RUN_RECORD, final_model
@@ -37,6 +40,7 @@ FORMAT = "drivelog-drive"
 RECORD = "drive.json"
 ATTEMPTS = "attempts"
 RESULTS, TABLE = "results.json", "results.md"
+PROFILE = "drive.profile.toml"
 EXPERT = "expert"
 
 
@@ -69,6 +73,11 @@ class _Driver:
             self.identity = f"run:{files_hash([weights])}"
             self.size = self.size or _training_size(run)
 
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """What the policy sees at (a baseline sees nothing: its logs are at 320x180)."""
+        return (int(self.size[0]), int(self.size[1])) if self.size else (320, 180)
+
     def record(self) -> dict[str, Any]:
         size = list(self.size) if self.size else None
         return {"given": self.given, "name": self.name, "identity": self.identity, "size": size}
@@ -82,10 +91,23 @@ class _Driver:
             cfg.town,
             seed,
             model=self.model,
-            size=(int(self.size[0]), int(self.size[1])) if self.size else (320, 180),
+            size=self.image_size,
             means=self.means,
         )
         return drive_attempt(attempt, policy, LoopConfig(traffic=traffic), seed)
+
+
+def _write_log(
+    result: AttemptResult, attempt: Attempt, town: int, size: tuple[int, int], log: Path
+) -> None:
+    """The attempt's MCAP log, and beside it the profile that reads it (once per policy)."""
+    with atomic.atomic_path(log) as tmp:
+        write_attempt_log(result, attempt, town, size, tmp)
+    profile = log.parent / PROFILE
+    if not profile.is_file():
+        atomic.write_bytes(log.parent / DBC_NAME, dbc_path().read_bytes())
+        cfg = SynthConfig(seed=town, camera_width=size[0], camera_height=size[1])
+        atomic.write_text(profile, profile_toml(cfg, DBC_NAME))
 
 
 def _training_size(run: Path) -> tuple[int, int]:
@@ -128,10 +150,13 @@ def run_drive(
     *,
     shards: Path | None = None,
     force: bool = False,
+    logs: bool = False,
     echo: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Drive each policy (a run folder, `expert` or `constant`) through every attempt of the
     test town; returns the scores per policy name. Resumes where an earlier run stopped.
+    `logs`: also write each attempt's MCAP log (drivelog.drive.logs), which `drivelog ingest`
+    reads with the drive.profile.toml beside it.
 
     Raises:
         DrivelogError: a run without a final model, `constant` without shards, DRIVES holding
@@ -175,10 +200,17 @@ def run_drive(
             label = f"{attempt.name}-seed{seed}" + ("-traffic" if traffic else "")
             path = out / ATTEMPTS / driver.name / f"{label}.json"
             saved = read_json(path)
-            if isinstance(saved, dict) and saved.get("identity") == driver.identity:
+            log = path.with_suffix(".mcap")
+            if (
+                isinstance(saved, dict)
+                and saved.get("identity") == driver.identity
+                and (log.is_file() or not logs)
+            ):
                 done.append(_from_json(saved["result"]))
                 continue
             result = driver.drive(attempt, seed, cfg, traffic)
+            if logs:
+                _write_log(result, attempt, cfg.town, driver.image_size, log)
             atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, seed)})
             done.append(result)
             kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"

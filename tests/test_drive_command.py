@@ -11,14 +11,20 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from drivelog import open_log
+from drivelog import open_dataset, open_log
 from drivelog.config import SynthConfig, TrainConfig
 from drivelog.drive.car import Car
-from drivelog.drive.loop import View
+from drivelog.drive.logs import ENGAGED_TOPIC, INTERVENTION_TOPIC
+from drivelog.drive.loop import LoopConfig, Plan, View, drive_attempt
 from drivelog.drive.policies import Cameras
 from drivelog.drive.safety import INTERVENTIONS
+from drivelog.drive.town import Attempt
 from drivelog.images import decode_jpeg
 from drivelog.synth.log import CAMERA_TOPICS, SyntheticDrive
+from drivelog.synth.route import LEFT, STRAIGHT, route_through
+from drivelog.synth.world import StreetGrid
+from pipelines.drive import PROFILE, _write_log
+from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
 from pipelines.train import run_train
 
@@ -114,3 +120,41 @@ def test_a_policy_sees_the_very_pixels_that_synth_logs_hold(tmp_path: Path) -> N
     (seen,) = Cameras(cfg.seed, ("front",), (160, 90)).images(view)
     logged = decode_jpeg(bytes(first.message.data))
     assert np.array_equal(seen, logged)
+
+
+def test_an_attempts_log_ingests_with_its_profile_and_says_who_drove(tmp_path: Path) -> None:
+    class SteerStraight:
+        def plan(self, view: View) -> Plan:
+            return Plan(7.0, 0.0, 0.0, 0.0)
+
+    path = route_through(StreetGrid(seed=1000), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT])
+    attempt = Attempt("T", "forward", path)
+    result = drive_attempt(attempt, SteerStraight(), LoopConfig(traffic=True))
+    log = tmp_path / "attempts" / "T-forward.mcap"
+    log.parent.mkdir()
+    _write_log(result, attempt, 1000, (96, 54), log)
+    with open_log(log) as opened:
+        marks = [
+            (m.topic, m.message.data) for m in opened.messages([ENGAGED_TOPIC, INTERVENTION_TOPIC])
+        ]
+    codes = [int(v) for topic, v in marks if topic == INTERVENTION_TOPIC and v >= 0]
+    assert codes == [i.kind for i in result.interventions]
+    engaged = [v for topic, v in marks if topic == ENGAGED_TOPIC]
+    assert 0 < sum(engaged) < len(engaged)  # both drove
+    record = run_ingest([log], log.parent / PROFILE, tmp_path / "ds", IngestConfig(workers=1))
+    assert record["failed"] == {}
+    assert record["counts"]["kept_frames"] > 0.95 * len(engaged)
+    frame = open_dataset(tmp_path / "ds").frames().iloc[0]
+    assert open_dataset(tmp_path / "ds").image("front", frame["episode"], frame["frame"]).shape == (
+        54,
+        96,
+        3,
+    )
+
+
+@pytest.mark.slow
+def test_drive_with_logs_writes_one_per_attempt(tmp_path: Path) -> None:
+    args = ["drive", "expert", "--out", str(tmp_path / "d"), "--logs", "--camera-size", "64x36"]
+    assert main(args) == 0
+    logs = sorted((tmp_path / "d" / "attempts" / "expert").glob("*.mcap"))
+    assert len(logs) == 4 and (tmp_path / "d" / "attempts" / "expert" / PROFILE).is_file()

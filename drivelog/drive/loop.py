@@ -29,8 +29,10 @@ from drivelog.drive.town import Attempt, route_commands
 from drivelog.synth.drive import (
     LEAD_LENGTH_M,
     DriveConfig,
+    DriveTrace,
     follow_accel,
     nearest_index,
+    pedals,
     pursuit_angle,
     speed_envelope,
 )
@@ -39,6 +41,7 @@ from drivelog.synth.route import STRAIGHT, RoutePath
 
 FRAME_HZ, TICK_HZ = 15, 100  # a frame on the ticks k with (15 k mod 100) < 15
 DT = 1.0 / CAN_HZ
+TRACED = tuple(DriveTrace.__dataclass_fields__)  # what the loop records, as the synth driver
 PACE_CAR_MAX_MPS = 15 / 3.6  # the paper's pace car: up to 15 km/h
 
 
@@ -107,7 +110,9 @@ class AttemptResult:
     stops: list[bool] = field(default_factory=list)  # behind the standing pace car: succeeded
     completed: bool = False  # reached the route's end
     stalled: bool = False  # the policy did not move the car
-    trace: dict[str, list[float]] = field(default_factory=dict)  # 100 Hz: t, x, y, engaged
+    # At 100 Hz: drivelog.synth's DriveTrace fields, `engaged` (1 while the policy drives) and
+    # `intervention` (its code at the tick the safety driver took over, else -1).
+    trace: dict[str, list[float]] = field(default_factory=dict)
 
 
 def steering_to_wheel(steering: float) -> float:
@@ -205,7 +210,7 @@ class _Run:
         )
         self.car = Car(float(path.x[0]), float(path.y[0]), float(path.heading[0]))
         self.result = AttemptResult(attempt.name, cfg.traffic)
-        self.result.trace = {"t": [], "x": [], "y": [], "engaged": []}
+        self.result.trace = {name: [] for name in (*TRACED, "engaged", "intervention")}
         self.pending: deque[tuple[float, float, Plan]] = deque()  # (applies at, frame t, plan)
         self.active: tuple[float, Plan] | None = None  # (frame t, plan) the controller tracks
         self.engaged, self.takeover_s = True, 0.0
@@ -235,21 +240,47 @@ class _Run:
         else:
             delta, accel = self.expert.controls(car, self.i, gap, lead_v)
         before = (car.x, car.y)
-        car.step(delta, accel, self.cfg.limits, DT)
+        asked = car.step(delta, accel, self.cfg.limits, DT)
         moved = float(np.hypot(car.x - before[0], car.y - before[1]))
         if self.pace is not None:
             self.pace.step(DT)
         where = self._where()
+        taken = len(self.result.interventions)
+        self._record(t, asked)
         if self.engaged:
-            if not self._watch(t, moved, where, gap, lead_v):
+            going_on = self._watch(t, moved, where, gap, lead_v)
+            if len(self.result.interventions) > taken:
+                self.result.trace["intervention"][-1] = self.result.interventions[-1].kind
+            if not going_on:
                 return False
         elif self._may_hand_back(where, gap):
             self.engaged = True
         if self.pace is not None:
             self.stop = _scored_stop(self.result, self.pace, gap, self.stop, self.engaged)
-        for name, value in (("t", t), ("x", car.x), ("y", car.y), ("engaged", self.engaged)):
-            self.result.trace[name].append(float(value))
         return not self._stalled(t, gap)
+
+    def _record(self, t: float, asked: float) -> None:
+        car, trace = self.car, self.result.trace
+        throttle, brake = pedals(asked, car.v)
+        lead_s = self.pace.s if self.pace is not None else float("nan")
+        values = (
+            t,
+            car.x,
+            car.y,
+            car.yaw,
+            car.v,
+            car.accel,
+            car.yaw_rate,
+            np.degrees(car.delta) * STEERING_RATIO,
+            throttle,
+            brake,
+            self.path.s[self.i],
+            lead_s,
+            self.engaged,
+            -1,
+        )
+        for name, value in zip(trace, values, strict=True):
+            trace[name].append(float(value))
 
     def _ask(self, t: float, gap: float, lead_v: float) -> None:
         """The policy's plan for this frame, to reach the actuators after the latency."""

@@ -103,6 +103,17 @@ def follow_accel(v: float, lead_v: float, gap_m: float, target: float, max_accel
     )
 
 
+def pedals(asked_mps2: float, v: float) -> tuple[float, float]:
+    """(throttle, brake), each 0..1, of an asked acceleration at speed v: the throttle also
+    overcomes the drag; a standing car holds the brake."""
+    drag = 0.04 + 0.012 * v
+    throttle = np.clip((asked_mps2 + drag * 2.0) / 3.0, 0.0, 1.0) if asked_mps2 > -0.2 else 0.0
+    brake = np.clip(-asked_mps2 / 4.0, 0.0, 1.0) if asked_mps2 < -0.2 or v == 0.0 else 0.0
+    if v == 0.0:
+        brake = max(brake, 0.3)
+    return float(throttle), float(brake)
+
+
 def simulate_drive(
     path: RoutePath, duration_s: float, rng: np.random.Generator, cfg: DriveConfig | None = None
 ) -> DriveTrace:
@@ -178,15 +189,11 @@ def simulate_drive(
                 next_lead_t = t + rng.exponential(40.0 * (1 - cfg.lead_share) / cfg.lead_share)
         a_cmd = car.step(want, a_cmd, limits, dt, tremor)
         v = car.v
-        drag = 0.04 + 0.012 * v
+        out["throttle"][k], out["brake"][k] = pedals(a_cmd, v)
         out["t"][k] = t
         out["x"][k], out["y"][k], out["yaw"][k] = car.x, car.y, car.yaw
         out["speed"][k], out["accel"][k], out["yaw_rate"][k] = v, car.accel, car.yaw_rate
         out["steering_wheel_deg"][k] = np.degrees(car.delta) * STEERING_RATIO
-        out["throttle"][k] = np.clip((a_cmd + drag * 2.0) / 3.0, 0.0, 1.0) if a_cmd > -0.2 else 0.0
-        out["brake"][k] = np.clip(-a_cmd / 4.0, 0.0, 1.0) if a_cmd < -0.2 or v == 0.0 else 0.0
-        if v == 0.0:
-            out["brake"][k] = max(out["brake"][k], 0.3)
         out["s"][k] = s
         out["lead_s"][k] = lead_s
         if s_idx >= last - search:

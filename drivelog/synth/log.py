@@ -123,13 +123,20 @@ class _Event:
 class SyntheticDrive:
     """One seeded drive: the route, the simulated car, and the message streams of its log."""
 
-    def __init__(self, cfg: SynthConfig) -> None:
+    def __init__(
+        self, cfg: SynthConfig, driven: tuple[RoutePath, DriveTrace] | None = None
+    ) -> None:
+        """The drive of `cfg`, or, with `driven`, a drive that another driver made of a route
+        in the town of `cfg.seed` (a closed-loop attempt): the log of what it did."""
         self.cfg = cfg
         rng = np.random.default_rng(cfg.seed)
         self.grid = StreetGrid(cfg.seed)
-        duration_s = cfg.minutes * 60.0
-        self.route: RoutePath = build_route(self.grid, 13.0 * duration_s + 400.0, rng)
-        self.trace = simulate_drive(self.route, duration_s, rng)
+        if driven is None:
+            duration_s = cfg.minutes * 60.0
+            self.route: RoutePath = build_route(self.grid, 13.0 * duration_s + 400.0, rng)
+            self.trace = simulate_drive(self.route, duration_s, rng)
+        else:
+            self.route, self.trace = driven
         self.timeline = _Timeline(self.trace)
         self.t0_ns = start_time_ns(cfg.seed)
         self.rng = rng
@@ -315,14 +322,29 @@ class SyntheticDrive:
 
 
 def write_log(
-    drive: SyntheticDrive, path: Path, fmt: LogFormat, on_frame: Callable[[int], None] | None = None
+    drive: SyntheticDrive,
+    path: Path,
+    fmt: LogFormat,
+    on_frame: Callable[[int], None] | None = None,
+    floats: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None,
 ) -> int:
     """Write the drive's log to `path` in `fmt`; returns the number of messages.
 
     `on_frame` is called with the number of front frames written so far, after each one.
+    `floats` adds topics of std_msgs/Float32: per topic, (seconds from the start, value).
     """
     count = frames = 0
+    floats = floats or {}
+    extra = [
+        _Event(drive.stamp_ns(float(t)), 6, topic, float(v))
+        for topic, (times, series) in floats.items()
+        for t, v in zip(times, series, strict=True)
+    ]
+    extra.sort(key=lambda e: (e.log_time_ns, e.order))
+    events = heapq.merge(drive.events(), extra, key=lambda e: (e.log_time_ns, e.order))
     with RosLogWriter(path, fmt) as writer:
+        for topic in floats:
+            writer.add_topic(topic, "std_msgs/msg/Float32")
         for topic in CAMERA_TOPICS.values():
             writer.add_topic(topic, "sensor_msgs/msg/CompressedImage")
         if drive.cfg.labels:
@@ -332,8 +354,10 @@ def write_log(
         writer.add_topic(GNSS_TOPIC, "sensor_msgs/msg/NavSatFix")
         make = writer.messages
         sigma = float(np.hypot(drive.cfg.gnss_noise_m, drive.cfg.gnss_bias_m))
-        for event in drive.events():
-            if event.topic == CAN_TOPIC:
+        for event in events:
+            if event.topic in floats:
+                message = make.float32(event.payload)
+            elif event.topic == CAN_TOPIC:
                 stamp, can_id, payload = event.payload
                 message = make.can_frame(stamp, "can0", can_id, payload)
             elif event.topic == GNSS_TOPIC:

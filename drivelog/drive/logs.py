@@ -1,0 +1,52 @@
+"""An attempt's log: what the car did closed loop, as `drivelog synth` logs a drive.
+
+The cameras (the synth rig at the policy's image size), raw CAN at 100 Hz and GNSS at 10 Hz come
+from drivelog.synth's own writer, fed the attempt's 100 Hz trace instead of the synth driver's,
+so that `drivelog ingest` reads the log with the synth profile at that size. Two more topics
+(std_msgs/Float32, at every front-camera frame): ENGAGED_TOPIC, 1 while the policy drove and 0
+while the safety driver did; INTERVENTION_TOPIC, at the first frame at or after a takeover its
+type's code (drivelog.drive.safety's INTERVENTIONS, numbered from 0), else -1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from drivelog.config import SynthConfig
+from drivelog.drive.loop import TRACED, AttemptResult
+from drivelog.drive.town import Attempt
+from drivelog.synth.drive import DriveTrace
+from drivelog.synth.log import SyntheticDrive, write_log
+
+ENGAGED_TOPIC = "/drive/engaged"
+INTERVENTION_TOPIC = "/drive/intervention"
+
+
+def attempt_drive(
+    result: AttemptResult, attempt: Attempt, town: int, size: tuple[int, int]
+) -> SyntheticDrive:
+    """The attempt as a synth drive in its town, at the policy's image size."""
+    trace = DriveTrace(**{name: np.asarray(result.trace[name]) for name in TRACED})
+    cfg = SynthConfig(
+        minutes=float(trace.t[-1]) / 60, seed=town, camera_width=size[0], camera_height=size[1]
+    )
+    return SyntheticDrive(cfg, driven=(attempt.path, trace))
+
+
+def write_attempt_log(
+    result: AttemptResult, attempt: Attempt, town: int, size: tuple[int, int], path: Path
+) -> int:
+    """Write the attempt's MCAP log to `path`; returns the number of messages."""
+    drive = attempt_drive(result, attempt, town, size)
+    t = np.asarray(result.trace["t"])
+    frames = drive.front_t
+    at = np.clip(np.searchsorted(t, frames, side="right") - 1, 0, len(t) - 1)
+    engaged = np.asarray(result.trace["engaged"])[at]
+    taken = np.full(frames.size, -1.0)
+    for intervention in result.interventions:  # at the first frame at or after it
+        k = min(int(np.searchsorted(frames, intervention.t)), frames.size - 1)
+        taken[k] = intervention.kind
+    floats = {ENGAGED_TOPIC: (frames, engaged), INTERVENTION_TOPIC: (frames, taken)}
+    return write_log(drive, path, "mcap", floats=floats)

@@ -2,9 +2,10 @@
 
 DRIVES/drive.json (the record: format, settings, policies, status),
 DRIVES/attempts/POLICY/ATTEMPT.json (one per attempt, written when it is done: an interrupted
-run goes on from the attempts it has not finished), with `logs` ATTEMPT.mcap beside it (and the
-profile that reads it, drive.profile.toml, with its DBC), DRIVES/results.json (the scores per
-policy) and DRIVES/results.md (Table 1's closed-loop columns). docs/drive.md.
+run goes on from the attempts it has not finished) and its Rerun recording ATTEMPT.rrd, with
+`logs` ATTEMPT.mcap beside them (and the profile that reads it, drive.profile.toml, with its
+DBC), DRIVES/results.json (the scores per policy) and DRIVES/results.md (Table 1's closed-loop
+columns). docs/drive.md.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from drivelog.synth.log import DBC_NAME, dbc_path, profile_toml
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
 from pipelines.train import RUN_RECORD, final_model
+from pipelines.view import record_attempt
 
 FORMAT = "drivelog-drive"
 RECORD = "drive.json"
@@ -130,6 +132,7 @@ def _training_size(run: Path) -> tuple[int, int]:
 def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
     out = asdict(result)
     out.pop("trace")
+    out.pop("plans")
     out["seed"] = seed
     return out
 
@@ -211,6 +214,8 @@ def run_drive(
             result = driver.drive(attempt, seed, cfg, traffic)
             if logs:
                 _write_log(result, attempt, cfg.town, driver.image_size, log)
+            rrd = path.with_suffix(".rrd")
+            record_attempt(result, attempt, cfg.town, rrd, log if logs else None)
             atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, seed)})
             done.append(result)
             kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"

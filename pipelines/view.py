@@ -30,6 +30,9 @@ import pandas as pd
 
 from drivelog import atomic, open_dataset
 from drivelog.dataset import IMAGE_LOCATION, UnitImages, read_parquet
+from drivelog.drive.loop import AttemptResult
+from drivelog.drive.safety import INTERVENTIONS
+from drivelog.drive.town import Attempt
 from drivelog.errors import DrivelogError
 from drivelog.logs import open_log
 from drivelog.model import SIGNALS
@@ -37,6 +40,7 @@ from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
 from drivelog.shards import read_manifest
 from drivelog.storage import StoragePath, as_path
+from drivelog.synth.log import CAMERA_TOPICS, STEERING_FULL_SCALE_DEG, start_time_ns, to_lat_lon
 from pipelines.config import RECORDING
 from pipelines.evaluate import evaluation_files
 from pipelines.train import RUN_RECORD
@@ -290,3 +294,78 @@ def _serve(rr: Any, recording: Path) -> None:
     print(f"serving {recording}: open the web viewer printed above (Ctrl-C stops)", flush=True)
     while True:
         time.sleep(1)
+
+
+def record_attempt(
+    result: AttemptResult, attempt: Attempt, town: int, out: Path, log: Path | None = None
+) -> None:
+    """A closed-loop attempt's recording (`drivelog drive`): the route and the car's path on the
+    map, coloured by who drove, the interventions marked on the map and in a text log, the car's
+    speed and steering, the policy's plan against the expert's at every frame it was asked, and
+    the front camera from the attempt's log where there is one."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("drivelog", recording_id=f"attempt:{out.resolve()}")
+    with atomic.atomic_path(out) as tmp:
+        rec.save(str(tmp))
+        route = np.stack(to_lat_lon(attempt.path.x, attempt.path.y), axis=1)
+        rec.log(
+            "map/route", rr.GeoLineStrings(lat_lon=[route], colors=[(150, 150, 150)]), static=True
+        )
+        trace = {name: np.asarray(values) for name, values in result.trace.items()}
+        where = np.stack(to_lat_lon(trace["x"], trace["y"]), axis=1)
+        engaged = trace["engaged"] > 0.5
+        for who, mask, colour in (
+            ("policy", engaged, (40, 200, 80)),
+            ("safety_driver", ~engaged, (230, 60, 40)),
+        ):
+            runs = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+            strips = [
+                where[a:b:10] for a, b in zip(runs[::2], runs[1::2], strict=True) if b - a > 10
+            ]
+            if strips:
+                rec.log(
+                    f"map/{who}", rr.GeoLineStrings(lat_lon=strips, colors=[colour]), static=True
+                )
+        if result.interventions:
+            points = np.stack(
+                to_lat_lon(
+                    np.array([i.x for i in result.interventions]),
+                    np.array([i.y for i in result.interventions]),
+                ),
+                axis=1,
+            )
+            rec.log(
+                "map/interventions", rr.GeoPoints(lat_lon=points, colors=[(255, 0, 0)]), static=True
+            )
+        for intervention in result.interventions:
+            rec.set_time("time", duration=intervention.t)
+            rec.log(
+                "interventions",
+                rr.TextLog(f"{INTERVENTIONS[intervention.kind]} at {intervention.s_m:.0f} m"),
+            )
+        ticks = [rr.TimeColumn("time", duration=trace["t"])]
+        _series(rr, rec, "car/speed", ticks, trace["speed"])
+        _series(
+            rr, rec, "car/steering", ticks, trace["steering_wheel_deg"] / STEERING_FULL_SCALE_DEG
+        )
+        plans = {name: np.asarray(values) for name, values in result.plans.items()}
+        if len(plans["t"]):
+            frames = [rr.TimeColumn("time", duration=plans["t"])]
+            for signal in SIGNALS:
+                _series(rr, rec, f"plan/{signal}/policy", frames, plans[signal])
+                _series(rr, rec, f"plan/{signal}/expert", frames, plans[f"expert_{signal}"])
+        if log is not None:
+            t0 = start_time_ns(town)
+            with open_log(log) as opened:
+                front = list(opened.messages([CAMERA_TOPICS["front"]]))
+            stamps = np.array([(int(m.header_stamp_ns or 0) - t0) / 1e9 for m in front])
+            _images(
+                rr,
+                rec,
+                "cameras/front",
+                [rr.TimeColumn("time", duration=stamps)],
+                [bytes(m.message.data) for m in front],
+            )
+        rec.flush()
+        rec.disconnect()

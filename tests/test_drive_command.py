@@ -27,6 +27,8 @@ from pipelines.drive import PROFILE, _write_log
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
 from pipelines.train import run_train
+from pipelines.view import record_attempt
+from tests.conftest import entities
 
 SCORE_KEYS = {"attempts", "distance_m", "m_per_intervention", "interventions", "success"}
 
@@ -70,6 +72,16 @@ def test_the_scores_have_table_1s_closed_loop_columns_per_policy(drives: tuple[P
     table = (out / "results.md").read_text()
     assert all(f"| {name} |" in table for name in results)
     assert len(list((out / "attempts" / "sv").glob("*.json"))) == 4
+
+
+def test_each_attempt_has_a_recording_that_rerun_verifies(drives: tuple[Path, dict]) -> None:
+    out, _ = drives
+    expert = entities(out / "attempts" / "expert" / "A-forward-seed0.rrd")
+    assert {"/map/route", "/map/policy", "/car/speed", "/car/steering"} <= expert
+    assert {"/plan/speed/policy", "/plan/speed/expert", "/plan/steering/policy"} <= expert
+    assert "/map/interventions" not in expert  # the expert drove it untouched
+    constant = entities(out / "attempts" / "constant" / "A-forward-seed0.rrd")
+    assert {"/map/interventions", "/interventions", "/map/safety_driver"} <= constant
 
 
 def test_a_second_run_drives_nothing_again(
@@ -133,6 +145,8 @@ def test_an_attempts_log_ingests_with_its_profile_and_says_who_drove(tmp_path: P
     log = tmp_path / "attempts" / "T-forward.mcap"
     log.parent.mkdir()
     _write_log(result, attempt, 1000, (96, 54), log)
+    record_attempt(result, attempt, 1000, tmp_path / "a.rrd", log)
+    assert "/cameras/front" in entities(tmp_path / "a.rrd")
     with open_log(log) as opened:
         marks = [
             (m.topic, m.message.data) for m in opened.messages([ENGAGED_TOPIC, INTERVENTION_TOPIC])

@@ -42,6 +42,7 @@ from drivelog.synth.route import STRAIGHT, RoutePath
 FRAME_HZ, TICK_HZ = 15, 100  # a frame on the ticks k with (15 k mod 100) < 15
 DT = 1.0 / CAN_HZ
 TRACED = tuple(DriveTrace.__dataclass_fields__)  # what the loop records, as the synth driver
+PLANNED = ("t", "speed", "steering", "expert_speed", "expert_steering")
 PACE_CAR_MAX_MPS = 15 / 3.6  # the paper's pace car: up to 15 km/h
 
 
@@ -113,6 +114,9 @@ class AttemptResult:
     # At 100 Hz: drivelog.synth's DriveTrace fields, `engaged` (1 while the policy drives) and
     # `intervention` (its code at the tick the safety driver took over, else -1).
     trace: dict[str, list[float]] = field(default_factory=dict)
+    # At each frame the policy was asked: its plan's speed and steering values, and the expert's
+    # from the same moment (t, speed, steering, expert_speed, expert_steering).
+    plans: dict[str, list[float]] = field(default_factory=dict)
 
 
 def steering_to_wheel(steering: float) -> float:
@@ -211,6 +215,7 @@ class _Run:
         self.car = Car(float(path.x[0]), float(path.y[0]), float(path.heading[0]))
         self.result = AttemptResult(attempt.name, cfg.traffic)
         self.result.trace = {name: [] for name in (*TRACED, "engaged", "intervention")}
+        self.result.plans = {name: [] for name in PLANNED}
         self.pending: deque[tuple[float, float, Plan]] = deque()  # (applies at, frame t, plan)
         self.active: tuple[float, Plan] | None = None  # (frame t, plan) the controller tracks
         self.engaged, self.takeover_s = True, 0.0
@@ -287,7 +292,11 @@ class _Run:
         car, i = self.car, self.i
         pose = _pose(self.pace, self.path)
         view = View(t, int(self.commands[i]), replace(car), i, gap, lead_v, pose)
-        self.pending.append((t + self.cfg.latency_s, t, self.policy.plan(view)))
+        plan, expert = self.policy.plan(view), self.expert.plan(view)
+        self.pending.append((t + self.cfg.latency_s, t, plan))
+        values = (t, plan.speed, plan.steering, expert.speed, expert.steering)
+        for name, value in zip(PLANNED, values, strict=True):
+            self.result.plans[name].append(float(value))
 
     def _where(self) -> _Where:
         car, path, i = self.car, self.path, self.i

@@ -22,8 +22,9 @@ def register(commands: Any) -> None:
         "(`drivelog synth`), show what a log holds (`info`), ingest, annotate routes and balance "
         "them, export shards with the held-out drive as the test split, pretrain perception, "
         "train the SV model briefly, evaluate it on the held-out drive beside the constant "
-        "predictor, and write Rerun recordings of the dataset and the run (`view`). Prints "
-        "where each output is. About 4 minutes on two CPU cores with the defaults.",
+        "predictor, drive it closed loop through a town it never saw (`drive`), and write "
+        "Rerun recordings of the dataset and the run (`view`). Prints "
+        "where each output is. About 3 minutes on two CPU cores with the defaults.",
     )
     parser.add_argument("--out", type=Path, default=Path("demo"), help="folder (default ./demo)")
     parser.add_argument(

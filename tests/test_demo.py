@@ -23,6 +23,8 @@ def test_a_short_demo_writes_every_output(
     for name in ("dataset", "heldout", "shards", "perception.safetensors", "run-sv"):
         assert str(tmp_path / name) in printed
     assert "constant (train mean)" in printed and "lane_following" in printed
+    assert "closed loop in a town it never saw" in printed and "| run-sv |" in printed
+    assert (tmp_path / "drives" / "results.json").is_file()
     for recording in (tmp_path / "dataset" / "view.rrd", tmp_path / "run-sv" / "view.rrd"):
         verify_recording(recording)
 

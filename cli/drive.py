@@ -65,20 +65,14 @@ def register(commands: Any) -> None:
     parser.set_defaults(run=run)
 
 
-def format_scores(results: dict[str, Any]) -> str:
-    from pipelines.drive import results_table
-
-    return results_table(results)
-
-
 def run(args: argparse.Namespace) -> int:
-    from pipelines.drive import run_drive
+    from pipelines.drive import results_table, run_drive
 
     cfg = from_args(ClosedLoopConfig, args)
     results = run_drive(
         args.runs, args.out, cfg, shards=args.shards, force=args.force, logs=args.logs
     )
-    print(json.dumps(results, indent=2) if args.json else format_scores(results), end="")
+    print(json.dumps(results, indent=2) if args.json else results_table(results), end="")
     if args.json:
         print()
     return 0

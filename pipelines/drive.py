@@ -115,18 +115,19 @@ def _write_log(
 def _training_size(run: Path) -> tuple[int, int]:
     """The image size a run was trained on: its shards' front camera images."""
     record = read_json(run / RUN_RECORD)
-    shards = Path(record["shards"]["path"]) if isinstance(record, dict) else None
+    size = None
     try:
-        assert shards is not None
+        shards = Path(record["shards"]["path"])
         first = read_manifest(shards)["splits"]["train"]["shards"][0]
         jpeg = parquet_file(shards / first).to_pandas(columns=["front"])["front"].iloc[0]
         size = jpeg_size(bytes(jpeg))
-        assert size is not None
-        return size
-    except (AssertionError, DrivelogError, OSError, KeyError, IndexError):
+    except (DrivelogError, OSError, KeyError, IndexError, TypeError):
+        pass
+    if size is None:
         raise DrivelogError(
             f"{run}: its training images cannot be read to learn their size; give --camera-size"
-        ) from None
+        )
+    return size
 
 
 def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
@@ -190,11 +191,12 @@ def run_drive(
         if saved["config"] != json.loads(json.dumps(record["config"])):
             raise DrivelogError(f"{out}: drives with other settings are there; pass --force")
     atomic.write_json(out / RECORD, {**record, "status": "running"})
+    attempts = town_attempts(cfg.town)
     plan = [
         (attempt, seed, traffic)
         for seed in range(cfg.attempts)
         for traffic in ((False, True) if cfg.traffic else (False,))
-        for attempt in town_attempts(cfg.town)
+        for attempt in attempts
     ]
     results = {}
     for driver in drivers:

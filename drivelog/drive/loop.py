@@ -173,6 +173,10 @@ class PaceCar:
         self.s += self.v * dt
 
     @property
+    def on_route(self) -> bool:
+        return self.s < self.envelope.size * self.step_m
+
+    @property
     def standing(self) -> bool:
         return self.pause > 0 and self.v < 0.05
 
@@ -376,13 +380,13 @@ class _Run:
 
 def _gap(pace: PaceCar | None, s_m: float) -> tuple[float, float]:
     """Bumper-to-bumper gap to the pace car and its speed; inf once it has left the route."""
-    if pace is None or pace.s >= pace.envelope.size * pace.step_m:
+    if pace is None or not pace.on_route:
         return float("inf"), 0.0
     return pace.s - s_m - LEAD_LENGTH_M, pace.v
 
 
 def _pose(pace: PaceCar | None, path: RoutePath) -> tuple[float, float, float] | None:
-    if pace is None or pace.s >= path.s[-1]:
+    if pace is None or not pace.on_route:
         return None
     j = int(path.index_at(pace.s))
     return float(path.x[j]), float(path.y[j]), float(path.heading[j])

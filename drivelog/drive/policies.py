@@ -23,20 +23,9 @@ from drivelog.loader import optical_flow
 from drivelog.model import DrivingPolicy
 from drivelog.synth.log import daylight
 from drivelog.synth.render import RIG, CameraRenderer, render_size, to_size
-from drivelog.synth.route import RoutePath
 from drivelog.synth.world import StreetGrid
 
 JPEG_QUALITY = 90  # drivelog synth's default, which the training images went through
-
-
-class ExpertPolicy:
-    """The `expert` baseline: the synth driver's plan for the attempt's route."""
-
-    def __init__(self, path: RoutePath, seed: int = 0) -> None:
-        self.expert = Expert(path, seed)
-
-    def plan(self, view: View) -> Plan:
-        return self.expert.plan(view)
 
 
 class ConstantPolicy:
@@ -112,10 +101,11 @@ def policy_for(
     model: DrivingPolicy | None = None,
     size: tuple[int, int] = (320, 180),
     means: tuple[float, float] = (0.0, 0.0),
-) -> ExpertPolicy | ConstantPolicy | RunPolicy:
-    """The policy that drives one attempt: `expert`, `constant`, or a run's `model`."""
+) -> Expert | ConstantPolicy | RunPolicy:
+    """The policy that drives one attempt: `expert` (the synth driver's plan for the attempt's
+    route), `constant`, or a run's `model`."""
     if name == "expert":
-        return ExpertPolicy(attempt.path, seed)
+        return Expert(attempt.path, seed)
     if name == "constant":
         return ConstantPolicy(*means)
     assert model is not None, name

@@ -1,7 +1,8 @@
 """Closed-loop speed: simulated seconds per wall second for the demo's model and camera size.
 
 The SV model at the demo's width (0.25) and camera size (160x90) is asked for a plan at every
-frame of route A of the test town, on one core (torch and OpenCV on one thread), while the synth
+frame of route A of the test town, on one core (torch and OpenCV on one thread, as `drivelog
+drive` runs them: drivelog.drive.policies.one_thread), while the synth
 driver's plan drives the car (so that the whole route is driven with the policy's full cost paid
 at every frame, whatever the model's weights). Prints the split of the wall time between
 rendering the cameras, the policy (model and flow) and the rest (the car, the safety driver,
@@ -13,11 +14,10 @@ from __future__ import annotations
 import sys
 import time
 
-import cv2
 import torch
 
 from drivelog.drive.loop import Expert, LoopConfig, Plan, View, drive_attempt
-from drivelog.drive.policies import Cameras, RunPolicy
+from drivelog.drive.policies import Cameras, RunPolicy, one_thread
 from drivelog.drive.town import town_attempts
 from drivelog.model import DrivingPolicy, ModelConfig
 from pipelines.config import DemoConfig
@@ -43,7 +43,8 @@ def measure(kind: str) -> tuple[float, dict[str, float]]:
     cameras = Cameras(1000, model.cfg.cameras, (demo.camera_width, demo.camera_height))
     run = RunPolicy(model, cameras, torch.device("cpu"))
     start = time.perf_counter()
-    result = drive_attempt(attempt, Shadow(run, Expert(attempt.path, 0)), LoopConfig())
+    with one_thread():
+        result = drive_attempt(attempt, Shadow(run, Expert(attempt.path, 0)), LoopConfig())
     wall = time.perf_counter() - start
     assert result.completed and not result.interventions
     split = {**run.seconds, "rest": wall - sum(run.seconds.values())}
@@ -51,8 +52,6 @@ def measure(kind: str) -> tuple[float, dict[str, float]]:
 
 
 def main() -> int:
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
     ratios = {}
     for kind in ("mv", "mvf", "sv"):
         ratio, split = measure(kind)

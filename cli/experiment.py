@@ -14,8 +14,10 @@ def register(commands: Any) -> None:
         "experiment",
         help="run the paper's study (every variant, Table 1, Table 2, the data trend)",
         description="Train the paper's variants (SV, MV, MVF, SV75, SV50, SV25, SVE2E, "
-        "SVE2EFT, SVE2EPT) as a plan says, evaluate each on the test split and write "
-        "DIR/table1.json, table2.json, trend.json, trend.png and report.md. Resumable: run it "
+        "SVE2EFT, SVE2EPT) as a plan says, evaluate each on the test split, drive each closed "
+        "loop in the test town when the plan has a [drive] table (drivelog drive), and write "
+        "DIR/table1.json, table2.json, trend.json, trend.png and report.md (with the paper's "
+        "Table 1 beside ours as ratios to SV). Resumable: run it "
         f"again and it finishes only what is missing. Plans: {PLANS}/small.toml (synthetic "
         "drives, CPU) and paper.toml (your datasets, GPU). See docs/experiment.md.",
     )

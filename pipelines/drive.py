@@ -21,7 +21,7 @@ from drivelog import __version__, atomic
 from drivelog.config import ClosedLoopConfig, SynthConfig
 from drivelog.drive.logs import write_attempt_log
 from drivelog.drive.loop import AttemptResult, Intervention, LoopConfig, drive_attempt
-from drivelog.drive.policies import policy_for
+from drivelog.drive.policies import one_thread, policy_for
 from drivelog.drive.safety import INTERVENTIONS
 from drivelog.drive.scores import scores
 from drivelog.drive.town import Attempt, town_attempts
@@ -213,7 +213,8 @@ def run_drive(
             ):
                 done.append(_from_json(saved["result"]))
                 continue
-            result = driver.drive(attempt, seed, cfg, traffic)
+            with one_thread():
+                result = driver.drive(attempt, seed, cfg, traffic)
             if logs:
                 _write_log(result, attempt, cfg.town, driver.image_size, log)
             rrd = path.with_suffix(".rrd")
@@ -232,12 +233,13 @@ def run_drive(
     return results
 
 
-def _m(value: dict[str, Any]) -> str:
+def m_per_intervention_text(value: dict[str, Any], unit: str = "") -> str:
+    """Metres per intervention as the tables print it: value [low, high], or a lower bound."""
     if value["low"] is None:
         return "-"
     if value["value"] is None:
-        return f"> {value['low']:.0f} (none)"
-    return f"{value['value']:.0f} [{value['low']:.0f}, {value['high']:.0f}]"
+        return f"> {value['low']:.0f}{unit} (none)"
+    return f"{value['value']:.0f}{unit} [{value['low']:.0f}, {value['high']:.0f}]"
 
 
 def _rate(value: dict[str, Any]) -> str:
@@ -260,9 +262,9 @@ def results_table(results: dict[str, Any]) -> str:
             str(s["attempts"].get("B", 0)),
             f"{d['manoeuvres']:.0f} ({d['lane_following']:.0f})",
             f"{d['traffic_follow']:.0f}",
-            _m(m["manoeuvres"]),
-            _m(m["lane_following"]),
-            _m(m["traffic_follow"]),
+            m_per_intervention_text(m["manoeuvres"]),
+            m_per_intervention_text(m["lane_following"]),
+            m_per_intervention_text(m["traffic_follow"]),
             _rate(ok["left"]),
             _rate(ok["right"]),
             _rate(ok["stop_car"]),

@@ -4,14 +4,17 @@ A plan names the data (datasets, or synthetic drives to make), the training budg
 seeds of the data-quantity trend. The pipeline exports the shards once (with the previous front
 frames, for MVF), pretrains perception once, trains every variant of the paper's Section V
 (SV, MV, MVF, SV75, SV50, SV25, SVE2E, SVE2EFT, SVE2EPT), evaluates each on the test split with
-`drivelog evaluate`'s own code, and writes Table 1 (open loop), Table 2 (parameters per group),
-the data-quantity trend (balanced MAE against data fraction, mean and spread over seeds) and a
-Markdown report. A finished run is never trained again: an interrupted plan continues with the
-variants it has not finished.
+`drivelog evaluate`'s own code, drives each closed loop in the test town with `drivelog drive`'s
+own code (with a `[drive]` table), and writes Table 1 (open and closed loop), Table 2
+(parameters per group), the data-quantity trend (balanced MAE and metres per intervention
+against data fraction, mean and spread over seeds) and a Markdown report that sets the paper's
+Table 1 beside ours as ratios to SV. A finished run is never trained or driven again: an
+interrupted plan continues with what it has not finished.
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -21,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from drivelog import atomic
-from drivelog.config import MODELS, ExportConfig, SynthConfig, TrainConfig
+from drivelog.config import MODELS, ClosedLoopConfig, ExportConfig, SynthConfig, TrainConfig
+from drivelog.drive.scores import success_rate
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
@@ -29,9 +33,12 @@ from drivelog.settings import POSITIVE, build, number
 from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, PretrainConfig
+from pipelines.drive import m_per_intervention_text, results_table, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.paper import TABLE1 as PAPER
+from pipelines.paper import closed_loop_figures
 from pipelines.pretrain import run_pretrain
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
@@ -91,12 +98,23 @@ class Trend:
 
 
 @dataclass(frozen=True)
+class Drive:
+    """[drive]: every run driven closed loop in the test town (`drivelog drive`)."""
+
+    town: int = ClosedLoopConfig().town
+    attempts: int = number(1, POSITIVE)  # drives of each route direction
+    # Also driven behind the pace car, as in the paper.
+    traffic: tuple[str, ...] = ("SV", "MV", "MVF")
+
+
+@dataclass(frozen=True)
 class Plan:
     """A plan file, checked: its fields are the file's tables and keys."""
 
     data: Data = field(default_factory=Data)
     training: Training = field(default_factory=Training)
     trend: Trend = field(default_factory=Trend)
+    drive: Drive | None = None
     variants: tuple[str, ...] = tuple(VARIANTS)
 
 
@@ -114,6 +132,9 @@ def load_plan(path: Path) -> Plan:
         raise DrivelogError(f"{path}: data.synth.camera_size must be [width, height]")
     if not plan.trend.seeds:
         raise DrivelogError(f"{path}: [trend] seeds is empty")
+    for name in plan.drive.traffic if plan.drive else ():
+        if name not in plan.variants:
+            raise DrivelogError(f"{path}: drive.traffic names {name}, which is not a variant")
     return plan
 
 
@@ -199,18 +220,21 @@ def parameter_table(width: float = 1.0) -> dict[str, dict[str, int]]:
     }
 
 
-def _trend(metrics: dict[str, Any], plan: Plan) -> dict[str, Any]:
-    """Balanced MAE against data fraction: per fraction, the values over seeds, mean and std."""
+def _trend(metrics: dict[str, Any], closed: dict[str, Any] | None, plan: Plan) -> dict[str, Any]:
+    """Balanced MAE (and, driven, metres per intervention on the manoeuvre attempts) against
+    data fraction: per fraction, the values over seeds, mean and std."""
     out: dict[str, Any] = {}
     for variant, fraction in TREND.items():
         if variant not in plan.variants:
             continue
+        runs = [run_name(variant, s) for s in plan.trend.seeds]
+        series = {signal: [metrics[r][signal]["balanced_mae"] for r in runs] for signal in SIGNALS}
+        if closed is not None:
+            figures = [_figure(closed[r], "m_per_intervention", "manoeuvres") for r in runs]
+            series["m_per_intervention"] = [f or 0.0 for f in figures]  # None: drove nowhere
         row: dict[str, Any] = {"fraction": fraction}
-        for signal in SIGNALS:
-            values = [
-                metrics[run_name(variant, s)][signal]["balanced_mae"] for s in plan.trend.seeds
-            ]
-            row[signal] = {
+        for name, values in series.items():
+            row[name] = {
                 "values": values,
                 "mean": float(np.mean(values)),
                 "std": float(np.std(values)),
@@ -225,21 +249,45 @@ def _plot_trend(trend: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     rows = sorted(trend.values(), key=lambda r: r["fraction"])
+    panels = [(s, f"{s} balanced MAE") for s in SIGNALS]
+    if "m_per_intervention" in rows[0]:
+        panels.append(("m_per_intervention", "m per intervention (closed loop)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.5))
     x = [100 * r["fraction"] for r in rows]
-    for ax, signal in zip(axes, SIGNALS, strict=True):
-        mean = np.array([r[signal]["mean"] for r in rows])
-        std = np.array([r[signal]["std"] for r in rows])
+    for ax, (name, label) in zip(axes, panels, strict=True):
+        mean = np.array([r[name]["mean"] for r in rows])
+        std = np.array([r[name]["std"] for r in rows])
         ax.errorbar(x, mean, yerr=std, marker="o", capsize=4)
         ax.set_xlabel("training data used (%)")
-        ax.set_ylabel(f"{signal} balanced MAE")
-        ax.set_title(f"{signal}: mean and s.d. over seeds")
+        ax.set_ylabel(label)
+        ax.set_title("mean and s.d. over seeds")
         ax.grid(alpha=0.3)
     fig.tight_layout()
     with atomic.atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
     plt.close(fig)
+
+
+def _drive(
+    plan: Plan, runs: dict[str, Path], shards: Path, out: Path, echo: Callable[[str], None]
+) -> dict[str, Any]:
+    """Every run driven closed loop, and the constant predictor: the Table 1 runs (the first
+    seed's) of the variants in `drive.traffic` into DIR/drives-traffic, with and without the
+    pace car; the others into DIR/drives, without it. The scores per run name."""
+    assert plan.drive is not None
+    cfg = ClosedLoopConfig(town=plan.drive.town, attempts=plan.drive.attempts)
+    traffic = {run_name(v, plan.trend.seeds[0]) for v in plan.drive.traffic}
+    followed = [str(path) for name, path in runs.items() if name in traffic]
+    static = [str(path) for name, path in runs.items() if name not in traffic]
+    scores: dict[str, Any] = {}
+    for given, folder, behind in ((static, "drives", False), (followed, "drives-traffic", True)):
+        if given:
+            with_baseline = [*given, BASELINE] if behind or not followed else given
+            scores |= run_drive(
+                with_baseline, out / folder, replace(cfg, traffic=behind), shards=shards, echo=echo
+            )
+    return scores
 
 
 def _report(
@@ -248,6 +296,7 @@ def _report(
     table1: dict[str, Any],
     table2: dict[str, dict[str, int]],
     trend: dict[str, Any],
+    closed: dict[str, Any] | None,
 ) -> str:
     def cell(m: dict[str, Any], signal: str) -> str:
         values = (m[signal]["mae"], m[signal]["balanced_mae"])
@@ -300,13 +349,181 @@ def _report(
             f"to end) on steering balanced MAE: {sv:.4f} against {e2e:.4f} "
             f"({100 * (e2e - sv) / e2e:+.1f} % of SVE2E's).",
         ]
+    if closed is not None:
+        assert plan.drive is not None
+        lines += _closed_loop_report(plan.drive, closed, trend)
     return "\n".join(lines) + "\n"
+
+
+def _closed_loop_report(drive: Drive, closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
+    """Table 1's closed-loop columns, Fig. 5a and 5b closed loop, the paper's figures beside
+    ours as ratios to SV, and which of its findings these drives reproduce."""
+    lines = [
+        "",
+        f"## Table 1: closed loop in the test town (town {drive.town})",
+        "",
+        f"Every run driven by `drivelog drive` (docs/drive.md): {drive.attempts} attempt(s) of "
+        "each route direction, routes A and B; "
+        + (f"{', '.join(drive.traffic)} also behind the pace car. " if drive.traffic else "")
+        + "Rates with their 95 % intervals. The last table is Fig. 5b, interventions by type.",
+        "",
+        results_table(closed).rstrip("\n"),
+    ]
+    if trend and "m_per_intervention" in next(iter(trend.values())):
+        lines += ["", "## Data quantity (Fig. 5a, closed loop)", ""]
+        lines += ["| data | m per intervention (manoeuvres) | per seed |", "|---|---|---|"]
+        for row in sorted(trend.values(), key=lambda r: -r["fraction"]):
+            m = row["m_per_intervention"]
+            seeds = ", ".join(f"{v:.0f}" for v in m["values"])
+            lines.append(
+                f"| {100 * row['fraction']:.0f} % | {m['mean']:.0f} ± {m['std']:.0f} | {seeds} |"
+            )
+    if "SV" in closed:
+        lines += _beside_paper(closed)
+    lines += ["", "## The paper's findings, closed loop", ""]
+    lines += [f"- {finding}" for finding in _findings(closed, trend)]
+    return lines
+
+
+_RATIOS = (
+    ("m/int: manoeuvres", "m_per_intervention", "manoeuvres"),
+    ("m/int: LF only", "m_per_intervention", "lane_following"),
+    ("m/int: traffic follow", "m_per_intervention", "traffic_follow"),
+    ("turn left", "success", "left"),
+    ("turn right", "success", "right"),
+    ("stop: car", "success", "stop_car"),
+)
+
+
+def _figure(score: dict[str, Any], group: str, key: str) -> float | None:
+    """One closed-loop figure of drivelog's scores as the paper prints it (m/int, or a rate).
+    With no intervention, m/int is the distance itself (the rate had the next metre brought
+    one: a lower bound, so that seeds can be averaged and ratios taken)."""
+    if group == "success":
+        rate: float | None = score["success"][key]["rate"]
+        return rate
+    if score["distance_m"][key] <= 0:
+        return None
+    value = score["m_per_intervention"][key]["value"]
+    return float(value) if value is not None else float(score["distance_m"][key])
+
+
+def _beside_paper(closed: dict[str, Any]) -> list[str]:
+    def ratio(value: float | None, sv: float | None) -> str:
+        return "-" if value is None or not sv else f"{value / sv:.2f}"
+
+    lines = [
+        "",
+        "## Beside the paper: ratios to SV",
+        "",
+        "Each cell is the variant's figure over SV's, ours / the paper's (its Table 1). "
+        "A run with no intervention counts its distance as its m/int (a lower bound).",
+        "",
+        "| model | " + " | ".join(label for label, _, _ in _RATIOS) + " |",
+        "|---|" + "---|" * len(_RATIOS),
+    ]
+    paper_sv = closed_loop_figures(PAPER["SV"])
+    for name in (n for n in PAPER if n in closed):
+        paper = closed_loop_figures(PAPER[name])
+        cells = []
+        for _, group, key in _RATIOS:
+            ours = ratio(_figure(closed[name], group, key), _figure(closed["SV"], group, key))
+            theirs = ratio(paper[group][key], paper_sv[group][key])
+            cells.append(f"{ours} / {theirs}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _verdict(
+    better: dict[str, Any], worse: dict[str, Any], missing: str = "a policy drove no distance"
+) -> str:
+    """Whether `better`'s figure (m/int, or a success rate) is above `worse`'s: by the 95 %
+    intervals, by the point figures only, or not. `missing` says why a figure can be absent."""
+    low, high = better["low"], worse["high"]
+    if low is None or worse["low"] is None:
+        return f"cannot be judged ({missing})"
+    if better["value"] is None and worse["value"] is None:
+        return "cannot be judged (neither had an intervention)"
+    if high is not None and low > high:
+        return "reproduced (the 95 % intervals do not overlap)"
+    point = better["value"] if better["value"] is not None else np.inf
+    other = worse["value"] if worse["value"] is not None else np.inf
+    if point > other:
+        return "same direction, within noise (the 95 % intervals overlap)"
+    return "not reproduced"
+
+
+def _findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
+    """The paper's three closed-loop findings that the plan's variants can test, each judged."""
+    out = []
+    if "SV" in closed and "SVE2E" in closed:
+        sv, e2e = (closed[n]["m_per_intervention"]["manoeuvres"] for n in ("SV", "SVE2E"))
+        out.append(
+            "SV ahead of SVE2E (paper: 222 against 30 m/int on manoeuvres): "
+            + _verdict(sv, e2e)
+            + f"; here {_m(sv)} against {_m(e2e)}."
+        )
+    if trend and "m_per_intervention" in next(iter(trend.values())):
+        rows = sorted(trend.values(), key=lambda r: r["fraction"])
+        means = [r["m_per_intervention"]["mean"] for r in rows]
+        spread = rows[0]["m_per_intervention"]["std"] + rows[-1]["m_per_intervention"]["std"]
+        rising = all(b >= a for a, b in itertools.pairwise(means))
+        if means[-1] - means[0] > spread and rising:
+            verdict = "reproduced (rising at every step, the ends apart by more than their s.d.)"
+        elif means[-1] > means[0]:
+            verdict = (
+                "same direction, within noise (more data drives farther, but not at every "
+                "step or not beyond the s.d.)"
+            )
+        else:
+            verdict = "not reproduced"
+        shown = ", ".join(
+            f"{100 * r['fraction']:.0f} %: {m:.0f}" for r, m in zip(rows, means, strict=True)
+        )
+        out.append(
+            f"More data drives farther (paper: 44, 67, 154, 222 m/int): {verdict}; here {shown}."
+        )
+    if "SV" in closed and "MV" in closed:
+        turns = {n: _turn_success(closed[n]) for n in ("SV", "MV")}
+        out.append(
+            "MV takes turns better than SV (paper: SV drives past narrow side roads and cuts "
+            "the kerb, MV does not; its success rates, left 70 % and right 86 %, are about "
+            "SV's 74 % and 87 %), as the success rate of left and right turns together: "
+            + _verdict(turns["MV"], turns["SV"], "a policy reached no turn")
+            + f"; here MV {_percent(turns['MV'])} against SV {_percent(turns['SV'])}."
+        )
+    return out or ["none: the plan lacks the variants that the paper's findings compare"]
+
+
+def _turn_success(score: dict[str, Any]) -> dict[str, Any]:
+    """The success rate of left and right turns together, with its Wilson interval."""
+    outcomes = []
+    for side in ("left", "right"):
+        rate, n = score["success"][side]["rate"], score["success"][side]["n"]
+        done = round(rate * n) if n else 0
+        outcomes += [True] * done + [False] * (n - done)
+    rate = success_rate(outcomes)
+    return {**rate, "value": rate["rate"]}
+
+
+def _percent(value: dict[str, Any]) -> str:
+    if value["value"] is None:
+        return "- (no turn)"
+    return (
+        f"{100 * value['value']:.0f} % [{100 * value['low']:.0f}, {100 * value['high']:.0f}] "
+        f"(n={value['n']})"
+    )
+
+
+def _m(value: dict[str, Any]) -> str:
+    return m_per_intervention_text(value, " m")
 
 
 def run_experiment(
     plan_path: Path, out: Path, echo: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
-    """Run a plan into OUT (resumable); return Table 1, Table 2 and the trend."""
+    """Run a plan into OUT (resumable); return Table 1 (with each variant's `closed_loop`
+    scores when the plan drives), Table 2, the trend and every run's open-loop metrics."""
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     plan = load_plan(plan_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -335,15 +552,25 @@ def run_experiment(
         echo(f"[{k}/{len(planned)}] trained {run_name(variant, seed)}")
     results = run_evaluate(list(runs.values()), shards, "test")
     metrics = {name: results[str(path)] for name, path in runs.items()}
-    table1 = {v: metrics[run_name(v, plan.trend.seeds[0])] for v in plan.variants}
+    closed = _drive(plan, runs, shards, out, echo) if plan.drive else None
+    first = {v: run_name(v, plan.trend.seeds[0]) for v in plan.variants}
+    table1 = {v: metrics[name] for v, name in first.items()}
     table1["constant"] = results[BASELINE]
+    closed_table = None
+    if closed is not None:
+        closed_table = {v: closed[name] for v, name in first.items()}
+        closed_table["constant"] = closed[BASELINE]
+        for v, score in closed_table.items():
+            table1[v] = {**table1[v], "closed_loop": score}
     table2 = parameter_table(plan.training.width)
-    trend = _trend(metrics, plan)
+    trend = _trend(metrics, closed, plan)
     atomic.write_json(out / "table1.json", table1)
     atomic.write_json(out / "table2.json", {"width": plan.training.width, "models": table2})
     atomic.write_json(out / "trend.json", trend)
     if trend:
         _plot_trend(trend, out / "trend.png")
-    atomic.write_text(out / "report.md", _report(plan, plan_path, table1, table2, trend))
+    atomic.write_text(
+        out / "report.md", _report(plan, plan_path, table1, table2, trend, closed_table)
+    )
     echo(f"report: {out / 'report.md'}")
     return {"table1": table1, "table2": table2, "trend": trend, "runs": metrics}

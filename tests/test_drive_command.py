@@ -16,7 +16,7 @@ from drivelog.config import SynthConfig, TrainConfig
 from drivelog.drive.car import Car
 from drivelog.drive.logs import ENGAGED_TOPIC, INTERVENTION_TOPIC
 from drivelog.drive.loop import LoopConfig, Plan, View, drive_attempt
-from drivelog.drive.policies import Cameras
+from drivelog.drive.policies import Cameras, one_thread
 from drivelog.drive.safety import INTERVENTIONS
 from drivelog.drive.town import Attempt
 from drivelog.images import decode_jpeg
@@ -172,3 +172,13 @@ def test_drive_with_logs_writes_one_per_attempt(tmp_path: Path) -> None:
     assert main(args) == 0
     logs = sorted((tmp_path / "d" / "attempts" / "expert").glob("*.mcap"))
     assert len(logs) == 4 and (tmp_path / "d" / "attempts" / "expert" / PROFILE).is_file()
+
+
+def test_a_policy_drives_on_one_thread_and_the_threads_come_back() -> None:
+    import cv2
+    import torch
+
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    with one_thread():
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (1, 1)
+    assert (torch.get_num_threads(), cv2.getNumThreads()) == before

@@ -10,7 +10,14 @@ import pytest
 from cli.main import main
 from drivelog.errors import DrivelogError
 from pipelines.config import PLANS
-from pipelines.experiment import VARIANTS, load_plan, run_experiment, run_name
+from pipelines.experiment import (
+    VARIANTS,
+    _findings,
+    _verdict,
+    load_plan,
+    run_experiment,
+    run_name,
+)
 
 MICRO = """
 variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]
@@ -29,6 +36,14 @@ fine_tune_steps = 2
 [trend]
 seeds = [0, 1]
 """
+# The paper's closed-loop comparisons need SV, MV, SVE2E and the trend's ends.
+DRIVEN = (
+    MICRO.replace(
+        'variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]',
+        'variants = ["SV", "MV", "SV25", "SVE2E"]',
+    )
+    + '[drive]\ntraffic = ["SV"]\n'
+)
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +101,13 @@ def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None
     (tmp_path / "ft.toml").write_text('variants = ["SVE2EFT"]\n[data.synth]\n')
     with pytest.raises(DrivelogError, match="add SV"):
         load_plan(tmp_path / "ft.toml")
+    assert small.drive is not None and small.drive.traffic == ("SV", "MV", "MVF")
+    assert paper.drive is None  # real cameras, a synthetic town: see docs/experiment.md
+    (tmp_path / "drive.toml").write_text(
+        'variants = ["SV"]\n[data.synth]\n[drive]\ntraffic = ["MV"]\n'
+    )
+    with pytest.raises(DrivelogError, match="names MV, which is not a variant"):
+        load_plan(tmp_path / "drive.toml")
 
 
 @pytest.mark.slow
@@ -98,3 +120,98 @@ def test_the_small_plan_runs_end_to_end(tmp_path: Path) -> None:
     assert "## SV against SVE2E" in report
     sv, e2e = (result["table1"][v]["steering"]["balanced_mae"] for v in ("SV", "SVE2E"))
     assert sv < e2e
+
+
+@pytest.fixture(scope="module")
+def driven(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """Six runs of a micro plan, each driven closed loop (SV-seed0 behind the pace car too)."""
+    root = tmp_path_factory.mktemp("driven")
+    (root / "driven.toml").write_text(DRIVEN)
+    return root / "out", run_experiment(root / "driven.toml", root / "out", lambda _: None)
+
+
+def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
+    driven: tuple[Path, dict],
+) -> None:
+    out, result = driven
+    table1 = json.loads((out / "table1.json").read_text())
+    static = json.loads((out / "drives" / "results.json").read_text())
+    followed = json.loads((out / "drives-traffic" / "results.json").read_text())
+    assert set(static) == {"SV-seed1", "MV-seed0", "SV25-seed0", "SV25-seed1", "SVE2E-seed0"}
+    assert set(followed) == {"SV-seed0", "constant"}  # Table 1's run: the first seed's
+    for variant, name in (("SV", "SV-seed0"), ("MV", "MV-seed0"), ("constant", "constant")):
+        assert table1[variant]["closed_loop"] == {**static, **followed}[name]
+    assert followed["SV-seed0"]["distance_m"]["traffic_follow"] > 0
+    assert static["MV-seed0"]["distance_m"]["traffic_follow"] == 0
+    trend = result["trend"]
+    assert len(trend["SV25"]["m_per_intervention"]["values"]) == 2
+    report = (out / "report.md").read_text()
+    for heading in (
+        "## Table 1: closed loop in the test town",
+        "## Data quantity (Fig. 5a, closed loop)",
+        "## Beside the paper: ratios to SV",
+        "## The paper's findings, closed loop",
+    ):
+        assert heading in report
+    assert "| SV | 1.00 / 1.00 |" in report and "| SVE2E | " in report
+    assert "SV ahead of SVE2E" in report and "More data drives farther" in report
+    assert "MV takes turns better than SV" in report
+
+
+def test_a_second_run_drives_nothing_again(driven: tuple[Path, dict]) -> None:
+    out, _ = driven
+    attempts = sorted((out / "drives").glob("attempts/*/*.json"))
+    before = {p: p.stat().st_mtime_ns for p in attempts}
+    run_experiment(out.parent / "driven.toml", out, lambda _: None)
+    assert before == {p: p.stat().st_mtime_ns for p in attempts} and len(before) == 20
+
+
+def _rate(value: float | None, low: float, high: float | None) -> dict:
+    return {"value": value, "low": low, "high": high}
+
+
+def test_a_finding_is_reproduced_only_when_the_intervals_part() -> None:
+    far, near = _rate(222, 170, 290), _rate(30, 18, 48)
+    assert _verdict(far, near).startswith("reproduced")
+    assert _verdict(_rate(120, 60, 210), _rate(90, 45, 170)).startswith("same direction")
+    assert _verdict(near, far) == "not reproduced"
+    assert _verdict(_rate(None, 400, None), near).startswith("reproduced")  # none in 1.5 km
+    assert _verdict(_rate(None, 400, None), _rate(None, 300, None)).startswith("cannot")
+    assert _verdict(_rate(None, None, None), near).startswith("cannot be judged")
+
+
+def test_the_data_quantity_finding_reads_the_trend() -> None:
+    def trend(means: list[float], std: float) -> dict:
+        fractions = (0.25, 0.5, 0.75, 1.0)
+        return {
+            str(f): {"fraction": f, "m_per_intervention": {"mean": m, "std": std}}
+            for f, m in zip(fractions, means, strict=True)
+        }
+
+    def finding(means: list[float], std: float) -> str:
+        (line,) = _findings({}, trend(means, std))
+        return line
+
+    assert "reproduced (rising" in finding([44, 67, 154, 222], 10)
+    assert "same direction" in finding([44, 67, 154, 222], 100)  # the ends within their s.d.
+    assert "same direction" in finding([44, 80, 67, 222], 10)  # not rising at every step
+    assert "not reproduced" in finding([222, 154, 67, 44], 10)
+
+
+def test_the_turn_finding_reads_the_turns_taken() -> None:
+    def score(left: tuple[int, int], right: tuple[int, int]) -> dict:
+        side = {
+            name: {"rate": k / n if n else None, "n": n}
+            for name, (k, n) in zip(("left", "right"), (left, right), strict=True)
+        }
+        return {"success": side}
+
+    def finding(sv: dict, mv: dict) -> str:
+        (line,) = _findings({"SV": sv, "MV": mv}, {})
+        return line
+
+    assert "reproduced (the 95 %" in finding(score((1, 5), (1, 5)), score((5, 5), (4, 5)))
+    assert "same direction" in finding(score((3, 5), (3, 5)), score((4, 5), (4, 5)))
+    assert "not reproduced" in finding(score((4, 5), (4, 5)), score((3, 5), (3, 5)))
+    assert "a policy reached no turn" in finding(score((0, 0), (0, 0)), score((4, 5), (4, 5)))
+    assert "here MV 80 % [49, 94] (n=10)" in finding(score((3, 5), (3, 5)), score((4, 5), (4, 5)))

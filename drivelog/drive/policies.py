@@ -10,6 +10,8 @@ takeover has no previous frame and gets zero flow, as an episode's first frame d
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import cv2
 import numpy as np
@@ -90,6 +92,22 @@ class RunPolicy:
         self.seconds["render"] += rendered - start
         self.seconds["policy"] += time.perf_counter() - rendered
         return Plan(float(speed), float(speed_slope), float(steering), float(steering_slope))
+
+
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Torch and OpenCV on one thread while a policy drives. A plan is one sample: more threads
+    gain nothing (an attempt of a micro SV took 1.36 s on one thread, 1.57 s on two), and when
+    other processes share the cores torch's spinning threads slow it fourteenfold (31 s against
+    2.2 s beside two busy loops on this 2-core machine)."""
+    threads = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads[0])
+        cv2.setNumThreads(threads[1])
 
 
 def policy_for(

@@ -48,7 +48,7 @@ DRIVEN = (
 
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    """Thirteen runs of a micro plan: about 35 s on two cores."""
+    """Thirteen runs of a micro plan: about a minute on two cores."""
     root = tmp_path_factory.mktemp("experiment")
     (root / "micro.toml").write_text(MICRO)
     return root / "out", run_experiment(root / "micro.toml", root / "out", lambda _: None)

@@ -130,6 +130,27 @@ def _training_size(run: Path) -> tuple[int, int]:
     return size
 
 
+def _remove_own_attempts(folder: Path) -> None:
+    """What --force replaces under ATTEMPTS: each attempt's record (a JSON with the identity and
+    result this stage writes) and the recording and log named after it, the profile and DBC it
+    writes beside logs, and the folders that leaves empty. A user's file there stays."""
+    for policy in sorted(folder.iterdir()) if folder.is_dir() else ():
+        if not policy.is_dir():
+            continue
+        for record in policy.glob("*.json"):
+            saved = read_json(record)
+            if isinstance(saved, dict) and {"identity", "result"} <= set(saved):
+                for own in (record.with_suffix(".rrd"), record.with_suffix(".mcap"), record):
+                    remove(own)
+        if (policy / PROFILE).is_file():
+            remove(policy / PROFILE)
+            remove(policy / DBC_NAME)
+        if not any(policy.iterdir()):
+            policy.rmdir()
+    if folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
+
+
 def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
     out = asdict(result)
     out.pop("trace")
@@ -182,7 +203,8 @@ def run_drive(
     }
     if force:
         atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", _is_drives)
-        for name in (ATTEMPTS, RESULTS, TABLE, RECORD):
+        _remove_own_attempts(out / ATTEMPTS)
+        for name in (RESULTS, TABLE, RECORD):
             remove(out / name)
     elif (out / RECORD).exists():
         saved = read_json(out / RECORD)

@@ -102,9 +102,13 @@ def test_other_settings_need_force_and_force_keeps_the_users_files(
     assert main(["drive", "expert", "--out", str(out), "--town", "5"]) == 1
     assert "drives with other settings are there; pass --force" in capsys.readouterr().err
     (out / "notes.txt").write_text("mine")
+    other = next(p for p in (out / "attempts").iterdir() if p.name != "expert")
+    (other / "notes.txt").write_text("mine too")  # beside the attempts drive wrote
     assert main(["drive", "expert", "--out", str(out), "--town", "5", "--force"]) == 0
     assert (out / "notes.txt").read_text() == "mine"
-    assert sorted(p.name for p in (out / "attempts").iterdir()) == ["expert"]
+    assert (other / "notes.txt").read_text() == "mine too"
+    assert [p.name for p in other.iterdir()] == ["notes.txt"]  # drive's own files went
+    assert sorted(p.name for p in (out / "attempts").iterdir()) == sorted(["expert", other.name])
 
 
 def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -70,6 +70,18 @@ def remove(path: StoragePath) -> None:
         path.fs.rm(path.path, recursive=path.is_dir())
 
 
+def remove_files(folder: Path, patterns: tuple[str, ...]) -> None:
+    """Remove the files in `folder` that match `patterns` (globs), then `folder` itself if that
+    leaves it empty: a stage's own files go, a user's beside them stay."""
+    if not folder.is_dir():
+        return
+    for pattern in patterns:
+        for path in folder.glob(pattern):
+            remove(path)
+    if not any(folder.iterdir()):
+        folder.rmdir()
+
+
 def move(source: StoragePath, target: StoragePath) -> None:
     """Move a file or folder onto a target that does not exist (a file may be replaced).
 

@@ -16,6 +16,7 @@ PLANS = Path(__file__).parent / "plans"
 BASELINE = "constant"
 #: What later stages add to a folder: evaluations of a run, and a Rerun recording.
 EVAL = "eval"
+EVAL_FILES = (".json", "-predictions.parquet")  # RUN/eval/SPLIT.json, SPLIT-predictions.parquet
 RECORDING = "view.rrd"
 
 

@@ -27,13 +27,14 @@ from drivelog.records import files_hash
 from drivelog.shards import MANIFEST, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
-from pipelines.config import BASELINE, EVAL
+from pipelines.config import BASELINE, EVAL, EVAL_FILES
 from pipelines.train import final_model
 
 
 def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:
     """Where `evaluate` writes a run's metrics and predictions for a split."""
-    return run / EVAL / f"{split}.json", run / EVAL / f"{split}-predictions.parquet"
+    metrics, predictions = (run / EVAL / f"{split}{end}" for end in EVAL_FILES)
+    return metrics, predictions
 
 
 def run_evaluate(

@@ -26,11 +26,12 @@ from drivelog import __version__, atomic
 from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import open_loop_metrics, predict
+from drivelog.export import SPLITS
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash, read_json
 from drivelog.shards import MANIFEST, read_manifest
-from drivelog.storage import StoragePath, remove
+from drivelog.storage import StoragePath, remove, remove_files
 from drivelog.train import (
     batch_loss,
     load_checkpoint,
@@ -41,7 +42,7 @@ from drivelog.train import (
     target_stats,
     trainable_groups,
 )
-from pipelines.config import EVAL, RECORDING
+from pipelines.config import EVAL, EVAL_FILES, RECORDING
 
 log = logging.getLogger("drivelog.train")
 
@@ -75,8 +76,11 @@ def _remove_run(out: Path) -> None:
     atomic.refuse_unless_own(out, f"a drivelog run (no {RUN_RECORD} of one)", _is_run)
     if not out.exists():
         return
-    for name in (CHECKPOINTS, METRICS, FINAL, EVAL, RECORDING, RUN_RECORD):  # the record last
+    for name in (METRICS, FINAL, RECORDING):
         remove(out / name)
+    remove_files(out / CHECKPOINTS, ("step-*.safetensors",))
+    remove_files(out / EVAL, tuple(f"{s}{end}" for s in SPLITS for end in EVAL_FILES))
+    remove(out / RUN_RECORD)  # the record last
 
 
 def distributed() -> tuple[int, int, torch.device]:

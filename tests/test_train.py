@@ -205,10 +205,18 @@ def test_force_replaces_a_run_and_keeps_the_users_files_and_any_other_folder(
     run = tmp_path / "run"
     assert main([*base, "3", "--out", str(run)]) == 0
     (run / "notes.md").write_text("what I tried")
+    (run / "checkpoints" / "which-one.txt").write_text("step 3 looked best")
+    (run / "eval").mkdir()
+    (run / "eval" / "test.json").write_text("{}")  # as drivelog evaluate writes it
+    (run / "eval" / "plots.ipynb").write_text("{}")
     assert main([*base, "2", "--out", str(run), "--force"]) == 0
     assert (run / "notes.md").read_text() == "what I tried"
     assert json.loads((run / "run.json").read_text())["steps_done"] == 2
-    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step-00000002.safetensors"]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "step-00000002.safetensors",
+        "which-one.txt",
+    ]
+    assert [p.name for p in (run / "eval").iterdir()] == ["plots.ipynb"]
 
     thesis = tmp_path / "thesis"
     thesis.mkdir()

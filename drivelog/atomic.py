@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, TypeVar, cast
 
 from drivelog.errors import DrivelogError
-from drivelog.storage import StoragePath, as_path, move, remove
+from drivelog.storage import StoragePath, as_path, move, remove, remove_if_empty
 
 P = TypeVar("P", bound=StoragePath)
 F = TypeVar("F", bound=Callable[..., Any])
@@ -143,8 +143,8 @@ def sole_writer(output: StoragePath, stage: str, *, folder: bool = True) -> Iter
         yield
     finally:
         os.close(fd)
-        if made and output.is_dir() and not any(output.iterdir()):
-            output.rmdir()
+        if made:
+            remove_if_empty(output)
 
 
 def writes_to(argument: str, stage: str, *, folder: bool = True) -> Callable[[F], F]:

@@ -78,7 +78,12 @@ def remove_files(folder: Path, patterns: tuple[str, ...]) -> None:
     for pattern in patterns:
         for path in folder.glob(pattern):
             remove(path)
-    if not any(folder.iterdir()):
+    remove_if_empty(folder)
+
+
+def remove_if_empty(folder: Path) -> None:
+    """Remove `folder` if it is there and holds nothing."""
+    if folder.is_dir() and not any(folder.iterdir()):
         folder.rmdir()
 
 

@@ -31,7 +31,7 @@ from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy
 from drivelog.records import files_hash, read_json
 from drivelog.shards import MANIFEST, read_manifest
-from drivelog.storage import as_path, parquet_file, remove
+from drivelog.storage import as_path, parquet_file, remove, remove_if_empty
 from drivelog.synth.log import DBC_NAME, dbc_path, profile_toml
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
@@ -145,10 +145,8 @@ def _remove_own_attempts(folder: Path) -> None:
         if (policy / PROFILE).is_file():
             remove(policy / PROFILE)
             remove(policy / DBC_NAME)
-        if not any(policy.iterdir()):
-            policy.rmdir()
-    if folder.is_dir() and not any(folder.iterdir()):
-        folder.rmdir()
+        remove_if_empty(policy)
+    remove_if_empty(folder)
 
 
 def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:

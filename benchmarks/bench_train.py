@@ -52,14 +52,19 @@ def ready_tensor_rate(shards: Path, cfg: TrainConfig) -> float:
     return STEPS * BATCH / (time.perf_counter() - t0)
 
 
+def logged_rate(run: Path, warmup: int, log_every: int, batch: int) -> float:
+    """Samples/s that a run logged (RUN/metrics.jsonl), over the steps after the warm-up."""
+    rows = [json.loads(line) for line in (run / METRICS).read_text().splitlines()]
+    timed = [r for r in rows if "samples_per_s" in r and r["step"] > warmup]
+    # Each row's rate covers the log_every steps before it: average the time, not the rate.
+    seconds = sum(log_every * batch / r["samples_per_s"] for r in timed)
+    return len(timed) * log_every * batch / seconds
+
+
 def data_path_rate(shards: Path, out: Path, cfg: TrainConfig) -> float:
     """Samples/s that run_train logs, over the steps after the warm-up."""
     run_train(shards, out, cfg, echo=lambda _: None)
-    rows = [json.loads(line) for line in (out / METRICS).read_text().splitlines()]
-    timed = [r for r in rows if "samples_per_s" in r and r["step"] > WARMUP]
-    # Each row's rate covers the LOG_EVERY steps before it: average the time, not the rate.
-    seconds = sum(LOG_EVERY * BATCH / r["samples_per_s"] for r in timed)
-    return len(timed) * LOG_EVERY * BATCH / seconds
+    return logged_rate(out, WARMUP, LOG_EVERY, BATCH)
 
 
 def main() -> int:

@@ -55,6 +55,17 @@ def register(commands: Any) -> None:
         help="encoder weights: drivelog pretrain's output, a checkpoint, or your own file",
     )
     parser.add_argument(
+        "--features",
+        type=as_path,
+        metavar="FEATURES",
+        help="cached perception features (drivelog features; default: SHARDS/features)",
+    )
+    parser.add_argument(
+        "--no-features",
+        action="store_true",
+        help="read the images even where cached features would serve",
+    )
+    parser.add_argument(
         "--from-run",
         type=Path,
         metavar="RUN",
@@ -136,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         perception_weights=args.perception_weights,
         init_run=args.from_run,
         stop_after=args.stop_after,
+        features=False if args.no_features else (args.features or True),
     )
     if int(os.environ.get("RANK", "0")) != 0:
         return 0  # under torchrun, rank 0 reports

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from drivelog.model import SIGNALS, DrivingPolicy
+from drivelog.model import SIGNALS, DrivingPolicy, plan_of
 from drivelog.routes import COMMANDS
 
 #: The columns of a prediction table (one row per evaluated frame).
@@ -72,9 +72,7 @@ def predict(
     model.eval()
     parts = []
     for batch in batches:
-        flow = batch["flow"].to(device) if "flow" in batch else None
-        plan = model(batch["cameras"].to(device), batch["command"].to(device), flow)
-        plan = model.denormalise(plan).cpu().numpy()
+        plan = model.denormalise(plan_of(model, batch, device)).cpu().numpy()
         part = {name: batch[name].numpy() for name in ("episode", "frame", "manoeuvre", "weight")}
         part["command"] = batch["command"].argmax(1).numpy()
         targets = batch["targets"][:, :, 0].numpy()

@@ -26,6 +26,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from drivelog.blocks import BlockPool, Shapes, new_batch
 from drivelog.errors import DrivelogError
 from drivelog.export import earliest_cut
+from drivelog.features import FeatureSet
 from drivelog.images import decode_jpeg, jpeg_size
 from drivelog.shards import FLOW_SOURCE, ROW_COLUMNS, read_manifest, target_columns
 from drivelog.storage import StoragePath, as_path, parquet_file
@@ -70,7 +71,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     permutes and scales on its device), `command` one-hot (3,), `speed`, `steering`,
     `targets` (2, N) (speed and steering at t + n), `delta` (N,) seconds, `weight`,
     `manoeuvre` (-1 in lane following), `episode`, `frame`, `shard` (where the row came from);
-    with `flow`, `flow` (2, H, W): the front camera's optical flow from the frame before.
+    with `flow`, `flow` (2, H, W): the front camera's optical flow from the frame before; with
+    `features` (drivelog.features), `features` (C, channels, h, w) in the cache's dtype in place
+    of `cameras`: nothing is decoded.
     Batches (`batch_size`) also carry `worker`, the DataLoader worker that made them; from a
     worker, a batch is a `drivelog.blocks.Batch` in one shared-memory block, reused once freed
     (`reuse_blocks=False` or DRIVELOG_REUSE_BLOCKS=0: a fresh block each).
@@ -95,6 +98,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         skip_batches: dict[int, int] | None = None,
         first_worker: int = 0,
         reuse_blocks: bool | None = None,
+        features: FeatureSet | None = None,
     ) -> None:
         self.root = as_path(shards)
         self.manifest = read_manifest(self.root)
@@ -128,6 +132,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         self.rank, self.world_size = rank, world_size
         self.batch_size = batch_size
         self.flow = flow
+        self.features = features
+        if features is not None and flow:
+            raise DrivelogError("cached features stand for the images; MVF's flow needs them")
         if flow and FLOW_SOURCE not in self.manifest.get("columns", []):
             raise DrivelogError(
                 f"{self.root}: no previous front frames for optical flow; export with --flow"
@@ -170,9 +177,14 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             return self.shards[slot :: world * workers]
         return deal_shards(self.shards, self.seed, self.epoch, slot, world * workers)
 
+    def _images(self) -> list[str]:
+        """The JPEG columns read: none where the features stand for them."""
+        if self.features is not None:
+            return []
+        return self.cameras + ([FLOW_SOURCE] if self.flow else [])
+
     def _columns(self) -> list[str]:
-        flow = [FLOW_SOURCE] if self.flow else []
-        return [*ROW_COLUMNS, *target_columns(self.n), *self.cameras, *flow]
+        return [*ROW_COLUMNS, *target_columns(self.n), *self._images()]
 
     def _group(self, table: Any) -> dict[str, Any]:
         """A row group as tensors, indexed per sample later (no per-row conversion)."""
@@ -194,10 +206,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             "command": command,
             **{name: column(name, np.float32) for name in ("speed", "steering", "weight")},
             **{name: column(name, np.int64) for name in ("episode", "frame", "manoeuvre")},
-            "images": {
-                camera: table[camera].tolist()
-                for camera in self.cameras + ([FLOW_SOURCE] if self.flow else [])
-            },
+            "images": {camera: table[camera].tolist() for camera in self._images()},
         }
 
     def _rows(self, rng: np.random.Generator) -> Iterator[tuple[int, dict[str, Any], int]]:
@@ -205,6 +214,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         for shard in self.my_shards():
             index = self.shards.index(shard)
             pf = parquet_file(self.root / shard)
+            cached = self._feature_file(shard) if self.features is not None else None
             groups = (
                 rng.permutation(len(pf.row_groups)) if self.shuffle else range(len(pf.row_groups))
             )
@@ -213,9 +223,29 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                     pf.row_groups[int(g)], self._columns(), categories=None
                 )
                 group = self._group(table)
+                if cached is not None:
+                    group["features"] = self._feature_group(cached, int(g), len(table))
                 copies = self._draws(group["weight"].numpy(), table["timestamp_ns"], rate, rng)
                 for k in np.repeat(np.arange(len(table)), copies).tolist():
                     yield index, group, k
+
+    def _feature_file(self, shard: str) -> Any:
+        """The cached features of a shard, opened (fastparquet)."""
+        assert self.features is not None
+        path = self.features.folder / shard
+        if not path.is_file():
+            raise DrivelogError(f"{path}: missing; make the features again (drivelog features)")
+        return parquet_file(path)
+
+    def _feature_group(self, pf: Any, g: int, rows: int) -> dict[str, list[bytes]]:
+        """Row group g of a shard's cached features: per camera, each row's bytes."""
+        if len(pf.row_groups) <= g or int(pf.row_groups[g].num_rows) != rows:
+            raise DrivelogError(
+                f"{pf.fn}: row group {g} does not hold the shard's {rows} rows; the features "
+                "are damaged (make them again with drivelog features)"
+            )
+        table = pf.read_row_group_file(pf.row_groups[g], self.cameras, categories=None)
+        return {camera: table[camera].tolist() for camera in self.cameras}
 
     def _draws(
         self, weights: np.ndarray, times: Any, rate: float, rng: np.random.Generator
@@ -261,9 +291,11 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         small = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
         small["shard"] = torch.tensor([shard for shard, _, _ in items])
         small["worker"] = torch.tensor(worker)
+        shapes: Shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
+        if self.features is not None:
+            return self._collate_features(items, small, shapes, shared)
         _, group, k = items[0]
         shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
-        shapes: Shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
         shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
         batch = new_batch(shapes, self.blocks if shared else None)
         for name, values in small.items():
@@ -279,6 +311,26 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                     flows.append(_flow_of(group["images"], k, rgb))
         if flows:
             batch["flow"] = torch.stack(flows)
+        return batch
+
+    def _collate_features(
+        self,
+        items: list[tuple[int, dict[str, Any], int]],
+        small: dict[str, torch.Tensor],
+        shapes: Shapes,
+        shared: bool,
+    ) -> dict[str, torch.Tensor]:
+        """A batch whose cameras are cached features, copied straight into its block."""
+        assert self.features is not None
+        shape = (len(items), len(self.cameras), *self.features.shape)
+        shapes["features"] = (shape, self.features.torch_dtype)
+        batch = new_batch(shapes, self.blocks if shared else None)
+        for name, values in small.items():
+            batch[name].copy_(values)
+        out = batch["features"].numpy()
+        for i, (_, group, k) in enumerate(items):
+            for c, camera in enumerate(self.cameras):
+                out[i, c] = self.features.array(group["features"][camera][k])
         return batch
 
     def _samples(self) -> Iterator[dict[str, torch.Tensor]]:
@@ -303,11 +355,15 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             yield buffer[int(j)]
 
     def _tensors(self, shard: int, group: dict[str, Any], k: int) -> dict[str, torch.Tensor]:
-        images = [
-            torch.from_numpy(decode_jpeg(group["images"][camera][k])) for camera in self.cameras
-        ]
         sample = {name: group[name][k] for name in SAMPLE_FIELDS}
-        sample["cameras"] = torch.stack(images) if images else torch.zeros(0, dtype=torch.uint8)
+        if self.features is not None:
+            arrays = [self.features.array(group["features"][c][k]) for c in self.cameras]
+            sample["features"] = torch.from_numpy(np.stack(arrays))
+        else:
+            images = [
+                torch.from_numpy(decode_jpeg(group["images"][camera][k])) for camera in self.cameras
+            ]
+            sample["cameras"] = torch.stack(images) if images else torch.zeros(0, dtype=torch.uint8)
         sample["shard"] = torch.tensor(shard)
         if self.flow:
             sample["flow"] = _flow_of(group["images"], k)

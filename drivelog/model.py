@@ -158,7 +158,9 @@ def noise_dropout(x: Tensor, p_drop: float, scale: float, training: bool) -> Ten
         return x
     keep_noise = (torch.rand(x.shape[0], device=x.device) >= p_drop).to(x.dtype)
     std = x.detach().std() if x.numel() > 1 else x.new_tensor(1.0)
-    noise = torch.randn_like(x) * std * scale
+    # Drawn in the tensor's logical order, not its memory's: the same noise for the encoder's
+    # channels-last output as for the same features read contiguous from a cache.
+    noise = torch.randn(x.shape, dtype=x.dtype, device=x.device) * std * scale
     return x + noise * keep_noise.view(-1, *([1] * (x.dim() - 1)))
 
 
@@ -268,13 +270,31 @@ class DrivingPolicy(nn.Module):
         x = (x.flatten(0, 1) - self.rgb_mean) / self.rgb_std
         return x.view(b, c, *x.shape[1:])
 
-    def forward(self, cameras: Tensor, command: Tensor, flow: Tensor | None = None) -> Tensor:
+    def perceive(self, cameras: Tensor) -> Tensor:
+        """(B, C, H, W, 3) uint8 RGB to the encoder's features (B, C, channels, h, w): what
+        the RGB part of perception hands on, and what `drivelog features` caches."""
         x = self.images(cameras)
         b, c = x.shape[:2]
+        features: Tensor = self.encoder(x.flatten(0, 1))
+        return features.view(b, c, *features.shape[1:])
+
+    def forward(
+        self,
+        cameras: Tensor | None,
+        command: Tensor,
+        flow: Tensor | None = None,
+        features: Tensor | None = None,
+    ) -> Tensor:
+        """The plan from camera images, or from their cached encoder features (`features`,
+        any float dtype: perception is then skipped, everything after it is the same)."""
+        if features is None:
+            if cameras is None:
+                raise ValueError("give the cameras or their features")
+            features = self.perceive(cameras)
+        features = features.float()
+        b, c = features.shape[:2]
         if c != len(self.cfg.cameras):
             raise ValueError(f"{self.cfg.kind} takes {len(self.cfg.cameras)} cameras, given {c}")
-        features = self.encoder(x.flatten(0, 1))
-        features = features.view(b, c, *features.shape[1:])
         parts = []
         for i in range(c):
             f = features[:, i]
@@ -301,6 +321,19 @@ class DrivingPolicy(nn.Module):
     def standardise(self, targets: Tensor) -> Tensor:
         """(B, 2, N) targets in the signals' units to the model's standardised units."""
         return (targets - self.target_mean.view(1, 2, 1)) / self.target_std.view(1, 2, 1)
+
+
+def plan_of(model: nn.Module, batch: dict[str, Tensor], device: torch.device) -> Tensor:
+    """A loader batch's plans: from its cached `features` where it has them, else from its
+    `cameras`; `model` is a DrivingPolicy, or one wrapped in DDP."""
+    flow = batch["flow"].to(device, non_blocking=True) if "flow" in batch else None
+    command = batch["command"].to(device)
+    if "features" in batch:
+        features = batch["features"].to(device, non_blocking=True)
+        plan: Tensor = model(None, command, flow, features=features)
+    else:
+        plan = model(batch["cameras"].to(device, non_blocking=True), command, flow)
+    return plan
 
 
 def motion_plan_loss(plan: Tensor, targets: Tensor, delta: Tensor, gamma: float) -> Tensor:

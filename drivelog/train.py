@@ -23,7 +23,7 @@ from drivelog import atomic
 from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.loader import ShardDataset
-from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, motion_plan_loss
+from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, motion_plan_loss, plan_of
 
 CHECKPOINT_FORMAT = "drivelog-checkpoint"
 
@@ -55,8 +55,7 @@ def batch_loss(
 ) -> tuple[Tensor, Tensor]:
     """(total loss, per-signal losses) of one batch; `model` may be `policy` wrapped in DDP."""
     device = policy.device
-    flow = batch["flow"].to(device, non_blocking=True) if "flow" in batch else None
-    plan = model(batch["cameras"].to(device, non_blocking=True), batch["command"].to(device), flow)
+    plan = plan_of(model, batch, device)
     targets = policy.standardise(batch["targets"].to(device))
     # The paper's sum over the horizon, divided by N: the same minimiser, and a learning rate
     # that does not depend on how many frames the horizon holds.

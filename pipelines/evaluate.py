@@ -28,6 +28,7 @@ from drivelog.shards import MANIFEST, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE, EVAL, EVAL_FILES
+from pipelines.features import cached_features
 from pipelines.train import final_model
 
 
@@ -74,6 +75,9 @@ def _evaluate(
     results: dict[str, Any] = {}
     table = None
     for name, policy in models.items():
+        # The run's encoder, whatever trained it: where a cache of its very weights is there,
+        # its features are those the images would give.
+        features, _ = cached_features(shards, policy, True)
         data = ShardDataset(
             shards,
             split,
@@ -82,10 +86,12 @@ def _evaluate(
             shuffle=False,
             batch_size=64,
             flow=policy.cfg.flow,
+            features=features,
         )
         workers_used = min(workers, len(data.shards))
         if progress is not None:
-            progress.start(f"evaluate {name}", manifest["splits"][split]["rows"])
+            label = f"evaluate {name}" + (" from cached features" if features else "")
+            progress.start(label, manifest["splits"][split]["rows"])
         batches = DataLoader(data, batch_size=None, num_workers=workers_used)
         table = predict(policy.to(device), _counted(batches, progress), device)
         if progress is not None:

@@ -36,6 +36,7 @@ from pipelines.config import BASELINE, PretrainConfig
 from pipelines.drive import m_per_intervention_text, results_table, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
+from pipelines.features import run_features
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.paper import TABLE1 as PAPER
 from pipelines.paper import closed_loop_figures
@@ -545,6 +546,9 @@ def run_experiment(
             echo=lambda line: None,
         )
     echo(f"perception: {weights}")
+    # Every variant with this frozen encoder trains from its cached output (docs/features.md).
+    cached = run_features(shards, weights, width=plan.training.width, echo=lambda line: None)
+    echo(f"features: {cached['folder']}")
     runs = {}
     planned = _runs(plan)
     for k, (variant, seed) in enumerate(planned, start=1):

@@ -27,6 +27,7 @@ from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import open_loop_metrics, predict
 from drivelog.export import SPLITS
+from drivelog.features import FeatureSet
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash, read_json
@@ -43,6 +44,7 @@ from drivelog.train import (
     trainable_groups,
 )
 from pipelines.config import EVAL, EVAL_FILES, RECORDING
+from pipelines.features import cached_features
 
 log = logging.getLogger("drivelog.train")
 
@@ -151,7 +153,11 @@ class _Metrics:
 
 
 def _validate(
-    policy: DrivingPolicy, shards: StoragePath, cfg: TrainConfig, device: torch.device
+    policy: DrivingPolicy,
+    shards: StoragePath,
+    cfg: TrainConfig,
+    device: torch.device,
+    features: FeatureSet | None,
 ) -> dict[str, Any] | None:
     manifest = read_manifest(shards)
     if manifest["splits"].get("val", {}).get("rows", 0) == 0:
@@ -164,6 +170,7 @@ def _validate(
         shuffle=False,
         batch_size=min(cfg.batch_size, 256),
         flow=policy.cfg.flow,
+        features=features,
     )
     table = predict(policy, DataLoader(data, batch_size=None, num_workers=0), device)
     policy.train()
@@ -300,7 +307,12 @@ def _resume(
 
 
 def _epoch_loader(
-    shards: StoragePath, cfg: TrainConfig, policy: DrivingPolicy, pos: _Position, world: int
+    shards: StoragePath,
+    cfg: TrainConfig,
+    policy: DrivingPolicy,
+    pos: _Position,
+    world: int,
+    features: FeatureSet | None,
 ) -> tuple[DataLoader[Any], int]:
     """The loader of this rank for the epoch at `pos`, past the batches already consumed in
     it, and its worker count."""
@@ -315,6 +327,7 @@ def _epoch_loader(
         data_fraction=cfg.data_fraction,
         skip_batches=pos.consumed,
         first_worker=pos.next_worker,
+        features=features,
     )
     data.set_epoch(pos.epoch)
     # No more workers than this rank has shards (the same count on resume: it keys the skip).
@@ -333,11 +346,12 @@ def _train_steps(
     pos: _Position,
     stop: int,
     world: int,
+    features: FeatureSet | None,
 ) -> Iterator[tuple[Tensor, float]]:
     """Optimizer steps up to step `stop`, epoch after epoch, advancing `pos`; yields after each
     step its per-signal losses (averaged over the ranks) and the learning rate it used."""
     while pos.step < stop:
-        loader, workers = _epoch_loader(shards, cfg, policy, pos, world)
+        loader, workers = _epoch_loader(shards, cfg, policy, pos, world, features)
         delivered = False
         for batch in loader:
             delivered = True
@@ -415,6 +429,7 @@ def run_train(
     perception_weights: Path | None = None,
     init_run: Path | None = None,
     stop_after: int | None = None,
+    features: StoragePath | bool = True,
     echo: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Train a policy on SHARDS into RUN; returns the run record.
@@ -422,6 +437,9 @@ def run_train(
     perception_weights: encoder weights (drivelog pretrain, a checkpoint, or a user's file).
     init_run: start from another run's final weights (the fine-tune stage of SVE2EFT).
     stop_after: stop (with a checkpoint) after this many steps of this invocation.
+    features: where cached perception features are looked for (FEATURES; True: SHARDS/
+        features; False: never): they stand for the images when they are this run's frozen
+        encoder's, over these shards (drivelog features); otherwise images are read.
 
     Raises:
         DrivelogError: no shards, a RUN that exists without --resume/--force, weights that do
@@ -441,7 +459,11 @@ def run_train(
     policy, perception = _build_policy(shards, cfg, perception_weights, init_run, master_process)
     policy.to(device)
     optimizer, schedule = make_optimizer(policy, cfg)
-    record = _record(shards, cfg, policy, perception)
+    end_to_end = "perception trains end to end" if cfg.e2e else None
+    feature_set, inputs = cached_features(shards, policy, features, end_to_end)
+    if master_process:
+        echo(f"training from {inputs}")
+    record = {**_record(shards, cfg, policy, perception), "inputs": inputs}
     if resume:
         finished = _finished_run(out, record)
         if finished is not None:
@@ -464,13 +486,13 @@ def run_train(
     validation: dict[str, Any] | None = None
     policy.train()
     for per_signal, lr in _train_steps(
-        model, policy, optimizer, schedule, shards, cfg, pos, stop, world
+        model, policy, optimizer, schedule, shards, cfg, pos, stop, world, feature_set
     ):
         if report is None:
             continue  # the other ranks only train
         report.step(pos, per_signal, lr)
         if pos.step % cfg.val_every == 0 or pos.step == cfg.steps:
-            validation = _validate(policy, shards, cfg, device)
+            validation = _validate(policy, shards, cfg, device, feature_set)
             if validation is not None:
                 report.validation(pos.step, validation)
         if pos.step % cfg.checkpoint_every == 0 and pos.step < stop:

@@ -83,6 +83,22 @@ def test_the_numbers_are_those_of_drivelog_evaluate(
             assert reported["commands"][command][signal] == pytest.approx(values[signal])
 
 
+def test_every_frozen_perception_variant_trains_from_cached_features(
+    experiment: tuple[Path, dict],
+) -> None:
+    """SV, MV and the trend's runs read the pretrained encoder's cached output; MVF (its flow
+    is computed from the images) and the end-to-end variants read the images."""
+    out, _ = experiment
+    features = next((out / "shards" / "features").iterdir())
+    for run in sorted((out / "runs").iterdir()):
+        inputs = json.loads((run / "run.json").read_text())["inputs"]
+        variant = run.name.split("-seed")[0]
+        if variant in ("SV", "MV", "SV75", "SV50", "SV25"):
+            assert inputs == f"cached features {features}", run.name
+        else:
+            assert inputs.startswith("images: "), run.name
+
+
 def test_a_second_run_trains_nothing_again(experiment: tuple[Path, dict]) -> None:
     out, _ = experiment
     before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.safetensors")}

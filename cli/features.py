@@ -1,0 +1,74 @@
+"""`drivelog features SHARDS --perception WEIGHTS`: cache the frozen encoder's output once."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from cli.argtypes import positive
+from drivelog.features import DTYPES
+from drivelog.storage import as_path
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "features",
+        help="run the frozen perception encoder once over the shards, for fast training",
+        description="Run the perception encoder (WEIGHTS, as given to drivelog train "
+        "--perception-weights) once over every frame and camera of SHARDS and store its "
+        "output in FEATURES/<fingerprint>/ (default SHARDS/features), row for row with the "
+        "shards. drivelog train then reads these in place of the images whenever the run's "
+        "perception is frozen and is this encoder, which makes each step many times cheaper. "
+        "See docs/features.md.",
+    )
+    parser.add_argument(
+        "shards", type=as_path, metavar="SHARDS", help="made by drivelog export (folder or URL)"
+    )
+    parser.add_argument(
+        "--perception",
+        type=Path,
+        required=True,
+        metavar="WEIGHTS",
+        help="encoder weights: drivelog pretrain's output, a checkpoint, or your own file",
+    )
+    parser.add_argument(
+        "--out",
+        type=as_path,
+        metavar="FEATURES",
+        help="where to store them (default SHARDS/features; give it to train as --features)",
+    )
+    parser.add_argument(
+        "--width",
+        type=float,
+        help="the encoder's channel multiplier (default: from pretrain's weights, else 1)",
+    )
+    parser.add_argument(
+        "--dtype",
+        choices=DTYPES,
+        default="float16",
+        help="how each value is stored (float16: half the disk, within noise; docs/features.md)",
+    )
+    parser.add_argument(
+        "--batch-size", type=positive, default=16, help="images per encoder pass (16)"
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipelines.features import run_features
+
+    record = run_features(
+        args.shards,
+        args.perception,
+        args.out,
+        width=args.width,
+        dtype=args.dtype,
+        batch_size=args.batch_size,
+    )
+    rows = sum(s["rows"] for s in record["splits"].values())
+    print(
+        f"features: {record['folder']} ({rows} rows x {len(record['cameras'])} cameras, "
+        f"{record['dtype']} {'x'.join(map(str, record['shape']))})"
+    )
+    return 0

@@ -1,0 +1,200 @@
+"""`drivelog features SHARDS --perception WEIGHTS`: the frozen encoder run once over every frame.
+
+Writes FEATURES/<fingerprint>/ (drivelog.features; FEATURES is SHARDS/features unless given):
+per shard of every split, the same rows in the same row groups, each camera's encoder features
+as float16 (or float32) bytes, then the record. The folder appears whole, by rename; a second
+invocation for the same encoder and shards finds it and does nothing, and one whose record is
+stale (the shards were exported again) replaces it.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+
+from drivelog import __version__, atomic
+from drivelog.errors import DrivelogError
+from drivelog.features import (
+    DTYPES,
+    FOLDER,
+    FORMAT,
+    FORMAT_VERSION,
+    RECORD,
+    FeatureSet,
+    encode_jpegs,
+    encoder_fingerprint,
+    find_feature_set,
+    folder_name,
+    read_feature_set,
+    shards_hash,
+)
+from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.records import read_json
+from drivelog.shards import read_manifest
+from drivelog.storage import StoragePath, parquet_file, remove, write_parquet_file
+from drivelog.train import load_perception, read_metadata
+
+
+def perception_width(weights: Path, width: float | None) -> float:
+    """The encoder's width: as given, else from `drivelog pretrain`'s metadata, else 1."""
+    if width is not None:
+        return width
+    if weights.suffix == ".safetensors" and weights.is_file():
+        model = read_metadata(weights).get("model_config")
+        if model is not None:
+            return float(json.loads(model)["width"])
+    return 1.0
+
+
+def features_root(shards: StoragePath, out: StoragePath | None) -> StoragePath:
+    return out if out is not None else shards / FOLDER
+
+
+def cached_features(
+    shards: StoragePath,
+    policy: DrivingPolicy,
+    features: StoragePath | bool,
+    images_because: str | None = None,
+) -> tuple[FeatureSet | None, str]:
+    """The cache that serves this policy in place of the images, if one does, and what is read:
+    "cached features FOLDER" or "images: WHY". `features`: FEATURES, True for SHARDS/features,
+    False for images; `images_because` says why images must be read whatever is cached."""
+    if images_because is None and features is False:
+        images_because = "as asked (--no-features)"
+    if images_because is None and policy.cfg.flow:
+        images_because = "MVF's optical flow is computed from them"
+    if images_because is not None:
+        return None, f"images: {images_because}"
+    root = features_root(shards, None if features is True else features)  # type: ignore[arg-type]
+    fingerprint = encoder_fingerprint(policy.encoder)
+    found, why = find_feature_set(root, shards, fingerprint, list(policy.cfg.cameras))
+    if found is None:
+        return None, f"images: {why}"
+    return found, f"cached features {found.folder}"
+
+
+def _remove_partials(root: StoragePath, name: str) -> None:
+    """What a killed earlier run of this stage left for this folder (its hidden temporaries)."""
+    if not root.is_dir():
+        return
+    for path in root.iterdir():
+        match = atomic.TEMPORARY.match(path.name)
+        if match and match["target"] == name:
+            remove(path)
+
+
+def _write_shard(
+    source: StoragePath,
+    target: StoragePath,
+    policy: DrivingPolicy,
+    cameras: list[str],
+    dtype: str,
+    batch_size: int,
+) -> tuple[int, list[int]]:
+    """One shard's features, row group by row group as the shard has them; returns its rows
+    and the features' shape (channels, rows, columns)."""
+    pf = parquet_file(source)
+    parts: list[pd.DataFrame] = []
+    offsets: list[int] = []
+    shape: list[int] = []
+    rows = 0
+    for group in pf.row_groups:
+        table = pf.read_row_group_file(group, ["episode", "frame", *cameras], categories=None)
+        offsets.append(rows)
+        rows += len(table)
+        part = pd.DataFrame({k: table[k].to_numpy() for k in ("episode", "frame")})
+        for camera in cameras:
+            part[camera], shape = encode_jpegs(policy, table[camera].tolist(), dtype, batch_size)
+        parts.append(part)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_parquet_file(
+        target,
+        pd.concat(parts, ignore_index=True),
+        row_group_offsets=offsets,
+        compression="UNCOMPRESSED",
+        object_encoding={c: "bytes" for c in cameras},
+        write_index=False,
+        stats=False,
+    )
+    return rows, shape
+
+
+def run_features(
+    shards: StoragePath,
+    weights: Path,
+    out: StoragePath | None = None,
+    *,
+    width: float | None = None,
+    dtype: str = "float16",
+    batch_size: int = 16,
+    echo: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Cache the encoder's features over every split and camera of SHARDS; returns the record,
+    with `folder`: where they are.
+
+    Raises:
+        DrivelogError: no shards, weights that do not fit, an unknown dtype, or FEATURES
+            holding something that is not drivelog's.
+    """
+    echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    if dtype not in DTYPES:
+        raise DrivelogError(f"--dtype {dtype}: choose one of {', '.join(DTYPES)}")
+    manifest = read_manifest(shards)
+    policy = DrivingPolicy(ModelConfig(width=perception_width(weights, width)))
+    load_perception(policy, weights)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    policy.to(device).eval()
+    fingerprint = encoder_fingerprint(policy.encoder)
+    root = features_root(shards, out)
+    folder = root / folder_name(fingerprint)
+    sha = shards_hash(shards)
+    with atomic.sole_writer(root, "features"):
+        if (folder / RECORD).is_file():
+            found = read_feature_set(folder)
+            if found.fingerprint == fingerprint and found.shards_sha256 == sha:
+                echo(f"{folder}: already made for this encoder and these shards")
+                return {**read_json(folder / RECORD), "folder": str(folder)}
+            echo(f"{folder}: stale (made from other shards or weights); making it again")
+        elif folder.exists():
+            atomic.refuse_unless_own(folder, "drivelog features", lambda _: False)
+        _remove_partials(root, folder.name)
+        cameras = list(manifest["cameras"])
+        t0, rows = time.monotonic(), 0
+        splits: dict[str, Any] = {}
+        shape: list[int] = []
+        with atomic.atomic_path(folder) as tmp:
+            tmp.mkdir(parents=True)
+            for split, info in manifest["splits"].items():
+                for shard in info["shards"]:
+                    done, shape = _write_shard(
+                        shards / shard, tmp / shard, policy, cameras, dtype, batch_size
+                    )
+                    rows += done
+                    rate = rows * len(cameras) / max(time.monotonic() - t0, 1e-9)
+                    echo(f"features: {shard} ({rows} rows so far, {rate:.0f} images/s)")
+                splits[split] = {"rows": int(info["rows"]), "shards": list(info["shards"])}
+            record = {
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "drivelog_version": __version__,
+                "encoder": {
+                    "fingerprint": fingerprint,
+                    "weights": str(weights.resolve()),
+                    "model": policy.cfg.to_dict(),
+                },
+                "shards": {"path": str(shards.resolve()), "sha256": sha},
+                "cameras": cameras,
+                "dtype": dtype,
+                "shape": shape,
+                "splits": splits,
+                "seconds": time.monotonic() - t0,
+            }
+            atomic.write_json(tmp / RECORD, record)
+    return {**record, "folder": str(folder)}

@@ -1,0 +1,265 @@
+"""`drivelog features`: the frozen encoder's output cached once; training and evaluation read it
+in place of the images, and give what the images give."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from cli.main import main
+from drivelog.config import ExportConfig, TrainConfig
+from drivelog.errors import DrivelogError
+from drivelog.features import RECORD, encoder_fingerprint, folder_name
+from drivelog.images import decode_jpeg
+from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.shards import read_manifest
+from pipelines.evaluate import run_evaluate
+from pipelines.export import run_export
+from pipelines.features import run_features
+from pipelines.train import METRICS, run_train
+
+WIDTH = 0.125
+QUIET = {"echo": lambda _: None}
+
+
+def encoder_weights(path: Path, seed: int) -> Path:
+    """A frozen encoder as a user's own weights file (what pretrain's would be, untrained)."""
+    torch.manual_seed(seed)
+    encoder = DrivingPolicy(ModelConfig(width=WIDTH)).encoder.state_dict()
+    save_file({f"encoder.{k}": v.contiguous() for k, v in encoder.items()}, str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return encoder_weights(tmp_path_factory.mktemp("encoder") / "perception.safetensors", 7)
+
+
+@pytest.fixture
+def shards(training_shards: Path, tmp_path: Path) -> Path:
+    """A copy of the session's shards, so that features may be written inside it."""
+    return Path(shutil.copytree(training_shards, tmp_path / "shards"))
+
+
+def train(shards: Path, out: Path, weights: Path, **options: object) -> dict[str, object]:
+    model = str(options.pop("model", "mv"))
+    cfg = TrainConfig(
+        model=model,
+        steps=int(options.pop("steps", 50)),  # type: ignore[call-overload]
+        batch_size=8,
+        log_every=1,
+        width=WIDTH,
+        workers=int(options.pop("workers", 0)),  # type: ignore[call-overload]
+        e2e=bool(options.pop("e2e", False)),
+        checkpoint_every=10**6,
+        val_every=25,
+    )
+    return run_train(shards, out, cfg, perception_weights=weights, **options, **QUIET)  # type: ignore[arg-type]
+
+
+def losses(run: Path) -> np.ndarray:
+    rows = [json.loads(line) for line in (run / METRICS).read_text().splitlines()]
+    return np.array([r["loss"] for r in rows if "loss" in r])
+
+
+def model_tensors(run: Path) -> dict[str, torch.Tensor]:
+    tensors = load_file(str(run / "model.safetensors"))
+    return {k: v for k, v in tensors.items() if k.startswith("model.")}
+
+
+@pytest.mark.parametrize(
+    ("dtype", "loss_rtol", "weight_atol"),
+    [
+        ("float32", 1e-5, 1e-6),  # the very numbers the images give
+        ("float16", 0.05, 0.02),  # the rounding of half precision, grown over 50 SGD steps
+    ],
+)
+def test_fifty_steps_on_cached_features_match_fifty_on_images(
+    shards: Path, weights: Path, tmp_path: Path, dtype: str, loss_rtol: float, weight_atol: float
+) -> None:
+    """MV: three cameras, self-attention and noise-dropout on the side views, so every part
+    that follows perception sees the cached features as it saw the encoder's."""
+    made = run_features(shards, weights, tmp_path / "features", width=WIDTH, dtype=dtype, **QUIET)
+    images = train(shards, tmp_path / "images", weights, features=False, workers=2)
+    cached = train(shards, tmp_path / "cached", weights, features=tmp_path / "features", workers=2)
+    assert images["inputs"] == "images: as asked (--no-features)"
+    assert cached["inputs"] == f"cached features {made['folder']}"
+    a, b = losses(tmp_path / "images"), losses(tmp_path / "cached")
+    assert len(a) == len(b) == 50
+    np.testing.assert_allclose(b, a, rtol=loss_rtol)
+    wa, wb = model_tensors(tmp_path / "images"), model_tensors(tmp_path / "cached")
+    assert wa.keys() == wb.keys()
+    for key in wa:
+        torch.testing.assert_close(wb[key], wa[key], atol=weight_atol, rtol=0)
+    va, vb = images["validation"], cached["validation"]  # type: ignore[index]
+    for signal in ("speed", "steering"):
+        assert vb[signal]["mae"] == pytest.approx(va[signal]["mae"], rel=10 * loss_rtol)
+
+
+def test_the_cache_holds_the_encoders_output_row_for_row(shards: Path, weights: Path) -> None:
+    """Read back with pyarrow: per shard, the shard's rows in the shard's row groups, and each
+    camera's bytes are the encoder's output for the decoded image, in float16."""
+    made = run_features(shards, weights, width=WIDTH, **QUIET)
+    policy = DrivingPolicy(ModelConfig(width=WIDTH))
+    policy.encoder.load_state_dict(
+        {k.removeprefix("encoder."): v for k, v in load_file(str(weights)).items()}
+    )
+    fingerprint = encoder_fingerprint(policy.encoder)
+    folder = shards / "features" / folder_name(fingerprint)
+    assert made["folder"] == str(folder)
+    record = json.loads((folder / RECORD).read_text())
+    manifest = read_manifest(shards)
+    assert record["encoder"]["fingerprint"] == fingerprint
+    assert record["cameras"] == manifest["cameras"] == ["front", "left", "right"]
+    assert record["dtype"] == "float16" and len(record["shape"]) == 3
+    assert record["splits"].keys() == manifest["splits"].keys()
+    for split, info in manifest["splits"].items():
+        assert record["splits"][split]["shards"] == info["shards"]
+        for shard in info["shards"]:
+            ours, theirs = pq.ParquetFile(folder / shard), pq.ParquetFile(shards / shard)
+            sizes = [ours.metadata.row_group(i).num_rows for i in range(ours.num_row_groups)]
+            assert sizes == [
+                theirs.metadata.row_group(i).num_rows for i in range(theirs.num_row_groups)
+            ]
+            cached, source = ours.read().to_pandas(), theirs.read().to_pandas()
+            assert (cached["frame"] == source["frame"]).all()
+            assert (cached["episode"] == source["episode"]).all()
+    cached = pq.read_table(folder / manifest["splits"]["test"]["shards"][0]).to_pandas()
+    source = pq.read_table(shards / manifest["splits"]["test"]["shards"][0]).to_pandas()
+    for camera in record["cameras"]:
+        images = torch.from_numpy(np.stack([decode_jpeg(j) for j in source[camera][:16]]))
+        with torch.no_grad():
+            expected = policy.perceive(images[:, None])[:, 0].numpy()
+        stored = np.stack(
+            [np.frombuffer(b, np.float16).reshape(record["shape"]) for b in cached[camera][:16]]
+        )
+        np.testing.assert_allclose(stored, expected, rtol=1e-3, atol=1e-3)
+
+
+def test_training_says_what_it_reads_and_reads_images_where_the_cache_cannot_serve(
+    shards: Path, weights: Path, tmp_path: Path
+) -> None:
+    run_features(shards, weights, width=WIDTH, **QUIET)
+    folder = next((shards / "features").iterdir())
+
+    def inputs(name: str, weights: Path = weights, **options: object) -> object:
+        return train(shards, tmp_path / name, weights, steps=2, **options)["inputs"]
+
+    assert inputs("sv", model="sv") == f"cached features {folder}"
+    assert inputs("mv") == f"cached features {folder}"
+    assert inputs("e2e", e2e=True) == "images: perception trains end to end"
+    assert inputs("mvf", model="mvf") == "images: MVF's optical flow is computed from them"
+    other = encoder_weights(tmp_path / "other.safetensors", 8)
+    said = inputs("other", other)
+    assert isinstance(said, str) and said.startswith("images: no features of this encoder")
+    # Evaluation too: the run's encoder is the cache's, so its features serve.
+    from_cache = run_evaluate([tmp_path / "mv"], shards, "test")[str(tmp_path / "mv")]
+    shutil.rmtree(shards / "features")
+    from_images = run_evaluate([tmp_path / "mv"], shards, "test")[str(tmp_path / "mv")]
+    for signal in ("speed", "steering"):
+        assert from_cache[signal]["mae"] == pytest.approx(from_images[signal]["mae"], rel=1e-3)
+
+
+def test_features_of_other_shards_are_stale_refused_and_made_again(
+    training_shards: Path, weights: Path, tmp_path: Path
+) -> None:
+    """The shards exported again (another validation share): the cache made before no longer
+    matches them, so training reads images and says why; drivelog features makes it anew."""
+    shards, features = tmp_path / "shards", tmp_path / "features"
+    manifest = read_manifest(training_shards)
+    datasets = {s: [Path(d["path"]) for d in manifest["datasets"][s]] for s in ("train", "test")}
+
+    def export(val_fraction: float) -> None:
+        cfg = ExportConfig(shard_mb=0.3, val_fraction=val_fraction)
+        run_export(datasets["train"], shards, test=datasets["test"], cfg=cfg)
+
+    export(0.34)
+    made = run_features(shards, weights, features, width=WIDTH, **QUIET)
+    export(0.5)
+    said = train(shards, tmp_path / "run", weights, steps=2, model="sv", features=features)
+    assert said["inputs"] == f"images: {made['folder']}: stale, made from other shards (run " + (
+        "drivelog features again)"
+    )
+    lines: list[str] = []
+    run_features(shards, weights, features, width=WIDTH, echo=lines.append)
+    assert any("stale" in line for line in lines)
+    again = train(shards, tmp_path / "run2", weights, steps=2, model="sv", features=features)
+    assert again["inputs"] == f"cached features {made['folder']}"
+
+
+def test_a_second_run_makes_nothing_and_only_its_own_files_are_touched(
+    shards: Path, weights: Path, tmp_path: Path
+) -> None:
+    root = tmp_path / "features"
+    root.mkdir()
+    (root / "notes.txt").write_text("mine")
+    made = run_features(shards, weights, root, width=WIDTH, **QUIET)
+    folder = Path(str(made["folder"]))
+    stamps = {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
+    leftover = root / f".{folder.name}.partial-99999"  # what a killed run left
+    leftover.mkdir()
+    lines: list[str] = []
+    run_features(shards, weights, root, width=WIDTH, echo=lines.append)
+    assert lines == [f"{folder}: already made for this encoder and these shards"]
+    assert {p: p.stat().st_mtime_ns for p in folder.rglob("*")} == stamps
+    assert (root / "notes.txt").read_text() == "mine"
+    # A folder of the user's where the cache would go is never replaced.
+    shutil.rmtree(folder)
+    folder.mkdir()
+    (folder / "keep.txt").write_text("mine")
+    with pytest.raises(DrivelogError, match="drivelog replaces only what it wrote"):
+        run_features(shards, weights, root, width=WIDTH, **QUIET)
+    assert (folder / "keep.txt").read_text() == "mine"
+    shutil.rmtree(folder)
+    run_features(shards, weights, root, width=WIDTH, **QUIET)
+    assert not leftover.exists() and (root / "notes.txt").is_file()
+
+
+def test_damaged_or_foreign_features_are_one_line(
+    shards: Path, weights: Path, tmp_path: Path
+) -> None:
+    made = run_features(shards, weights, width=WIDTH, **QUIET)
+    folder = Path(str(made["folder"]))
+    for shard in read_manifest(shards)["splits"]["train"]["shards"]:
+        table = pq.read_table(folder / shard)
+        pq.write_table(table.slice(0, len(table) - 1), folder / shard)  # a row short
+    with pytest.raises(DrivelogError, match="the features are damaged"):
+        train(shards, tmp_path / "run", weights, steps=2, model="sv")
+    for shard in read_manifest(shards)["splits"]["train"]["shards"]:
+        (folder / shard).unlink()
+    with pytest.raises(DrivelogError, match="missing; make the features again"):
+        train(shards, tmp_path / "run1", weights, steps=2, model="sv")
+    record = json.loads((folder / RECORD).read_text())
+    (folder / RECORD).write_text(json.dumps({**record, "format_version": 99}))
+    with pytest.raises(DrivelogError, match="features of format version 99"):
+        train(shards, tmp_path / "run2", weights, steps=2, model="sv")
+    with pytest.raises(DrivelogError, match="--dtype bfloat16"):
+        run_features(shards, weights, tmp_path / "f", width=WIDTH, dtype="bfloat16", **QUIET)
+
+
+def test_the_command_line(
+    shards: Path, weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    features = tmp_path / "features"
+    args = ["features", str(shards), "--perception", str(weights), "--width", str(WIDTH)]
+    assert main([*args, "--out", str(features), "--dtype", "float32"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"features: {features}/") and "x 3 cameras, float32" in out
+    run = tmp_path / "run"
+    common = ["--out", str(run), "--steps", "2", "--batch-size", "8", "--width", str(WIDTH)]
+    train_args = ["train", str(shards), *common, "--perception-weights", str(weights)]
+    assert main([*train_args, "--features", str(features)]) == 0
+    assert json.loads((run / "run.json").read_text())["inputs"].startswith("cached features")
+    assert main([*train_args, "--force", "--no-features"]) == 0
+    assert json.loads((run / "run.json").read_text())["inputs"] == (
+        "images: as asked (--no-features)"
+    )
+    assert main(["features", str(shards), "--perception", str(weights)]) == 1  # width 1: no fit
+    assert "another --width?" in capsys.readouterr().err

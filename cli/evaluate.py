@@ -36,6 +36,11 @@ def register(commands: Any) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--csv", type=Path, metavar="FILE", help="also write the rows as CSV")
     parser.add_argument("--workers", type=int, default=2, help="loader workers (default 2)")
+    parser.add_argument(
+        "--unweighted",
+        action="store_true",
+        help="evaluate a split whose datasets were never balanced (balanced MAE = MAE)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -47,7 +52,7 @@ def format_table(results: dict[str, Any]) -> str:
     width = max(len(name) for name in names.values()) + 2
     head = (
         f"{'run':{width}s}{'subset':16s}{'frames':>7s}  {'speed MAE':>10s} {'balanced':>9s}  "
-        f"{'steer MAE':>10s} {'balanced':>9s}"
+        f"{'steer MAE':>10s} {'balanced':>9s}  {'MAE':>7s} {'Bal-MAE':>8s}"
     )
     lines = [head, "-" * len(head)]
 
@@ -59,7 +64,15 @@ def format_table(results: dict[str, Any]) -> str:
         lines.append(
             f"{name:{width}s}{row['subset']:16s}{row['frames']:7d}  "
             f"{number(row['speed_mae'], 10)} {number(row['speed_balanced_mae'], 9)}  "
-            f"{number(row['steering_mae'], 10)} {number(row['steering_balanced_mae'], 9)}"
+            f"{number(row['steering_mae'], 10)} {number(row['steering_balanced_mae'], 9)}  "
+            f"{number(row['combined_mae'], 7)} {number(row['combined_balanced_mae'], 8)}"
+        )
+    first = next(iter(results.values()))
+    scale = ", ".join(f"{s} {v:.4g}" for s, v in first["scale"].items())
+    lines.append(f"MAE, Bal-MAE: both signals in units of the training split's std ({scale})")
+    if first["weights"] == "unweighted":
+        lines.append(
+            "unweighted: the split has no balance weights, so each balanced MAE is its MAE"
         )
     return "\n".join(lines)
 
@@ -67,7 +80,9 @@ def format_table(results: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from pipelines.evaluate import rows, run_evaluate
 
-    results = run_evaluate(args.runs, args.shards, args.split, args.workers, Progress())
+    results = run_evaluate(
+        args.runs, args.shards, args.split, args.workers, Progress(), unweighted=args.unweighted
+    )
     if args.csv is not None:
         flat = rows(results)
         text = io.StringIO()

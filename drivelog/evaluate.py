@@ -31,8 +31,13 @@ PREDICTION_COLUMNS = (
 )
 
 
-def errors(table: pd.DataFrame) -> dict[str, dict[str, float | None]]:
-    """MAE and balanced MAE per signal over a prediction table's rows."""
+def errors(
+    table: pd.DataFrame, scale: dict[str, float] | None = None
+) -> dict[str, dict[str, float | None]]:
+    """MAE and balanced MAE per signal over a prediction table's rows; with `scale` (each
+    signal's unit: the training split's weighted std), also `combined`: the two signals' errors
+    in those units, averaged (one MAE and one balanced MAE per model, as the paper's Table 1
+    gives them)."""
     weight = table["weight"].to_numpy(np.float64)
     out: dict[str, dict[str, float | None]] = {}
     for signal in SIGNALS:
@@ -44,22 +49,29 @@ def errors(table: pd.DataFrame) -> dict[str, dict[str, float | None]]:
             "mae": float(error.mean()) if len(error) else None,
             "balanced_mae": float((weight * error).sum() / total) if total > 0 else None,
         }
+    if scale is not None:
+        out["combined"] = {}
+        for kind in ("mae", "balanced_mae"):
+            parts = [out[signal][kind] for signal in SIGNALS]
+            units = [p / scale[s] for p, s in zip(parts, SIGNALS, strict=True) if p is not None]
+            out["combined"][kind] = float(np.mean(units)) if len(units) == len(SIGNALS) else None
     return out
 
 
-def open_loop_metrics(table: pd.DataFrame) -> dict[str, Any]:
+def open_loop_metrics(table: pd.DataFrame, scale: dict[str, float] | None = None) -> dict[str, Any]:
     """`{"frames": n, "speed": {"mae", "balanced_mae"}, "steering": {...}, "commands": {name:
-    {...}}, "lane_following": {...}}` for a prediction table."""
+    {...}}, "lane_following": {...}}` for a prediction table; with `scale`, every subset also
+    has `combined` (`errors`)."""
     commands = {}
     for k, name in enumerate(COMMANDS):
         part = table[table["command"] == k]
-        commands[name] = {"frames": len(part), **errors(part)}
+        commands[name] = {"frames": len(part), **errors(part, scale)}
     lane = table[table["manoeuvre"] < 0]
     return {
         "frames": len(table),
-        **errors(table),
+        **errors(table, scale),
         "commands": commands,
-        "lane_following": {"frames": len(lane), **errors(lane)},
+        "lane_following": {"frames": len(lane), **errors(lane, scale)},
     }
 
 

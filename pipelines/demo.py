@@ -4,7 +4,8 @@ Three training drives (one becomes the validation split) and one held-out drive 
 town) are simulated, shown, ingested, annotated and balanced; the training dataset is exported
 with the held-out one as the test split; the perception encoder is pretrained on the training
 images; the SV model is trained briefly on top of it, evaluated on the held-out drive against
-the constant predictor, and recorded for the Rerun viewer. The model is the paper's at a
+the constant predictor, and recorded for the Rerun viewer. The SV model trains from the frozen
+encoder's cached output (drivelog features), as a user's would. The model is the paper's at a
 quarter of its width, and the cameras half the synthetic default size in each direction, so
 that it all runs on two cores.
 """
@@ -26,6 +27,7 @@ from pipelines.config import BASELINE, REPORT, DemoConfig, PretrainConfig
 from pipelines.drive import results_table, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
+from pipelines.features import run_features
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.pretrain import run_pretrain
 from pipelines.routes import run_routes
@@ -100,6 +102,8 @@ def run_demo(
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in pretrained["heads"].items()
     )
     echo(f"perception:  {weights}  (pretraining losses: {heads})")
+    cached = run_features(shards, weights, width=cfg.width, echo=lambda line: None)
+    echo(f"features:    {cached['folder']}  (the frozen encoder's output, for training)")
     run = out / "run-sv"
     train = TrainConfig(
         steps=cfg.steps,

@@ -44,23 +44,37 @@ def run_evaluate(
     split: str = "test",
     workers: int = 2,
     progress: Progress | None = None,
+    *,
+    unweighted: bool = False,
 ) -> dict[str, Any]:
     """Metrics per run (keyed by the run's path as given) and for the constant predictor.
 
+    unweighted: evaluate a split whose datasets were never balanced (its balanced MAE is then
+        its MAE, and the metrics say `"weights": "unweighted"`).
+
     Raises:
         DrivelogError: a run without a final model, shards without the split or an empty one,
-            a run that another drivelog process is writing (training it, evaluating it).
+            a split without balance weights (unless `unweighted`), a run that another drivelog
+            process is writing (training it, evaluating it).
     """
     manifest = read_manifest(shards)
     if split not in manifest["splits"] or manifest["splits"][split]["rows"] == 0:
         have = [s for s, v in manifest["splits"].items() if v["rows"]]
         raise DrivelogError(f"{shards}: no rows in split '{split}'; it has {', '.join(have)}")
+    unbalanced = manifest["filled_defaults"]["test" if split == "test" else "train"]["weight"]
+    if unbalanced and not unweighted:
+        raise DrivelogError(
+            f"{shards}: {unbalanced} frames of the datasets of split '{split}' have no balance "
+            "weight (never through drivelog balance), so its balanced MAE would be its MAE; "
+            "balance them and export again, or pass --unweighted"
+        )
     finals = {str(run): final_model(run) for run in runs}
     with ExitStack() as held:  # each run's eval/ is written by this process alone
         for run in {run.resolve(): run for run in runs}.values():
             held.enter_context(atomic.sole_writer(run, "evaluate"))
         models = {name: model_from_checkpoint(path) for name, path in finals.items()}
-        return _evaluate(models, shards, manifest, split, workers, progress)
+        weights = "unweighted" if unbalanced else "balance"
+        return _evaluate(models, shards, manifest, split, weights, workers, progress)
 
 
 def _evaluate(
@@ -68,12 +82,18 @@ def _evaluate(
     shards: StoragePath,
     manifest: dict[str, Any],
     split: str,
+    weights: str,
     workers: int,
     progress: Progress | None,
 ) -> dict[str, Any]:
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     results: dict[str, Any] = {}
     table = None
+    stats = target_stats(ShardDataset(shards, "train", cameras=[]))
+    # `combined`'s units: each signal's weighted std over the whole training split, the same
+    # for every run (SV25's own quarter would give it other units) and the constant predictor.
+    scale = {signal: std for signal, (_, std) in stats.items()}
+    common = {"split": split, "weights": weights, "scale": scale}
     for name, policy in models.items():
         # The run's encoder, whatever trained it: where a cache of its very weights is there,
         # its features are those the images would give.
@@ -98,25 +118,24 @@ def _evaluate(
             progress.finish()
         metrics = {
             "run": name,
-            "split": split,
+            **common,
             "shards": {
                 "path": str(shards.resolve()),
                 "sha256": files_hash([shards / MANIFEST]),
             },
-            **open_loop_metrics(table),
+            **open_loop_metrics(table, scale),
         }
         json_path, predictions_path = evaluation_files(Path(name), split)
         write_parquet(predictions_path, table)
         atomic.write_json(json_path, metrics)
         results[name] = metrics
     assert table is not None
-    train = ShardDataset(shards, "train", cameras=[])
-    means = {s: mean for s, (mean, _) in target_stats(train).items()}
+    means = {s: mean for s, (mean, _) in stats.items()}
     results[BASELINE] = {
         "run": BASELINE,
-        "split": split,
+        **common,
         "mean": means,
-        **open_loop_metrics(constant_predictions(table, means)),
+        **open_loop_metrics(constant_predictions(table, means), scale),
     }
     return results
 
@@ -141,7 +160,7 @@ def rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         }
         for subset, values in subsets.items():
             row: dict[str, Any] = {"run": name, "subset": subset, "frames": values["frames"]}
-            for signal in SIGNALS:
+            for signal in (*SIGNALS, "combined"):
                 row[f"{signal}_mae"] = values[signal]["mae"]
                 row[f"{signal}_balanced_mae"] = values[signal]["balanced_mae"]
             out.append(row)

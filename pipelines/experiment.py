@@ -300,8 +300,7 @@ def _report(
     closed: dict[str, Any] | None,
 ) -> str:
     def cell(m: dict[str, Any], signal: str) -> str:
-        values = (m[signal]["mae"], m[signal]["balanced_mae"])
-        return " | ".join(f"{v:.4f}" if v is not None else "-" for v in values)
+        return " | ".join(_number(m[signal][kind]) for kind in ("mae", "balanced_mae"))
 
     t, seeds = plan.training, plan.trend.seeds
     lines = [
@@ -324,6 +323,7 @@ def _report(
                 f"| {name} | {subset} | {values['frames']} | {cell(values, 'speed')} | "
                 f"{cell(values, 'steering')} |"
             )
+    lines += _open_loop_beside_paper(table1)
     lines += [
         "",
         "## Table 2: parameters per group",
@@ -354,6 +354,41 @@ def _report(
         assert plan.drive is not None
         lines += _closed_loop_report(plan.drive, closed, trend)
     return "\n".join(lines) + "\n"
+
+
+def _open_loop_beside_paper(table1: dict[str, Any]) -> list[str]:
+    """Table 1's open-loop columns as the paper gives them (one MAE, one balanced MAE per
+    model), each variant's ratio to SV beside the paper's."""
+    scale = ", ".join(f"{s} {v:.4g}" for s, v in next(iter(table1.values()))["scale"].items())
+    lines = [
+        "",
+        "## Table 1 in the paper's form: open loop",
+        "",
+        "One MAE and one balanced MAE per model: speed and steering each in units of the "
+        f"training split's weighted standard deviation ({scale}), averaged. The paper states "
+        "no normalisation, so its absolute figures and ours are not on one scale; the ratios "
+        "to SV are.",
+        "",
+        "| model | MAE | Bal-MAE | the paper's MAE | the paper's Bal-MAE | MAE / SV's: ours, "
+        "the paper's | Bal-MAE / SV's: ours, the paper's |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    sv = table1.get("SV", {}).get("combined")
+    for name, metrics in table1.items():
+        ours = metrics["combined"]
+        paper = PAPER[name].open_loop if name in PAPER else None
+        cells = [_number(ours["mae"]), _number(ours["balanced_mae"])]
+        cells += [_number(paper[0]), _number(paper[1])] if paper else ["-", "-"]
+        for k, kind in enumerate(("mae", "balanced_mae")):
+            mine = _number(ours[kind] / sv[kind], 2) if sv and ours[kind] and sv[kind] else "-"
+            theirs = _number(paper[k] / PAPER["SV"].open_loop[k], 2) if paper else "-"
+            cells.append(f"{mine}, {theirs}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _number(value: float | None, digits: int = 4) -> str:
+    return f"{value:.{digits}f}" if value is not None else "-"
 
 
 def _closed_loop_report(drive: Drive, closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:

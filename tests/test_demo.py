@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,8 @@ def test_a_short_demo_writes_every_output(
     assert "constant (train mean)" in printed and "lane_following" in printed
     assert "closed loop in a town it never saw" in printed and "| run-sv |" in printed
     assert (tmp_path / "drives" / "results.json").is_file()
+    record = json.loads((tmp_path / "run-sv" / "run.json").read_text())
+    assert record["inputs"].startswith(f"cached features {tmp_path / 'shards' / 'features'}")
     for recording in (tmp_path / "dataset" / "view.rrd", tmp_path / "run-sv" / "view.rrd"):
         verify_recording(recording)
 

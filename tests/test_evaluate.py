@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -26,17 +27,21 @@ def table(**columns: list[float]) -> pd.DataFrame:
     return pd.DataFrame(columns)
 
 
-def test_balanced_mae_by_hand() -> None:
-    # Four frames; steering errors 0.1, 0.2, 0.3, 0.4 with weights 1, 1, 2, 4:
-    # MAE = 1.0 / 4 = 0.25; balanced = (0.1 + 0.2 + 0.6 + 1.6) / 8 = 2.5 / 8 = 0.3125.
-    # Speed errors 1, 0, 0, 1 -> MAE 0.5; balanced (1 + 0 + 0 + 4) / 8 = 0.625.
-    t = table(
+def four_frames() -> pd.DataFrame:
+    """Steering errors 0.1, 0.2, 0.3, 0.4 and speed errors 1, 0, 0, 1, weights 1, 1, 2, 4."""
+    return table(
         weight=[1, 1, 2, 4],
         steering=[0.0, 0.0, 0.0, 0.0],
         predicted_steering=[0.1, -0.2, 0.3, -0.4],
         speed=[5.0, 5.0, 5.0, 5.0],
         predicted_speed=[6.0, 5.0, 5.0, 4.0],
     )
+
+
+def test_balanced_mae_by_hand() -> None:
+    # Steering: MAE = 1.0 / 4 = 0.25; balanced = (0.1 + 0.2 + 0.6 + 1.6) / 8 = 2.5 / 8 = 0.3125.
+    # Speed: MAE 0.5; balanced (1 + 0 + 0 + 4) / 8 = 0.625.
+    t = four_frames()
     out = errors(t)
     assert out["steering"]["mae"] == pytest.approx(0.25)
     assert out["steering"]["balanced_mae"] == pytest.approx(0.3125)
@@ -67,6 +72,23 @@ def test_metrics_per_command_and_for_lane_following() -> None:
     assert m["steering"]["balanced_mae"] == pytest.approx((0.1 + 0.3 + 0.5 + 2.1) / 6)
 
 
+def test_one_mae_per_model_in_units_of_the_training_std() -> None:
+    """The paper's Table 1 gives one MAE and one Bal-MAE per model: each signal's error over
+    its training std, averaged over speed and steering. Four frames: speed MAE 0.5 and
+    balanced 0.625 over a std of 2; steering 0.25 and 0.3125 over 0.5."""
+    t = four_frames()
+    scale = {"speed": 2.0, "steering": 0.5}
+    combined = errors(t, scale)["combined"]
+    assert combined["mae"] == pytest.approx((0.5 / 2 + 0.25 / 0.5) / 2)
+    assert combined["balanced_mae"] == pytest.approx((0.625 / 2 + 0.3125 / 0.5) / 2)
+    # The referee: the expert scores 0; predicting one signal's mean off by one std scores 1/2.
+    expert = t.assign(predicted_steering=t["steering"], predicted_speed=t["speed"])
+    assert errors(expert, scale)["combined"] == {"mae": 0.0, "balanced_mae": 0.0}
+    off = expert.assign(predicted_speed=t["speed"] + 2.0)
+    assert errors(off, scale)["combined"] == {"mae": 0.5, "balanced_mae": 0.5}
+    assert "combined" not in errors(t) and errors(t.iloc[:0], scale)["combined"]["mae"] is None
+
+
 @pytest.fixture(scope="module")
 def runs(training_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     root = tmp_path_factory.mktemp("runs")
@@ -93,6 +115,34 @@ def test_evaluate_json_gives_table_1s_columns(
     predictions = pd.read_parquet(predictions_path)
     assert open_loop_metrics(predictions)["steering"] == pytest.approx(out["steering"])
     assert json.loads(metrics_path.read_text())["steering"] == out["steering"]
+    # One MAE per model, in the training split's units, the constant's in the same ones.
+    assert out["weights"] == "balance" and out["constant"]["scale"] == out["scale"]
+    for kind in ("mae", "balanced_mae"):
+        units = [out[s][kind] / out["scale"][s] for s in ("speed", "steering")]
+        assert out["combined"][kind] == pytest.approx(np.mean(units))
+    assert open_loop_metrics(predictions, out["scale"])["combined"] == pytest.approx(
+        out["combined"]
+    )
+
+
+def test_a_split_without_balance_weights_is_refused_unless_unweighted(
+    runs: list[Path], training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Shards whose test datasets never went through balance (export fills weight 1 and counts
+    the frames in the manifest): their balanced MAE would silently be the MAE."""
+    shards = Path(shutil.copytree(training_shards, tmp_path / "shards"))
+    manifest = json.loads((shards / "manifest.json").read_text())
+    manifest["filled_defaults"]["test"]["weight"] = manifest["splits"]["test"]["rows"]
+    (shards / "manifest.json").write_text(json.dumps(manifest))
+    args = ["evaluate", str(runs[0]), "--shards", str(shards)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "have no balance weight" in err and "--unweighted" in err
+    assert main([*args, "--unweighted"]) == 0
+    assert "unweighted: the split has no balance weights" in capsys.readouterr().out
+    assert main([*args, "--unweighted", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["weights"] == out["constant"]["weights"] == "unweighted"
 
 
 def test_several_runs_side_by_side_with_csv(

@@ -67,6 +67,16 @@ def test_the_report_has_every_row(experiment: tuple[Path, dict]) -> None:
     for model in ("SV", "MV", "MVF"):
         assert f"| {model} | " in report
     assert "SV against SVE2E" in report and (out / "trend.png").stat().st_size > 0
+    # Table 1 as the paper gives it: one MAE and one Bal-MAE per model, ratios to SV beside
+    # the paper's (its SVE2E: 0.1410 / 0.0715 = 1.97 and 0.1365 / 0.0630 = 2.17).
+    assert "## Table 1 in the paper's form: open loop" in report
+    section = report.split("## Table 1 in the paper's form: open loop")[1].split("\n## ")[0]
+    rows = {line.split(" | ")[0]: line for line in section.splitlines() if line.startswith("| ")}
+    assert rows["| SV"].endswith("| 1.00, 1.00 | 1.00, 1.00 |")
+    assert "| 0.1410 | 0.1365 |" in rows["| SVE2E"] and rows["| SVE2E"].endswith(", 2.17 |")
+    sve2e = result["table1"]["SVE2E"]["combined"]["mae"] / result["table1"]["SV"]["combined"]["mae"]
+    assert f"| {sve2e:.2f}, 1.97 |" in rows["| SVE2E"]
+    assert "| - | - |" in rows["| constant"] and rows["| constant"].endswith(", - |")
 
 
 def test_the_numbers_are_those_of_drivelog_evaluate(

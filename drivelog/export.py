@@ -15,6 +15,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from drivelog.dataset import KEY
+from drivelog.drive.safety import TAKEOVER
 
 SPLITS = ("train", "val", "test")
 
@@ -34,6 +35,17 @@ def previous_frame(frames: pd.DataFrame) -> pd.DataFrame:
     for name, source in (("previous_unit", "unit"), ("previous_row", "image_row")):
         frames[name] = frames[source].shift().where(~first, frames[source]).astype(np.int64)
     return frames
+
+
+def takeovers(frames: pd.DataFrame) -> NDArray[np.int8]:
+    """The `intervention` column of frames (in KEY order) whose log marks only who drove: a
+    takeover (TAKEOVER, its type unknown) at each frame where `engaged` turns 0 after 1 in the
+    same episode, -1 everywhere else."""
+    engaged = frames["engaged"].to_numpy() > 0.5
+    episode = frames["episode"].to_numpy()
+    taken = np.zeros(len(frames), dtype=bool)
+    taken[1:] = engaged[:-1] & ~engaged[1:] & (episode[1:] == episode[:-1])
+    return np.where(taken, TAKEOVER, -1).astype(np.int8)
 
 
 def add_targets(frames: pd.DataFrame, n: int) -> tuple[pd.DataFrame, int]:

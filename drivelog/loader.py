@@ -41,6 +41,8 @@ SAMPLE_FIELDS = (
     "episode",
     "frame",
     "manoeuvre",
+    "engaged",
+    "intervention",
 )
 
 
@@ -70,7 +72,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     Each sample: `cameras` (C, H, W, 3) uint8 RGB (channels last, as decoded: the model
     permutes and scales on its device), `command` one-hot (3,), `speed`, `steering`,
     `targets` (2, N) (speed and steering at t + n), `delta` (N,) seconds, `weight`,
-    `manoeuvre` (-1 in lane following), `episode`, `frame`, `shard` (where the row came from);
+    `manoeuvre` (-1 in lane following), `episode`, `frame`, `engaged` (1 where an autonomy
+    stack drove), `intervention` (a takeover's code at its first frame, else -1), `shard`
+    (where the row came from);
     with `flow`, `flow` (2, H, W): the front camera's optical flow from the frame before; with
     `features` (drivelog.features), `features` (C, channels, h, w) in the cache's dtype in place
     of `cameras`: nothing is decoded.
@@ -205,7 +209,10 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             "delta": torch.from_numpy(block("delta")),
             "command": command,
             **{name: column(name, np.float32) for name in ("speed", "steering", "weight")},
-            **{name: column(name, np.int64) for name in ("episode", "frame", "manoeuvre")},
+            **{
+                name: column(name, np.int64)
+                for name in ("episode", "frame", "manoeuvre", "engaged", "intervention")
+            },
             "images": {camera: table[camera].tolist() for camera in self._images()},
         }
 

@@ -20,8 +20,10 @@ from drivelog.errors import ProfileError
 from drivelog.records import read_toml
 from drivelog.settings import NOT_NEGATIVE, NOT_ZERO, PERCENT, POSITIVE, build, number
 
-#: The roles a signal can fill; each becomes a column of the frame table.
-SIGNAL_ROLES = ("speed", "steering", "throttle", "brake", "yaw_rate")
+#: The roles a signal can fill; each becomes a column of the frame table. `engaged` (1 while an
+#: autonomy stack drove, 0 while a person did) and `intervention` (a takeover's type code at its
+#: first frame, else -1) mark takeovers: what `drivelog drive` logs, and a fleet's logs can.
+SIGNAL_ROLES = ("speed", "steering", "throttle", "brake", "yaw_rate", "engaged", "intervention")
 REQUIRED_SIGNALS = ("speed", "steering")
 CAMERA_ROLES = ("front", "left", "right")
 

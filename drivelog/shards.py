@@ -23,12 +23,13 @@ from drivelog.records import read_json
 from drivelog.storage import StoragePath, write_parquet_file
 
 FORMAT = "drivelog-shards"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: `engaged` and `intervention`
 MANIFEST = "manifest.json"
-#: Every row's frame, command, weight and expert values, before its targets and images.
+#: Every row's frame, command, weight, expert values and who drove, before its targets and
+#: images.
 ROW_COLUMNS = (
     *("episode", "frame", "timestamp_ns", "command", "manoeuvre"),
-    *("speed", "steering", "weight"),
+    *("speed", "steering", "weight", "engaged", "intervention"),
 )
 FLOW_SOURCE = "front_previous"  # the JPEG of the front frame before, for optical flow
 

@@ -19,7 +19,7 @@ from typing import Any
 
 from drivelog import __version__, atomic
 from drivelog.config import ClosedLoopConfig, SynthConfig
-from drivelog.drive.logs import write_attempt_log
+from drivelog.drive.logs import SIGNALS_TOML, write_attempt_log
 from drivelog.drive.loop import AttemptResult, Intervention, LoopConfig, drive_attempt
 from drivelog.drive.policies import one_thread, policy_for
 from drivelog.drive.safety import INTERVENTIONS
@@ -109,7 +109,7 @@ def _write_log(
     if not profile.is_file():
         atomic.write_bytes(log.parent / DBC_NAME, dbc_path().read_bytes())
         cfg = SynthConfig(seed=town, camera_width=size[0], camera_height=size[1])
-        atomic.write_text(profile, profile_toml(cfg, DBC_NAME))
+        atomic.write_text(profile, profile_toml(cfg, DBC_NAME) + SIGNALS_TOML)
 
 
 def _training_size(run: Path) -> tuple[int, int]:

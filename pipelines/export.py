@@ -22,6 +22,7 @@ from drivelog.export import (
     feature_stats,
     horizon_frames,
     previous_frame,
+    takeovers,
     validation_episodes,
 )
 from drivelog.profile import CAMERA_ROLES
@@ -48,7 +49,8 @@ def _load(
     paths: Sequence[StoragePath], first_episode: int, first_index: int = 0
 ) -> tuple[list[Any], pd.DataFrame, dict[str, int]]:
     """Datasets' frames with commands and weights, episodes renumbered to be unique."""
-    datasets, tables, filled = [], [], {"command": 0, "manoeuvre": 0, "weight": 0}
+    datasets, tables = [], []
+    filled = {"command": 0, "manoeuvre": 0, "weight": 0, "engaged": 0, "intervention": 0}
     for index, path in enumerate(paths, start=first_index):
         dataset = open_dataset(path)
         frames = dataset.frames()
@@ -58,6 +60,14 @@ def _load(
                 filled[column] += len(frames)
         frames["dataset"] = index
         frames = previous_frame(frames)
+        # Who drove: a person, in logs that do not say (demonstrations); where a log marks
+        # only `engaged`, its takeovers are where it turns 0.
+        if "engaged" not in frames:
+            frames["engaged"] = 0.0
+            filled["engaged"] += len(frames)
+        if "intervention" not in frames:
+            frames["intervention"] = takeovers(frames)
+            filled["intervention"] += len(frames)
         frames["episode"] = frames["episode"] + first_episode
         first_episode = int(frames["episode"].max()) + 1 if len(frames) else first_episode
         datasets.append(dataset)
@@ -194,6 +204,8 @@ def run_export(
                 {
                     "command": np.int8,
                     "manoeuvre": np.int32,
+                    "engaged": np.int8,
+                    "intervention": np.int8,
                     "weight": np.float32,
                     "speed": np.float32,
                     "steering": np.float32,

@@ -4,8 +4,9 @@ The cameras (the synth rig at the policy's image size), raw CAN at 100 Hz and GN
 from drivelog.synth's own writer, fed the attempt's 100 Hz trace instead of the synth driver's,
 so that `drivelog ingest` reads the log with the synth profile at that size. Two more topics
 (std_msgs/Float32, at every front-camera frame): ENGAGED_TOPIC, 1 while the policy drove and 0
-while the safety driver did; INTERVENTION_TOPIC, at the first frame at or after a takeover its
-type's code (drivelog.drive.safety's INTERVENTIONS, numbered from 0), else -1.
+while the safety driver did (from a takeover's frame on); INTERVENTION_TOPIC, at the first frame
+at or after a takeover its type's code (drivelog.drive.safety's INTERVENTIONS, numbered from
+0), else -1.
 """
 
 from __future__ import annotations
@@ -22,6 +23,17 @@ from drivelog.synth.log import SyntheticDrive, write_log
 
 ENGAGED_TOPIC = "/drive/engaged"
 INTERVENTION_TOPIC = "/drive/intervention"
+#: What the synth profile adds to read them (drive.profile.toml): the frames' `engaged` and
+#: `intervention` columns.
+SIGNALS_TOML = f"""
+[signals.engaged]            # 1 while the policy drove, 0 while the safety driver did
+topic = "{ENGAGED_TOPIC}"
+field = "data"
+
+[signals.intervention]       # a takeover's type code at its first frame, else -1
+topic = "{INTERVENTION_TOPIC}"
+field = "data"
+"""
 
 
 def attempt_drive(
@@ -48,5 +60,6 @@ def write_attempt_log(
     for intervention in result.interventions:  # at the first frame at or after it
         k = min(int(np.searchsorted(frames, intervention.t)), frames.size - 1)
         taken[k] = intervention.kind
+        engaged[k] = 0.0  # the safety driver drives from that frame on, even at its very tick
     floats = {ENGAGED_TOPIC: (frames, engaged), INTERVENTION_TOPIC: (frames, taken)}
     return write_log(drive, path, "mcap", floats=floats)

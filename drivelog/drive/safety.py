@@ -33,6 +33,10 @@ INTERVENTIONS = (
     "failed_manoeuvre",
     "dynamic_vehicle",
 )
+#: The code of a takeover whose type the log does not say (a fleet's logs that mark only who
+#: drove): what export gives the frame where `engaged` turns 0. Codes: INTERVENTIONS' indices,
+#: then this; -1 for none.
+TAKEOVER = len(INTERVENTIONS)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from cli.argtypes import positive
-from drivelog.features import DTYPES
+from drivelog.config import FEATURE_DTYPES
 from drivelog.storage import as_path
 
 
@@ -45,7 +45,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--dtype",
-        choices=DTYPES,
+        choices=FEATURE_DTYPES,
         default="float16",
         help="how each value is stored (float16: half the disk, within noise; docs/features.md)",
     )

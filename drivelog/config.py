@@ -14,6 +14,8 @@ MODELS = ("sv", "mv", "mvf")
 #: The containers drivelog writes (`drivelog synth`).
 LogFormat = Literal["mcap", "ros1", "ros2"]
 FORMATS: tuple[LogFormat, ...] = ("mcap", "ros1", "ros2")
+#: How `drivelog features` stores each value (docs/features.md).
+FEATURE_DTYPES = ("float16", "float32")
 #: Where a trajectory comes from (`drivelog annotate-routes --source`).
 Source = Literal["gnss", "odometry", "dead-reckoning"]
 SOURCES: tuple[Source, ...] = ("gnss", "odometry", "dead-reckoning")

@@ -35,7 +35,6 @@ FORMAT = "drivelog-features"
 FORMAT_VERSION = 1
 RECORD = "features.json"
 FOLDER = "features"  # the default FEATURES, inside SHARDS
-DTYPES = ("float16", "float32")
 
 
 def encoder_fingerprint(encoder: nn.Module) -> str:

@@ -20,9 +20,9 @@ import pandas as pd
 import torch
 
 from drivelog import __version__, atomic
+from drivelog.config import FEATURE_DTYPES
 from drivelog.errors import DrivelogError
 from drivelog.features import (
-    DTYPES,
     FOLDER,
     FORMAT,
     FORMAT_VERSION,
@@ -144,8 +144,8 @@ def run_features(
             holding something that is not drivelog's.
     """
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
-    if dtype not in DTYPES:
-        raise DrivelogError(f"--dtype {dtype}: choose one of {', '.join(DTYPES)}")
+    if dtype not in FEATURE_DTYPES:
+        raise DrivelogError(f"--dtype {dtype}: choose one of {', '.join(FEATURE_DTYPES)}")
     manifest = read_manifest(shards)
     policy = DrivingPolicy(ModelConfig(width=perception_width(weights, width)))
     load_perception(policy, weights)

@@ -24,7 +24,7 @@ def register(commands: Any) -> None:
         "train the SV model briefly, evaluate it on the held-out drive beside the constant "
         "predictor, drive it closed loop through a town it never saw (`drive`), and write "
         "Rerun recordings of the dataset and the run (`view`). Prints "
-        "where each output is. About 3 minutes on two CPU cores with the defaults.",
+        "where each output is. About 5 minutes on two CPU cores with the defaults.",
     )
     parser.add_argument("--out", type=Path, default=Path("demo"), help="folder (default ./demo)")
     parser.add_argument(

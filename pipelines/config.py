@@ -40,8 +40,11 @@ class PretrainConfig:
 
 @dataclass(frozen=True)
 class DemoConfig:
-    minutes: float = 1.5  # each of the three training drives; the held-out drive is 1 minute
-    steps: int = 800  # training steps (batch 32)
+    # Each of the three training drives (the held-out drive is 1 minute), and training steps
+    # of batch 32: the least data and training measured to drive five times farther per
+    # intervention than the constant predictor (docs/drive.md).
+    minutes: float = 2.0
+    steps: int = 2400
     pretrain_steps: int = 300
     width: float = 0.25  # the model's channel multiplier
     camera_width: int = 160

@@ -33,9 +33,14 @@ def test_a_short_demo_writes_every_output(
 
 
 @pytest.mark.slow
-def test_the_demo_model_beats_the_constant_predictor(tmp_path: Path) -> None:
+def test_the_demo_model_beats_the_constant_predictor_open_and_closed_loop(tmp_path: Path) -> None:
     results = run_demo(tmp_path, DemoConfig(), lambda _: None, format_summary, format_table)
     model, constant = results[str(tmp_path / "run-sv")], results["constant"]
     for signal in ("speed", "steering"):
         assert model[signal]["balanced_mae"] < constant[signal]["balanced_mae"], signal
         assert model[signal]["mae"] < constant[signal]["mae"], signal
+    # Closed loop, the bar of the issue: five times farther per intervention on the held-out
+    # town's manoeuvre attempts than the constant predictor.
+    closed = json.loads((tmp_path / "drives" / "results.json").read_text())
+    rate = {name: closed[name]["m_per_intervention"]["manoeuvres"] for name in closed}
+    assert rate["run-sv"]["value"] >= 5 * rate["constant"]["value"], rate

@@ -138,7 +138,7 @@ def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None
 
 @pytest.mark.slow
 def test_the_small_plan_runs_end_to_end(tmp_path: Path) -> None:
-    """The CPU plan as shipped: about 8.5 minutes on two cores."""
+    """The CPU plan as shipped: about 20 minutes on two cores (docs/experiment.md)."""
     result = run_experiment(PLANS / "small.toml", tmp_path, lambda _: None)
     assert list(result["table1"]) == [*VARIANTS, "constant"]
     report = (tmp_path / "report.md").read_text()

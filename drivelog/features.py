@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
@@ -27,6 +26,7 @@ from torch import nn
 
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg
+from drivelog.model import DrivingPolicy
 from drivelog.records import files_hash, read_json
 from drivelog.shards import MANIFEST
 from drivelog.storage import StoragePath
@@ -122,10 +122,10 @@ def find_feature_set(
 
 @torch.no_grad()
 def encode_jpegs(
-    policy: Any, jpegs: list[bytes], dtype: str, batch_size: int
+    policy: DrivingPolicy, jpegs: list[bytes], dtype: str, batch_size: int
 ) -> tuple[list[bytes], list[int]]:
-    """Each JPEG's encoder features as bytes of `dtype` (a DrivingPolicy's `perceive`), and
-    their shape (channels, rows, columns)."""
+    """Each JPEG's encoder features as bytes of `dtype` (the policy's `perceive`), and their
+    shape (channels, rows, columns)."""
     out: list[bytes] = []
     shape: list[int] = []
     for start in range(0, len(jpegs), batch_size):

@@ -299,14 +299,23 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         small["shard"] = torch.tensor([shard for shard, _, _ in items])
         small["worker"] = torch.tensor(worker)
         shapes: Shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
-        if self.features is not None:
-            return self._collate_features(items, small, shapes, shared)
-        _, group, k = items[0]
-        shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
-        shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
+        features = self.features
+        if features is not None:  # the cameras' cached features in place of their images
+            cached = (len(items), len(self.cameras), *features.shape)
+            shapes["features"] = (cached, features.torch_dtype)
+        else:
+            _, group, k = items[0]
+            shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
+            shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
         batch = new_batch(shapes, self.blocks if shared else None)
         for name, values in small.items():
             batch[name].copy_(values)
+        if features is not None:
+            out = batch["features"].numpy()
+            for i, (_, group, k) in enumerate(items):
+                for c, camera in enumerate(self.cameras):
+                    out[i, c] = features.array(group["features"][camera][k])
+            return batch
         out = batch["cameras"].numpy()
         flows = []
         if self.flow and "front" not in self.cameras:
@@ -318,26 +327,6 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                     flows.append(_flow_of(group["images"], k, rgb))
         if flows:
             batch["flow"] = torch.stack(flows)
-        return batch
-
-    def _collate_features(
-        self,
-        items: list[tuple[int, dict[str, Any], int]],
-        small: dict[str, torch.Tensor],
-        shapes: Shapes,
-        shared: bool,
-    ) -> dict[str, torch.Tensor]:
-        """A batch whose cameras are cached features, copied straight into its block."""
-        assert self.features is not None
-        shape = (len(items), len(self.cameras), *self.features.shape)
-        shapes["features"] = (shape, self.features.torch_dtype)
-        batch = new_batch(shapes, self.blocks if shared else None)
-        for name, values in small.items():
-            batch[name].copy_(values)
-        out = batch["features"].numpy()
-        for i, (_, group, k) in enumerate(items):
-            for c, camera in enumerate(self.cameras):
-                out[i, c] = self.features.array(group["features"][camera][k])
         return batch
 
     def _samples(self) -> Iterator[dict[str, torch.Tensor]]:

@@ -32,7 +32,6 @@ from drivelog.features import (
     encoder_fingerprint,
     find_feature_set,
     folder_name,
-    read_feature_set,
     shards_hash,
 )
 from drivelog.model import DrivingPolicy, ModelConfig
@@ -72,7 +71,7 @@ def cached_features(
         images_because = "MVF's optical flow is computed from them"
     if images_because is not None:
         return None, f"images: {images_because}"
-    root = features_root(shards, None if features is True else features)  # type: ignore[arg-type]
+    root = features_root(shards, None if isinstance(features, bool) else features)
     fingerprint = encoder_fingerprint(policy.encoder)
     found, why = find_feature_set(root, shards, fingerprint, list(policy.cfg.cameras))
     if found is None:
@@ -154,18 +153,18 @@ def run_features(
     fingerprint = encoder_fingerprint(policy.encoder)
     root = features_root(shards, out)
     folder = root / folder_name(fingerprint)
-    sha = shards_hash(shards)
+    cameras = list(manifest["cameras"])
     with atomic.sole_writer(root, "features"):
+        # The same test of currency that training applies to a cache before it reads one.
+        current, _ = find_feature_set(root, shards, fingerprint, cameras)
+        if current is not None:
+            echo(f"{folder}: already made for this encoder and these shards")
+            return {**read_json(folder / RECORD), "folder": str(folder)}
         if (folder / RECORD).is_file():
-            found = read_feature_set(folder)
-            if found.fingerprint == fingerprint and found.shards_sha256 == sha:
-                echo(f"{folder}: already made for this encoder and these shards")
-                return {**read_json(folder / RECORD), "folder": str(folder)}
             echo(f"{folder}: stale (made from other shards or weights); making it again")
         elif folder.exists():
             atomic.refuse_unless_own(folder, "drivelog features", lambda _: False)
         _remove_partials(root, folder.name)
-        cameras = list(manifest["cameras"])
         t0, rows = time.monotonic(), 0
         splits: dict[str, Any] = {}
         shape: list[int] = []
@@ -189,7 +188,7 @@ def run_features(
                     "weights": str(weights.resolve()),
                     "model": policy.cfg.to_dict(),
                 },
-                "shards": {"path": str(shards.resolve()), "sha256": sha},
+                "shards": {"path": str(shards.resolve()), "sha256": shards_hash(shards)},
                 "cameras": cameras,
                 "dtype": dtype,
                 "shape": shape,

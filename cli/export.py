@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from drivelog.config import ExportConfig
+from drivelog.config import RELABELS, ExportConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 from drivelog.settings import from_args
@@ -76,6 +76,28 @@ def register(commands: Any) -> None:
         action="store_true",
         help="also store each frame's previous front image, for the MVF model's optical flow",
     )
+    parser.add_argument(
+        "--relabel",
+        choices=RELABELS,
+        default=defaults.relabel,
+        help="frames a policy drove (engaged): none leaves them out, expert gives them the "
+        "expert's plan from their state as targets (drivelog drive's logs; docs/dagger.md)",
+    )
+    parser.add_argument(
+        "--takeover-weight",
+        type=float,
+        default=defaults.takeover_weight,
+        metavar="F",
+        help="multiply the weight of frames near a takeover by F "
+        f"(default {defaults.takeover_weight:g})",
+    )
+    parser.add_argument(
+        "--takeover-window",
+        type=float,
+        default=defaults.takeover_window_s,
+        metavar="S",
+        help=f"near: within S seconds of it (default {defaults.takeover_window_s:g})",
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed, help="split seed (default 0)")
     parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
     parser.set_defaults(run=run)
@@ -86,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out.exists() and not args.force:
         raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
-    cfg = from_args(ExportConfig, args, horizon_s="horizon")
+    cfg = from_args(ExportConfig, args, horizon_s="horizon", takeover_window_s="takeover_window")
     manifest = run_export(args.datasets, args.out, args.test, cfg, Progress(unit="rows"))
     for split, info in manifest["splits"].items():
         print(

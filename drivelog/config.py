@@ -19,6 +19,9 @@ FEATURE_DTYPES = ("float16", "float32")
 #: Where a trajectory comes from (`drivelog annotate-routes --source`).
 Source = Literal["gnss", "odometry", "dead-reckoning"]
 SOURCES: tuple[Source, ...] = ("gnss", "odometry", "dead-reckoning")
+#: What `drivelog export` does with the frames a policy drove (docs/dagger.md).
+Relabel = Literal["none", "expert"]
+RELABELS: tuple[Relabel, ...] = ("none", "expert")
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,11 @@ class ExportConfig:
     seed: int = 0
     data_fraction: float = 1.0  # keep only the earliest share of the training frames
     flow: bool = False  # also store each row's previous front frame (for MVF's optical flow)
+    # Frames the policy drove (`engaged` 1): "none" leaves them out, "expert" gives them the
+    # expert's plan from their state as targets (drive logs only; docs/dagger.md).
+    relabel: Relabel = "none"
+    takeover_weight: float = 3.0  # multiplies the weight of frames near a takeover,
+    takeover_window_s: float = 3.0  # within this many seconds of it
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from drivelog.dataset import KEY
 from drivelog.drive.safety import TAKEOVER
+from drivelog.errors import DrivelogError
 
 SPLITS = ("train", "val", "test")
 
@@ -72,6 +73,67 @@ def add_targets(frames: pd.DataFrame, n: int) -> tuple[pd.DataFrame, int]:
         for k in range(n):
             columns[f"{name}_{k}"] = values[future[:, k]].astype(np.float32)
     return pd.concat([out, pd.DataFrame(columns)], axis=1), int(len(frames) - len(keep))
+
+
+def expert_frames(
+    frames: pd.DataFrame, n: int, relabel: str, factor: float
+) -> tuple[pd.DataFrame, dict[str, int]]:
+    """The frames (with their targets, from add_targets, and `near_takeover`) that carry an
+    expert's driving, and how many the policy drove (`policy`), were relabelled and lie near a
+    takeover.
+
+    A frame the policy drove (`engaged` 1) has the policy's own driving as its targets: with
+    `relabel` "none" it is left out; with "expert" its targets become the expert's plan from its
+    state (speed_k = speed + expert_accel Δ_k, steering_k = expert_steering), which only
+    `drivelog drive`'s logs carry. Every frame kept that is `near_takeover` has its weight
+    multiplied by `factor`: the person's correction after it, and relabelled, the states before
+    it that the policy drove into.
+
+    Raises:
+        DrivelogError: relabelling a frame the policy drove that has no expert label.
+    """
+    policy = frames["engaged"].to_numpy() > 0.5
+    counts = {"policy": int(policy.sum()), "relabelled": 0, "near_takeover": 0}
+    if relabel == "expert" and policy.any():
+        labels = [c for c in ("expert_steering", "expert_accel") if c in frames]
+        unlabelled = policy & ~np.isfinite(frames.reindex(columns=labels).to_numpy()).all(axis=1)
+        if len(labels) < 2 or unlabelled.any():
+            missing = int(policy.sum()) if len(labels) < 2 else int(unlabelled.sum())
+            raise DrivelogError(
+                f"{missing} frames the policy drove have no expert label (only drivelog drive's "
+                "logs carry one); export without --relabel expert to leave them out"
+            )
+        frames = frames.copy()
+        speed, accel = frames["speed"].to_numpy(), frames["expert_accel"].to_numpy()
+        steering = frames["expert_steering"].to_numpy()
+        for k in range(n):
+            delta = frames[f"delta_{k}"].to_numpy()
+            frames[f"speed_{k}"] = np.where(policy, speed + accel * delta, frames[f"speed_{k}"])
+            frames[f"steering_{k}"] = np.where(policy, steering, frames[f"steering_{k}"])
+        counts["relabelled"] = int(policy.sum())
+    elif policy.any():
+        frames = frames[~policy].reset_index(drop=True)
+    near = frames["near_takeover"].to_numpy()
+    if near.any() and factor != 1.0:
+        frames = frames.copy()
+        frames["weight"] = np.where(near, frames["weight"] * factor, frames["weight"])
+    counts["near_takeover"] = int(near.sum())
+    return frames, counts
+
+
+def near_takeover(frames: pd.DataFrame, window_s: float) -> NDArray[np.bool_]:
+    """Per frame: within `window_s` of a takeover (an `intervention` code) in its episode. Of
+    whole episodes, before add_targets drops their last second (where an attempt's last
+    takeover is)."""
+    out = np.zeros(len(frames), dtype=bool)
+    episode, t = frames["episode"].to_numpy(), frames["timestamp_ns"].to_numpy()
+    taken = frames["intervention"].to_numpy() >= 0
+    for e in np.unique(episode[taken]):
+        at = t[taken & (episode == e)]
+        mine = np.flatnonzero(episode == e)
+        gap = np.abs(t[mine, None] - at[None, :]).min(axis=1)
+        out[mine] = gap <= window_s * 1e9
+    return out
 
 
 def validation_episodes(episodes: NDArray[np.int64], val_fraction: float, seed: int) -> set[int]:

@@ -23,7 +23,12 @@ from drivelog.settings import NOT_NEGATIVE, NOT_ZERO, PERCENT, POSITIVE, build, 
 #: The roles a signal can fill; each becomes a column of the frame table. `engaged` (1 while an
 #: autonomy stack drove, 0 while a person did) and `intervention` (a takeover's type code at its
 #: first frame, else -1) mark takeovers: what `drivelog drive` logs, and a fleet's logs can.
-SIGNAL_ROLES = ("speed", "steering", "throttle", "brake", "yaw_rate", "engaged", "intervention")
+#: `expert_steering` and `expert_accel`: an expert's plan from the frame's state (steering, and
+#: the acceleration it asks), which only `drivelog drive`'s logs carry (`export --relabel`).
+SIGNAL_ROLES = (
+    *("speed", "steering", "throttle", "brake", "yaw_rate"),
+    *("engaged", "intervention", "expert_steering", "expert_accel"),
+)
 REQUIRED_SIGNALS = ("speed", "steering")
 CAMERA_ROLES = ("front", "left", "right")
 

@@ -76,19 +76,15 @@ def plot_report(path: StoragePath, hist: dict[str, dict[str, Any]], title: str) 
     fig, axes = plt.subplots(2, len(names), figsize=(4 * len(names), 6), squeeze=False)
     for col, name in enumerate(names):
         h = hist[name]
-        edges = np.asarray(h["edges"])
         for row, which in enumerate(("before", "after")):
             ax = axes[row][col]
-            ax.bar(
-                edges[:-1],
-                h[which],
-                width=np.diff(edges),
-                align="edge",
-                color="#4c72b0" if which == "before" else "#dd8452",
-            )
+            # One artist per histogram (stairs), and a fixed layout: a bar per bin and
+            # tight_layout made this plot take 1.7 s, the most of balancing a small dataset.
+            color = "#4c72b0" if which == "before" else "#dd8452"
+            ax.stairs(h[which], h["edges"], fill=True, color=color)
             ax.set_title(f"{name} ({'unweighted' if which == 'before' else 'weighted'})")
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.04, right=0.99, bottom=0.06, top=0.88, wspace=0.25, hspace=0.35)
     with atomic.atomic_path(path) as tmp, tmp.open("wb") as file:
         fig.savefig(file, format="png", dpi=80)
     plt.close(fig)

@@ -151,8 +151,8 @@ def _remove_own_attempts(folder: Path) -> None:
 
 def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
     out = asdict(result)
-    out.pop("trace")
-    out.pop("plans")
+    for series in ("trace", "plans", "expert"):
+        out.pop(series)
     out["seed"] = seed
     return out
 

@@ -8,8 +8,9 @@ frames, for MVF), pretrains perception once, trains every variant of the paper's
 own code (with a `[drive]` table), and writes Table 1 (open and closed loop), Table 2
 (parameters per group), the data-quantity trend (balanced MAE and metres per intervention
 against data fraction, mean and spread over seeds) and a Markdown report that sets the paper's
-Table 1 beside ours as ratios to SV. A finished run is never trained or driven again: an
-interrupted plan continues with what it has not finished.
+Table 1 beside ours as ratios to SV. With a `[dagger]` table it then runs rounds of learning
+from interventions from SV (pipelines/dagger.py). A finished run is never trained or driven
+again: an interrupted plan continues with what it has not finished.
 """
 
 from __future__ import annotations
@@ -33,6 +34,10 @@ from drivelog.settings import POSITIVE, build, number
 from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, PretrainConfig
+from pipelines.dagger import Dagger, run_dagger
+from pipelines.dagger import Inputs as DaggerInputs
+from pipelines.dagger import plot as dagger_plot
+from pipelines.dagger import report as dagger_report
 from pipelines.drive import m_per_intervention_text, results_table, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
@@ -116,7 +121,17 @@ class Plan:
     training: Training = field(default_factory=Training)
     trend: Trend = field(default_factory=Trend)
     drive: Drive | None = None
+    dagger: Dagger | None = None
     variants: tuple[str, ...] = tuple(VARIANTS)
+
+    @property
+    def dagger_towns(self) -> tuple[int, ...]:
+        """Where the DAgger rounds drive: [dagger] towns, else the synthetic training towns."""
+        if self.dagger is None:
+            return ()
+        if self.dagger.towns or self.data.synth is None:
+            return self.dagger.towns
+        return self.data.synth.train_seeds
 
 
 def load_plan(path: Path) -> Plan:
@@ -136,7 +151,23 @@ def load_plan(path: Path) -> Plan:
     for name in plan.drive.traffic if plan.drive else ():
         if name not in plan.variants:
             raise DrivelogError(f"{path}: drive.traffic names {name}, which is not a variant")
+    if plan.dagger is not None:
+        _check_dagger(plan, path)
     return plan
+
+
+def _check_dagger(plan: Plan, path: Path) -> None:
+    """[dagger] builds on SV and on [drive], and never drives where the plan tests."""
+    if "SV" not in plan.variants or plan.drive is None:
+        raise DrivelogError(f"{path}: [dagger] starts from SV and is scored by [drive]: add both")
+    if not plan.dagger_towns:
+        raise DrivelogError(f"{path}: [dagger] needs towns (the training drives' towns)")
+    tested = {plan.drive.town, *([plan.data.synth.test_seed] if plan.data.synth else [])}
+    if tested & set(plan.dagger_towns):
+        raise DrivelogError(
+            f"{path}: dagger.towns holds town {min(tested & set(plan.dagger_towns))}, where the "
+            "plan tests; DAgger drives only in training towns"
+        )
 
 
 def _synth_data(spec: SynthData, out: Path, echo: Callable[[str], None]) -> tuple[Path, Path]:
@@ -190,16 +221,7 @@ def _train_variant(
     perception = spec.pop("perception", "pretrained")
     run = out / "runs" / run_name(variant, seed)
     steps = plan.training.fine_tune_steps if perception == "SV" else plan.training.steps
-    cfg = TrainConfig(
-        **spec,
-        steps=steps,
-        batch_size=plan.training.batch_size,
-        width=plan.training.width,
-        seed=seed,
-        val_every=max(steps // 2, 1),
-        checkpoint_every=max(steps // 4, 1),
-        log_every=max(steps // 10, 1),
-    )
+    cfg = _train_config(plan, spec, steps, seed)
     resume = (run / RUN_RECORD).is_file()
     run_train(
         shards,
@@ -211,6 +233,19 @@ def _train_variant(
         echo=lambda line: None,
     )
     return run
+
+
+def _train_config(plan: Plan, spec: dict[str, Any], steps: int, seed: int) -> TrainConfig:
+    return TrainConfig(
+        **spec,
+        steps=steps,
+        batch_size=plan.training.batch_size,
+        width=plan.training.width,
+        seed=seed,
+        val_every=max(steps // 2, 1),
+        checkpoint_every=max(steps // 4, 1),
+        log_every=max(steps // 10, 1),
+    )
 
 
 def parameter_table(width: float = 1.0) -> dict[str, dict[str, int]]:
@@ -592,6 +627,7 @@ def run_experiment(
     results = run_evaluate(list(runs.values()), shards, "test")
     metrics = {name: results[str(path)] for name, path in runs.items()}
     closed = _drive(plan, runs, shards, out, echo) if plan.drive else None
+    dagger = _dagger(plan, out, train, test, weights, runs, echo) if plan.dagger else None
     first = {v: run_name(v, plan.trend.seeds[0]) for v in plan.variants}
     table1 = {v: metrics[name] for v, name in first.items()}
     table1["constant"] = results[BASELINE]
@@ -608,8 +644,37 @@ def run_experiment(
     atomic.write_json(out / "trend.json", trend)
     if trend:
         _plot_trend(trend, out / "trend.png")
-    atomic.write_text(
-        out / "report.md", _report(plan, plan_path, table1, table2, trend, closed_table)
-    )
+    report = _report(plan, plan_path, table1, table2, trend, closed_table)
+    if dagger is not None:
+        atomic.write_json(out / "dagger.json", dagger)
+        dagger_plot(dagger, out / "dagger.png")
+        report += "\n".join(dagger_report(dagger)) + "\n"
+    atomic.write_text(out / "report.md", report)
     echo(f"report: {out / 'report.md'}")
-    return {"table1": table1, "table2": table2, "trend": trend, "runs": metrics}
+    result = {"table1": table1, "table2": table2, "trend": trend, "runs": metrics}
+    return result | ({"dagger": dagger} if dagger is not None else {})
+
+
+def _dagger(
+    plan: Plan,
+    out: Path,
+    train: list[Path],
+    test: list[Path],
+    weights: Path,
+    runs: dict[str, Path],
+    echo: Callable[[str], None],
+) -> dict[str, Any]:
+    """The [dagger] rounds, from the first seed's SV run, scored as [drive] scores the runs."""
+    assert plan.dagger is not None and plan.drive is not None
+    seed = plan.trend.seeds[0]
+    steps = plan.dagger.steps or plan.training.steps
+    inputs = DaggerInputs(
+        train=train,
+        test=test,
+        shards=out / "shards",
+        perception=weights,
+        first=runs[run_name("SV", seed)],
+        training=_train_config(plan, VARIANTS["SV"], steps, seed),
+        heldout=ClosedLoopConfig(town=plan.drive.town, attempts=plan.drive.attempts),
+    )
+    return run_dagger(plan.dagger, plan.dagger_towns, inputs, out, echo)

@@ -19,8 +19,10 @@ from drivelog.export import (
     SPLITS,
     add_targets,
     earliest_fraction,
+    expert_frames,
     feature_stats,
     horizon_frames,
+    near_takeover,
     previous_frame,
     takeovers,
     validation_episodes,
@@ -146,6 +148,8 @@ def run_export(
         raise DrivelogError("no training dataset given")
     if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
         raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
+    if cfg.takeover_weight <= 0 or cfg.takeover_window_s < 0:
+        raise DrivelogError("--takeover-weight must be above 0 and --takeover-window at least 0")
     atomic.refuse_unless_own(out, f"drivelog shards (no {MANIFEST} of them)", is_shards)
     train_sets, train_frames, filled = _load(train, 0)
     test_sets, test_frames, test_filled = (
@@ -155,7 +159,11 @@ def run_export(
     )
     cameras = _common_cameras(train_sets + test_sets)
     n = horizon_frames(train_frames, cfg.horizon_s)
+    for frames in (train_frames, test_frames) if test else (train_frames,):
+        frames["near_takeover"] = near_takeover(frames, cfg.takeover_window_s)
     train_frames, dropped = add_targets(train_frames, n)
+    expert = (cfg.relabel, cfg.takeover_weight)
+    train_frames, policy_frames = expert_frames(train_frames, n, *expert)
     val = validation_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
     if cfg.val_fraction > 0 and not val:
         log.warning(
@@ -166,9 +174,10 @@ def run_export(
         "train": earliest_fraction(train_frames[~is_val], cfg.data_fraction),
         "val": train_frames[is_val],
     }
-    dropped_test = 0
+    dropped_test, test_policy_frames = 0, dict[str, int]()
     if test:
         splits["test"], dropped_test = add_targets(test_frames, n)
+        splits["test"], test_policy_frames = expert_frames(splits["test"], n, *expert)
     if len(splits["train"]) == 0:
         raise DrivelogError("no training frame has a full horizon in its episode")
     keep = list(ROW_COLUMNS)
@@ -192,6 +201,7 @@ def run_export(
         },
         "filled_defaults": {"train": filled, "test": test_filled},
         "dropped_without_horizon": {"train_and_val": dropped, "test": dropped_test},
+        "policy_frames": {"train_and_val": policy_frames, "test": test_policy_frames},
         "splits": {},
     }
     with atomic.atomic_path(out) as tmp:

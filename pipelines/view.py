@@ -349,12 +349,12 @@ def record_attempt(
         _series(
             rr, rec, "car/steering", ticks, trace["steering_wheel_deg"] / STEERING_FULL_SCALE_DEG
         )
-        plans = {name: np.asarray(values) for name, values in result.plans.items()}
-        if len(plans["t"]):
-            frames = [rr.TimeColumn("time", duration=plans["t"])]
-            for signal in SIGNALS:
-                _series(rr, rec, f"plan/{signal}/policy", frames, plans[signal])
-                _series(rr, rec, f"plan/{signal}/expert", frames, plans[f"expert_{signal}"])
+        for who, series in (("policy", result.plans), ("expert", result.expert)):
+            values = {name: np.asarray(v) for name, v in series.items()}
+            if len(values["t"]):
+                frames = [rr.TimeColumn("time", duration=values["t"])]
+                for signal in SIGNALS:
+                    _series(rr, rec, f"plan/{signal}/{who}", frames, values[signal])
         if log is not None:
             t0 = start_time_ns(town)
             with open_log(log) as opened:

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 
 from cli.main import main
+from drivelog import open_dataset
 from drivelog.errors import DrivelogError
+from drivelog.loader import ShardDataset
+from drivelog.shards import read_manifest
 from pipelines.config import PLANS
 from pipelines.experiment import (
     VARIANTS,
@@ -36,13 +42,14 @@ fine_tune_steps = 2
 [trend]
 seeds = [0, 1]
 """
-# The paper's closed-loop comparisons need SV, MV, SVE2E and the trend's ends.
+# The paper's closed-loop comparisons need SV, MV, SVE2E and the trend's ends; two DAgger
+# rounds in one training town build on SV.
 DRIVEN = (
     MICRO.replace(
         'variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]',
         'variants = ["SV", "MV", "SV25", "SVE2E"]',
-    )
-    + '[drive]\ntraffic = ["SV"]\n'
+    ).replace("seeds = [0, 1]", "seeds = [0]")
+    + '[drive]\ntraffic = ["SV"]\n[dagger]\nrounds = 2\ntowns = [2]\n'
 )
 
 
@@ -149,10 +156,18 @@ def test_the_small_plan_runs_end_to_end(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def driven(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    """Six runs of a micro plan, each driven closed loop (SV-seed0 behind the pace car too)."""
+def driven(
+    experiment: tuple[Path, dict], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, dict]:
+    """Four runs of a micro plan, each driven closed loop (SV-seed0 behind the pace car too),
+    and two DAgger rounds from SV-seed0. Its data, shards and encoder are the micro plan's
+    (the same [data.synth] and budget): a plan goes on from what its folder holds."""
     root = tmp_path_factory.mktemp("driven")
     (root / "driven.toml").write_text(DRIVEN)
+    made = experiment[0]
+    for name in ("data", "shards"):
+        shutil.copytree(made / name, root / "out" / name)
+    shutil.copy(made / "perception.safetensors", root / "out")
     return root / "out", run_experiment(root / "driven.toml", root / "out", lambda _: None)
 
 
@@ -163,14 +178,14 @@ def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
     table1 = json.loads((out / "table1.json").read_text())
     static = json.loads((out / "drives" / "results.json").read_text())
     followed = json.loads((out / "drives-traffic" / "results.json").read_text())
-    assert set(static) == {"SV-seed1", "MV-seed0", "SV25-seed0", "SV25-seed1", "SVE2E-seed0"}
+    assert set(static) == {"MV-seed0", "SV25-seed0", "SVE2E-seed0"}
     assert set(followed) == {"SV-seed0", "constant"}  # Table 1's run: the first seed's
     for variant, name in (("SV", "SV-seed0"), ("MV", "MV-seed0"), ("constant", "constant")):
         assert table1[variant]["closed_loop"] == {**static, **followed}[name]
     assert followed["SV-seed0"]["distance_m"]["traffic_follow"] > 0
     assert static["MV-seed0"]["distance_m"]["traffic_follow"] == 0
     trend = result["trend"]
-    assert len(trend["SV25"]["m_per_intervention"]["values"]) == 2
+    assert len(trend["SV25"]["m_per_intervention"]["values"]) == 1
     report = (out / "report.md").read_text()
     for heading in (
         "## Table 1: closed loop in the test town",
@@ -187,9 +202,88 @@ def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
 def test_a_second_run_drives_nothing_again(driven: tuple[Path, dict]) -> None:
     out, _ = driven
     attempts = sorted((out / "drives").glob("attempts/*/*.json"))
-    before = {p: p.stat().st_mtime_ns for p in attempts}
+    dagger = sorted((out / "dagger").glob("**/attempts/*/*.json"))
+    dagger += sorted((out / "dagger").glob("**/model.safetensors"))
+    before = {p: p.stat().st_mtime_ns for p in attempts + dagger}
     run_experiment(out.parent / "driven.toml", out, lambda _: None)
-    assert before == {p: p.stat().st_mtime_ns for p in attempts} and len(before) == 20
+    assert before == {p: p.stat().st_mtime_ns for p in attempts + dagger}
+    # 3 runs x 4 attempts; per round 4 attempts in town 2; held out, 3 rounds x 4; 2 models.
+    assert len(attempts) == 12 and len(dagger) == 2 * 4 + 3 * 4 + 2
+
+
+def _episode_offsets(datasets: list[Path]) -> list[tuple[int, pd.DataFrame]]:
+    """Each exported dataset's frames and the number export adds to its episodes (in order,
+    each dataset's after the last one's)."""
+    out, first = [], 0
+    for path in datasets:
+        frames = open_dataset(path).frames()
+        out.append((first, frames))
+        first += int(frames["episode"].max()) + 1
+    return out
+
+
+def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
+    driven: tuple[Path, dict],
+) -> None:
+    out, result = driven
+    dagger = result["dagger"]
+    assert json.loads((out / "dagger.json").read_text()) == dagger
+    assert [row["round"] for row in dagger["rounds"]] == [0, 1, 2]
+    heldout = json.loads((out / "dagger" / "heldout" / "results.json").read_text())
+    for row in dagger["rounds"]:
+        assert row["closed_loop"] == heldout[Path(row["run"]).name]
+    drives = [out / "dagger" / f"round-{r}" / "data-town-2" for r in (1, 2)]
+    plan_train, plan_test = out / "data" / "train", out / "data" / "test"
+    for r in (1, 2):
+        folder = out / "dagger" / f"round-{r}"
+        # Driven in the training town only, by the last round's policy.
+        record = json.loads((folder / "drives-town-2" / "drive.json").read_text())
+        assert record["config"]["town"] == 2
+        assert [p["name"] for p in record["policies"]] == [["SV-seed0", "round-1"][r - 1]]
+        # The aggregate: the plan's training data and every round's drives so far, once each.
+        manifest = read_manifest(folder / "shards")
+        exported = [plan_train, *drives[:r]]
+        assert [d["path"] for d in manifest["datasets"]["train"]] == [
+            str(p.resolve()) for p in exported
+        ]
+        assert [d["path"] for d in manifest["datasets"]["test"]] == [str(plan_test.resolve())]
+    held = json.loads((out / "dagger" / "heldout" / "drive.json").read_text())
+    assert held["config"]["town"] == 1000 and not list((out / "dagger").rglob("heldout/**/*.mcap"))
+
+    shards = out / "dagger" / "round-2" / "shards"
+    samples = [
+        s
+        for split in ("train", "val")
+        for s in ShardDataset(shards, split, cameras=[], weighted=False, shuffle=False)
+    ]
+    keys = [(int(s["episode"]), int(s["frame"])) for s in samples]
+    assert len(set(keys)) == len(keys)  # no frame twice
+    manifest = read_manifest(shards)
+    assert len(keys) == manifest["splits"]["train"]["rows"] + manifest["splits"]["val"]["rows"]
+    # The weights as documented: a frame's balance weight, three times within 3 s of a
+    # takeover; the frames the policy drove carry the expert's steering as their targets.
+    offsets = _episode_offsets([plan_train, *drives])
+    checked = relabelled = 0
+    for s in samples:
+        episode = int(s["episode"])
+        first, frames = next((f, d) for f, d in reversed(offsets) if episode >= f)
+        mine = frames[frames["episode"] == episode - first].set_index("frame")
+        frame = mine.loc[int(s["frame"])]
+        codes = mine["intervention"] if "intervention" in mine else pd.Series(-1, mine.index)
+        taken = mine.loc[codes >= 0, "timestamp_ns"].to_numpy()
+        near = bool((np.abs(taken - frame["timestamp_ns"]) <= 3e9).any())
+        assert float(s["weight"]) == pytest.approx(frame["weight"] * (3.0 if near else 1.0))
+        if int(s["engaged"]) == 1:
+            steering = s["targets"][1].numpy()
+            assert steering == pytest.approx(np.full(steering.shape, frame["expert_steering"]))
+            relabelled += 1
+        checked += near
+    assert relabelled == manifest["policy_frames"]["train_and_val"]["relabelled"] > 0
+    assert checked == manifest["policy_frames"]["train_and_val"]["near_takeover"] > 0
+    report = (out / "report.md").read_text()
+    assert "## Learning from interventions (DAgger)" in report
+    assert f"After the last round: {dagger['verdict']}." in report
+    assert (out / "dagger.png").stat().st_size > 0
 
 
 def _rate(value: float | None, low: float, high: float | None) -> dict:

@@ -74,6 +74,15 @@ def model_tensors(run: Path) -> dict[str, torch.Tensor]:
     return {k: v for k, v in tensors.items() if k.startswith("model.")}
 
 
+@pytest.fixture(scope="module")
+def image_run(
+    training_shards: Path, weights: Path, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, dict[str, object]]:
+    """Fifty steps of MV from the images, which the cached runs are held against."""
+    run = tmp_path_factory.mktemp("images") / "run"
+    return run, train(training_shards, run, weights, features=False, workers=2)
+
+
 @pytest.mark.parametrize(
     ("dtype", "loss_rtol", "weight_atol"),
     [
@@ -82,19 +91,25 @@ def model_tensors(run: Path) -> dict[str, torch.Tensor]:
     ],
 )
 def test_fifty_steps_on_cached_features_match_fifty_on_images(
-    shards: Path, weights: Path, tmp_path: Path, dtype: str, loss_rtol: float, weight_atol: float
+    shards: Path,
+    weights: Path,
+    image_run: tuple[Path, dict[str, object]],
+    tmp_path: Path,
+    dtype: str,
+    loss_rtol: float,
+    weight_atol: float,
 ) -> None:
     """MV: three cameras, self-attention and noise-dropout on the side views, so every part
     that follows perception sees the cached features as it saw the encoder's."""
+    run, images = image_run
     made = run_features(shards, weights, tmp_path / "features", width=WIDTH, dtype=dtype, **QUIET)
-    images = train(shards, tmp_path / "images", weights, features=False, workers=2)
     cached = train(shards, tmp_path / "cached", weights, features=tmp_path / "features", workers=2)
     assert images["inputs"] == "images: as asked (--no-features)"
     assert cached["inputs"] == f"cached features {made['folder']}"
-    a, b = losses(tmp_path / "images"), losses(tmp_path / "cached")
+    a, b = losses(run), losses(tmp_path / "cached")
     assert len(a) == len(b) == 50
     np.testing.assert_allclose(b, a, rtol=loss_rtol)
-    wa, wb = model_tensors(tmp_path / "images"), model_tensors(tmp_path / "cached")
+    wa, wb = model_tensors(run), model_tensors(tmp_path / "cached")
     assert wa.keys() == wb.keys()
     for key in wa:
         torch.testing.assert_close(wb[key], wa[key], atol=weight_atol, rtol=0)

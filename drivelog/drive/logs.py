@@ -6,7 +6,9 @@ so that `drivelog ingest` reads the log with the synth profile at that size. Two
 (std_msgs/Float32, at every front-camera frame): ENGAGED_TOPIC, 1 while the policy drove and 0
 while the safety driver did (from a takeover's frame on); INTERVENTION_TOPIC, at the first frame
 at or after a takeover its type's code (drivelog.drive.safety's INTERVENTIONS, numbered from
-0), else -1.
+0), else -1. And the expert's plan from each frame's state, whoever drove (DAgger's labels):
+EXPERT_STEERING_TOPIC (the profile's steering unit) and EXPERT_ACCEL_TOPIC (m/s², the slope
+of its speed plan, whose value is the car's speed).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from drivelog.synth.log import SyntheticDrive, write_log
 
 ENGAGED_TOPIC = "/drive/engaged"
 INTERVENTION_TOPIC = "/drive/intervention"
+EXPERT_STEERING_TOPIC = "/drive/expert_steering"
+EXPERT_ACCEL_TOPIC = "/drive/expert_accel"
 #: What the synth profile adds to read them (drive.profile.toml): the frames' `engaged` and
 #: `intervention` columns.
 SIGNALS_TOML = f"""
@@ -32,6 +36,14 @@ field = "data"
 
 [signals.intervention]       # a takeover's type code at its first frame, else -1
 topic = "{INTERVENTION_TOPIC}"
+field = "data"
+
+[signals.expert_steering]    # the expert's steering from this frame's state
+topic = "{EXPERT_STEERING_TOPIC}"
+field = "data"
+
+[signals.expert_accel]       # the expert's acceleration from this frame's state, m/s²
+topic = "{EXPERT_ACCEL_TOPIC}"
 field = "data"
 """
 
@@ -61,5 +73,13 @@ def write_attempt_log(
         k = min(int(np.searchsorted(frames, intervention.t)), frames.size - 1)
         taken[k] = intervention.kind
         engaged[k] = 0.0  # the safety driver drives from that frame on, even at its very tick
-    floats = {ENGAGED_TOPIC: (frames, engaged), INTERVENTION_TOPIC: (frames, taken)}
+    # The expert's plan at the loop's last frame tick at or before each of the log's frames.
+    expert = {name: np.asarray(v) for name, v in result.expert.items()}
+    asked = np.clip(np.searchsorted(expert["t"], frames, side="right") - 1, 0, expert["t"].size - 1)
+    floats = {
+        ENGAGED_TOPIC: (frames, engaged),
+        INTERVENTION_TOPIC: (frames, taken),
+        EXPERT_STEERING_TOPIC: (frames, expert["steering"][asked]),
+        EXPERT_ACCEL_TOPIC: (frames, expert["speed_slope"][asked]),
+    }
     return write_log(drive, path, "mcap", floats=floats)

@@ -42,7 +42,8 @@ from drivelog.synth.route import STRAIGHT, RoutePath
 FRAME_HZ, TICK_HZ = 15, 100  # a frame on the ticks k with (15 k mod 100) < 15
 DT = 1.0 / CAN_HZ
 TRACED = tuple(DriveTrace.__dataclass_fields__)  # what the loop records, as the synth driver
-PLANNED = ("t", "speed", "steering", "expert_speed", "expert_steering")
+PLANNED = ("t", "speed", "steering")
+LABELLED = ("t", "speed", "speed_slope", "steering")
 PACE_CAR_MAX_MPS = 15 / 3.6  # the paper's pace car: up to 15 km/h
 
 
@@ -114,9 +115,12 @@ class AttemptResult:
     # At 100 Hz: drivelog.synth's DriveTrace fields, `engaged` (1 while the policy drives) and
     # `intervention` (its code at the tick the safety driver took over, else -1).
     trace: dict[str, list[float]] = field(default_factory=dict)
-    # At each frame the policy was asked: its plan's speed and steering values, and the expert's
-    # from the same moment (t, speed, steering, expert_speed, expert_steering).
+    # At each frame the policy was asked: its plan's speed and steering values.
     plans: dict[str, list[float]] = field(default_factory=dict)
+    # At every front-camera frame, whoever drove: the expert's plan from that state (its speed
+    # is the car's, its speed slope the acceleration it asks), the label that
+    # `drivelog export --relabel expert` gives the frames the policy drove (DAgger).
+    expert: dict[str, list[float]] = field(default_factory=dict)
 
 
 def steering_to_wheel(steering: float) -> float:
@@ -220,6 +224,7 @@ class _Run:
         self.result = AttemptResult(attempt.name, cfg.traffic)
         self.result.trace = {name: [] for name in (*TRACED, "engaged", "intervention")}
         self.result.plans = {name: [] for name in PLANNED}
+        self.result.expert = {name: [] for name in LABELLED}
         self.pending: deque[tuple[float, float, Plan]] = deque()  # (applies at, frame t, plan)
         self.active: tuple[float, Plan] | None = None  # (frame t, plan) the controller tracks
         self.engaged, self.takeover_s = True, 0.0
@@ -239,8 +244,8 @@ class _Run:
             self.result.completed = True
             return False
         gap, lead_v = _gap(self.pace, path.s[self.i])
-        if self.engaged and (k * FRAME_HZ) % TICK_HZ < FRAME_HZ:  # a front-camera frame
-            self._ask(t, gap, lead_v)
+        if (k * FRAME_HZ) % TICK_HZ < FRAME_HZ:  # a front-camera frame
+            self._frame(t, gap, lead_v)
         while self.pending and self.pending[0][0] <= t + 1e-9:
             _, frame_t, plan = self.pending.popleft()
             self.active = (frame_t, plan)
@@ -291,15 +296,21 @@ class _Run:
         for name, value in zip(trace, values, strict=True):
             trace[name].append(float(value))
 
-    def _ask(self, t: float, gap: float, lead_v: float) -> None:
-        """The policy's plan for this frame, to reach the actuators after the latency."""
+    def _frame(self, t: float, gap: float, lead_v: float) -> None:
+        """A front-camera frame: the expert's plan from here, and while the policy drives its
+        plan, to reach the actuators after the latency."""
         car, i = self.car, self.i
         pose = _pose(self.pace, self.path)
         view = View(t, int(self.commands[i]), replace(car), i, gap, lead_v, pose)
-        plan, expert = self.policy.plan(view), self.expert.plan(view)
+        expert = self.expert.plan(view)
+        values = (t, expert.speed, expert.speed_slope, expert.steering)
+        for name, value in zip(LABELLED, values, strict=True):
+            self.result.expert[name].append(float(value))
+        if not self.engaged:
+            return
+        plan = self.policy.plan(view)
         self.pending.append((t + self.cfg.latency_s, t, plan))
-        values = (t, plan.speed, plan.steering, expert.speed, expert.steering)
-        for name, value in zip(PLANNED, values, strict=True):
+        for name, value in zip(PLANNED, (t, plan.speed, plan.steering), strict=True):
             self.result.plans[name].append(float(value))
 
     def _where(self) -> _Where:

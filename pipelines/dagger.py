@@ -1,0 +1,235 @@
+"""DAgger rounds, a plan's `[dagger]` table: drive, take over, learn from the takeovers, drive
+again (docs/dagger.md).
+
+Round 0 is the plan's SV run (its first seed). Round r drives round r-1's policy closed loop in
+each training town (`drivelog drive --logs`, never the held-out town), ingests, annotates and
+balances each town's logs into a dataset, exports the plan's training datasets with every
+round's drive datasets so far (DAgger's aggregate: each drive once), the frames the policy
+drove relabelled by the expert or left out, and trains round r on them: from round r-1's
+weights (`continue`) or from the pretrained encoder alone (`scratch`). Every round's policy is
+driven in the held-out town as the plan's runs are, and scored by `drivelog drive`'s own code.
+A finished stage of a round is never done again: an interrupted plan goes on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from drivelog import atomic
+from drivelog.config import ClosedLoopConfig, ExportConfig, Relabel, TrainConfig
+from drivelog.drive.safety import INTERVENTIONS
+from drivelog.settings import NOT_NEGATIVE, POSITIVE, number
+from drivelog.shards import is_shards, read_manifest
+from pipelines.balance import run_balance
+from pipelines.drive import ATTEMPTS, PROFILE, m_per_intervention_text, run_drive
+from pipelines.export import run_export
+from pipelines.features import run_features
+from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.routes import run_routes
+from pipelines.train import RUN_RECORD, run_train
+
+FOLDER = "dagger"
+#: Round r's m/int on the held-out town against round 0's that the issue asks of two rounds.
+BAR = 1.5
+
+
+@dataclass(frozen=True)
+class Dagger:
+    """[dagger]: rounds of learning from interventions (docs/dagger.md)."""
+
+    rounds: int = number(2, POSITIVE)
+    towns: tuple[int, ...] = ()  # where rounds drive; default: [data.synth]'s training towns
+    attempts: int = number(1, POSITIVE)  # drives of each route direction, per town and round
+    relabel: Relabel = "expert"  # the frames the policy drove: "expert" labels, or left out
+    retrain: Literal["continue", "scratch"] = "continue"
+    steps: int = number(0, NOT_NEGATIVE)  # per round; 0: [training] steps
+    takeover_weight: float = number(ExportConfig().takeover_weight, POSITIVE)
+    takeover_window_s: float = number(ExportConfig().takeover_window_s, NOT_NEGATIVE)
+
+
+@dataclass(frozen=True)
+class Inputs:
+    """What the rounds build on: the plan's datasets, encoder and round 0."""
+
+    train: list[Path]
+    test: list[Path]
+    shards: Path  # round 0's: the plan's
+    perception: Path
+    first: Path  # round 0: the plan's SV run
+    training: TrainConfig  # how each round trains (SV's, at the round's steps)
+    heldout: ClosedLoopConfig  # where every round is scored
+
+
+def run_dagger(
+    spec: Dagger, towns: tuple[int, ...], inputs: Inputs, out: Path, echo: Callable[[str], None]
+) -> dict[str, Any]:
+    """Run the rounds into OUT/dagger; return each round's run, data and held-out scores."""
+    root = out / FOLDER
+    runs, drives, rounds = [inputs.first], [], []
+    for r in range(1, spec.rounds + 1):
+        folder = root / f"round-{r}"
+        drives += _drive_towns(spec, towns, runs[-1], folder, echo)
+        shards = folder / "shards"
+        if not is_shards(shards):
+            cfg = ExportConfig(
+                relabel=spec.relabel,
+                takeover_weight=spec.takeover_weight,
+                takeover_window_s=spec.takeover_window_s,
+            )
+            run_export([*inputs.train, *drives], shards, test=inputs.test, cfg=cfg)
+        run_features(shards, inputs.perception, width=inputs.training.width, echo=lambda _: None)
+        runs.append(_train_round(spec, inputs, shards, runs[-1], root / "runs" / f"round-{r}"))
+        echo(f"dagger: trained round {r} on {len(drives)} drive datasets")
+        rounds.append(_round(r, shards, [*inputs.train, *drives]))
+    scores = run_drive([str(run) for run in runs], root / "heldout", inputs.heldout, echo=echo)
+    table = [_round(0, inputs.shards, inputs.train), *rounds]
+    for row, run in zip(table, runs, strict=True):
+        row["run"], row["closed_loop"] = str(run), scores[run.name]
+    return {"config": _config(spec, towns), "rounds": table, "verdict": verdict(table)}
+
+
+def _drive_towns(
+    spec: Dagger, towns: tuple[int, ...], run: Path, folder: Path, echo: Callable[[str], None]
+) -> list[Path]:
+    """Drive `run` in each training town with logs, and make each town's drives a dataset."""
+    datasets = []
+    for town in towns:
+        drives, dataset = folder / f"drives-town-{town}", folder / f"data-town-{town}"
+        datasets.append(dataset)
+        if (dataset / "balance.json").is_file():
+            continue
+        cfg = ClosedLoopConfig(town=town, attempts=spec.attempts)
+        run_drive([str(run)], drives, cfg, logs=True, echo=echo)
+        logs = drives / ATTEMPTS / run.name
+        run_ingest(sorted(logs.glob("*.mcap")), logs / PROFILE, dataset, IngestConfig())
+        run_routes(dataset)
+        run_balance(dataset)
+    return datasets
+
+
+def _train_round(spec: Dagger, inputs: Inputs, shards: Path, previous: Path, run: Path) -> Path:
+    go_on = spec.retrain == "continue"
+    run_train(
+        shards,
+        run,
+        inputs.training,
+        resume=(run / RUN_RECORD).is_file(),
+        perception_weights=None if go_on else inputs.perception,
+        init_run=previous if go_on else None,
+        echo=lambda _: None,
+    )
+    return run
+
+
+def _round(r: int, shards: Path, datasets: list[Path]) -> dict[str, Any]:
+    """What round r trained on: its shards, their datasets, rows per split, and the frames the
+    policy drove."""
+    manifest = read_manifest(shards)
+    return {
+        "round": r,
+        "shards": str(shards),
+        "datasets": [str(d) for d in datasets],
+        "rows": {split: info["rows"] for split, info in manifest["splits"].items()},
+        # None: shards exported before export counted them
+        "policy_frames": manifest.get("policy_frames", {}).get("train_and_val"),
+    }
+
+
+def _config(spec: Dagger, towns: tuple[int, ...]) -> dict[str, Any]:
+    return {**asdict(spec), "towns": list(towns)}
+
+
+def _m_per_intervention(row: dict[str, Any]) -> dict[str, Any]:
+    return dict(row["closed_loop"]["m_per_intervention"]["manoeuvres"])
+
+
+def verdict(table: list[dict[str, Any]]) -> str:
+    """Whether the last round drives at least BAR times round 0's metres per intervention on
+    the held-out town, said with both figures and their intervals."""
+    first, last = (_m_per_intervention(table[k]) for k in (0, -1))
+    shown = (
+        f"round {table[-1]['round']} {m_per_intervention_text(last, ' m')} against round 0 "
+        f"{m_per_intervention_text(first, ' m')}"
+    )
+    if first["low"] is None or last["low"] is None:
+        return f"cannot be judged (a round drove no distance): {shown}"
+    if first["value"] is None:
+        return f"cannot be judged (round 0 had no intervention): {shown}"
+    reached = last["value"] if last["value"] is not None else last["low"]
+    ratio = reached / first["value"]
+    met = "met" if ratio >= BAR else "not met"
+    bound = " (a lower bound: no intervention)" if last["value"] is None else ""
+    return f"{ratio:.2f}x round 0{bound}, the bar of {BAR:g}x {met}: {shown}"
+
+
+def report(dagger: dict[str, Any]) -> list[str]:
+    """The report's DAgger section: m/int per round with its interval, and interventions by
+    type per round."""
+    cfg = dagger["config"]
+    lines = [
+        "",
+        "## Learning from interventions (DAgger)",
+        "",
+        f"{len(dagger['rounds']) - 1} round(s): each drives the last round's policy in towns "
+        f"{', '.join(map(str, cfg['towns']))} ({cfg['attempts']} attempt(s) of each route "
+        f"direction), relabels the frames it drove with `{cfg['relabel']}`, aggregates with all "
+        f"earlier data and trains ({cfg['retrain']}). Every round is scored in the held-out "
+        "town without the pace car (docs/dagger.md). ![dagger](dagger.png)",
+        "",
+        "| round | m/int: manoeuvres | distance (m) | training rows | frames the policy drove "
+        "| " + " | ".join(INTERVENTIONS) + " |",
+        "|---|---|---|---|---|" + "---|" * len(INTERVENTIONS),
+    ]
+    for row in dagger["rounds"]:
+        s = row["closed_loop"]
+        rows, policy = row["rows"]["train"], (row["policy_frames"] or {}).get("policy", "-")
+        counts = " | ".join(str(s["interventions"]["by_type"][k]) for k in INTERVENTIONS)
+        lines.append(
+            f"| {row['round']} | {m_per_intervention_text(_m_per_intervention(row))} | "
+            f"{s['distance_m']['manoeuvres']:.0f} | {rows} | {policy} | {counts} |"
+        )
+    lines += ["", f"After the last round: {dagger['verdict']}."]
+    return lines
+
+
+def plot(dagger: dict[str, Any], path: Path) -> None:
+    """m/int per round with its 95 % interval, and interventions by type per round."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = dagger["rounds"]
+    x = np.array([row["round"] for row in rows])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
+    for k, row in enumerate(rows):
+        m = _m_per_intervention(row)
+        if m["low"] is None:
+            continue
+        value = m["value"] if m["value"] is not None else m["low"]
+        high = m["high"] if m["high"] is not None else value
+        left.errorbar(
+            [x[k]], [value], yerr=[[value - m["low"]], [high - value]], marker="o", capsize=4
+        )
+    left.set_xlabel("round")
+    left.set_ylabel("m per intervention (held-out town)")
+    left.set_xticks(x)
+    left.grid(alpha=0.3)
+    bottom = np.zeros(len(rows))
+    for kind in INTERVENTIONS:
+        counts = np.array([row["closed_loop"]["interventions"]["by_type"][kind] for row in rows])
+        right.bar(x, counts, bottom=bottom, label=kind)
+        bottom += counts
+    right.set_xlabel("round")
+    right.set_ylabel("interventions")
+    right.set_xticks(x)
+    right.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)

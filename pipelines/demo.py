@@ -52,7 +52,7 @@ def run_demo(
     drives: dict[str, list[Any]] = {"dataset": [], "heldout": []}
     for seed in (*TRAINING_SEEDS, HELD_OUT_SEED):
         held_out = seed == HELD_OUT_SEED
-        minutes = 1.0 if held_out else cfg.minutes
+        minutes = min(1.0, cfg.minutes) if held_out else cfg.minutes
         name = f"heldout-{seed}.mcap" if held_out else f"drive-{seed}.mcap"
         outputs = run_synth(
             out / name,

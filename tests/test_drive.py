@@ -10,7 +10,7 @@ import pytest
 
 from drivelog.config import RouteConfig
 from drivelog.drive.car import CAN_HZ, WHEELBASE_M, Car, CarLimits
-from drivelog.drive.loop import Expert, LoopConfig, Plan, View, drive_attempt
+from drivelog.drive.loop import AttemptResult, Expert, LoopConfig, Plan, View, drive_attempt
 from drivelog.drive.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
 from drivelog.drive.scores import per_intervention, scores, success_rate
 from drivelog.drive.town import Attempt, route_commands, town_attempts
@@ -166,12 +166,29 @@ class Switching:
         return self.first.plan(view)
 
 
+@pytest.fixture(scope="module")
+def expert_drives() -> dict[bool, list[AttemptResult]]:
+    """The synth driver through the loop on every attempt of the test town, without the pace
+    car and behind it."""
+    return {
+        traffic: [
+            drive_attempt(a, ExpertPolicy(a.path), LoopConfig(traffic=traffic))
+            for a in town_attempts()
+        ]
+        for traffic in (False, True)
+    }
+
+
+@pytest.fixture(scope="module")
+def straight_drives() -> list[AttemptResult]:
+    return [drive_attempt(a, SteerStraight()) for a in town_attempts()]
+
+
 @pytest.mark.parametrize("traffic", [False, True], ids=["manoeuvres", "traffic"])
 def test_the_synth_driver_through_the_loop_completes_every_attempt_untouched(
-    traffic: bool,
+    traffic: bool, expert_drives: dict[bool, list[AttemptResult]]
 ) -> None:
-    for attempt in town_attempts():
-        result = drive_attempt(attempt, ExpertPolicy(attempt.path), LoopConfig(traffic=traffic))
+    for attempt, result in zip(town_attempts(), expert_drives[traffic], strict=True):
         assert result.completed and result.interventions == [], attempt.name
         assert result.distance_m > 900
         turns = [j for j in attempt.path.junctions if j.action != STRAIGHT]
@@ -179,9 +196,10 @@ def test_the_synth_driver_through_the_loop_completes_every_attempt_untouched(
         assert (len(result.stops) > 0 and all(result.stops)) if traffic else not result.stops
 
 
-def test_steering_straight_fails_early_on_the_road_and_at_turns() -> None:
-    for attempt in town_attempts():
-        result = drive_attempt(attempt, SteerStraight())
+def test_steering_straight_fails_early_on_the_road_and_at_turns(
+    straight_drives: list[AttemptResult],
+) -> None:
+    for attempt, result in zip(town_attempts(), straight_drives, strict=True):
         kinds = {INTERVENTIONS[i.kind] for i in result.interventions}
         assert len(result.interventions) == 5 and not result.completed, attempt.name
         assert kinds <= {"road_position", "disobeyed_navigation", "failed_manoeuvre"}
@@ -296,21 +314,16 @@ def test_success_rates_carry_their_n_and_wilson_interval() -> None:
     assert success_rate([])["rate"] is None
 
 
-def test_the_expert_scores_perfectly_and_steering_straight_badly() -> None:
-    attempts = town_attempts()
-    expert = scores(
-        [
-            drive_attempt(a, ExpertPolicy(a.path), LoopConfig(traffic=traffic))
-            for traffic in (False, True)
-            for a in attempts
-        ]
-    )
+def test_the_expert_scores_perfectly_and_steering_straight_badly(
+    expert_drives: dict[bool, list[AttemptResult]], straight_drives: list[AttemptResult]
+) -> None:
+    expert = scores(expert_drives[False] + expert_drives[True])
     assert expert["attempts"] == {"A": 4, "B": 4}
     assert expert["interventions"]["total"] == 0
     assert all(m["value"] is None for m in expert["m_per_intervention"].values())
     assert expert["m_per_intervention"]["manoeuvres"]["low"] > 1000
     assert all(s["rate"] == 1.0 and s["n"] > 5 for s in expert["success"].values())
-    straight = scores([drive_attempt(a, SteerStraight()) for a in attempts])
+    straight = scores(straight_drives)
     assert straight["interventions"]["total"] == 20
     assert straight["m_per_intervention"]["manoeuvres"]["value"] < 40
     assert straight["m_per_intervention"]["manoeuvres"]["high"] < 80

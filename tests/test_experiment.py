@@ -141,6 +141,20 @@ def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None
     )
     with pytest.raises(DrivelogError, match="names MV, which is not a variant"):
         load_plan(tmp_path / "drive.toml")
+    dagger = load_plan(PLANS / "dagger.toml")
+    assert dagger.dagger is not None and dagger.dagger_towns == (0, 2, 3)
+    for table, error in (
+        ("[drive]\ntraffic = []\n[dagger]\ntowns = [1]\n", "holds town 1, where the plan tests"),
+        (
+            "[drive]\ntraffic = []\n[dagger]\ntowns = [1000]\n",
+            "holds town 1000, where the plan tests",
+        ),
+        ("[dagger]\n", r"starts from SV and is scored by \[drive\]"),
+        ('[dagger]\nretrain = "again"\n', "dagger.retrain must be one of"),
+    ):
+        (tmp_path / "dagger.toml").write_text(f'variants = ["SV"]\n[data.synth]\n{table}')
+        with pytest.raises(DrivelogError, match=error):
+            load_plan(tmp_path / "dagger.toml")
 
 
 @pytest.mark.slow

@@ -43,16 +43,49 @@ def register(commands: Any) -> None:
         "--workers", type=int, default=d.workers, help=f"loader workers ({d.workers})"
     )
     parser.add_argument("--seed", type=int, default=d.seed, help="random seed (default 0)")
+    parser.add_argument(
+        "--flow",
+        action="store_true",
+        help="train MVF's optical-flow model (PWC-Net) on consecutive front frames instead: "
+        "supervised where the datasets hold true flow, self-supervised elsewhere "
+        "(for drivelog train --model mvf --flow-weights)",
+    )
+    parser.add_argument(
+        "--heldout",
+        nargs="+",
+        type=as_path,
+        default=[],
+        metavar="DATASET",
+        help="with --flow: score the learned flow's end-point error against these datasets' "
+        "true flow, beside DIS's",
+    )
     parser.add_argument("--force", action="store_true", help="replace WEIGHTS if it exists")
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from pipelines.pretrain import run_pretrain
+    from pipelines.pretrain_flow import run_pretrain_flow
 
     if args.out.exists() and not args.force:
         raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
-    summary = run_pretrain(args.datasets, args.out, from_args(PretrainConfig, args))
+    if args.heldout and not args.flow:
+        raise DrivelogError("--heldout scores optical flow: it needs --flow")
+    cfg = from_args(PretrainConfig, args)
+    if args.flow:
+        summary = run_pretrain_flow(args.datasets, args.out, cfg, args.heldout)
+        losses = ", ".join(
+            f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in summary["losses"].items()
+        )
+        print(f"flow weights: {args.out} (losses: {losses})")
+        if "end_point_error" in summary:
+            e = summary["end_point_error"]
+            print(
+                f"end-point error on {e['pairs']} held-out pairs: learned {e['learned']:.2f} px, "
+                f"DIS {e['dis']:.2f} px, zero flow {e['zero']:.2f} px"
+            )
+        return 0
+    summary = run_pretrain(args.datasets, args.out, cfg)
     heads = ", ".join(
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in summary["heads"].items()
     )

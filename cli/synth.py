@@ -53,7 +53,8 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--labels",
         action="store_true",
-        help="also write the front camera's depth and segmentation (for drivelog pretrain)",
+        help="also write the front camera's depth, segmentation and optical flow "
+        "(for drivelog pretrain)",
     )
     parser.add_argument("--force", action="store_true", help="replace OUT if it exists")
     parser.set_defaults(run=run)

@@ -55,6 +55,12 @@ def register(commands: Any) -> None:
         help="encoder weights: drivelog pretrain's output, a checkpoint, or your own file",
     )
     parser.add_argument(
+        "--flow-weights",
+        metavar="FLOW",
+        help="MVF's optical-flow model: drivelog pretrain --flow's output (required for mvf), "
+        "or 'random' for an untrained one",
+    )
+    parser.add_argument(
         "--features",
         type=as_path,
         metavar="FEATURES",
@@ -145,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
         force=args.force,
         perception_weights=args.perception_weights,
+        flow_weights=args.flow_weights,
         init_run=args.from_run,
         stop_after=args.stop_after,
         features=False if args.no_features else (args.features or True),

@@ -160,42 +160,87 @@ def decode_jpeg(data: bytes, out: NDArray[np.uint8] | None = None) -> NDArray[np
     return np.asarray(image, dtype=np.uint8)
 
 
-#: Raw encodings a label image may have, and its dtype.
-_LABEL_ENCODINGS = {"16UC1": "<u2", "mono16": "<u2", "32FC1": "<f4", "mono8": "u1", "8UC1": "u1"}
+#: Raw encodings a label image may have: its dtype and channels.
+_LABEL_ENCODINGS = {
+    "16UC1": ("<u2", 1),
+    "mono16": ("<u2", 1),
+    "32FC1": ("<f4", 1),
+    "mono8": ("u1", 1),
+    "8UC1": ("u1", 1),
+    "32FC2": ("<f4", 2),
+}
+#: Which encodings each label kind accepts.
+_KIND_ENCODINGS = {
+    "depth": ("16UC1", "mono16", "32FC1"),
+    "segmentation": ("mono8", "8UC1"),
+    "flow": ("32FC2",),
+}
+#: KITTI's flow PNG: 16-bit (u, v, valid), each vector component as value * 64 + 2^15.
+FLOW_PNG_SCALE, FLOW_PNG_ZERO = 64.0, 2.0**15
 
 
 def label_png(message: Any, kind: str, width: int, height: int) -> bytes:
-    """A depth or segmentation image message (sensor_msgs/Image) as a PNG of the dataset size:
-    depth as 16-bit millimetres (32FC1 metres are converted), segmentation as 8-bit class ids;
-    resized by nearest neighbour (a class or a distance is never blended with its neighbour)."""
+    """A label image message (sensor_msgs/Image) as a PNG of the dataset size: depth as 16-bit
+    millimetres (32FC1 metres are converted), segmentation as 8-bit class ids, optical flow
+    (32FC2 pixels, NaN where unknown) in KITTI's 16-bit flow format; resized by nearest
+    neighbour (a class, a distance or a vector is never blended with its neighbour), flow
+    vectors scaled to the new pixels."""
     encoding = str(message.encoding)
-    if encoding not in _LABEL_ENCODINGS:
+    if encoding not in _KIND_ENCODINGS[kind]:
         raise ImageError(
             f"{kind} image encoding '{encoding}' is not supported; drivelog reads "
-            + ", ".join(_LABEL_ENCODINGS)
+            + ", ".join(_KIND_ENCODINGS[kind])
         )
-    dtype = np.dtype(_LABEL_ENCODINGS[encoding])
+    name, channels = _LABEL_ENCODINGS[encoding]
+    dtype = np.dtype(name)
     w, h, step = int(message.width), int(message.height), int(message.step)
     buf = np.frombuffer(bytes(message.data), dtype=np.uint8)
-    if len(buf) < h * step or step < w * dtype.itemsize:
+    row = w * channels * dtype.itemsize
+    if len(buf) < h * step or step < row:
         raise ImageError(f"{kind} image of {w}x{h} has too few bytes")
-    values = buf[: h * step].reshape(h, step)[:, : w * dtype.itemsize].copy().view(dtype)
+    values = buf[: h * step].reshape(h, step)[:, :row].copy().view(dtype)
+    if kind == "flow":
+        return _flow_png(values.reshape(h, w, 2), width, height)
     if kind == "depth":
         if dtype.kind == "f":
             values = np.nan_to_num(values * 1000.0, nan=0.0, posinf=0.0)
         values = np.clip(values, 0, 65535).astype(np.uint16)
-    elif dtype != np.uint8:
-        raise ImageError(f"segmentation image encoding '{encoding}' is not 8-bit class ids")
     if (w, h) != (width, height):
         values = cv2.resize(values, (width, height), interpolation=cv2.INTER_NEAREST)
+    return _png(values, kind)
+
+
+def _flow_png(flow: NDArray[np.float32], width: int, height: int) -> bytes:
+    h, w = flow.shape[:2]
+    if (w, h) != (width, height):
+        resized = cv2.resize(flow, (width, height), interpolation=cv2.INTER_NEAREST)
+        flow = np.asarray(resized * np.array([width / w, height / h]), dtype=np.float32)
+    valid = np.isfinite(flow).all(axis=-1)
+    coded = np.clip(np.nan_to_num(flow) * FLOW_PNG_SCALE + FLOW_PNG_ZERO, 0, 65535)
+    # OpenCV writes BGR: the file's channels are then (u, v, valid), as KITTI's are.
+    bgr = np.stack([valid, coded[..., 1], coded[..., 0]], axis=-1).astype(np.uint16)
+    return _png(bgr, "flow")
+
+
+def _png(values: NDArray[Any], kind: str) -> bytes:
     ok, png = cv2.imencode(".png", np.ascontiguousarray(values))
     if not ok:
         raise ImageError(f"PNG encoding of a {kind} image failed")
     return bytes(png.tobytes())
 
 
+def decode_flow(data: bytes) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """A stored flow PNG as (2, H, W) pixels and (H, W) validity."""
+    values = decode_label(data)
+    if values.ndim != 3 or values.dtype != np.uint16:
+        raise ImageError("the stored flow image is not a 16-bit (u, v, valid) PNG")
+    flow = (values[..., [2, 1]].astype(np.float32) - FLOW_PNG_ZERO) / FLOW_PNG_SCALE
+    return np.ascontiguousarray(flow.transpose(2, 0, 1)), values[..., 0] > 0
+
+
 def decode_label(data: bytes) -> NDArray[Any]:
-    """A stored label PNG as an (H, W) array: uint16 millimetres or uint8 class ids."""
+    """A stored label PNG as an array: (H, W) uint16 millimetres or uint8 class ids, or a flow
+    PNG's (H, W, 3) uint16 (decode_flow)."""
     values = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if values is None:
         raise ImageError("the stored label image does not decode")

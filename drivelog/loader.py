@@ -18,7 +18,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
@@ -75,7 +74,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     `manoeuvre` (-1 in lane following), `episode`, `frame`, `engaged` (1 where an autonomy
     stack drove), `intervention` (a takeover's code at its first frame, else -1), `shard`
     (where the row came from);
-    with `flow`, `flow` (2, H, W): the front camera's optical flow from the frame before; with
+    with `flow`, `previous` (H, W, 3) uint8 RGB: the front frame before, for MVF's flow model; with
     `features` (drivelog.features), `features` (C, channels, h, w) in the cache's dtype in place
     of `cameras`: nothing is decoded.
     Batches (`batch_size`) also carry `worker`, the DataLoader worker that made them; from a
@@ -307,6 +306,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             _, group, k = items[0]
             shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
             shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
+            if self.flow:
+                source = group["images"][FLOW_SOURCE][k]
+                shapes["previous"] = ((len(items), *_image_shape(source)), torch.uint8)
         batch = new_batch(shapes, self.blocks if shared else None)
         for name, values in small.items():
             batch[name].copy_(values)
@@ -317,16 +319,13 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                     out[i, c] = features.array(group["features"][camera][k])
             return batch
         out = batch["cameras"].numpy()
-        flows = []
-        if self.flow and "front" not in self.cameras:
-            flows = [_flow_of(g["images"], k) for _, g, k in items]
         for i, (_, group, k) in enumerate(items):
             for c, camera in enumerate(self.cameras):
-                rgb = decode_jpeg(group["images"][camera][k], out[i, c])
-                if self.flow and camera == "front":  # the front frame just decoded serves both
-                    flows.append(_flow_of(group["images"], k, rgb))
-        if flows:
-            batch["flow"] = torch.stack(flows)
+                decode_jpeg(group["images"][camera][k], out[i, c])
+        if self.flow:
+            previous = batch["previous"].numpy()
+            for i, (_, group, k) in enumerate(items):
+                decode_jpeg(group["images"][FLOW_SOURCE][k], previous[i])
         return batch
 
     def _samples(self) -> Iterator[dict[str, torch.Tensor]]:
@@ -362,23 +361,5 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             sample["cameras"] = torch.stack(images) if images else torch.zeros(0, dtype=torch.uint8)
         sample["shard"] = torch.tensor(shard)
         if self.flow:
-            sample["flow"] = _flow_of(group["images"], k)
+            sample["previous"] = torch.from_numpy(decode_jpeg(group["images"][FLOW_SOURCE][k]))
         return sample
-
-
-def optical_flow(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """Dense optical flow (2, H, W) float32 in pixels from one RGB frame to the next
-    (OpenCV's DIS, fast preset: a few ms per frame on a CPU core)."""
-    dis = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
-    a, b = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (previous, current))
-    flow = dis.calc(a, b, None)  # type: ignore[call-overload]
-    return np.ascontiguousarray(flow.transpose(2, 0, 1))
-
-
-def _flow_of(
-    images: dict[str, list[bytes]], k: int, current: np.ndarray | None = None
-) -> torch.Tensor:
-    """Row k's front flow; `current` is its front frame (RGB) where already decoded."""
-    if current is None:
-        current = decode_jpeg(images["front"][k])
-    return torch.from_numpy(optical_flow(decode_jpeg(images[FLOW_SOURCE][k]), current))

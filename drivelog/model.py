@@ -1,11 +1,12 @@
 """The conditional imitation learning policy of Hawke et al. (2020), Section III-B.
 
 Three conceptual groups (Table 2): **perception** (a ResNet-style encoder shared by the cameras,
-and for MVF an optical-flow encoder), **sensor fusion** (per camera: self-attention in the
-multi-view models, then conv layers; all cameras concatenated into a fully-connected layer) and
-**control** (fully-connected layers, the route command one-hot fed to every one of them). The
-output is a local linear motion plan, value and slope, for speed and for steering, in units
-standardised by the training set's statistics (stored in the model, so a checkpoint carries them).
+and for MVF an optical-flow model, PWC-Net, whose intermediate features it takes: drivelog.flow),
+**sensor fusion** (per camera: self-attention in the multi-view models, then conv layers; all
+cameras concatenated into a fully-connected layer) and **control** (fully-connected layers, the
+route command one-hot fed to every one of them). The output is a local linear motion plan, value
+and slope, for speed and for steering, in units standardised by the training set's statistics
+(stored in the model, so a checkpoint carries them).
 
 Normalisation is GroupNorm throughout: it does not depend on the batch, so a frozen encoder,
 a small batch and a batch split across distributed ranks all compute the same thing.
@@ -22,12 +23,13 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 from torch import Tensor, nn
 
 from drivelog.config import MODELS
+from drivelog.flow import FlowNet
 
 GROUPS = ("perception", "fusion", "control")
 SIGNALS = ("speed", "steering")
 # Where the parameters of each group live, by attribute name (the keys of `parameter_counts`).
 GROUP_MODULES = {
-    "perception": ("encoder", "flow_encoder"),
+    "perception": ("encoder", "flow_net"),
     "fusion": ("attention", "branches", "fuse"),
     "control": ("control",),
 }
@@ -42,7 +44,6 @@ class ModelConfig:
     kind: str = "sv"
     width: float = 1.0  # channel multiplier (a demo on CPU may use less; counts then shrink)
     encoder_channels: tuple[int, ...] = (64, 128, 256, 480)
-    flow_channels: tuple[int, ...] = (64, 128, 256, 448)
     branch_channels: tuple[int, int] = (256, 128)
     pool: tuple[int, int] = (4, 6)  # the fused grid: fusion's size does not depend on the input
     fused_sv: int = 576
@@ -204,7 +205,8 @@ class Control(nn.Module):
 
 
 class DrivingPolicy(nn.Module):
-    """SV, MV or MVF. forward(cameras, command, flow) -> plan (B, 2, 2): [signal, (value, slope)]
+    """SV, MV or MVF. forward(cameras, command, previous) -> plan (B, 2, 2): [signal, (value,
+    slope)]
     in standardised units; `denormalise` gives m/s (or the dataset's units) and units per second.
     """
 
@@ -222,13 +224,11 @@ class DrivingPolicy(nn.Module):
         widths = tuple(cfg.scaled(c) for c in cfg.encoder_channels)
         self.encoder = Encoder(3, widths)
         c = self.encoder.out_channels
-        self.flow_encoder: Encoder | None = None
-        if cfg.flow:
-            self.flow_encoder = Encoder(2, tuple(cfg.scaled(c) for c in cfg.flow_channels))
+        self.flow_net: FlowNet | None = FlowNet(cfg.scaled) if cfg.flow else None
         multi = len(cfg.cameras) > 1
         self.attention = nn.ModuleList(SelfAttention(c) for _ in cfg.cameras) if multi else None
         a, b = (cfg.scaled(x) for x in cfg.branch_channels)
-        flow_c = self.flow_encoder.out_channels if self.flow_encoder is not None else 0
+        flow_c = self.flow_net.feature_channels if self.flow_net is not None else 0
         branches = [
             Branch(c + (flow_c if i == 0 else 0), (a, b), cfg.pool) for i in range(len(cfg.cameras))
         ]
@@ -282,11 +282,12 @@ class DrivingPolicy(nn.Module):
         self,
         cameras: Tensor | None,
         command: Tensor,
-        flow: Tensor | None = None,
+        previous: Tensor | None = None,
         features: Tensor | None = None,
     ) -> Tensor:
         """The plan from camera images, or from their cached encoder features (`features`,
-        any float dtype: perception is then skipped, everything after it is the same)."""
+        any float dtype: perception is then skipped, everything after it is the same); MVF
+        also takes the front frame before, `previous` (B, H, W, 3) uint8 RGB."""
         if features is None:
             if cameras is None:
                 raise ValueError("give the cameras or their features")
@@ -302,11 +303,16 @@ class DrivingPolicy(nn.Module):
                 f = self.attention[i](f)
             if i > 0:  # the side views: corrupted by noise-dropout against causal confusion
                 f = noise_dropout(f, self.cfg.noise_drop, self.cfg.noise_scale, self.training)
-            if i == 0 and self.flow_encoder is not None:
-                if flow is None:
-                    raise ValueError("mvf needs the optical flow of the front camera")
-                g = self.flow_encoder(flow)
-                g = F.interpolate(g, size=f.shape[-2:]) if g.shape[-2:] != f.shape[-2:] else g
+            if i == 0 and self.flow_net is not None:
+                if previous is None or cameras is None:
+                    raise ValueError(
+                        "mvf needs the front camera's images, this one and the one before"
+                    )
+                # The flow model's features at a quarter of the image, averaged over the cells of
+                # the encoder's grid.
+                g = F.adaptive_avg_pool2d(
+                    self.flow_net.features(previous, cameras[:, 0]), (f.shape[-2], f.shape[-1])
+                )
                 g = noise_dropout(g, self.cfg.noise_drop, self.cfg.noise_scale, self.training)
                 f = torch.cat([f, g], dim=1)
             parts.append(self.branches[i](f))
@@ -326,13 +332,13 @@ class DrivingPolicy(nn.Module):
 def plan_of(model: nn.Module, batch: dict[str, Tensor], device: torch.device) -> Tensor:
     """A loader batch's plans: from its cached `features` where it has them, else from its
     `cameras`; `model` is a DrivingPolicy, or one wrapped in DDP."""
-    flow = batch["flow"].to(device, non_blocking=True) if "flow" in batch else None
+    previous = batch["previous"].to(device, non_blocking=True) if "previous" in batch else None
     command = batch["command"].to(device)
     if "features" in batch:
         features = batch["features"].to(device, non_blocking=True)
-        plan: Tensor = model(None, command, flow, features=features)
+        plan: Tensor = model(None, command, previous, features=features)
     else:
-        plan = model(batch["cameras"].to(device, non_blocking=True), command, flow)
+        plan = model(batch["cameras"].to(device, non_blocking=True), command, previous)
     return plan
 
 

@@ -69,12 +69,15 @@ class LabelConfig:
     """Per-pixel labels of the front camera, for perception pretraining (all optional).
 
     Raw `sensor_msgs/Image` topics stamped like the front camera: depth as 16UC1 in millimetres
-    (or 32FC1 in metres), segmentation as mono8 class ids below `segmentation_classes`.
+    (or 32FC1 in metres), segmentation as mono8 class ids below `segmentation_classes`, optical
+    flow as 32FC2 pixels (u, v; NaN where unknown) from the front frame before to this one, on
+    the frame before's pixels (`drivelog pretrain --flow`).
     """
 
     depth: str | None = None
     segmentation: str | None = None
     segmentation_classes: int = 0
+    flow: str | None = None
 
 
 @dataclass(frozen=True)
@@ -149,8 +152,12 @@ class VehicleProfile:
     labels: LabelConfig = field(default_factory=LabelConfig)
 
     def label_topics(self) -> dict[str, str]:
-        """The front camera's label topics by kind (depth, segmentation), where given."""
-        kinds = {"depth": self.labels.depth, "segmentation": self.labels.segmentation}
+        """The front camera's label topics by kind (depth, segmentation, flow), where given."""
+        kinds = {
+            "depth": self.labels.depth,
+            "segmentation": self.labels.segmentation,
+            "flow": self.labels.flow,
+        }
         return {kind: topic for kind, topic in kinds.items() if topic}
 
     def topics(self) -> dict[str, str]:

@@ -210,6 +210,29 @@ def load_perception(policy: DrivingPolicy, path: Path) -> int:
     return len(loaded)
 
 
+def load_flow(policy: DrivingPolicy, path: Path) -> int:
+    """Load `drivelog pretrain --flow` weights into MVF's flow model; returns the number of
+    tensors loaded."""
+    if policy.flow_net is None:
+        raise DrivelogError(
+            f"{path}: flow weights are for MVF; a {policy.cfg.kind} has no flow model"
+        )
+    if not path.is_file():
+        raise DrivelogError(f"{path}: no such optical-flow weights file")
+    read_metadata(path)
+    tensors = {
+        k[len("flow.") :]: v for k, v in load_file(str(path)).items() if k.startswith("flow.")
+    }
+    wanted = policy.flow_net.state_dict()
+    if set(tensors) != set(wanted) or any(v.shape != wanted[k].shape for k, v in tensors.items()):
+        raise DrivelogError(
+            f"{path}: not optical-flow weights that fit this model (drivelog pretrain --flow, "
+            "with the policy's --width)"
+        )
+    policy.flow_net.load_state_dict(tensors)
+    return len(tensors)
+
+
 def target_stats(data: ShardDataset) -> dict[str, tuple[float, float]]:
     """Mean and std of speed and steering as the trainer sees them: over the training rows
     weighted by their balance weights (the sampling makes turns common; unweighted statistics

@@ -46,6 +46,7 @@ from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.paper import TABLE1 as PAPER
 from pipelines.paper import closed_loop_figures
 from pipelines.pretrain import run_pretrain
+from pipelines.pretrain_flow import flow_errors_of, run_pretrain_flow
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import RUN_RECORD, run_train
@@ -93,6 +94,8 @@ class Training:
     batch_size: int = number(256, POSITIVE)
     width: float = number(1.0, POSITIVE)
     pretrain_steps: int = number(5000, POSITIVE)
+    # MVF's flow model (drivelog pretrain --flow), at PWC-Net's batch of 8.
+    flow_pretrain_steps: int = number(5000, POSITIVE)
     fine_tune_steps: int = number(50_000, POSITIVE)  # SVE2EFT's end-to-end stage
 
 
@@ -215,7 +218,7 @@ def run_name(variant: str, seed: int) -> str:
 
 
 def _train_variant(
-    plan: Plan, out: Path, shards: Path, weights: Path, variant: str, seed: int
+    plan: Plan, out: Path, shards: Path, weights: Path, variant: str, seed: int, flow: Path | None
 ) -> Path:
     spec = dict(VARIANTS[variant])
     perception = spec.pop("perception", "pretrained")
@@ -229,10 +232,23 @@ def _train_variant(
         cfg,
         resume=resume,
         perception_weights=weights if perception == "pretrained" else None,
+        flow_weights=flow if cfg.model == "mvf" else None,
         init_run=out / "runs" / run_name("SV", seed) if perception == "SV" else None,
         echo=lambda line: None,
     )
     return run
+
+
+def _flow_model(plan: Plan, out: Path, train: list[Path], test: list[Path]) -> Path:
+    """MVF's flow model, pretrained once on the training data and scored on the test data's
+    true flow (OUT/flow.safetensors; its end-point errors in its metadata)."""
+    flow = out / "flow.safetensors"
+    if not flow.is_file():
+        cfg = PretrainConfig(
+            steps=plan.training.flow_pretrain_steps, batch_size=8, width=plan.training.width
+        )
+        run_pretrain_flow(train, flow, cfg, heldout=test, echo=lambda line: None)
+    return flow
 
 
 def _train_config(plan: Plan, spec: dict[str, Any], steps: int, seed: int) -> TrainConfig:
@@ -616,13 +632,16 @@ def run_experiment(
             echo=lambda line: None,
         )
     echo(f"perception: {weights}")
+    flow = _flow_model(plan, out, train, test) if "MVF" in plan.variants else None
     # Every variant with this frozen encoder trains from its cached output (docs/features.md).
     cached = run_features(shards, weights, width=plan.training.width, echo=lambda line: None)
     echo(f"features: {cached['folder']}")
     runs = {}
     planned = _runs(plan)
     for k, (variant, seed) in enumerate(planned, start=1):
-        runs[run_name(variant, seed)] = _train_variant(plan, out, shards, weights, variant, seed)
+        runs[run_name(variant, seed)] = _train_variant(
+            plan, out, shards, weights, variant, seed, flow
+        )
         echo(f"[{k}/{len(planned)}] trained {run_name(variant, seed)}")
     results = run_evaluate(list(runs.values()), shards, "test")
     metrics = {name: results[str(path)] for name, path in runs.items()}
@@ -649,10 +668,26 @@ def run_experiment(
         atomic.write_json(out / "dagger.json", dagger)
         dagger_plot(dagger, out / "dagger.png")
         report += "\n".join(dagger_report(dagger)) + "\n"
+    flow_scores = flow_errors_of(flow) if flow is not None else None
+    if flow_scores is not None:
+        report += "\n".join(_flow_report(flow_scores)) + "\n"
     atomic.write_text(out / "report.md", report)
     echo(f"report: {out / 'report.md'}")
     result = {"table1": table1, "table2": table2, "trend": trend, "runs": metrics}
+    if flow_scores is not None:
+        result["flow"] = flow_scores
     return result | ({"dagger": dagger} if dagger is not None else {})
+
+
+def _flow_report(scores: dict[str, Any]) -> list[str]:
+    return [
+        "",
+        "## MVF's flow model",
+        "",
+        f"End-point error against the test drive's true flow, over {scores['pairs']} frame "
+        f"pairs (docs/flow.md): learned {scores['learned']:.2f} px, DIS "
+        f"{scores['dis']:.2f} px, zero flow {scores['zero']:.2f} px.",
+    ]
 
 
 def _dagger(

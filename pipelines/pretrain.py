@@ -43,7 +43,8 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
         self.depth, self.classes = False, 0
         for path in datasets:
             dataset = open_dataset(path)
-            labels = [f"front_{kind}" for kind in dataset.labels]
+            kinds = [k for k in dataset.labels if k in ("depth", "segmentation")]
+            labels = [f"front_{kind}" for kind in kinds]
             self.depth |= "depth" in dataset.labels
             self.classes = max(self.classes, dataset.segmentation_classes if labels else 0)
             found: list[StoragePath] = list((dataset.path / "logs").glob("*/images/*.parquet"))

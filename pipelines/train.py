@@ -36,6 +36,7 @@ from drivelog.storage import StoragePath, remove, remove_files
 from drivelog.train import (
     batch_loss,
     load_checkpoint,
+    load_flow,
     load_perception,
     make_optimizer,
     model_from_checkpoint,
@@ -50,6 +51,8 @@ log = logging.getLogger("drivelog.train")
 
 RUN_FORMAT = "drivelog-run"
 RUN_RECORD = "run.json"
+#: `--flow-weights random`: MVF on an untrained flow model, asked for by name.
+RANDOM_FLOW = "random"
 METRICS = "metrics.jsonl"
 FINAL = "model.safetensors"
 CHECKPOINTS = "checkpoints"
@@ -247,9 +250,10 @@ def _build_policy(
     perception_weights: Path | None,
     init_run: Path | None,
     master_process: bool,
-) -> tuple[DrivingPolicy, str]:
+    flow_weights: Path | str | None = None,
+) -> tuple[DrivingPolicy, str, str | None]:
     """The policy to train, standardised on the training split, and where its perception's
-    weights came from."""
+    weights and (MVF) its flow model's came from."""
     train_rows = ShardDataset(shards, "train", cameras=[], data_fraction=cfg.data_fraction)
     policy = DrivingPolicy(ModelConfig(kind=cfg.model, width=cfg.width), target_stats(train_rows))
     perception = "random initialisation"
@@ -267,7 +271,34 @@ def _build_policy(
             "perception is frozen at its random initialisation; give --perception-weights "
             "(drivelog pretrain) or train end to end with --e2e"
         )
-    return policy, perception
+    return policy, perception, _flow_source(policy, flow_weights, init_run, cfg, master_process)
+
+
+def _flow_source(
+    policy: DrivingPolicy,
+    flow_weights: Path | str | None,
+    init_run: Path | None,
+    cfg: TrainConfig,
+    master_process: bool,
+) -> str | None:
+    """Load MVF's flow model's weights; what they are, for the record (None: not MVF)."""
+    if policy.flow_net is None:
+        if flow_weights is not None:
+            raise DrivelogError(f"--flow-weights: only MVF has a flow model, not {cfg.model}")
+        return None
+    if flow_weights == RANDOM_FLOW:
+        if master_process and not cfg.e2e:
+            log.warning("the flow model is frozen at its random initialisation, as asked")
+        return "random initialisation"
+    if flow_weights is not None:
+        load_flow(policy, Path(flow_weights))
+        return str(flow_weights)
+    if init_run is not None:
+        return f"from run {init_run}"
+    raise DrivelogError(
+        "mvf takes the features of a trained optical-flow model: give --flow-weights FLOW "
+        f"(drivelog pretrain --flow), or --flow-weights {RANDOM_FLOW} for an untrained one"
+    )
 
 
 def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
@@ -427,6 +458,7 @@ def run_train(
     resume: bool = False,
     force: bool = False,
     perception_weights: Path | None = None,
+    flow_weights: Path | str | None = None,
     init_run: Path | None = None,
     stop_after: int | None = None,
     features: StoragePath | bool = True,
@@ -435,6 +467,8 @@ def run_train(
     """Train a policy on SHARDS into RUN; returns the run record.
 
     perception_weights: encoder weights (drivelog pretrain, a checkpoint, or a user's file).
+    flow_weights: MVF's flow model (drivelog pretrain --flow), or "random" by name; MVF
+        refuses to train without one unless it starts from `init_run`.
     init_run: start from another run's final weights (the fine-tune stage of SVE2EFT).
     stop_after: stop (with a checkpoint) after this many steps of this invocation.
     features: where cached perception features are looked for (FEATURES; True: SHARDS/
@@ -456,14 +490,16 @@ def run_train(
         _remove_run(out)
 
     torch.manual_seed(cfg.seed)
-    policy, perception = _build_policy(shards, cfg, perception_weights, init_run, master_process)
+    policy, perception, flow = _build_policy(
+        shards, cfg, perception_weights, init_run, master_process, flow_weights
+    )
     policy.to(device)
     optimizer, schedule = make_optimizer(policy, cfg)
     end_to_end = "perception trains end to end" if cfg.e2e else None
     feature_set, inputs = cached_features(shards, policy, features, end_to_end)
     if master_process:
         echo(f"training from {inputs}")
-    record = {**_record(shards, cfg, policy, perception), "inputs": inputs}
+    record = {**_record(shards, cfg, policy, perception), "flow": flow, "inputs": inputs}
     if resume:
         finished = _finished_run(out, record)
         if finished is not None:

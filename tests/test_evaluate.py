@@ -94,7 +94,8 @@ def runs(training_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> lis
     root = tmp_path_factory.mktemp("runs")
     tiny = {"width": 0.125, "batch_size": 8, "checkpoint_every": 10**6, "val_every": 10**6}
     run_train(training_shards, root / "sv", TrainConfig(steps=20, **tiny), **QUIET)
-    run_train(training_shards, root / "mvf", TrainConfig(model="mvf", steps=3, **tiny), **QUIET)
+    mvf = TrainConfig(model="mvf", steps=3, **tiny)
+    run_train(training_shards, root / "mvf", mvf, flow_weights="random", **QUIET)
     return [root / "sv", root / "mvf"]
 
 

@@ -38,6 +38,7 @@ steps = 3
 batch_size = 8
 width = 0.125
 pretrain_steps = 2
+flow_pretrain_steps = 2
 fine_tune_steps = 2
 [trend]
 seeds = [0, 1]

@@ -12,7 +12,7 @@ import pytest
 from drivelog import open_dataset
 from drivelog.dataset import read_parquet
 from drivelog.errors import ProfileError
-from drivelog.images import ImageError, decode_label, label_png
+from drivelog.images import ImageError, decode_flow, decode_label, label_png
 from drivelog.profile import load_profile
 from drivelog.synth.log import LABEL_TOPICS
 from drivelog.synth.render import PALETTE
@@ -38,11 +38,11 @@ def labelled(tmp_path_factory: pytest.TempPathFactory) -> tuple[SynthOutputs, Pa
     return outputs, root / "ds"
 
 
-def test_synth_writes_depth_and_classes_beside_the_front_camera(
+def test_synth_writes_depth_classes_and_flow_beside_the_front_camera(
     labelled: tuple[SynthOutputs, Path],
 ) -> None:
     outputs, _ = labelled
-    stamps: dict[str, list[int]] = {"front": [], "depth": [], "segmentation": []}
+    stamps: dict[str, list[int]] = {"front": [], "depth": [], "segmentation": [], "flow": []}
     topics = {"/camera/front/image/compressed": "front"} | {t: k for k, t in LABEL_TOPICS.items()}
     for topic, msg in read_with_mcap(outputs.log):
         if topic not in topics:
@@ -54,7 +54,10 @@ def test_synth_writes_depth_and_classes_beside_the_front_camera(
         if kind == "segmentation":
             assert msg.encoding == "mono8"
             assert int(np.frombuffer(bytes(msg.data), np.uint8).max()) < len(PALETTE)
+        if kind == "flow":
+            assert msg.encoding == "32FC2" and msg.step == SMALL.camera_width * 8
     assert stamps["depth"] == stamps["front"] == stamps["segmentation"]
+    assert stamps["flow"] == stamps["front"][1:]  # the first frame has none before it
     profile = load_profile(outputs.profile)
     assert profile.label_topics() == LABEL_TOPICS
     assert profile.labels.segmentation_classes == len(PALETTE)
@@ -65,10 +68,10 @@ def test_ingest_keeps_the_labels_of_every_kept_frame(
 ) -> None:
     _, path = labelled
     dataset = open_dataset(path)
-    assert dataset.labels == ["depth", "segmentation"]
+    assert dataset.labels == ["depth", "segmentation", "flow"]
     assert dataset.segmentation_classes == len(PALETTE)
     log = next(iter(dataset.record["logs"].values()))
-    assert log["missing_labels"] == {}
+    assert log["missing_labels"] == {"flow": 1}  # the first frame's: no frame before it
     for image_file in sorted((path / "logs").glob("*/images/*.parquet")):
         table = read_parquet(image_file)
         assert {"front_depth", "front_segmentation"} <= set(table.columns)
@@ -77,6 +80,8 @@ def test_ingest_keeps_the_labels_of_every_kept_frame(
         assert depth.dtype == np.uint16 and classes.dtype == np.uint8
         assert depth.shape == classes.shape == (SMALL.camera_height, SMALL.camera_width)
         assert depth.min() > 0 and classes.max() < len(PALETTE)
+        flow, valid = decode_flow(table["front_flow"].iloc[-1])
+        assert flow.shape == (2, SMALL.camera_height, SMALL.camera_width) and valid.mean() > 0.5
 
 
 def test_label_images_are_resized_by_nearest_neighbour_and_converted_to_mm() -> None:
@@ -89,6 +94,25 @@ def test_label_images_are_resized_by_nearest_neighbour_and_converted_to_mm() -> 
     assert set(np.unique(out)) == {1, 7}  # never a blend of two classes
     with pytest.raises(ImageError, match="encoding 'rgb8' is not supported"):
         label_png(image("rgb8", np.zeros((2, 2, 3), np.uint8)), "depth", 2, 2)
+    with pytest.raises(ImageError, match="segmentation image encoding '16UC1'"):
+        label_png(image("16UC1", np.zeros((2, 2), np.uint16)), "segmentation", 2, 2)
+
+
+def test_flow_labels_are_stored_as_kitti_flow_pngs_scaled_with_the_image() -> None:
+    flow = np.array([[[1.5, -2.0], [np.nan, np.nan]], [[0.25, 3.0], [-100.0, 0.0]]], np.float32)
+    png = label_png(image("32FC2", flow), "flow", 2, 2)
+    values = decode_label(png)
+    # KITTI's layout, as OpenCV returns it (BGR): valid, v * 64 + 2^15, u * 64 + 2^15.
+    assert values.dtype == np.uint16 and values.shape == (2, 2, 3)
+    assert values[0, 0].tolist() == [1, 32768 - 128, 32768 + 96]
+    out, valid = decode_flow(png)
+    assert valid.tolist() == [[True, False], [True, True]]
+    assert np.allclose(out[:, valid], flow.transpose(2, 0, 1)[:, valid], atol=1 / 64)
+    # Twice the size: every vector twice as long, each pixel's taken from its nearest.
+    doubled, valid = decode_flow(label_png(image("32FC2", flow), "flow", 4, 4))
+    assert np.allclose(doubled[:, 0, 0], [3.0, -4.0]) and not valid[0, 3]
+    with pytest.raises(ImageError, match="flow image encoding '32FC1'"):
+        label_png(image("32FC1", np.zeros((2, 2), np.float32)), "flow", 2, 2)
 
 
 def test_a_segmentation_topic_needs_its_class_count(tmp_path: Path) -> None:

@@ -106,16 +106,16 @@ def test_the_command_reaches_every_stage(kind: str) -> None:
     policy = DrivingPolicy(ModelConfig(kind=kind, width=0.125)).eval()
     cams = len(policy.cfg.cameras)
     cameras = torch.randint(0, 255, (2, cams, 64, 96, 3), dtype=torch.uint8)
-    flow = torch.randn(2, 2, 64, 96) if kind == "mvf" else None
-    out = {k: policy(cameras, torch.eye(3)[[k, k]], flow) for k in range(3)}
+    previous = torch.randint(0, 255, (2, 64, 96, 3), dtype=torch.uint8) if kind == "mvf" else None
+    out = {k: policy(cameras, torch.eye(3)[[k, k]], previous) for k in range(3)}
     assert not torch.allclose(out[0], out[1]) and not torch.allclose(out[1], out[2])
     # Every layer of the control head takes the command: zero the command's columns of any one
     # of them and the output moves.
     for layer in [*policy.control.hidden, policy.control.out]:
         saved = layer.weight.data.clone()
-        before = policy(cameras, torch.eye(3)[[1, 1]], flow)
+        before = policy(cameras, torch.eye(3)[[1, 1]], previous)
         layer.weight.data[:, -3:] = 0
-        after = policy(cameras, torch.eye(3)[[1, 1]], flow)
+        after = policy(cameras, torch.eye(3)[[1, 1]], previous)
         layer.weight.data = saved
         assert not torch.allclose(before, after)
 

@@ -113,7 +113,12 @@ def test_a_checkpoint_holds_the_model_optimizer_schedule_and_rng(
     training_shards: Path, tmp_path: Path
 ) -> None:
     cfg = TrainConfig(model="mvf", steps=4, batch_size=4, **TINY)
-    record = run_train(training_shards, tmp_path / "run", cfg, echo=lambda _: None)
+    with pytest.raises(DrivelogError, match="--flow-weights FLOW"):
+        run_train(training_shards, tmp_path / "run", cfg, echo=lambda _: None)
+    record = run_train(
+        training_shards, tmp_path / "run", cfg, flow_weights="random", echo=lambda _: None
+    )
+    assert record["flow"] == "random initialisation"
     assert record["parameters"] == DrivingPolicy(ModelConfig("mvf", 0.125)).parameter_counts()
     tensors = load_file(str(tmp_path / "run" / "model.safetensors"))
     assert "rng.torch" in tensors

@@ -3,8 +3,8 @@
 A trained run sees what training showed it: its cameras (the synth rig's front, left and right),
 rendered at the car's pose at each frame, at the run's image size, JPEG-encoded at the synth
 logs' quality and decoded by the loader's own decoder; the route command one-hot; for MVF the
-optical flow from the previous frame (DIS, as the loader computes it; the first frame after a
-takeover has no previous frame and gets zero flow, as an episode's first frame does in training).
+front frame before, for its flow model (the first frame after a takeover has none and is paired
+with itself, as an episode's first frame is in training).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from numpy.typing import NDArray
 from drivelog.drive.loop import Expert, Plan, View
 from drivelog.drive.town import Attempt
 from drivelog.images import decode_jpeg
-from drivelog.loader import optical_flow
 from drivelog.model import DrivingPolicy
 from drivelog.synth.log import daylight
 from drivelog.synth.render import RIG, CameraRenderer, render_size, to_size
@@ -80,14 +79,14 @@ class RunPolicy:
         cameras = torch.from_numpy(np.stack(images))[None].to(self.device)
         command = torch.zeros(1, 3, device=self.device)
         command[0, view.command] = 1.0
-        flow = None
+        previous = None
         if self.model.cfg.flow:
             front = images[0]
             fresh = self.previous is not None and view.t - self.previous[0] < 0.1
             before = self.previous[1] if fresh and self.previous is not None else front
-            flow = torch.from_numpy(optical_flow(before, front))[None].to(self.device)
+            previous = torch.from_numpy(before)[None].to(self.device)
             self.previous = (view.t, front)
-        plan = self.model.denormalise(self.model(cameras, command, flow))[0].cpu().numpy()
+        plan = self.model.denormalise(self.model(cameras, command, previous))[0].cpu().numpy()
         (speed, speed_slope), (steering, steering_slope) = plan.astype(float)
         self.seconds["render"] += rendered - start
         self.seconds["policy"] += time.perf_counter() - rendered

@@ -26,14 +26,28 @@ from drivelog.config import LogFormat, SynthConfig
 from drivelog.drive.car import CAN_HZ, STEERING_RATIO, WHEELBASE_M
 from drivelog.logs.write import RosLogWriter
 from drivelog.synth.drive import DriveTrace, simulate_drive
-from drivelog.synth.render import PALETTE, RIG, CameraRenderer, Frame, render_size, to_size
+from drivelog.synth.render import (
+    PALETTE,
+    RIG,
+    CameraRenderer,
+    Frame,
+    flow_to_size,
+    render_size,
+    to_size,
+)
 from drivelog.synth.route import STRAIGHT, RoutePath, build_route
 from drivelog.synth.world import StreetGrid
 
 DBC_NAME = "drivelog-synth.dbc"
 CAMERA_TOPICS = {c.name: f"/camera/{c.name}/image/compressed" for c in RIG}
 #: The front camera's per-pixel labels (written with `labels`): sensor_msgs/Image topics.
-LABEL_TOPICS = {"depth": "/camera/front/depth", "segmentation": "/camera/front/segmentation"}
+LABEL_TOPICS = {
+    "depth": "/camera/front/depth",
+    "segmentation": "/camera/front/segmentation",
+    "flow": "/camera/front/flow",
+}
+#: sensor_msgs/Image encodings of the labels: millimetres, class ids, pixels (u, v; NaN: none).
+LABEL_ENCODINGS = {"depth": "16UC1", "segmentation": "mono8", "flow": "32FC2"}
 CAN_TOPIC = "/can/rx"
 GNSS_TOPIC = "/gnss/fix"
 CAMERA_HZ = 15.0
@@ -216,29 +230,39 @@ class SyntheticDrive:
     def brightness(self) -> float:
         return daylight(self.cfg.seed)
 
-    def render(self, renderers: dict[str, CameraRenderer], name: str, t: float) -> Frame:
+    def pose(self, t: float) -> tuple[float, float, float]:
         at = self.timeline.at
-        frame = renderers[name].render(
-            float(at(t, "x")),
-            float(at(t, "y")),
-            float(at(t, "yaw")),
-            self.lead_pose(t),
-            self.brightness(),
+        return float(at(t, "x")), float(at(t, "y")), float(at(t, "yaw"))
+
+    def render(self, renderers: dict[str, CameraRenderer], name: str, t: float) -> Frame:
+        """A camera's view at time t, at the render size (render_size)."""
+        return renderers[name].render(*self.pose(t), self.lead_pose(t), self.brightness())
+
+    def front_flow(
+        self, renderer: CameraRenderer, previous: tuple[float, Frame], t: float
+    ) -> NDArray[np.float32]:
+        """The front camera's true flow from its previous frame (time, render-size frame) to
+        its frame at t, at the output size."""
+        before, frame = previous
+        flow = renderer.true_flow(
+            frame, self.pose(before), self.pose(t), self.lead_pose(before), self.lead_pose(t)
         )
-        return to_size(frame, self.cfg.camera_width, self.cfg.camera_height)
+        return flow_to_size(flow, self.cfg.camera_width, self.cfg.camera_height)
 
     def _camera_events(self) -> Iterator[_Event]:
         cfg = self.cfg
         width, height = render_size(cfg.camera_width, cfg.camera_height)
         renderers = {c.name: CameraRenderer(self.grid, c, width, height) for c in RIG}
         params = [int(cv2.IMWRITE_JPEG_QUALITY), cfg.jpeg_quality]
+        previous: tuple[float, Frame] | None = None  # the last front frame written
         for k in range(self.front_t.size):
             batch = []
             for row, name in enumerate(CAMERA_TOPICS):
                 if not self.camera_kept[name][k]:
                     continue
                 t = float(self.front_t[k] if name == "front" else self.side_t[name][k])
-                frame = self.render(renderers, name, t)
+                rendered = self.render(renderers, name, t)
+                frame = to_size(rendered, cfg.camera_width, cfg.camera_height)
                 ok, jpeg = cv2.imencode(".jpg", frame.bgr, params)
                 assert ok, "OpenCV failed to encode a JPEG"
                 stamp = self.stamp_ns(t)
@@ -248,8 +272,14 @@ class SyntheticDrive:
                 )
                 if name == "front" and cfg.labels:
                     depth_mm = np.clip(frame.depth_m * 1000, 0, 65535).astype(np.uint16)
-                    for kind, values in (("depth", depth_mm), ("segmentation", frame.segmentation)):
+                    labels = {"depth": depth_mm, "segmentation": frame.segmentation}
+                    if previous is not None:  # the flow from the front frame before
+                        flow = self.front_flow(renderers[name], previous, t)
+                        labels["flow"] = np.ascontiguousarray(flow.transpose(1, 2, 0))
+                    for kind, values in labels.items():
                         batch.append(_Event(log_time, 5, LABEL_TOPICS[kind], (stamp, kind, values)))
+                if name == "front":
+                    previous = (t, rendered)
             yield from sorted(batch, key=lambda e: (e.log_time_ns, e.order))
 
     def events(self) -> Iterator[_Event]:
@@ -365,8 +395,7 @@ def write_log(
                 message = make.nav_sat_fix(stamp, "gnss", lat, lon, 35.0, sigma)
             elif event.topic in LABEL_TOPICS.values():
                 stamp, kind, values = event.payload
-                encoding = "16UC1" if kind == "depth" else "mono8"
-                message = make.image(stamp, "camera_front", encoding, values)
+                message = make.image(stamp, "camera_front", LABEL_ENCODINGS[kind], values)
             else:
                 stamp, name, jpeg = event.payload
                 message = make.compressed_image(stamp, f"camera_{name}", "jpeg", jpeg)
@@ -439,8 +468,9 @@ steering_wheel_max_deg = {STEERING_FULL_SCALE_DEG}
 
 
 _LABELS_TOML = f'''
-[labels]                     # the front camera's depth (mm) and surface classes, for pretraining
+[labels]                     # the front camera's depth (mm), surface classes and optical flow
 depth = "{LABEL_TOPICS["depth"]}"
 segmentation = "{LABEL_TOPICS["segmentation"]}"
+flow = "{LABEL_TOPICS["flow"]}"
 segmentation_classes = {len(PALETTE)}
 '''

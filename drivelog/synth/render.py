@@ -146,6 +146,50 @@ class CameraRenderer:
         depth_m = np.where(np.isfinite(depth), depth * self.slant, MAX_RANGE_M).astype(np.float32)
         return Frame(bgr, cls.astype(np.uint8), np.minimum(depth_m, MAX_RANGE_M))
 
+    def true_flow(
+        self,
+        frame: Frame,
+        pose: tuple[float, float, float],
+        next_pose: tuple[float, float, float],
+        lead: tuple[float, float, float] | None,
+        next_lead: tuple[float, float, float] | None,
+    ) -> NDArray[np.float32]:
+        """The exact optical flow (2, H, W) pixels from `frame` (rendered by this renderer at
+        the car's `pose`, x, y, yaw) to the view at `next_pose`: each pixel's point, from its
+        depth, moved with the pace car where it shows the pace car, projected into both views.
+
+        NaN where the point leaves the front of the camera, or shows a pace car that is gone.
+        The sky is at infinity (it moves with the car's rotation only); the pace car's pixels
+        are at its rear face's distance, as the renderer draws them.
+        """
+        px, py = self._position(*pose)
+        horizontal = frame.depth_m / self.slant
+        horizontal = np.where(frame.segmentation == w.SKY, 1e6, horizontal)
+        azimuth = pose[2] + self.azimuth
+        points = np.stack(
+            [
+                px + horizontal * np.cos(azimuth),
+                py + horizontal * np.sin(azimuth),
+                self.camera.height_m + self.elevation * horizontal,
+            ],
+            axis=-1,
+        ).reshape(-1, 3)
+        moved = points.copy()
+        vehicle = (frame.segmentation == w.VEHICLE).reshape(-1)
+        if lead is not None and next_lead is not None:
+            (lx, ly, lyaw), (nx, ny, nyaw) = lead, next_lead
+            turn = nyaw - lyaw
+            dx, dy = points[vehicle, 0] - lx, points[vehicle, 1] - ly
+            moved[vehicle, 0] = nx + dx * np.cos(turn) - dy * np.sin(turn)
+            moved[vehicle, 1] = ny + dx * np.sin(turn) + dy * np.cos(turn)
+        uv, _ = self._project(points, px, py, pose[2])
+        nx_, ny_ = self._position(*next_pose)
+        next_uv, ahead = self._project(moved, nx_, ny_, next_pose[2])
+        flow = (next_uv - uv).astype(np.float32)
+        gone = (ahead < 0.5) | (vehicle & (lead is None or next_lead is None))
+        flow[gone] = np.nan
+        return np.ascontiguousarray(flow.T.reshape(2, self.height, self.width))
+
     def _project(
         self, points: FloatArray, px: float, py: float, yaw: float
     ) -> tuple[FloatArray, FloatArray]:
@@ -221,6 +265,16 @@ def render_size(width: int, height: int, limit: int = 480) -> tuple[int, int]:
     if width <= limit:
         return width, height
     return limit, max(round(height * limit / width), 1)
+
+
+def flow_to_size(flow: NDArray[np.float32], width: int, height: int) -> NDArray[np.float32]:
+    """A (2, H, W) flow at another size: nearest neighbour (a vector is never blended with
+    its neighbour's, nor with NaN), its vectors scaled to the new pixels."""
+    h, w_ = flow.shape[1:]
+    if (w_, h) == (width, height):
+        return flow
+    resized = [cv2.resize(c, (width, height), interpolation=cv2.INTER_NEAREST) for c in flow]
+    return np.stack([resized[0] * (width / w_), resized[1] * (height / h)]).astype(np.float32)
 
 
 def to_size(frame: Frame, width: int, height: int) -> Frame:

@@ -1,0 +1,248 @@
+"""`drivelog pretrain DATASET... --flow --out FLOW`: MVF's optical-flow model, learnt from the logs.
+
+Streams consecutive front frames of the datasets and trains `drivelog.flow.FlowNet` on them:
+supervised by the true flow where the dataset carries it (`drivelog synth --labels`; only for a
+pair one frame period apart, so that a dropped frame never pairs a label with the wrong image),
+self-supervised elsewhere. Writes the model's weights as safetensors, the model configuration
+and, with `heldout`, its end-point error beside DIS's in the file's metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from drivelog import __version__, atomic
+from drivelog.dataset import UnitImages, open_dataset
+from drivelog.errors import DrivelogError
+from drivelog.flow import FlowNet, dis_flow, supervised_loss, unsupervised_loss
+from drivelog.images import decode_flow, decode_jpeg
+from drivelog.model import ModelConfig
+from drivelog.storage import StoragePath
+from drivelog.train import read_metadata, write_safetensors
+from pipelines.config import PretrainConfig
+
+FLOW_FORMAT = "drivelog-flow"
+FLOW_LABEL = "front_flow"
+#: Pairs further apart than this many median frame periods are not labelled by the later
+#: frame's flow (a frame between them was dropped).
+PAIR_GAP = 1.5
+
+#: (dataset, log, unit, row of the first frame, log, unit, row of the second, labelled)
+Pair = tuple[StoragePath, str, int, int, str, int, int, bool]
+
+
+class FramePairs(IterableDataset[dict[str, torch.Tensor]]):
+    """Every pair of consecutive front frames of an episode, shuffled per epoch: `first`,
+    `second` (H, W, 3) uint8 RGB, `flow` (2, H, W) pixels and `valid` (H, W), `labelled`."""
+
+    def __init__(self, datasets: Sequence[StoragePath], seed: int) -> None:
+        self.pairs: list[Pair] = []
+        self.with_flow: set[str] = set()  # the datasets that hold true flow
+        for path in datasets:
+            dataset = open_dataset(path)
+            labelled = "flow" in dataset.labels
+            if labelled:
+                self.with_flow.add(str(dataset.path))
+            frames = dataset.frames(join=False)
+            same = frames["episode"].eq(frames["episode"].shift()).to_numpy()
+            gap = frames["timestamp_ns"].diff().to_numpy()
+            period = float(np.median(gap[same])) if same.any() else np.inf
+            for i in np.flatnonzero(same):
+                before, after = frames.iloc[i - 1], frames.iloc[i]
+                self.pairs.append(
+                    (
+                        dataset.path,
+                        str(before["log"]),
+                        int(before["unit"]),
+                        int(before["image_row"]),
+                        str(after["log"]),
+                        int(after["unit"]),
+                        int(after["image_row"]),
+                        bool(labelled and gap[i] <= PAIR_GAP * period),
+                    )
+                )
+        if not self.pairs:
+            raise DrivelogError(f"{', '.join(map(str, datasets))}: no consecutive front frames")
+        self.seed, self.epoch = seed, 0
+
+    @property
+    def labelled(self) -> int:
+        return sum(int(p[-1]) for p in self.pairs)
+
+    def sample(self, pair: Pair, units: dict[bool, UnitImages]) -> dict[str, torch.Tensor]:
+        """One pair's tensors; `units` (from `readers`) reads the image files."""
+        path, log0, unit0, row0, log1, unit1, row1, labelled = pair
+        reader = units[str(path) in self.with_flow]
+        first = decode_jpeg(bytes(reader(path, log0, unit0)["front"].iloc[row0]))
+        table = reader(path, log1, unit1)
+        second = decode_jpeg(bytes(table["front"].iloc[row1]))
+        label = bytes(table[FLOW_LABEL].iloc[row1]) if labelled else b""
+        h, w = first.shape[:2]
+        flow, valid = decode_flow(label) if label else (np.zeros((2, h, w), np.float32), None)
+        return {
+            "first": torch.from_numpy(first),
+            "second": torch.from_numpy(second),
+            "flow": torch.from_numpy(flow),
+            "valid": torch.from_numpy(valid if valid is not None else np.zeros((h, w), bool)),
+            "labelled": torch.tensor(valid is not None),
+        }
+
+    @staticmethod
+    def readers() -> dict[bool, UnitImages]:
+        """Image-file readers for datasets with true flow and without."""
+        return {True: UnitImages(["front", FLOW_LABEL], keep=8), False: UnitImages(["front"])}
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        worker = get_worker_info()
+        wid, workers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.pairs))
+        units = self.readers()
+        # Each worker a share of the pairs; read unit by unit, in a shuffled order of units.
+        mine = [self.pairs[int(i)] for i in order[wid::workers]]
+        mine.sort(key=lambda p: (str(p[0]), p[4], p[5]))
+        blocks = [mine[i : i + 256] for i in range(0, len(mine), 256)]
+        rng = np.random.default_rng([self.seed, self.epoch, wid])
+        for b in rng.permutation(len(blocks)):
+            block = blocks[int(b)]
+            for k in rng.permutation(len(block)):
+                yield self.sample(block[int(k)], units)
+
+
+def is_flow_weights(path: Path) -> bool:
+    """Whether a file is optical-flow weights that `drivelog pretrain --flow` wrote."""
+    try:
+        return path.is_file() and read_metadata(path).get("format") == json.dumps(FLOW_FORMAT)
+    except DrivelogError:  # not a safetensors file
+        return False
+
+
+def flow_errors_of(path: Path) -> dict[str, Any] | None:
+    """The end-point errors that `drivelog pretrain --flow --heldout` stored in its weights."""
+    stored = read_metadata(path).get("end_point_error")
+    return json.loads(stored) if stored else None
+
+
+def flow_errors(
+    model: FlowNet, datasets: Sequence[StoragePath], limit: int = 200
+) -> dict[str, Any]:
+    """The end-point error (pixels, over every valid pixel) of the model's flow and of DIS's
+    against the true flow, on up to `limit` labelled pairs of the datasets (evenly spaced)."""
+    pairs = FramePairs(datasets, seed=0)
+    chosen = [p for p in pairs.pairs if p[-1]]
+    if not chosen:
+        raise DrivelogError(f"{', '.join(map(str, datasets))}: no true optical flow to score")
+    chosen = [chosen[int(i)] for i in np.linspace(0, len(chosen) - 1, min(limit, len(chosen)))]
+    units = pairs.readers()
+    sums = {"learned": 0.0, "dis": 0.0, "zero": 0.0}
+    pixels = 0
+    model.eval()
+    with torch.no_grad():
+        for pair in chosen:
+            s = pairs.sample(pair, units)
+            truth, valid = s["flow"].numpy(), s["valid"].numpy()
+            learned = model.predict(s["first"][None].to(model.rgb_mean.device), s["second"][None])
+            estimates = {
+                "learned": learned[0].cpu().numpy(),
+                "dis": dis_flow(s["first"].numpy(), s["second"].numpy()),
+                "zero": np.zeros_like(truth),
+            }
+            for name, flow in estimates.items():
+                sums[name] += float(np.linalg.norm(flow - truth, axis=0)[valid].sum())
+            pixels += int(valid.sum())
+    return {"pairs": len(chosen), **{k: v / max(pixels, 1) for k, v in sums.items()}}
+
+
+@atomic.writes_to("out", "pretrain", folder=False)
+def run_pretrain_flow(
+    datasets: Sequence[StoragePath],
+    out: Path,
+    cfg: PretrainConfig | None = None,
+    heldout: Sequence[StoragePath] = (),
+    echo: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Train the flow model on the datasets' front frame pairs; write FLOW; return a summary
+    (with `heldout`: the end-point errors there, `flow_errors`)."""
+    cfg = cfg or PretrainConfig()
+    atomic.refuse_unless_own(out, "drivelog optical-flow weights", is_flow_weights)
+    echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    torch.manual_seed(cfg.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    model_cfg = ModelConfig(kind="mvf", width=cfg.width)
+    pairs = FramePairs(datasets, cfg.seed)
+    echo(f"flow: {len(pairs.pairs)} frame pairs, {pairs.labelled} with true flow")
+    model = FlowNet(model_cfg.scaled).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    parts_seen: dict[str, list[float]] = {"supervised": [], "photometric": []}
+    step, t0, last = 0, time.monotonic(), 0.0
+    model.train()
+    while step < cfg.steps:
+        loader = DataLoader(pairs, batch_size=cfg.batch_size, num_workers=cfg.workers)
+        got = 0
+        for batch in loader:
+            got += 1
+            batch = {k: v.to(device) for k, v in batch.items()}
+            loss = _flow_loss(model, batch, parts_seen)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            if time.monotonic() - last >= 5 or step in (1, cfg.steps):
+                last = time.monotonic()
+                rate = step * cfg.batch_size / max(last - t0, 1e-9)
+                recent = ", ".join(
+                    f"{k} {np.mean(v[-50:]):.3f}" for k, v in parts_seen.items() if v
+                )
+                echo(f"pretrain flow step {step}/{cfg.steps}: {recent}, {rate:.1f} pairs/s")
+            if step >= cfg.steps:
+                break
+        if got == 0:
+            raise DrivelogError("no frame pairs to train on")
+        pairs.epoch += 1
+    summary: dict[str, Any] = {
+        "format": FLOW_FORMAT,
+        "drivelog_version": __version__,
+        "config": asdict(cfg),
+        "model_config": model_cfg.to_dict(),
+        "datasets": [str(p.resolve()) for p in datasets],
+        "pairs": {"all": len(pairs.pairs), "labelled": pairs.labelled},
+        "losses": {
+            k: {"first": v[0], "final": float(np.mean(v[-50:]))} for k, v in parts_seen.items() if v
+        },
+    }
+    if heldout:
+        summary["end_point_error"] = {
+            "datasets": [str(p.resolve()) for p in heldout],
+            **flow_errors(model, heldout),
+        }
+    tensors = {f"flow.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    write_safetensors(out, tensors, {k: json.dumps(v) for k, v in summary.items()})
+    return summary
+
+
+def _flow_loss(
+    model: FlowNet, batch: dict[str, torch.Tensor], seen: dict[str, list[float]]
+) -> torch.Tensor:
+    """Supervised on the labelled pairs of the batch, photometric on the rest."""
+    labelled = batch["labelled"]
+    loss = batch["first"].new_zeros((), dtype=torch.float32)
+    if labelled.any():
+        flows = model(batch["first"][labelled], batch["second"][labelled])
+        part = supervised_loss(flows, batch["flow"][labelled], batch["valid"][labelled])
+        seen["supervised"].append(part.item())
+        loss = loss + part * labelled.float().mean()
+    if not labelled.all():
+        rest = ~labelled
+        part = unsupervised_loss(model, batch["first"][rest], batch["second"][rest])
+        seen["photometric"].append(part.item())
+        loss = loss + part * rest.float().mean()
+    return loss

@@ -146,18 +146,23 @@ def flow_errors(
     sums = {"learned": 0.0, "dis": 0.0, "zero": 0.0}
     pixels = 0
     model.eval()
-    with torch.no_grad():
-        for pair in chosen:
-            s = pairs.sample(pair, units)
+    device = model.rgb_mean.device
+    for start in range(0, len(chosen), 16):  # the model predicts 16 pairs at a time
+        samples = [pairs.sample(p, units) for p in chosen[start : start + 16]]
+        with torch.no_grad():
+            first, second = (
+                torch.stack([s[k] for s in samples]).to(device) for k in ("first", "second")
+            )
+            learned = model.predict(first, second).cpu().numpy()
+        for s, flow in zip(samples, learned, strict=True):
             truth, valid = s["flow"].numpy(), s["valid"].numpy()
-            learned = model.predict(s["first"][None].to(model.rgb_mean.device), s["second"][None])
             estimates = {
-                "learned": learned[0].cpu().numpy(),
+                "learned": flow,
                 "dis": dis_flow(s["first"].numpy(), s["second"].numpy()),
                 "zero": np.zeros_like(truth),
             }
-            for name, flow in estimates.items():
-                sums[name] += float(np.linalg.norm(flow - truth, axis=0)[valid].sum())
+            for name, estimate in estimates.items():
+                sums[name] += float(np.linalg.norm(estimate - truth, axis=0)[valid].sum())
             pixels += int(valid.sum())
     return {"pairs": len(chosen), **{k: v / max(pixels, 1) for k, v in sums.items()}}
 

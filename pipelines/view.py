@@ -11,7 +11,10 @@ evaluated split, in order). Entities:
 - `map/track`: the GNSS track as a line, and `map/position` per frame;
 - for a run: `plan/{speed,steering}/{expert,predicted}` (the current value) and
   `plan/{speed,steering}/horizon`: the predicted line y + m Δ against the expert's a_{t+n} over
-  the horizon, per frame, as 2D strips (x: seconds ahead).
+  the horizon, per frame, as 2D strips (x: seconds ahead);
+- optical flow from the front frame before, as pictures (hue: direction, saturation: length,
+  docs/flow.md): `flow/dis` (OpenCV's DIS) beside `flow/true` for a dataset that holds true
+  flow, or `flow/learned` (the run's own flow model) for an MVF run on shards with `--flow`.
 
 The blueprint puts the cameras side by side above the time series and the map.
 """
@@ -27,6 +30,9 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import simplejpeg
+import torch
+from numpy.typing import NDArray
 
 from drivelog import atomic, open_dataset
 from drivelog.dataset import IMAGE_LOCATION, UnitImages, read_parquet
@@ -34,16 +40,20 @@ from drivelog.drive.loop import AttemptResult
 from drivelog.drive.safety import INTERVENTIONS
 from drivelog.drive.town import Attempt
 from drivelog.errors import DrivelogError
+from drivelog.flow import FlowNet, dis_flow, flow_colours
+from drivelog.images import decode_flow, decode_jpeg
 from drivelog.logs import open_log
 from drivelog.model import SIGNALS
 from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
-from drivelog.shards import read_manifest
+from drivelog.shards import FLOW_SOURCE, read_manifest
 from drivelog.storage import StoragePath, as_path
 from drivelog.synth.log import CAMERA_TOPICS, STEERING_FULL_SCALE_DEG, start_time_ns, to_lat_lon
+from drivelog.train import model_from_checkpoint
 from pipelines.config import RECORDING
 from pipelines.evaluate import evaluation_files
-from pipelines.train import RUN_RECORD
+from pipelines.pretrain_flow import FLOW_LABEL
+from pipelines.train import RUN_RECORD, final_model
 
 logger = logging.getLogger(__name__)
 
@@ -66,10 +76,13 @@ def default_output(target: StoragePath) -> StoragePath:
     return target / RECORDING if target.is_dir() else target.with_suffix(".rrd")
 
 
-def _blueprint(cameras: list[str], series: list[str], has_map: bool, run: bool) -> Any:
+def _blueprint(
+    cameras: list[str], series: list[str], has_map: bool, run: bool, flows: tuple[str, ...] = ()
+) -> Any:
     import rerun.blueprint as rrb
 
     views = [rrb.Spatial2DView(origin=f"cameras/{c}", name=c) for c in cameras]
+    views += [rrb.Spatial2DView(origin=f"flow/{f}", name=f"{f} flow") for f in flows]
     lower: list[Any] = [rrb.TimeSeriesView(origin=f"signals/{s}", name=s) for s in series]
     lower.append(rrb.TimeSeriesView(origin="route", name="route command"))
     lower.append(rrb.TimeSeriesView(origin="balance", name="balance weight"))
@@ -101,6 +114,33 @@ def _images(rr: Any, rec: Any, path: str, times: list[Any], jpegs: list[bytes]) 
         indexes=times,
         columns=rr.EncodedImage.columns(blob=jpegs, media_type=["image/jpeg"] * len(jpegs)),
     )
+
+
+def _flows(
+    rr: Any,
+    rec: Any,
+    times: list[Any],
+    pairs: list[tuple[bytes, bytes]],
+    others: dict[str, Callable[[int, int], list[NDArray[np.float32]]]],
+) -> tuple[str, ...]:
+    """Log each (previous, current) JPEG pair's DIS flow and the flows that `others` give (of
+    the pairs start:stop), as JPEG pictures on one scale per frame (the 99th percentile of the
+    first's lengths)."""
+    pictures: dict[str, list[bytes]] = {name: [] for name in (*others, "dis")}
+    for start in range(0, len(pairs), 32):
+        chunk = pairs[start : start + 32]
+        decoded = [(decode_jpeg(a), decode_jpeg(b)) for a, b in chunk]
+        flows = {name: make(start, start + len(chunk)) for name, make in others.items()}
+        flows["dis"] = [dis_flow(a, b) for a, b in decoded]
+        for k in range(len(chunk)):
+            first = next(iter(flows.values()))[k]
+            limit = float(np.percentile(np.hypot(*first), 99)) or 1.0
+            for name in pictures:
+                rgb = flow_colours(flows[name][k], limit)
+                pictures[name].append(simplejpeg.encode_jpeg(rgb, quality=90))
+    for name, jpegs in pictures.items():
+        _images(rr, rec, f"flow/{name}", times, jpegs)
+    return tuple(pictures)
 
 
 def _route_and_track(rr: Any, rec: Any, table: pd.DataFrame, times: list[Any]) -> bool:
@@ -155,7 +195,30 @@ def _dataset(rr: Any, rec: Any, path: StoragePath) -> Any:
     for signal in series:
         _series(rr, rec, f"signals/{signal}", times, table[signal].to_numpy(np.float64))
     has_map = _route_and_track(rr, rec, table, times)
-    return _blueprint(cameras, series, has_map, run=False)
+    flows = _true_flows(rr, rec, path, table, jpegs["front"]) if "flow" in dataset.labels else ()
+    return _blueprint(cameras, series, has_map, run=False, flows=flows)
+
+
+def _true_flows(
+    rr: Any, rec: Any, path: StoragePath, table: pd.DataFrame, fronts: list[bytes]
+) -> tuple[str, ...]:
+    """The dataset's true flow and DIS's, at every frame that has a frame before it in its
+    episode and a true flow."""
+    labels: list[bytes] = []
+    labels_of = UnitImages([FLOW_LABEL], keep=1)
+    for log, unit, row in table[list(IMAGE_LOCATION)].itertuples(index=False):
+        labels.append(bytes(labels_of(path, str(log), int(unit))[FLOW_LABEL].iloc[int(row)]))
+    after = table["episode"].eq(table["episode"].shift()).to_numpy()
+    shown = [k for k in np.flatnonzero(after) if labels[k]]
+    if not shown:
+        return ()
+    times = _times(rr, *_index(table.iloc[shown]))
+    pairs = [(fronts[k - 1], fronts[k]) for k in shown]
+
+    def true(start: int, stop: int) -> list[NDArray[np.float32]]:
+        return [decode_flow(labels[k])[0] for k in shown[start:stop]]
+
+    return _flows(rr, rec, times, pairs, {"true": true})
 
 
 def _run(rr: Any, rec: Any, path: Path) -> Any:
@@ -170,6 +233,10 @@ def _run(rr: Any, rec: Any, path: Path) -> Any:
     n = int(manifest["horizon_frames"])
     columns = ["episode", "frame", "timestamp_ns", "front"]
     columns += [f"{k}_{i}" for k in ("delta", *SIGNALS) for i in range(n)]
+    flow_model = None
+    if record["model"]["kind"] == "mvf" and FLOW_SOURCE in manifest.get("columns", []):
+        columns.append(FLOW_SOURCE)
+        flow_model = model_from_checkpoint(final_model(path)).flow_net
     shard_rows = pd.concat(
         [read_parquet(shards / name, columns) for name in manifest["splits"][split]["shards"]],
         ignore_index=True,
@@ -178,6 +245,12 @@ def _run(rr: Any, rec: Any, path: Path) -> Any:
     table["row"] = np.arange(len(table))
     times = _times(rr, *_index(table))
     _images(rr, rec, "cameras/front", times, [bytes(b) for b in table["front"]])
+    flows: tuple[str, ...] = ()
+    if flow_model is not None:
+        pairs = [
+            (bytes(a), bytes(b)) for a, b in zip(table[FLOW_SOURCE], table["front"], strict=True)
+        ]
+        flows = _flows(rr, rec, times, pairs, {"learned": _learned(flow_model, pairs)})
     for signal in SIGNALS:
         _series(rr, rec, f"plan/{signal}/expert", times, table[signal].to_numpy(np.float64))
         predicted = table[f"predicted_{signal}"].to_numpy(np.float64)
@@ -199,7 +272,21 @@ def _run(rr: Any, rec: Any, path: Path) -> Any:
                 ),
             )
     _route_and_track(rr, rec, table, times)
-    return _blueprint(["front"], list(SIGNALS), False, run=True)
+    return _blueprint(["front"], list(SIGNALS), False, run=True, flows=flows)
+
+
+def _learned(
+    model: FlowNet, pairs: list[tuple[bytes, bytes]]
+) -> Callable[[int, int], list[NDArray[np.float32]]]:
+    """A flow model's flows of (previous, current) JPEG pairs, start:stop."""
+
+    def flows(start: int, stop: int) -> list[NDArray[np.float32]]:
+        chunk = pairs[start:stop]
+        images = [torch.from_numpy(np.stack([decode_jpeg(p[i]) for p in chunk])) for i in (0, 1)]
+        with torch.no_grad():
+            return list(model.eval().predict(*images).numpy())
+
+    return flows
 
 
 def _log(rr: Any, rec: Any, path: Path) -> Any:

@@ -227,3 +227,12 @@ def test_view_of_nothing_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert main(["view", str(tmp_path / "missing")]) == 1
     assert "no such log, dataset or run" in capsys.readouterr().err
     assert not np.any([p.suffix == ".rrd" for p in tmp_path.iterdir()])
+
+
+def test_an_mvf_run_recording_shows_its_learned_flow_beside_dis(
+    runs: list[Path], training_shards: Path
+) -> None:
+    mvf = runs[1]
+    assert main(["evaluate", str(mvf), "--shards", str(training_shards)]) == 0
+    assert main(["view", str(mvf)]) == 0
+    assert {"/flow/learned", "/flow/dis", "/cameras/front"} <= entities(mvf / "view.rrd")

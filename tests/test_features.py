@@ -170,7 +170,8 @@ def test_training_says_what_it_reads_and_reads_images_where_the_cache_cannot_ser
     assert inputs("sv", model="sv") == f"cached features {folder}"
     assert inputs("mv") == f"cached features {folder}"
     assert inputs("e2e", e2e=True) == "images: perception trains end to end"
-    assert inputs("mvf", model="mvf") == "images: MVF's optical flow is computed from them"
+    said = inputs("mvf", model="mvf", flow_weights="random")
+    assert said == "images: MVF's optical flow is computed from them"
     other = encoder_weights(tmp_path / "other.safetensors", 8)
     said = inputs("other", other)
     assert isinstance(said, str) and said.startswith("images: no features of this encoder")

@@ -14,6 +14,7 @@ from drivelog.config import SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.flow import FlowNet, correlation, end_point_error, visible, warp
 from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.storage import as_path
 from drivelog.synth import world
 from drivelog.synth.log import SyntheticDrive
 from drivelog.synth.render import RIG, CameraRenderer
@@ -22,7 +23,8 @@ from pipelines.config import PretrainConfig
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.pretrain_flow import FramePairs, flow_errors, is_flow_weights, run_pretrain_flow
 from pipelines.synth import run_synth
-from tests.conftest import SMALL
+from pipelines.view import run_view
+from tests.conftest import SMALL, entities
 
 QUIET = {"echo": lambda _: None}
 
@@ -171,3 +173,12 @@ def test_end_point_error_is_zero_for_the_truth_and_the_length_for_zero_flow() ->
     valid = np.ones((4, 4), bool)
     assert end_point_error(truth, truth, valid) == 0.0
     assert end_point_error(np.zeros_like(truth), truth, valid) == pytest.approx(5.0)
+
+
+def test_a_dataset_recording_shows_the_true_flow_beside_dis(
+    flow_data: dict[str, Path], tmp_path: Path
+) -> None:
+    out = run_view(as_path(flow_data["heldout"]), as_path(tmp_path / "flow.rrd"))
+    assert {"/flow/true", "/flow/dis", "/cameras/front"} <= entities(Path(str(out)))
+    plain = run_view(as_path(flow_data["plain"]), as_path(tmp_path / "plain.rrd"))
+    assert not {"/flow/true", "/flow/dis"} & entities(Path(str(plain)))

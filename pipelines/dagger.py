@@ -216,6 +216,7 @@ def plot(dagger: dict[str, Any], path: Path) -> None:
         left.errorbar(
             [x[k]], [value], yerr=[[value - m["low"]], [high - value]], marker="o", capsize=4
         )
+    left.set_yscale("log")  # rounds may differ by orders of magnitude, with wide intervals
     left.set_xlabel("round")
     left.set_ylabel("m per intervention (held-out town)")
     left.set_xticks(x)

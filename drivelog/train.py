@@ -128,8 +128,18 @@ def model_from_checkpoint(path: Path) -> DrivingPolicy:
     metadata = read_metadata(path)
     if metadata.get("format") != CHECKPOINT_FORMAT:
         raise DrivelogError(f"{path}: not a drivelog checkpoint")
-    policy = DrivingPolicy(ModelConfig.from_dict(json.loads(metadata["model_config"])))
-    policy.load_state_dict(_model_state(load_file(str(path))))
+    config = json.loads(metadata["model_config"])
+    # Runs from before MVF had a flow model stored its random flow encoder's channels: the
+    # field is gone, SV and MV load as they were, and such an MVF cannot.
+    config.pop("flow_channels", None)
+    policy = DrivingPolicy(ModelConfig.from_dict(config))
+    state = _model_state(load_file(str(path)))
+    if any(k.startswith("flow_encoder.") for k in state):
+        raise DrivelogError(
+            f"{path}: an MVF from before its flow model (DIS flow into a random encoder); "
+            "train it again with --flow-weights (docs/flow.md)"
+        )
+    policy.load_state_dict(state)
     return policy
 
 

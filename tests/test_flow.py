@@ -182,3 +182,23 @@ def test_a_dataset_recording_shows_the_true_flow_beside_dis(
     assert {"/flow/true", "/flow/dis", "/cameras/front"} <= entities(Path(str(out)))
     plain = run_view(as_path(flow_data["plain"]), as_path(tmp_path / "plain.rrd"))
     assert not {"/flow/true", "/flow/dis"} & entities(Path(str(plain)))
+
+
+@pytest.mark.slow
+def test_after_the_small_plans_steps_the_learned_flow_is_within_1_5x_of_dis(
+    tmp_path: Path,
+) -> None:
+    """The small plan's data and flow budget (pipelines/plans/small.toml: three 1.5-minute
+    drives at 160x90, 300 steps of batch 8 at width 0.25), scored on its held-out town's drive:
+    the learned flow's end-point error is no worse than 1.5x DIS's (about 3 minutes)."""
+    made = {}
+    for name, seed, minutes in (("t0", 0, 1.5), ("t2", 2, 1.5), ("t3", 3, 1.5), ("test", 1, 1.0)):
+        cfg = SynthConfig(seed=seed, minutes=minutes, camera_width=160, camera_height=90)
+        out = run_synth(tmp_path / f"{name}.mcap", "mcap", replace(cfg, labels=True))
+        run_ingest([out.log], out.profile, tmp_path / name, IngestConfig(workers=2))
+        made[name] = tmp_path / name
+    cfg = PretrainConfig(steps=300, batch_size=8, width=0.25)
+    train = [made["t0"], made["t2"], made["t3"]]
+    summary = run_pretrain_flow(train, tmp_path / "f.safetensors", cfg, [made["test"]], **QUIET)
+    errors = summary["end_point_error"]
+    assert errors["learned"] <= 1.5 * errors["dis"] and errors["learned"] < errors["zero"]

@@ -26,6 +26,8 @@ from drivelog.train import (
     load_perception,
     make_optimizer,
     model_from_checkpoint,
+    read_metadata,
+    write_safetensors,
 )
 from pipelines.config import PretrainConfig
 from pipelines.pretrain import run_pretrain
@@ -126,6 +128,21 @@ def test_a_checkpoint_holds_the_model_optimizer_schedule_and_rng(
     policy = model_from_checkpoint(tmp_path / "run" / "model.safetensors")
     assert policy.cfg.kind == "mvf"
     assert torch.equal(policy.state_dict()["target_std"], tensors["model.target_std"])
+    # A checkpoint from before MVF had a flow model: its configuration names the random flow
+    # encoder's channels. An SV or MV of then loads; an MVF of then is refused in one line.
+    metadata = read_metadata(tmp_path / "run" / "model.safetensors")
+    config = {**json.loads(metadata["model_config"]), "flow_channels": [64, 128, 256, 448]}
+    old = {"model_config": json.dumps({**config, "kind": "sv"})}
+    sv = DrivingPolicy(ModelConfig("sv", 0.125)).state_dict()
+    write_safetensors(
+        tmp_path / "sv.safetensors", {f"model.{k}": v for k, v in sv.items()}, {**metadata, **old}
+    )
+    assert model_from_checkpoint(tmp_path / "sv.safetensors").cfg.kind == "sv"
+    stale = {k.replace("model.flow_net.", "model.flow_encoder."): v for k, v in tensors.items()}
+    old = {"model_config": json.dumps(config)}
+    write_safetensors(tmp_path / "mvf.safetensors", stale, {**metadata, **old})
+    with pytest.raises(DrivelogError, match="an MVF from before its flow model"):
+        model_from_checkpoint(tmp_path / "mvf.safetensors")
 
 
 def test_frozen_perception_stays_as_loaded_and_e2e_trains_it(
@@ -297,6 +314,7 @@ def test_two_nodes_under_torchrun_train_one_run_from_shards_at_a_url(
     assert sorted(losses(run)) == [1, 2, 3]  # rank 0 alone wrote the metrics
 
 
+@pytest.mark.slow  # the two-node test runs the same command line under torchrun in the fast suite
 def test_drivelog_train_under_torchrun_writes_one_run(
     training_shards: Path, tmp_path: Path
 ) -> None:

@@ -43,14 +43,21 @@ fine_tune_steps = 2
 [trend]
 seeds = [0, 1]
 """
-# The paper's closed-loop comparisons need SV, MV, SVE2E and the trend's ends; two DAgger
-# rounds in one training town build on SV.
+# The paper's closed-loop comparisons need SV, MV, SVE2E and the trend's ends.
 DRIVEN = (
     MICRO.replace(
         'variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]',
         'variants = ["SV", "MV", "SV25", "SVE2E"]',
     ).replace("seeds = [0, 1]", "seeds = [0]")
-    + '[drive]\ntraffic = ["SV"]\n[dagger]\nrounds = 2\ntowns = [2]\n'
+    + '[drive]\ntraffic = ["SV"]\n'
+)
+# Two DAgger rounds in one training town build on SV, driven and scored without the pace car.
+DAGGER = (
+    MICRO.replace(
+        'variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]',
+        'variants = ["SV"]',
+    ).replace("seeds = [0, 1]", "seeds = [0]")
+    + "[drive]\ntraffic = []\n[dagger]\nrounds = 2\ntowns = [2]\n"
 )
 
 
@@ -170,22 +177,36 @@ def test_the_small_plan_runs_end_to_end(tmp_path: Path) -> None:
     assert sv < e2e
 
 
+def _from_the_micro_plan(
+    experiment: tuple[Path, dict], root: Path, name: str, plan: str
+) -> tuple[Path, dict]:
+    """A plan run in a folder that holds the micro plan's data, shards and encoder (the same
+    [data.synth] and budget): a plan goes on from what its folder holds."""
+    (root / f"{name}.toml").write_text(plan)
+    made = experiment[0]
+    for folder in ("data", "shards"):
+        shutil.copytree(made / folder, root / "out" / folder)
+    shutil.copy(made / "perception.safetensors", root / "out")
+    return root / "out", run_experiment(root / f"{name}.toml", root / "out", lambda _: None)
+
+
 @pytest.fixture(scope="module")
 def driven(
     experiment: tuple[Path, dict], tmp_path_factory: pytest.TempPathFactory
 ) -> tuple[Path, dict]:
-    """Four runs of a micro plan, each driven closed loop (SV-seed0 behind the pace car too),
-    and two DAgger rounds from SV-seed0. Its data, shards and encoder are the micro plan's
-    (the same [data.synth] and budget): a plan goes on from what its folder holds."""
-    root = tmp_path_factory.mktemp("driven")
-    (root / "driven.toml").write_text(DRIVEN)
-    made = experiment[0]
-    for name in ("data", "shards"):
-        shutil.copytree(made / name, root / "out" / name)
-    shutil.copy(made / "perception.safetensors", root / "out")
-    return root / "out", run_experiment(root / "driven.toml", root / "out", lambda _: None)
+    """Four runs of a micro plan, each driven closed loop (SV-seed0 behind the pace car too)."""
+    return _from_the_micro_plan(experiment, tmp_path_factory.mktemp("driven"), "driven", DRIVEN)
 
 
+@pytest.fixture(scope="module")
+def dagger(
+    experiment: tuple[Path, dict], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, dict]:
+    """SV of the micro plan driven closed loop, and two DAgger rounds from it."""
+    return _from_the_micro_plan(experiment, tmp_path_factory.mktemp("dagger"), "dagger", DAGGER)
+
+
+@pytest.mark.slow  # 50 closed-loop attempts; the dagger plan drives SV and the constant fast
 def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
     driven: tuple[Path, dict],
 ) -> None:
@@ -214,16 +235,19 @@ def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
     assert "MV takes turns better than SV" in report
 
 
-def test_a_second_run_drives_nothing_again(driven: tuple[Path, dict]) -> None:
-    out, _ = driven
+def test_a_second_run_drives_nothing_again(dagger: tuple[Path, dict]) -> None:
+    out, result = dagger
     attempts = sorted((out / "drives").glob("attempts/*/*.json"))
-    dagger = sorted((out / "dagger").glob("**/attempts/*/*.json"))
-    dagger += sorted((out / "dagger").glob("**/model.safetensors"))
-    before = {p: p.stat().st_mtime_ns for p in attempts + dagger}
-    run_experiment(out.parent / "driven.toml", out, lambda _: None)
-    assert before == {p: p.stat().st_mtime_ns for p in attempts + dagger}
-    # 3 runs x 4 attempts; per round 4 attempts in town 2; held out, 3 rounds x 4; 2 models.
-    assert len(attempts) == 12 and len(dagger) == 2 * 4 + 3 * 4 + 2
+    dagger_files = sorted((out / "dagger").glob("**/attempts/*/*.json"))
+    dagger_files += sorted((out / "dagger").glob("**/model.safetensors"))
+    before = {p: p.stat().st_mtime_ns for p in attempts + dagger_files}
+    run_experiment(out.parent / "dagger.toml", out, lambda _: None)
+    assert before == {p: p.stat().st_mtime_ns for p in attempts + dagger_files}
+    # SV and the constant x 4 attempts; per round 4 attempts in town 2; held out, 3 rounds x
+    # 4; 2 models.
+    assert len(attempts) == 8 and len(dagger_files) == 2 * 4 + 3 * 4 + 2
+    static = json.loads((out / "drives" / "results.json").read_text())
+    assert result["table1"]["SV"]["closed_loop"] == static["SV-seed0"]
 
 
 def _episode_offsets(datasets: list[Path]) -> list[tuple[int, pd.DataFrame]]:
@@ -238,14 +262,14 @@ def _episode_offsets(datasets: list[Path]) -> list[tuple[int, pd.DataFrame]]:
 
 
 def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
-    driven: tuple[Path, dict],
+    dagger: tuple[Path, dict],
 ) -> None:
-    out, result = driven
-    dagger = result["dagger"]
-    assert json.loads((out / "dagger.json").read_text()) == dagger
-    assert [row["round"] for row in dagger["rounds"]] == [0, 1, 2]
+    out, result = dagger
+    rounds = result["dagger"]
+    assert json.loads((out / "dagger.json").read_text()) == rounds
+    assert [row["round"] for row in rounds["rounds"]] == [0, 1, 2]
     heldout = json.loads((out / "dagger" / "heldout" / "results.json").read_text())
-    for row in dagger["rounds"]:
+    for row in rounds["rounds"]:
         assert row["closed_loop"] == heldout[Path(row["run"]).name]
     drives = [out / "dagger" / f"round-{r}" / "data-town-2" for r in (1, 2)]
     plan_train, plan_test = out / "data" / "train", out / "data" / "test"
@@ -297,7 +321,7 @@ def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
     assert checked == manifest["policy_frames"]["train_and_val"]["near_takeover"] > 0
     report = (out / "report.md").read_text()
     assert "## Learning from interventions (DAgger)" in report
-    assert f"After the last round: {dagger['verdict']}." in report
+    assert f"After the last round: {rounds['verdict']}." in report
     assert (out / "dagger.png").stat().st_size > 0
 
 

@@ -92,7 +92,7 @@ def test_each_command_line_sets_exactly_its_options(argv: tuple[str, ...]) -> No
     names = {f.name for f in dataclasses.fields(cls)}
     dests = {"horizon_s": "horizon", "steering_bins": "bins", "lookahead_m": "lookahead"}
     dests |= {"turn_angle_deg": "turn_angle", "camera_width": "camera_size"}
-    dests |= {"camera_height": "camera_size"}
+    dests |= {"camera_height": "camera_size", "takeover_window_s": "takeover_window"}
     set_by_line = {n for n in names if hasattr(args, dests.get(n, n))}
     assert names - set_by_line == defaults_only
 

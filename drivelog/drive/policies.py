@@ -71,7 +71,7 @@ class RunPolicy:
         self.previous: tuple[float, NDArray[np.uint8]] | None = None  # (t, front RGB)
         self.seconds = {"render": 0.0, "policy": 0.0}  # wall time spent, for the benchmark
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def plan(self, view: View) -> Plan:
         start = time.perf_counter()
         images = self.cameras.images(view)

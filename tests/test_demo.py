@@ -3,24 +3,26 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from cli.evaluate import format_table
 from cli.info import format_summary
-from cli.main import main
 from pipelines.config import DemoConfig
 from pipelines.demo import run_demo
 from tests.conftest import verify_recording
 
 
-def test_a_short_demo_writes_every_output(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    args = ["demo", "--out", str(tmp_path), "--minutes", "0.4", "--steps", "4"]
-    assert main([*args, "--pretrain-steps", "2"]) == 0
-    printed = capsys.readouterr().out
+def test_a_short_demo_writes_every_output(tmp_path: Path) -> None:
+    """The demo's every stage, at the tests' image size and width (the command line's options
+    reach DemoConfig: test_settings)."""
+    lines: list[str] = []
+    cfg = DemoConfig(minutes=0.4, steps=4, pretrain_steps=2, width=0.125)
+    cfg = replace(cfg, camera_width=64, camera_height=36)
+    run_demo(tmp_path, cfg, lines.append, format_summary, format_table)
+    printed = "\n".join(lines)
     for name in ("dataset", "heldout", "shards", "perception.safetensors", "run-sv"):
         assert str(tmp_path / name) in printed
     assert "constant (train mean)" in printed and "lane_following" in printed

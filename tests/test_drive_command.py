@@ -54,6 +54,7 @@ def drives(
     return out, json.loads(printed.getvalue())
 
 
+@pytest.mark.slow  # the drives fixture: 12 attempts through the command line (60 s)
 def test_the_scores_have_table_1s_closed_loop_columns_per_policy(drives: tuple[Path, dict]) -> None:
     out, results = drives
     assert list(results) == ["expert", "constant", "sv"]
@@ -74,6 +75,7 @@ def test_the_scores_have_table_1s_closed_loop_columns_per_policy(drives: tuple[P
     assert len(list((out / "attempts" / "sv").glob("*.json"))) == 4
 
 
+@pytest.mark.slow  # the drives fixture: 12 attempts through the command line (60 s)
 def test_each_attempt_has_a_recording_that_rerun_verifies(drives: tuple[Path, dict]) -> None:
     out, _ = drives
     expert = entities(out / "attempts" / "expert" / "A-forward-seed0.rrd")
@@ -84,6 +86,7 @@ def test_each_attempt_has_a_recording_that_rerun_verifies(drives: tuple[Path, di
     assert {"/map/interventions", "/interventions", "/map/safety_driver"} <= constant
 
 
+@pytest.mark.slow  # the drives fixture: 12 attempts through the command line (60 s)
 def test_a_second_run_drives_nothing_again(
     drives: tuple[Path, dict], run: Path, training_shards: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -95,6 +98,7 @@ def test_a_second_run_drives_nothing_again(
     assert {p: p.stat().st_mtime_ns for p in (out / "attempts").rglob("*.json")} == files
 
 
+@pytest.mark.slow  # the drives fixture: 12 attempts through the command line (60 s)
 def test_other_settings_need_force_and_force_keeps_the_users_files(
     drives: tuple[Path, dict], capsys: pytest.CaptureFixture[str]
 ) -> None:

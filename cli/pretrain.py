@@ -21,7 +21,8 @@ def register(commands: Any) -> None:
         description="Train the policy's perception encoder inside an encoder-decoder that "
         "reconstructs every camera image of the datasets (no weights can be downloaded: the "
         "logs teach it), and write the encoder's weights as safetensors for `drivelog train "
-        "--perception-weights`. --width must match the policy's. See docs/train.md.",
+        "--perception-weights`; or, with --flow, MVF's optical-flow model for `drivelog train "
+        "--flow-weights` (docs/flow.md). --width must match the policy's. See docs/train.md.",
     )
     parser.add_argument(
         "datasets",

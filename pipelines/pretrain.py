@@ -94,12 +94,17 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
                 yield self._sample(*items[int(k)])
 
 
-def is_weights(path: Path) -> bool:
-    """Whether a file is perception weights that `drivelog pretrain` wrote."""
+def has_format(path: Path, name: str) -> bool:
+    """Whether a file is a safetensors file that `drivelog pretrain` wrote in format `name`."""
     try:
-        return path.is_file() and read_metadata(path).get("format") == json.dumps(WEIGHTS_FORMAT)
+        return path.is_file() and read_metadata(path).get("format") == json.dumps(name)
     except DrivelogError:  # not a safetensors file
         return False
+
+
+def is_weights(path: Path) -> bool:
+    """Whether a file is perception weights that `drivelog pretrain` wrote."""
+    return has_format(path, WEIGHTS_FORMAT)
 
 
 @atomic.writes_to("out", "pretrain", folder=False)

@@ -30,6 +30,7 @@ from drivelog.model import ModelConfig
 from drivelog.storage import StoragePath
 from drivelog.train import read_metadata, write_safetensors
 from pipelines.config import PretrainConfig
+from pipelines.pretrain import has_format
 
 FLOW_FORMAT = "drivelog-flow"
 FLOW_LABEL = "front_flow"
@@ -57,17 +58,17 @@ class FramePairs(IterableDataset[dict[str, torch.Tensor]]):
             same = frames["episode"].eq(frames["episode"].shift()).to_numpy()
             gap = frames["timestamp_ns"].diff().to_numpy()
             period = float(np.median(gap[same])) if same.any() else np.inf
+            log, unit, row = (frames[c].to_numpy() for c in ("log", "unit", "image_row"))
             for i in np.flatnonzero(same):
-                before, after = frames.iloc[i - 1], frames.iloc[i]
                 self.pairs.append(
                     (
                         dataset.path,
-                        str(before["log"]),
-                        int(before["unit"]),
-                        int(before["image_row"]),
-                        str(after["log"]),
-                        int(after["unit"]),
-                        int(after["image_row"]),
+                        str(log[i - 1]),
+                        int(unit[i - 1]),
+                        int(row[i - 1]),
+                        str(log[i]),
+                        int(unit[i]),
+                        int(row[i]),
                         bool(labelled and gap[i] <= PAIR_GAP * period),
                     )
                 )
@@ -120,10 +121,7 @@ class FramePairs(IterableDataset[dict[str, torch.Tensor]]):
 
 def is_flow_weights(path: Path) -> bool:
     """Whether a file is optical-flow weights that `drivelog pretrain --flow` wrote."""
-    try:
-        return path.is_file() and read_metadata(path).get("format") == json.dumps(FLOW_FORMAT)
-    except DrivelogError:  # not a safetensors file
-        return False
+    return has_format(path, FLOW_FORMAT)
 
 
 def flow_errors_of(path: Path) -> dict[str, Any] | None:

@@ -33,7 +33,7 @@ lock:
 	echo '$(TORCH_PIN)' > .venv-lock/torch-pin.txt
 	CUSTOM_COMPILE_COMMAND="make lock" .venv-lock/bin/pip-compile --quiet --upgrade \
 		--generate-hashes --strip-extras --no-emit-index-url --no-emit-find-links \
-		--extra dev --extra ray --build-deps-for editable \
+		--extra dev --extra ray --extra lerobot --build-deps-for editable \
 		--unsafe-package torch --constraint .venv-lock/torch-pin.txt \
 		--output-file $(LOCK) pyproject.toml
 	rm -rf .venv-lock

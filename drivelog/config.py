@@ -79,6 +79,19 @@ class ExportConfig:
 
 
 @dataclass(frozen=True)
+class LeRobotConfig:
+    """What `drivelog export --format lerobot` makes (docs/lerobot.md)."""
+
+    val_fraction: float = 0.1  # of the training datasets' episodes, as in the shards
+    seed: int = 0
+    data_fraction: float = 1.0  # keep only the earliest share of the training episodes
+    # Raw signal samples per frame and signal: 0 takes the fewest that hold every sample of
+    # every episode (8 for 100 Hz CAN at 15 Hz frames); fewer leave some out, counted.
+    signal_window: int = 0
+    crf: int = 30  # the video encoder's constant rate factor (LeRobot's default: 30)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """How `drivelog train` trains; the defaults are the paper's."""
 

@@ -6,6 +6,7 @@
       logs/KEY/record.json      one log's record: its fingerprint, counts and drops
       logs/KEY/frames.parquet   that log's frames (episode ids local to the log)
       logs/KEY/images/NNNNN.parquet   its images, one file per ingest unit (about 20 s)
+      logs/KEY/signals/NNNNN.parquet  its signals' raw samples at their own rates, per unit
 
 Later stages add their own tables beside frames.parquet, keyed by (episode, frame), and
 `Dataset.frames()` joins them. See docs/dataset.md.
@@ -72,6 +73,14 @@ def read_parquet(path: StoragePath, columns: list[str] | None = None) -> pd.Data
 def image_file(log_key: str, unit: int) -> str:
     """The image file of one ingest unit, relative to the dataset folder."""
     return f"{LOGS}/{log_key}/images/{unit:05d}.parquet"
+
+
+def signal_file(log_key: str, unit: int) -> str:
+    """The raw signal samples of one ingest unit, relative to the dataset folder."""
+    return f"{LOGS}/{log_key}/signals/{unit:05d}.parquet"
+
+
+SignalSamples = dict[str, tuple[NDArray[np.int64], NDArray[np.float64]]]
 
 
 class UnitImages:
@@ -185,6 +194,31 @@ class Dataset:
             extra = read_parquet(self.path / table, columns=[*KEY, *columns])
             frames = frames.merge(extra, on=KEY, how="left", validate="one_to_one")
         return frames
+
+    def has_signal_samples(self) -> bool:
+        """Whether every log kept its raw signal samples (those ingested before did not)."""
+        return all(
+            (self.path / signal_file(key, 0)).is_file() for key in self.record.get("logs", {})
+        )
+
+    def signal_samples(self, log_key: str) -> SignalSamples:
+        """One log's raw signal samples, each signal's (times, values) sorted by time: every
+        valid sample the log holds, at the signal's own rate (100 Hz CAN, not 15 Hz frames)."""
+        units = int(self.record["logs"][log_key]["units"])
+        parts = [
+            read_parquet(self.path / signal_file(log_key, u))
+            for u in range(units)
+            if (self.path / signal_file(log_key, u)).is_file()
+        ]
+        table = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+        out: SignalSamples = {}
+        for name, group in table.groupby("signal", sort=True) if len(table) else ():
+            order = np.argsort(group["timestamp_ns"].to_numpy(), kind="stable")
+            out[str(name)] = (
+                group["timestamp_ns"].to_numpy(np.int64)[order],
+                group["value"].to_numpy(np.float64)[order],
+            )
+        return out
 
     def _locate(self, episode: int, frame: int) -> tuple[str, int, int]:
         table = self._frames

@@ -82,6 +82,8 @@ class UnitResult:
 
 
 ImageWriter = Callable[[Unit, NDArray[np.int64], dict[str, list[bytes]]], None]
+#: Writes a unit's raw signal samples: the columns signal, timestamp_ns, value.
+SignalWriter = Callable[[Unit, dict[str, NDArray[Any]]], None]
 
 
 def _position_kind(msgtype: str) -> str:
@@ -120,6 +122,24 @@ def check_can_names(profile: VehicleProfile, dbc: Any) -> None:
                 raise ProfileError(f"{profile.path}: [signals.{name}] {err}") from None
 
 
+def _unit_samples(
+    series: dict[str, tuple[NDArray[np.int64], NDArray[np.float64]]], unit: Unit
+) -> dict[str, NDArray[Any]]:
+    """The signals' valid samples timed inside the unit: every sample of a log lies in exactly
+    one unit (the buffers also hold the lookback before it, which the unit before stores)."""
+    names, times, values = [], [], []
+    for name, (t, v) in series.items():
+        inside = (t >= unit.start_ns) & (t < unit.end_ns)
+        names += [name] * int(inside.sum())
+        times.append(t[inside])
+        values.append(v[inside])
+    return {
+        "signal": np.asarray(names, dtype=object),
+        "timestamp_ns": np.concatenate(times) if times else np.zeros(0, np.int64),
+        "value": np.concatenate(values) if values else np.zeros(0),
+    }
+
+
 class UnitAssembler:
     """Collects a log's messages for a sequence of units and finishes each unit in turn."""
 
@@ -130,9 +150,10 @@ class UnitAssembler:
         topic_types: dict[str, str],
         units: list[Unit],
         write_images: ImageWriter,
+        write_signals: SignalWriter | None = None,
     ) -> None:
         self.profile, self.dbc, self.units = profile, dbc, list(units)
-        self.write_images = write_images
+        self.write_images, self.write_signals = write_images, write_signals
         self.use_header = profile.clock.source == "header"
         self.cameras = {
             role: getattr(profile.cameras, role)
@@ -275,11 +296,13 @@ class UnitAssembler:
             result.drops["arrived_late"] += late
         reason = np.full(len(front), "", dtype=object)
         columns: dict[str, NDArray[Any]] = {"timestamp_ns": frame_t}
-        for name, (times, values) in self._signal_series().items():
+        series = self._signal_series()
+        for name, (times, values) in series.items():
             bad = np.isnan(values)
             if bad.any():
                 result.nan_samples[name] += int(bad.sum())
                 times, values = times[~bad], values[~bad]
+                series[name] = times, values
             idx = latest_at_or_before(times, frame_t)
             missing = idx < 0
             age = (
@@ -322,6 +345,8 @@ class UnitAssembler:
         result.columns = columns
         if keep.any():
             self.write_images(unit, columns["timestamp_ns"], images)
+        if self.write_signals is not None:
+            self.write_signals(unit, _unit_samples(series, unit))
         self._trim(unit.end_ns)
         return result
 

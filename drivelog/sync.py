@@ -46,3 +46,31 @@ def split_episodes(frame_t: IntArray, max_gap_ns: int) -> tuple[IntArray, IntArr
     starts = np.flatnonzero(new)
     frame = np.arange(len(frame_t), dtype=np.int64) - starts[episode]
     return episode, frame
+
+
+def sample_window(
+    sample_t: IntArray, sample_v: NDArray[np.float64], frame_t: IntArray, k: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Each frame's k latest samples at or before its time, oldest first: (values, ages in
+    seconds), each (frames, k). Never a later sample. Where fewer than k came before, the
+    earliest repeats; a frame with no sample at or before it gets NaN."""
+    last = latest_at_or_before(sample_t, frame_t)
+    index = last[:, None] - np.arange(k - 1, -1, -1)[None, :]
+    safe = np.clip(index, 0, max(len(sample_t) - 1, 0))
+    none = (last < 0)[:, None] | np.zeros((1, k), dtype=bool)
+    if not len(sample_t):
+        nan = np.full((len(frame_t), k), np.nan)
+        return nan, nan.copy()
+    values = np.where(none, np.nan, sample_v[safe])
+    ages = np.where(none, np.nan, (frame_t[:, None] - sample_t[safe]) / 1e9)
+    return values, ages
+
+
+def samples_per_interval(
+    sample_t: IntArray, frame_t: IntArray, first: NDArray[np.bool_]
+) -> IntArray:
+    """How many samples fall in each interval (t_previous, t] between consecutive frames of an
+    episode (`first` marks each episode's first frame, which has no interval before it). A
+    window of k samples per frame holds every one of them where no count exceeds k."""
+    last = latest_at_or_before(sample_t, frame_t)
+    return np.diff(last)[~first[1:]] if len(last) > 1 else np.zeros(0, np.int64)

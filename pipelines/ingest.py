@@ -33,6 +33,7 @@ from drivelog.dataset import (
     RECORD,
     image_file,
     read_parquet,
+    signal_file,
     write_parquet,
 )
 from drivelog.errors import DrivelogError
@@ -129,9 +130,14 @@ def _run_task(task: _Task) -> _TaskResult:
             table = pd.DataFrame({"timestamp_ns": stamps, **images})
             write_parquet(out / image_file(task.key, unit.index), table, binary=tuple(images))
 
+        def write_signals(unit: Unit, samples: dict[str, np.ndarray]) -> None:
+            write_parquet(out / signal_file(task.key, unit.index), pd.DataFrame(samples))
+
         with open_log(task.log) as log:
             types = {t: info.msgtype for t, info in log.topics().items()}
-            assembler = UnitAssembler(profile, dbc, types, list(task.units), write_images)
+            assembler = UnitAssembler(
+                profile, dbc, types, list(task.units), write_images, write_signals
+            )
             if task.ranged:
                 start, end = assembler.read_range(task.units[0])
                 messages = log.messages(assembler.topics(), start_ns=start, end_ns=end)
@@ -355,7 +361,15 @@ def _ingest(
     dbc_files = [profile.can.dbc_path(profile.path)] if profile.can else []
     stage_config = {"unit_s": cfg.unit_s, "profile": profile.to_dict()}
     profile_sha = files_hash([profile.path, *dbc_files])
-    stage_sha = config_hash({"stage": stage_config, "files": profile_sha, "format": FORMAT_VERSION})
+    # "signal_samples": logs ingested before each unit kept its raw samples are ingested again.
+    stage_sha = config_hash(
+        {
+            "stage": stage_config,
+            "files": profile_sha,
+            "format": FORMAT_VERSION,
+            "signal_samples": True,
+        }
+    )
     out.mkdir(parents=True, exist_ok=True)
     _refuse_foreign_dataset_files(out)
     owned = _owned_logs(out) | {log_key(p) for p in logs}

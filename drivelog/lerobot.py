@@ -1,0 +1,337 @@
+"""LeRobot v3 datasets (LeRobot's codebase version 3.0): the layout, features, stats, videos.
+
+    OUT/meta/info.json                               fps, features, splits, paths
+    OUT/meta/stats.json                              per feature: min, max, mean, std, quantiles
+    OUT/meta/tasks.parquet                           the task strings (index) and their task_index
+    OUT/meta/episodes/chunk-000/file-000.parquet     one row per episode: where its frames are
+    OUT/data/chunk-000/file-NNN.parquet              one row per frame
+    OUT/videos/observation.images.CAMERA/chunk-000/file-NNN.mp4   the episodes in order
+
+Frames are on LeRobot's clock: `timestamp` is frame_index / fps and every video frame sits at
+that time. The original times are the `timestamp_ns` feature. See docs/lerobot.md.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import warnings
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivelog.errors import DrivelogError
+
+CODEBASE_VERSION = "v3.0"
+INFO, STATS, TASKS = "meta/info.json", "meta/stats.json", "meta/tasks.parquet"
+CHUNK_FILE = "chunk-{chunk_index:03d}/file-{file_index:03d}"
+DATA_PATH = "data/" + CHUNK_FILE + ".parquet"
+VIDEO_PATH = "videos/{video_key}/" + CHUNK_FILE + ".mp4"
+EPISODES_PATH = "meta/episodes/" + CHUNK_FILE + ".parquet"
+CHUNKS_SIZE, DATA_FILE_MB, VIDEO_FILE_MB = 1000, 100, 200  # LeRobot's defaults
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+#: The task string of each route command code (0 straight, 1 left, 2 right).
+COMMAND_TASKS = ("go straight", "turn left", "turn right")
+#: observation.state: those of these signals that every dataset of the export has.
+STATE_SIGNALS = ("speed", "steering", "throttle", "brake")
+#: action: the frame's expert speed and steering; over the next N frames, the motion plan.
+ACTION = ("speed", "steering")
+INDEX_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+#: Encoders in order of preference and the codec name LeRobot's info gives: SVT-AV1 is what
+#: LeRobot writes by default; H.264 and MPEG-4 Part 2 are what its PyAV decoder also reads.
+ENCODERS = (("libsvtav1", "av1"), ("libx264", "h264"), ("mpeg4", "mpeg4"))
+
+
+class LeRobotError(DrivelogError):
+    """A LeRobot dataset cannot be written or read."""
+
+
+def need_lerobot_packages() -> None:
+    """Refuse in one line where PyAV or pyarrow is missing (the `lerobot` extra)."""
+    missing = [name for name in ("av", "pyarrow") if importlib.util.find_spec(name) is None]
+    if missing:
+        raise LeRobotError(
+            f"LeRobot datasets need {' and '.join(missing)}: pip install 'drivelog[lerobot]'"
+        )
+
+
+def camera_key(camera: str) -> str:
+    return f"observation.images.{camera}"
+
+
+def chunk_and_file(n: int) -> dict[str, int]:
+    """The n-th file of a kind as LeRobot numbers it: up to CHUNKS_SIZE files per chunk."""
+    return {"chunk_index": n // CHUNKS_SIZE, "file_index": n % CHUNKS_SIZE}
+
+
+def video_encoder() -> tuple[str, str]:
+    """The first of ENCODERS that this PyAV has: (encoder, codec name)."""
+    import av
+
+    for encoder, codec in ENCODERS:
+        if encoder in av.codecs_available:
+            try:
+                av.codec.Codec(encoder, "w")
+            except (ValueError, av.error.FFmpegError):  # listed, but not an encoder here
+                continue
+            return encoder, codec
+    raise LeRobotError("this PyAV has no AV1, H.264 or MPEG-4 encoder")
+
+
+def vector_features(
+    signals: list[str], window: int, position: tuple[str, str] | None
+) -> dict[str, dict[str, Any]]:
+    """The non-video features of a drivelog export."""
+    state = [s for s in STATE_SIGNALS if s in signals]
+    features: dict[str, dict[str, Any]] = {
+        "observation.state": {"dtype": "float32", "shape": [len(state)], "names": state},
+        "action": {"dtype": "float32", "shape": [len(ACTION)], "names": list(ACTION)},
+    }
+    if position is not None:
+        features["observation.position"] = {
+            "dtype": "float64",
+            "shape": [2],
+            "names": list(position),
+        }
+    if window:
+        for key in ("observation.signal_window", "observation.signal_window_age"):
+            features[key] = {"dtype": "float32", "shape": [window, len(signals)], "names": signals}
+    for key, dtype in (
+        ("command", "int64"),
+        ("manoeuvre", "int64"),
+        ("weight", "float32"),
+        ("engaged", "int64"),
+        ("intervention", "int64"),
+        ("timestamp_ns", "int64"),
+    ):
+        features[key] = {"dtype": dtype, "shape": [1], "names": None}
+    return features
+
+
+def video_feature(height: int, width: int, fps: int, codec: str) -> dict[str, Any]:
+    return {
+        "dtype": "video",
+        "shape": [height, width, 3],
+        "names": ["height", "width", "channels"],
+        "info": {
+            "video.height": height,
+            "video.width": width,
+            "video.codec": codec,
+            "video.pix_fmt": "yuv420p",
+            "video.is_depth_map": False,
+            "video.fps": fps,
+            "video.channels": 3,
+            "has_audio": False,
+        },
+    }
+
+
+def array_stats(values: NDArray[Any], axes: tuple[int, ...] = (0,)) -> dict[str, NDArray[Any]]:
+    """LeRobot's statistics of one feature over `axes` (the frames, and a window's rows): min,
+    max, mean, std, count (frames) and the quantiles, exact. NaN (a missing position fix) is
+    left out of each; a column of NaN only has NaN statistics."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim == 1:
+        v = v[:, None]
+    kept = [v.shape[i] for i in range(v.ndim) if i not in axes]
+    flat = np.moveaxis(v, axes, tuple(range(len(axes)))).reshape(-1, *kept)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
+        stats = {
+            "min": np.nanmin(flat, axis=0),
+            "max": np.nanmax(flat, axis=0),
+            "mean": np.nanmean(flat, axis=0),
+            "std": np.nanstd(flat, axis=0),
+            "count": np.asarray([len(values)]),
+        }
+        quantiles = np.nanquantile(flat, QUANTILES, axis=0)
+    for q, value in zip(QUANTILES, quantiles, strict=True):
+        stats[f"q{round(q * 100):02d}"] = value
+    return stats
+
+
+def histogram_stats(histogram: NDArray[np.int64], frames: int) -> dict[str, NDArray[Any]]:
+    """LeRobot's statistics of a camera from per-channel histograms of 8-bit pixel values
+    (3, 256): exact, in [0, 1], shaped (3, 1, 1)."""
+    levels = np.arange(256, dtype=np.float64) / 255.0
+    total = histogram.sum(axis=1, keepdims=True).astype(np.float64)
+    mean = (histogram * levels).sum(axis=1) / total[:, 0]
+    var = (histogram * levels**2).sum(axis=1) / total[:, 0] - mean**2
+    cumulative = np.cumsum(histogram, axis=1) / total
+    present = histogram > 0
+    stats = {
+        "min": levels[present.argmax(axis=1)],
+        "max": levels[255 - present[:, ::-1].argmax(axis=1)],
+        "mean": mean,
+        "std": np.sqrt(np.maximum(var, 0.0)),
+    }
+    for q in QUANTILES:
+        stats[f"q{round(q * 100):02d}"] = levels[(cumulative >= q).argmax(axis=1)]
+    out: dict[str, NDArray[Any]] = {k: v.reshape(3, 1, 1) for k, v in stats.items()}
+    out["count"] = np.asarray([frames])
+    return out
+
+
+def to_json(stats: dict[str, dict[str, NDArray[Any]]]) -> dict[str, dict[str, Any]]:
+    return {k: {name: np.asarray(v).tolist() for name, v in s.items()} for k, s in stats.items()}
+
+
+class VideoWriter:
+    """One camera's MP4 files: the frames of consecutive episodes at `fps`, every frame at
+    frame / fps. A new file starts at an episode once the current one passes `file_mb`."""
+
+    def __init__(
+        self,
+        root: Path,
+        key: str,
+        fps: int,
+        size: tuple[int, int],
+        crf: int,
+        file_mb: float = VIDEO_FILE_MB,
+    ) -> None:
+        self.root, self.key, self.fps, self.size, self.crf = root, key, fps, size, crf
+        self.encoder, self.codec = video_encoder()
+        self.file_mb = file_mb
+        self.files, self.frames = 0, 0
+        self.container: Any = None
+        self.stream: Any = None
+        self.histogram = np.zeros((3, 256), np.int64)
+
+    @property
+    def path(self) -> Path:
+        return self.root / VIDEO_PATH.format(video_key=self.key, **chunk_and_file(self.files - 1))
+
+    def _open(self) -> None:
+        import av
+
+        self.files += 1
+        self.frames = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.container = av.open(str(self.path), "w")
+        options = {"g": "2", "crf": str(self.crf)}  # LeRobot's: a key frame every 2 frames
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1's banner: errors only, unless asked
+        self.stream = self.container.add_stream(self.encoder, rate=self.fps, options=options)
+        self.stream.width, self.stream.height = self.size
+        self.stream.pix_fmt = "yuv420p"
+
+    def start_episode(self) -> dict[str, Any]:
+        """Where the next episode goes: its file's chunk and index, and its start time."""
+        if self.container is None or self.path.stat().st_size > self.file_mb * 1e6:
+            self._close()
+            self._open()
+        self.histogram = np.zeros((3, 256), np.int64)
+        where = chunk_and_file(self.files - 1)
+        return {
+            f"videos/{self.key}/chunk_index": where["chunk_index"],
+            f"videos/{self.key}/file_index": where["file_index"],
+            f"videos/{self.key}/from_timestamp": self.frames / self.fps,
+        }
+
+    def add(self, rgb: NDArray[np.uint8]) -> None:
+        import av
+
+        if (rgb.shape[1], rgb.shape[0]) != self.size:
+            raise LeRobotError(
+                f"{self.key}: an image of {rgb.shape[1]}x{rgb.shape[0]} among "
+                f"{self.size[0]}x{self.size[1]} ones: the datasets' image sizes differ"
+            )
+        for channel in range(3):
+            self.histogram[channel] += np.bincount(rgb[:, :, channel].ravel(), minlength=256)
+        frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
+        frame.pts, frame.time_base = self.frames, Fraction(1, self.fps)
+        self.container.mux(self.stream.encode(frame))
+        self.frames += 1
+
+    def end_episode(self) -> dict[str, Any]:
+        return {f"videos/{self.key}/to_timestamp": self.frames / self.fps}
+
+    def _close(self) -> None:
+        if self.container is not None:
+            self.container.mux(self.stream.encode(None))
+            self.container.close()
+            self.container = None
+
+    def close(self) -> None:
+        self._close()
+
+
+def arrow_column(values: NDArray[Any], dtype: str) -> Any:
+    """A feature's column as LeRobot stores it: a value per frame, a fixed-size list for a
+    vector, a list of lists for a matrix (what `datasets` reads as Array2D)."""
+    import pyarrow as pa
+
+    v = np.ascontiguousarray(values, dtype=np.dtype(dtype))
+    if v.ndim == 1:
+        return pa.array(v)
+    if v.ndim == 2:
+        return pa.FixedSizeListArray.from_arrays(pa.array(v.ravel()), v.shape[1])
+    n, rows, cols = v.shape
+    inner = pa.ListArray.from_arrays(
+        pa.array(np.arange(0, n * rows * cols + 1, cols, dtype=np.int32)), pa.array(v.ravel())
+    )
+    outer = np.arange(0, n * rows + 1, rows, dtype=np.int32)
+    return pa.ListArray.from_arrays(pa.array(outer), inner)
+
+
+def write_table(path: Path, columns: dict[str, Any]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table(columns), path, compression="snappy")
+
+
+def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(rows), path, compression="snappy")
+
+
+def write_tasks(path: Path, tasks: list[str]) -> None:
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pd.DataFrame({"task_index": np.arange(len(tasks), dtype=np.int64)}, index=tasks)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pandas(table), path)
+
+
+def read_info(root: Path) -> dict[str, Any]:
+    """A LeRobot dataset's info.json, checked to be of codebase version 3.
+
+    Raises:
+        LeRobotError: no info.json, or another version.
+    """
+    path = root / INFO
+    if not path.is_file():
+        raise LeRobotError(f"{root}: not a LeRobot dataset (no {INFO})")
+    info = json.loads(path.read_text())
+    version = str(info.get("codebase_version", ""))
+    if not version.startswith("v3."):
+        raise LeRobotError(
+            f"{root}: a LeRobot dataset of codebase version {version or '?'}; drivelog reads "
+            "v3.0 (LeRobot's convert_dataset_v21_to_v30 converts older ones)"
+        )
+    return info
+
+
+def is_drivelog_export(root: Any) -> bool:
+    """Whether a folder is a LeRobot dataset that drivelog wrote (its info.json says so)."""
+    try:
+        info = json.loads((root / INFO).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and isinstance(info.get("drivelog"), dict)

@@ -1,0 +1,350 @@
+"""`drivelog export --format lerobot`: datasets to one LeRobot v3 dataset (docs/lerobot.md).
+
+Every frame of every episode goes, in order: train episodes first, then val, then test (the
+splits of info.json). The cameras become one MP4 each, and the rows one Parquet table.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from drivelog import __version__, atomic
+from drivelog.config import LeRobotConfig
+from drivelog.dataset import KEY, UnitImages
+from drivelog.errors import DrivelogError
+from drivelog.export import SPLITS, earliest_fraction, validation_episodes
+from drivelog.images import decode_jpeg
+from drivelog.lerobot import (
+    ACTION,
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    COMMAND_TASKS,
+    DATA_FILE_MB,
+    DATA_PATH,
+    EPISODES_PATH,
+    INDEX_FEATURES,
+    INFO,
+    STATE_SIGNALS,
+    STATS,
+    TASKS,
+    VIDEO_FILE_MB,
+    VIDEO_PATH,
+    VideoWriter,
+    array_stats,
+    arrow_column,
+    camera_key,
+    chunk_and_file,
+    histogram_stats,
+    is_drivelog_export,
+    need_lerobot_packages,
+    to_json,
+    vector_features,
+    video_feature,
+    write_rows,
+    write_table,
+    write_tasks,
+)
+from drivelog.progress import Progress
+from drivelog.records import files_hash
+from drivelog.storage import StoragePath
+from drivelog.sync import sample_window, samples_per_interval
+from pipelines.export import _common_cameras, _load
+
+log = logging.getLogger("drivelog.export")
+
+SIGNALS = (*STATE_SIGNALS, "yaw_rate")  # what a signal window may hold, in this order
+
+
+def _frame_rate(frames: pd.DataFrame) -> int:
+    """LeRobot's fps (a whole number): the front camera's median rate within episodes."""
+    gaps = frames.groupby("episode")["timestamp_ns"].diff().dropna()
+    return max(round(1e9 / float(gaps.median())), 1) if len(gaps) else 15
+
+
+def _windows(
+    frames: pd.DataFrame, datasets: list[Any], signals: list[str], k: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32], dict[str, int], int]:
+    """Each frame's window of raw samples per signal, (frames, k, signals), values and ages;
+    how many samples of each signal no window holds; and k (0: the fewest that hold all)."""
+    parts: dict[tuple[int, str], tuple[NDArray[np.int64], Any]] = {}
+    for (index, key), group in frames.groupby(["dataset", "log"], sort=False):
+        parts[(int(index), str(key))] = (group.index.to_numpy(), group)
+    samples = {where: datasets[where[0]].signal_samples(where[1]) for where in parts}
+    if k <= 0:
+        k = 1
+        for where, (_, group) in parts.items():
+            first = group["episode"].ne(group["episode"].shift()).to_numpy()
+            t = group["timestamp_ns"].to_numpy(np.int64)
+            for name in signals:
+                counts = samples_per_interval(samples[where][name][0], t, first)
+                k = max(k, int(counts.max()) if len(counts) else 1)
+    values = np.zeros((len(frames), k, len(signals)), np.float32)
+    ages = np.zeros_like(values)
+    left_out = dict.fromkeys(signals, 0)
+    for where, (rows, group) in parts.items():
+        first = group["episode"].ne(group["episode"].shift()).to_numpy()
+        t = group["timestamp_ns"].to_numpy(np.int64)
+        for s, name in enumerate(signals):
+            sample_t, sample_v = samples[where][name]
+            v, a = sample_window(sample_t, sample_v, t, k)
+            values[rows, :, s], ages[rows, :, s] = v, a
+            counts = samples_per_interval(sample_t, t, first)
+            left_out[name] += int(np.maximum(counts - k, 0).sum())
+    return values, ages, left_out, k
+
+
+def _columns(frames: pd.DataFrame, signals: list[str], position: tuple[str, str] | None) -> Any:
+    """The non-video feature values of every frame, by feature key."""
+    state = [s for s in STATE_SIGNALS if s in signals]
+    columns: dict[str, NDArray[Any]] = {
+        "observation.state": frames[state].to_numpy(np.float32),
+        "action": frames[list(ACTION)].to_numpy(np.float32),
+    }
+    if position is not None:
+        columns["observation.position"] = frames[list(position)].to_numpy(np.float64)
+    for name, dtype in (
+        ("command", np.int64),
+        ("manoeuvre", np.int64),
+        ("weight", np.float32),
+        ("engaged", np.int64),
+        ("intervention", np.int64),
+        ("timestamp_ns", np.int64),
+    ):
+        columns[name] = frames[name].to_numpy().astype(dtype)
+    return columns
+
+
+@atomic.writes_to("out", "export")
+def run_export_lerobot(
+    train: Sequence[StoragePath],
+    out: Path,
+    test: Sequence[StoragePath] | None = None,
+    cfg: LeRobotConfig | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Export datasets to one LeRobot v3 dataset at `out`; returns its info.json.
+
+    Raises:
+        DrivelogError: no training dataset, a dataset that cannot be read, bad settings, or
+            a missing PyAV or pyarrow.
+    """
+    need_lerobot_packages()
+    cfg = cfg or LeRobotConfig()
+    test = list(test or [])
+    if not train:
+        raise DrivelogError("no training dataset given")
+    if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
+        raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
+    if cfg.signal_window < 0 or not 0 <= cfg.crf <= 63:
+        raise DrivelogError("--signal-window must be 0 or more and --crf from 0 to 63")
+    atomic.refuse_unless_own(
+        out, "a LeRobot dataset of drivelog's (no meta/info.json of one)", is_drivelog_export
+    )
+    train_sets, train_frames, filled = _load(train, 0)
+    test_sets, test_frames, test_filled = (
+        _load(test, int(train_frames["episode"].max()) + 1, len(train))
+        if test
+        else ([], pd.DataFrame(), {})
+    )
+    datasets = train_sets + test_sets
+    cameras = _common_cameras(datasets)
+    val = validation_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
+    if cfg.val_fraction > 0 and not val:
+        log.warning("only one training episode: the validation split is empty")
+    is_val = train_frames["episode"].isin(val)
+    parts = {
+        "train": earliest_fraction(train_frames[~is_val], cfg.data_fraction),
+        "val": train_frames[is_val],
+        "test": test_frames,
+    }
+    frames = pd.concat(
+        [parts[s].sort_values(KEY).assign(split=s) for s in SPLITS if len(parts[s])],
+        ignore_index=True,
+    )
+    common = [c for c in SIGNALS if all(c in p for p in (train_frames, test_frames) if len(p))]
+    if "speed" not in common or "steering" not in common:
+        raise DrivelogError("the datasets need speed and steering")
+    position = next((p for p in (("lat", "lon"), ("x", "y")) if all(c in frames for c in p)), None)
+    window_signals = common if all(d.has_signal_samples() for d in datasets) else []
+    if not window_signals:
+        log.warning(
+            "a dataset has no raw signal samples (ingested by an older drivelog): the signal "
+            "window features are left out; ingest it again to keep them"
+        )
+    fps = _frame_rate(frames)
+    with atomic.atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        info = _write(
+            tmp, frames, datasets, cameras, common, window_signals, position, fps, cfg, progress
+        )
+        info["drivelog"].update(
+            {
+                "config": asdict(cfg),
+                "datasets": {
+                    "train": [_source(d) for d in train_sets],
+                    "test": [_source(d) for d in test_sets],
+                },
+                "filled_defaults": {"train": filled, "test": test_filled},
+            }
+        )
+        (tmp / INFO).write_text(json.dumps(info, indent=4) + "\n")
+    return info
+
+
+def _source(dataset: Any) -> dict[str, str]:
+    return {"path": str(dataset.path.resolve()), "sha256": files_hash([dataset.record_path])}
+
+
+def _write(
+    root: Path,
+    frames: pd.DataFrame,
+    datasets: list[Any],
+    cameras: list[str],
+    signals: list[str],
+    window_signals: list[str],
+    position: tuple[str, str] | None,
+    fps: int,
+    cfg: LeRobotConfig,
+    progress: Progress | None,
+) -> dict[str, Any]:
+    columns = _columns(frames, signals, position)
+    k, left_out = 0, {}
+    if window_signals:
+        values, ages, left_out, k = _windows(frames, datasets, window_signals, cfg.signal_window)
+        columns["observation.signal_window"] = values
+        columns["observation.signal_window_age"] = ages
+    features = vector_features(signals, k, position)
+    if k:
+        for key in ("observation.signal_window", "observation.signal_window_age"):
+            features[key]["names"] = window_signals
+    # Episodes in the order of `frames`: LeRobot's episode_index, frame_index and index.
+    source_episode = frames["episode"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, source_episode[1:] != source_episode[:-1]])
+    ends = np.r_[starts[1:], len(frames)]
+    episode_index = np.repeat(np.arange(len(starts)), ends - starts)
+    frame_index = np.arange(len(frames)) - np.repeat(starts, ends - starts)
+    commands = frames["command"].to_numpy().astype(np.int64)
+    used = sorted(set(commands.tolist()))
+    tasks = [COMMAND_TASKS[c] for c in used]
+    columns["timestamp"] = (frame_index / fps).astype(np.float32)
+    columns["frame_index"] = frame_index.astype(np.int64)
+    columns["episode_index"] = episode_index.astype(np.int64)
+    columns["index"] = np.arange(len(frames), dtype=np.int64)
+    columns["task_index"] = np.searchsorted(used, commands).astype(np.int64)
+    features.update(INDEX_FEATURES)
+    axes = {key: (0, 1) if values.ndim == 3 else (0,) for key, values in columns.items()}
+    # Episodes go to data files in order; a new file once one would pass DATA_FILE_MB.
+    row_bytes = sum(v[:1].nbytes for v in columns.values())
+    per_file = max(int(DATA_FILE_MB * 1e6 // max(row_bytes, 1)), 1)
+    data_file = np.zeros(len(starts), np.int64)
+    in_file = 0
+    for e, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        if in_file and in_file + (b - a) > per_file:
+            data_file[e], in_file = data_file[e - 1] + 1, 0
+        elif e:
+            data_file[e] = data_file[e - 1]
+        in_file += b - a
+    first = (cameras[0], datasets[int(frames["dataset"].iloc[0])])
+    height, width = first[1].image(first[0], *frames[KEY].iloc[0].tolist()).shape[:2]
+    writers = {
+        c: VideoWriter(root, camera_key(c), fps, (width, height), cfg.crf, VIDEO_FILE_MB)
+        for c in cameras
+    }
+    for c in cameras:
+        features[camera_key(c)] = video_feature(height, width, fps, writers[c].codec)
+    images_of = UnitImages(cameras)
+    episodes, histograms = [], {c: [] for c in cameras}
+    if progress is not None:
+        progress.start("export lerobot", len(frames))
+    try:
+        for e, (a, b) in enumerate(zip(starts, ends, strict=True)):
+            row: dict[str, Any] = {
+                "episode_index": e,
+                "tasks": sorted({tasks[i] for i in columns["task_index"][a:b]}),
+                "length": int(b - a),
+                "data/chunk_index": chunk_and_file(int(data_file[e]))["chunk_index"],
+                "data/file_index": chunk_and_file(int(data_file[e]))["file_index"],
+                "dataset_from_index": int(a),
+                "dataset_to_index": int(b),
+            }
+            for c in cameras:
+                row.update(writers[c].start_episode())
+            episode = frames.iloc[a:b]
+            for (index, key, unit), group in episode.groupby(
+                ["dataset", "log", "unit"], sort=False
+            ):
+                images = images_of(datasets[int(index)].path, str(key), int(unit))
+                for r in group["image_row"].to_numpy():
+                    for c in cameras:
+                        writers[c].add(decode_jpeg(bytes(images[c].iloc[int(r)])))
+            for c in cameras:
+                row.update(writers[c].end_episode())
+                histograms[c].append(writers[c].histogram)
+                for name, v in histogram_stats(writers[c].histogram, int(b - a)).items():
+                    row[f"stats/{camera_key(c)}/{name}"] = v.tolist()
+            for key, values in columns.items():
+                for name, v in array_stats(values[a:b], axes[key]).items():
+                    row[f"stats/{key}/{name}"] = np.asarray(v).tolist()
+            row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
+            episodes.append(row)
+            if progress is not None:
+                progress.update(int(b))
+    finally:
+        for w in writers.values():
+            w.close()
+    if progress is not None:
+        progress.finish()
+    for f in np.unique(data_file):
+        rows = np.flatnonzero(np.repeat(data_file, ends - starts) == f)
+        table = {
+            key: arrow_column(values[rows], features[key]["dtype"])
+            for key, values in columns.items()
+        }
+        write_table(root / DATA_PATH.format(**chunk_and_file(int(f))), table)
+    write_rows(root / EPISODES_PATH.format(chunk_index=0, file_index=0), episodes)
+    write_tasks(root / TASKS, tasks)
+    stats = {key: array_stats(values, axes[key]) for key, values in columns.items()}
+    for c in cameras:
+        stats[camera_key(c)] = histogram_stats(np.sum(histograms[c], axis=0), len(frames))
+    (root / STATS).write_text(json.dumps(to_json(stats), indent=4) + "\n")
+    splits = frames.groupby("split", sort=False)["episode"].nunique()
+    bounds, at = {}, 0
+    for split in SPLITS:
+        if split in splits.index:
+            bounds[split] = f"{at}:{at + int(splits[split])}"
+            at += int(splits[split])
+    return {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": "car",
+        "total_episodes": len(starts),
+        "total_frames": len(frames),
+        "total_tasks": len(tasks),
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": DATA_FILE_MB,
+        "video_files_size_in_mb": VIDEO_FILE_MB,
+        "fps": fps,
+        "splits": bounds,
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "features": features,
+        "drivelog": {
+            "drivelog_version": __version__,
+            "cameras": cameras,
+            "measured_fps": 1e9 / float(frames.groupby("episode")["timestamp_ns"].diff().median()),
+            "signal_window": {
+                "samples": k,
+                "signals": window_signals,
+                "samples_left_out": left_out,
+            },
+            "profile": {"vehicle": datasets[0].record["config"]["profile"]["vehicle"]},
+        },
+    }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from drivelog.config import RELABELS, ExportConfig
+from drivelog.config import RELABELS, ExportConfig, LeRobotConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 from drivelog.settings import from_args
@@ -13,15 +13,17 @@ from drivelog.storage import as_path
 
 
 def register(commands: Any) -> None:
-    defaults = ExportConfig()
+    defaults, lerobot = ExportConfig(), LeRobotConfig()
     parser = commands.add_parser(
         "export",
-        help="write training shards (Parquet) with motion-plan targets and a manifest",
+        help="write training shards (Parquet) with motion-plan targets, or a LeRobot dataset",
         description="Split the datasets' episodes into train and validation (by episode, never "
         "by frame; seeded), take test from --test datasets (e.g. a held-out driver), give every "
         "frame its targets (speed and steering over the horizon, from its own episode), and "
         "write SHARDS/{train,val,test}/shard-NNNNN.parquet with the cameras' JPEGs, command, "
-        "weight and targets, plus SHARDS/manifest.json. See docs/shards.md.",
+        "weight and targets, plus SHARDS/manifest.json (docs/shards.md). With --format "
+        "lerobot, write a LeRobot v3 dataset instead: one MP4 per camera, every frame with "
+        "its state, action, task, weight, times and raw signal window (docs/lerobot.md).",
     )
     parser.add_argument(
         "datasets",
@@ -35,7 +37,13 @@ def register(commands: Any) -> None:
         type=as_path,
         required=True,
         metavar="SHARDS",
-        help="the shards folder or URL to write",
+        help="the shards folder or URL to write (with --format lerobot: the dataset folder)",
+    )
+    parser.add_argument(
+        "--format",
+        choices=("shards", "lerobot"),
+        default="shards",
+        help="drivelog's training shards (default), or a LeRobot v3 dataset",
     )
     parser.add_argument(
         "--test",
@@ -98,16 +106,45 @@ def register(commands: Any) -> None:
         metavar="S",
         help=f"near: within S seconds of it (default {defaults.takeover_window_s:g})",
     )
+    parser.add_argument(
+        "--signal-window",
+        type=int,
+        default=lerobot.signal_window,
+        metavar="K",
+        help="lerobot: raw samples per frame and signal (default 0: as many as hold them all)",
+    )
+    parser.add_argument(
+        "--crf",
+        type=int,
+        default=lerobot.crf,
+        help=f"lerobot: the video encoder's quality, lower is better (default {lerobot.crf})",
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed, help="split seed (default 0)")
     parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
     parser.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from pipelines.export import run_export
+#: The options that only the shards have (flag: ExportConfig's field; the destination is the
+#: flag's name): refused with --format lerobot.
+SHARDS_ONLY = {
+    "--shard-mb": "shard_mb",
+    "--horizon": "horizon_s",
+    "--flow": "flow",
+    "--relabel": "relabel",
+    "--takeover-weight": "takeover_weight",
+    "--takeover-window": "takeover_window_s",
+}
 
+
+def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
         raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
+    if args.format == "lerobot":
+        return _run_lerobot(args)
+    if args.signal_window != LeRobotConfig.signal_window or args.crf != LeRobotConfig.crf:
+        raise DrivelogError("--signal-window and --crf are for --format lerobot")
+    from pipelines.export import run_export
+
     cfg = from_args(ExportConfig, args, horizon_s="horizon", takeover_window_s="takeover_window")
     manifest = run_export(args.datasets, args.out, args.test, cfg, Progress(unit="rows"))
     for split, info in manifest["splits"].items():
@@ -116,4 +153,30 @@ def run(args: argparse.Namespace) -> int:
             f"{len(info['shards'])} shards"
         )
     print(f"manifest: {args.out / 'manifest.json'} (horizon {manifest['horizon_frames']} frames)")
+    return 0
+
+
+def _run_lerobot(args: argparse.Namespace) -> int:
+    from pipelines.lerobot import run_export_lerobot
+
+    defaults = ExportConfig()
+    given = [
+        flag
+        for flag, field in SHARDS_ONLY.items()
+        if getattr(args, flag[2:].replace("-", "_")) != getattr(defaults, field)
+    ]
+    if given:
+        raise DrivelogError(f"{', '.join(given)}: for the shards, not --format lerobot")
+    cfg = from_args(LeRobotConfig, args)
+    info = run_export_lerobot(args.datasets, args.out, args.test, cfg, Progress(unit="frames"))
+    for split, bounds in info["splits"].items():
+        first, end = (int(b) for b in bounds.split(":"))
+        print(f"{split:5s}: episodes {first} to {end - 1}")
+    window = info["drivelog"]["signal_window"]
+    print(
+        f"{args.out}: LeRobot {info['codebase_version']}, {info['total_frames']} frames at "
+        f"{info['fps']} fps in {info['total_episodes']} episodes, "
+        f"{len(info['drivelog']['cameras'])} cameras ({info['drivelog']['video_codec']})"
+        + (f", {window['samples']} raw samples per signal and frame" if window["samples"] else "")
+    )
     return 0

@@ -15,6 +15,7 @@ from cli import (
     experiment,
     export,
     features,
+    import_lerobot,
     info,
     ingest,
     pretrain,
@@ -28,6 +29,7 @@ from drivelog.errors import DrivelogError
 
 COMMANDS = (
     ingest,
+    import_lerobot,
     routes,
     balance,
     export,

@@ -6,7 +6,7 @@ default (`drivelog train --help`) without loading torch, OpenCV or pandas.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 #: The paper's policies: single view, multi-view, multi-view with optical flow.
@@ -89,6 +89,17 @@ class LeRobotConfig:
     # every episode (8 for 100 Hz CAN at 15 Hz frames); fewer leave some out, counted.
     signal_window: int = 0
     crf: int = 30  # the video encoder's constant rate factor (LeRobot's default: 30)
+
+
+@dataclass(frozen=True)
+class ImportConfig:
+    """What `drivelog import` reads from a LeRobot dataset where its names are not drivelog's
+    (docs/lerobot.md)."""
+
+    cameras: dict[str, str] = field(default_factory=dict)  # role: video feature key
+    signals: dict[str, str] = field(default_factory=dict)  # name: FEATURE or FEATURE:INDEX
+    profile: str | None = None  # a vehicle profile for its [vehicle] (routes' dead reckoning)
+    jpeg_quality: int = 90
 
 
 @dataclass(frozen=True)

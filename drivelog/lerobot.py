@@ -37,7 +37,7 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 #: The task string of each route command code (0 straight, 1 left, 2 right).
 COMMAND_TASKS = ("go straight", "turn left", "turn right")
 #: observation.state: those of these signals that every dataset of the export has.
-STATE_SIGNALS = ("speed", "steering", "throttle", "brake")
+STATE_SIGNALS = ("speed", "steering", "throttle", "brake", "yaw_rate")
 #: action: the frame's expert speed and steering; over the next N frames, the motion plan.
 ACTION = ("speed", "steering")
 INDEX_FEATURES = {
@@ -109,7 +109,7 @@ def vector_features(
     for key, dtype in (
         ("command", "int64"),
         ("manoeuvre", "int64"),
-        ("weight", "float32"),
+        ("weight", "float64"),
         ("engaged", "int64"),
         ("intervention", "int64"),
         ("timestamp_ns", "int64"),
@@ -335,3 +335,105 @@ def is_drivelog_export(root: Any) -> bool:
     except (OSError, ValueError):
         return False
     return isinstance(info, dict) and isinstance(info.get("drivelog"), dict)
+
+
+def read_columns(root: Path, keys: list[str]) -> dict[str, NDArray[Any]]:
+    """The frames' values of `keys` from every data file, in `index` order: (frames, ...)
+    arrays, a vector feature as (frames, n), a matrix as (frames, rows, columns)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    paths = sorted((root / "data").glob("*/*.parquet"))
+    if not paths:
+        raise LeRobotError(f"{root}: no data files under data/")
+    tables = [pq.read_table(p, columns=[*keys, "index"]) for p in paths]
+    table = pa.concat_tables(tables).sort_by("index")
+    out: dict[str, NDArray[Any]] = {}
+    for key in keys:
+        column = table.column(key).combine_chunks()
+        if hasattr(column, "storage"):  # an extension type (datasets' Array2D): its lists
+            column = column.storage
+        shape: list[int] = []
+        while pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type):
+            sizes = np.diff(column.offsets.to_numpy()) if hasattr(column, "offsets") else None
+            width = column.type.list_size if sizes is None else int(sizes[0]) if len(sizes) else 0
+            shape.append(width)
+            column = column.flatten()
+        out[key] = column.to_numpy(zero_copy_only=False).reshape(len(table), *shape)
+    return out
+
+
+def read_episodes(root: Path) -> list[dict[str, Any]]:
+    """The episodes' rows (without their stats), in episode_index order."""
+    import pyarrow.parquet as pq
+
+    paths = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    if not paths:
+        raise LeRobotError(f"{root}: no episode files under meta/episodes/")
+    rows: list[dict[str, Any]] = []
+    for path in paths:
+        names = [n for n in pq.read_schema(path).names if not n.startswith("stats/")]
+        rows += pq.read_table(path, columns=names).to_pylist()
+    return sorted(rows, key=lambda r: int(r["episode_index"]))
+
+
+def read_tasks(root: Path) -> list[str]:
+    """The task strings by task_index."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(root / TASKS).to_pandas()
+    if "task" in table.columns:  # a column rather than the index
+        table = table.set_index("task")
+    return [str(t) for t in table.sort_values("task_index").index]
+
+
+class VideoFrames:
+    """One camera's frames, file by file, read in order: the episodes of a file come one after
+    another, so each file is decoded once, start to end."""
+
+    def __init__(self, root: Path, info: dict[str, Any], key: str) -> None:
+        self.root, self.key, self.fps = root, key, int(info["fps"])
+        self.template = str(info.get("video_path") or VIDEO_PATH)
+        self.opened: tuple[int, int] | None = None
+        self.container: Any = None
+        self.frames: Any = None
+
+    def episode(self, episode: dict[str, Any]) -> list[NDArray[np.uint8]]:
+        """The episode's frames as RGB arrays, `length` of them from its from_timestamp."""
+        import av
+
+        where = (
+            int(episode[f"videos/{self.key}/chunk_index"]),
+            int(episode[f"videos/{self.key}/file_index"]),
+        )
+        if where != self.opened:
+            self.close()
+            path = self.root / self.template.format(
+                video_key=self.key, chunk_index=where[0], file_index=where[1]
+            )
+            try:
+                self.container = av.open(str(path))
+            except (OSError, av.error.FFmpegError) as err:
+                raise LeRobotError(f"{path}: cannot be read as a video ({err})") from None
+            stream = self.container.streams.video[0]
+            self.frames = (
+                (float(f.pts * stream.time_base), f) for f in self.container.decode(stream)
+            )
+            self.opened = where
+        start = float(episode[f"videos/{self.key}/from_timestamp"]) - 0.5 / self.fps
+        out: list[NDArray[np.uint8]] = []
+        for seconds, frame in self.frames:
+            if seconds < start:
+                continue
+            out.append(frame.to_ndarray(format="rgb24"))
+            if len(out) == int(episode["length"]):
+                return out
+        raise LeRobotError(
+            f"{self.key}: the video ends {int(episode['length']) - len(out)} frames before the "
+            f"end of episode {episode['episode_index']}"
+        )
+
+    def close(self) -> None:
+        if self.container is not None:
+            self.container.close()
+            self.container, self.opened = None, None

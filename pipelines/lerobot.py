@@ -61,8 +61,6 @@ from pipelines.export import _common_cameras, _load
 
 log = logging.getLogger("drivelog.export")
 
-SIGNALS = (*STATE_SIGNALS, "yaw_rate")  # what a signal window may hold, in this order
-
 
 def _frame_rate(frames: pd.DataFrame) -> int:
     """LeRobot's fps (a whole number): the front camera's median rate within episodes."""
@@ -114,7 +112,7 @@ def _columns(frames: pd.DataFrame, signals: list[str], position: tuple[str, str]
     for name, dtype in (
         ("command", np.int64),
         ("manoeuvre", np.int64),
-        ("weight", np.float32),
+        ("weight", np.float64),
         ("engaged", np.int64),
         ("intervention", np.int64),
         ("timestamp_ns", np.int64),
@@ -170,7 +168,9 @@ def run_export_lerobot(
         [parts[s].sort_values(KEY).assign(split=s) for s in SPLITS if len(parts[s])],
         ignore_index=True,
     )
-    common = [c for c in SIGNALS if all(c in p for p in (train_frames, test_frames) if len(p))]
+    common = [
+        c for c in STATE_SIGNALS if all(c in p for p in (train_frames, test_frames) if len(p))
+    ]
     if "speed" not in common or "steering" not in common:
         raise DrivelogError("the datasets need speed and steering")
     position = next((p for p in (("lat", "lon"), ("x", "y")) if all(c in frames for c in p)), None)
@@ -339,6 +339,7 @@ def _write(
         "drivelog": {
             "drivelog_version": __version__,
             "cameras": cameras,
+            "video_codec": writers[cameras[0]].codec,
             "measured_fps": 1e9 / float(frames.groupby("episode")["timestamp_ns"].diff().median()),
             "signal_window": {
                 "samples": k,

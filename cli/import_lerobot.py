@@ -1,0 +1,82 @@
+"""`drivelog import LEROBOT --out DATASET`: a LeRobot v3 dataset as a drivelog dataset."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from drivelog.config import ImportConfig
+from drivelog.errors import DrivelogError
+from drivelog.progress import Progress
+
+
+def _mapping(text: str) -> tuple[str, str]:
+    name, sep, value = text.partition("=")
+    if not sep or not name or not value:
+        raise argparse.ArgumentTypeError(f"{text!r}: give NAME=VALUE")
+    return name, value
+
+
+def register(commands: Any) -> None:
+    defaults = ImportConfig()
+    parser = commands.add_parser(
+        "import",
+        help="read a LeRobot v3 dataset (a Hub download, or drivelog's export) as a dataset",
+        description="Read a LeRobot v3 dataset into a new drivelog dataset: its episodes, "
+        "frames and times, the signals in its state features, its camera videos (as JPEGs), "
+        "and, where it has them, route commands, balance weights and raw signal windows. The "
+        "dataset can then be route-annotated, balanced, exported and trained on. Features are "
+        "found by drivelog's names; --camera and --signal name others. See docs/lerobot.md.",
+    )
+    parser.add_argument("source", type=Path, metavar="LEROBOT", help="the LeRobot dataset folder")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="DATASET", help="the dataset folder to write"
+    )
+    parser.add_argument(
+        "--camera",
+        type=_mapping,
+        action="append",
+        default=[],
+        metavar="ROLE=KEY",
+        help="a camera's video feature (front=observation.images.cam_high); repeat per camera",
+    )
+    parser.add_argument(
+        "--signal",
+        type=_mapping,
+        action="append",
+        default=[],
+        metavar="NAME=FEATURE[:INDEX]",
+        help="where a signal is (speed=observation.state:0, or :NAME of the feature's names)",
+    )
+    parser.add_argument(
+        "--profile", metavar="PROFILE", help="a vehicle profile for its [vehicle] geometry"
+    )
+    parser.add_argument(
+        "--jpeg-quality",
+        type=int,
+        default=defaults.jpeg_quality,
+        help=f"the stored images' JPEG quality (default {defaults.jpeg_quality})",
+    )
+    parser.add_argument("--force", action="store_true", help="replace DATASET if it exists")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipelines.lerobot_import import run_import
+
+    if args.out.exists() and not args.force:
+        raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
+    cfg = ImportConfig(
+        cameras=dict(args.camera),
+        signals=dict(args.signal),
+        profile=args.profile,
+        jpeg_quality=args.jpeg_quality,
+    )
+    record = run_import(args.source, args.out, cfg, Progress(unit="frames"))
+    counts = record["counts"]
+    print(
+        f"{args.out}: {counts['kept_frames']} frames in {counts['episodes']} episodes, cameras "
+        f"{', '.join(record['cameras'])}, columns {', '.join(record['columns'])}"
+    )
+    return 0

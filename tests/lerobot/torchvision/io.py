@@ -21,7 +21,9 @@ class VideoReader:
         # Seek to the key frame at or before `seconds`; frames before `seconds` still come
         # (torchvision's reader decodes from the key frame too; LeRobot picks the nearest).
         base = self._stream.time_base
-        self.container.seek(int(seconds / base), stream=self._stream, backward=True, any_frame=False)
+        self.container.seek(
+            int(seconds / base), stream=self._stream, backward=True, any_frame=False
+        )
         self._start = seconds
         return self
 

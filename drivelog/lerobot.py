@@ -218,7 +218,11 @@ class VideoWriter:
         self.frames = 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.container = av.open(str(self.path), "w")
-        options = {"g": "2", "crf": str(self.crf)}  # LeRobot's: a key frame every 2 frames
+        # LeRobot's settings: a key frame every 2 frames (fast random access), and SVT-AV1's
+        # fastest preset.
+        options = {"g": "2", "crf": str(self.crf)}
+        if self.encoder == "libsvtav1":
+            options["preset"] = "12"
         os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1's banner: errors only, unless asked
         self.stream = self.container.add_stream(self.encoder, rate=self.fps, options=options)
         self.stream.width, self.stream.height = self.size
@@ -318,7 +322,7 @@ def read_info(root: Path) -> dict[str, Any]:
     path = root / INFO
     if not path.is_file():
         raise LeRobotError(f"{root}: not a LeRobot dataset (no {INFO})")
-    info = json.loads(path.read_text())
+    info: dict[str, Any] = json.loads(path.read_text())
     version = str(info.get("codebase_version", ""))
     if not version.startswith("v3."):
         raise LeRobotError(

@@ -136,6 +136,9 @@ def run_export_lerobot(
             a missing PyAV or pyarrow.
     """
     need_lerobot_packages()
+    if "://" in str(out):  # PyAV writes the videos to local files
+        raise DrivelogError(f"{out}: --format lerobot writes a local folder, not a URL")
+    out = Path(out)
     cfg = cfg or LeRobotConfig()
     test = list(test or [])
     if not train:
@@ -217,7 +220,7 @@ def _write(
     progress: Progress | None,
 ) -> dict[str, Any]:
     columns = _columns(frames, signals, position)
-    k, left_out = 0, {}
+    k, left_out = 0, dict[str, int]()
     if window_signals:
         values, ages, left_out, k = _windows(frames, datasets, window_signals, cfg.signal_window)
         columns["observation.signal_window"] = values
@@ -262,7 +265,8 @@ def _write(
     for c in cameras:
         features[camera_key(c)] = video_feature(height, width, fps, writers[c].codec)
     images_of = UnitImages(cameras)
-    episodes, histograms = [], {c: [] for c in cameras}
+    episodes: list[dict[str, Any]] = []
+    histograms: dict[str, list[NDArray[np.int64]]] = {c: [] for c in cameras}
     if progress is not None:
         progress.start("export lerobot", len(frames))
     try:

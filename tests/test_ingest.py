@@ -155,6 +155,28 @@ def test_two_workers_give_the_same_dataset_as_one(
         open_dataset(tmp_path / "ds").frames().drop(columns=["unit", "image_row"]),
         open_dataset(ingested).frames().drop(columns=["unit", "image_row"]),
     )
+    # Each raw signal sample lies in exactly one unit: 5 s units keep the same samples.
+    cut, whole = open_dataset(tmp_path / "ds"), open_dataset(ingested)
+    (key,) = whole.record["logs"]
+    assert cut.record["logs"][key]["units"] > whole.record["logs"][key]["units"]
+    for name, (t, v) in whole.signal_samples(key).items():
+        assert np.array_equal(cut.signal_samples(key)[name][0], t)
+        assert np.array_equal(cut.signal_samples(key)[name][1], v)
+
+
+def test_raw_signal_samples_are_kept_at_their_own_rate(ingested: Path) -> None:
+    """Every 100 Hz sample of each signal, in time order, once; a frame's value is the latest
+    of them at or before its time."""
+    dataset = open_dataset(ingested)
+    frames = dataset.frames()
+    (key,) = dataset.record["logs"]
+    samples = dataset.signal_samples(key)
+    assert set(samples) == {"speed", "steering", "throttle", "brake", "yaw_rate"}
+    for name, (t, v) in samples.items():
+        assert (np.diff(t) > 0).all()
+        assert np.median(np.diff(t)) == pytest.approx(10e6, rel=0.01)  # 100 Hz
+        latest = np.searchsorted(t, frames["timestamp_ns"].to_numpy(), side="right") - 1
+        assert np.array_equal(v[latest], frames[name].to_numpy()), name
 
 
 @pytest.mark.parametrize("fmt", ["ros1", "ros2"])

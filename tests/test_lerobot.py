@@ -31,7 +31,7 @@ from pipelines.routes import run_routes
 from pipelines.synth import SynthOutputs
 from tests.conftest import files
 
-PSNR_DB = 30.0  # SVT-AV1 at LeRobot's crf 30 on the tests' 64x36 images: 30.5 dB at worst
+PSNR_DB = 28.0  # SVT-AV1 at LeRobot's settings on the tests' 64x36 images: 29.5 dB at worst
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:

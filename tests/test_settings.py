@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli.main import build_parser
-from drivelog.config import ExportConfig, RouteConfig, SynthConfig, TrainConfig
+from drivelog.config import ExportConfig, LeRobotConfig, RouteConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.settings import POSITIVE, build, number
 from pipelines.config import BalanceConfig, DemoConfig, PretrainConfig
@@ -69,6 +69,7 @@ FROM_COMMAND_LINE = {
         {"momentum", "weight_decay", "loss_weights", "epoch_size"},
     ),
     ("export", "D", "--out", "S"): (ExportConfig, {"rows_per_group"}),
+    ("export", "D", "--out", "S", "--format", "lerobot"): (LeRobotConfig, set()),
     ("pretrain", "D", "--out", "W"): (PretrainConfig, set()),
     ("ingest", "L", "--profile", "P", "--out", "D"): (IngestConfig, {"unit_s"}),
     ("annotate-routes", "D"): (

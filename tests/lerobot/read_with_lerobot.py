@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -60,5 +61,4 @@ result = {
         k: {n: np.asarray(v).tolist() for n, v in s.items()} for k, s in dataset.meta.stats.items()
     },
 }
-with open(f"{out}/result.json", "w") as f:
-    json.dump(result, f)
+Path(out, "result.json").write_text(json.dumps(result))

@@ -86,7 +86,8 @@ class LeRobotConfig:
     seed: int = 0
     data_fraction: float = 1.0  # keep only the earliest share of the training episodes
     # Raw signal samples per frame and signal: 0 takes the fewest that hold every sample of
-    # every episode (8 for 100 Hz CAN at 15 Hz frames); fewer leave some out, counted.
+    # every episode (7 for 100 Hz CAN at 15 Hz frames, 14 across a dropped frame); fewer
+    # leave some out, counted.
     signal_window: int = 0
     crf: int = 30  # the video encoder's constant rate factor (LeRobot's default: 30)
 

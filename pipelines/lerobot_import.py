@@ -159,9 +159,9 @@ def run_import(
         frames["timestamp_ns"] = data["timestamp_ns"].reshape(n).astype(np.int64)
     else:
         seconds = data["timestamp"].reshape(n).astype(np.float64)
-        frames["timestamp_ns"] = (episode * EPISODE_GAP_NS + np.round(seconds * 1e9)).astype(
-            np.int64
-        )
+        frames["timestamp_ns"] = (
+            episode.astype(np.int64) * EPISODE_GAP_NS + np.round(seconds * 1e9)
+        ).astype(np.int64)
     for name in STATE_SIGNALS:
         if name in signals:
             key, index = signals[name]

@@ -118,3 +118,52 @@ def test_lerobots_own_statistics_of_the_rows_match_stats_json(read: dict) -> Non
             if (key, name) == ("timestamp_ns", "std"):
                 continue
             assert np.allclose(ours[key][name], stats[name], rtol=1e-5, atol=1e-6), (key, name)
+
+
+def test_a_dataset_written_by_lerobot_imports_annotates_balances_and_trains(
+    lerobot_python: Path, tmp_path: Path
+) -> None:
+    """LeRobot's own writer, with names that are not drivelog's, and a known left turn (90
+    degrees of yaw between 8 s and 12 s of the first of two 20 s episodes)."""
+    from drivelog.config import ImportConfig, TrainConfig
+    from pipelines.balance import run_balance
+    from pipelines.export import run_export
+    from pipelines.lerobot_import import run_import
+    from pipelines.routes import run_routes
+    from pipelines.train import run_train
+
+    env = {**os.environ, "PYTHONPATH": str(HERE), "HF_HUB_OFFLINE": "1"}
+    script, foreign = HERE / "write_with_lerobot.py", tmp_path / "foreign"
+    given = tmp_path / "given.npy"
+    subprocess.run(
+        [str(lerobot_python), str(script), str(foreign), str(given)], check=True, env=env
+    )
+    cfg = ImportConfig(
+        cameras={"front": "observation.images.cam_high"},
+        signals={"speed": "observation.state:vel", "steering": "observation.state:steer"},
+    )
+    record = run_import(foreign, tmp_path / "ds", cfg)
+    assert record["counts"]["kept_frames"] == 600 and record["counts"]["episodes"] == 2
+    dataset = open_dataset(tmp_path / "ds")
+    frames = dataset.frames()
+    assert "command" not in frames  # its task is no route command: annotate-routes makes them
+    pictures = np.load(given)
+    for i in (0, 299, 300, 599):
+        row = frames.iloc[i]
+        assert (
+            psnr(dataset.image("front", int(row["episode"]), int(row["frame"])), pictures[i]) > 25
+        )
+    routes = run_routes(tmp_path / "ds")
+    assert routes["turns"] == {"left": 1, "right": 0}
+    left = open_dataset(tmp_path / "ds").frames().query("command == 1")
+    assert set(left["episode"]) == {0}
+    run_balance(tmp_path / "ds")
+    run_export([tmp_path / "ds"], tmp_path / "shards")
+    tiny = {"width": 0.125, "workers": 0, "checkpoint_every": 10**6, "val_every": 10**6}
+    summary = run_train(
+        tmp_path / "shards",
+        tmp_path / "run",
+        TrainConfig(steps=3, batch_size=8, e2e=True, **tiny),
+        echo=lambda _: None,
+    )
+    assert summary["status"] == "complete"

@@ -115,6 +115,7 @@ def _profile(info: dict[str, Any], cfg: ImportConfig) -> dict[str, Any]:
     return {"vehicle": asdict(VehicleConfig())}
 
 
+@atomic.writes_to("out", "import")
 def run_import(
     source: Path, out: Path, cfg: ImportConfig | None = None, progress: Progress | None = None
 ) -> dict[str, Any]:

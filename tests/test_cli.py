@@ -115,7 +115,7 @@ def test_bad_camera_size_is_a_usage_error(
 
 def test_every_command_has_help(capsys: pytest.CaptureFixture[str]) -> None:
     for command in (m.__name__.split(".")[-1] for m in COMMANDS):
-        name = {"routes": "annotate-routes"}.get(command, command)
+        name = {"routes": "annotate-routes", "import_lerobot": "import"}.get(command, command)
         with pytest.raises(SystemExit) as info:
             main([name, "--help"])
         assert info.value.code == 0
@@ -155,7 +155,7 @@ def test_every_commands_help_loads_no_torch_cv2_or_pandas() -> None:
         "from cli.main import build_parser\n"
         "parser = build_parser()\n"
         "(commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]\n"
-        "assert len(commands.choices) == 14\n"
+        "assert len(commands.choices) == 15\n"
         "for args in [['--help']] + [[name, '--help'] for name in commands.choices]:\n"
         "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
         "        parser.parse_args(args)\n"

@@ -64,8 +64,8 @@ log = logging.getLogger("drivelog.export")
 
 def _frame_rate(frames: pd.DataFrame) -> int:
     """LeRobot's fps (a whole number): the front camera's median rate within episodes."""
-    gaps = frames.groupby("episode")["timestamp_ns"].diff().dropna()
-    return max(round(1e9 / float(gaps.median())), 1) if len(gaps) else 15
+    rate = _measured_rate(frames)
+    return max(round(rate), 1) if rate is not None else 15
 
 
 def _windows(
@@ -219,6 +219,7 @@ def _write(
     cfg: LeRobotConfig,
     progress: Progress | None,
 ) -> dict[str, Any]:
+    """Write the rows, videos, episodes, tasks and stats of `frames`; return info.json."""
     columns = _columns(frames, signals, position)
     k, left_out = 0, dict[str, int]()
     if window_signals:
@@ -229,90 +230,39 @@ def _write(
     if k:
         for key in ("observation.signal_window", "observation.signal_window_age"):
             features[key]["names"] = window_signals
-    # Episodes in the order of `frames`: LeRobot's episode_index, frame_index and index.
-    source_episode = frames["episode"].to_numpy()
-    starts = np.flatnonzero(np.r_[True, source_episode[1:] != source_episode[:-1]])
-    ends = np.r_[starts[1:], len(frames)]
-    episode_index = np.repeat(np.arange(len(starts)), ends - starts)
-    frame_index = np.arange(len(frames)) - np.repeat(starts, ends - starts)
-    commands = frames["command"].to_numpy().astype(np.int64)
-    used = sorted(set(commands.tolist()))
-    tasks = [COMMAND_TASKS[c] for c in used]
-    columns["timestamp"] = (frame_index / fps).astype(np.float32)
-    columns["frame_index"] = frame_index.astype(np.int64)
-    columns["episode_index"] = episode_index.astype(np.int64)
-    columns["index"] = np.arange(len(frames), dtype=np.int64)
-    columns["task_index"] = np.searchsorted(used, commands).astype(np.int64)
+    source = frames["episode"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, source[1:] != source[:-1]])
+    bounds = list(zip(starts.tolist(), np.r_[starts[1:], len(frames)].tolist(), strict=True))
+    tasks = _add_index_columns(columns, frames["command"].to_numpy(), bounds, fps)
     features.update(INDEX_FEATURES)
     axes = {key: (0, 1) if values.ndim == 3 else (0,) for key, values in columns.items()}
-    # Episodes go to data files in order; a new file once one would pass DATA_FILE_MB.
-    row_bytes = sum(v[:1].nbytes for v in columns.values())
-    per_file = max(int(DATA_FILE_MB * 1e6 // max(row_bytes, 1)), 1)
-    data_file = np.zeros(len(starts), np.int64)
-    in_file = 0
-    for e, (a, b) in enumerate(zip(starts, ends, strict=True)):
-        if in_file and in_file + (b - a) > per_file:
-            data_file[e], in_file = data_file[e - 1] + 1, 0
-        elif e:
-            data_file[e] = data_file[e - 1]
-        in_file += b - a
-    first = (cameras[0], datasets[int(frames["dataset"].iloc[0])])
-    height, width = first[1].image(first[0], *frames[KEY].iloc[0].tolist()).shape[:2]
-    writers = {
-        c: VideoWriter(root, camera_key(c), fps, (width, height), cfg.crf, VIDEO_FILE_MB)
-        for c in cameras
-    }
+    data_file = _data_files(columns, bounds)
+    videos, histograms, size, codec = _encode(root, frames, datasets, cameras, fps, cfg, progress)
     for c in cameras:
-        features[camera_key(c)] = video_feature(height, width, fps, writers[c].codec)
-    images_of = UnitImages(cameras)
-    episodes: list[dict[str, Any]] = []
-    histograms: dict[str, list[NDArray[np.int64]]] = {c: [] for c in cameras}
-    if progress is not None:
-        progress.start("export lerobot", len(frames))
-    try:
-        for e, (a, b) in enumerate(zip(starts, ends, strict=True)):
-            row: dict[str, Any] = {
-                "episode_index": e,
-                "tasks": sorted({tasks[i] for i in columns["task_index"][a:b]}),
-                "length": int(b - a),
-                "data/chunk_index": chunk_and_file(int(data_file[e]))["chunk_index"],
-                "data/file_index": chunk_and_file(int(data_file[e]))["file_index"],
-                "dataset_from_index": int(a),
-                "dataset_to_index": int(b),
-            }
-            for c in cameras:
-                row.update(writers[c].start_episode())
-            episode = frames.iloc[a:b]
-            for (index, key, unit), group in episode.groupby(
-                ["dataset", "log", "unit"], sort=False
-            ):
-                images = images_of(datasets[int(index)].path, str(key), int(unit))
-                for r in group["image_row"].to_numpy():
-                    for c in cameras:
-                        writers[c].add(decode_jpeg(bytes(images[c].iloc[int(r)])))
-            for c in cameras:
-                row.update(writers[c].end_episode())
-                histograms[c].append(writers[c].histogram)
-                for name, v in histogram_stats(writers[c].histogram, int(b - a)).items():
-                    row[f"stats/{camera_key(c)}/{name}"] = v.tolist()
-            for key, values in columns.items():
-                for name, v in array_stats(values[a:b], axes[key]).items():
-                    row[f"stats/{key}/{name}"] = np.asarray(v).tolist()
-            row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
-            episodes.append(row)
-            if progress is not None:
-                progress.update(int(b))
-    finally:
-        for w in writers.values():
-            w.close()
-    if progress is not None:
-        progress.finish()
-    for f in np.unique(data_file):
-        rows = np.flatnonzero(np.repeat(data_file, ends - starts) == f)
-        table = {
-            key: arrow_column(values[rows], features[key]["dtype"])
-            for key, values in columns.items()
+        features[camera_key(c)] = video_feature(size[1], size[0], fps, codec)
+    episodes = []
+    for e, (a, b) in enumerate(bounds):
+        row: dict[str, Any] = {
+            "episode_index": e,
+            "tasks": sorted({tasks[i] for i in columns["task_index"][a:b]}),
+            "length": b - a,
+            **{f"data/{n}": v for n, v in chunk_and_file(int(data_file[e])).items()},
+            "dataset_from_index": a,
+            "dataset_to_index": b,
+            **videos[e],
         }
+        for c in cameras:
+            for name, v in histogram_stats(histograms[c][e], b - a).items():
+                row[f"stats/{camera_key(c)}/{name}"] = v.tolist()
+        for key, values in columns.items():
+            for name, v in array_stats(values[a:b], axes[key]).items():
+                row[f"stats/{key}/{name}"] = np.asarray(v).tolist()
+        row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
+        episodes.append(row)
+    rows_file = np.repeat(data_file, [b - a for a, b in bounds])
+    for f in np.unique(data_file):
+        rows = np.flatnonzero(rows_file == f)
+        table = {key: arrow_column(v[rows], features[key]["dtype"]) for key, v in columns.items()}
         write_table(root / DATA_PATH.format(**chunk_and_file(int(f))), table)
     write_rows(root / EPISODES_PATH.format(chunk_index=0, file_index=0), episodes)
     write_tasks(root / TASKS, tasks)
@@ -320,31 +270,25 @@ def _write(
     for c in cameras:
         stats[camera_key(c)] = histogram_stats(np.sum(histograms[c], axis=0), len(frames))
     (root / STATS).write_text(json.dumps(to_json(stats), indent=4) + "\n")
-    splits = frames.groupby("split", sort=False)["episode"].nunique()
-    bounds, at = {}, 0
-    for split in SPLITS:
-        if split in splits.index:
-            bounds[split] = f"{at}:{at + int(splits[split])}"
-            at += int(splits[split])
     return {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": "car",
-        "total_episodes": len(starts),
+        "total_episodes": len(bounds),
         "total_frames": len(frames),
         "total_tasks": len(tasks),
         "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": DATA_FILE_MB,
         "video_files_size_in_mb": VIDEO_FILE_MB,
         "fps": fps,
-        "splits": bounds,
+        "splits": _splits(frames),
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH,
         "features": features,
         "drivelog": {
             "drivelog_version": __version__,
             "cameras": cameras,
-            "video_codec": writers[cameras[0]].codec,
-            "measured_fps": 1e9 / float(frames.groupby("episode")["timestamp_ns"].diff().median()),
+            "video_codec": codec,
+            "measured_fps": _measured_rate(frames),
             "signal_window": {
                 "samples": k,
                 "signals": window_signals,
@@ -353,3 +297,104 @@ def _write(
             "profile": {"vehicle": datasets[0].record["config"]["profile"]["vehicle"]},
         },
     }
+
+
+def _add_index_columns(
+    columns: dict[str, NDArray[Any]],
+    command: NDArray[Any],
+    bounds: list[tuple[int, int]],
+    fps: int,
+) -> list[str]:
+    """LeRobot's own columns (timestamp, frame_index, episode_index, index, task_index), the
+    episodes given by their row ranges; returns the task strings in task_index order."""
+    lengths = [b - a for a, b in bounds]
+    episode_index = np.repeat(np.arange(len(bounds)), lengths)
+    frame_index = np.arange(len(command)) - np.repeat([a for a, _ in bounds], lengths)
+    commands = command.astype(np.int64)
+    used = sorted(set(commands.tolist()))
+    columns["timestamp"] = (frame_index / fps).astype(np.float32)
+    columns["frame_index"] = frame_index.astype(np.int64)
+    columns["episode_index"] = episode_index.astype(np.int64)
+    columns["index"] = np.arange(len(commands), dtype=np.int64)
+    columns["task_index"] = np.searchsorted(used, commands).astype(np.int64)
+    return [COMMAND_TASKS[c] for c in used]
+
+
+def _data_files(columns: dict[str, NDArray[Any]], bounds: list[tuple[int, int]]) -> Any:
+    """Each episode's data file: whole episodes in order, a new file before one would pass
+    DATA_FILE_MB."""
+    row_bytes = sum(v[:1].nbytes for v in columns.values())
+    per_file = max(int(DATA_FILE_MB * 1e6 // max(row_bytes, 1)), 1)
+    data_file = np.zeros(len(bounds), np.int64)
+    in_file = 0
+    for e, (a, b) in enumerate(bounds):
+        data_file[e] = data_file[e - 1] if e else 0
+        if in_file and in_file + (b - a) > per_file:
+            data_file[e], in_file = data_file[e] + 1, 0
+        in_file += b - a
+    return data_file
+
+
+def _encode(
+    root: Path,
+    frames: pd.DataFrame,
+    datasets: list[Any],
+    cameras: list[str],
+    fps: int,
+    cfg: LeRobotConfig,
+    progress: Progress | None,
+) -> tuple[list[dict[str, Any]], dict[str, list[NDArray[np.int64]]], tuple[int, int], str]:
+    """Every camera's video, episode after episode, from the datasets' JPEGs (each ingest
+    unit's image file read once). Returns each episode's video columns, each camera's pixel
+    histograms per episode, the image size and the codec."""
+    first = frames.iloc[0]
+    picture = datasets[int(first["dataset"])].image(cameras[0], *first[KEY].tolist())
+    size = (picture.shape[1], picture.shape[0])
+    writers = {c: VideoWriter(root, camera_key(c), fps, size, cfg.crf) for c in cameras}
+    images_of = UnitImages(cameras)
+    videos: list[dict[str, Any]] = []
+    histograms: dict[str, list[NDArray[np.int64]]] = {c: [] for c in cameras}
+    if progress is not None:
+        progress.start("export lerobot", len(frames))
+    done = 0
+    try:
+        for _, episode in frames.groupby("episode", sort=False):
+            video: dict[str, Any] = {}
+            for c in cameras:
+                video.update(writers[c].start_episode())
+            for (index, key, unit), group in episode.groupby(
+                ["dataset", "log", "unit"], sort=False
+            ):
+                images = images_of(datasets[int(index)].path, str(key), int(unit))
+                for r in group["image_row"].to_numpy():
+                    for c in cameras:
+                        writers[c].add(decode_jpeg(bytes(images[c].iloc[int(r)])))
+            for c in cameras:
+                video.update(writers[c].end_episode())
+                histograms[c].append(writers[c].histogram)
+            videos.append(video)
+            done += len(episode)
+            if progress is not None:
+                progress.update(done)
+    finally:
+        for w in writers.values():
+            w.close()
+    if progress is not None:
+        progress.finish()
+    return videos, histograms, size, writers[cameras[0]].codec
+
+
+def _splits(frames: pd.DataFrame) -> dict[str, str]:
+    """info.json's splits: each split's range of episode indices (train, then val, then test)."""
+    episodes = frames.groupby("split", sort=False)["episode"].nunique()
+    out, at = {}, 0
+    for split in SPLITS:
+        if split in episodes.index:
+            out[split] = f"{at}:{at + int(episodes[split])}"
+            at += int(episodes[split])
+    return out
+
+
+def _measured_rate(frames: pd.DataFrame) -> float | None:
+    gaps = frames.groupby("episode")["timestamp_ns"].diff().dropna()
+    return 1e9 / float(gaps.median()) if len(gaps) else None

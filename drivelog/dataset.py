@@ -212,7 +212,7 @@ class Dataset:
         ]
         table = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
         out: SignalSamples = {}
-        for name, group in table.groupby("signal", sort=True) if len(table) else ():
+        for name, group in table.groupby("signal", sort=True, observed=True) if len(table) else ():
             order = np.argsort(group["timestamp_ns"].to_numpy(), kind="stable")
             out[str(name)] = (
                 group["timestamp_ns"].to_numpy(np.int64)[order],

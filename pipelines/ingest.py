@@ -131,7 +131,8 @@ def _run_task(task: _Task) -> _TaskResult:
             write_parquet(out / image_file(task.key, unit.index), table, binary=tuple(images))
 
         def write_signals(unit: Unit, samples: dict[str, np.ndarray]) -> None:
-            write_parquet(out / signal_file(task.key, unit.index), pd.DataFrame(samples))
+            table = pd.DataFrame(samples).astype({"signal": "category"})  # half the write time
+            write_parquet(out / signal_file(task.key, unit.index), table)
 
         with open_log(task.log) as log:
             types = {t: info.msgtype for t, info in log.topics().items()}

@@ -65,15 +65,18 @@ def _is_import(path: Any) -> bool:
 
 
 def _cameras(features: dict[str, Any], given: dict[str, str]) -> dict[str, str]:
+    """Each camera role's video feature: as given, else drivelog's own keys."""
     videos = [k for k, f in features.items() if f.get("dtype") == "video"]
-    cameras = dict(given) or {
-        role: camera_key(role) for role in CAMERA_ROLES if camera_key(role) in videos
-    }
-    bad = [k for k in cameras.values() if k not in videos]
-    if bad or "front" not in cameras or any(r not in CAMERA_ROLES for r in cameras):
+    has = f"it has {', '.join(videos) or 'no video'}"
+    for role, key in given.items():
+        if role not in CAMERA_ROLES:
+            raise LeRobotError(f"--camera {role}={key}: a role is one of {', '.join(CAMERA_ROLES)}")
+        if key not in videos:
+            raise LeRobotError(f"--camera {role}={key}: no such video feature ({has})")
+    cameras = dict(given) or {r: camera_key(r) for r in CAMERA_ROLES if camera_key(r) in videos}
+    if "front" not in cameras:
         raise LeRobotError(
-            f"no video feature for the front camera (it has {', '.join(videos) or 'none'}): "
-            "give --camera front=KEY (and left=, right=)"
+            f"no video feature for the front camera ({has}): give --camera front=KEY"
         )
     return cameras
 
@@ -84,10 +87,18 @@ def _signals(features: dict[str, Any], given: dict[str, str]) -> dict[str, tuple
     out: dict[str, tuple[str, int]] = {}
     for name, spec in given.items():
         key, _, index = spec.partition(":")
+        if name not in STATE_SIGNALS:
+            raise LeRobotError(
+                f"--signal {name}={spec}: a signal is one of {', '.join(STATE_SIGNALS)}"
+            )
         if key not in features:
             raise LeRobotError(f"--signal {name}={spec}: no feature {key}")
         names = features[key].get("names") or []
-        out[name] = (key, names.index(index) if index in names else int(index or 0))
+        size = int(np.prod(features[key].get("shape") or [1]))
+        position = names.index(index) if index in names else int(index) if index.isdigit() else -1
+        if index and not 0 <= position < size:
+            raise LeRobotError(f"--signal {name}={spec}: {key} has no {index!r} ({size} values)")
+        out[name] = (key, max(position, 0))
     for key, feature in features.items():
         if not key.startswith("observation.") or feature.get("dtype") not in ("float32", "float64"):
             continue

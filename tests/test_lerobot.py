@@ -366,3 +366,21 @@ def test_bad_lerobot_datasets_are_one_line(export: Path, tmp_path: Path) -> None
     with pytest.raises(DrivelogError, match=r"observation\.images\.right"):
         run_import(cut, tmp_path / "d")
     assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize(
+    ("cameras", "signals", "message"),
+    [
+        ({"back": "observation.images.front"}, {}, "--camera back=.*: a role is one of front"),
+        ({"front": "observation.images.cam"}, {}, "--camera front=.*: no such video feature"),
+        ({}, {"speed": "observation.state:vel"}, "observation.state has no 'vel' \\(5 values\\)"),
+        ({}, {"speed": "observation.nope"}, "--signal speed=observation.nope: no feature"),
+        ({}, {"wheel": "observation.state:0"}, "--signal wheel=.*: a signal is one of speed"),
+    ],
+)
+def test_a_mapping_that_does_not_fit_is_one_line(
+    export: Path, tmp_path: Path, cameras: dict, signals: dict, message: str
+) -> None:
+    with pytest.raises(DrivelogError, match=message):
+        run_import(export, tmp_path / "out", ImportConfig(cameras=cameras, signals=signals))
+    assert not (tmp_path / "out").exists()

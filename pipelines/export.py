@@ -47,7 +47,7 @@ log = logging.getLogger("drivelog.export")
 PREVIOUS = ("previous_unit", "previous_row")  # where each row's previous front frame is
 
 
-def _load(
+def load_datasets(
     paths: Sequence[StoragePath], first_episode: int, first_index: int = 0
 ) -> tuple[list[Any], pd.DataFrame, dict[str, int]]:
     """Datasets' frames with commands and weights, episodes renumbered to be unique."""
@@ -77,7 +77,7 @@ def _load(
     return datasets, pd.concat(tables, ignore_index=True), filled
 
 
-def _common_cameras(datasets: list[Any]) -> list[str]:
+def common_cameras(datasets: list[Any]) -> list[str]:
     cameras = [c for c in CAMERA_ROLES if all(c in d.cameras for d in datasets)]
     if "front" not in cameras:
         raise DrivelogError("the datasets share no front camera")
@@ -151,13 +151,13 @@ def run_export(
     if cfg.takeover_weight <= 0 or cfg.takeover_window_s < 0:
         raise DrivelogError("--takeover-weight must be above 0 and --takeover-window at least 0")
     atomic.refuse_unless_own(out, f"drivelog shards (no {MANIFEST} of them)", is_shards)
-    train_sets, train_frames, filled = _load(train, 0)
+    train_sets, train_frames, filled = load_datasets(train, 0)
     test_sets, test_frames, test_filled = (
-        _load(test, int(train_frames["episode"].max()) + 1, len(train))
+        load_datasets(test, int(train_frames["episode"].max()) + 1, len(train))
         if test
         else ([], pd.DataFrame(), {})
     )
-    cameras = _common_cameras(train_sets + test_sets)
+    cameras = common_cameras(train_sets + test_sets)
     n = horizon_frames(train_frames, cfg.horizon_s)
     for frames in (train_frames, test_frames) if test else (train_frames,):
         frames["near_takeover"] = near_takeover(frames, cfg.takeover_window_s)

@@ -57,7 +57,7 @@ from drivelog.progress import Progress
 from drivelog.records import files_hash
 from drivelog.storage import StoragePath
 from drivelog.sync import sample_window, samples_per_interval
-from pipelines.export import _common_cameras, _load
+from pipelines.export import common_cameras, load_datasets
 
 log = logging.getLogger("drivelog.export")
 
@@ -150,14 +150,14 @@ def run_export_lerobot(
     atomic.refuse_unless_own(
         out, "a LeRobot dataset of drivelog's (no meta/info.json of one)", is_drivelog_export
     )
-    train_sets, train_frames, filled = _load(train, 0)
+    train_sets, train_frames, filled = load_datasets(train, 0)
     test_sets, test_frames, test_filled = (
-        _load(test, int(train_frames["episode"].max()) + 1, len(train))
+        load_datasets(test, int(train_frames["episode"].max()) + 1, len(train))
         if test
         else ([], pd.DataFrame(), {})
     )
     datasets = train_sets + test_sets
-    cameras = _common_cameras(datasets)
+    cameras = common_cameras(datasets)
     val = validation_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
     if cfg.val_fraction > 0 and not val:
         log.warning("only one training episode: the validation split is empty")

@@ -40,6 +40,15 @@ COMMAND_TASKS = ("go straight", "turn left", "turn right")
 STATE_SIGNALS = ("speed", "steering", "throttle", "brake", "yaw_rate")
 #: action: the frame's expert speed and steering; over the next N frames, the motion plan.
 ACTION = ("speed", "steering")
+#: The per-frame scalar features and their dtypes (weight: float64, the balance weight exactly).
+SCALAR_FEATURES = (
+    ("command", "int64"),
+    ("manoeuvre", "int64"),
+    ("weight", "float64"),
+    ("engaged", "int64"),
+    ("intervention", "int64"),
+    ("timestamp_ns", "int64"),
+)
 INDEX_FEATURES = {
     "timestamp": {"dtype": "float32", "shape": [1], "names": None},
     "frame_index": {"dtype": "int64", "shape": [1], "names": None},
@@ -106,14 +115,7 @@ def vector_features(
     if window:
         for key in ("observation.signal_window", "observation.signal_window_age"):
             features[key] = {"dtype": "float32", "shape": [window, len(signals)], "names": signals}
-    for key, dtype in (
-        ("command", "int64"),
-        ("manoeuvre", "int64"),
-        ("weight", "float64"),
-        ("engaged", "int64"),
-        ("intervention", "int64"),
-        ("timestamp_ns", "int64"),
-    ):
+    for key, dtype in SCALAR_FEATURES:
         features[key] = {"dtype": dtype, "shape": [1], "names": None}
     return features
 
@@ -231,7 +233,7 @@ class VideoWriter:
     def start_episode(self) -> dict[str, Any]:
         """Where the next episode goes: its file's chunk and index, and its start time."""
         if self.container is None or self.path.stat().st_size > self.file_mb * 1e6:
-            self._close()
+            self.close()
             self._open()
         self.histogram = np.zeros((3, 256), np.int64)
         where = chunk_and_file(self.files - 1)
@@ -259,14 +261,12 @@ class VideoWriter:
     def end_episode(self) -> dict[str, Any]:
         return {f"videos/{self.key}/to_timestamp": self.frames / self.fps}
 
-    def _close(self) -> None:
+    def close(self) -> None:
+        """Flush the encoder and close the current file (if one is open)."""
         if self.container is not None:
             self.container.mux(self.stream.encode(None))
             self.container.close()
             self.container = None
-
-    def close(self) -> None:
-        self._close()
 
 
 def arrow_column(values: NDArray[Any], dtype: str) -> Any:

@@ -54,13 +54,11 @@ def sample_window(
     """Each frame's k latest samples at or before its time, oldest first: (values, ages in
     seconds), each (frames, k). Never a later sample. Where fewer than k came before, the
     earliest repeats; a frame with no sample at or before it gets NaN."""
-    last = latest_at_or_before(sample_t, frame_t)
-    index = last[:, None] - np.arange(k - 1, -1, -1)[None, :]
-    safe = np.clip(index, 0, max(len(sample_t) - 1, 0))
-    none = (last < 0)[:, None] | np.zeros((1, k), dtype=bool)
     if not len(sample_t):
-        nan = np.full((len(frame_t), k), np.nan)
-        return nan, nan.copy()
+        return np.full((len(frame_t), k), np.nan), np.full((len(frame_t), k), np.nan)
+    last = latest_at_or_before(sample_t, frame_t)
+    safe = np.maximum(last[:, None] - np.arange(k - 1, -1, -1)[None, :], 0)
+    none = (last < 0)[:, None]
     values = np.where(none, np.nan, sample_v[safe])
     ages = np.where(none, np.nan, (frame_t[:, None] - sample_t[safe]) / 1e9)
     return values, ages

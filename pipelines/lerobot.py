@@ -33,6 +33,7 @@ from drivelog.lerobot import (
     EPISODES_PATH,
     INDEX_FEATURES,
     INFO,
+    SCALAR_FEATURES,
     STATE_SIGNALS,
     STATS,
     TASKS,
@@ -77,26 +78,27 @@ def _windows(
     for (index, key), group in frames.groupby(["dataset", "log"], sort=False):
         parts[(int(index), str(key))] = (group.index.to_numpy(), group)
     samples = {where: datasets[where[0]].signal_samples(where[1]) for where in parts}
+    times = {where: group["timestamp_ns"].to_numpy(np.int64) for where, (_, group) in parts.items()}
+    counts = {
+        (where, name): samples_per_interval(
+            samples[where][name][0],
+            times[where],
+            group["episode"].ne(group["episode"].shift()).to_numpy(),
+        )
+        for where, (_, group) in parts.items()
+        for name in signals
+    }
     if k <= 0:
-        k = 1
-        for where, (_, group) in parts.items():
-            first = group["episode"].ne(group["episode"].shift()).to_numpy()
-            t = group["timestamp_ns"].to_numpy(np.int64)
-            for name in signals:
-                counts = samples_per_interval(samples[where][name][0], t, first)
-                k = max(k, int(counts.max()) if len(counts) else 1)
+        k = max([1, *(int(c.max()) for c in counts.values() if len(c))])
     values = np.zeros((len(frames), k, len(signals)), np.float32)
     ages = np.zeros_like(values)
     left_out = dict.fromkeys(signals, 0)
-    for where, (rows, group) in parts.items():
-        first = group["episode"].ne(group["episode"].shift()).to_numpy()
-        t = group["timestamp_ns"].to_numpy(np.int64)
+    for where, (rows, _) in parts.items():
         for s, name in enumerate(signals):
             sample_t, sample_v = samples[where][name]
-            v, a = sample_window(sample_t, sample_v, t, k)
+            v, a = sample_window(sample_t, sample_v, times[where], k)
             values[rows, :, s], ages[rows, :, s] = v, a
-            counts = samples_per_interval(sample_t, t, first)
-            left_out[name] += int(np.maximum(counts - k, 0).sum())
+            left_out[name] += int(np.maximum(counts[(where, name)] - k, 0).sum())
     return values, ages, left_out, k
 
 
@@ -109,14 +111,7 @@ def _columns(frames: pd.DataFrame, signals: list[str], position: tuple[str, str]
     }
     if position is not None:
         columns["observation.position"] = frames[list(position)].to_numpy(np.float64)
-    for name, dtype in (
-        ("command", np.int64),
-        ("manoeuvre", np.int64),
-        ("weight", np.float64),
-        ("engaged", np.int64),
-        ("intervention", np.int64),
-        ("timestamp_ns", np.int64),
-    ):
+    for name, dtype in SCALAR_FEATURES:
         columns[name] = frames[name].to_numpy().astype(dtype)
     return columns
 

@@ -348,38 +348,32 @@ def _write_stages(
         command = data["command"].reshape(n)
     elif all(t in COMMAND_TASKS for t in tasks) and not filled_all["command"]:
         command = np.asarray([COMMAND_TASKS.index(tasks[i]) for i in data["task_index"].reshape(n)])
-    if command is not None:
-        table = keys.copy()
-        table["command"] = command.astype(np.int8)
-        manoeuvre = data["manoeuvre"].reshape(n) if "manoeuvre" in data else np.full(n, -1)
-        table["manoeuvre"] = manoeuvre.astype(np.int32)
+
+    def write(stage: str, files: tuple[str, str], columns: dict[str, Any], **facts: Any) -> None:
         config = {"source": "lerobot"}
-        dataset.write_stage(
-            ROUTES,
-            table,
-            ROUTES_RECORD,
-            {
-                "stage": "annotate-routes",
-                "drivelog_version": __version__,
-                "config": config,
-                "stage_sha256": dataset.stage_sha(config),
-                "frames": {t: int((command == i).sum()) for i, t in enumerate(COMMANDS)},
-            },
+        record = {
+            "stage": stage,
+            "drivelog_version": __version__,
+            "config": config,
+            "stage_sha256": dataset.stage_sha(config),
+            **facts,
+        }
+        dataset.write_stage(files[0], keys.assign(**columns), files[1], record)
+
+    if command is not None:
+        manoeuvre = data["manoeuvre"].reshape(n) if "manoeuvre" in data else np.full(n, -1)
+        write(
+            "annotate-routes",
+            (ROUTES, ROUTES_RECORD),
+            {"command": command.astype(np.int8), "manoeuvre": manoeuvre.astype(np.int32)},
+            frames={t: int((command == i).sum()) for i, t in enumerate(COMMANDS)},
         )
     if "weight" in data and not filled_all["weight"]:
-        table = keys.copy()
-        table["weight"] = data["weight"].reshape(n).astype(np.float64)
-        config = {"source": "lerobot"}
-        dataset.write_stage(
-            BALANCE,
-            table,
-            BALANCE_RECORD,
-            {
-                "stage": "balance",
-                "drivelog_version": __version__,
-                "config": config,
-                "stage_sha256": dataset.stage_sha(config),
-                "frames": n,
-                "total_weight": float(table["weight"].sum()),
-            },
+        weight = data["weight"].reshape(n).astype(np.float64)
+        write(
+            "balance",
+            (BALANCE, BALANCE_RECORD),
+            {"weight": weight},
+            frames=n,
+            total_weight=float(weight.sum()),
         )

@@ -303,7 +303,7 @@ def run(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, list[st
 
 
 def test_the_command_line_refuses_shard_options_and_a_users_folder(
-    capsys: pytest.CaptureFixture[str], datasets: tuple, tmp_path: Path
+    capsys: pytest.CaptureFixture[str], datasets: tuple, export: Path, tmp_path: Path
 ) -> None:
     code, err = run(
         capsys, "export", datasets[1], "--format", "lerobot", "--out", tmp_path / "a", "--flow"
@@ -317,6 +317,9 @@ def test_the_command_line_refuses_shard_options_and_a_users_folder(
     before = files(mine)
     code, err = run(capsys, "export", datasets[1], "--format", "lerobot", "--out", mine, "--force")
     assert code == 1 and "not a LeRobot dataset of drivelog's" in err[-1]
+    assert files(mine) == before
+    code, err = run(capsys, "import", export, "--out", mine, "--force")
+    assert code == 1 and "not a dataset of drivelog import" in err[-1]
     assert files(mine) == before
     code, err = run(capsys, "import", mine, "--out", tmp_path / "b")
     assert code == 1 and err == [

@@ -23,7 +23,7 @@ from drivelog.records import read_json
 from drivelog.storage import StoragePath, write_parquet_file
 
 FORMAT = "drivelog-shards"
-FORMAT_VERSION = 2  # 2: `engaged` and `intervention`
+FORMAT_VERSION = 3  # 2: `engaged` and `intervention`; 3: `intervention` 5 is a stall
 MANIFEST = "manifest.json"
 #: Every row's frame, command, weight, expert values and who drove, before its targets and
 #: images.

@@ -39,6 +39,9 @@ from pipelines.train import RUN_RECORD, final_model
 from pipelines.view import record_attempt
 
 FORMAT = "drivelog-drive"
+#: 2: the referee of issue 32 (close calls with the pace car are dynamic_vehicle, stops scored
+#: from the pace car's slowing, stalls are interventions, turns judged from their command's onset)
+FORMAT_VERSION = 2
 RECORD = "drive.json"
 ATTEMPTS = "attempts"
 RESULTS, TABLE = "results.json", "results.md"
@@ -194,7 +197,7 @@ def run_drive(
         raise DrivelogError(f"two policies share the name {twice}; rename a run folder")
     record = {
         "format": FORMAT,
-        "format_version": 1,
+        "format_version": FORMAT_VERSION,
         "drivelog_version": __version__,
         "config": cfg.to_dict(),
         "policies": [d.record() for d in drivers],
@@ -208,6 +211,10 @@ def run_drive(
         saved = read_json(out / RECORD)
         if not _is_drives(out):
             raise DrivelogError(f"{out / RECORD}: not a drivelog drive record; give another --out")
+        if saved.get("format_version") != FORMAT_VERSION:
+            raise DrivelogError(
+                f"{out}: drives scored by another version of the referee are there; pass --force"
+            )
         if saved["config"] != json.loads(json.dumps(record["config"])):
             raise DrivelogError(f"{out}: drives with other settings are there; pass --force")
     atomic.write_json(out / RECORD, {**record, "status": "running"})
@@ -266,20 +273,25 @@ def _rate(value: dict[str, Any]) -> str:
     return "-" if value["rate"] is None else f"{100 * value['rate']:.0f} % (n={value['n']})"
 
 
+def _attempts(attempts: dict[str, dict[str, int]], route: str) -> str:
+    """A route's attempts: without the pace car, and behind it where there were any."""
+    static, traffic = (attempts[group].get(route, 0) for group in ("manoeuvres", "traffic_follow"))
+    return f"{static} (+{traffic} traffic)" if traffic else str(static)
+
+
 def results_table(results: dict[str, Any]) -> str:
     """Table 1's closed-loop columns in Markdown, one row per policy."""
     lines = [
         "| policy | attempts A | attempts B | distance (m): manoeuvres (LF only) | traffic follow "
         "| m/int: manoeuvres | m/int: LF only | m/int: traffic follow | turn left | turn right "
-        "| stop: car |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| stop: car | completed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in results.items():
         d, m, ok = s["distance_m"], s["m_per_intervention"], s["success"]
         cells = [
             name,
-            str(s["attempts"].get("A", 0)),
-            str(s["attempts"].get("B", 0)),
+            *(_attempts(s["attempts"], route) for route in "AB"),
             f"{d['manoeuvres']:.0f} ({d['lane_following']:.0f})",
             f"{d['traffic_follow']:.0f}",
             m_per_intervention_text(m["manoeuvres"]),
@@ -288,6 +300,7 @@ def results_table(results: dict[str, Any]) -> str:
             _rate(ok["left"]),
             _rate(ok["right"]),
             _rate(ok["stop_car"]),
+            _rate(s["completed"]["manoeuvres"]),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Interventions by type:", ""]

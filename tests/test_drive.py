@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -10,7 +11,15 @@ import pytest
 
 from drivelog.config import RouteConfig
 from drivelog.drive.car import CAN_HZ, WHEELBASE_M, Car, CarLimits
-from drivelog.drive.loop import AttemptResult, Expert, LoopConfig, Plan, View, drive_attempt
+from drivelog.drive.loop import (
+    AttemptResult,
+    Expert,
+    LoopConfig,
+    Plan,
+    View,
+    drive_attempt,
+    turn_spans,
+)
 from drivelog.drive.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
 from drivelog.drive.scores import per_intervention, scores, success_rate
 from drivelog.drive.town import Attempt, route_commands, town_attempts
@@ -122,15 +131,21 @@ class ExpertPolicy:
     """The synth driver through the loop, as a policy (plans at 15 Hz, with the latency); on
     `path` if given, else on the attempt's route."""
 
-    def __init__(self, path: RoutePath, own_path: bool = False, ignore_standing_car: bool = False):
+    def __init__(
+        self,
+        path: RoutePath,
+        own_path: bool = False,
+        ignore_standing_car: bool = False,
+        ignore_pace_car: bool = False,
+    ):
         self.expert, self.path, self.own, self.i = Expert(path, 0), path, own_path, 0
-        self.ignore = ignore_standing_car
+        self.ignore_standing, self.ignore_all = ignore_standing_car, ignore_pace_car
 
     def plan(self, view: View) -> Plan:
         if self.own:
             self.i = nearest_index(self.path, view.car.x, view.car.y, self.i)
             view = replace(view, index=self.i)
-        if self.ignore and view.lead_v < 0.05:
+        if self.ignore_all or (self.ignore_standing and view.lead_v < 0.05):
             view = replace(view, lead_gap_m=float("inf"))
         return self.expert.plan(view)
 
@@ -238,6 +253,19 @@ def test_not_braking_behind_the_standing_pace_car_is_a_dynamic_vehicle_intervent
     assert result.stops and not any(result.stops)
 
 
+def test_a_car_that_never_brakes_for_the_pace_car_fails_every_stop_it_meets() -> None:
+    """The stop is scored from the moment the pace car starts to slow: a car that does not
+    slow with it is taken over before the pace car stands, and that stop counts as failed
+    (scored only once the pace car stood, it was never counted)."""
+    attempt = town_attempts()[0]
+    policy = ExpertPolicy(attempt.path, ignore_pace_car=True)
+    result = drive_attempt(attempt, policy, LoopConfig(traffic=True))
+    kinds = [INTERVENTIONS[i.kind] for i in result.interventions]
+    assert kinds and set(kinds) == {"dynamic_vehicle"}  # a moving car, too, is a vehicle
+    assert len(result.stops) >= 2 and not any(result.stops)
+    assert scores([result])["success"]["stop_car"]["rate"] == 0.0
+
+
 def test_the_same_attempt_gives_the_same_result_bit_for_bit() -> None:
     attempt = town_attempts()[2]
     one, two = (drive_attempt(attempt, SteerStraight(), LoopConfig(traffic=True)) for _ in "ab")
@@ -271,14 +299,14 @@ def test_each_situation_gets_its_intervention(
     ("gap", "closing", "standing", "expected"),
     [
         (10.0, 5.0, False, None),  # 2 s to collision
-        (6.0, 5.0, False, "obstacle"),  # 1.2 s
+        (6.0, 5.0, False, "dynamic_vehicle"),  # 1.2 s to the moving car
         (6.0, 5.0, True, "dynamic_vehicle"),  # not stopping behind the standing car
-        (0.5, 0.0, False, "obstacle"),  # too close
+        (0.5, 0.0, False, "dynamic_vehicle"),  # too close
         (45.0, 0.0, False, "dynamic_vehicle"),  # fell behind
         (45.0, 0.0, True, None),  # stopping well behind a standing car is fine
     ],
 )
-def test_the_pace_car_gives_obstacle_and_dynamic_vehicle_interventions(
+def test_a_close_call_with_the_pace_car_moving_or_standing_is_a_dynamic_vehicle(
     gap: float, closing: float, standing: bool, expected: str | None
 ) -> None:
     kind = takeover(Situation(0.0, 0.0, 0.0, None, gap, closing, standing), SafetyConfig())
@@ -318,22 +346,92 @@ def test_the_expert_scores_perfectly_and_steering_straight_badly(
     expert_drives: dict[bool, list[AttemptResult]], straight_drives: list[AttemptResult]
 ) -> None:
     expert = scores(expert_drives[False] + expert_drives[True])
-    assert expert["attempts"] == {"A": 4, "B": 4}
+    assert expert["attempts"] == {
+        "manoeuvres": {"A": 2, "B": 2},
+        "traffic_follow": {"A": 2, "B": 2},
+    }
+    assert all(c["rate"] == 1.0 and c["n"] == 4 for c in expert["completed"].values())
     assert expert["interventions"]["total"] == 0
     assert all(m["value"] is None for m in expert["m_per_intervention"].values())
     assert expert["m_per_intervention"]["manoeuvres"]["low"] > 1000
     assert all(s["rate"] == 1.0 and s["n"] > 5 for s in expert["success"].values())
     straight = scores(straight_drives)
     assert straight["interventions"]["total"] == 20
+    assert straight["completed"]["manoeuvres"]["rate"] == 0.0
+    assert straight["attempts"]["traffic_follow"] == {}
     assert straight["m_per_intervention"]["manoeuvres"]["value"] < 40
     assert straight["m_per_intervention"]["manoeuvres"]["high"] < 80
 
 
-def test_a_policy_that_never_moves_the_car_ends_its_attempt_as_stalled() -> None:
-    class Parked:
-        def plan(self, view: View) -> Plan:
-            return Plan(0.0, 0.0, 0.0, 0.0)
+class Parked:
+    def plan(self, view: View) -> Plan:
+        return Plan(0.0, 0.0, 0.0, 0.0)
 
-    result = drive_attempt(town_attempts()[0], Parked())
-    assert result.stalled and not result.completed and result.interventions == []
-    assert result.trace["t"][-1] == pytest.approx(LoopConfig().stall_s, abs=0.1)
+
+def test_a_policy_that_never_moves_the_car_stalls_and_each_stall_is_an_intervention() -> None:
+    """A stall is the safety driver's takeover of its own type: it counts in metres per
+    intervention and in the completion rate (before, it ended the attempt and counted nowhere)."""
+    cfg = LoopConfig()
+    result = drive_attempt(town_attempts()[0], Parked(), cfg)
+    assert result.stalled and not result.completed
+    kinds = [INTERVENTIONS[i.kind] for i in result.interventions]
+    # Between stalls, a hand-back at speed with the wheels held straight may drift off the lane.
+    assert (
+        len(kinds) == 5 and kinds.count("stall") >= 4 and set(kinds) <= {"stall", "road_position"}
+    )
+    first = result.interventions[0]
+    assert first.t == pytest.approx(cfg.stall_s, abs=0.1) and first.s_m < 1.0
+    # The safety driver drives on after each: the next stall is farther along the route.
+    assert all(b.s_m > a.s_m + 15 for a, b in itertools.pairwise(result.interventions))
+    s = scores([result])
+    assert s["interventions"]["by_type"]["stall"] == kinds.count("stall")
+    assert s["m_per_intervention"]["manoeuvres"]["value"] < 20  # braking after each hand-back
+    assert s["completed"]["manoeuvres"]["rate"] == 0.0
+
+
+def test_a_policy_that_stops_for_good_after_a_while_is_taken_over_as_a_stall() -> None:
+    """The policy that stops before a hard junction loses what it would have lost there."""
+    attempt = town_attempts()[0]
+    policy = Switching(ExpertPolicy(attempt.path), ExpertPolicy(attempt.path))
+
+    class StopsAt:
+        def __init__(self, s_m: float) -> None:
+            self.s_m = s_m
+
+        def plan(self, view: View) -> Plan:
+            if attempt.path.s[view.index] < self.s_m:
+                return policy.plan(view)
+            return Plan(0.0, -3.0, 0.0, 0.0)
+
+    result = drive_attempt(attempt, StopsAt(200.0), LoopConfig(max_interventions=1))
+    assert [INTERVENTIONS[i.kind] for i in result.interventions] == ["stall"]
+    assert 190 < result.interventions[0].s_m < 220 and not result.completed
+
+
+def test_a_takeover_under_a_turns_command_before_its_zone_fails_that_turn() -> None:
+    """The turn is judged from the moment its command comes on: a takeover between the
+    command's onset and the junction's zone fails it (before, the turn left N)."""
+    path = route_through(StreetGrid(seed=7), (0, 0), 0, TEST_ROUTE)
+    left = path.junctions[2]
+    cfg = LoopConfig()
+    onset, zone = turn_spans(path, route_commands(path), cfg.safety)[2][0], left.s_start - 12
+    assert onset < zone - 5
+    between = (onset - 4.0, onset + 1.0)
+    result = drive_attempt(Attempt("T", "forward", path), Bias(path, between, -0.3), cfg)
+    assert [INTERVENTIONS[i.kind] for i in result.interventions] == ["road_position"]
+    assert onset <= result.interventions[0].s_m < zone
+    assert result.interventions[0].command == LEFT
+    assert result.turns == [(LEFT, False)] and result.completed
+
+
+def test_the_last_intervention_inside_a_turn_fails_the_turn() -> None:
+    """A turn the attempt ends in is a failed turn, not one left out of N: steering straight
+    on the left turn ends an attempt of one intervention there."""
+    path = route_through(StreetGrid(seed=7), (0, 0), 0, TEST_ROUTE)
+    left = path.junctions[2]
+    one = LoopConfig(max_interventions=1)
+    result = drive_attempt(Attempt("T", "forward", path), SteerStraight(), one)
+    [intervention] = result.interventions
+    assert INTERVENTIONS[intervention.kind] == "disobeyed_navigation"
+    assert left.s_start <= intervention.s_m <= left.s_end and not result.completed
+    assert result.turns == [(LEFT, False)]

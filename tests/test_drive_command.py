@@ -12,7 +12,7 @@ import pytest
 
 from cli.main import main
 from drivelog import open_dataset, open_log
-from drivelog.config import SynthConfig, TrainConfig
+from drivelog.config import ClosedLoopConfig, SynthConfig, TrainConfig
 from drivelog.drive.car import Car
 from drivelog.drive.logs import ENGAGED_TOPIC, INTERVENTION_TOPIC
 from drivelog.drive.loop import LoopConfig, Plan, View, drive_attempt
@@ -30,7 +30,9 @@ from pipelines.train import run_train
 from pipelines.view import record_attempt
 from tests.conftest import entities
 
-SCORE_KEYS = {"attempts", "distance_m", "m_per_intervention", "interventions", "success"}
+SCORE_KEYS = {
+    *("attempts", "completed", "distance_m", "m_per_intervention", "interventions", "success"),
+}
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +68,7 @@ def test_the_scores_have_table_1s_closed_loop_columns_per_policy(drives: tuple[P
             assert set(m) == {"value", "low", "high"}
         assert set(s["interventions"]["by_type"]) == set(INTERVENTIONS)
         assert set(s["success"]) == {"left", "right", "stop_car"}
-        assert s["attempts"] == {"A": 2, "B": 2}
+        assert s["attempts"] == {"manoeuvres": {"A": 2, "B": 2}, "traffic_follow": {}}
     assert results["expert"]["interventions"]["total"] == 0
     assert results["constant"]["interventions"]["total"] >= 5
     assert json.loads((out / "results.json").read_text()) == results
@@ -125,6 +127,19 @@ def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert main(["drive", "expert", "--out", str(tmp_path / "mine"), "--force"]) == 1
     assert "not drivelog drives" in capsys.readouterr().err
     assert (tmp_path / "mine" / "drive.json").read_text() == "{}"
+
+
+def test_drives_scored_by_the_earlier_referee_need_force(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Attempts scored by another referee are not resumed beside new ones."""
+    out = tmp_path / "d"
+    out.mkdir()
+    old = {"format": "drivelog-drive", "format_version": 1, "config": ClosedLoopConfig().to_dict()}
+    (out / "drive.json").write_text(json.dumps(old))
+    assert main(["drive", "expert", "--out", str(out)]) == 1
+    assert "another version of the referee" in capsys.readouterr().err
+    assert json.loads((out / "drive.json").read_text()) == old
 
 
 def test_a_policy_sees_the_very_pixels_that_synth_logs_hold(tmp_path: Path) -> None:

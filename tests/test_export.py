@@ -297,8 +297,8 @@ def test_shards_of_another_format_version_are_refused_by_every_reader(
     newer = tmp_path / "newer"
     shutil.copytree(shards, newer)
     record = json.loads((newer / "manifest.json").read_text())
-    (newer / "manifest.json").write_text(json.dumps({**record, "format_version": 3}))
-    message = f"{newer}: shards of format version 3; this drivelog reads version 2"
+    (newer / "manifest.json").write_text(json.dumps({**record, "format_version": 4}))
+    message = f"{newer}: shards of format version 4; this drivelog reads version 3"
     with pytest.raises(DrivelogError, match=re.escape(message)):
         ShardDataset(newer, "train")
     from cli.main import main

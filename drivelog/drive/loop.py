@@ -10,9 +10,10 @@ plan's speed slope plus `speed_gain` times the gap between the plan's speed and 
 
 While the safety driver drives, it drives as the synth driver does (pure pursuit on the route's
 lane, the speed envelope, the IDM behind the pace car), without the policy's latency. Distance
-counts for the policy only while it drives. An attempt ends at the route's end, at
-`max_interventions`, or when the policy has kept the car within a metre for `stall_s` with no
-standing pace car ahead (`stalled`: a car that does not move, which no takeover would help).
+counts for the policy only while it drives. When the policy has kept the car within a metre for
+`stall_s` with no standing pace car ahead, the safety driver takes over too (a `stall`: the car
+would never get anywhere) and drives on as after any takeover. An attempt ends at the route's end
+or at `max_interventions`, stalls included.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from drivelog.drive.car import CAN_HZ, STEERING_RATIO, Car, CarLimits
-from drivelog.drive.safety import SafetyConfig, Situation, junction_zone, takeover
+from drivelog.drive.safety import STALL, SafetyConfig, Situation, junction_zone, takeover
 from drivelog.drive.town import Attempt, route_commands
 from drivelog.synth.drive import (
     LEAD_LENGTH_M,
@@ -109,9 +110,9 @@ class AttemptResult:
     lane_following_m: float = 0.0  # the part with command straight
     interventions: list[Intervention] = field(default_factory=list)
     turns: list[tuple[int, bool]] = field(default_factory=list)  # (LEFT/RIGHT, succeeded)
-    stops: list[bool] = field(default_factory=list)  # behind the standing pace car: succeeded
+    stops: list[bool] = field(default_factory=list)  # behind the stopping pace car: succeeded
     completed: bool = False  # reached the route's end
-    stalled: bool = False  # the policy did not move the car
+    stalled: bool = False  # a stall among the interventions: the policy kept the car still
     # At 100 Hz: drivelog.synth's DriveTrace fields, `engaged` (1 while the policy drives) and
     # `intervention` (its code at the tick the safety driver took over, else -1).
     trace: dict[str, list[float]] = field(default_factory=dict)
@@ -177,6 +178,11 @@ class PaceCar:
         self.s += self.v * dt
 
     @property
+    def stopping(self) -> bool:
+        """From the moment it starts to slow for a stop until it drives on."""
+        return self.pause > 0
+
+    @property
     def on_route(self) -> bool:
         return self.s < self.envelope.size * self.step_m
 
@@ -191,11 +197,12 @@ def drive_attempt(
     """Drive one attempt with `policy`; the same inputs give the same result, bit for bit."""
     run = _Run(attempt, policy, cfg or LoopConfig(), seed)
     # However slow the policy, the attempt ends: at 0.5 m/s on average it has stalled.
-    for k in range(int(attempt.path.s[-1] / 0.5 * CAN_HZ)):
+    ticks = int(attempt.path.s[-1] / 0.5 * CAN_HZ)
+    for k in range(ticks):
         if not run.tick(k):
             break
     else:
-        run.result.stalled = True
+        run.take_over(ticks * DT, STALL)
     return run.finish()
 
 
@@ -230,8 +237,10 @@ class _Run:
         self.engaged, self.takeover_s = True, 0.0
         self.zone: int | None = None  # the junction zone the car is in
         self.zone_yaw = 0.0  # the car's heading as it entered it
-        self.turn_failed: dict[int, bool] = {}  # per junction zone entered with the policy driving
+        self.turn_spans = turn_spans(path, self.commands, cfg.safety)
+        self.turn_failed: dict[int, bool] = {}  # per turn the policy drove some of its span
         self.stop: int | None = None  # the stop behind the pace car being scored
+        self.stops_seen = 0  # the pace car's stops that were scored or passed unscored
         self.i = 0  # the car's sample on the route
         self.end_i = len(path.s) - 1 - int(4.0 / path.step_m)
         self.anchor = (self.car.x, self.car.y, 0.0)  # where it was a metre from, and when
@@ -261,17 +270,17 @@ class _Run:
         where = self._where()
         taken = len(self.result.interventions)
         self._record(t, asked)
+        if self.pace is not None:
+            self._score_stop(gap)
         if self.engaged:
-            going_on = self._watch(t, moved, where, gap, lead_v)
-            if len(self.result.interventions) > taken:
-                self.result.trace["intervention"][-1] = self.result.interventions[-1].kind
-            if not going_on:
-                return False
+            self._watch(t, moved, where, gap, lead_v)
         elif self._may_hand_back(where, gap):
             self.engaged = True
-        if self.pace is not None:
-            self.stop = _scored_stop(self.result, self.pace, gap, self.stop, self.engaged)
-        return not self._stalled(t, gap)
+        if self.engaged and self._stalled(t, gap):
+            self.take_over(t, STALL)
+        if len(self.result.interventions) > taken:
+            self.result.trace["intervention"][-1] = self.result.interventions[-1].kind
+        return len(self.result.interventions) < self.cfg.max_interventions
 
     def _record(self, t: float, asked: float) -> None:
         car, trace = self.car, self.result.trace
@@ -322,18 +331,18 @@ class _Run:
         zone = junction_zone(path, float(path.s[i]), self.cfg.safety)
         if zone != self.zone:
             self.zone, self.zone_yaw = zone, car.yaw
-            if zone is not None and self.engaged:
-                self.turn_failed.setdefault(zone, False)
         action = path.junctions[zone].action if zone is not None else None
         return _Where(lateral, _wrap(car.yaw - heading), action)
 
-    def _watch(self, t: float, moved: float, where: _Where, gap: float, lead_v: float) -> bool:
-        """The policy drove this tick: count its metres, and let the safety driver judge;
-        False once the attempt is over."""
+    def _watch(self, t: float, moved: float, where: _Where, gap: float, lead_v: float) -> None:
+        """The policy drove this tick: count its metres and the turns it drives, and let the
+        safety driver judge."""
         result, car, i = self.result, self.car, self.i
         result.distance_m += moved
         if self.commands[i] == STRAIGHT:
             result.lane_following_m += moved
+        for k in self._turns_here():
+            self.turn_failed.setdefault(k, False)
         standing = self.pace is not None and self.pace.standing
         turned = _wrap(car.yaw - self.zone_yaw)
         situation = Situation(
@@ -346,17 +355,27 @@ class _Run:
             standing,
         )
         kind = takeover(situation, self.cfg.safety)
-        if kind is None:
-            return True
+        if kind is not None:
+            self.take_over(t, kind)
+
+    def _turns_here(self) -> list[int]:
+        """The turns whose span holds the car: from their command's onset to their zone's end."""
+        s = self.path.s[self.i]
+        return [k for k, (start, end) in self.turn_spans.items() if start <= s <= end]
+
+    def take_over(self, t: float, kind: int) -> None:
+        """The safety driver takes over: an intervention of `kind`, which fails the turn whose
+        command or zone the car is in, and the stop being scored."""
+        car, i, result = self.car, self.i, self.result
         s_m = float(self.path.s[i])
         result.interventions.append(Intervention(t, s_m, kind, car.x, car.y, int(self.commands[i])))
+        result.stalled = result.stalled or kind == STALL
         self.engaged, self.takeover_s, self.active = False, s_m, None
         self.pending.clear()
-        if self.zone in self.turn_failed:
-            self.turn_failed[self.zone] = True
+        for k in self._turns_here():
+            self.turn_failed[k] = True
         if self.stop is not None:
             result.stops[self.stop] = False
-        return len(result.interventions) < self.cfg.max_interventions
 
     def _may_hand_back(self, where: _Where, gap: float) -> bool:
         safety, pace = self.cfg.safety, self.pace
@@ -369,22 +388,38 @@ class _Run:
         )
 
     def _stalled(self, t: float, gap: float) -> bool:
-        """The policy has kept the car within a metre for `stall_s`, with no reason to."""
+        """The policy has kept the car within a metre for `stall_s`, with no reason to (waiting
+        behind the standing pace car is a reason, and restarts the clock)."""
         car = self.car
-        if np.hypot(car.x - self.anchor[0], car.y - self.anchor[1]) > 1.0:
+        blocked = self.pace is not None and self.pace.standing
+        blocked = blocked and gap < self.cfg.safety.stop_within_m
+        if blocked or np.hypot(car.x - self.anchor[0], car.y - self.anchor[1]) > 1.0:
             self.anchor = (car.x, car.y, t)
-        blocked = self.pace is not None and self.pace.standing and gap < 30.0
-        if self.engaged and not blocked and t - self.anchor[2] > self.cfg.stall_s:
-            self.result.stalled = True
-        return self.result.stalled
+        return t - self.anchor[2] > self.cfg.stall_s
+
+    def _score_stop(self, gap: float) -> None:
+        """The stops behind the pace car: one is scored when the pace car starts to slow for a
+        stop within `stop_within_m` ahead of the car while the policy drives (or comes that
+        close while it slows or stands), a success unless a takeover comes before the pace car
+        drives on."""
+        pace = self.pace
+        assert pace is not None
+        if not pace.stopping:
+            self.stop = None
+            self.stops_seen = pace.stops
+            return
+        unscored = self.stop is None and self.stops_seen < pace.stops
+        if unscored and self.engaged and gap < self.cfg.safety.stop_within_m:
+            self.result.stops.append(True)
+            self.stop, self.stops_seen = len(self.result.stops) - 1, pace.stops
 
     def finish(self) -> AttemptResult:
-        # A turn counts where the policy drove into its zone and the car got past its end.
-        path, reached = self.path, self.path.s[self.i]
+        # A turn counts where the policy drove some of its span, and failed or got past its end.
+        reached = self.path.s[self.i]
         self.result.turns = [
-            (j.action, not self.turn_failed[k])
-            for k, j in enumerate(path.junctions)
-            if j.action != STRAIGHT and k in self.turn_failed and reached > j.s_end
+            (self.path.junctions[k].action, not failed)
+            for k, failed in sorted(self.turn_failed.items())
+            if failed or reached > self.path.junctions[k].s_end
         ]
         return self.result
 
@@ -403,18 +438,21 @@ def _pose(pace: PaceCar | None, path: RoutePath) -> tuple[float, float, float] |
     return float(path.x[j]), float(path.y[j]), float(path.heading[j])
 
 
-def _scored_stop(
-    result: AttemptResult, pace: PaceCar, gap: float, stop: int | None, engaged: bool
-) -> int | None:
-    """The stop behind the pace car being scored: one opens when the pace car stands within
-    30 m ahead of the policy's car (a success unless a takeover comes before the pace car drives
-    on), and closes when it drives on."""
-    if stop is None and engaged and pace.standing and gap < 30.0:
-        result.stops.append(True)
-        return len(result.stops) - 1
-    if stop is not None and not pace.standing:
-        return None
-    return stop
+def turn_spans(
+    path: RoutePath, commands: np.ndarray, cfg: SafetyConfig
+) -> dict[int, tuple[float, float]]:
+    """Per turning junction, the route distances over which it is judged: from where its
+    command comes on (or its zone begins, if earlier) to its zone's end."""
+    spans = {}
+    for k, junction in enumerate(path.junctions):
+        if junction.action == STRAIGHT:
+            continue
+        start = junction.s_start - cfg.junction_zone_m
+        i = int(path.index_at((junction.s_start + junction.s_end) / 2))
+        while i > 0 and commands[i - 1] == junction.action:
+            i -= 1
+        spans[k] = (min(start, float(path.s[i])), junction.s_end + cfg.junction_zone_m)
+    return spans
 
 
 def _track(active: tuple[float, Plan], t: float, car: Car, gain: float) -> tuple[float, float]:

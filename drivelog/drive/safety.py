@@ -2,14 +2,17 @@
 
 It watches the car at 100 Hz while the policy drives and takes over on the first of, in order:
 
-- *Obstacle*: the time to collision with the pace car (moving) under `ttc_s`, or a gap under
-  `min_gap_m`.
-- *Dynamic vehicle*: the same, with the pace car standing (the car did not stop behind it), or a
-  gap over `max_follow_gap_m` while the pace car drives (the car fell too far behind it).
+- *Dynamic vehicle* (the paper's "acted poorly with other traffic"): the time to collision with
+  the pace car, moving or standing, under `ttc_s`, or a gap under `min_gap_m`; or a gap over
+  `max_follow_gap_m` while the pace car drives (the car fell too far behind it).
 - *Disobeyed navigation*: a wheel over the lane's edge at a junction, the car turning another way
   than the route (straight on a turn, a turn on straight, the other turn).
 - *Failed manoeuvre*: the same, turning the route's way (the turn attempted, not completed).
 - *Road position*: a wheel over the lane's edge anywhere else (the centre line or the kerb).
+
+Two more types come from outside this function. *Obstacle* is the paper's static thing in the
+way (a parked car, road works); the test town has none yet, so none is given. *Stall* is the
+loop's (drivelog.drive.loop): the policy kept the car still with nothing ahead to wait for.
 
 The lane is `lane_width_m` wide and the car `car_width_m`, so a wheel is over an edge when the
 car's reference point is more than (lane - car) / 2 = 0.85 m off the route's lane centre.
@@ -24,18 +27,19 @@ import numpy as np
 
 from drivelog.synth.route import LEFT, RIGHT, STRAIGHT, RoutePath
 
-OBSTACLE, ROAD_POSITION, DISOBEYED_NAVIGATION, FAILED_MANOEUVRE, DYNAMIC_VEHICLE = range(5)
-#: The intervention types, as `drivelog drive` reports them (the paper's Fig. 5b).
+OBSTACLE, ROAD_POSITION, DISOBEYED_NAVIGATION, FAILED_MANOEUVRE, DYNAMIC_VEHICLE, STALL = range(6)
+#: The intervention types, as `drivelog drive` reports them: the paper's Fig. 5b, and the stall.
 INTERVENTIONS = (
     "obstacle",
     "road_position",
     "disobeyed_navigation",
     "failed_manoeuvre",
     "dynamic_vehicle",
+    "stall",
 )
 #: The code of a takeover whose type the log does not say (a fleet's logs that mark only who
 #: drove): what export gives the frame where `engaged` turns 0. Codes: INTERVENTIONS' indices,
-#: then this; -1 for none.
+#: then this (6; it was 5 before the stall had a code, shards format version 2); -1 for none.
 TAKEOVER = len(INTERVENTIONS)
 
 
@@ -48,6 +52,7 @@ class SafetyConfig:
     ttc_s: float = 1.5  # a driver brakes harder than comfort at about this time to collision
     min_gap_m: float = 1.0  # bumper to bumper
     max_follow_gap_m: float = 40.0  # beyond this, the car has stopped following
+    stop_within_m: float = 30.0  # a pace car's stop this close ahead is one the car must make
     junction_zone_m: float = 12.0  # a junction's zone: its turn, and this far before and after
     turned_deg: float = 15.0  # a heading change that says which way the car is going
     back_on_lane_m: float = 0.3  # hand back once this close to the lane centre,
@@ -77,9 +82,9 @@ def takeover(s: Situation, cfg: SafetyConfig) -> int | None:
     """The intervention this situation calls for, or None."""
     if np.isfinite(s.gap_m):
         ttc = s.gap_m / s.closing_mps if s.closing_mps > 0 else np.inf
-        if ttc < cfg.ttc_s or s.gap_m < cfg.min_gap_m:
-            return DYNAMIC_VEHICLE if s.lead_standing else OBSTACLE
-        if s.gap_m > cfg.max_follow_gap_m and not s.lead_standing:
+        too_close = ttc < cfg.ttc_s or s.gap_m < cfg.min_gap_m
+        fell_behind = s.gap_m > cfg.max_follow_gap_m and not s.lead_standing
+        if too_close or fell_behind:
             return DYNAMIC_VEHICLE
     if abs(s.lateral_m) <= cfg.edge_m:
         return None

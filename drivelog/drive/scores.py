@@ -8,8 +8,11 @@
   few interventions, so the interval is the exact (Garwood) Poisson interval of the count,
   turned into metres: [2D / chi2(0.975; 2N + 2), 2D / chi2(0.025; 2N)]. With no intervention
   the value and the upper end are None (JSON null): at least `low` metres per intervention.
-- Success rates of left turns, right turns (a turn the policy drove into, and no takeover until
-  its end) and stops behind the pace car, each with its N and a Wilson interval.
+- Success rates of left turns, right turns (a turn the policy drove some of, from its command's
+  onset to its zone's end, with no takeover in that span) and stops behind the pace car (scored
+  from the moment it starts to slow), each with its N and a Wilson interval; and the share of
+  attempts completed (the route's end reached before the fifth intervention).
+- Attempts per route, without and with the pace car, as Table 1's "Attempts".
 """
 
 from __future__ import annotations
@@ -50,11 +53,9 @@ def success_rate(outcomes: list[bool]) -> dict[str, float | int | None]:
 
 def scores(results: list[AttemptResult]) -> dict[str, Any]:
     """The closed-loop scores of one policy's attempts."""
-    routes: dict[str, int] = {}
-    for r in results:
-        routes[r.name.split("-")[0]] = routes.get(r.name.split("-")[0], 0) + 1
     static = [r for r in results if not r.traffic]
     traffic = [r for r in results if r.traffic]
+    groups = {"manoeuvres": static, "traffic_follow": traffic}
     distance = {
         "manoeuvres": sum(r.distance_m for r in static),
         "lane_following": sum(r.lane_following_m for r in static),
@@ -68,7 +69,11 @@ def scores(results: list[AttemptResult]) -> dict[str, Any]:
     every = [i for r in results for i in r.interventions]
     turns = [t for r in results for t in r.turns]
     return {
-        "attempts": routes,
+        "attempts": {group: _per_route(attempts) for group, attempts in groups.items()},
+        "completed": {
+            group: success_rate([r.completed for r in attempts])
+            for group, attempts in groups.items()
+        },
         "distance_m": distance,
         "m_per_intervention": {k: per_intervention(distance[k], counts[k]) for k in distance},
         "interventions": {
@@ -83,3 +88,12 @@ def scores(results: list[AttemptResult]) -> dict[str, Any]:
             "stop_car": success_rate([ok for r in traffic for ok in r.stops]),
         },
     }
+
+
+def _per_route(results: list[AttemptResult]) -> dict[str, int]:
+    """How many of the attempts drove each route (A, B: the name's first part)."""
+    routes: dict[str, int] = {}
+    for r in results:
+        route = r.name.split("-")[0]
+        routes[route] = routes.get(route, 0) + 1
+    return routes

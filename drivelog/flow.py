@@ -33,6 +33,10 @@ SEARCH = 4  # the cost volume's range in pixels: (2 * 4 + 1)^2 = 81 channels
 FINEST = 2  # the level the flow is estimated down to (a quarter of the input)
 #: Supervised loss weights, the finest level first (PWC-Net's, relative to the finest).
 LEVEL_WEIGHTS = (1.0, 0.5, 0.25, 0.125, 0.0625)
+#: The weights' version in `drivelog pretrain --flow`'s metadata. 2: every level's flow in its
+#: own level's pixels; version 1 (none stored) scaled its flows by 4 twice on the way out, so
+#: that its warps undershot the motion fourfold.
+WEIGHTS_VERSION = 2
 RGB_MEAN = (0.485, 0.456, 0.406)
 RGB_STD = (0.229, 0.224, 0.225)
 
@@ -160,9 +164,9 @@ class FlowNet(nn.Module):
             flows.insert(0, flow)
         assert flow is not None
         hidden = self.context(torch.cat([features, flow], dim=1))
-        refined = flow + self.context_flow(hidden)
-        scale = 2**FINEST
-        return [f * scale for f in (refined, *flows)], hidden
+        # Every level's flow stays in its own level's pixels, the units its warp reads them in;
+        # resize_flow scales a flow to the input's pixels where a loss or a caller needs them.
+        return [flow + self.context_flow(hidden), *flows], hidden
 
     def forward(self, first: Tensor, second: Tensor) -> list[Tensor]:
         flows, _ = self._run(first, second)
@@ -172,7 +176,7 @@ class FlowNet(nn.Module):
         """MVF's motion features: the context network's last hidden layer beside the refined
         flow (in pixels of the input), at a quarter of the input's size."""
         flows, hidden = self._run(first, second)
-        return torch.cat([hidden, flows[0]], dim=1)
+        return torch.cat([hidden, flows[0] * 2**FINEST], dim=1)
 
     def predict(self, first: Tensor, second: Tensor) -> Tensor:
         """The refined flow at the input's size, (B, 2, H, W) pixels."""

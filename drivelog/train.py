@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from drivelog import atomic
 from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
+from drivelog.flow import WEIGHTS_VERSION
 from drivelog.loader import ShardDataset
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, motion_plan_loss, plan_of
 
@@ -229,7 +230,12 @@ def load_flow(policy: DrivingPolicy, path: Path) -> int:
         )
     if not path.is_file():
         raise DrivelogError(f"{path}: no such optical-flow weights file")
-    read_metadata(path)
+    version = read_metadata(path).get("format_version")
+    if version != json.dumps(WEIGHTS_VERSION):
+        raise DrivelogError(
+            f"{path}: optical-flow weights of version {version or 1}, this drivelog needs "
+            f"{WEIGHTS_VERSION} (the flow's scale was mended): run drivelog pretrain --flow again"
+        )
     tensors = {
         k[len("flow.") :]: v for k, v in load_file(str(path)).items() if k.startswith("flow.")
     }

@@ -46,7 +46,7 @@ from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.paper import TABLE1 as PAPER
 from pipelines.paper import closed_loop_figures
 from pipelines.pretrain import run_pretrain
-from pipelines.pretrain_flow import flow_errors_of, run_pretrain_flow
+from pipelines.pretrain_flow import flow_errors_of, is_current_flow_weights, run_pretrain_flow
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import RUN_RECORD, run_train
@@ -243,7 +243,7 @@ def _flow_model(plan: Plan, out: Path, train: list[Path], test: list[Path]) -> P
     """MVF's flow model, pretrained once on the training data and scored on the test data's
     true flow (OUT/flow.safetensors; its end-point errors in its metadata)."""
     flow = out / "flow.safetensors"
-    if not flow.is_file():
+    if not is_current_flow_weights(flow):
         cfg = PretrainConfig(
             steps=plan.training.flow_pretrain_steps, batch_size=8, width=plan.training.width
         )

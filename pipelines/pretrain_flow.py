@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from drivelog import __version__, atomic
 from drivelog.dataset import UnitImages, open_dataset
 from drivelog.errors import DrivelogError
-from drivelog.flow import FlowNet, dis_flow, supervised_loss, unsupervised_loss
+from drivelog.flow import WEIGHTS_VERSION, FlowNet, dis_flow, supervised_loss, unsupervised_loss
 from drivelog.images import decode_flow, decode_jpeg
 from drivelog.model import ModelConfig
 from drivelog.storage import StoragePath
@@ -124,6 +124,13 @@ def is_flow_weights(path: Path) -> bool:
     return has_format(path, FLOW_FORMAT)
 
 
+def is_current_flow_weights(path: Path) -> bool:
+    """Whether a file is flow weights of this drivelog's version (WEIGHTS_VERSION)."""
+    return is_flow_weights(path) and read_metadata(path).get("format_version") == json.dumps(
+        WEIGHTS_VERSION
+    )
+
+
 def flow_errors_of(path: Path) -> dict[str, Any] | None:
     """The end-point errors that `drivelog pretrain --flow --heldout` stored in its weights."""
     stored = read_metadata(path).get("end_point_error")
@@ -213,6 +220,7 @@ def run_pretrain_flow(
         pairs.epoch += 1
     summary: dict[str, Any] = {
         "format": FLOW_FORMAT,
+        "format_version": WEIGHTS_VERSION,
         "drivelog_version": __version__,
         "config": asdict(cfg),
         "model_config": model_cfg.to_dict(),

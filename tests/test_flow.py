@@ -9,10 +9,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 
 from drivelog.config import SynthConfig
 from drivelog.errors import DrivelogError
-from drivelog.flow import FlowNet, correlation, end_point_error, visible, warp
+from drivelog.flow import (
+    FlowNet,
+    correlation,
+    end_point_error,
+    supervised_loss,
+    visible,
+    warp,
+)
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.storage import as_path
 from drivelog.synth import world
@@ -58,6 +67,81 @@ def test_forward_backward_consistency_finds_what_both_frames_see() -> None:
     backward[..., 3:] = 3.0  # the right half does not undo the forward flow: occluded
     seen = visible(forward, backward)[0]
     assert bool(seen[:5, :2].all()) and not bool(seen[:, 2:].any())
+
+
+class _FixedFlow(torch.nn.Module):
+    """A level's estimator that adds a known flow (its level's pixels) and records its input."""
+
+    def __init__(self, delta: float, channels: int, seen: list[torch.Tensor]) -> None:
+        super().__init__()
+        self.delta, self.channels, self.seen = delta, channels, seen
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        self.seen.append(x)
+        b, _, h, w = x.shape
+        flow = torch.zeros(b, 2, h, w)
+        flow[:, 0] = self.delta
+        return torch.zeros(b, self.channels, h, w), flow
+
+
+def test_a_known_shift_is_carried_through_every_level_in_that_levels_pixels(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Coarse to fine, each level's flow is the true motion in its own pixels, so that each
+    warp lines the second frame up with the first; the output and the loss read it in the
+    input's pixels. (The flows were once scaled by 4 on the way out and again to the input, so
+    that a network trained on the loss learned a quarter of the motion and warped short.)"""
+    import drivelog.flow as flow_module
+
+    shift = 64  # input pixels: one pixel at the coarsest level (stride 64)
+    torch.manual_seed(0)
+    first = torch.randint(0, 255, (1, 128, 256, 3), dtype=torch.uint8)
+    second = torch.roll(first, shifts=shift, dims=2)  # first(x) = second(x + shift)
+    net = FlowNet(ModelConfig(width=0.125).scaled).eval()
+    # Exact pyramids (average pooling is equivariant to a shift its stride divides) and
+    # estimators that give the whole shift at the coarsest level and add nothing after.
+    monkeypatch.setattr(
+        net,
+        "_levels",
+        lambda image: [
+            torch.nn.functional.avg_pool2d(image.permute(0, 3, 1, 2).float(), 2**level)
+            for level in range(1, 7)
+        ],
+    )
+    seen: list[torch.Tensor] = []
+    channels = net.estimators[-1].out_channels
+    net.estimators = torch.nn.ModuleList(
+        _FixedFlow(shift / 64 if k == 0 else 0.0, channels, seen) for k in range(5)
+    )
+    torch.nn.init.zeros_(net.context_flow.weight)
+    torch.nn.init.zeros_(net.context_flow.bias)
+    warps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+
+    def recorded_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+        out = warp(image, flow)
+        warps.append((image, flow, out))
+        return out
+
+    monkeypatch.setattr(flow_module, "warp", recorded_warp)
+    with torch.no_grad():
+        flows = net(first, second)
+    assert len(warps) == 4  # levels 5, 4, 3, 2: the coarsest has no flow to warp by yet
+    with torch.no_grad():
+        predicted = net.predict(first, second)
+    for level, flow in zip((2, 2, 3, 4, 5, 6), flows, strict=True):
+        assert torch.allclose(flow[:, 0], torch.tensor(shift / 2**level)), level
+        assert bool((flow[:, 1] == 0).all())
+    pooled = net._levels(first)
+    for level, (_, flow, out) in zip((5, 4, 3, 2), warps[:4], strict=True):
+        assert torch.allclose(flow[:, 0], torch.tensor(shift / 2**level))
+        inside = out.shape[-1] - shift // 2**level  # columns that read inside the frame
+        assert torch.allclose(out[..., :inside], pooled[level - 1][..., :inside], atol=1e-3)
+    assert torch.allclose(predicted[:, 0], torch.tensor(float(shift)))
+    truth = torch.zeros(1, 2, 128, 256)
+    truth[:, 0] = shift
+    valid = torch.ones(1, 128, 256, dtype=torch.bool)
+    assert float(supervised_loss(flows, truth, valid)) < 1e-4
+    assert torch.allclose(net.features(first, second)[:, -2], torch.tensor(float(shift)))
 
 
 def test_the_flow_model_has_pwc_nets_size_and_outputs() -> None:
@@ -162,6 +246,13 @@ def test_pretrain_flow_learns_supervised_and_self_supervised_and_mvf_takes_it(
         load_flow(DrivingPolicy(ModelConfig(kind="mvf", width=0.25)), weights)
     with pytest.raises(DrivelogError, match="a sv has no flow model"):
         load_flow(DrivingPolicy(ModelConfig(kind="sv", width=0.125)), weights)
+    # Weights from before the flow's scale was mended (no format_version) are refused.
+    with safe_open(str(weights), framework="pt") as f:
+        old = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iterator)
+        metadata = {k: v for k, v in (f.metadata() or {}).items() if k != "format_version"}
+    save_file(old, str(tmp_path / "old.safetensors"), metadata)
+    with pytest.raises(DrivelogError, match="version 1, this drivelog needs 2"):
+        load_flow(policy, tmp_path / "old.safetensors")
     with pytest.raises(DrivelogError, match="no true optical flow to score"):
         flow_errors(policy.flow_net, [flow_data["plain"]])
 

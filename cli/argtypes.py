@@ -21,6 +21,14 @@ def non_negative(text: str) -> int:
     return value
 
 
+def distance(text: str) -> float:
+    """A finite distance in metres, 0 or more."""
+    value = float(text)
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{value} is not a distance of 0 m or more")
+    return value
+
+
 def fraction(text: str) -> float:
     """A share in (0, 1]."""
     value = float(text)

@@ -7,9 +7,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from cli.argtypes import positive
+from cli.argtypes import distance, positive
 from cli.synth import camera_size
-from drivelog.config import ClosedLoopConfig
+from drivelog.config import ClosedLoopConfig, RouteConfig
 from drivelog.settings import from_args
 from drivelog.storage import as_path
 
@@ -52,6 +52,14 @@ def register(commands: Any) -> None:
         help="the policy's image size (default: the size its run was trained on)",
     )
     parser.add_argument(
+        "--command-onset",
+        type=distance,
+        metavar="M",
+        help="metres before a turn where its command comes on (default: where it came on in "
+        "the run's training data, annotate-routes --lookahead; else "
+        f"{RouteConfig.lookahead_m:g})",
+    )
+    parser.add_argument(
         "--shards", type=as_path, metavar="SHARDS", help="for constant: its training mean"
     )
     parser.add_argument(
@@ -68,7 +76,7 @@ def register(commands: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from pipelines.drive import results_table, run_drive
 
-    cfg = from_args(ClosedLoopConfig, args)
+    cfg = from_args(ClosedLoopConfig, args, command_onset_m="command_onset")
     results = run_drive(
         args.runs, args.out, cfg, shards=args.shards, force=args.force, logs=args.logs
     )

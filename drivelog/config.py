@@ -137,6 +137,9 @@ class ClosedLoopConfig:
     attempts: int = 1  # drives of each route direction, each with its own seed
     traffic: bool = False  # also drive every attempt behind a pace car
     camera_size: tuple[int, ...] | None = None  # width, height; default: the run's images
+    # How far before a turn its command comes on; default: the run's training data's onset
+    # (its shards' `command_onset_m`), else annotate-routes' default.
+    command_onset_m: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

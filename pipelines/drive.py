@@ -59,6 +59,8 @@ class _Driver:
 
     def __init__(self, given: str, cfg: ClosedLoopConfig, shards: Path | None) -> None:
         self.given, self.means = given, (0.0, 0.0)
+        onset = cfg.command_onset_m
+        self.onset: float = onset if onset is not None else LoopConfig().command_onset_m
         self.model: DrivingPolicy | None = None
         self.size = tuple(cfg.camera_size) if cfg.camera_size else None
         if given == EXPERT:
@@ -77,6 +79,8 @@ class _Driver:
             self.name = run.resolve().name
             self.identity = f"run:{files_hash([weights])}"
             self.size = self.size or _training_size(run)
+            if cfg.command_onset_m is None:
+                self.onset = _training_onset(run)
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -85,7 +89,13 @@ class _Driver:
 
     def record(self) -> dict[str, Any]:
         size = list(self.size) if self.size else None
-        return {"given": self.given, "name": self.name, "identity": self.identity, "size": size}
+        return {
+            "given": self.given,
+            "name": self.name,
+            "identity": self.identity,
+            "size": size,
+            "command_onset_m": self.onset,
+        }
 
     def drive(
         self, attempt: Attempt, seed: int, cfg: ClosedLoopConfig, traffic: bool
@@ -99,7 +109,8 @@ class _Driver:
             size=self.image_size,
             means=self.means,
         )
-        return drive_attempt(attempt, policy, LoopConfig(traffic=traffic), seed)
+        loop = LoopConfig(traffic=traffic, command_onset_m=self.onset)
+        return drive_attempt(attempt, policy, loop, seed)
 
 
 def _write_log(
@@ -131,6 +142,17 @@ def _training_size(run: Path) -> tuple[int, int]:
             f"{run}: its training images cannot be read to learn their size; give --camera-size"
         )
     return size
+
+
+def _training_onset(run: Path) -> float:
+    """How far before a turn the run's training commands came on (its shards' record), else
+    annotate-routes' default: shards from before the manifest recorded it used that."""
+    record = read_json(run / RUN_RECORD)
+    try:
+        onset = read_manifest(Path(record["shards"]["path"])).get("command_onset_m")
+    except (DrivelogError, KeyError, TypeError):
+        onset = None
+    return float(onset) if onset is not None else LoopConfig().command_onset_m
 
 
 def _remove_own_attempts(folder: Path) -> None:

@@ -13,7 +13,7 @@ import pandas as pd
 
 from drivelog import __version__, atomic
 from drivelog.config import ExportConfig
-from drivelog.dataset import IMAGE_LOCATION, UnitImages, open_dataset
+from drivelog.dataset import IMAGE_LOCATION, ROUTES_RECORD, UnitImages, open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.export import (
     SPLITS,
@@ -75,6 +75,24 @@ def load_datasets(
         datasets.append(dataset)
         tables.append(frames)
     return datasets, pd.concat(tables, ignore_index=True), filled
+
+
+def command_onset(datasets: list[Any]) -> float | None:
+    """How far before a turn the datasets' route commands come on (annotate-routes'
+    `lookahead_m`), None where none is annotated. A command must mean one thing in one training
+    set, so datasets annotated with different onsets are refused."""
+    onsets = set()
+    for dataset in datasets:
+        record = dataset.stage_record(ROUTES_RECORD)
+        if record is not None:
+            onsets.add(float(record["config"]["lookahead_m"]))
+    if len(onsets) > 1:
+        shown = ", ".join(f"{v:g} m" for v in sorted(onsets))
+        raise DrivelogError(
+            f"the datasets' route commands come on at different distances before a turn "
+            f"({shown}): run drivelog annotate-routes on them with one --lookahead"
+        )
+    return onsets.pop() if onsets else None
 
 
 def common_cameras(datasets: list[Any]) -> list[str]:
@@ -189,6 +207,7 @@ def run_export(
         "config": asdict(cfg),
         "horizon_frames": n,
         "cameras": cameras,
+        "command_onset_m": command_onset(train_sets),
         "datasets": {
             "train": [
                 {"path": str(d.path.resolve()), "sha256": files_hash([d.record_path])}

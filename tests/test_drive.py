@@ -266,6 +266,31 @@ def test_a_car_that_never_brakes_for_the_pace_car_fails_every_stop_it_meets() ->
     assert scores([result])["success"]["stop_car"]["rate"] == 0.0
 
 
+def test_the_loops_commands_come_on_at_the_configured_onset_before_each_turn() -> None:
+    """A policy trained on commands that come on 5 m before a turn gets them 5 m before it."""
+    path = route_through(StreetGrid(seed=7), (0, 0), 0, TEST_ROUTE)
+    left = path.junctions[2]
+
+    class Recording(ExpertPolicy):
+        def __init__(self, path: RoutePath) -> None:
+            super().__init__(path)
+            self.seen: list[tuple[float, int]] = []
+
+        def plan(self, view: View) -> Plan:
+            self.seen.append((float(self.path.s[view.index]), view.command))
+            return super().plan(view)
+
+    first = {}
+    for onset in (20.0, 5.0):
+        policy = Recording(path)
+        drive_attempt(Attempt("T", "forward", path), policy, LoopConfig(command_onset_m=onset))
+        first[onset] = min(s for s, command in policy.seen if command == LEFT)
+    # Onsets count from the turn that annotate-routes finds (where a tenth of its heading change
+    # is done, a little into the arc), so the two differ by 15 m wherever that lies.
+    assert first[5.0] - first[20.0] == pytest.approx(15.0, abs=1.0)
+    assert left.s_start - 5.0 < first[5.0] < left.s_end
+
+
 def test_the_same_attempt_gives_the_same_result_bit_for_bit() -> None:
     attempt = town_attempts()[2]
     one, two = (drive_attempt(attempt, SteerStraight(), LoopConfig(traffic=True)) for _ in "ab")

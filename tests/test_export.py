@@ -19,16 +19,18 @@ import torch
 
 from drivelog import open_dataset
 from drivelog.blocks import REUSED_BLOCKS
-from drivelog.config import ExportConfig
+from drivelog.config import ExportConfig, RouteConfig
 from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg, jpeg_size
 from drivelog.loader import ShardDataset, deal_shards
 from pipelines.balance import run_balance
+from pipelines.drive import _training_onset
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
 from pipelines.synth import SynthOutputs
+from pipelines.train import RUN_RECORD
 
 N = 15  # 1 s at 15 Hz
 
@@ -309,6 +311,28 @@ def test_shards_of_another_format_version_are_refused_by_every_reader(
     (newer / "manifest.json").write_text(json.dumps({"format": "someone-elses"}))
     with pytest.raises(DrivelogError, match="not the manifest of drivelog shards"):
         ShardDataset(newer, "train")
+
+
+def test_the_manifest_says_where_commands_come_on_and_one_training_set_has_one_onset(
+    datasets: list[Path], shards: Path, tmp_path: Path
+) -> None:
+    """The closed loop gives a run's policy its commands as its training data did: the
+    manifest records annotate-routes' onset, and datasets annotated with two are refused."""
+    assert manifest(shards)["command_onset_m"] == RouteConfig().lookahead_m
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / RUN_RECORD).write_text(json.dumps({"shards": {"path": str(shards)}}))
+    assert _training_onset(run) == RouteConfig().lookahead_m
+    other = tmp_path / "other"
+    shutil.copytree(datasets[1], other)
+    run_routes(other, cfg=RouteConfig(lookahead_m=5.0))
+    with pytest.raises(DrivelogError, match=r"different distances before a turn \(5 m, 20 m\)"):
+        run_export([datasets[0], other], tmp_path / "mixed")
+    assert not (tmp_path / "mixed").exists()
+    five = run_export([other], tmp_path / "five", cfg=ExportConfig(val_fraction=0))
+    assert five["command_onset_m"] == 5.0
+    (run / RUN_RECORD).write_text(json.dumps({"shards": {"path": str(tmp_path / "five")}}))
+    assert _training_onset(run) == 5.0
 
 
 def test_bad_inputs_are_one_line(

@@ -24,6 +24,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from drivelog.config import RouteConfig
 from drivelog.drive.car import CAN_HZ, STEERING_RATIO, Car, CarLimits
 from drivelog.drive.safety import STALL, SafetyConfig, Situation, junction_zone, takeover
 from drivelog.drive.town import Attempt, route_commands
@@ -58,6 +59,9 @@ class LoopConfig:
     stall_s: float = 30.0
     traffic: bool = False  # a pace car ahead, which stops now and then
     pace_car_gap_m: float = 20.0  # where it starts, ahead of the car
+    # How far before each turn its command comes on: the policy's training data's own
+    # (annotate-routes' lookahead_m), so that a command means in the loop what it meant there.
+    command_onset_m: float = RouteConfig().lookahead_m
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     limits: CarLimits = field(default_factory=CarLimits)
 
@@ -220,7 +224,7 @@ class _Run:
     def __init__(self, attempt: Attempt, policy: Policy, cfg: LoopConfig, seed: int) -> None:
         path = self.path = attempt.path
         self.policy, self.cfg = policy, cfg
-        self.commands = route_commands(path)
+        self.commands = route_commands(path, RouteConfig(lookahead_m=cfg.command_onset_m))
         self.expert = Expert(path, seed)
         self.pace = (
             PaceCar(cfg.pace_car_gap_m + LEAD_LENGTH_M, self.expert.envelope, path.step_m, seed)

@@ -29,6 +29,14 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--speed-bins", type=positive, default=5, help="speed bins K2 per steering bin (default 5)"
     )
+    parser.add_argument(
+        "--within",
+        choices=("all", "command"),
+        default="all",
+        help="balance all frames together (the paper's rule; the default), or each route "
+        "command's frames on their own, each command keeping its frame count (needs "
+        "annotate-routes first; docs/balance.md)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -36,11 +44,14 @@ def run(args: argparse.Namespace) -> int:
     from pipelines.balance import run_balance
 
     record = run_balance(args.dataset, from_args(BalanceConfig, args, steering_bins="bins"))
-    bins = record["steering_bins"]
-    print(
-        f"{args.dataset}: {record['frames']} frames weighted into {len(bins['counts'])} steering "
-        f"bins x up to {args.speed_bins} speed bins; effective sample size "
-        f"{record['effective_sample_size']:.0f}"
-    )
+    groups = record.get("commands", {"": record})
+    for name, group in groups.items():
+        within = f" of command {name}" if name else ""
+        print(
+            f"{args.dataset}: {group['frames']} frames{within} weighted into "
+            f"{len(group['steering_bins']['counts'])} steering bins x up to {args.speed_bins} "
+            "speed bins"
+        )
+    print(f"effective sample size {record['effective_sample_size']:.0f}")
     print(f"report: {args.dataset / REPORT}")
     return 0

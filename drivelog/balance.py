@@ -294,3 +294,30 @@ def balance_weights(
         speed_bin[rows] = index
         inner_bins.append(inner)
     return Balance(weights, outer, tuple(inner_bins), steering_bin, speed_bin)
+
+
+def balance_within(
+    groups: NDArray[np.integer],
+    steering: FloatArray,
+    speed: FloatArray,
+    steering_bins: int = 10,
+    speed_bins: int = 5,
+) -> tuple[FloatArray, dict[int, Balance]]:
+    """The paper's weights computed inside each group on its own (each route command), every
+    group keeping its row count as its total weight: steering is flattened among a turn's own
+    frames, not against all straight driving. Returns the weights and each group's Balance.
+
+    Raises:
+        BalanceError: as balance_weights, for any group.
+    """
+    groups = np.asarray(groups)
+    if len(groups) != len(steering):
+        raise BalanceError(f"{len(groups)} group labels but {len(steering)} rows")
+    weights = np.empty(len(groups))
+    parts = {}
+    for group in np.unique(groups):
+        rows = np.flatnonzero(groups == group)
+        part = balance_weights(steering[rows], speed[rows], steering_bins, speed_bins)
+        weights[rows] = part.weights
+        parts[int(group)] = part
+    return weights, parts

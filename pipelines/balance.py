@@ -14,10 +14,13 @@ from drivelog.balance import (
     Balance,
     Bins,
     balance_weights,
+    balance_within,
     check_equal_products,
     product_deviation,
 )
 from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset
+from drivelog.errors import DrivelogError
+from drivelog.routes import COMMANDS
 from drivelog.storage import StoragePath
 from pipelines.config import REPORT, BalanceConfig
 
@@ -31,6 +34,13 @@ def _bins_record(bins: Bins) -> dict[str, Any]:
         "count_x_width": (bins.counts * bins.widths).tolist(),
         "max_relative_deviation": product_deviation(bins),
         "within_tolerance": check_equal_products(bins),
+    }
+
+
+def _balance_bins(result: Balance) -> dict[str, Any]:
+    return {
+        "steering_bins": _bins_record(result.steering),
+        "speed_bins": [_bins_record(b) for b in result.speed],
     }
 
 
@@ -106,12 +116,36 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
         return old
     frames = dataset.frames()
     steering, speed = frames["steering"].to_numpy(), frames["speed"].to_numpy()
-    result: Balance = balance_weights(steering, speed, cfg.steering_bins, cfg.speed_bins)
     table = frames[KEY].copy()
-    table["weight"] = result.weights
-    table["steering_bin"] = result.steering_bin.astype(np.int16)
-    table["speed_bin"] = result.speed_bin.astype(np.int16)
-    hist = distributions(frames, result.weights)
+    if cfg.within == "command":
+        if "command" not in frames or frames["command"].isna().any():
+            raise DrivelogError(
+                f"{dataset_path}: balancing within each command needs the route commands: "
+                "run drivelog annotate-routes on it first"
+            )
+        commands = frames["command"].to_numpy(dtype=np.int64)
+        weights, parts = balance_within(
+            commands, steering, speed, cfg.steering_bins, cfg.speed_bins
+        )
+        bins: dict[str, Any] = {
+            "commands": {
+                COMMANDS[c]: {"frames": len(part.weights), **_balance_bins(part)}
+                for c, part in parts.items()
+            }
+        }
+        for c, part in parts.items():
+            rows = commands == c
+            table.loc[rows, "steering_bin"] = part.steering_bin
+            table.loc[rows, "speed_bin"] = part.speed_bin
+    else:
+        result: Balance = balance_weights(steering, speed, cfg.steering_bins, cfg.speed_bins)
+        weights, bins = result.weights, _balance_bins(result)
+        table["steering_bin"], table["speed_bin"] = result.steering_bin, result.speed_bin
+    table["weight"] = weights
+    table = table[[*KEY, "weight", "steering_bin", "speed_bin"]]
+    table = table.astype({"steering_bin": np.int16, "speed_bin": np.int16})
+    ess = float(weights.sum() ** 2 / np.square(weights).sum())
+    hist = distributions(frames, weights)
     record = {
         "stage": "balance",
         "drivelog_version": __version__,
@@ -119,18 +153,16 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
         "config": asdict(cfg),
         "stage_sha256": dataset.stage_sha(asdict(cfg)),
         "frames": len(frames),
-        "total_weight": float(result.weights.sum()),
-        "effective_sample_size": result.effective_sample_size,
-        "steering_bins": _bins_record(result.steering),
-        "speed_bins": [_bins_record(b) for b in result.speed],
+        "total_weight": float(weights.sum()),
+        "effective_sample_size": ess,
+        **bins,
         "distributions": hist,
         "report": REPORT,
     }
     plot_report(
         dataset.path / REPORT,
         hist,
-        f"{dataset.path.name}: {len(frames)} frames, effective sample size "
-        f"{result.effective_sample_size:.0f}",
+        f"{dataset.path.name}: {len(frames)} frames, effective sample size {ess:.0f}",
     )
     dataset.write_stage(BALANCE, table, BALANCE_RECORD, record)
     return record

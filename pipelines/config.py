@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 #: The balance report's file name in a dataset.
 REPORT = "balance.png"
@@ -22,10 +23,14 @@ RECORDING = "view.rrd"
 
 @dataclass(frozen=True)
 class BalanceConfig:
-    """The bin counts; see docs/balance.md for why these defaults."""
+    """The bin counts and what is balanced together; see docs/balance.md for why these
+    defaults."""
 
     steering_bins: int = 10
     speed_bins: int = 5
+    # "all": the paper's rule over every frame; "command": the same rule inside each route
+    # command's frames on its own, each command keeping its frame count (needs annotate-routes).
+    within: Literal["all", "command"] = "all"
 
 
 @dataclass(frozen=True)

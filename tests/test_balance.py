@@ -15,6 +15,7 @@ from drivelog import open_dataset
 from drivelog.balance import (
     BalanceError,
     balance_weights,
+    balance_within,
     check_equal_products,
     distinct_count,
     equal_product_bins,
@@ -255,3 +256,57 @@ def test_values_a_rounding_error_apart_are_one_value() -> None:
     assert distinct_count(np.array([0.0, 1e-12, 1.0])) == 2  # a billionth of the range
     assert distinct_count(np.array([0.0, 1e-300])) == 2  # tiny values are still distinct
     assert distinct_count(np.array([0.0, 5e-324])) == 1  # but not the smallest subnormal
+
+
+def test_balancing_within_commands_weighs_a_turns_approach_against_the_turn_not_the_road() -> None:
+    """A left turn's frames: half its approach (the command on, the wheel still straight), half
+    its arc. Balanced with all straight driving, the approach falls in the densest bins and all
+    but vanishes; balanced among the left command's own frames it keeps a real share. Each
+    command keeps its frame count and, inside it, the paper's equal count x width bins."""
+    rng = np.random.default_rng(0)
+    straight = rng.normal(0.0, 0.02, 4000)
+    approach = rng.normal(0.0, 0.01, 200)
+    arc = rng.uniform(0.05, 0.5, 200)
+    steering = np.concatenate([straight, approach, arc])
+    speed = rng.uniform(3.0, 10.0, steering.size)
+    commands = np.repeat([0, 1, 1], [4000, 200, 200])
+    everything = balance_weights(steering, speed).weights
+    weights, parts = balance_within(commands, steering, speed)
+    left = slice(4000, None)
+    assert weights[:4000].sum() == pytest.approx(4000) and weights[left].sum() == pytest.approx(400)
+    for part in parts.values():
+        assert check_equal_products(part.steering)
+    approach_share = {
+        "all": everything[4000:4200].sum() / everything[left].sum(),
+        "command": weights[4000:4200].sum() / weights[left].sum(),
+    }
+    assert approach_share["all"] < 0.05 < 0.1 < approach_share["command"], approach_share
+    with pytest.raises(BalanceError, match="2 group labels but 3 rows"):
+        balance_within(np.array([0, 1]), np.zeros(3), np.zeros(3))
+
+
+def test_the_stage_balances_within_commands_once_routes_are_annotated(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from cli.main import main
+    from pipelines.routes import run_routes
+
+    plain = tmp_path / "plain"
+    shutil.copytree(dataset, plain)
+    for name in ("routes.json", "routes.parquet"):
+        (plain / name).unlink(missing_ok=True)
+    assert main(["balance", str(plain), "--within", "command"]) == 1
+    assert "needs the route commands: run drivelog annotate-routes" in capsys.readouterr().err
+    run_routes(plain)
+    record = run_balance(plain, BalanceConfig(within="command"))
+    frames = open_dataset(plain).frames()
+    names = ("straight", "left", "right")
+    assert set(record["commands"]) == {names[c] for c in frames["command"].unique()}
+    for name in record["commands"]:
+        rows = frames["command"] == names.index(name)
+        assert record["commands"][name]["frames"] == int(rows.sum())
+        assert frames.loc[rows, "weight"].sum() == pytest.approx(rows.sum())
+    assert main(["balance", str(plain), "--within", "command"]) == 0
+    assert "frames of command left weighted into" in capsys.readouterr().out

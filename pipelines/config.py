@@ -9,6 +9,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from drivelog.settings import POSITIVE, number
+
 #: The balance report's file name in a dataset.
 REPORT = "balance.png"
 #: The bundled experiment plans (`drivelog experiment`).
@@ -26,8 +28,8 @@ class BalanceConfig:
     """The bin counts and what is balanced together; see docs/balance.md for why these
     defaults."""
 
-    steering_bins: int = 10
-    speed_bins: int = 5
+    steering_bins: int = number(10, POSITIVE)
+    speed_bins: int = number(5, POSITIVE)
     # "all": the paper's rule over every frame; "command": the same rule inside each route
     # command's frames on its own, each command keeping its frame count (needs annotate-routes).
     within: Literal["all", "command"] = "all"

@@ -25,22 +25,30 @@ from typing import Any
 import numpy as np
 
 from drivelog import atomic
-from drivelog.config import MODELS, ClosedLoopConfig, ExportConfig, SynthConfig, TrainConfig
+from drivelog.config import (
+    MODELS,
+    ClosedLoopConfig,
+    ExportConfig,
+    RouteConfig,
+    SynthConfig,
+    TrainConfig,
+)
+from drivelog.dataset import open_dataset
 from drivelog.drive.scores import success_rate
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
-from drivelog.settings import POSITIVE, build, number
-from drivelog.shards import is_shards
+from drivelog.settings import NOT_NEGATIVE, POSITIVE, build, number
+from drivelog.shards import is_shards, read_manifest
 from pipelines.balance import run_balance
-from pipelines.config import BASELINE, PretrainConfig
+from pipelines.config import BASELINE, BalanceConfig, PretrainConfig
 from pipelines.dagger import Dagger, run_dagger
 from pipelines.dagger import Inputs as DaggerInputs
 from pipelines.dagger import plot as dagger_plot
 from pipelines.dagger import report as dagger_report
 from pipelines.drive import m_per_intervention_text, results_table, run_drive
 from pipelines.evaluate import run_evaluate
-from pipelines.export import run_export
+from pipelines.export import dataset_identity, run_export
 from pipelines.features import run_features
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.paper import TABLE1 as PAPER
@@ -117,10 +125,19 @@ class Drive:
 
 
 @dataclass(frozen=True)
+class Routes:
+    """[routes]: how annotate-routes commands the synthetic drives' turns."""
+
+    lookahead_m: float = number(RouteConfig().lookahead_m, NOT_NEGATIVE)  # the command's onset
+
+
+@dataclass(frozen=True)
 class Plan:
     """A plan file, checked: its fields are the file's tables and keys."""
 
     data: Data = field(default_factory=Data)
+    routes: Routes | None = None  # [data.synth] only: a user's datasets are annotated already
+    balance: BalanceConfig | None = None  # likewise, for drivelog balance's settings
     training: Training = field(default_factory=Training)
     trend: Trend = field(default_factory=Trend)
     drive: Drive | None = None
@@ -147,6 +164,11 @@ def load_plan(path: Path) -> Plan:
         raise DrivelogError(f"{path}: SVE2EFT fine-tunes SV: add SV to the variants")
     if plan.data.synth is None and (not plan.data.train or not plan.data.test):
         raise DrivelogError(f"{path}: [data] needs train and test datasets (or [data.synth])")
+    if plan.data.synth is None and (plan.routes is not None or plan.balance is not None):
+        raise DrivelogError(
+            f"{path}: [routes] and [balance] set how [data.synth]'s drives are annotated and "
+            "balanced; datasets named in [data] are used as they are"
+        )
     if plan.data.synth is not None and len(plan.data.synth.camera_size) != 2:
         raise DrivelogError(f"{path}: data.synth.camera_size must be [width, height]")
     if not plan.trend.seeds:
@@ -173,8 +195,12 @@ def _check_dagger(plan: Plan, path: Path) -> None:
         )
 
 
-def _synth_data(spec: SynthData, out: Path, echo: Callable[[str], None]) -> tuple[Path, Path]:
-    """Make the plan's synthetic training and test datasets (once)."""
+def _synth_data(plan: Plan, out: Path, echo: Callable[[str], None]) -> tuple[Path, Path]:
+    """Make the plan's synthetic training and test datasets (once), annotated and balanced as
+    its [routes] and [balance] say (each stage skips itself when its record matches)."""
+    spec = plan.data.synth
+    assert spec is not None
+    routes = RouteConfig(lookahead_m=(plan.routes or Routes()).lookahead_m)
     width, height = spec.camera_size
     base = SynthConfig(minutes=spec.minutes, camera_width=width, camera_height=height, labels=True)
     folders = {}
@@ -184,7 +210,9 @@ def _synth_data(spec: SynthData, out: Path, echo: Callable[[str], None]) -> tupl
     ):
         dataset = out / "data" / name
         folders[name] = dataset
-        if (dataset / "balance.json").is_file():
+        if (dataset / "dataset.json").is_file():
+            run_routes(dataset, cfg=routes)
+            run_balance(dataset, plan.balance)
             continue
         logs, profile = [], None
         for seed in seeds:
@@ -198,10 +226,24 @@ def _synth_data(spec: SynthData, out: Path, echo: Callable[[str], None]) -> tupl
             profile = made.profile
         assert profile is not None
         run_ingest(logs, profile, dataset, IngestConfig())
-        run_routes(dataset)
-        run_balance(dataset)
+        run_routes(dataset, cfg=routes)
+        run_balance(dataset, plan.balance)
         echo(f"data: {dataset}")
     return folders["train"], folders["test"]
+
+
+def _refuse_stale(shards: Path, datasets: list[Path]) -> None:
+    """The plan's shards were made from its datasets as they are now: annotated and balanced
+    the same (a plan whose [routes] or [balance] changed needs another --out)."""
+    made = read_manifest(shards)["datasets"]
+    for saved, path in zip([*made["train"], *made["test"]], datasets, strict=False):
+        now = dataset_identity(open_dataset(path))
+        # By content, not path: a plan's folder may have been copied or moved.
+        if any(saved[key] != now[key] for key in now if key in saved and key != "path"):
+            raise DrivelogError(
+                f"{shards}: made from {path} as it was annotated or balanced before; the plan "
+                "annotates or balances it otherwise now: give another --out"
+            )
 
 
 def _runs(plan: Plan) -> list[tuple[str, int]]:
@@ -615,13 +657,15 @@ def run_experiment(
     plan = load_plan(plan_path)
     out.mkdir(parents=True, exist_ok=True)
     if plan.data.synth is not None:
-        made = _synth_data(plan.data.synth, out, echo)
+        made = _synth_data(plan, out, echo)
         train, test = [made[0]], [made[1]]
     else:
         train, test = [Path(p) for p in plan.data.train], [Path(p) for p in plan.data.test]
     shards = out / "shards"
     if not is_shards(shards):
         run_export(train, shards, test=test, cfg=ExportConfig(flow=True))
+    else:
+        _refuse_stale(shards, [*train, *test])
     echo(f"shards: {shards}")
     weights = out / "perception.safetensors"
     if not weights.is_file():

@@ -13,7 +13,13 @@ import pandas as pd
 
 from drivelog import __version__, atomic
 from drivelog.config import ExportConfig
-from drivelog.dataset import IMAGE_LOCATION, ROUTES_RECORD, UnitImages, open_dataset
+from drivelog.dataset import (
+    BALANCE_RECORD,
+    IMAGE_LOCATION,
+    ROUTES_RECORD,
+    UnitImages,
+    open_dataset,
+)
 from drivelog.errors import DrivelogError
 from drivelog.export import (
     SPLITS,
@@ -75,6 +81,21 @@ def load_datasets(
         datasets.append(dataset)
         tables.append(frames)
     return datasets, pd.concat(tables, ignore_index=True), filled
+
+
+def dataset_identity(dataset: Any) -> dict[str, Any]:
+    """What the manifest says of a dataset it was made from: its path, the hash of its record,
+    and the stage hashes of the route commands and weights it had then (None where absent), so
+    that a reader can tell shards whose datasets were annotated or balanced again since."""
+    stages = {}
+    for name, record in (("routes", ROUTES_RECORD), ("balance", BALANCE_RECORD)):
+        made = dataset.stage_record(record)
+        stages[f"{name}_sha256"] = made["stage_sha256"] if made is not None else None
+    return {
+        "path": str(dataset.path.resolve()),
+        "sha256": files_hash([dataset.record_path]),
+        **stages,
+    }
 
 
 def command_onset(datasets: list[Any]) -> float | None:
@@ -209,14 +230,8 @@ def run_export(
         "cameras": cameras,
         "command_onset_m": command_onset(train_sets),
         "datasets": {
-            "train": [
-                {"path": str(d.path.resolve()), "sha256": files_hash([d.record_path])}
-                for d in train_sets
-            ],
-            "test": [
-                {"path": str(d.path.resolve()), "sha256": files_hash([d.record_path])}
-                for d in test_sets
-            ],
+            "train": [dataset_identity(d) for d in train_sets],
+            "test": [dataset_identity(d) for d in test_sets],
         },
         "filled_defaults": {"train": filled, "test": test_filled},
         "dropped_without_horizon": {"train_and_val": dropped, "test": dropped_test},

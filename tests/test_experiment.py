@@ -132,6 +132,23 @@ def test_a_second_run_trains_nothing_again(experiment: tuple[Path, dict]) -> Non
     assert before == after and len(before) == 13
 
 
+def test_a_plans_routes_and_balance_reach_its_drives_and_stale_shards_are_refused(
+    experiment: tuple[Path, dict],
+) -> None:
+    """[routes] and [balance] annotate and balance the plan's synthetic drives; shards made
+    from them as they were before are not trained on again (another --out is needed)."""
+    out, _ = experiment
+    plan = out.parent / "onset.toml"
+    plan.write_text(MICRO + '[routes]\nlookahead_m = 5\n[balance]\nwithin = "command"\n')
+    with pytest.raises(DrivelogError, match=r"annotated or balanced before.*give another --out"):
+        run_experiment(plan, out, lambda _: None)
+    train = out / "data" / "train"
+    routes = json.loads((train / "routes.json").read_text())
+    balance = json.loads((train / "balance.json").read_text())
+    assert routes["config"]["lookahead_m"] == 5.0 and balance["config"]["within"] == "command"
+    assert set(balance["commands"]) >= {"straight"}
+
+
 def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None:
     small, paper = load_plan(PLANS / "small.toml"), load_plan(PLANS / "paper.toml")
     assert small.variants == paper.variants == tuple(VARIANTS)
@@ -159,10 +176,18 @@ def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None
         ),
         ("[dagger]\n", r"starts from SV and is scored by \[drive\]"),
         ('[dagger]\nretrain = "again"\n', "dagger.retrain must be one of"),
+        ("[routes]\nlookahead_m = -1\n", "routes.lookahead_m must be 0 or more"),
+        ('[balance]\nwithin = "road"\n', "balance.within must be one of"),
+        ("[balance]\nsteering_bins = 0\n", "balance.steering_bins must be above 0"),
     ):
         (tmp_path / "dagger.toml").write_text(f'variants = ["SV"]\n[data.synth]\n{table}')
         with pytest.raises(DrivelogError, match=error):
             load_plan(tmp_path / "dagger.toml")
+    (tmp_path / "named.toml").write_text(
+        'variants = ["SV"]\n[data]\ntrain = ["a"]\ntest = ["b"]\n[routes]\n'
+    )
+    with pytest.raises(DrivelogError, match=r"datasets named in \[data\] are used as they are"):
+        load_plan(tmp_path / "named.toml")
 
 
 @pytest.mark.slow

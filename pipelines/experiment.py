@@ -51,6 +51,9 @@ from pipelines.evaluate import run_evaluate
 from pipelines.export import dataset_identity, run_export
 from pipelines.features import run_features
 from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.open_closed import open_closed
+from pipelines.open_closed import plot as plot_open_closed
+from pipelines.open_closed import report as open_closed_report
 from pipelines.paper import TABLE1 as PAPER
 from pipelines.paper import closed_loop_figures
 from pipelines.pretrain import run_pretrain
@@ -715,6 +718,11 @@ def run_experiment(
     flow_scores = flow_errors_of(flow) if flow is not None else None
     if flow_scores is not None:
         report += "\n".join(_flow_report(flow_scores)) + "\n"
+    if closed is not None:
+        against = open_closed({**metrics, BASELINE: results[BASELINE]}, closed)
+        atomic.write_json(out / "open_closed.json", against)
+        plot_open_closed(against, out / "open_closed.png")
+        report += "\n".join(open_closed_report(against, "open_closed.png")) + "\n"
     atomic.write_text(out / "report.md", report)
     echo(f"report: {out / 'report.md'}")
     result = {"table1": table1, "table2": table2, "trend": trend, "runs": metrics}

@@ -1,0 +1,134 @@
+"""Open loop against closed loop: how well a run's open-loop error predicts how it drives.
+
+The paper (after Codevilla et al. 2018) warns that open-loop metrics correlate weakly with
+driving. Across every run of a study (variants, seeds, trend points, the constant predictor),
+this ranks open-loop balanced MAE (both signals, in units of the training split's std: the
+evaluation's `combined`) against closed-loop metres per intervention on the manoeuvre attempts
+and against turn success (left and right together), and gives Spearman's rank correlation for
+each with its two-sided p-value. A good open-loop metric ranks runs as driving does: a strongly
+negative correlation with m/int (lower error, farther per intervention), likewise with turn
+success. A run with no intervention counts its distance as its m/int (a lower bound), as the
+report's other tables do.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import spearmanr
+
+from drivelog import atomic
+
+#: Fewer runs than this say nothing about a rank correlation.
+MIN_RUNS = 3
+
+
+def _m_per_intervention(score: dict[str, Any]) -> float | None:
+    distance = score["distance_m"]["manoeuvres"]
+    if distance <= 0:
+        return None
+    value = score["m_per_intervention"]["manoeuvres"]["value"]
+    return float(value) if value is not None else float(distance)
+
+
+def _turn_success(score: dict[str, Any]) -> float | None:
+    left, right = score["success"]["left"], score["success"]["right"]
+    n = left["n"] + right["n"]
+    if n == 0:
+        return None
+    return float(((left["rate"] or 0) * left["n"] + (right["rate"] or 0) * right["n"]) / n)
+
+
+def open_closed(open_loop: dict[str, Any], closed: dict[str, Any]) -> dict[str, Any]:
+    """Per run its open-loop balanced MAE, m/int and turn success; and the rank correlations.
+    `open_loop`: `drivelog evaluate`'s metrics per run name; `closed`: `drivelog drive`'s
+    scores per run name (runs in only one of the two are left out)."""
+    runs = {}
+    for name in (n for n in open_loop if n in closed):
+        runs[name] = {
+            "balanced_mae": open_loop[name]["combined"]["balanced_mae"],
+            "m_per_intervention": _m_per_intervention(closed[name]),
+            "turn_success": _turn_success(closed[name]),
+        }
+    correlations = {}
+    for key in ("m_per_intervention", "turn_success"):
+        pairs = [
+            (r["balanced_mae"], r[key])
+            for r in runs.values()
+            if r["balanced_mae"] is not None and r[key] is not None
+        ]
+        correlations[key] = _spearman(pairs)
+    return {"runs": runs, "spearman": correlations}
+
+
+def _spearman(pairs: list[tuple[float, float]]) -> dict[str, Any]:
+    if len(pairs) < MIN_RUNS:
+        return {"rho": None, "p": None, "n": len(pairs)}
+    x, y = (np.array(v, dtype=float) for v in zip(*pairs, strict=True))
+    if np.ptp(x) == 0 or np.ptp(y) == 0:  # a constant has no ranks to correlate
+        return {"rho": None, "p": None, "n": len(pairs)}
+    rho, p = spearmanr(x, y)
+    return {"rho": float(rho), "p": float(p), "n": len(pairs)}
+
+
+def report(result: dict[str, Any], figure: str) -> list[str]:
+    """The report's section: the two correlations, the runs, and the scatter plot."""
+    lines = [
+        "",
+        "## Open loop against closed loop",
+        "",
+        "Across every driven run (variants, seeds, trend points, the constant predictor): "
+        "Spearman's rank correlation of open-loop balanced MAE (both signals) with closed-loop "
+        "m/int on manoeuvres and with turn success. The paper expects them to correlate weakly; "
+        "a metric that ranks runs as driving does would be strongly negative.",
+        "",
+    ]
+    labels = {"m_per_intervention": "m/int (manoeuvres)", "turn_success": "turn success"}
+    for key, label in labels.items():
+        s = result["spearman"][key]
+        if s["rho"] is None:
+            lines.append(f"- against {label}: cannot be computed ({s['n']} runs with both)")
+        else:
+            lines.append(
+                f"- against {label}: rho = {s['rho']:+.2f} (p = {s['p']:.2g}, n = {s['n']})"
+            )
+    lines += ["", "| run | balanced MAE | m/int (manoeuvres) | turn success |", "|---|---|---|---|"]
+    for name, r in result["runs"].items():
+        cells = [
+            "-" if r["balanced_mae"] is None else f"{r['balanced_mae']:.4f}",
+            "-" if r["m_per_intervention"] is None else f"{r['m_per_intervention']:.0f}",
+            "-" if r["turn_success"] is None else f"{100 * r['turn_success']:.0f} %",
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return [*lines, "", f"![open loop against closed loop]({figure})"]
+
+
+def plot(result: dict[str, Any], path: Path) -> None:
+    """Two scatter plots: balanced MAE against m/int, and against turn success."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {
+        "m_per_intervention": "m per intervention (manoeuvres)",
+        "turn_success": "turn success",
+    }
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
+    for ax, (key, label) in zip(axes, labels.items(), strict=True):
+        for name, r in result["runs"].items():
+            if r["balanced_mae"] is not None and r[key] is not None:
+                ax.scatter(r["balanced_mae"], r[key], color="#4c72b0")
+                ax.annotate(name, (r["balanced_mae"], r[key]), fontsize=7)
+        s = result["spearman"][key]
+        rho = "-" if s["rho"] is None else f"{s['rho']:+.2f}"
+        ax.set_title(f"Spearman rho {rho} (n = {s['n']})")
+        ax.set_xlabel("open-loop balanced MAE (both signals)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)

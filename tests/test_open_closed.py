@@ -1,0 +1,65 @@
+"""Open loop against closed loop (pipelines/open_closed.py): the rank correlation by hand."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from pipelines.open_closed import open_closed, plot, report
+
+
+def _open(mae: float) -> dict[str, Any]:
+    return {"combined": {"mae": mae, "balanced_mae": mae}}
+
+
+def _closed(distance: float, interventions: int, turns: tuple[int, int] = (0, 4)) -> dict[str, Any]:
+    value = distance / interventions if interventions else None
+    taken, n = turns
+    rate = taken / n if n else None
+    return {
+        "distance_m": {"manoeuvres": distance},
+        "m_per_intervention": {"manoeuvres": {"value": value, "low": 1.0, "high": None}},
+        "success": {
+            "left": {"rate": rate, "n": n},
+            "right": {"rate": None, "n": 0},
+        },
+    }
+
+
+def test_runs_ranked_by_open_loop_as_by_driving_correlate_at_minus_one(tmp_path: Path) -> None:
+    """Lower error, farther per intervention and more turns taken, for every pair of runs."""
+    open_loop = {"a": _open(0.1), "b": _open(0.2), "c": _open(0.3), "constant": _open(0.8)}
+    closed = {
+        "a": _closed(1000, 2, (4, 4)),
+        "b": _closed(1000, 5, (2, 4)),
+        "c": _closed(1000, 10, (1, 4)),
+        "constant": _closed(300, 20, (0, 4)),
+    }
+    result = open_closed(open_loop, closed)
+    assert result["spearman"]["m_per_intervention"]["rho"] == pytest.approx(-1.0)
+    assert result["spearman"]["turn_success"]["rho"] == pytest.approx(-1.0)
+    assert result["spearman"]["m_per_intervention"]["n"] == 4
+    lines = "\n".join(report(result, "open_closed.png"))
+    assert "against m/int (manoeuvres): rho = -1.00" in lines and "| constant | 0.8000 |" in lines
+    plot(result, tmp_path / "open_closed.png")
+    assert (tmp_path / "open_closed.png").stat().st_size > 1000
+
+
+def test_a_run_without_intervention_counts_its_distance_and_too_few_runs_say_so() -> None:
+    result = open_closed(
+        {"a": _open(0.1), "b": _open(0.2), "undriven": _open(0.3)},
+        {"a": _closed(1500, 0), "b": _closed(800, 4, (0, 0))},
+    )
+    assert set(result["runs"]) == {"a", "b"}  # a run not driven is left out
+    assert result["runs"]["a"]["m_per_intervention"] == 1500.0  # a lower bound, as elsewhere
+    assert result["runs"]["b"]["turn_success"] is None  # it reached no turn
+    assert result["spearman"]["m_per_intervention"] == {"rho": None, "p": None, "n": 2}
+    assert "cannot be computed (2 runs with both)" in "\n".join(report(result, "x.png"))
+
+
+def test_runs_that_all_drive_alike_have_no_rank_correlation() -> None:
+    open_loop = {name: _open(mae) for name, mae in (("a", 0.1), ("b", 0.2), ("c", 0.3))}
+    closed = {name: _closed(1000, 5) for name in open_loop}
+    assert open_closed(open_loop, closed)["spearman"]["m_per_intervention"]["rho"] is None

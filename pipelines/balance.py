@@ -37,6 +37,19 @@ def _bins_record(bins: Bins) -> dict[str, Any]:
     }
 
 
+def steering_to_balance(frames: pd.DataFrame) -> tuple[np.ndarray, int]:
+    """The steering that training will see, and how many frames differ from the logged one:
+    where a policy drove and the log carries the expert's plan (a drive's log: DAgger), export
+    --relabel expert trains on the expert's steering, so the weights are computed on that; its
+    speed label is the car's own, as logged."""
+    steering = frames["steering"].to_numpy(dtype=np.float64)
+    if "expert_steering" not in frames or "engaged" not in frames:
+        return steering, 0
+    driven = frames["engaged"].to_numpy() > 0.5
+    expert = frames["expert_steering"].to_numpy(dtype=np.float64)
+    return np.where(driven, expert, steering), int(driven.sum())
+
+
 def _balance_bins(result: Balance) -> dict[str, Any]:
     return {
         "steering_bins": _bins_record(result.steering),
@@ -115,7 +128,8 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
     if old is not None:
         return old
     frames = dataset.frames()
-    steering, speed = frames["steering"].to_numpy(), frames["speed"].to_numpy()
+    steering, relabelled = steering_to_balance(frames)
+    speed = frames["speed"].to_numpy()
     table = frames[KEY].copy()
     if cfg.within == "command":
         if "command" not in frames or frames["command"].isna().any():
@@ -153,6 +167,7 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
         "config": asdict(cfg),
         "stage_sha256": dataset.stage_sha(asdict(cfg)),
         "frames": len(frames),
+        "relabelled_frames": relabelled,
         "total_weight": float(weights.sum()),
         "effective_sample_size": ess,
         **bins,

@@ -5,6 +5,7 @@ leaves them out, and weighs the frames around a takeover up (docs/dagger.md)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +14,7 @@ import pandas as pd
 import pytest
 
 from drivelog import open_dataset
+from drivelog.balance import balance_weights
 from drivelog.config import ExportConfig, SynthConfig
 from drivelog.drive.loop import LoopConfig, Plan, View, drive_attempt
 from drivelog.drive.safety import TAKEOVER
@@ -122,6 +124,10 @@ def test_relabelling_needs_the_experts_labels() -> None:
         expert_frames(gap, 2, "expert", 1.0)
 
 
+def frames_weights(dataset: Path) -> np.ndarray:
+    return open_dataset(dataset).frames()["weight"].to_numpy()
+
+
 def keys(rows: pd.DataFrame) -> list[tuple[int, int]]:
     return list(zip(rows["episode"], rows["frame"], strict=True))
 
@@ -169,6 +175,13 @@ def test_a_drives_log_keeps_who_drove_through_ingest_export_and_the_loader(
     assert frames["expert_steering"].to_numpy() == pytest.approx(nearest, abs=1e-6)
 
     rows = _export(tmp_path / "ds", tmp_path / "shards", relabel="expert")
+    # Weighed on the labels it is trained on: the expert's steering where the policy drove.
+    record = json.loads((tmp_path / "ds" / "balance.json").read_text())
+    driven = frames["engaged"].to_numpy() > 0.5
+    assert record["relabelled_frames"] == int(driven.sum()) > 0
+    relabelled = np.where(driven, frames["expert_steering"], frames["steering"])
+    expected = balance_weights(relabelled, frames["speed"].to_numpy()).weights
+    assert frames_weights(tmp_path / "ds") == pytest.approx(expected)
     kept = frames.set_index(["episode", "frame"]).loc[keys(rows)]
     assert rows["engaged"].tolist() == kept["engaged"].astype(int).tolist()
     assert rows["intervention"].tolist() == kept["intervention"].astype(int).tolist()

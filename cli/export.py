@@ -137,8 +137,10 @@ SHARDS_ONLY = {
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.out.exists() and not args.force:
-        raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
+    from drivelog import atomic
+
+    inputs = [args.datasets, args.test or []]
+    atomic.refuse_existing(args.out, "export", args.force, inputs=inputs)
     if args.format == "lerobot":
         return _run_lerobot(args)
     if args.signal_window != LeRobotConfig.signal_window or args.crf != LeRobotConfig.crf:

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.config import ImportConfig
-from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 
 
@@ -63,10 +62,10 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from drivelog import atomic
     from pipelines.lerobot_import import run_import
 
-    if args.out.exists() and not args.force:
-        raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
+    atomic.refuse_existing(args.out, "import", args.force, inputs=[args.source])
     cfg = ImportConfig(
         cameras=dict(args.camera),
         signals=dict(args.signal),

@@ -65,11 +65,12 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from drivelog import atomic
     from pipelines.pretrain import run_pretrain
     from pipelines.pretrain_flow import run_pretrain_flow
 
-    if args.out.exists() and not args.force:
-        raise DrivelogError(f"{args.out}: already exists; pass --force to replace it")
+    inputs = [args.datasets, args.heldout or []]
+    atomic.refuse_existing(args.out, "pretrain", args.force, folder=False, inputs=inputs)
     if args.heldout and not args.flow:
         raise DrivelogError("--heldout scores optical flow: it needs --flow")
     cfg = from_args(PretrainConfig, args)

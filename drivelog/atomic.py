@@ -12,7 +12,7 @@ import inspect
 import json
 import os
 import re
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar, cast
@@ -60,6 +60,12 @@ def atomic_path(path: P, *, same_name: bool = False) -> Iterator[P]:
         if same_name:
             staging.mkdir()
         yield tmp
+        if path.exists() and path.is_dir() != tmp.is_dir():
+            # Never a folder replaced by a file or a file by a folder: one is the user's.
+            kinds = ("a folder", "a file") if path.is_dir() else ("a file", "a folder")
+            raise DrivelogError(
+                f"{path}: {kinds[0]}, where {kinds[1]} must be written; give another output"
+            )
         if path.is_dir() and not path.is_symlink():
             # A folder cannot be renamed over another: move the old one aside first.
             old = _temporary(path, "old")
@@ -105,8 +111,68 @@ def write_json(path: StoragePath, data: Any) -> None:
     write_text(path, json.dumps(data, indent=2) + "\n")
 
 
+def refuse_misplaced(
+    output: StoragePath, stage: str, *, folder: bool = True, inputs: Iterable[Any] = ()
+) -> None:
+    """Before any work, refuse an output that can only end badly: the current directory (an
+    empty path is one), a file where the output is a folder or a folder where it is a file,
+    and a path equal to or inside one of the stage's inputs (paths, or lists of them; names
+    that are not paths, like `expert`, are passed over).
+
+    Raises:
+        DrivelogError: one of those, in one line.
+    """
+    if not isinstance(output, Path):
+        return
+    here = output.resolve()
+    if here == Path.cwd().resolve() or here == Path(here.anchor):
+        raise DrivelogError(
+            f"{str(output) or '(empty)'}: the current directory or the root; give {stage} an "
+            "output of its own"
+        )
+    if output.exists() and output.is_dir() != folder:
+        kinds = ("a file", "a folder") if folder else ("a folder", "a file")
+        raise DrivelogError(f"{output}: {kinds[0]}, where {stage} writes {kinds[1]}")
+    for given in _paths(inputs):
+        source = given.resolve()
+        if given.exists() and (here == source or source in here.parents):
+            raise DrivelogError(
+                f"{output}: inside {stage}'s input {given}; give an output outside its inputs"
+            )
+
+
+def refuse_existing(
+    output: StoragePath,
+    stage: str,
+    force: bool,
+    *,
+    folder: bool = True,
+    inputs: Iterable[Any] = (),
+) -> None:
+    """For a stage that makes its output whole and never resumes it: `refuse_misplaced`, then
+    an output already there without --force (which `refuse_unless_own` then narrows to the
+    stage's own).
+
+    Raises:
+        DrivelogError: either, in one line.
+    """
+    refuse_misplaced(output, stage, folder=folder, inputs=inputs)
+    if output.exists() and not force:
+        raise DrivelogError(f"{output}: already exists; pass --force to replace it")
+
+
+def _paths(inputs: Iterable[Any]) -> Iterator[Path]:
+    for given in inputs:
+        if isinstance(given, (list, tuple)):
+            yield from _paths(given)
+        elif isinstance(given, (str, Path)) and str(given):
+            yield Path(given)
+
+
 @contextmanager
-def sole_writer(output: StoragePath, stage: str, *, folder: bool = True) -> Iterator[None]:
+def sole_writer(
+    output: StoragePath, stage: str, *, folder: bool = True, inputs: Iterable[Any] = ()
+) -> Iterator[None]:
     """Hold an exclusive lock on an output for the block; a second writer is refused.
 
     The lock is flock(2) on the output folder itself (made if missing, and removed again if the
@@ -116,9 +182,12 @@ def sole_writer(output: StoragePath, stage: str, *, folder: bool = True) -> Iter
     fsspec URL cannot be locked: writers there must not overlap (docs/scale.md). The ranks of a
     torchrun job other than 0 write nothing of their own and take no lock.
 
+    Before that, `refuse_misplaced` checks the output against `inputs`.
+
     Raises:
-        DrivelogError: another process holds the output.
+        DrivelogError: another process holds the output, or it is misplaced.
     """
+    refuse_misplaced(output, stage, folder=folder, inputs=inputs)
     if not isinstance(output, Path) or os.environ.get("RANK", "0") != "0":
         yield
         return
@@ -147,17 +216,20 @@ def sole_writer(output: StoragePath, stage: str, *, folder: bool = True) -> Iter
             remove_if_empty(output)
 
 
-def writes_to(argument: str, stage: str, *, folder: bool = True) -> Callable[[F], F]:
+def writes_to(
+    argument: str, stage: str, *, folder: bool = True, inputs: tuple[str, ...] = ()
+) -> Callable[[F], F]:
     """Decorate a stage's run function: it holds `sole_writer` on the output it is given as
-    `argument` while it runs."""
+    `argument` while it runs, which must lie outside the arguments named in `inputs`."""
 
     def decorate(run: F) -> F:
         signature = inspect.signature(run)
 
         @functools.wraps(run)
         def locked(*args: Any, **kwargs: Any) -> Any:
-            output = signature.bind(*args, **kwargs).arguments[argument]
-            with sole_writer(as_path(output), stage, folder=folder):
+            bound = signature.bind(*args, **kwargs).arguments
+            given = [bound[name] for name in inputs if bound.get(name) is not None]
+            with sole_writer(as_path(bound[argument]), stage, folder=folder, inputs=given):
                 return run(*args, **kwargs)
 
         return cast(F, locked)

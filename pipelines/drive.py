@@ -190,7 +190,7 @@ def _from_json(data: dict[str, Any]) -> AttemptResult:
     return AttemptResult(**data)
 
 
-@atomic.writes_to("out", "drive")
+@atomic.writes_to("out", "drive", inputs=("policies", "shards"))
 def run_drive(
     policies: list[str],
     out: Path,
@@ -224,8 +224,9 @@ def run_drive(
         "config": cfg.to_dict(),
         "policies": [d.record() for d in drivers],
     }
+    # A folder of the user's is never written into, with --force or without.
+    atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", _is_drives)
     if force:
-        atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", _is_drives)
         _remove_own_attempts(out / ATTEMPTS)
         for name in (RESULTS, TABLE, RECORD):
             remove(out / name)

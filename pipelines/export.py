@@ -168,7 +168,7 @@ def _write_split(
     return writer.shards
 
 
-@atomic.writes_to("out", "export")
+@atomic.writes_to("out", "export", inputs=("train", "test"))
 def run_export(
     train: Sequence[StoragePath],
     out: StoragePath,

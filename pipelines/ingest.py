@@ -343,7 +343,7 @@ def run_ingest(
         cfg = dataclasses.replace(cfg, workers=1)
     with (
         open_executor(cfg.executor_config(), ["pipelines.ingest"], _worker_init) as executor,
-        atomic.sole_writer(out, "ingest"),
+        atomic.sole_writer(out, "ingest", inputs=[logs, profile_path]),
     ):
         return _ingest(logs, profile_path, out, cfg, executor, progress)
 

@@ -116,7 +116,7 @@ def _columns(frames: pd.DataFrame, signals: list[str], position: tuple[str, str]
     return columns
 
 
-@atomic.writes_to("out", "export")
+@atomic.writes_to("out", "export", inputs=("train", "test"))
 def run_export_lerobot(
     train: Sequence[StoragePath],
     out: Path,

@@ -126,7 +126,7 @@ def _profile(info: dict[str, Any], cfg: ImportConfig) -> dict[str, Any]:
     return {"vehicle": asdict(VehicleConfig())}
 
 
-@atomic.writes_to("out", "import")
+@atomic.writes_to("out", "import", inputs=("source",))
 def run_import(
     source: Path, out: Path, cfg: ImportConfig | None = None, progress: Progress | None = None
 ) -> dict[str, Any]:

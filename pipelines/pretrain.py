@@ -107,7 +107,7 @@ def is_weights(path: Path) -> bool:
     return has_format(path, WEIGHTS_FORMAT)
 
 
-@atomic.writes_to("out", "pretrain", folder=False)
+@atomic.writes_to("out", "pretrain", folder=False, inputs=("datasets",))
 def run_pretrain(
     datasets: Sequence[StoragePath],
     out: Path,

@@ -172,7 +172,7 @@ def flow_errors(
     return {"pairs": len(chosen), **{k: v / max(pixels, 1) for k, v in sums.items()}}
 
 
-@atomic.writes_to("out", "pretrain", folder=False)
+@atomic.writes_to("out", "pretrain", folder=False, inputs=("datasets", "heldout"))
 def run_pretrain_flow(
     datasets: Sequence[StoragePath],
     out: Path,

@@ -76,8 +76,7 @@ def run_synth(
 ) -> SynthOutputs:
     """Simulate the drive and write the log and its side files, each atomically."""
     log_format = format_for(out, fmt)
-    if out.exists() and not force:
-        raise DrivelogError(f"{out}: already exists; pass --force to replace it")
+    atomic.refuse_existing(out, "synth", force, folder=False)
     atomic.refuse_unless_own(out, f"a drivelog synth log (no {side_paths(out)[1].name})", is_synth)
     if cfg.minutes <= 0 or cfg.camera_width < 16 or cfg.camera_height < 16:
         raise DrivelogError("--minutes must be positive and --camera-size at least 16x16")

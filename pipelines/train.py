@@ -449,7 +449,7 @@ class _Log:
         )
 
 
-@atomic.writes_to("out", "train")
+@atomic.writes_to("out", "train", inputs=("shards", "perception_weights", "init_run"))
 def run_train(
     shards: StoragePath,
     out: Path,

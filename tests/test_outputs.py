@@ -180,3 +180,65 @@ def test_a_read_only_output_is_refused_before_any_work(
     assert code == 1 and err == [
         f"drivelog export: error: {disk / 'shards'}: Read-only file system"
     ]
+
+
+def test_drive_never_writes_into_a_users_folder_with_force_or_without(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """A folder holding the user's own results.json and results.md was written over without
+    --force (and refused with it: the check was the wrong way round)."""
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "results.json").write_text('{"mine": true}')
+    (out / "results.md").write_text("# my results")
+    before = files(out)
+    for force in ((), ("--force",)):
+        code, err = run(capsys, "drive", "expert", "--out", out, *force)
+        assert code == 1 and len(err) == 1 and "not drivelog drives" in err[0], err
+        assert files(out) == before
+
+
+@pytest.mark.parametrize("where", ["", ".", "cwd"])
+def test_an_output_that_is_the_current_directory_is_refused(
+    where: str, capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "notes.txt").write_text("mine")
+    out = str(tmp_path) if where == "cwd" else where
+    for args in (
+        ("drive", "expert", "--out", out),
+        ("export", tmp_path / "any-dataset", "--out", out),
+        ("ingest", tmp_path / "log.mcap", "--profile", tmp_path / "p.toml", "--out", out),
+    ):
+        code, err = run(capsys, *args)
+        assert code == 1 and len(err) == 1 and "the current directory" in err[0], (args, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_an_output_inside_an_input_is_refused(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """`drive RUN --out RUN` wrote its drives into the run it drove."""
+    run_folder = users_folder(tmp_path / "run")
+    for out in (tmp_path / "run", tmp_path / "run" / "drives"):
+        code, err = run(capsys, "drive", tmp_path / "run", "--out", out)
+        assert code == 1 and len(err) == 1 and "inside drive's input" in err[0], err
+    assert files(tmp_path / "run") == run_folder
+
+
+def test_a_file_is_never_replaced_by_a_folder_nor_a_folder_by_a_file(tmp_path: Path) -> None:
+    """`evaluate --csv DIR` with DIR a dataset folder replaced the folder with a CSV file."""
+    folder = tmp_path / "dataset"
+    mine = users_folder(folder)
+    with pytest.raises(atomic.DrivelogError, match="a folder, where a file must be written"):
+        atomic.write_text(folder, "a,b\n1,2\n")
+    assert files(folder) == mine
+    single = tmp_path / "notes.txt"
+    single.write_text("mine")
+    refused = pytest.raises(atomic.DrivelogError, match="a file, where a folder must be written")
+    with refused, atomic.atomic_path(single) as tmp:
+        tmp.mkdir()
+        (tmp / "part").write_text("x")
+    assert single.read_text() == "mine"
+    with pytest.raises(atomic.DrivelogError, match="a file, where drive writes a folder"):
+        atomic.refuse_misplaced(single, "drive")

@@ -125,6 +125,24 @@ def _write_shard(
     return rows, shape
 
 
+def _refuse_foreign_files(folder: StoragePath) -> None:
+    """A stale cache is replaced whole, so it may hold only what its record lists: the record
+    and its shards' feature files. Anything else there is the user's, and is never deleted."""
+    record = read_json(folder / RECORD)
+    splits = record.get("splits", {}) if isinstance(record, dict) else {}
+    own = {RECORD, *(str(s) for info in splits.values() for s in info.get("shards", []))}
+    foreign = sorted(
+        str(p.relative_to(str(folder)))
+        for p in folder.rglob("*")
+        if p.is_file() and str(p.relative_to(str(folder))) not in own
+    )
+    if foreign:
+        raise DrivelogError(
+            f"{folder}: a stale feature cache that also holds {foreign[0]}, which drivelog "
+            "features did not write; move it out, and run again"
+        )
+
+
 def run_features(
     shards: StoragePath,
     weights: Path,
@@ -161,6 +179,7 @@ def run_features(
             echo(f"{folder}: already made for this encoder and these shards")
             return {**read_json(folder / RECORD), "folder": str(folder)}
         if (folder / RECORD).is_file():
+            _refuse_foreign_files(folder)
             echo(f"{folder}: stale (made from other shards or weights); making it again")
         elif folder.exists():
             atomic.refuse_unless_own(folder, "drivelog features", lambda _: False)

@@ -120,7 +120,8 @@ def test_other_settings_need_force_and_force_keeps_the_users_files(
 def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["drive", "constant", "--out", str(tmp_path / "d")]) == 1
     assert "needs --shards" in capsys.readouterr().err
-    assert main(["drive", str(tmp_path), "--out", str(tmp_path / "d")]) == 1
+    (tmp_path / "run").mkdir()
+    assert main(["drive", str(tmp_path / "run"), "--out", str(tmp_path / "d")]) == 1
     assert "no model.safetensors" in capsys.readouterr().err
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "drive.json").write_text("{}")

@@ -203,6 +203,13 @@ def test_features_of_other_shards_are_stale_refused_and_made_again(
     assert said["inputs"] == f"images: {made['folder']}: stale, made from other shards (run " + (
         "drivelog features again)"
     )
+    # A stale cache is replaced whole: never with a file of the user's inside it.
+    mine = Path(made["folder"]) / "notes.txt"
+    mine.write_text("mine")
+    with pytest.raises(DrivelogError, match=r"also holds notes\.txt, which drivelog features"):
+        run_features(shards, weights, features, width=WIDTH, **QUIET)
+    assert mine.read_text() == "mine"
+    mine.unlink()
     lines: list[str] = []
     run_features(shards, weights, features, width=WIDTH, echo=lines.append)
     assert any("stale" in line for line in lines)

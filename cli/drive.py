@@ -23,7 +23,7 @@ def register(commands: Any) -> None:
         "each, dense junctions, both directions; the town is not one synth trains on), seeing "
         "what its training showed it, with a scripted safety driver that takes over and hands "
         "back; score it as the paper's Table 1 (metres per intervention for manoeuvres, lane "
-        "following and traffic follow, with 95 %% intervals; turn and stop success rates; "
+        "following and traffic follow, with 95 % intervals; turn and stop success rates; "
         "interventions by type). In place of a RUN: expert (the synth driver) or constant (the "
         "training mean of --shards). Writes DRIVES/results.json, results.md and one record per "
         "attempt; an interrupted run goes on where it stopped. See docs/drive.md.",

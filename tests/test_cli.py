@@ -119,7 +119,9 @@ def test_every_command_has_help(capsys: pytest.CaptureFixture[str]) -> None:
         with pytest.raises(SystemExit) as info:
             main([name, "--help"])
         assert info.value.code == 0
-        assert "usage: drivelog " + name in capsys.readouterr().out
+        shown = capsys.readouterr().out
+        assert "usage: drivelog " + name in shown
+        assert "%%" not in shown, f"drivelog {name} --help shows a doubled %"  # a description's
 
 
 def test_every_option_and_argument_is_explained() -> None:

@@ -121,7 +121,8 @@ def test_every_command_has_help(capsys: pytest.CaptureFixture[str]) -> None:
         assert info.value.code == 0
         shown = capsys.readouterr().out
         assert "usage: drivelog " + name in shown
-        assert "%%" not in shown, f"drivelog {name} --help shows a doubled %"  # a description's
+        # argparse %-formats help strings but not descriptions: "%%" there shows as it is.
+        assert "%%" not in shown, f"drivelog {name} --help shows a doubled %"
 
 
 def test_every_option_and_argument_is_explained() -> None:

@@ -133,12 +133,14 @@ def test_a_second_run_trains_nothing_again(experiment: tuple[Path, dict]) -> Non
 
 
 def test_a_plans_routes_and_balance_reach_its_drives_and_stale_shards_are_refused(
-    experiment: tuple[Path, dict],
+    experiment: tuple[Path, dict], tmp_path: Path
 ) -> None:
     """[routes] and [balance] annotate and balance the plan's synthetic drives; shards made
     from them as they were before are not trained on again (another --out is needed)."""
-    out, _ = experiment
-    plan = out.parent / "onset.toml"
+    out = tmp_path / "out"
+    for folder in ("data", "shards"):  # a copy: the other tests' plans keep theirs as made
+        shutil.copytree(experiment[0] / folder, out / folder)
+    plan = tmp_path / "onset.toml"
     plan.write_text(MICRO + '[routes]\nlookahead_m = 5\n[balance]\nwithin = "command"\n')
     with pytest.raises(DrivelogError, match=r"annotated or balanced before.*give another --out"):
         run_experiment(plan, out, lambda _: None)

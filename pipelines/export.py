@@ -105,8 +105,10 @@ def command_onset(datasets: list[Any]) -> float | None:
     onsets = set()
     for dataset in datasets:
         record = dataset.stage_record(ROUTES_RECORD)
-        if record is not None:
-            onsets.add(float(record["config"]["lookahead_m"]))
+        # Commands that came from elsewhere (drivelog import) have no onset of ours to say.
+        onset = (record or {}).get("config", {}).get("lookahead_m")
+        if onset is not None:
+            onsets.add(float(onset))
     if len(onsets) > 1:
         shown = ", ".join(f"{v:g} m" for v in sorted(onsets))
         raise DrivelogError(

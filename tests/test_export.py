@@ -347,6 +347,8 @@ def test_bad_inputs_are_one_line(
     assert main(["export", str(tmp_path / "nope"), "--out", str(tmp_path / "s")]) == 1
     assert "not a drivelog dataset" in capsys.readouterr().err
     assert main(["export", str(shards), "--out", str(shards)]) == 1
+    assert "inside export's input" in capsys.readouterr().err
+    assert main(["export", str(tmp_path / "nope"), "--out", str(shards)]) == 1
     assert "already exists" in capsys.readouterr().err
 
 

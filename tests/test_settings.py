@@ -118,7 +118,7 @@ def test_a_command_line_value_reaches_the_stage(monkeypatch: pytest.MonkeyPatch)
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("color = 1\n[data.synth]\n", "unknown key 'color'; allowed: data, training"),
+        ("color = 1\n[data.synth]\n", "unknown key 'color'; allowed: data, routes, balance"),
         ("[training]\nstep = 3\n[data.synth]\n", r"\[training\] unknown key 'step'"),
         ("[training]\nsteps = '3'\n[data.synth]\n", "training.steps must be a whole number"),
         ("[training]\nwidth = 0\n[data.synth]\n", "training.width must be above 0, got 0.0"),

@@ -216,7 +216,8 @@ def test_the_cli_refuses_what_it_cannot_do(
     assert "already trained" in capsys.readouterr().err
     assert main([*base, "--steps", "3", "--out", str(tmp_path / "run"), "--resume"]) == 1
     assert "another configuration" in capsys.readouterr().err
-    assert main(["train", str(tmp_path), "--out", str(tmp_path / "x")]) == 1
+    (tmp_path / "not-shards").mkdir()
+    assert main(["train", str(tmp_path / "not-shards"), "--out", str(tmp_path / "x")]) == 1
     assert "no manifest.json" in capsys.readouterr().err
 
 

@@ -151,6 +151,19 @@ def test_a_plans_routes_and_balance_reach_its_drives_and_stale_shards_are_refuse
     assert set(balance["commands"]) >= {"straight"}
 
 
+def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names_say() -> None:
+    plans = {p.relative_to(PLANS).as_posix(): load_plan(p) for p in PLANS.rglob("*.toml")}
+    assert {"small.toml", "paper.toml", "dagger.toml", "turns/onset20.toml"} <= set(plans)
+    rows = {name: plan for name, plan in plans.items() if name.startswith("turns/")}
+    for name, plan in rows.items():
+        assert plan.variants == ("SV",) and plan.routes is not None and plan.drive is not None
+        assert plan.data == rows["turns/onset20.toml"].data  # one dataset for every row
+        onset = float(name.split("onset")[1].split("-")[0].removesuffix(".toml"))
+        assert plan.routes.lookahead_m == onset, name
+        steps = {"long": 9600, "longer": 38400}.get(name.removesuffix(".toml").split("-")[-1])
+        assert plan.training.steps == (steps or 2400), name
+
+
 def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None:
     small, paper = load_plan(PLANS / "small.toml"), load_plan(PLANS / "paper.toml")
     assert small.variants == paper.variants == tuple(VARIANTS)

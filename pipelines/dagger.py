@@ -20,7 +20,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from drivelog import atomic
 from drivelog.config import ClosedLoopConfig, ExportConfig, Relabel, TrainConfig
 from drivelog.drive.safety import INTERVENTIONS
 from drivelog.settings import NOT_NEGATIVE, POSITIVE, number
@@ -29,6 +28,7 @@ from pipelines.balance import run_balance
 from pipelines.drive import ATTEMPTS, PROFILE, m_per_intervention_text, run_drive
 from pipelines.export import run_export
 from pipelines.features import run_features
+from pipelines.figures import save_png
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
 from pipelines.train import RUN_RECORD, run_train
@@ -230,7 +230,4 @@ def plot(dagger: dict[str, Any], path: Path) -> None:
     right.set_ylabel("interventions")
     right.set_xticks(x)
     right.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
+    save_png(fig, path)

@@ -50,6 +50,7 @@ from pipelines.drive import m_per_intervention_text, results_table, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import dataset_identity, run_export
 from pipelines.features import run_features
+from pipelines.figures import save_png
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.open_closed import open_closed
 from pipelines.open_closed import plot as plot_open_closed
@@ -360,10 +361,7 @@ def _plot_trend(trend: dict[str, Any], path: Path) -> None:
         ax.set_ylabel(label)
         ax.set_title("mean and s.d. over seeds")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def _drive(

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import spearmanr
 
-from drivelog import atomic
+from pipelines.figures import save_png
 
 #: Fewer runs than this say nothing about a rank correlation.
 MIN_RUNS = 3
@@ -128,7 +128,4 @@ def plot(result: dict[str, Any], path: Path) -> None:
         ax.set_xlabel("open-loop balanced MAE (both signals)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
+    save_png(fig, path)

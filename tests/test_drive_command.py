@@ -120,6 +120,11 @@ def test_other_settings_need_force_and_force_keeps_the_users_files(
 def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["drive", "constant", "--out", str(tmp_path / "d")]) == 1
     assert "needs --shards" in capsys.readouterr().err
+    for onset in ("-1", "nan", "inf", "abc", ""):  # a distance of 0 m or more, or usage
+        with pytest.raises(SystemExit) as info:
+            main(["drive", "expert", "--out", str(tmp_path / "d"), "--command-onset", onset])
+        assert info.value.code == 2
+    assert not (tmp_path / "d").exists()
     (tmp_path / "run").mkdir()
     assert main(["drive", str(tmp_path / "run"), "--out", str(tmp_path / "d")]) == 1
     assert "no model.safetensors" in capsys.readouterr().err

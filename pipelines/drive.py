@@ -231,9 +231,7 @@ def run_drive(
         for name in (RESULTS, TABLE, RECORD):
             remove(out / name)
     elif (out / RECORD).exists():
-        saved = read_json(out / RECORD)
-        if not _is_drives(out):
-            raise DrivelogError(f"{out / RECORD}: not a drivelog drive record; give another --out")
+        saved = read_json(out / RECORD)  # drivelog's: refuse_unless_own checked it above
         if saved.get("format_version") != FORMAT_VERSION:
             raise DrivelogError(
                 f"{out}: drives scored by another version of the referee are there; pass --force"

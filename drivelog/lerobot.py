@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import string
 import warnings
 from fractions import Fraction
 from pathlib import Path
@@ -322,14 +323,60 @@ def read_info(root: Path) -> dict[str, Any]:
     path = root / INFO
     if not path.is_file():
         raise LeRobotError(f"{root}: not a LeRobot dataset (no {INFO})")
-    info: dict[str, Any] = json.loads(path.read_text())
+    try:
+        info = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise LeRobotError(f"{path}: not JSON ({err})") from None
+    if not isinstance(info, dict):
+        raise LeRobotError(f"{path}: not a JSON object")
     version = str(info.get("codebase_version", ""))
     if not version.startswith("v3."):
         raise LeRobotError(
             f"{root}: a LeRobot dataset of codebase version {version or '?'}; drivelog reads "
             "v3.0 (LeRobot's convert_dataset_v21_to_v30 converts older ones)"
         )
+    fps = info.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, int) or not 1 <= fps <= 1000:
+        raise LeRobotError(f"{path}: fps must be a whole number from 1 to 1000, got {fps!r:.40}")
+    features = info.get("features")
+    if not isinstance(features, dict) or not all(isinstance(f, dict) for f in features.values()):
+        raise LeRobotError(f"{path}: features must be an object of feature objects")
+    _check_template(path, str(info.get("video_path") or VIDEO_PATH))
     return info
+
+
+#: The fields a LeRobot video path template may name: plain names, filled with plain values.
+TEMPLATE_FIELDS = {"video_key", "chunk_index", "file_index"}
+
+
+def _check_template(path: Path, template: str) -> None:
+    """A video path template fills only TEMPLATE_FIELDS (no attribute or item access, which
+    str.format would evaluate) and names a file inside the dataset."""
+    try:
+        fields = [name for _, name, _, _ in string.Formatter().parse(template) if name is not None]
+    except ValueError as err:
+        raise LeRobotError(
+            f"{path}: video_path {template!r:.60} is not a template ({err})"
+        ) from None
+    for name in fields:
+        if name not in TEMPLATE_FIELDS:
+            raise LeRobotError(
+                f"{path}: video_path names {{{name}}}; a template may name only "
+                f"{', '.join(sorted(TEMPLATE_FIELDS))}"
+            )
+    inside(path.parent.parent, template.format(video_key="k", chunk_index=0, file_index=0))
+
+
+def inside(root: Path, relative: str) -> Path:
+    """`root / relative`, refused if it leaves `root` (`..`, an absolute path, a link out).
+
+    Raises:
+        LeRobotError: it leaves.
+    """
+    target = (root / relative).resolve()
+    if not target.is_relative_to(root.resolve()):
+        raise LeRobotError(f"{root}: {relative!r:.80} leads out of the dataset")
+    return target
 
 
 def is_drivelog_export(root: Any) -> bool:
@@ -412,8 +459,9 @@ class VideoFrames:
         )
         if where != self.opened:
             self.close()
-            path = self.root / self.template.format(
-                video_key=self.key, chunk_index=where[0], file_index=where[1]
+            path = inside(
+                self.root,
+                self.template.format(video_key=self.key, chunk_index=where[0], file_index=where[1]),
             )
             try:
                 self.container = av.open(str(path))

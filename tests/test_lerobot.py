@@ -7,6 +7,7 @@ LeRobot; tests/test_lerobot_reader.py (slow) opens it with LeRobot's own dataset
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import av
@@ -369,6 +370,51 @@ def test_bad_lerobot_datasets_are_one_line(export: Path, tmp_path: Path) -> None
     with pytest.raises(DrivelogError, match=r"observation\.images\.right"):
         run_import(cut, tmp_path / "d")
     assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"video_path": "../../../{video_key}.mp4"}, "leads out of the dataset"),
+        ({"video_path": "/etc/{video_key}.mp4"}, "leads out of the dataset"),
+        ({"video_path": "{video_key.__class__}/x.mp4"}, r"names \{video_key.__class__\}"),
+        ({"video_path": "{nokey}/x.mp4"}, r"names \{nokey\}; a template may name only"),
+        ({"video_path": "{0}/x.mp4"}, r"names \{0\}"),
+        ({"video_path": "videos/{video_key"}, "is not a template"),
+        ({"fps": 0}, "fps must be a whole number from 1 to 1000, got 0"),
+        ({"fps": "abc"}, "fps must be a whole number from 1 to 1000, got 'abc'"),
+        ({"fps": 1e9}, "fps must be a whole number"),
+        ({"features": [1, 2]}, "features must be an object of feature objects"),
+        ({"features": {"a": 1}}, "features must be an object of feature objects"),
+    ],
+)
+def test_a_hostile_info_json_is_one_line_and_reads_nothing_outside(
+    export: Path, tmp_path: Path, edit: dict, message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Every path an import reads from info.json stays inside the dataset, and its template is
+    filled with plain fields only (issue 34, item 5)."""
+    import shutil
+
+    hostile = tmp_path / "hostile"
+    shutil.copytree(export, hostile)
+    (hostile / "meta" / "info.json").write_text(json.dumps({**info_of(hostile), **edit}))
+    code = main(["import", str(hostile), "--out", str(tmp_path / "ds")])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 1 and len(err) == 1 and re.search(message, err[0]), err
+    assert not (tmp_path / "ds").exists()
+
+
+def test_an_info_json_that_is_not_json_is_one_line(export: Path, tmp_path: Path) -> None:
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(export, broken)
+    (broken / "meta" / "info.json").write_text('{"codebase_version": "v3.0", ')
+    with pytest.raises(DrivelogError, match=r"info\.json: not JSON"):
+        run_import(broken, tmp_path / "ds")
+    (broken / "meta" / "info.json").write_text("[1, 2]")
+    with pytest.raises(DrivelogError, match="not a JSON object"):
+        run_import(broken, tmp_path / "ds")
 
 
 @pytest.mark.parametrize(

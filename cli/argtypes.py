@@ -1,37 +1,97 @@
-"""Argument types shared by the commands: each rejects a bad value with argparse's usage error."""
+"""Argument types shared by the commands: each rejects a bad value with argparse's usage error.
+
+Every number an option takes is read by `number` against a declared `Range` (drivelog.settings),
+mostly the range of the settings field the option sets (`setting`): empty, NaN, infinite,
+non-numeric and out-of-range values are exit 2 with one line, before any work, and a test walks
+every command's options to hold every number to it (tests/test_arguments.py).
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+from drivelog.settings import IMAGE_SIDE, Range
+from drivelog.storage import StoragePath, as_path
 
 
-def positive(text: str) -> int:
-    """An integer of at least 1 (steps, batch sizes, bins, workers)."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is not a positive number")
-    return value
+class NumberType:
+    """An argparse type: a number of `kind` within `accepts`; `accepts` is kept for the test
+    that walks every option."""
+
+    def __init__(self, kind: type[int] | type[float], accepts: Range) -> None:
+        self.kind = kind
+        self.accepts = accepts
+        self.__name__ = kind.__name__  # argparse names the type in its "invalid int value"
+
+    def __call__(self, text: str) -> int | float:
+        try:
+            value = self.kind(text)
+        except ValueError:
+            words = "a whole number" if self.kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"'{text}' is not {words}") from None
+        if not math.isfinite(value) or not self.accepts.holds(value):
+            raise argparse.ArgumentTypeError(f"{text} is not {self.accepts.words}")
+        return value
 
 
-def non_negative(text: str) -> int:
-    """An integer of at least 0 (retries)."""
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} is negative")
-    return value
+def number(kind: type[int] | type[float], accepts: Range) -> NumberType:
+    """A number option that sets no settings field (a loader's workers)."""
+    return NumberType(kind, accepts)
 
 
-def distance(text: str) -> float:
-    """A finite distance in metres, 0 or more."""
-    value = float(text)
-    if not 0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"{value} is not a distance of 0 m or more")
-    return value
+def setting(cls: type[Any], name: str) -> NumberType:
+    """The type of the option that sets `cls.name`: the field's own kind and declared range."""
+    found = {f.name: f for f in dataclasses.fields(cls)}[name]
+    hint = typing.get_type_hints(cls)[name]
+    kinds = [k for k in (int, float) if k is hint or k in typing.get_args(hint)]
+    return NumberType(kinds[0], found.metadata["range"])
 
 
-def fraction(text: str) -> float:
-    """A share in (0, 1]."""
-    value = float(text)
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"{value} is not in (0, 1]")
-    return value
+def camera_size(text: str) -> tuple[int, int]:
+    """WIDTHxHEIGHT, each side within the image range."""
+    side = NumberType(int, IMAGE_SIDE)
+    parts = text.lower().split("x")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"'{text}' is not WIDTHxHEIGHT, e.g. 1280x720")
+    width, height = (side(part) for part in parts)
+    return int(width), int(height)
+
+
+camera_size.accepts = IMAGE_SIDE  # type: ignore[attr-defined]
+
+
+class OutputPath:
+    """The type of an argument that names what a command writes: a local path or, with `url`,
+    any fsspec URL. `cli.main` puts every value of such an argument through the one output
+    guard (drivelog.atomic.refuse_misplaced) before the command runs, and tests/test_outputs.py
+    walks every command's output arguments with hostile paths; so a command added later is
+    guarded and tested by declaring its output this way.
+
+    `kind`: what the command writes there: a folder, a file, or a log (a ROS 2 bag is a
+    folder, an MCAP or ROS 1 log a file). `in_place`: the command adds to
+    an existing folder of its own format (a dataset, a run), which its stage checks, so it is
+    not held to the rules for a new output (`.` may be a dataset). `within_inputs`: the output
+    may lie inside an input (features' cache in its shards), never be one.
+    """
+
+    def __init__(
+        self,
+        kind: Literal["folder", "file", "log"],
+        *,
+        url: bool = False,
+        in_place: bool = False,
+        within_inputs: bool = False,
+    ) -> None:
+        self.kind = kind
+        self.url = url
+        self.in_place = in_place
+        self.within_inputs = within_inputs
+        self.__name__ = "path"
+
+    def __call__(self, text: str) -> StoragePath:
+        return as_path(text) if self.url else Path(text)

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import positive
+from cli.argtypes import OutputPath, setting
 from drivelog.settings import from_args
-from drivelog.storage import as_path
 from pipelines.config import REPORT, BalanceConfig
 
 
@@ -23,11 +22,22 @@ def register(commands: Any) -> None:
         "distributions) and balance.png (distributions before and after weighting).",
     )
     parser.add_argument(
-        "dataset", type=as_path, metavar="DATASET", help="an ingested dataset folder or URL"
+        "dataset",
+        type=OutputPath("folder", url=True, in_place=True),
+        metavar="DATASET",
+        help="an ingested dataset folder or URL",
     )
-    parser.add_argument("--bins", type=positive, default=10, help="steering bins K (default 10)")
     parser.add_argument(
-        "--speed-bins", type=positive, default=5, help="speed bins K2 per steering bin (default 5)"
+        "--bins",
+        type=setting(BalanceConfig, "steering_bins"),
+        default=10,
+        help="steering bins K (default 10)",
+    )
+    parser.add_argument(
+        "--speed-bins",
+        type=setting(BalanceConfig, "speed_bins"),
+        default=5,
+        help="speed bins K2 per steering bin (default 5)",
     )
     parser.add_argument(
         "--within",

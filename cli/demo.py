@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cli.argtypes import positive
+from cli.argtypes import OutputPath, setting
 from cli.evaluate import format_table
 from cli.info import format_summary
 from drivelog.settings import from_args
@@ -26,16 +26,24 @@ def register(commands: Any) -> None:
         "Rerun recordings of the dataset and the run (`view`). Prints "
         "where each output is. About 5 minutes on two CPU cores with the defaults.",
     )
-    parser.add_argument("--out", type=Path, default=Path("demo"), help="folder (default ./demo)")
     parser.add_argument(
-        "--minutes", type=float, default=d.minutes, help=f"each training drive ({d.minutes:g})"
+        "--out", type=OutputPath("folder"), default=Path("demo"), help="folder (default ./demo)"
     )
     parser.add_argument(
-        "--steps", type=positive, default=d.steps, help=f"training steps ({d.steps})"
+        "--minutes",
+        type=setting(DemoConfig, "minutes"),
+        default=d.minutes,
+        help=f"each training drive ({d.minutes:g})",
+    )
+    parser.add_argument(
+        "--steps",
+        type=setting(DemoConfig, "steps"),
+        default=d.steps,
+        help=f"training steps ({d.steps})",
     )
     parser.add_argument(
         "--pretrain-steps",
-        type=positive,
+        type=setting(DemoConfig, "pretrain_steps"),
         default=d.pretrain_steps,
         help=f"perception pretraining steps ({d.pretrain_steps})",
     )

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import distance, positive
-from cli.synth import camera_size
+from cli.argtypes import OutputPath, camera_size, setting
 from drivelog.config import ClosedLoopConfig, RouteConfig
 from drivelog.settings import from_args
 from drivelog.storage import as_path
@@ -31,11 +29,18 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "runs", nargs="+", metavar="RUN", help="finished drivelog train runs, expert or constant"
     )
-    parser.add_argument("--out", type=Path, required=True, metavar="DRIVES", help="the folder")
-    parser.add_argument("--town", type=int, default=d.town, help=f"test town seed ({d.town})")
+    parser.add_argument(
+        "--out", type=OutputPath("folder"), required=True, metavar="DRIVES", help="the folder"
+    )
+    parser.add_argument(
+        "--town",
+        type=setting(ClosedLoopConfig, "town"),
+        default=d.town,
+        help=f"test town seed ({d.town})",
+    )
     parser.add_argument(
         "--attempts",
-        type=positive,
+        type=setting(ClosedLoopConfig, "attempts"),
         default=d.attempts,
         metavar="N",
         help="drives of each route direction, each with its own seed (default 1)",
@@ -53,7 +58,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--command-onset",
-        type=distance,
+        type=setting(ClosedLoopConfig, "command_onset_m"),
         metavar="M",
         help="metres before a turn where its command comes on (default: where it came on in "
         "the run's training data, annotate-routes --lookahead; else "

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
-from pathlib import Path
 from typing import Any
 
-from drivelog import atomic
+from cli.argtypes import OutputPath, number
 from drivelog.progress import Progress
+from drivelog.settings import WORKERS
 from drivelog.storage import as_path
 from pipelines.config import BASELINE
 
@@ -27,15 +25,23 @@ def register(commands: Any) -> None:
         "See docs/evaluate.md.",
     )
     parser.add_argument(
-        "runs", nargs="+", type=Path, metavar="RUN", help="finished drivelog train runs"
+        "runs",
+        nargs="+",
+        type=OutputPath("folder", in_place=True),
+        metavar="RUN",
+        help="finished drivelog train runs",
     )
     parser.add_argument(
         "--shards", type=as_path, required=True, metavar="SHARDS", help="the shards (folder or URL)"
     )
     parser.add_argument("--split", default="test", help="test (default), val or train")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    parser.add_argument("--csv", type=Path, metavar="FILE", help="also write the rows as CSV")
-    parser.add_argument("--workers", type=int, default=2, help="loader workers (default 2)")
+    parser.add_argument(
+        "--csv", type=OutputPath("file"), metavar="FILE", help="also write the rows as CSV"
+    )
+    parser.add_argument(
+        "--workers", type=number(int, WORKERS), default=2, help="loader workers (default 2)"
+    )
     parser.add_argument(
         "--unweighted",
         action="store_true",
@@ -78,18 +84,17 @@ def format_table(results: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipelines.evaluate import rows, run_evaluate
+    from pipelines.evaluate import run_evaluate
 
     results = run_evaluate(
-        args.runs, args.shards, args.split, args.workers, Progress(), unweighted=args.unweighted
+        args.runs,
+        args.shards,
+        args.split,
+        args.workers,
+        Progress(),
+        unweighted=args.unweighted,
+        csv=args.csv,
     )
-    if args.csv is not None:
-        flat = rows(results)
-        text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=list(flat[0]))
-        writer.writeheader()
-        writer.writerows(flat)
-        atomic.write_text(args.csv, text.getvalue())
     if args.json:
         runs = [str(r) for r in args.runs]
         # One run: its metrics at the top level; several: keyed by run. The baseline beside.

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from cli.argtypes import OutputPath
 from pipelines.config import PLANS
 
 
@@ -23,7 +24,11 @@ def register(commands: Any) -> None:
     )
     parser.add_argument("plan", type=Path, metavar="PLAN.toml", help="the plan to run")
     parser.add_argument(
-        "--out", type=Path, required=True, metavar="DIR", help="where the runs and report go"
+        "--out",
+        type=OutputPath("folder"),
+        required=True,
+        metavar="DIR",
+        help="where the runs and report go",
     )
     parser.set_defaults(run=run)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cli.argtypes import OutputPath, setting
 from drivelog.config import RELABELS, ExportConfig, LeRobotConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
@@ -34,7 +35,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--out",
-        type=as_path,
+        type=OutputPath("folder", url=True),
         required=True,
         metavar="SHARDS",
         help="the shards folder or URL to write (with --format lerobot: the dataset folder)",
@@ -55,26 +56,26 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--val-fraction",
-        type=float,
+        type=setting(ExportConfig, "val_fraction"),
         default=defaults.val_fraction,
         help=f"share of training episodes for validation (default {defaults.val_fraction:g})",
     )
     parser.add_argument(
         "--shard-mb",
-        type=float,
+        type=setting(ExportConfig, "shard_mb"),
         default=defaults.shard_mb,
         help=f"target shard size in MB (default {defaults.shard_mb:g})",
     )
     parser.add_argument(
         "--horizon",
-        type=float,
+        type=setting(ExportConfig, "horizon_s"),
         default=defaults.horizon_s,
         metavar="S",
         help=f"motion-plan horizon in seconds (default {defaults.horizon_s:g})",
     )
     parser.add_argument(
         "--data-fraction",
-        type=float,
+        type=setting(ExportConfig, "data_fraction"),
         default=defaults.data_fraction,
         metavar="F",
         help="keep only the earliest share of the training frames (SV75: 0.75)",
@@ -93,7 +94,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--takeover-weight",
-        type=float,
+        type=setting(ExportConfig, "takeover_weight"),
         default=defaults.takeover_weight,
         metavar="F",
         help="multiply the weight of frames near a takeover by F "
@@ -101,25 +102,30 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--takeover-window",
-        type=float,
+        type=setting(ExportConfig, "takeover_window_s"),
         default=defaults.takeover_window_s,
         metavar="S",
         help=f"near: within S seconds of it (default {defaults.takeover_window_s:g})",
     )
     parser.add_argument(
         "--signal-window",
-        type=int,
+        type=setting(LeRobotConfig, "signal_window"),
         default=lerobot.signal_window,
         metavar="K",
         help="lerobot: raw samples per frame and signal (default 0: as many as hold them all)",
     )
     parser.add_argument(
         "--crf",
-        type=int,
+        type=setting(LeRobotConfig, "crf"),
         default=lerobot.crf,
         help=f"lerobot: the video encoder's quality, lower is better (default {lerobot.crf})",
     )
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="split seed (default 0)")
+    parser.add_argument(
+        "--seed",
+        type=setting(ExportConfig, "seed"),
+        default=defaults.seed,
+        help="split seed (default 0)",
+    )
     parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
     parser.set_defaults(run=run)
 

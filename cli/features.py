@@ -6,8 +6,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cli.argtypes import positive
+from cli.argtypes import OutputPath, number
 from drivelog.config import FEATURE_DTYPES
+from drivelog.settings import BATCH, WIDTH
 from drivelog.storage import as_path
 
 
@@ -34,13 +35,13 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--out",
-        type=as_path,
+        type=OutputPath("folder", url=True, within_inputs=True),
         metavar="FEATURES",
         help="where to store them (default SHARDS/features; give it to train as --features)",
     )
     parser.add_argument(
         "--width",
-        type=float,
+        type=number(float, WIDTH),
         help="the encoder's channel multiplier (default: from pretrain's weights, else 1)",
     )
     parser.add_argument(
@@ -50,7 +51,7 @@ def register(commands: Any) -> None:
         help="how each value is stored (float16: half the disk, within noise; docs/features.md)",
     )
     parser.add_argument(
-        "--batch-size", type=positive, default=16, help="images per encoder pass (16)"
+        "--batch-size", type=number(int, BATCH), default=16, help="images per encoder pass (16)"
     )
     parser.set_defaults(run=run)
 

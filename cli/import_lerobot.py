@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from cli.argtypes import OutputPath, setting
 from drivelog.config import ImportConfig
 from drivelog.progress import Progress
 
@@ -30,7 +31,11 @@ def register(commands: Any) -> None:
     )
     parser.add_argument("source", type=Path, metavar="LEROBOT", help="the LeRobot dataset folder")
     parser.add_argument(
-        "--out", type=Path, required=True, metavar="DATASET", help="the dataset folder to write"
+        "--out",
+        type=OutputPath("folder"),
+        required=True,
+        metavar="DATASET",
+        help="the dataset folder to write",
     )
     parser.add_argument(
         "--camera",
@@ -53,7 +58,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--jpeg-quality",
-        type=int,
+        type=setting(ImportConfig, "jpeg_quality"),
         default=defaults.jpeg_quality,
         help=f"the stored images' JPEG quality (default {defaults.jpeg_quality})",
     )

@@ -7,11 +7,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cli.argtypes import non_negative, positive
+from cli.argtypes import OutputPath, setting
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 from drivelog.settings import from_args
-from drivelog.storage import as_path
+from pipelines.config import IngestConfig
 from pipelines.executor import EXECUTORS
 
 
@@ -30,11 +30,15 @@ def register(commands: Any) -> None:
     )
     parser.add_argument("--profile", type=Path, required=True, help="vehicle profile (TOML)")
     parser.add_argument(
-        "--out", type=as_path, required=True, metavar="DATASET", help="dataset folder or URL"
+        "--out",
+        type=OutputPath("folder", url=True),
+        required=True,
+        metavar="DATASET",
+        help="dataset folder or URL",
     )
     parser.add_argument(
         "--workers",
-        type=positive,
+        type=setting(IngestConfig, "workers"),
         help="units at once: worker processes (default: one per core), or with --executor ray, "
         "Ray tasks (default: the cluster's CPUs)",
     )
@@ -53,7 +57,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--retries",
-        type=non_negative,
+        type=setting(IngestConfig, "retries"),
         default=3,
         help="extra tries for a unit whose worker process dies (default: 3)",
     )
@@ -62,7 +66,7 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipelines.ingest import IngestConfig, run_ingest
+    from pipelines.ingest import run_ingest
 
     if args.ray_address and args.executor != "ray":
         raise DrivelogError("--ray-address needs --executor ray")

@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from cli import (
     balance,
@@ -24,8 +25,10 @@ from cli import (
     train,
     view,
 )
-from drivelog import __version__
+from cli.argtypes import OutputPath
+from drivelog import __version__, atomic
 from drivelog.errors import DrivelogError
+from drivelog.storage import as_path
 
 COMMANDS = (
     ingest,
@@ -95,11 +98,39 @@ def _one_line(err: Exception, args: argparse.Namespace) -> str:
     return ": ".join([*paths, err.strerror or " ".join(str(err).split())])
 
 
+def _reads(action: argparse.Action) -> bool:
+    """Whether an argument names what its command reads: a path (a folder it adds to
+    included), or a positional without a type (RUN names, `expert` among them)."""
+    if isinstance(action.type, OutputPath):
+        return action.type.in_place
+    return action.type in (Path, as_path) or (action.type is None and not action.option_strings)
+
+
+def _guard_outputs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Before the command runs: each output it names goes through the one guard, against every
+    path it reads."""
+    (group,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    actions = [a for a in group.choices[args.command]._actions if a.dest != "help"]
+    inputs = [getattr(args, a.dest) for a in actions if _reads(a)]
+    for action in actions:
+        value = getattr(args, action.dest)
+        kind = action.type
+        if isinstance(kind, OutputPath) and not kind.in_place and value is not None:
+            atomic.refuse_misplaced(
+                value,
+                args.command,
+                folder={"folder": True, "file": False}.get(kind.kind),
+                inputs=inputs,
+                within_inputs=kind.within_inputs,
+            )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _show_warnings(args.debug)
     try:
+        _guard_outputs(parser, args)
         code: int = args.run(args)
     except (DrivelogError, OSError) as err:
         if args.debug:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import positive
+from cli.argtypes import OutputPath, setting
 from drivelog.errors import DrivelogError
 from drivelog.settings import from_args
 from drivelog.storage import as_path
@@ -32,18 +31,42 @@ def register(commands: Any) -> None:
         help="ingested datasets (folders or URLs)",
     )
     parser.add_argument(
-        "--out", type=Path, required=True, metavar="WEIGHTS", help="the .safetensors to write"
+        "--out",
+        type=OutputPath("file"),
+        required=True,
+        metavar="WEIGHTS",
+        help="the .safetensors to write",
     )
-    parser.add_argument("--steps", type=positive, default=d.steps, help=f"default {d.steps}")
     parser.add_argument(
-        "--batch-size", type=positive, default=d.batch_size, help=f"default {d.batch_size}"
+        "--steps", type=setting(PretrainConfig, "steps"), default=d.steps, help=f"default {d.steps}"
     )
-    parser.add_argument("--lr", type=float, default=d.lr, help=f"AdamW (default {d.lr:g})")
-    parser.add_argument("--width", type=float, default=d.width, help="the policy's --width")
     parser.add_argument(
-        "--workers", type=int, default=d.workers, help=f"loader workers ({d.workers})"
+        "--batch-size",
+        type=setting(PretrainConfig, "batch_size"),
+        default=d.batch_size,
+        help=f"default {d.batch_size}",
     )
-    parser.add_argument("--seed", type=int, default=d.seed, help="random seed (default 0)")
+    parser.add_argument(
+        "--lr", type=setting(PretrainConfig, "lr"), default=d.lr, help=f"AdamW (default {d.lr:g})"
+    )
+    parser.add_argument(
+        "--width",
+        type=setting(PretrainConfig, "width"),
+        default=d.width,
+        help="the policy's --width",
+    )
+    parser.add_argument(
+        "--workers",
+        type=setting(PretrainConfig, "workers"),
+        default=d.workers,
+        help=f"loader workers ({d.workers})",
+    )
+    parser.add_argument(
+        "--seed",
+        type=setting(PretrainConfig, "seed"),
+        default=d.seed,
+        help="random seed (default 0)",
+    )
     parser.add_argument(
         "--flow",
         action="store_true",

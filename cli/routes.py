@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cli.argtypes import OutputPath, setting
 from drivelog.config import SOURCES, RouteConfig
 from drivelog.settings import from_args
-from drivelog.storage import as_path
 
 
 def register(commands: Any) -> None:
@@ -21,7 +21,10 @@ def register(commands: Any) -> None:
         "(episode, frame, command, manoeuvre) and routes.json (the turns). See docs/routes.md.",
     )
     parser.add_argument(
-        "dataset", type=as_path, metavar="DATASET", help="an ingested dataset folder or URL"
+        "dataset",
+        type=OutputPath("folder", url=True, in_place=True),
+        metavar="DATASET",
+        help="an ingested dataset folder or URL",
     )
     parser.add_argument(
         "--source",
@@ -32,14 +35,14 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--lookahead",
-        type=float,
+        type=setting(RouteConfig, "lookahead_m"),
         default=RouteConfig.lookahead_m,
         metavar="M",
         help=f"metres before a turn where its command starts (default {RouteConfig.lookahead_m:g})",
     )
     parser.add_argument(
         "--turn-angle",
-        type=float,
+        type=setting(RouteConfig, "turn_angle_deg"),
         default=RouteConfig.turn_angle_deg,
         metavar="DEG",
         help=f"smallest heading change that is a turn (default {RouteConfig.turn_angle_deg:g})",

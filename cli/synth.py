@@ -4,21 +4,13 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
+from cli.argtypes import OutputPath, camera_size, setting
 from drivelog.config import FORMATS, SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 from drivelog.settings import from_args
-
-
-def camera_size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not WIDTHxHEIGHT, e.g. 1280x720") from None
-    return width, height
 
 
 def register(commands: Any) -> None:
@@ -33,7 +25,7 @@ def register(commands: Any) -> None:
         "and drivelog-synth.dbc. The same seed gives the same bytes.",
     )
     parser.add_argument(
-        "out", type=Path, metavar="OUT", help="sample.mcap, sample.bag, or a folder"
+        "out", type=OutputPath("log"), metavar="OUT", help="sample.mcap, sample.bag, or a folder"
     )
     parser.add_argument(
         "--format",
@@ -41,8 +33,15 @@ def register(commands: Any) -> None:
         default=None,
         help="mcap, ros1 (.bag) or ros2 (bag folder, sqlite3); default: from OUT's suffix",
     )
-    parser.add_argument("--minutes", type=float, default=2.0, help="drive length (default 2)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--minutes",
+        type=setting(SynthConfig, "minutes"),
+        default=2.0,
+        help="drive length (default 2)",
+    )
+    parser.add_argument(
+        "--seed", type=setting(SynthConfig, "seed"), default=0, help="random seed (default 0)"
+    )
     parser.add_argument(
         "--camera-size",
         type=camera_size,

@@ -8,10 +8,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from cli.argtypes import fraction, positive
+from cli.argtypes import OutputPath, number, setting
 from drivelog.config import MODELS, TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.settings import from_args
+from drivelog.settings import COUNT, from_args
 from drivelog.storage import as_path
 
 
@@ -36,14 +36,24 @@ def register(commands: Any) -> None:
         help="made by drivelog export (folder or URL)",
     )
     parser.add_argument("--model", choices=MODELS, default=d.model, help="default sv")
-    parser.add_argument("--out", type=Path, metavar="RUN", help="the run folder")
-    parser.add_argument("--steps", type=positive, default=d.steps, help=f"default {d.steps}")
+    parser.add_argument("--out", type=OutputPath("folder"), metavar="RUN", help="the run folder")
     parser.add_argument(
-        "--batch-size", type=positive, default=d.batch_size, help=f"global (default {d.batch_size})"
+        "--steps", type=setting(TrainConfig, "steps"), default=d.steps, help=f"default {d.steps}"
     )
-    parser.add_argument("--lr", type=float, default=d.lr, help=f"initial (default {d.lr:g})")
     parser.add_argument(
-        "--gamma", type=float, default=d.gamma, help=f"loss discount per second ({d.gamma:g})"
+        "--batch-size",
+        type=setting(TrainConfig, "batch_size"),
+        default=d.batch_size,
+        help=f"global (default {d.batch_size})",
+    )
+    parser.add_argument(
+        "--lr", type=setting(TrainConfig, "lr"), default=d.lr, help=f"initial (default {d.lr:g})"
+    )
+    parser.add_argument(
+        "--gamma",
+        type=setting(TrainConfig, "gamma"),
+        default=d.gamma,
+        help=f"loss discount per second ({d.gamma:g})",
     )
     parser.add_argument(
         "--e2e", action="store_true", help="train perception too (end to end; SVE2E, SVE2EPT)"
@@ -79,35 +89,46 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--data-fraction",
-        type=fraction,
+        type=setting(TrainConfig, "data_fraction"),
         default=1.0,
         metavar="F",
         help="train on the earliest share F of the training data in time (SV75: 0.75)",
     )
     parser.add_argument(
-        "--width", type=float, default=d.width, help="channel multiplier (1: the paper's sizes)"
+        "--width",
+        type=setting(TrainConfig, "width"),
+        default=d.width,
+        help="channel multiplier (1: the paper's sizes)",
     )
-    parser.add_argument("--workers", type=int, default=d.workers, help="loader workers (2)")
     parser.add_argument(
-        "--seed", type=int, default=d.seed, help="model initialisation and sampling (0)"
+        "--workers",
+        type=setting(TrainConfig, "workers"),
+        default=d.workers,
+        help="loader workers (2)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=setting(TrainConfig, "seed"),
+        default=d.seed,
+        help="model initialisation and sampling (0)",
     )
     parser.add_argument(
         "--checkpoint-every",
-        type=positive,
+        type=setting(TrainConfig, "checkpoint_every"),
         default=d.checkpoint_every,
         metavar="K",
         help=f"write a checkpoint every K steps ({d.checkpoint_every})",
     )
     parser.add_argument(
         "--val-every",
-        type=positive,
+        type=setting(TrainConfig, "val_every"),
         default=d.val_every,
         metavar="K",
         help=f"validation MAE every K steps ({d.val_every})",
     )
     parser.add_argument(
         "--log-every",
-        type=positive,
+        type=setting(TrainConfig, "log_every"),
         default=d.log_every,
         metavar="K",
         help=f"progress line and metrics row every K steps ({d.log_every})",
@@ -116,7 +137,7 @@ def register(commands: Any) -> None:
     parser.add_argument("--force", action="store_true", help="replace RUN if it exists")
     parser.add_argument(
         "--stop-after",
-        type=positive,
+        type=number(int, COUNT),
         metavar="N",
         help="stop after N steps of this invocation, with a checkpoint (continue with --resume)",
     )

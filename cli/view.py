@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cli.argtypes import OutputPath
 from drivelog.storage import as_path
 
 
@@ -26,7 +27,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--save",
-        type=as_path,
+        type=OutputPath("file", url=True, within_inputs=True),
         metavar="FILE.rrd",
         help="where to write (default: DATASET/view.rrd, RUN/view.rrd, or LOG.rrd)",
     )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import fcntl
 import functools
+import glob
 import inspect
 import json
 import os
@@ -17,6 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
+from drivelog import __version__
 from drivelog.errors import DrivelogError
 from drivelog.storage import StoragePath, as_path, move, remove, remove_if_empty
 
@@ -96,6 +98,24 @@ def refuse_unless_own(path: P, what: str, is_own: Callable[[P], bool]) -> None:
     )
 
 
+def claim(folder: Path, record: str, stage: str, is_older: Callable[[Path], bool]) -> None:
+    """For a stage that fills one folder with the outputs of many (demo, experiment): refuse
+    a folder that is neither empty nor its own, then mark it as its own with `record`, so that a
+    rerun (resuming, or replacing what it wrote) is let in. `is_older` recognises a folder
+    written before the record was.
+
+    Raises:
+        DrivelogError: a folder of something else.
+    """
+    refuse_unless_own(
+        folder,
+        f"a drivelog {stage} folder (no {record} in it)",
+        lambda f: (f / record).is_file() or is_older(f),
+    )
+    if not (folder / record).is_file():
+        write_json(folder / record, {"drivelog_version": __version__, "stage": stage})
+
+
 def write_bytes(path: StoragePath, data: bytes) -> None:
     """Write a whole file atomically."""
     with atomic_path(path) as tmp:
@@ -112,12 +132,19 @@ def write_json(path: StoragePath, data: Any) -> None:
 
 
 def refuse_misplaced(
-    output: StoragePath, stage: str, *, folder: bool = True, inputs: Iterable[Any] = ()
+    output: StoragePath,
+    stage: str,
+    *,
+    folder: bool | None = True,
+    inputs: Iterable[Any] = (),
+    within_inputs: bool = False,
 ) -> None:
     """Before any work, refuse an output that can only end badly: the current directory (an
     empty path is one), a file where the output is a folder or a folder where it is a file,
     and a path equal to or inside one of the stage's inputs (paths, or lists of them; names
-    that are not paths, like `expert`, are passed over).
+    that are not paths, like `expert`, are passed over). With `within_inputs`, an output may
+    lie inside an input (features' cache inside its shards), never be one. `folder` None: the
+    output may be either (a log: a ROS 2 bag is a folder, MCAP and ROS 1 logs files).
 
     Raises:
         DrivelogError: one of those, in one line.
@@ -130,12 +157,13 @@ def refuse_misplaced(
             f"{str(output) or '(empty)'}: the current directory or the root; give {stage} an "
             "output of its own"
         )
-    if output.exists() and output.is_dir() != folder:
+    if output.exists() and folder is not None and output.is_dir() != folder:
         kinds = ("a file", "a folder") if folder else ("a folder", "a file")
         raise DrivelogError(f"{output}: {kinds[0]}, where {stage} writes {kinds[1]}")
     for given in _paths(inputs):
         source = given.resolve()
-        if given.exists() and (here == source or source in here.parents):
+        inside = source in here.parents and not within_inputs
+        if given.exists() and (here == source or inside):
             raise DrivelogError(
                 f"{output}: inside {stage}'s input {given}; give an output outside its inputs"
             )
@@ -146,7 +174,7 @@ def refuse_existing(
     stage: str,
     force: bool,
     *,
-    folder: bool = True,
+    folder: bool | None = True,
     inputs: Iterable[Any] = (),
 ) -> None:
     """For a stage that makes its output whole and never resumes it: `refuse_misplaced`, then
@@ -157,8 +185,47 @@ def refuse_existing(
         DrivelogError: either, in one line.
     """
     refuse_misplaced(output, stage, folder=folder, inputs=inputs)
-    if output.exists() and not force:
+    clear_killed(output)
+    if output.exists() and not force and not _empty_folder(output):
         raise DrivelogError(f"{output}: already exists; pass --force to replace it")
+
+
+def _empty_folder(path: StoragePath) -> bool:
+    return path.is_dir() and not any(path.iterdir())
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def clear_killed(output: StoragePath) -> None:
+    """Clear what a killed writer of `output` left beside it: its temporaries
+    (`.NAME.partial-PID`, `.NAME.old-PID`) whose process is gone. A folder moved aside just
+    before its replacement was renamed in (the writer killed between the two renames) is put
+    back where it was, not deleted: it is the last whole output. Temporaries of a live process
+    are another writer's, and kept.
+    """
+    if not isinstance(output, Path) or not output.parent.is_dir():
+        return
+    for path in sorted(output.parent.glob(f".{glob.escape(output.name)}.*-*")):
+        found = TEMPORARY.match(path.name)
+        if found is None or found["target"] != output.name:
+            continue
+        if _alive(int(path.name.rsplit("-", 1)[1])):
+            continue
+        if path.name.startswith(f".{output.name}.old-") and (
+            not output.exists() or _empty_folder(output)
+        ):
+            remove(output)
+            move(path, output)
+        else:
+            remove(path)
 
 
 def _paths(inputs: Iterable[Any]) -> Iterator[Path]:
@@ -171,7 +238,12 @@ def _paths(inputs: Iterable[Any]) -> Iterator[Path]:
 
 @contextmanager
 def sole_writer(
-    output: StoragePath, stage: str, *, folder: bool = True, inputs: Iterable[Any] = ()
+    output: StoragePath,
+    stage: str,
+    *,
+    folder: bool | None = True,
+    inputs: Iterable[Any] = (),
+    within_inputs: bool = False,
 ) -> Iterator[None]:
     """Hold an exclusive lock on an output for the block; a second writer is refused.
 
@@ -182,16 +254,18 @@ def sole_writer(
     fsspec URL cannot be locked: writers there must not overlap (docs/scale.md). The ranks of a
     torchrun job other than 0 write nothing of their own and take no lock.
 
-    Before that, `refuse_misplaced` checks the output against `inputs`.
+    Before that, `refuse_misplaced` checks the output against `inputs`, and `clear_killed`
+    clears what a killed writer left beside it.
 
     Raises:
         DrivelogError: another process holds the output, or it is misplaced.
     """
-    refuse_misplaced(output, stage, folder=folder, inputs=inputs)
+    refuse_misplaced(output, stage, folder=folder, inputs=inputs, within_inputs=within_inputs)
     if not isinstance(output, Path) or os.environ.get("RANK", "0") != "0":
         yield
         return
-    made = folder and not output.exists()
+    clear_killed(output)
+    made = bool(folder) and not output.exists()
     if folder:
         make_folder(output)
     where = output if folder else output.parent
@@ -217,10 +291,16 @@ def sole_writer(
 
 
 def writes_to(
-    argument: str, stage: str, *, folder: bool = True, inputs: tuple[str, ...] = ()
+    argument: str,
+    stage: str,
+    *,
+    folder: bool | None = True,
+    inputs: tuple[str, ...] = (),
+    within_inputs: bool = False,
 ) -> Callable[[F], F]:
     """Decorate a stage's run function: it holds `sole_writer` on the output it is given as
-    `argument` while it runs, which must lie outside the arguments named in `inputs`."""
+    `argument` while it runs, which must lie outside the arguments named in `inputs`. An
+    optional output given as None (evaluate's CSV) is not written, and not held."""
 
     def decorate(run: F) -> F:
         signature = inspect.signature(run)
@@ -228,8 +308,13 @@ def writes_to(
         @functools.wraps(run)
         def locked(*args: Any, **kwargs: Any) -> Any:
             bound = signature.bind(*args, **kwargs).arguments
+            if bound.get(argument) is None:
+                return run(*args, **kwargs)
             given = [bound[name] for name in inputs if bound.get(name) is not None]
-            with sole_writer(as_path(bound[argument]), stage, folder=folder, inputs=given):
+            output = as_path(bound[argument])
+            with sole_writer(
+                output, stage, folder=folder, inputs=given, within_inputs=within_inputs
+            ):
                 return run(*args, **kwargs)
 
         return cast(F, locked)

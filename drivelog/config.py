@@ -9,6 +9,30 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
+from drivelog.settings import (
+    BATCH,
+    COUNT,
+    IMAGE_SIDE,
+    LEARNING_RATE,
+    METRES,
+    PERCENT,
+    SEED,
+    SHARE,
+    WIDTH,
+    WORKERS,
+    Range,
+    number,
+)
+
+MINUTES = Range(0, 600, above=True)  # of driving
+MILLISECONDS = Range(0, 1000)
+ANGLE = Range(0, 180, above=True)  # degrees
+DRIVE_ATTEMPTS = Range(1, 1000)
+TAKEOVER_WEIGHT = Range(0, 1000, above=True)
+TAKEOVER_WINDOW = Range(0, 60)  # seconds
+#: Front-camera seconds in one unit of ingest's work (drivelog.ingest.plan_units).
+INGEST_UNIT_S = 20.0
+
 #: The paper's policies: single view, multi-view, multi-view with optical flow.
 MODELS = ("sv", "mv", "mvf")
 #: The containers drivelog writes (`drivelog synth`).
@@ -28,17 +52,18 @@ RELABELS: tuple[Relabel, ...] = ("none", "expert")
 class SynthConfig:
     """What `drivelog synth` makes."""
 
-    minutes: float = 2.0
-    seed: int = 0
-    camera_width: int = 320
-    camera_height: int = 180
-    jpeg_quality: int = 90
-    command_lookahead_m: float = 20.0  # a turn's command starts this far before its arc
-    frame_drop_share: float = 0.004
-    camera_jitter_ms: float = 1.5
-    side_offset_ms: float = 3.0
-    gnss_noise_m: float = 0.5  # white noise per fix
-    gnss_bias_m: float = 1.0  # slowly wandering bias (20 s correlation)
+    minutes: float = number(2.0, MINUTES)
+    seed: int = number(0, SEED)
+    camera_width: int = number(320, IMAGE_SIDE)
+    camera_height: int = number(180, IMAGE_SIDE)
+    jpeg_quality: int = number(90, PERCENT)
+    # A turn's command starts this far before its arc.
+    command_lookahead_m: float = number(20.0, METRES)
+    frame_drop_share: float = number(0.004, Range(0, 0.5))
+    camera_jitter_ms: float = number(1.5, MILLISECONDS)
+    side_offset_ms: float = number(3.0, MILLISECONDS)
+    gnss_noise_m: float = number(0.5, METRES)  # white noise per fix
+    gnss_bias_m: float = number(1.0, METRES)  # slowly wandering bias (20 s correlation)
     labels: bool = False  # also write the front camera's depth and segmentation
 
 
@@ -46,50 +71,65 @@ class SynthConfig:
 class RouteConfig:
     """Thresholds of turn detection; docs/routes.md justifies the defaults."""
 
-    turn_angle_deg: float = 45.0  # a manoeuvre turning less than this is not a turn
-    curvature_per_m: float = 1 / 30  # path curvature that marks a manoeuvre (radius < 30 m)
-    lookahead_m: float = 20.0  # the command starts this far before the turn
-    smoothing_m: float = 8.0  # positions are fitted over +- this much path
-    heading_pad_m: float = 8.0  # heading change is measured this far beyond each end
-    merge_gap_m: float = 6.0  # high-curvature stretches closer than this are one manoeuvre
-    outlier_m: float = 15.0  # a fix this far from the fitted path is rejected
-    grid_m: float = 1.0  # the distance step of the heading profile
-    fusion_m: float = 30.0  # GNSS corrects dead reckoning's heading over +- this much path
-    fusion_max_disagreement_deg: float = 8.0  # beyond this spread, dead reckoning is not used
-    start_fraction: float = 0.1  # a turn starts where 10 % of its heading change is done
-    end_fraction: float = 0.8  # and ends where 80 % is (the car lags the road: docs/routes.md)
+    turn_angle_deg: float = number(45.0, ANGLE)  # a manoeuvre turning less than this is not a turn
+    # Path curvature that marks a manoeuvre (radius < 30 m)
+    curvature_per_m: float = number(1 / 30, Range(0, 10, above=True))
+    lookahead_m: float = number(20.0, METRES)  # the command starts this far before the turn
+    # Positions are fitted over +- this much path.
+    smoothing_m: float = number(8.0, Range(0, 1000, above=True))
+    # Heading change is measured this far beyond each end.
+    heading_pad_m: float = number(8.0, METRES)
+    # High-curvature stretches closer than this are one manoeuvre.
+    merge_gap_m: float = number(6.0, METRES)
+    # A fix this far from the fitted path is rejected.
+    outlier_m: float = number(15.0, Range(0, 1000, above=True))
+    grid_m: float = number(1.0, Range(0.01, 100))  # the distance step of the heading profile
+    # GNSS corrects dead reckoning's heading over +- this much path.
+    fusion_m: float = number(30.0, Range(0, 1000, above=True))
+    # Beyond this spread, dead reckoning is not used.
+    fusion_max_disagreement_deg: float = number(8.0, ANGLE)
+    # A turn starts where 10 % of its heading change is done, and ends where 80 % is (the car
+    # lags the road: docs/routes.md).
+    start_fraction: float = number(0.1, Range(0, 1))
+    end_fraction: float = number(0.8, Range(0, 1))
 
 
 @dataclass(frozen=True)
 class ExportConfig:
     """What `drivelog export` makes."""
 
-    horizon_s: float = 1.0  # the motion plan's horizon (the paper: 1 s)
-    val_fraction: float = 0.1  # of the training datasets' episodes
-    shard_mb: float = 256.0  # target shard size
-    rows_per_group: int = 256  # Parquet row group: the unit a loader streams
-    seed: int = 0
-    data_fraction: float = 1.0  # keep only the earliest share of the training frames
+    # The motion plan's horizon (the paper: 1 s)
+    horizon_s: float = number(1.0, Range(0, 10, above=True))
+    val_fraction: float = number(0.1, Range(0, 0.9))  # of the training datasets' episodes
+    shard_mb: float = number(256.0, Range(0, 65536, above=True))  # target shard size
+    # Parquet row group: the unit a loader streams.
+    rows_per_group: int = number(256, Range(1, 65536))
+    seed: int = number(0, SEED)
+    data_fraction: float = number(1.0, SHARE)  # keep only the earliest share of the training frames
     flow: bool = False  # also store each row's previous front frame (for MVF's optical flow)
     # Frames the policy drove (`engaged` 1): "none" leaves them out, "expert" gives them the
     # expert's plan from their state as targets (drive logs only; docs/dagger.md).
     relabel: Relabel = "none"
-    takeover_weight: float = 3.0  # multiplies the weight of frames near a takeover,
-    takeover_window_s: float = 3.0  # within this many seconds of it
+    # Multiplies the weight of frames within takeover_window_s seconds of a takeover.
+    takeover_weight: float = number(3.0, TAKEOVER_WEIGHT)
+    takeover_window_s: float = number(3.0, TAKEOVER_WINDOW)
 
 
 @dataclass(frozen=True)
 class LeRobotConfig:
     """What `drivelog export --format lerobot` makes (docs/lerobot.md)."""
 
-    val_fraction: float = 0.1  # of the training datasets' episodes, as in the shards
-    seed: int = 0
-    data_fraction: float = 1.0  # keep only the earliest share of the training episodes
+    # Of the training datasets' episodes, as in the shards.
+    val_fraction: float = number(0.1, Range(0, 0.9))
+    seed: int = number(0, SEED)
+    # Keep only the earliest share of the training episodes.
+    data_fraction: float = number(1.0, SHARE)
     # Raw signal samples per frame and signal: 0 takes the fewest that hold every sample of
     # every episode (7 for 100 Hz CAN at 15 Hz frames, 14 across a dropped frame); fewer
     # leave some out, counted.
-    signal_window: int = 0
-    crf: int = 30  # the video encoder's constant rate factor (LeRobot's default: 30)
+    signal_window: int = number(0, Range(0, 1000))
+    # The video encoder's constant rate factor (LeRobot's default: 30)
+    crf: int = number(30, Range(0, 63))
 
 
 @dataclass(frozen=True)
@@ -100,7 +140,7 @@ class ImportConfig:
     cameras: dict[str, str] = field(default_factory=dict)  # role: video feature key
     signals: dict[str, str] = field(default_factory=dict)  # name: FEATURE or FEATURE:INDEX
     profile: str | None = None  # a vehicle profile for its [vehicle] (routes' dead reckoning)
-    jpeg_quality: int = 90
+    jpeg_quality: int = number(90, PERCENT)
 
 
 @dataclass(frozen=True)
@@ -108,22 +148,26 @@ class TrainConfig:
     """How `drivelog train` trains; the defaults are the paper's."""
 
     model: str = "sv"
-    steps: int = 200_000
-    batch_size: int = 256  # global: divided between distributed ranks
-    lr: float = 0.01
-    momentum: float = 0.9
-    weight_decay: float = 1e-4
-    gamma: float = 0.8  # the loss's discount per second of look-ahead (the paper gives none)
-    loss_weights: tuple[float, float] = (1.0, 1.0)  # speed, steering (standardised units)
+    steps: int = number(200_000, COUNT)
+    batch_size: int = number(256, BATCH)  # global: divided between distributed ranks
+    lr: float = number(0.01, LEARNING_RATE)
+    momentum: float = number(0.9, Range(0, 1))
+    weight_decay: float = number(1e-4, Range(0, 1))
+    # The loss's discount per second of look-ahead (the paper gives none)
+    gamma: float = number(0.8, Range(0, 1, above=True))
+    # Speed, steering (standardised units)
+    loss_weights: tuple[float, float] = number((1.0, 1.0), Range(0, 1000))
     e2e: bool = False  # train perception too (SVE2E, SVE2EPT, the fine-tune stage of SVE2EFT)
-    width: float = 1.0  # the model's channel multiplier (1: Table 2)
-    workers: int = 2  # DataLoader workers per process
-    seed: int = 0
-    checkpoint_every: int = 5000
-    val_every: int = 1000
-    log_every: int = 50
-    epoch_size: int | None = None  # samples per epoch (default: the training rows)
-    data_fraction: float = 1.0  # the earliest share of the training data in time (SV75...)
+    width: float = number(1.0, WIDTH)  # the model's channel multiplier (1: Table 2)
+    workers: int = number(2, WORKERS)  # DataLoader workers per process
+    seed: int = number(0, SEED)
+    checkpoint_every: int = number(5000, COUNT)
+    val_every: int = number(1000, COUNT)
+    log_every: int = number(50, COUNT)
+    # Samples per epoch (default: the training rows)
+    epoch_size: int | None = number(None, Range(1, 10**12))
+    # The earliest share of the training data in time (SV75...)
+    data_fraction: float = number(1.0, SHARE)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -133,13 +177,15 @@ class TrainConfig:
 class ClosedLoopConfig:
     """How `drivelog drive` drives (docs/drive.md)."""
 
-    town: int = 1000  # the test town's seed; synth drives use their own seed's town
-    attempts: int = 1  # drives of each route direction, each with its own seed
+    town: int = number(1000, SEED)  # the test town's seed; synth drives use their own seed's town
+    # Drives of each route direction, each with its own seed.
+    attempts: int = number(1, DRIVE_ATTEMPTS)
     traffic: bool = False  # also drive every attempt behind a pace car
-    camera_size: tuple[int, ...] | None = None  # width, height; default: the run's images
+    # Width, height; default: the run's images.
+    camera_size: tuple[int, ...] | None = number(None, IMAGE_SIDE)
     # How far before a turn its command comes on; default: the run's training data's onset
     # (its shards' `command_onset_m`), else annotate-routes' default.
-    command_onset_m: float | None = None
+    command_onset_m: float | None = number(None, METRES)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivelog.can import CanFrames, decode_signals, find_message, find_signals
+from drivelog.config import INGEST_UNIT_S
 from drivelog.errors import CanError, DrivelogError, ProfileError
 from drivelog.images import ImageError, Transcoder, label_png
 from drivelog.logs import LogMessage, get_field
@@ -37,7 +38,7 @@ LOOKAHEAD_NS = 500_000_000
 SKEW_NS = 250_000_000
 #: A GNSS fix or pose older than this leaves the frame's position empty (it never drops a frame).
 POSITION_MAX_AGE_NS = 500_000_000
-UNIT_NS = 20_000_000_000
+UNIT_NS = round(INGEST_UNIT_S * 1e9)
 FAR = 2**62
 
 

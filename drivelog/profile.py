@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from drivelog.errors import ProfileError
 from drivelog.records import read_toml
-from drivelog.settings import NOT_NEGATIVE, NOT_ZERO, PERCENT, POSITIVE, build, number
+from drivelog.settings import IMAGE_SIDE, PERCENT, Range, build, number
 
 #: The roles a signal can fill; each becomes a column of the frame table. `engaged` (1 while an
 #: autonomy stack drove, 0 while a person did) and `intervention` (a takeover's type code at its
@@ -31,6 +31,10 @@ SIGNAL_ROLES = (
 )
 REQUIRED_SIGNALS = ("speed", "steering")
 CAMERA_ROLES = ("front", "left", "right")
+MILLISECONDS = Range(0, 1000)
+SIGNAL_AGE = Range(0, 10_000)  # milliseconds
+# A scale or full scale: never 0 (a division), never so large or small that a value overflows.
+FACTOR = Range(1e-12, 1e12, either_sign=True)
 
 
 @dataclass(frozen=True)
@@ -39,19 +43,19 @@ class ClockConfig:
 
     source: Literal["header", "log"] = "header"  # header stamps where present, else log time
     # Side camera vs front frame (the paper's rig: 5 ms).
-    camera_tolerance_ms: float = number(5.0, NOT_NEGATIVE)
+    camera_tolerance_ms: float = number(5.0, MILLISECONDS)
     # An older signal value drops the frame (5 periods at 100 Hz).
-    max_signal_age_ms: float = number(50.0, NOT_NEGATIVE)
+    max_signal_age_ms: float = number(50.0, SIGNAL_AGE)
     # A longer front-camera gap starts a new episode (15 frames at 15 Hz).
-    max_gap_s: float = number(1.0, POSITIVE)
+    max_gap_s: float = number(1.0, Range(0, 3600, above=True))
 
 
 @dataclass(frozen=True)
 class ImageConfig:
     """The size and quality of the images the dataset stores."""
 
-    width: int = number(320, POSITIVE)
-    height: int = number(180, POSITIVE)
+    width: int = number(320, IMAGE_SIDE)
+    height: int = number(180, IMAGE_SIDE)
     jpeg_quality: int = number(90, PERCENT)
 
 
@@ -76,7 +80,7 @@ class LabelConfig:
 
     depth: str | None = None
     segmentation: str | None = None
-    segmentation_classes: int = 0
+    segmentation_classes: int = number(0, Range(0, 256))
     flow: str | None = None
 
 
@@ -104,12 +108,12 @@ class SignalConfig:
     can_message: str | None = None
     can_signals: tuple[str, ...] = ()
     reduce: Literal["sum", "mean"] = "sum"
-    scale: float = number(1.0, NOT_ZERO)
-    offset: float = 0.0
+    scale: float = number(1.0, FACTOR)
+    offset: float = number(0.0, Range(0, 1e12, either_sign=True))
     # This value maps to 1 (steering: the lock-to-centre angle).
-    full_scale: float = number(1.0, NOT_ZERO)
+    full_scale: float = number(1.0, FACTOR)
     # Overrides clock.max_signal_age_ms for this signal.
-    max_age_ms: float | None = number(None, NOT_NEGATIVE)
+    max_age_ms: float | None = number(None, SIGNAL_AGE)
 
     @property
     def from_can(self) -> bool:
@@ -131,10 +135,11 @@ class PositionConfig:
 class VehicleConfig:
     """Vehicle geometry for dead reckoning (bicycle model)."""
 
-    wheelbase_m: float = number(2.7, POSITIVE)
-    steering_ratio: float = number(15.0, POSITIVE)  # steering-wheel angle / road-wheel angle
+    wheelbase_m: float = number(2.7, Range(0, 30, above=True))
+    # Steering-wheel angle / road-wheel angle.
+    steering_ratio: float = number(15.0, Range(0, 100, above=True))
     # Steering = 1 at this steering-wheel angle.
-    steering_wheel_max_deg: float = number(450.0, POSITIVE)
+    steering_wheel_max_deg: float = number(450.0, Range(0, 3600, above=True))
 
 
 @dataclass(frozen=True)
@@ -207,6 +212,9 @@ def _check_signal(name: str, sig: SignalConfig, has_can: bool, source: Path) -> 
     if sig.from_can:
         if not sig.can_signals:
             raise ProfileError(f"{where} can_message needs can_signals (a list of DBC signals)")
+        twice = sorted({s for s in sig.can_signals if sig.can_signals.count(s) > 1})
+        if twice:  # summed twice, a wheel-speed pair would double the speed
+            raise ProfileError(f"{where} can_signals names {twice[0]} twice")
         if not has_can:
             raise ProfileError(f"{where} reads CAN but the profile has no [can] table")
     elif sig.field is None:

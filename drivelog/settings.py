@@ -17,23 +17,50 @@ import dataclasses
 import math
 import types
 import typing
-from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
 from drivelog.errors import DrivelogError
 
 
 class Range(NamedTuple):
-    """The values a number key accepts, and how an error says so."""
+    """The values a number key accepts: from `low` to `high` (both finite), `low` itself left
+    out where `above`; with `either_sign`, the same bounds on the value's size, of either sign
+    (a scale that may flip a signal). Every number has an upper bound: a hostile 1e308 is one
+    error, never an overflow or a multi-gigabyte allocation later on."""
 
-    words: str
-    holds: Callable[[float], bool]
+    low: float
+    high: float
+    above: bool = False
+    either_sign: bool = False
+
+    @property
+    def words(self) -> str:
+        low, high = _bound(self.low), _bound(self.high)
+        low = f"above {low}" if self.above else f"from {low}"
+        ends = f"{low} and at most {high}" if self.above else f"{low} to {high}"
+        return f"{ends} in size, of either sign" if self.either_sign else ends
+
+    def holds(self, value: float) -> bool:
+        size = abs(value) if self.either_sign else value
+        return (size > self.low if self.above else size >= self.low) and size <= self.high
 
 
-POSITIVE = Range("above 0", lambda v: v > 0)
-NOT_NEGATIVE = Range("0 or more", lambda v: v >= 0)
-NOT_ZERO = Range("other than 0", lambda v: v != 0)
-PERCENT = Range("from 1 to 100", lambda v: 1 <= v <= 100)
+def _bound(value: float) -> str:
+    return f"{int(value):,}" if float(value).is_integer() and abs(value) < 1e10 else f"{value:g}"
+
+
+#: Ranges that many settings share.
+COUNT = Range(1, 10**9)  # steps, intervals, attempts
+SEED = Range(0, 2**32 - 1)  # numpy's seeds (and so every town's)
+SHARE = Range(0, 1, above=True)  # a fraction of the data, some of it kept
+PERCENT = Range(1, 100)  # JPEG quality
+IMAGE_SIDE = Range(8, 4096)  # pixels of a stored or rendered image, each side
+WIDTH = Range(0, 8, above=True)  # the model's channel multiplier
+BATCH = Range(1, 4096)
+LEARNING_RATE = Range(0, 10, above=True)
+WORKERS = Range(0, 256)  # processes (0: in the calling process)
+METRES = Range(0, 1000)  # a distance along a route
+BINS = Range(1, 1000)
 
 
 def number(default: Any, accepts: Range) -> Any:
@@ -97,9 +124,34 @@ def _checked(
 ) -> Any:
     value = _check_type(value, hint, key, error)
     accepts: Range | None = f.metadata.get("range")
-    if accepts is not None and value is not None and not accepts.holds(value):
-        raise error(f"{key} must be {accepts.words}, got {shown(value)}")
+    items = value if isinstance(value, tuple) else (value,)  # a list's range is each item's
+    if accepts is not None and value is not None:
+        for item in items:
+            if not accepts.holds(item):
+                raise error(f"{key} must be {accepts.words}, got {shown(item)}")
     return value
+
+
+def _numeric(hint: Any) -> bool:
+    """Whether a field holds numbers: int or float, alone, optional or in a tuple."""
+    if hint in (int, float):
+        return True
+    return any(_numeric(a) for a in typing.get_args(hint) if a is not Ellipsis)
+
+
+_RANGED: set[type[Any]] = set()
+
+
+def _require_ranges(cls: type[Any]) -> None:
+    """Every number field of a settings dataclass declares its range: a field added without
+    one fails the first build (a bug, caught by any test that builds the class)."""
+    if cls in _RANGED:
+        return
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if _numeric(hints[f.name]) and "range" not in f.metadata:
+            raise TypeError(f"{cls.__name__}.{f.name} is a number without its range (number())")
+    _RANGED.add(cls)
 
 
 def build(
@@ -107,6 +159,7 @@ def build(
 ) -> Any:
     """`cls` from the TOML table at `where` ("clock", "data.synth"; "" for the file's top level)
     of the file `source`; a field whose type is a dataclass is built from the sub-table."""
+    _require_ranges(cls)
     label = f"{source}: [{where}]" if where else f"{source}:"
     if not isinstance(table, dict):
         raise error(f"{label} must be a table")
@@ -144,6 +197,7 @@ def from_args(cls: type[Any], args: argparse.Namespace, **dests: str) -> Any:
     """`cls` from a parsed command line: each field from the option of its name, or of the dest
     that `dests` names for it (`horizon_s="horizon"`), checked as `build` checks a key; a field
     without an option keeps its default."""
+    _require_ranges(cls)
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     if set(dests) - set(fields):

@@ -9,7 +9,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from drivelog.settings import POSITIVE, number
+from drivelog.config import INGEST_UNIT_S, MINUTES
+from drivelog.settings import (
+    BATCH,
+    BINS,
+    COUNT,
+    IMAGE_SIDE,
+    LEARNING_RATE,
+    SEED,
+    WIDTH,
+    WORKERS,
+    Range,
+    number,
+)
+from pipelines.executor import ExecutorConfig
 
 #: The balance report's file name in a dataset.
 REPORT = "balance.png"
@@ -28,8 +41,8 @@ class BalanceConfig:
     """The bin counts and what is balanced together; see docs/balance.md for why these
     defaults."""
 
-    steering_bins: int = number(10, POSITIVE)
-    speed_bins: int = number(5, POSITIVE)
+    steering_bins: int = number(10, BINS)
+    speed_bins: int = number(5, BINS)
     # "all": the paper's rule over every frame; "command": the same rule inside each route
     # command's frames on its own, each command keeping its frame count (needs annotate-routes).
     within: Literal["all", "command"] = "all"
@@ -37,12 +50,13 @@ class BalanceConfig:
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    steps: int = 5000
-    batch_size: int = 32
-    lr: float = 1e-3  # AdamW: reconstruction trains faster with it than with SGD
-    width: float = 1.0  # must match the policy's --width
-    workers: int = 2
-    seed: int = 0
+    steps: int = number(5000, COUNT)
+    batch_size: int = number(32, BATCH)
+    # AdamW: reconstruction trains faster with it than with SGD.
+    lr: float = number(1e-3, LEARNING_RATE)
+    width: float = number(1.0, WIDTH)  # must match the policy's --width
+    workers: int = number(2, WORKERS)
+    seed: int = number(0, SEED)
 
 
 @dataclass(frozen=True)
@@ -50,9 +64,27 @@ class DemoConfig:
     # Each of the three training drives (the held-out drive is 1 minute), and training steps
     # of batch 32: the least data and training measured to drive five times farther per
     # intervention than the constant predictor (docs/drive.md).
-    minutes: float = 2.0
-    steps: int = 2400
-    pretrain_steps: int = 300
-    width: float = 0.25  # the model's channel multiplier
-    camera_width: int = 160
-    camera_height: int = 90
+    minutes: float = number(2.0, MINUTES)
+    steps: int = number(2400, COUNT)
+    pretrain_steps: int = number(300, COUNT)
+    width: float = number(0.25, WIDTH)  # the model's channel multiplier
+    camera_width: int = number(160, IMAGE_SIDE)
+    camera_height: int = number(90, IMAGE_SIDE)
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """How `drivelog ingest` runs."""
+
+    # Units at once: local worker processes (default one per core), or Ray tasks (default the
+    # cluster's CPUs). The same count gives the same units, so the same bytes, on either executor.
+    workers: int | None = number(None, Range(1, 256))
+    # Front-camera seconds per unit of work.
+    unit_s: float = number(INGEST_UNIT_S, Range(0, 3600, above=True))
+    force: bool = False  # redo every log, even those whose record matches
+    executor: str = "local"  # "local" or "ray" (pipelines.executor)
+    ray_address: str | None = None
+    retries: int = number(3, Range(0, 100))  # extra tries for a unit whose worker process died
+
+    def executor_config(self) -> ExecutorConfig:
+        return ExecutorConfig(self.executor, self.workers, self.ray_address, self.retries)

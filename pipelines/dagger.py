@@ -20,9 +20,17 @@ from typing import Any, Literal
 
 import numpy as np
 
-from drivelog.config import ClosedLoopConfig, ExportConfig, Relabel, TrainConfig
+from drivelog.config import (
+    DRIVE_ATTEMPTS,
+    TAKEOVER_WEIGHT,
+    TAKEOVER_WINDOW,
+    ClosedLoopConfig,
+    ExportConfig,
+    Relabel,
+    TrainConfig,
+)
 from drivelog.drive.safety import INTERVENTIONS
-from drivelog.settings import NOT_NEGATIVE, POSITIVE, number
+from drivelog.settings import COUNT, SEED, Range, number
 from drivelog.shards import is_shards, read_manifest
 from pipelines.balance import run_balance
 from pipelines.drive import ATTEMPTS, PROFILE, m_per_intervention_text, run_drive
@@ -42,14 +50,15 @@ BAR = 1.5
 class Dagger:
     """[dagger]: rounds of learning from interventions (docs/dagger.md)."""
 
-    rounds: int = number(2, POSITIVE)
-    towns: tuple[int, ...] = ()  # where rounds drive; default: [data.synth]'s training towns
-    attempts: int = number(1, POSITIVE)  # drives of each route direction, per town and round
+    rounds: int = number(2, Range(1, 100))
+    # Where rounds drive; default: [data.synth]'s training towns.
+    towns: tuple[int, ...] = number((), SEED)
+    attempts: int = number(1, DRIVE_ATTEMPTS)  # drives of each route direction, per town and round
     relabel: Relabel = "expert"  # the frames the policy drove: "expert" labels, or left out
     retrain: Literal["continue", "scratch"] = "continue"
-    steps: int = number(0, NOT_NEGATIVE)  # per round; 0: [training] steps
-    takeover_weight: float = number(ExportConfig().takeover_weight, POSITIVE)
-    takeover_window_s: float = number(ExportConfig().takeover_window_s, NOT_NEGATIVE)
+    steps: int = number(0, Range(0, COUNT.high))  # per round; 0: [training] steps
+    takeover_weight: float = number(ExportConfig().takeover_weight, TAKEOVER_WEIGHT)
+    takeover_window_s: float = number(ExportConfig().takeover_window_s, TAKEOVER_WINDOW)
 
 
 @dataclass(frozen=True)

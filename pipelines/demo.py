@@ -18,10 +18,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from drivelog import atomic
 from drivelog.can import load_dbc
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.info import summarize_log
 from drivelog.progress import Progress
+from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, REPORT, DemoConfig, PretrainConfig
 from pipelines.drive import results_table, run_drive
@@ -38,6 +40,11 @@ from pipelines.view import run_view
 TRAINING_SEEDS, HELD_OUT_SEED = (0, 2, 3), 1
 
 
+#: What marks a folder as the demo's (a rerun replaces what the demo wrote in it).
+RECORD = "demo.json"
+
+
+@atomic.writes_to("out", "demo")
 def run_demo(
     out: Path,
     cfg: DemoConfig,
@@ -45,7 +52,9 @@ def run_demo(
     format_summary: Callable[[Any], str],
     format_table: Callable[[dict[str, Any]], str],
 ) -> dict[str, Any]:
-    """Run every stage into `out`; print where each output is; return the evaluation."""
+    """Run every stage into `out` (empty, or the demo's: its RECORD); print where each output
+    is; return the evaluation."""
+    atomic.claim(out, RECORD, "demo", lambda f: is_shards(f / "shards"))
     workers = os.cpu_count() or 1
     progress = Progress()
     synth = SynthConfig(camera_width=cfg.camera_width, camera_height=cfg.camera_height, labels=True)

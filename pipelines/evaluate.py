@@ -9,6 +9,8 @@ prediction and slope, for `drivelog view RUN`).
 
 from __future__ import annotations
 
+import csv as csv_module
+import io
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
@@ -38,6 +40,23 @@ def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:
     return metrics, predictions
 
 
+#: The columns of `evaluate --csv`: one row per run and subset (`rows`).
+CSV_COLUMNS = (
+    "run",
+    "subset",
+    "frames",
+    *(f"{signal}_{kind}" for signal in (*SIGNALS, "combined") for kind in ("mae", "balanced_mae")),
+)
+
+
+def is_rows_csv(path: Path) -> bool:
+    """Whether a file is a CSV that `evaluate --csv` wrote: its header is ours."""
+    with path.open("rb") as f:
+        first = f.readline(4096)
+    return first.decode("utf-8", "replace").strip() == ",".join(CSV_COLUMNS)
+
+
+@atomic.writes_to("csv", "evaluate", folder=False, inputs=("runs", "shards"))
 def run_evaluate(
     runs: list[Path],
     shards: StoragePath,
@@ -46,17 +65,24 @@ def run_evaluate(
     progress: Progress | None = None,
     *,
     unweighted: bool = False,
+    csv: Path | None = None,
 ) -> dict[str, Any]:
     """Metrics per run (keyed by the run's path as given) and for the constant predictor.
 
     unweighted: evaluate a split whose datasets were never balanced (its balanced MAE is then
         its MAE, and the metrics say `"weights": "unweighted"`).
+    csv: also write the rows (`rows`) there; a file there already is replaced only if it is
+        such a CSV (checked before any work).
 
     Raises:
         DrivelogError: a run without a final model, shards without the split or an empty one,
             a split without balance weights (unless `unweighted`), a run that another drivelog
             process is writing (training it, evaluating it).
     """
+    if csv is not None:
+        atomic.refuse_unless_own(
+            csv, "a CSV that drivelog evaluate wrote (its header)", is_rows_csv
+        )
     manifest = read_manifest(shards)
     if split not in manifest["splits"] or manifest["splits"][split]["rows"] == 0:
         have = [s for s, v in manifest["splits"].items() if v["rows"]]
@@ -74,7 +100,18 @@ def run_evaluate(
             held.enter_context(atomic.sole_writer(run, "evaluate"))
         models = {name: model_from_checkpoint(path) for name, path in finals.items()}
         weights = "unweighted" if unbalanced else "balance"
-        return _evaluate(models, shards, manifest, split, weights, workers, progress)
+        results = _evaluate(models, shards, manifest, split, weights, workers, progress)
+    if csv is not None:
+        _write_rows(csv, rows(results))
+    return results
+
+
+def _write_rows(path: Path, flat: list[dict[str, Any]]) -> None:
+    text = io.StringIO()
+    writer = csv_module.DictWriter(text, fieldnames=CSV_COLUMNS)
+    writer.writeheader()
+    writer.writerows(flat)
+    atomic.write_text(path, text.getvalue())
 
 
 def _evaluate(

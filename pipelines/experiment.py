@@ -26,6 +26,8 @@ import numpy as np
 
 from drivelog import atomic
 from drivelog.config import (
+    DRIVE_ATTEMPTS,
+    MINUTES,
     MODELS,
     ClosedLoopConfig,
     ExportConfig,
@@ -38,7 +40,7 @@ from drivelog.drive.scores import success_rate
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
-from drivelog.settings import NOT_NEGATIVE, POSITIVE, build, number
+from drivelog.settings import BATCH, COUNT, IMAGE_SIDE, METRES, SEED, WIDTH, build, number
 from drivelog.shards import is_shards, read_manifest
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, BalanceConfig, PretrainConfig
@@ -63,6 +65,8 @@ from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import RUN_RECORD, run_train
 
+#: What marks a folder as an experiment's (`drivelog experiment` resumes in it).
+RECORD = "experiment.json"
 #: The paper's variants: the TrainConfig fields each sets, and what its perception starts from.
 VARIANTS: dict[str, dict[str, Any]] = {
     "SV": {"model": "sv"},
@@ -82,11 +86,11 @@ TREND = {"SV": 1.0, "SV75": 0.75, "SV50": 0.5, "SV25": 0.25}
 class SynthData:
     """[data.synth]: synthetic drives that the plan makes instead of naming datasets."""
 
-    train_seeds: tuple[int, ...] = (0, 2, 3)
-    test_seed: int = 1  # another town than the training drives'
-    minutes: float = number(1.5, POSITIVE)  # each training drive
-    test_minutes: float = number(1.0, POSITIVE)
-    camera_size: tuple[int, ...] = (160, 90)  # width, height
+    train_seeds: tuple[int, ...] = number((0, 2, 3), SEED)
+    test_seed: int = number(1, SEED)  # another town than the training drives'
+    minutes: float = number(1.5, MINUTES)  # each training drive
+    test_minutes: float = number(1.0, MINUTES)
+    camera_size: tuple[int, ...] = number((160, 90), IMAGE_SIDE)  # width, height
 
 
 @dataclass(frozen=True)
@@ -102,28 +106,28 @@ class Data:
 class Training:
     """[training]: the budget of every variant."""
 
-    steps: int = number(200_000, POSITIVE)
-    batch_size: int = number(256, POSITIVE)
-    width: float = number(1.0, POSITIVE)
-    pretrain_steps: int = number(5000, POSITIVE)
+    steps: int = number(200_000, COUNT)
+    batch_size: int = number(256, BATCH)
+    width: float = number(1.0, WIDTH)
+    pretrain_steps: int = number(5000, COUNT)
     # MVF's flow model (drivelog pretrain --flow), at PWC-Net's batch of 8.
-    flow_pretrain_steps: int = number(5000, POSITIVE)
-    fine_tune_steps: int = number(50_000, POSITIVE)  # SVE2EFT's end-to-end stage
+    flow_pretrain_steps: int = number(5000, COUNT)
+    fine_tune_steps: int = number(50_000, COUNT)  # SVE2EFT's end-to-end stage
 
 
 @dataclass(frozen=True)
 class Trend:
     """[trend]: the seeds that SV, SV75, SV50 and SV25 are trained with."""
 
-    seeds: tuple[int, ...] = (0, 1, 2)
+    seeds: tuple[int, ...] = number((0, 1, 2), SEED)
 
 
 @dataclass(frozen=True)
 class Drive:
     """[drive]: every run driven closed loop in the test town (`drivelog drive`)."""
 
-    town: int = ClosedLoopConfig().town
-    attempts: int = number(1, POSITIVE)  # drives of each route direction
+    town: int = number(ClosedLoopConfig().town, SEED)
+    attempts: int = number(1, DRIVE_ATTEMPTS)  # drives of each route direction
     # Also driven behind the pace car, as in the paper.
     traffic: tuple[str, ...] = ("SV", "MV", "MVF")
 
@@ -132,7 +136,7 @@ class Drive:
 class Routes:
     """[routes]: how annotate-routes commands the synthetic drives' turns."""
 
-    lookahead_m: float = number(RouteConfig().lookahead_m, NOT_NEGATIVE)  # the command's onset
+    lookahead_m: float = number(RouteConfig().lookahead_m, METRES)  # the command's onset
 
 
 @dataclass(frozen=True)
@@ -649,14 +653,17 @@ def _m(value: dict[str, Any]) -> str:
     return m_per_intervention_text(value, " m")
 
 
+@atomic.writes_to("out", "experiment", inputs=("plan_path",))
 def run_experiment(
     plan_path: Path, out: Path, echo: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """Run a plan into OUT (resumable); return Table 1 (with each variant's `closed_loop`
-    scores when the plan drives), Table 2, the trend and every run's open-loop metrics."""
+    scores when the plan drives), Table 2, the trend and every run's open-loop metrics.
+
+    OUT must be empty or an experiment's (its RECORD): the plan is checked whole before."""
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     plan = load_plan(plan_path)
-    out.mkdir(parents=True, exist_ok=True)
+    atomic.claim(out, RECORD, "experiment", lambda f: is_shards(f / "shards"))
     if plan.data.synth is not None:
         made = _synth_data(plan, out, echo)
         train, test = [made[0]], [made[1]]

@@ -38,7 +38,6 @@ from drivelog.dataset import (
 )
 from drivelog.errors import DrivelogError
 from drivelog.ingest import (
-    UNIT_NS,
     Unit,
     UnitAssembler,
     UnitResult,
@@ -51,28 +50,12 @@ from drivelog.progress import Progress
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
 from drivelog.storage import StoragePath, as_path, in_this_process, remove
 from drivelog.sync import split_episodes
-from pipelines.executor import Executor, ExecutorConfig, Failure, open_executor
+from pipelines.config import IngestConfig
+from pipelines.executor import Executor, Failure, open_executor
 
 logger = logging.getLogger(__name__)
 
 LOG_RECORD = "record.json"
-
-
-@dataclass(frozen=True)
-class IngestConfig:
-    """How `drivelog ingest` runs."""
-
-    # Units at once: local worker processes (default one per core), or Ray tasks (default the
-    # cluster's CPUs). The same count gives the same units, so the same bytes, on either executor.
-    workers: int | None = None
-    unit_s: float = UNIT_NS / 1e9  # front-camera seconds per unit of work
-    force: bool = False  # redo every log, even those whose record matches
-    executor: str = "local"  # "local" or "ray" (pipelines.executor)
-    ray_address: str | None = None
-    retries: int = 3  # extra tries for a unit whose worker process died
-
-    def executor_config(self) -> ExecutorConfig:
-        return ExecutorConfig(self.executor, self.workers, self.ray_address, self.retries)
 
 
 @dataclass(frozen=True)
@@ -172,6 +155,14 @@ def _owned_logs(out: StoragePath) -> set[str]:
             if isinstance(record, dict) and {"fingerprint", "stage_sha256"} <= record.keys():
                 owned.add(folder.name)
     return owned
+
+
+def _ingests(out: StoragePath) -> bool:
+    """Whether ingest may write into a folder: a dataset's (its record), or one that holds only
+    a `logs/` folder and temporaries (a killed first ingest's, or beside the user's own logs)."""
+    if (out / RECORD).is_file():
+        return True
+    return all(p.name == LOGS or atomic.TEMPORARY.match(p.name) for p in out.iterdir())
 
 
 def _refuse_foreign_dataset_files(out: StoragePath) -> None:
@@ -371,6 +362,7 @@ def _ingest(
             "signal_samples": True,
         }
     )
+    atomic.refuse_unless_own(out, f"a drivelog dataset (no {RECORD} in it)", _ingests)
     out.mkdir(parents=True, exist_ok=True)
     _refuse_foreign_dataset_files(out)
     owned = _owned_logs(out) | {log_key(p) for p in logs}

@@ -65,7 +65,7 @@ def is_synth(out: Path) -> bool:
     )
 
 
-@atomic.writes_to("out", "synth", folder=False)
+@atomic.writes_to("out", "synth", folder=None)
 def run_synth(
     out: Path,
     fmt: str | None,
@@ -76,7 +76,7 @@ def run_synth(
 ) -> SynthOutputs:
     """Simulate the drive and write the log and its side files, each atomically."""
     log_format = format_for(out, fmt)
-    atomic.refuse_existing(out, "synth", force, folder=False)
+    atomic.refuse_existing(out, "synth", force, folder=None)
     atomic.refuse_unless_own(out, f"a drivelog synth log (no {side_paths(out)[1].name})", is_synth)
     if cfg.minutes <= 0 or cfg.camera_width < 16 or cfg.camera_height < 16:
         raise DrivelogError("--minutes must be positive and --camera-size at least 16x16")

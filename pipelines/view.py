@@ -341,12 +341,16 @@ def run_view(
     A dataset may be at an fsspec URL, and so may `out`: the recording is then made in a local
     temporary file and copied there.
     """
-    import rerun as rr
-
     kind = kind_of(target)
     if kind != "dataset" and not isinstance(target, Path):
         raise DrivelogError(f"{target}: logs and runs are viewed from local paths")
-    path = out if out is not None else default_output(target)
+    return _view(target, out if out is not None else default_output(target), kind, serve)
+
+
+@atomic.writes_to("path", "view", folder=False, inputs=("target",), within_inputs=True)
+def _view(target: StoragePath, path: StoragePath, kind: str, serve: bool) -> StoragePath:
+    import rerun as rr
+
     atomic.refuse_unless_own(path, "a Rerun recording (it does not start as one)", is_recording)
     with tempfile.TemporaryDirectory() as local:
         recording = path if isinstance(path, Path) else Path(local) / path.name

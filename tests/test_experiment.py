@@ -191,9 +191,9 @@ def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None
         ),
         ("[dagger]\n", r"starts from SV and is scored by \[drive\]"),
         ('[dagger]\nretrain = "again"\n', "dagger.retrain must be one of"),
-        ("[routes]\nlookahead_m = -1\n", "routes.lookahead_m must be 0 or more"),
+        ("[routes]\nlookahead_m = -1\n", "routes.lookahead_m must be from 0 to 1,000"),
         ('[balance]\nwithin = "road"\n', "balance.within must be one of"),
-        ("[balance]\nsteering_bins = 0\n", "balance.steering_bins must be above 0"),
+        ("[balance]\nsteering_bins = 0\n", "balance.steering_bins must be from 1 to 1,000"),
     ):
         (tmp_path / "dagger.toml").write_text(f'variants = ["SV"]\n[data.synth]\n{table}')
         with pytest.raises(DrivelogError, match=error):

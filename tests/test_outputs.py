@@ -7,12 +7,14 @@ files where the output goes, and checks that they are still there, byte for byte
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from cli.main import main
+from cli.argtypes import OutputPath
+from cli.main import build_parser, main
 from drivelog import atomic
 from tests.conftest import files
 
@@ -242,3 +244,99 @@ def test_a_file_is_never_replaced_by_a_folder_nor_a_folder_by_a_file(tmp_path: P
     assert single.read_text() == "mine"
     with pytest.raises(atomic.DrivelogError, match="a file, where drive writes a folder"):
         atomic.refuse_misplaced(single, "drive")
+
+
+# -- every command's outputs, from the CLI's own declarations (issue 34, item 2) ---------------
+
+
+def _writers() -> list[tuple[str, argparse.ArgumentParser, argparse.Action]]:
+    """(command, its parser, an argument naming what it writes) for every command."""
+    (group,) = (a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return [
+        (command, sub, action)
+        for command, sub in group.choices.items()
+        for action in sub._actions
+        if isinstance(action.type, OutputPath)
+    ]
+
+
+WRITERS = _writers()
+
+
+def test_every_command_but_info_declares_what_it_writes() -> None:
+    (group,) = (a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(group.choices) - {command for command, _, _ in WRITERS} == {"info"}
+
+
+def _argv(
+    command: str, sub: argparse.ArgumentParser, output: argparse.Action, value: str, tmp: Path
+) -> list[str]:
+    """The command line with `value` as the output and a user's folder for every input."""
+    words = [command]
+    for action in sub._actions:
+        if action is output:
+            words += [*action.option_strings[:1], value]
+        elif not action.option_strings and action.dest != "help":
+            words.append(str(tmp / f"input-{action.dest}"))
+        elif action.required:
+            words += [action.option_strings[0], str(tmp / f"input-{action.dest}")]
+    return words
+
+
+def _hostile(output: OutputPath, tmp: Path) -> list[tuple[str, str]]:
+    """The hostile values for an output and the words the refusal must hold (or "" where a
+    stage's own check refuses it, in its own words)."""
+    inputs = sorted(str(p) for p in tmp.glob("input-*"))
+    cases = [("", "the current directory"), (".", "the current directory")]
+    if output.in_place:  # a folder it adds to: never one of the user's
+        return [("", ""), (str(tmp / "users-folder"), ""), (str(tmp / "users-file"), "")]
+    for given in inputs[:1]:
+        cases.append((given, "input"))
+        if not output.within_inputs:
+            cases.append((f"{given}/out", "input"))
+    if output.kind == "folder":
+        cases += [(str(tmp / "users-file"), "a file, where"), (str(tmp / "users-folder"), "")]
+    elif output.kind == "file":
+        cases += [(str(tmp / "users-folder"), "a folder, where"), (str(tmp / "users-file"), "")]
+    else:
+        cases.append((str(tmp / "users-file"), ""))
+    return cases
+
+
+@pytest.mark.parametrize(
+    ("command", "sub", "output"), WRITERS, ids=[f"{c}-{a.dest}" for c, _, a in WRITERS]
+)
+def test_no_hostile_output_loses_a_user_byte(
+    command: str,
+    sub: argparse.ArgumentParser,
+    output: argparse.Action,
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Each hostile output, with or without --force, with a user's files everywhere (in the
+    current directory, in every input, at the output): exit 1, one line, every byte kept."""
+    cwd = tmp_path / "cwd"
+    users_folder(cwd)
+    monkeypatch.chdir(cwd)
+    probe = _argv(command, sub, output, "x", tmp_path)
+    for word in probe:
+        if word.startswith(str(tmp_path / "input-")):
+            users_folder(Path(word))
+    users_folder(tmp_path / "users-folder")
+    (tmp_path / "users-file").write_bytes(b"a file of the user's")
+    before = files(tmp_path)
+    forces = (
+        [(), ("--force",)] if any("--force" in a.option_strings for a in sub._actions) else [()]
+    )
+    assert isinstance(output.type, OutputPath)
+    for value, words in _hostile(output.type, tmp_path):
+        for force in forces:
+            argv = [*_argv(command, sub, output, value, tmp_path), *force]
+            code, err = run(capsys, *argv)
+            assert code == 1 and len(err) == 1, (argv, err)
+            assert err[0].startswith(f"drivelog {command}: error: ") and words in err[0], (
+                argv,
+                err,
+            )
+            assert files(tmp_path) == before, argv

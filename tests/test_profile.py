@@ -99,22 +99,26 @@ def test_defaults_fill_what_is_left_out(tmp_path: Path) -> None:
         (('field = "data"', ""), r"\[signals\.throttle\] topic needs field"),
         (
             ("full_scale = 450.0", "full_scale = 0"),
-            r"signals\.steering\.full_scale must be other than 0, got 0\.0",
+            r"signals\.steering\.full_scale must be from 1e-12 to 1e\+12 in size, of either "
+            r"sign, got 0\.0",
         ),
         # Out of range: each of these loaded and silently spoilt the dataset.
         (("full_scale = 450.0", "full_scale = inf"), r"steering\.full_scale must be a finite"),
-        (("max_gap_s = 1.0", "max_gap_s = -1"), r"clock\.max_gap_s must be above 0, got -1\.0"),
+        (
+            ("max_gap_s = 1.0", "max_gap_s = -1"),
+            r"clock\.max_gap_s must be above 0 and at most 3,600, got -1\.0",
+        ),
         (("max_gap_s = 1.0", "max_gap_s = nan"), r"clock\.max_gap_s must be a finite number"),
         (
             ("camera_tolerance_ms = 5", "camera_tolerance_ms = -5"),
-            r"clock\.camera_tolerance_ms must be 0 or more, got -5\.0",
+            r"clock\.camera_tolerance_ms must be from 0 to 1,000, got -5\.0",
         ),
         (
             ("max_signal_age_ms = 50", "max_signal_age_ms = -1"),
-            r"clock\.max_signal_age_ms must be 0 or more",
+            r"clock\.max_signal_age_ms must be from 0 to 10,000",
         ),
-        (("scale = 0.2777778", "scale = 0"), r"signals\.speed\.scale must be other than 0"),
-        (("width = 320", "width = 0"), r"images\.width must be above 0, got 0"),
+        (("scale = 0.2777778", "scale = 0"), r"signals\.speed\.scale must be from 1e-12"),
+        (("width = 320", "width = 0"), r"images\.width must be from 8 to 4,096, got 0"),
         (("jpeg_quality = 90", "jpeg_quality = 101"), r"jpeg_quality must be from 1 to 100"),
         (
             ("[position]", "[vehicle]\nwheelbase_m = -2.7\n[position]"),
@@ -125,7 +129,7 @@ def test_defaults_fill_what_is_left_out(tmp_path: Path) -> None:
                 "[position]",
                 "[signals.brake]\ntopic = '/b'\nfield = 'data'\nmax_age_ms = -3\n[position]",
             ),
-            r"signals\.brake\.max_age_ms must be 0 or more",
+            r"signals\.brake\.max_age_ms must be from 0 to 10,000",
         ),
         # A long value is cut short, never printed whole.
         (('topic = "/gnss/fix"', f"topic = {list(range(500))}"), r"got \[0, 1, 2, .{30,50}\.\.\.$"),
@@ -133,6 +137,10 @@ def test_defaults_fill_what_is_left_out(tmp_path: Path) -> None:
             ('left = "/camera/left/image/compressed"', 'left = "/camera/front/image/compressed"'),
             r"cameras\.left = '/camera/front/image/compressed' is also cameras\.front; each "
             "camera needs a topic of its own",
+        ),
+        (
+            ('["STEER_ANGLE", "STEER_FRACTION"]', '["STEER_ANGLE", "STEER_ANGLE"]'),
+            r"\[signals\.steering\] can_signals names STEER_ANGLE twice",
         ),
     ],
 )

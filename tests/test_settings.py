@@ -11,7 +11,7 @@ import pytest
 from cli.main import build_parser
 from drivelog.config import ExportConfig, LeRobotConfig, RouteConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.settings import POSITIVE, build, number
+from drivelog.settings import COUNT, SEED, Range, build, number
 from pipelines.config import BalanceConfig, DemoConfig, PretrainConfig
 from pipelines.experiment import load_plan
 from pipelines.ingest import IngestConfig
@@ -19,14 +19,14 @@ from pipelines.ingest import IngestConfig
 
 @dataclass(frozen=True)
 class Inner:
-    seeds: tuple[int, ...] = (1, 2)
+    seeds: tuple[int, ...] = number((1, 2), SEED)
     name: str | None = None
 
 
 @dataclass(frozen=True)
 class Outer:
-    steps: int = number(10, POSITIVE)
-    rate: float = 0.5
+    steps: int = number(10, COUNT)
+    rate: float = number(0.5, Range(0, 100))
     on: bool = False
     inner: Inner = field(default_factory=Inner)
     extra: Inner | None = None
@@ -47,7 +47,7 @@ def test_a_table_becomes_its_dataclass_with_nested_tables() -> None:
         ({"inner": 3}, r"f: \[inner\] must be a table"),
         ({"steps": 1.5}, "f: steps must be a whole number, got 1.5"),
         ({"steps": True}, "f: steps must be a whole number, got True"),
-        ({"steps": 0}, "f: steps must be above 0, got 0"),
+        ({"steps": 0}, "f: steps must be from 1 to 1,000,000,000, got 0"),
         ({"rate": "fast"}, "f: rate must be a number, got 'fast'"),
         ({"rate": float("nan")}, "f: rate must be a finite number, got nan"),
         ({"on": 1}, "f: on must be true or false, got 1"),
@@ -121,7 +121,10 @@ def test_a_command_line_value_reaches_the_stage(monkeypatch: pytest.MonkeyPatch)
         ("color = 1\n[data.synth]\n", "unknown key 'color'; allowed: data, routes, balance"),
         ("[training]\nstep = 3\n[data.synth]\n", r"\[training\] unknown key 'step'"),
         ("[training]\nsteps = '3'\n[data.synth]\n", "training.steps must be a whole number"),
-        ("[training]\nwidth = 0\n[data.synth]\n", "training.width must be above 0, got 0.0"),
+        (
+            "[training]\nwidth = 0\n[data.synth]\n",
+            "training.width must be above 0 and at most 8, got 0.0",
+        ),
         ("[data.synth]\nminute = 1\n", r"\[data.synth\] unknown key 'minute'"),
         ("[data.synth]\ncamera_size = [160]\n", "camera_size must be \\[width, height\\]"),
         ("[trend]\nseeds = []\n[data.synth]\n", r"\[trend\] seeds is empty"),

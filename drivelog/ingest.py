@@ -11,6 +11,8 @@ range); a log without one is read once, units finishing as log time passes them.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import logging
 import math
 from collections import Counter
@@ -48,22 +50,103 @@ class IngestError(DrivelogError):
 
 @dataclass(frozen=True)
 class Unit:
-    """Front frames whose clock time lies in [start_ns, end_ns)."""
+    """Front frames whose clock time lies in [start_ns, end_ns). An open-ended first or last
+    unit reads from the log's start or to its end, unless `read_from_ns` or `read_to_ns` (log
+    times) bound it: a long log's far-off times (`front_clusters`) are never read."""
 
     index: int
     start_ns: int
     end_ns: int
+    read_from_ns: int | None = None
+    read_to_ns: int | None = None
 
 
-def plan_units(span_ns: tuple[int, int] | None, unit_ns: int = UNIT_NS) -> list[Unit]:
-    """Cut a log's time span into units; the first and last are open-ended."""
+def plan_units(
+    span_ns: tuple[int, int] | None,
+    unit_ns: int = UNIT_NS,
+    clusters: list[tuple[int, int]] | None = None,
+) -> list[Unit]:
+    """Cut a log's time span into units; the first and last are open-ended. With `clusters`
+    (`front_clusters`: the stretches of the log that hold its front frames), only those are
+    cut, each from its first to its last frame, and nothing outside them is planned or read."""
     if span_ns is None:
         return [Unit(0, -FAR, FAR)]
-    start, end = span_ns
-    count = max(1, math.ceil((end - start + 1) / unit_ns))
-    bounds = [start + k * unit_ns for k in range(count + 1)]
-    bounds[0], bounds[-1] = -FAR, FAR
-    return [Unit(k, bounds[k], bounds[k + 1]) for k in range(count)]
+    bounds: list[list[int]] = []
+    for start, end in clusters or [span_ns]:
+        count = max(1, math.ceil((end - start + 1) / unit_ns))
+        edges = [start + k * unit_ns for k in range(count)] + [end + 1]
+        bounds += [[lo, hi] for lo, hi in itertools.pairwise(edges)]
+    first, last = bounds[0][0], bounds[-1][1]
+    bounds[0][0], bounds[-1][1] = -FAR, FAR
+    units = [Unit(k, lo, hi) for k, (lo, hi) in enumerate(bounds)]
+    if clusters is not None:
+        units[0] = dataclasses.replace(units[0], read_from_ns=first)
+        units[-1] = dataclasses.replace(units[-1], read_to_ns=last)
+    return units
+
+
+#: A log whose messages span longer than this is searched for its front frames before it is
+#: planned: no drive is one log a day long, and one message with a far-off time (a clock at 0,
+#: a stamp a century on) would otherwise stretch the plan, and the work, to it.
+FAR_SPAN_NS = 24 * 3600 * 10**9
+#: Front frames further apart than this are in different stretches of a log.
+STRETCH_GAP_NS = 3600 * 10**9
+#: A stretch with fewer front frames than this, beside a longer one, is far-off time: its
+#: frames are dropped and counted (10 s at 15 Hz; a real stretch of driving holds more).
+MIN_STRETCH_FRAMES = 150
+
+
+def front_clusters(
+    first_in: Callable[[int, int], int | None],
+    count_in: Callable[[int, int, int], int],
+    span_ns: tuple[int, int],
+) -> tuple[list[tuple[int, int]], int]:
+    """The stretches of a long log (see FAR_SPAN_NS) that hold its driving, and the number of
+    front frames outside them (far-off times, dropped).
+
+    `first_in(start, end)`: the log time of the first front frame in [start, end), or None;
+    `count_in(start, end, cap)`: how many front frames lie there, counting at most `cap`.
+    Both are cheap on an indexed log. The span is halved around its frames down to stretches
+    of STRETCH_GAP_NS, about two probes per halving, so a span of 2^64 ns takes a few hundred.
+    """
+    occupied: list[tuple[int, int]] = []
+    pending = [(span_ns[0], span_ns[1] + 1)]
+    while pending:
+        lo, hi = pending.pop()
+        first = first_in(lo, hi)
+        if first is None:
+            continue
+        if hi - first <= STRETCH_GAP_NS:
+            occupied.append((first, hi))
+            continue
+        middle = first + (hi - first) // 2
+        pending += [(middle, hi), (first, middle)]
+    occupied.sort()
+    stretches: list[list[int]] = []
+    for lo, hi in occupied:
+        if stretches and lo - stretches[-1][1] <= STRETCH_GAP_NS:
+            stretches[-1][1] = hi
+        else:
+            stretches.append([lo, hi])
+    counts = [count_in(lo, hi, MIN_STRETCH_FRAMES) for lo, hi in stretches]
+    most = max(counts, default=0)
+    kept = [
+        (lo, _last(first_in, lo, hi))
+        for (lo, hi), n in zip(stretches, counts, strict=True)
+        if n >= min(most, MIN_STRETCH_FRAMES)
+    ]
+    return kept, sum(n for n in counts if n < min(most, MIN_STRETCH_FRAMES))
+
+
+def _last(first_in: Callable[[int, int], int | None], lo: int, hi: int) -> int:
+    """The log time of the last front frame in [lo, hi), which holds one: halving."""
+    while hi - lo > 1:
+        middle = lo + (hi - lo) // 2
+        if first_in(middle, hi) is None:
+            hi = middle
+        else:
+            lo = middle
+    return lo
 
 
 @dataclass
@@ -198,9 +281,12 @@ class UnitAssembler:
 
     def read_range(self, unit: Unit) -> tuple[int | None, int | None]:
         """The log-time range that holds every message a unit needs."""
-        start = None if unit.start_ns <= -FAR else unit.start_ns - self.lookback_ns
-        end = None if unit.end_ns >= FAR else unit.end_ns + LOOKAHEAD_NS
-        return start, end
+        start = unit.read_from_ns if unit.start_ns <= -FAR else unit.start_ns
+        end = unit.read_to_ns if unit.end_ns >= FAR else unit.end_ns
+        return (
+            None if start is None else start - self.lookback_ns,
+            None if end is None else end + LOOKAHEAD_NS,
+        )
 
     def _time(self, message: LogMessage) -> int:
         if self.use_header and message.header_stamp_ns is not None:
@@ -245,7 +331,13 @@ class UnitAssembler:
     def run(self, messages: Iterable[LogMessage]) -> Iterator[UnitResult]:
         """Feed messages in log-time order; yield each unit's result as soon as it is complete."""
         pending = list(self.units)
+        start, _ = self.read_range(pending[0])
+        _, end = self.read_range(pending[-1])
         for message in messages:
+            if (start is not None and message.log_time_ns < start) or (
+                end is not None and message.log_time_ns > end
+            ):  # far-off times, outside every unit (front_clusters)
+                continue
             self.add(message)
             while pending and message.log_time_ns >= pending[0].end_ns + LOOKAHEAD_NS:
                 yield self.finish(pending.pop(0))
@@ -284,6 +376,7 @@ class UnitAssembler:
 
     def finish(self, unit: Unit) -> UnitResult:
         """Synchronise, filter and transcode one unit's front frames; trim the buffers."""
+        disordered = self._drop_disordered(unit)
         front_all = sorted(self._frames["front"], key=lambda f: f[0])
         front = [f for f in front_all if unit.start_ns <= f[0] < unit.end_ns]
         # A front frame of an earlier unit that arrived after that unit was finished.
@@ -292,9 +385,11 @@ class UnitAssembler:
         )
         self._check_clock(front)
         frame_t = np.asarray([f[0] for f in front], dtype=np.int64)
-        result = UnitResult(unit.index, {}, len(front) + late)
+        result = UnitResult(unit.index, {}, len(front) + late + disordered)
         if late:
             result.drops["arrived_late"] += late
+        if disordered:
+            result.drops["out_of_order"] += disordered
         reason = np.full(len(front), "", dtype=object)
         columns: dict[str, NDArray[Any]] = {"timestamp_ns": frame_t}
         series = self._signal_series()
@@ -393,6 +488,25 @@ class UnitAssembler:
             )
             out[name] = np.where(ok, picked, np.nan)
         return out
+
+    def _drop_disordered(self, unit: Unit) -> int:
+        """Drop the front frames whose time contradicts the log's order, and count those of
+        `unit`: a frame stamped earlier than one logged before it, or stamped later than it was
+        logged (beyond the camera's usual skew, by SKEW_NS). Which clock is wrong cannot be
+        told, and a frame synchronised at a wrong time would carry another moment's signals."""
+        frames = self._frames["front"]  # in the order the log gave them
+        if not frames:
+            return 0
+        skew = float(np.median([t - lt for t, lt, _ in frames])) if self.use_header else 0.0
+        kept, dropped, latest = [], 0, -FAR
+        for t, lt, message in frames:
+            if t < latest or t - lt - skew > SKEW_NS:
+                dropped += unit.start_ns <= t < unit.end_ns
+                continue
+            latest = t
+            kept.append((t, lt, message))
+        self._frames["front"] = kept
+        return dropped
 
     def _check_clock(self, front: list[tuple[int, int, Any]]) -> None:
         if not self.use_header or not front:

@@ -9,15 +9,18 @@ so a run killed halfway and started again finishes with no duplicate and no half
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import gc
 import hashlib
+import itertools
 import logging
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -38,13 +41,15 @@ from drivelog.dataset import (
 )
 from drivelog.errors import DrivelogError
 from drivelog.ingest import (
+    FAR_SPAN_NS,
     Unit,
     UnitAssembler,
     UnitResult,
     check_can_names,
+    front_clusters,
     plan_units,
 )
-from drivelog.logs import open_log
+from drivelog.logs import LogReader, open_log
 from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
 from drivelog.progress import Progress
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
@@ -210,6 +215,7 @@ class _LogPlan:
     error: str | None = None
     traceback: str | None = None  # the error was a bug in drivelog, raised here
     tasks_left: int = 0
+    far_off: int = 0  # front frames at far-off log times, never read (front_clusters)
 
 
 def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str, Any]]:
@@ -229,6 +235,8 @@ def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str
     drops: Counter[str] = Counter()
     nans: Counter[str] = Counter()
     missing: Counter[str] = Counter()
+    if plan.far_off:
+        drops["far_off_time"] = plan.far_off
     for r in results:
         drops.update(r.drops)
         nans.update(r.nan_samples)
@@ -237,7 +245,7 @@ def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str
         "log": str(plan.path),
         "key": plan.key,
         "fingerprint": plan.fingerprint,
-        "front_frames": sum(r.front_frames for r in results),
+        "front_frames": sum(r.front_frames for r in results) + plan.far_off,
         "kept_frames": len(frames),
         "episodes": int(episode.max() + 1) if len(episode) else 0,
         "dropped": dict(sorted(drops.items())),
@@ -296,9 +304,14 @@ class _IngestProgress:
 MIN_UNIT_NS = 5_000_000_000
 
 
-def _plan_log(
-    path: Path, profile: VehicleProfile, unit_ns: int, workers: int
-) -> tuple[list[Unit], bool]:
+class _Planned(NamedTuple):
+    units: list[Unit]
+    indexed: bool
+    far_off: int  # front frames at far-off times, dropped (`front_clusters`)
+    damage: str | None  # what planning found (a stream cut short: the same words as info's)
+
+
+def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int, workers: int) -> _Planned:
     """Check the log against the profile and cut it into units.
 
     A short log gets shorter units (down to 5 s), at least two per worker, so that every worker
@@ -307,9 +320,55 @@ def _plan_log(
     with open_log(path) as log:
         profile.check_topics(log.topics(), str(path))
         span = log.time_span_ns()
+        clusters, far_off = None, 0
+        if span is not None and span[1] - span[0] > FAR_SPAN_NS:
+            clusters, far_off = _front_clusters(log, profile.cameras.front, span)
+            logger.warning(
+                "%s: its messages span %s; units are planned over its front frames' %s%s",
+                path,
+                _duration(span[1] - span[0]),
+                _duration(sum(b - a for a, b in clusters)),
+                f", and {far_off} front frame{'s' * (far_off > 1)} at far-off times "
+                f"{'are' if far_off > 1 else 'is'} dropped"
+                if far_off
+                else "",
+            )
+            span = (clusters[0][0], clusters[-1][1]) if clusters else None
         if span is not None and workers > 1:
             unit_ns = max(min(unit_ns, (span[1] - span[0]) // (2 * workers)), MIN_UNIT_NS)
-        return plan_units(span, unit_ns), log.indexed
+        units = plan_units(span, unit_ns, clusters or None)
+        return _Planned(units, log.indexed, far_off, log.damage)
+
+
+def _front_clusters(
+    log: LogReader, topic: str, span: tuple[int, int]
+) -> tuple[list[tuple[int, int]], int]:
+    """`front_clusters` through the log's index, or from one pass over its front frames' log
+    times where it has none."""
+    if log.indexed:
+
+        def times(lo: int, hi: int) -> Iterator[int]:
+            for message in log.messages([topic], decode=False, start_ns=lo, end_ns=hi):
+                yield message.log_time_ns
+
+    else:
+        every = sorted(m.log_time_ns for m in log.messages([topic], decode=False))
+
+        def times(lo: int, hi: int) -> Iterator[int]:
+            yield from every[bisect.bisect_left(every, lo) : bisect.bisect_left(every, hi)]
+
+    def first_in(lo: int, hi: int) -> int | None:
+        return next(times(lo, hi), None)
+
+    def count_in(lo: int, hi: int, cap: int) -> int:
+        return sum(1 for _ in itertools.islice(times(lo, hi), cap))
+
+    return front_clusters(first_in, count_in, span)
+
+
+def _duration(ns: int) -> str:
+    days = ns / 86_400e9
+    return f"{days:.3g} days" if days >= 1 else f"{ns / 1e9:.0f} s"
 
 
 def run_ingest(
@@ -362,9 +421,9 @@ def _ingest(
             "signal_samples": True,
         }
     )
+    _refuse_foreign_dataset_files(out)
     atomic.refuse_unless_own(out, f"a drivelog dataset (no {RECORD} in it)", _ingests)
     out.mkdir(parents=True, exist_ok=True)
-    _refuse_foreign_dataset_files(out)
     owned = _owned_logs(out) | {log_key(p) for p in logs}
     _clean_partial_files(out, owned)
     plans: list[_LogPlan] = []
@@ -385,15 +444,16 @@ def _ingest(
             records[key] = old
             continue
         try:
-            units, indexed = _plan_log(path, profile, int(cfg.unit_s * 1e9), executor.workers)
+            planned = _plan_log(path, profile, int(cfg.unit_s * 1e9), executor.workers)
         except DrivelogError as err:
             if len(logs) == 1:
                 raise  # nothing else to ingest; the dataset is left as it was
             plans.append(_LogPlan(path, key, print_, [], ranged=True, error=str(err)))
             continue  # the others go on; its old folder goes with the failed ones below
         remove(out / LOGS / key)
-        plan = _LogPlan(path, key, print_, units, ranged=indexed)
-        plan.tasks_left = len(units) if indexed else 1
+        plan = _LogPlan(path, key, print_, planned.units, planned.indexed, far_off=planned.far_off)
+        plan.damage = planned.damage
+        plan.tasks_left = len(planned.units) if planned.indexed else 1
         plans.append(plan)
     tasks = [
         _Task(str(p.path), str(profile_path), str(out), p.key, (u,), True)
@@ -431,6 +491,14 @@ def _ingest(
                     plan.damage,
                     record["kept_frames"],
                     record["front_frames"],
+                )
+            disordered = record["dropped"].get("out_of_order", 0)
+            if disordered:
+                logger.warning(
+                    "%s: %d front frames are stamped earlier than a frame before them in the "
+                    "log (a clock that ran backwards, or times out of order); dropped",
+                    plan.path,
+                    disordered,
                 )
             if not len(frames):
                 plan.error = f"{plan.path}: no frame was kept ({_drop_summary(record)})"

@@ -139,3 +139,22 @@ def test_truncated_db3_fails_with_one_line_naming_the_database(tmp_path: Path) -
     with pytest.raises(LogError, match=r"cannot open the bag: .*db3.*malformed") as info:
         open_log(dst)
     assert "\n" not in str(info.value)
+
+
+def test_a_metadata_yaml_cannot_lead_out_of_its_bag(tmp_path: Path) -> None:
+    """A ROS 2 bag's metadata.yaml names its storage files: a hostile one naming a file
+    outside the bag folder reads that name inside the folder only (issue 34, item 5)."""
+    source = ROSBAG2 / "rosbag2_tests/resources/sqlite3/cdr_test"
+    bag = tmp_path / "bags" / "cdr_test"
+    shutil.copytree(source, bag)
+    (storage,) = bag.glob("*.db3")
+    outside = tmp_path / "outside.db3"
+    storage.rename(outside)  # the only copy of the data now lies outside the bag
+    metadata = bag / "metadata.yaml"
+    text = metadata.read_text().replace(storage.name, f"../../{outside.name}")
+    assert f"../../{outside.name}" in text
+    metadata.write_text(text)
+    with pytest.raises(LogError, match=r"cdr_test: cannot open the bag"):
+        count(bag)
+    (bag / outside.name).write_bytes(outside.read_bytes())  # the same name, inside: read
+    assert count(bag) == 7

@@ -19,9 +19,11 @@ from drivelog.logs.base import Closeable, LogMessage, TopicInfo, header_stamp_ns
 Reader = Reader1 | Reader2
 
 
-def _first_line(err: BaseException) -> str:
+def _first_line(err: BaseException, limit: int = 160) -> str:
+    """The error's first line, cut short: rosbags quotes a damaged metadata.yaml whole."""
     text = " ".join(str(a) for a in err.args) or type(err).__name__
-    return text.strip().splitlines()[0] if text.strip() else type(err).__name__
+    line = text.strip().splitlines()[0] if text.strip() else type(err).__name__
+    return line if len(line) <= limit else line[: limit - 3] + "..."
 
 
 def _storage_paths(path: Path) -> list[Path]:

@@ -166,8 +166,11 @@ class RosLogWriter(Closeable):
 
     def write(self, topic: str, log_time_ns: int, message: Any) -> None:
         """Serialise and write one message, received at `log_time_ns`."""
-        handle, msgtype = self._topics[topic]
-        data = self._serialize(message, msgtype)
+        self.write_serialized(topic, log_time_ns, self._serialize(message, self._topics[topic][1]))
+
+    def write_serialized(self, topic: str, log_time_ns: int, data: bytes | memoryview) -> None:
+        """Write one message already serialised for this format (a log rewritten)."""
+        handle, _ = self._topics[topic]
         if self.format == "mcap":
             self._mcap.add_message(
                 channel_id=handle, log_time=log_time_ns, publish_time=log_time_ns, data=bytes(data)

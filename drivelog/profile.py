@@ -183,8 +183,10 @@ class VehicleProfile:
             out[topic] = f"labels.{kind}"
         return out
 
-    def check_topics(self, log_topics: Iterable[str], log_name: str) -> None:
-        """Raise a ProfileError naming the first profile topic the log lacks, with the log's."""
+    def check_topics(self, log_topics: Iterable[str] | Mapping[str, Any], log_name: str) -> None:
+        """Raise a ProfileError naming the first profile topic the log lacks, with the log's;
+        given the log's topics with their types (`LogReader.topics()`), also one whose type
+        cannot fill its role: a camera that is no image, a label that is no raw image."""
         present = set(log_topics)
         for topic, key in self.topics().items():
             if topic not in present:
@@ -192,12 +194,30 @@ class VehicleProfile:
                     f"{self.path}: {key} = '{topic}' is not in {log_name}; its topics are: "
                     + (", ".join(sorted(present)) or "(none)")
                 )
+        if not isinstance(log_topics, Mapping):
+            return
+        images = [(f"cameras.{r}", getattr(self.cameras, r), "cameras") for r in CAMERA_ROLES]
+        images += [(f"labels.{k}", t, "labels") for k, t in self.label_topics().items()]
+        for key, topic, kind in images:
+            msgtype = str(getattr(log_topics.get(topic), "msgtype", "")) if topic else ""
+            if topic and msgtype.rsplit("/", 1)[-1].rsplit(".", 1)[-1] not in _IMAGE_TYPES[kind]:
+                raise ProfileError(
+                    f"{self.path}: {key} = '{topic}' is a {msgtype or 'topic of unknown type'} "
+                    f"in {log_name}; {kind} read {', '.join(_IMAGE_TYPES[kind])} messages"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         """The profile as plain data, for the record of an output."""
         out = dataclasses.asdict(self)
         out["path"] = str(self.path)
         return out
+
+
+#: The message types (by their last name) that a camera and a label topic can be.
+_IMAGE_TYPES = {
+    "cameras": ("CompressedImage", "Image", "RawImage"),
+    "labels": ("Image", "RawImage"),
+}
 
 
 def _table(cls: type[Any], table: Any, where: str, source: Path) -> Any:

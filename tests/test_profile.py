@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -191,3 +192,36 @@ def test_a_topic_the_log_lacks_is_named_with_the_logs_topics(tmp_path: Path) -> 
         r"its topics are: /camera/front/image/compressed, /can/rx",
     ):
         profile.check_topics(["/camera/front/image/compressed", "/can/rx"], "drive.mcap")
+
+
+def test_a_topic_whose_type_cannot_fill_its_role_is_one_line(
+    synth_logs: dict, tmp_path: Path
+) -> None:
+    """A label topic that is a JPEG stream, or a camera that is GNSS, crashed ingest as
+    `AttributeError ... (a bug in drivelog)` (issues 34, 36)."""
+    from drivelog.logs import open_log
+
+    synth = synth_logs["mcap"]
+    with open_log(synth.log) as log:
+        topics = log.topics()
+    text = synth.profile.read_text()
+    cases = [
+        (
+            text + '\n[labels]\nflow = "/camera/front/image/compressed"\n',
+            r"labels\.flow = '/camera/front/image/compressed' is a sensor_msgs/msg/"
+            r"CompressedImage in drive\.mcap; labels read Image, RawImage messages",
+        ),
+        (
+            text.replace('front = "/camera/front/image/compressed"', 'front = "/gnss/fix"'),
+            r"cameras\.front = '/gnss/fix' is a sensor_msgs/msg/NavSatFix in drive\.mcap; "
+            r"cameras read CompressedImage, Image, RawImage messages",
+        ),
+    ]
+    for changed, message in cases:
+        assert changed != text
+        path = tmp_path / "hostile.toml"
+        path.write_text(changed)
+        shutil.copyfile(synth.dbc, tmp_path / synth.dbc.name)
+        with pytest.raises(ProfileError, match=message):
+            load_profile(path).check_topics(topics, "drive.mcap")
+    load_profile(synth.profile).check_topics(topics, "drive.mcap")

@@ -216,6 +216,7 @@ class _LogPlan:
     traceback: str | None = None  # the error was a bug in drivelog, raised here
     tasks_left: int = 0
     far_off: int = 0  # front frames at far-off log times, never read (front_clusters)
+    far_messages: int = 0  # messages of any topic at far-off log times, never read
 
 
 def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str, Any]]:
@@ -252,6 +253,7 @@ def _log_frames(plan: _LogPlan, max_gap_ns: int) -> tuple[pd.DataFrame, dict[str
         "nan_samples": dict(sorted(nans.items())),
         "missing_labels": dict(sorted(missing.items())),
         "units": len(results),
+        "far_off_messages": plan.far_messages,
         "damage": plan.damage,
     }
     return frames, record
@@ -308,6 +310,7 @@ class _Planned(NamedTuple):
     units: list[Unit]
     indexed: bool
     far_off: int  # front frames at far-off times, dropped (`front_clusters`)
+    far_messages: int  # messages of any topic at far-off times, not read
     damage: str | None  # what planning found (a stream cut short: the same words as info's)
 
 
@@ -320,50 +323,70 @@ def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int, workers: int) -
     with open_log(path) as log:
         profile.check_topics(log.topics(), str(path))
         span = log.time_span_ns()
-        clusters, far_off = None, 0
+        clusters, far_off, far_messages = None, 0, 0
         if span is not None and span[1] - span[0] > FAR_SPAN_NS:
-            clusters, far_off = _front_clusters(log, profile.cameras.front, span)
+            clusters, far_off, far_messages = _front_clusters(log, profile.cameras.front, span)
             logger.warning(
-                "%s: its messages span %s; units are planned over its front frames' %s%s",
+                "%s: its messages span %s; units are planned over its front frames' %s, and "
+                "%d message%s at far-off times %s not read (%d of them front frames, dropped)",
                 path,
                 _duration(span[1] - span[0]),
                 _duration(sum(b - a for a, b in clusters)),
-                f", and {far_off} front frame{'s' * (far_off > 1)} at far-off times "
-                f"{'are' if far_off > 1 else 'is'} dropped"
-                if far_off
-                else "",
+                far_messages,
+                "s" * (far_messages != 1),
+                "is" if far_messages == 1 else "are",
+                far_off,
             )
             span = (clusters[0][0], clusters[-1][1]) if clusters else None
         if span is not None and workers > 1:
             unit_ns = max(min(unit_ns, (span[1] - span[0]) // (2 * workers)), MIN_UNIT_NS)
         units = plan_units(span, unit_ns, clusters or None)
-        return _Planned(units, log.indexed, far_off, log.damage)
+        return _Planned(units, log.indexed, far_off, far_messages, log.damage)
+
+
+#: Messages this far outside every stretch of driving are far off: never read, counted.
+FAR_MARGIN_NS = 60 * 10**9
 
 
 def _front_clusters(
     log: LogReader, topic: str, span: tuple[int, int]
-) -> tuple[list[tuple[int, int]], int]:
-    """`front_clusters` through the log's index, or from one pass over its front frames' log
-    times where it has none."""
+) -> tuple[list[tuple[int, int]], int, int]:
+    """`front_clusters` through the log's index (or, where it has none, from one pass over its
+    messages' log times); also how many messages of any topic lie further than FAR_MARGIN_NS
+    outside every stretch kept."""
     if log.indexed:
 
-        def times(lo: int, hi: int) -> Iterator[int]:
-            for message in log.messages([topic], decode=False, start_ns=lo, end_ns=hi):
+        def times(topics: list[str] | None, lo: int, hi: int) -> Iterator[int]:
+            for message in log.messages(topics, decode=False, start_ns=lo, end_ns=hi):
                 yield message.log_time_ns
 
     else:
-        every = sorted(m.log_time_ns for m in log.messages([topic], decode=False))
+        every: dict[str | None, list[int]] = {topic: [], None: []}
+        for message in log.messages(decode=False):
+            every[None].append(message.log_time_ns)
+            if message.topic == topic:
+                every[topic].append(message.log_time_ns)
+        for found in every.values():
+            found.sort()
 
-        def times(lo: int, hi: int) -> Iterator[int]:
-            yield from every[bisect.bisect_left(every, lo) : bisect.bisect_left(every, hi)]
+        def times(topics: list[str] | None, lo: int, hi: int) -> Iterator[int]:
+            found = every[topics[0] if topics else None]
+            yield from found[bisect.bisect_left(found, lo) : bisect.bisect_left(found, hi)]
 
     def first_in(lo: int, hi: int) -> int | None:
-        return next(times(lo, hi), None)
+        return next(times([topic], lo, hi), None)
 
     def count_in(lo: int, hi: int, cap: int) -> int:
-        return sum(1 for _ in itertools.islice(times(lo, hi), cap))
+        return sum(1 for _ in itertools.islice(times([topic], lo, hi), cap))
 
-    return front_clusters(first_in, count_in, span)
+    kept, far_frames = front_clusters(first_in, count_in, span)
+    edges = [span[0]]
+    for lo, hi in kept:
+        edges += [lo - FAR_MARGIN_NS, hi + FAR_MARGIN_NS + 1]
+    edges.append(span[1] + 1)
+    gaps = [(lo, hi) for lo, hi in zip(edges[::2], edges[1::2], strict=True) if lo < hi]
+    far_messages = sum(sum(1 for _ in times(None, lo, hi)) for lo, hi in gaps)
+    return kept, far_frames, far_messages
 
 
 def _duration(ns: int) -> str:
@@ -451,7 +474,15 @@ def _ingest(
             plans.append(_LogPlan(path, key, print_, [], ranged=True, error=str(err)))
             continue  # the others go on; its old folder goes with the failed ones below
         remove(out / LOGS / key)
-        plan = _LogPlan(path, key, print_, planned.units, planned.indexed, far_off=planned.far_off)
+        plan = _LogPlan(
+            path,
+            key,
+            print_,
+            planned.units,
+            planned.indexed,
+            far_off=planned.far_off,
+            far_messages=planned.far_messages,
+        )
         plan.damage = planned.damage
         plan.tasks_left = len(planned.units) if planned.indexed else 1
         plans.append(plan)

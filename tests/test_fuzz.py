@@ -413,6 +413,8 @@ def test_a_far_off_or_out_of_order_time_is_dropped_counted_and_said(
     got = frames_of(dataset)
     assert all(expected.get(t) == frame for t, frame in got.items())
     (record,) = open_dataset(dataset).record["logs"].values()
+    far = kind in ("far_can", "far_front", "gnss_at_zero", "front_at_1ns")
+    assert record["far_off_messages"] == int(far), record  # counted, and never read
     if kind in DROPPING:
         assert record["dropped"].get(DROPPING[kind], 0) >= 1, record["dropped"]
         assert len(got) < len(expected)

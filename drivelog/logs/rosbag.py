@@ -19,6 +19,10 @@ from drivelog.logs.base import Closeable, LogMessage, TopicInfo, header_stamp_ns
 Reader = Reader1 | Reader2
 
 
+#: ROS 2 bags store times as sqlite INTEGERs; a bound past them would overflow the query.
+INT64_MAX = 2**63 - 1
+
+
 def _first_line(err: BaseException, limit: int = 160) -> str:
     """The error's first line, cut short: rosbags quotes a damaged metadata.yaml whole."""
     text = " ".join(str(a) for a in err.args) or type(err).__name__
@@ -92,6 +96,8 @@ class RosbagLog(Closeable):
         if not self._readers:
             raise LogError(f"{self.path}: the log is closed")
         wanted = None if topics is None else set(topics)
+        if end_ns is not None and end_ns > INT64_MAX:  # past a bag's times: to its end
+            end_ns = None
         streams = []
         for reader in self._readers:
             conns = [c for c in reader.connections if wanted is None or c.topic in wanted]

@@ -15,14 +15,17 @@ import functools
 import inspect
 import re
 import typing
+from pathlib import Path
 from typing import Any
 
 import pytest
 
-from cli.main import COMMANDS, build_parser
+from cli.argtypes import OutputPath
+from cli.main import COMMANDS, build_parser, main
 from drivelog.errors import DrivelogError
 from drivelog.profile import VehicleProfile
 from drivelog.settings import build
+from drivelog.storage import as_path
 from pipelines.experiment import Plan
 
 #: Values no number option accepts: empty, not a number, not finite, or absurdly large.
@@ -189,3 +192,67 @@ def test_hostile_numbers_in_a_table_are_one_error(cls: type[Any], name: str) -> 
         table = {**required, name: [value, value] if is_list else value}
         with pytest.raises(DrivelogError, match=rf"file: {name} must be"):
             build(cls, table, "", "file")
+
+
+# -- path arguments: what a command reads ------------------------------------------------------
+
+
+def _reads(action: argparse.Action) -> bool:
+    if isinstance(action.type, OutputPath):
+        return action.type.in_place
+    return action.type in (Path, as_path) or (
+        action.type is None and not action.option_strings and action.nargs is not None
+    )
+
+
+PATH_INPUTS = [
+    (command, action)
+    for command, sub in _subparsers().items()
+    for action in sub._actions
+    if action.dest != "help" and _reads(action)
+]
+
+
+def test_the_walk_finds_the_inputs() -> None:
+    found = {(c, a.dest) for c, a in PATH_INPUTS}
+    assert {
+        ("ingest", "logs"),
+        ("ingest", "profile"),
+        ("train", "shards"),
+        ("drive", "runs"),
+    } <= found
+
+
+@pytest.mark.parametrize(("command", "action"), PATH_INPUTS, ids=lambda v: getattr(v, "dest", v))
+def test_a_hostile_input_path_is_one_line(
+    command: str,
+    action: argparse.Action,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Empty, missing, a user's file, a user's folder: exit 1 or 2 with one error line, never
+    a traceback, and nothing of the user's changed."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "notes.txt").write_text("the user's")
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder" / "thesis.tex").write_text("the user's")
+    sub = _subparsers()[command]
+    for value in ("", str(tmp_path / "missing"), "notes.txt", "folder"):
+        words = [command]
+        for other in sub._actions:
+            given = value if other is action else None
+            if other.dest == "help" or (
+                given is None and not (other.required or not other.option_strings)
+            ):
+                continue
+            if given is None:
+                given = str(tmp_path / "fresh" / other.dest)  # a new output, or a missing input
+            words += [*other.option_strings[:1], given]
+        code = main(words)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code in (1, 2) and err, (words, code, err)
+        if code == 1:
+            assert len(err) == 1 and err[0].startswith(f"drivelog {command}: error: "), (words, err)
+        assert (tmp_path / "notes.txt").read_text() == "the user's"
+        assert [p.name for p in (tmp_path / "folder").iterdir()] == ["thesis.tex"]

@@ -86,6 +86,12 @@ def register(commands: Any) -> None:
         help="also store each frame's previous front image, for the MVF model's optical flow",
     )
     parser.add_argument(
+        "--allow-unannotated",
+        action="store_true",
+        help="export a dataset without current route commands or balance weights (never made, "
+        "or made before its last ingest) with its frames straight, of weight 1",
+    )
+    parser.add_argument(
         "--relabel",
         choices=RELABELS,
         default=defaults.relabel,

@@ -110,6 +110,9 @@ class ExportConfig:
     # Frames the policy drove (`engaged` 1): "none" leaves them out, "expert" gives them the
     # expert's plan from their state as targets (drive logs only; docs/dagger.md).
     relabel: Relabel = "none"
+    # Export a dataset without current route commands or balance weights (annotate-routes
+    # and balance never run, or run before its last ingest): its frames straight, weight 1.
+    allow_unannotated: bool = False
     # Multiplies the weight of frames within takeover_window_s seconds of a takeover.
     takeover_weight: float = number(3.0, TAKEOVER_WEIGHT)
     takeover_window_s: float = number(3.0, TAKEOVER_WINDOW)
@@ -128,6 +131,7 @@ class LeRobotConfig:
     # every episode (7 for 100 Hz CAN at 15 Hz frames, 14 across a dropped frame); fewer
     # leave some out, counted.
     signal_window: int = number(0, Range(0, 1000))
+    allow_unannotated: bool = False  # as ExportConfig's
     # The video encoder's constant rate factor (LeRobot's default: 30)
     crf: int = number(30, Range(0, 63))
 

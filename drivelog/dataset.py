@@ -43,6 +43,8 @@ STAGE_TABLES = (
     (ROUTES, ROUTES_RECORD, ("command", "manoeuvre")),
     (BALANCE, BALANCE_RECORD, ("weight",)),
 )
+#: The command that makes each later stage's table, and what the table holds, in words.
+STAGE_MAKERS = {ROUTES: ("annotate-routes", "route commands"), BALANCE: ("balance", "weights")}
 LOGS = "logs"
 KEY = ["episode", "frame"]
 #: Where a frame's images are: its log's folder, the ingest unit's image file, the row in it.
@@ -158,6 +160,25 @@ class Dataset:
         if old is None or old["stage_sha256"] != self.stage_sha(config):
             return None
         return old if (self.path / table).is_file() else None
+
+    def identity(self) -> dict[str, Any]:
+        """What a shard manifest says of a dataset it was made from: its path, the hash of its
+        record, and the stage hashes of the route commands and weights it had then (None where
+        absent), so that a reader can tell shards whose datasets changed since."""
+        stages = {}
+        for name, record in (("routes", ROUTES_RECORD), ("balance", BALANCE_RECORD)):
+            made = self.stage_record(record)
+            stages[f"{name}_sha256"] = made["stage_sha256"] if made is not None else None
+        return {"path": str(self.path.resolve()), "sha256": self._record_sha, **stages}
+
+    def not_current(self) -> dict[str, str]:
+        """Each later stage's table that this dataset lacks, with why: "none" (the stage never
+        ran) or "stale" (it ran on the dataset before its last ingest)."""
+        return {
+            table: "stale" if (self.path / table).is_file() else "none"
+            for table, record, _ in STAGE_TABLES
+            if self.stage_record(record) is None
+        }
 
     def write_stage(self, table: str, frames: pd.DataFrame, record: str, data: Any) -> None:
         """Write a later stage's table, then its record: a record is there only for a whole

@@ -14,10 +14,12 @@ episode count and feature statistics. Only this module spells the names; readers
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from drivelog.dataset import RECORD, open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.records import read_json
 from drivelog.storage import StoragePath, write_parquet_file
@@ -112,3 +114,35 @@ class ShardWriter:
         )
         self.shards.append(name)
         self.rows, self.bytes = [], 0
+
+
+#: What changed a dataset, by the key of its identity that changed.
+_REDONE = {"sha256": "ingested", "routes_sha256": "annotated", "balance_sha256": "balanced"}
+
+
+def refuse_stale(
+    shards: StoragePath, manifest: dict[str, Any], paths: list[Path] | None = None
+) -> None:
+    """Refuse shards made from a dataset that has changed since (ingested, annotated or
+    balanced again), by content; `paths` are where the datasets are now (default: where the
+    manifest says they were, passing over one no longer there: shards moved elsewhere).
+
+    Raises:
+        DrivelogError: naming the dataset and what changed.
+    """
+    made = [*manifest["datasets"]["train"], *manifest["datasets"]["test"]]
+    for saved, path in zip(made, paths or [Path(d["path"]) for d in made], strict=False):
+        if not (path / RECORD).is_file():
+            continue
+        now = open_dataset(path).identity()
+        changed = [key for key in now if key != "path" and key in saved and saved[key] != now[key]]
+        if changed:
+            what = {
+                "sha256": "ingested",
+                "routes_sha256": "annotated",
+                "balance_sha256": "balanced",
+            }
+            raise DrivelogError(
+                f"{shards}: made from {path}, which was "
+                f"{' and '.join(what[k] for k in changed)} again since; export it again"
+            )

@@ -35,13 +35,12 @@ from drivelog.config import (
     SynthConfig,
     TrainConfig,
 )
-from drivelog.dataset import open_dataset
 from drivelog.drive.scores import success_rate
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
 from drivelog.settings import BATCH, COUNT, IMAGE_SIDE, METRES, SEED, WIDTH, build, number
-from drivelog.shards import is_shards, read_manifest
+from drivelog.shards import is_shards, read_manifest, refuse_stale
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, BalanceConfig, PretrainConfig
 from pipelines.dagger import Dagger, run_dagger
@@ -50,7 +49,7 @@ from pipelines.dagger import plot as dagger_plot
 from pipelines.dagger import report as dagger_report
 from pipelines.drive import m_per_intervention_text, results_table, run_drive
 from pipelines.evaluate import run_evaluate
-from pipelines.export import dataset_identity, run_export
+from pipelines.export import run_export
 from pipelines.features import run_features
 from pipelines.figures import save_png
 from pipelines.ingest import IngestConfig, run_ingest
@@ -238,20 +237,6 @@ def _synth_data(plan: Plan, out: Path, echo: Callable[[str], None]) -> tuple[Pat
         run_balance(dataset, plan.balance)
         echo(f"data: {dataset}")
     return folders["train"], folders["test"]
-
-
-def _refuse_stale(shards: Path, datasets: list[Path]) -> None:
-    """The plan's shards were made from its datasets as they are now: annotated and balanced
-    the same (a plan whose [routes] or [balance] changed needs another --out)."""
-    made = read_manifest(shards)["datasets"]
-    for saved, path in zip([*made["train"], *made["test"]], datasets, strict=False):
-        now = dataset_identity(open_dataset(path))
-        # By content, not path: a plan's folder may have been copied or moved.
-        if any(saved[key] != now[key] for key in now if key in saved and key != "path"):
-            raise DrivelogError(
-                f"{shards}: made from {path} as it was annotated or balanced before; the plan "
-                "annotates or balances it otherwise now: give another --out"
-            )
 
 
 def _runs(plan: Plan) -> list[tuple[str, int]]:
@@ -673,7 +658,7 @@ def run_experiment(
     if not is_shards(shards):
         run_export(train, shards, test=test, cfg=ExportConfig(flow=True))
     else:
-        _refuse_stale(shards, [*train, *test])
+        refuse_stale(shards, read_manifest(shards), [*train, *test])
     echo(f"shards: {shards}")
     weights = out / "perception.safetensors"
     if not weights.is_file():

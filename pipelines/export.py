@@ -14,9 +14,9 @@ import pandas as pd
 from drivelog import __version__, atomic
 from drivelog.config import ExportConfig
 from drivelog.dataset import (
-    BALANCE_RECORD,
     IMAGE_LOCATION,
     ROUTES_RECORD,
+    STAGE_MAKERS,
     UnitImages,
     open_dataset,
 )
@@ -35,7 +35,6 @@ from drivelog.export import (
 )
 from drivelog.profile import CAMERA_ROLES
 from drivelog.progress import Progress
-from drivelog.records import files_hash
 from drivelog.shards import (
     FLOW_SOURCE,
     FORMAT,
@@ -53,14 +52,39 @@ log = logging.getLogger("drivelog.export")
 PREVIOUS = ("previous_unit", "previous_row")  # where each row's previous front frame is
 
 
+def unannotated(dataset: Any) -> list[str]:
+    """What a dataset's later stages lack, in words naming the command that makes each."""
+    missing = []
+    for table, state in dataset.not_current().items():
+        command, what = STAGE_MAKERS[table]
+        made = "made before its last ingest" if state == "stale" else "none"
+        missing.append(f"{what}: {made} (drivelog {command} {dataset.path})")
+    return missing
+
+
 def load_datasets(
-    paths: Sequence[StoragePath], first_episode: int, first_index: int = 0
+    paths: Sequence[StoragePath],
+    first_episode: int,
+    first_index: int = 0,
+    *,
+    allow_unannotated: bool = False,
 ) -> tuple[list[Any], pd.DataFrame, dict[str, int]]:
-    """Datasets' frames with commands and weights, episodes renumbered to be unique."""
+    """Datasets' frames with commands and weights, episodes renumbered to be unique.
+
+    Raises:
+        DrivelogError: a dataset without current route commands or balance weights, unless
+            `allow_unannotated` (its frames are then straight, of weight 1, and counted).
+    """
     datasets, tables = [], []
     filled = {"command": 0, "manoeuvre": 0, "weight": 0, "engaged": 0, "intervention": 0}
     for index, path in enumerate(paths, start=first_index):
         dataset = open_dataset(path)
+        missing = unannotated(dataset)
+        if missing and not allow_unannotated:
+            raise DrivelogError(
+                f"{path}: {'; '.join(missing)}; run what it names, or pass --allow-unannotated "
+                "to export its frames as straight, of weight 1"
+            )
         frames = dataset.frames()
         for column, default in (("command", 0), ("manoeuvre", -1), ("weight", 1.0)):
             if column not in frames:
@@ -81,21 +105,6 @@ def load_datasets(
         datasets.append(dataset)
         tables.append(frames)
     return datasets, pd.concat(tables, ignore_index=True), filled
-
-
-def dataset_identity(dataset: Any) -> dict[str, Any]:
-    """What the manifest says of a dataset it was made from: its path, the hash of its record,
-    and the stage hashes of the route commands and weights it had then (None where absent), so
-    that a reader can tell shards whose datasets were annotated or balanced again since."""
-    stages = {}
-    for name, record in (("routes", ROUTES_RECORD), ("balance", BALANCE_RECORD)):
-        made = dataset.stage_record(record)
-        stages[f"{name}_sha256"] = made["stage_sha256"] if made is not None else None
-    return {
-        "path": str(dataset.path.resolve()),
-        "sha256": files_hash([dataset.record_path]),
-        **stages,
-    }
 
 
 def command_onset(datasets: list[Any]) -> float | None:
@@ -192,9 +201,10 @@ def run_export(
     if cfg.takeover_weight <= 0 or cfg.takeover_window_s < 0:
         raise DrivelogError("--takeover-weight must be above 0 and --takeover-window at least 0")
     atomic.refuse_unless_own(out, f"drivelog shards (no {MANIFEST} of them)", is_shards)
-    train_sets, train_frames, filled = load_datasets(train, 0)
+    allow = {"allow_unannotated": cfg.allow_unannotated}
+    train_sets, train_frames, filled = load_datasets(train, 0, **allow)
     test_sets, test_frames, test_filled = (
-        load_datasets(test, int(train_frames["episode"].max()) + 1, len(train))
+        load_datasets(test, int(train_frames["episode"].max()) + 1, len(train), **allow)
         if test
         else ([], pd.DataFrame(), {})
     )
@@ -232,8 +242,8 @@ def run_export(
         "cameras": cameras,
         "command_onset_m": command_onset(train_sets),
         "datasets": {
-            "train": [dataset_identity(d) for d in train_sets],
-            "test": [dataset_identity(d) for d in test_sets],
+            "train": [d.identity() for d in train_sets],
+            "test": [d.identity() for d in test_sets],
         },
         "filled_defaults": {"train": filled, "test": test_filled},
         "dropped_without_horizon": {"train_and_val": dropped, "test": dropped_test},

@@ -34,7 +34,9 @@ from drivelog.dataset import (
     IMAGE_LOCATION,
     LOGS,
     RECORD,
+    STAGE_MAKERS,
     image_file,
+    open_dataset,
     read_parquet,
     signal_file,
     write_parquet,
@@ -614,7 +616,21 @@ def _write_dataset(
         },
     }
     atomic.write_json(out / RECORD, record)
+    _say_stale(out)
     return record
+
+
+def _say_stale(out: StoragePath) -> None:
+    """After an ingest that changed the dataset: which later stages' tables are now stale,
+    and the commands that make them again (export refuses them until then)."""
+    stale = [t for t, state in open_dataset(out).not_current().items() if state == "stale"]
+    if stale:
+        logger.warning(
+            "%s: its %s were made before this ingest and are stale: run %s",
+            out,
+            " and ".join(STAGE_MAKERS[t][1] for t in stale),
+            " and then ".join(f"drivelog {STAGE_MAKERS[t][0]} {out}" for t in stale),
+        )
 
 
 __all__ = ["IngestConfig", "log_key", "run_ingest"]

@@ -145,9 +145,10 @@ def run_export_lerobot(
     atomic.refuse_unless_own(
         out, "a LeRobot dataset of drivelog's (no meta/info.json of one)", is_drivelog_export
     )
-    train_sets, train_frames, filled = load_datasets(train, 0)
+    allow = {"allow_unannotated": cfg.allow_unannotated}
+    train_sets, train_frames, filled = load_datasets(train, 0, **allow)
     test_sets, test_frames, test_filled = (
-        load_datasets(test, int(train_frames["episode"].max()) + 1, len(train))
+        load_datasets(test, int(train_frames["episode"].max()) + 1, len(train), **allow)
         if test
         else ([], pd.DataFrame(), {})
     )

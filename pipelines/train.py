@@ -31,7 +31,7 @@ from drivelog.features import FeatureSet
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash, read_json
-from drivelog.shards import MANIFEST, read_manifest
+from drivelog.shards import MANIFEST, read_manifest, refuse_stale
 from drivelog.storage import StoragePath, remove, remove_files
 from drivelog.train import (
     batch_loss,
@@ -233,6 +233,7 @@ class _Position:
 
 def _check_shards(shards: StoragePath, cfg: TrainConfig, world: int) -> None:
     manifest = read_manifest(shards)
+    refuse_stale(shards, manifest)
     if manifest["splits"].get("train", {}).get("rows", 0) == 0:
         raise DrivelogError(f"{shards}: the train split is empty")
     if cfg.batch_size % world:

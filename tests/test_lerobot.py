@@ -32,6 +32,8 @@ from pipelines.routes import run_routes
 from pipelines.synth import SynthOutputs
 from tests.conftest import files
 
+#: The test dataset is left unannotated on purpose: what export fills in is tested.
+UNANNOTATED = {"allow_unannotated": True}
 PSNR_DB = 28.0  # SVT-AV1 at LeRobot's settings on the tests' 64x36 images: 29.5 dB at worst
 
 
@@ -58,7 +60,9 @@ def datasets(
 @pytest.fixture(scope="module")
 def export(datasets: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("lerobot-out") / "drives"
-    run_export_lerobot([datasets[0]], out, [datasets[1]], LeRobotConfig(val_fraction=0.5))
+    run_export_lerobot(
+        [datasets[0]], out, [datasets[1]], LeRobotConfig(val_fraction=0.5, **UNANNOTATED)
+    )
     return out
 
 
@@ -204,7 +208,7 @@ def test_sample_window_by_hand() -> None:
 
 def test_a_narrow_window_counts_the_samples_it_leaves_out(datasets: tuple, tmp_path: Path) -> None:
     info = run_export_lerobot(
-        [datasets[1]], tmp_path / "narrow", cfg=LeRobotConfig(signal_window=2)
+        [datasets[1]], tmp_path / "narrow", cfg=LeRobotConfig(signal_window=2, **UNANNOTATED)
     )
     window = info["drivelog"]["signal_window"]
     assert window["samples"] == 2
@@ -293,7 +297,7 @@ def test_a_dataset_without_raw_samples_exports_without_the_window(
     shutil.copytree(datasets[1], old)
     for folder in old.glob("logs/*/signals"):
         shutil.rmtree(folder)
-    info = run_export_lerobot([old], tmp_path / "out")
+    info = run_export_lerobot([old], tmp_path / "out", cfg=LeRobotConfig(**UNANNOTATED))
     assert "observation.signal_window" not in info["features"]
     assert "no raw signal samples" in caplog.text
 
@@ -338,7 +342,7 @@ def test_an_interrupted_export_leaves_nothing(
 
     monkeypatch.setattr(lerobot.VideoWriter, "add", fail)
     with pytest.raises(DrivelogError, match="the disk is full"):
-        run_export_lerobot([datasets[1]], tmp_path / "out")
+        run_export_lerobot([datasets[1]], tmp_path / "out", cfg=LeRobotConfig(**UNANNOTATED))
     assert list(tmp_path.iterdir()) == []
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import logging
 from dataclasses import asdict
 from typing import Any
 
@@ -23,6 +24,8 @@ from drivelog.errors import DrivelogError
 from drivelog.routes import COMMANDS
 from drivelog.storage import StoragePath
 from pipelines.config import REPORT, BalanceConfig
+
+logger = logging.getLogger(__name__)
 
 
 def _bins_record(bins: Bins) -> dict[str, Any]:
@@ -65,8 +68,13 @@ def _histogram(values: np.ndarray, weights: np.ndarray, edges: np.ndarray) -> di
 
 def distributions(frames: pd.DataFrame, weights: np.ndarray) -> dict[str, dict[str, Any]]:
     """Histograms of steering, speed, throttle and time of day, before and after weighting."""
+    reach = max(float(np.abs(frames["steering"].to_numpy()).max(initial=0.0)) * 1.05, 1e-3)
     out = {
-        "steering": _histogram(frames["steering"].to_numpy(), weights, np.linspace(-1, 1, 41)),
+        # Zoomed to the data, symmetric about straight: a car that steers within +-0.01 of
+        # its lock (a highway) showed one bar on a fixed [-1, 1] axis.
+        "steering": _histogram(
+            frames["steering"].to_numpy(), weights, np.linspace(-reach, reach, 41)
+        ),
         "speed_kmh": _histogram(
             frames["speed"].to_numpy() * 3.6,
             weights,
@@ -106,11 +114,47 @@ def plot_report(path: StoragePath, hist: dict[str, dict[str, Any]], title: str) 
             color = "#4c72b0" if which == "before" else "#dd8452"
             ax.stairs(h[which], h["edges"], fill=True, color=color)
             ax.set_title(f"{name} ({'unweighted' if which == 'before' else 'weighted'})")
+            if name == "command":
+                ax.set_xticks(range(len(COMMANDS)), COMMANDS)
     fig.suptitle(title)
     fig.subplots_adjust(left=0.04, right=0.99, bottom=0.06, top=0.88, wspace=0.25, hspace=0.35)
     with atomic.atomic_path(path) as tmp, tmp.open("wb") as file:
         fig.savefig(file, format="png", dpi=80)
     plt.close(fig)
+
+
+#: Weights this extreme are warned of: a weighted set worth under a tenth of its frames, or
+#: one frame with more than 5 % of the weight (the real RAV4 highway segment: 14 of 1,199 and
+#: 18.6 %; a 2-minute synthetic drive: 33 of 1,774 and 16 %, from speed bins of one frame).
+EXTREME_ESS_FRACTION = 0.1
+EXTREME_WEIGHT_SHARE = 0.05
+
+
+def _warn_if_extreme(
+    path: StoragePath, table: pd.DataFrame, ess: float, share: float, within: Any = None
+) -> None:
+    """Warn of extreme weights, naming how few frames share the heaviest one's bins (`within`:
+    the route commands, where each is balanced on its own and so has bins of its own)."""
+    frames = len(table)
+    if ess >= EXTREME_ESS_FRACTION * frames and share <= EXTREME_WEIGHT_SHARE:
+        return
+    at = int(np.argmax(table["weight"].to_numpy()))
+    cell = (table["steering_bin"] == table["steering_bin"].iloc[at]) & (
+        table["speed_bin"] == table["speed_bin"].iloc[at]
+    )
+    if within is not None:
+        cell &= within == within[at]
+    logger.warning(
+        "%s: extreme weights: an effective sample size of %.0f of %d frames, and one frame "
+        "holds %.1f %% of the weight (its steering and speed bin has %d frame%s); fewer speed "
+        "bins (--speed-bins) or steering bins (--bins), or more data, spread it",
+        path,
+        ess,
+        frames,
+        100 * share,
+        int(cell.sum()),
+        "s" * (int(cell.sum()) != 1),
+    )
 
 
 @atomic.writes_to("dataset_path", "balance")
@@ -159,6 +203,8 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
     table = table[[*KEY, "weight", "steering_bin", "speed_bin"]]
     table = table.astype({"steering_bin": np.int16, "speed_bin": np.int16})
     ess = float(weights.sum() ** 2 / np.square(weights).sum())
+    share = float(weights.max() / weights.sum())
+    _warn_if_extreme(dataset.path, table, ess, share, commands if cfg.within == "command" else None)
     hist = distributions(frames, weights)
     record = {
         "stage": "balance",
@@ -170,6 +216,7 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
         "relabelled_frames": relabelled,
         "total_weight": float(weights.sum()),
         "effective_sample_size": ess,
+        "largest_weight_share": share,
         **bins,
         "distributions": hist,
         "report": REPORT,

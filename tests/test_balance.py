@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -310,3 +311,33 @@ def test_the_stage_balances_within_commands_once_routes_are_annotated(
         assert frames.loc[rows, "weight"].sum() == pytest.approx(rows.sum())
     assert main(["balance", str(plain), "--within", "command"]) == 0
     assert "frames of command left weighted into" in capsys.readouterr().out
+
+
+def test_extreme_weights_are_warned_of_with_the_bins_that_make_them(
+    dataset: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """On the real highway segment one frame held 18.6 % of the weight (an effective sample
+    size of 14 of 1,199) without a word (issue 36, item 4)."""
+    import shutil
+
+    copy = tmp_path / "ds"
+    shutil.copytree(dataset, copy)
+    (copy / "balance.json").unlink()  # else the default is already done, and skipped
+    caplog.set_level(logging.WARNING)
+    for cfg in (BalanceConfig(), BalanceConfig(steering_bins=10, speed_bins=10)):
+        caplog.clear()
+        record = run_balance(copy, cfg)
+        frames, ess = record["frames"], record["effective_sample_size"]
+        share = record["largest_weight_share"]
+        weights = pd.read_parquet(copy / "balance.parquet")["weight"]
+        assert share == pytest.approx(weights.max() / weights.sum())
+        extreme = ess < 0.1 * frames or share > 0.05
+        assert ("extreme weights" in caplog.text) == extreme, (ess, share, frames)
+        if extreme:
+            assert f"an effective sample size of {ess:.0f} of {frames} frames" in caplog.text
+            assert f"one frame holds {100 * share:.1f} % of the weight" in caplog.text
+    assert "extreme weights" in caplog.text  # ten speed bins per steering bin: some of one frame
+    caplog.clear()
+    record = run_balance(copy, BalanceConfig(steering_bins=2, speed_bins=1))
+    assert record["effective_sample_size"] > 0.5 * record["frames"]
+    assert "extreme weights" not in caplog.text

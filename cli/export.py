@@ -8,7 +8,7 @@ from typing import Any
 from cli.argtypes import OutputPath, setting
 from drivelog.config import RELABELS, ExportConfig, LeRobotConfig
 from drivelog.errors import DrivelogError
-from drivelog.progress import Progress
+from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
 from drivelog.storage import as_path
 
@@ -163,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     manifest = run_export(args.datasets, args.out, args.test, cfg, Progress(unit="rows"))
     for split, info in manifest["splits"].items():
         print(
-            f"{split:5s}: {info['rows']:7d} rows, {info['episodes']} episodes, "
+            f"{split:5s}: {info['rows']:7d} rows, {counted(info['episodes'], 'episode')}, "
             f"{len(info['shards'])} shards"
         )
     print(f"manifest: {args.out / 'manifest.json'} (horizon {manifest['horizon_frames']} frames)")
@@ -189,7 +189,7 @@ def _run_lerobot(args: argparse.Namespace) -> int:
     window = info["drivelog"]["signal_window"]
     print(
         f"{args.out}: LeRobot {info['codebase_version']}, {info['total_frames']} frames at "
-        f"{info['fps']} fps in {info['total_episodes']} episodes, "
+        f"{info['fps']} fps in {counted(info['total_episodes'], 'episode')}, "
         f"{len(info['drivelog']['cameras'])} cameras ({info['drivelog']['video_codec']})"
         + (f", {window['samples']} raw samples per signal and frame" if window["samples"] else "")
     )

@@ -8,7 +8,7 @@ from typing import Any
 
 from cli.argtypes import OutputPath, setting
 from drivelog.config import ImportConfig
-from drivelog.progress import Progress
+from drivelog.progress import Progress, counted
 
 
 def _mapping(text: str) -> tuple[str, str]:
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     record = run_import(args.source, args.out, cfg, Progress(unit="frames"))
     counts = record["counts"]
     print(
-        f"{args.out}: {counts['kept_frames']} frames in {counts['episodes']} episodes, cameras "
-        f"{', '.join(record['cameras'])}, columns {', '.join(record['columns'])}"
+        f"{args.out}: {counts['kept_frames']} frames in {counted(counts['episodes'], 'episode')},"
+        f" cameras {', '.join(record['cameras'])}, columns {', '.join(record['columns'])}"
     )
     return 0

@@ -9,7 +9,7 @@ from typing import Any
 
 from cli.argtypes import OutputPath, setting
 from drivelog.errors import DrivelogError
-from drivelog.progress import Progress
+from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
 from pipelines.config import IngestConfig
 from pipelines.executor import EXECUTORS
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     counts = record["counts"]
     print(
         f"{args.out}: {counts['kept_frames']} frames kept of {counts['front_frames']} "
-        f"in {counts['episodes']} episodes from {counts['logs']} logs"
+        f"in {counted(counts['episodes'], 'episode')} from {counted(counts['logs'], 'log')}"
     )
     for reason, n in counts["dropped"].items():
         print(f"  dropped {n:6d}  {reason}")

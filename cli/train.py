@@ -33,10 +33,15 @@ def register(commands: Any) -> None:
         type=as_path,
         nargs="?",
         metavar="SHARDS",
-        help="made by drivelog export (folder or URL)",
+        help="made by drivelog export (folder or URL); required, except with --dry-run",
     )
     parser.add_argument("--model", choices=MODELS, default=d.model, help="default sv")
-    parser.add_argument("--out", type=OutputPath("folder"), metavar="RUN", help="the run folder")
+    parser.add_argument(
+        "--out",
+        type=OutputPath("folder"),
+        metavar="RUN",
+        help="the run folder; required, except with --dry-run",
+    )
     parser.add_argument(
         "--steps", type=setting(TrainConfig, "steps"), default=d.steps, help=f"default {d.steps}"
     )

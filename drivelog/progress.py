@@ -7,6 +7,11 @@ import time
 from typing import TextIO
 
 
+def counted(n: int, noun: str) -> str:
+    """`n` with its noun in the number it needs: "1 episode", "2 episodes", "0 logs"."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 class Progress:
     """Prints `label: done/total unit, rate unit/s, time left` at most once per `interval_s`.
 

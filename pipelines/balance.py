@@ -21,6 +21,7 @@ from drivelog.balance import (
 )
 from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset
 from drivelog.errors import DrivelogError
+from drivelog.progress import counted
 from drivelog.routes import COMMANDS
 from drivelog.storage import StoragePath
 from pipelines.config import REPORT, BalanceConfig
@@ -146,14 +147,13 @@ def _warn_if_extreme(
         cell &= within == within[at]
     logger.warning(
         "%s: extreme weights: an effective sample size of %.0f of %d frames, and one frame "
-        "holds %.1f %% of the weight (its steering and speed bin has %d frame%s); fewer speed "
+        "holds %.1f %% of the weight (its steering and speed bin has %s); fewer speed "
         "bins (--speed-bins) or steering bins (--bins), or more data, spread it",
         path,
         ess,
         frames,
         100 * share,
-        int(cell.sum()),
-        "s" * (int(cell.sum()) != 1),
+        counted(int(cell.sum()), "frame"),
     )
 
 

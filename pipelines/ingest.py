@@ -53,7 +53,7 @@ from drivelog.ingest import (
 )
 from drivelog.logs import LogReader, open_log
 from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
-from drivelog.progress import Progress
+from drivelog.progress import Progress, counted
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
 from drivelog.storage import StoragePath, as_path, in_this_process, remove
 from drivelog.sync import split_episodes
@@ -330,13 +330,11 @@ def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int, workers: int) -
             clusters, far_off, far_messages = _front_clusters(log, profile.cameras.front, span)
             logger.warning(
                 "%s: its messages span %s; units are planned over its front frames' %s, and "
-                "%d message%s at far-off times %s not read (%d of them front frames, dropped)",
+                "%s at far-off times not read (%d of them front frames, dropped)",
                 path,
                 _duration(span[1] - span[0]),
                 _duration(sum(b - a for a, b in clusters)),
-                far_messages,
-                "s" * (far_messages != 1),
-                "is" if far_messages == 1 else "are",
+                counted(far_messages, "message"),
                 far_off,
             )
             span = (clusters[0][0], clusters[-1][1]) if clusters else None
@@ -467,6 +465,13 @@ def _ingest(
             and old.get("stage_sha256") == stage_sha
         ):
             records[key] = old
+            if progress is not None:  # said once: a rerun that does nothing looks like a hang
+                print(
+                    f"{path}: unchanged since it was ingested (same file, profile and settings); "
+                    "kept as it was (--force ingests it again)",
+                    file=progress.stream,
+                    flush=True,
+                )
             continue
         try:
             planned = _plan_log(path, profile, int(cfg.unit_s * 1e9), executor.workers)

@@ -28,6 +28,7 @@ from cli import (
 from cli.argtypes import OutputPath
 from drivelog import __version__, atomic
 from drivelog.errors import DrivelogError
+from drivelog.progress import Progress
 from drivelog.storage import as_path
 
 COMMANDS = (
@@ -57,6 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"drivelog {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
+    parser.add_argument(
+        "--quiet",
+        action="store_true",
+        help="print no progress: only results, warnings and errors",
+    )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
         module.register(commands)
@@ -129,6 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _show_warnings(args.debug)
+    Progress.quiet = args.quiet
     try:
         _guard_outputs(parser, args)
         code: int = args.run(args)

@@ -50,6 +50,17 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
+def image_size(message: Any) -> tuple[int, int] | None:
+    """(width, height) of an image message without decoding its pixels: a raw image's fields,
+    a JPEG's frame header or a PNG's IHDR; None where it cannot be told."""
+    if hasattr(message, "encoding") and hasattr(message, "step"):
+        return int(message.width), int(message.height)
+    data = bytes(getattr(message, "data", b"")[:4096])
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return jpeg_size(data)
+
+
 def reduction_flag(size: tuple[int, int], target: tuple[int, int]) -> tuple[int, int]:
     """The largest DCT reduction (factor, imdecode flag) that keeps the image >= the target."""
     width, height = size

@@ -121,7 +121,10 @@ _REDONE = {"sha256": "ingested", "routes_sha256": "annotated", "balance_sha256":
 
 
 def refuse_stale(
-    shards: StoragePath, manifest: dict[str, Any], paths: list[Path] | None = None
+    shards: StoragePath,
+    manifest: dict[str, Any],
+    paths: list[Path] | None = None,
+    advice: str = "export it again",
 ) -> None:
     """Refuse shards made from a dataset that has changed since (ingested, annotated or
     balanced again), by content; `paths` are where the datasets are now (default: where the
@@ -137,12 +140,7 @@ def refuse_stale(
         now = open_dataset(path).identity()
         changed = [key for key in now if key != "path" and key in saved and saved[key] != now[key]]
         if changed:
-            what = {
-                "sha256": "ingested",
-                "routes_sha256": "annotated",
-                "balance_sha256": "balanced",
-            }
             raise DrivelogError(
                 f"{shards}: made from {path}, which was "
-                f"{' and '.join(what[k] for k in changed)} again since; export it again"
+                f"{' and '.join(_REDONE[k] for k in changed)} again since; {advice}"
             )

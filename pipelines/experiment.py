@@ -658,7 +658,8 @@ def run_experiment(
     if not is_shards(shards):
         run_export(train, shards, test=test, cfg=ExportConfig(flow=True))
     else:
-        refuse_stale(shards, read_manifest(shards), [*train, *test])
+        advice = "the plan annotates or balances it otherwise now: give another --out"
+        refuse_stale(shards, read_manifest(shards), [*train, *test], advice)
     echo(f"shards: {shards}")
     weights = out / "perception.safetensors"
     if not weights.is_file():

@@ -42,6 +42,7 @@ from drivelog.dataset import (
     write_parquet,
 )
 from drivelog.errors import DrivelogError
+from drivelog.images import image_size
 from drivelog.ingest import (
     FAR_SPAN_NS,
     Unit,
@@ -276,33 +277,34 @@ class _IngestProgress:
     def __init__(self, progress: Progress | None, plans: list[_LogPlan]) -> None:
         self.progress, self.plans = progress, plans
         self.t0 = time.monotonic()
-        self.last = 0.0
         self.first_seen: dict[str, float] = {}
 
     def update(self, plan: _LogPlan, final: bool = False) -> None:
         if self.progress is None:
             return
         now = time.monotonic()
-        if not final and now - self.last < self.progress.interval_s:
-            return
-        self.last = now
         elapsed = max(now - self.t0, 1e-9)
         done_units = sum(len(p.results) for p in self.plans)
         all_units = sum(len(p.units) for p in self.plans)
         frames = sum(r.front_frames for p in self.plans for r in p.results)
         per_unit = elapsed / max(done_units, 1)
         left = per_unit * (all_units - done_units)
-        log_elapsed = max(now - self.first_seen.setdefault(plan.key, self.t0), 1e-9)
-        log_frames = sum(r.front_frames for r in plan.results)
-        log_left = per_unit * (len(plan.units) - len(plan.results))
-        print(
-            f"{plan.path.name}: {log_frames} frames, {log_frames / log_elapsed:.0f} frames/s, "
-            f"{len(plan.results)}/{len(plan.units)} units, {log_left:.0f} s left"
-            f" | all logs: {frames} frames, {frames / elapsed:.0f} frames/s, "
-            f"{done_units}/{all_units} units, {left:.0f} s left",
-            file=self.progress.stream,
-            flush=True,
+        overall = (
+            f"{frames} frames, {frames / elapsed:.0f} frames/s, "
+            f"{done_units}/{all_units} units, {left:.0f} s left"
         )
+        if len(self.plans) == 1:  # the log is all the logs: said once
+            text = f"{plan.path.name}: {overall}"
+        else:
+            log_elapsed = max(now - self.first_seen.setdefault(plan.key, self.t0), 1e-9)
+            log_frames = sum(r.front_frames for r in plan.results)
+            log_left = per_unit * (len(plan.units) - len(plan.results))
+            text = (
+                f"{plan.path.name}: {log_frames} frames, {log_frames / log_elapsed:.0f} "
+                f"frames/s, {len(plan.results)}/{len(plan.units)} units, {log_left:.0f} s left"
+                f" | all logs: {overall}"
+            )
+        self.progress.show(text, done_units / max(all_units, 1), final=final)
 
 
 MIN_UNIT_NS = 5_000_000_000
@@ -324,6 +326,7 @@ def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int, workers: int) -
     """
     with open_log(path) as log:
         profile.check_topics(log.topics(), str(path))
+        _warn_if_stretched(path, log, profile)
         span = log.time_span_ns()
         clusters, far_off, far_messages = None, 0, 0
         if span is not None and span[1] - span[0] > FAR_SPAN_NS:
@@ -346,6 +349,24 @@ def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int, workers: int) -
 
 #: Messages this far outside every stretch of driving are far off: never read, counted.
 FAR_MARGIN_NS = 60 * 10**9
+
+
+def _warn_if_stretched(path: Path, log: LogReader, profile: VehicleProfile) -> None:
+    """Say when the front camera's shape is not the stored images' (a 4:3 camera at 320x180):
+    its images are stretched to fit, which the model would learn."""
+    first = next(iter(log.messages([profile.cameras.front])), None)
+    size = image_size(first.message) if first is not None else None
+    width, height = profile.images.width, profile.images.height
+    if size is None or not size[1] or abs(size[0] / size[1] / (width / height) - 1) <= 0.02:
+        return
+    logger.warning(
+        "%s: the front camera's images are %dx%d, stored at %dx%d: stretched to another shape; "
+        "set [images] width and height in the profile to keep theirs",
+        path,
+        *size,
+        width,
+        height,
+    )
 
 
 def _front_clusters(
@@ -466,11 +487,9 @@ def _ingest(
         ):
             records[key] = old
             if progress is not None:  # said once: a rerun that does nothing looks like a hang
-                print(
+                progress.say(
                     f"{path}: unchanged since it was ingested (same file, profile and settings); "
-                    "kept as it was (--force ingests it again)",
-                    file=progress.stream,
-                    flush=True,
+                    "kept as it was (--force ingests it again)"
                 )
             continue
         try:

@@ -142,7 +142,11 @@ def test_a_plans_routes_and_balance_reach_its_drives_and_stale_shards_are_refuse
         shutil.copytree(experiment[0] / folder, out / folder)
     plan = tmp_path / "onset.toml"
     plan.write_text(MICRO + '[routes]\nlookahead_m = 5\n[balance]\nwithin = "command"\n')
-    with pytest.raises(DrivelogError, match=r"annotated or balanced before.*give another --out"):
+    with pytest.raises(
+        DrivelogError,
+        match=r"annotated.* again since; the plan annotates or balances it otherwise now: "
+        "give another --out",
+    ):
         run_experiment(plan, out, lambda _: None)
     train = out / "data" / "train"
     routes = json.loads((train / "routes.json").read_text())

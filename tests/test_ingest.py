@@ -703,3 +703,25 @@ def test_a_profile_edited_in_place_is_read_again_by_the_same_process(
     record = run_ingest([synth.log], profile, tmp_path / "b", ONE)
     assert record["config"]["profile"]["images"]["width"] == 32
     assert open_dataset(tmp_path / "b").image("front", 0, 3).shape[1] == 32
+
+
+def test_a_camera_of_another_shape_than_the_stored_images_is_said(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A 4:3 camera was stretched to 16:9 without a word (issue 36)."""
+    import logging
+
+    synth = synth_logs["mcap"]
+    text = synth.profile.read_text()
+    assert "width = 64\nheight = 36" in text
+    square = tmp_path / "square.toml"
+    square.write_text(text.replace("height = 36", "height = 64"))
+    shutil.copyfile(synth.dbc, tmp_path / synth.dbc.name)
+    caplog.set_level(logging.WARNING)
+    run_ingest([synth.log], synth.profile, tmp_path / "same", ONE)
+    assert "stretched" not in caplog.text
+    run_ingest([synth.log], square, tmp_path / "square", ONE)
+    assert (
+        f"{synth.log}: the front camera's images are 64x36, stored at 64x64: stretched to another "
+        "shape; set [images] width and height in the profile to keep theirs"
+    ) in caplog.text

@@ -99,6 +99,6 @@ def run(args: argparse.Namespace) -> int:
             failed += 1
     if args.json:
         print(json.dumps([s.to_dict() for s in summaries], indent=2))
-    else:
+    elif summaries:  # none: the errors said it all, with nothing on stdout
         print("\n\n".join(format_summary(s) for s in summaries))
     return 1 if failed else 0

@@ -236,8 +236,18 @@ def run_drive(
             raise DrivelogError(
                 f"{out}: drives scored by another version of the referee are there; pass --force"
             )
-        if saved["config"] != json.loads(json.dumps(record["config"])):
-            raise DrivelogError(f"{out}: drives with other settings are there; pass --force")
+        now = json.loads(json.dumps(record["config"]))
+        if saved["config"] != now:
+            differ = sorted(
+                k for k in {*saved["config"], *now} if saved["config"].get(k) != now.get(k)
+            )
+            shown = ", ".join(
+                f"{k} {saved['config'].get(k)!r} there, {now.get(k)!r} asked" for k in differ
+            )
+            raise DrivelogError(
+                f"{out}: drives with other settings are there ({shown}); pass --force to "
+                "replace them, or give another --out"
+            )
     atomic.write_json(out / RECORD, {**record, "status": "running"})
     attempts = town_attempts(cfg.town)
     plan = [

@@ -43,8 +43,8 @@ def test_info_names_can_ids_from_a_dbc(
 
 @pytest.mark.shared_data
 def test_info_of_an_empty_file_is_one_line_and_exit_1(capsys: pytest.CaptureFixture[str]) -> None:
-    code, _out, err = run(capsys, "info", str(ROS1 / "empty-file.bag"))
-    assert code == 1
+    code, out, err = run(capsys, "info", str(ROS1 / "empty-file.bag"))
+    assert code == 1 and out == ""  # a stray newline once came before the error
     assert err == f"drivelog info: error: {ROS1 / 'empty-file.bag'}: the file is empty\n"
 
 

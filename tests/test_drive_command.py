@@ -106,7 +106,8 @@ def test_other_settings_need_force_and_force_keeps_the_users_files(
 ) -> None:
     out, _ = drives
     assert main(["drive", "expert", "--out", str(out), "--town", "5"]) == 1
-    assert "drives with other settings are there; pass --force" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "drives with other settings are there (town 1000 there, 5 asked); pass --force" in err
     (out / "notes.txt").write_text("mine")
     other = next(p for p in (out / "attempts").iterdir() if p.name != "expert")
     (other / "notes.txt").write_text("mine too")  # beside the attempts drive wrote

@@ -35,6 +35,7 @@ from drivelog.storage import as_path, parquet_file, remove, remove_if_empty
 from drivelog.synth.log import DBC_NAME, dbc_path, profile_toml
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
+from pipelines.figures import attempt_map, drive_summary
 from pipelines.train import RUN_RECORD, final_model
 from pipelines.view import record_attempt
 
@@ -44,7 +45,7 @@ FORMAT = "drivelog-drive"
 FORMAT_VERSION = 2
 RECORD = "drive.json"
 ATTEMPTS = "attempts"
-RESULTS, TABLE = "results.json", "results.md"
+RESULTS, TABLE, SUMMARY = "results.json", "results.md", "summary.png"
 PROFILE = "drive.profile.toml"
 EXPERT = "expert"
 
@@ -165,7 +166,8 @@ def _remove_own_attempts(folder: Path) -> None:
         for record in policy.glob("*.json"):
             saved = read_json(record)
             if isinstance(saved, dict) and {"identity", "result"} <= set(saved):
-                for own in (record.with_suffix(".rrd"), record.with_suffix(".mcap"), record):
+                named = (record.with_suffix(s) for s in (".rrd", ".mcap", ".png"))
+                for own in (*named, record):
                     remove(own)
         if (policy / PROFILE).is_file():
             remove(policy / PROFILE)
@@ -179,13 +181,17 @@ def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
     for series in ("trace", "plans", "expert"):
         out.pop(series)
     out["seed"] = seed
+    for intervention in out["interventions"]:  # the type by name beside its code
+        intervention["type"] = INTERVENTIONS[intervention["kind"]]
     return out
 
 
 def _from_json(data: dict[str, Any]) -> AttemptResult:
     data = dict(data)
     data.pop("seed")
-    data["interventions"] = [Intervention(**i) for i in data["interventions"]]
+    data["interventions"] = [
+        Intervention(**{k: v for k, v in i.items() if k != "type"}) for i in data["interventions"]
+    ]
     data["turns"] = [tuple(t) for t in data["turns"]]
     return AttemptResult(**data)
 
@@ -228,7 +234,7 @@ def run_drive(
     atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", _is_drives)
     if force:
         _remove_own_attempts(out / ATTEMPTS)
-        for name in (RESULTS, TABLE, RECORD):
+        for name in (RESULTS, TABLE, SUMMARY, RECORD):
             remove(out / name)
     elif (out / RECORD).exists():
         saved = read_json(out / RECORD)  # drivelog's: refuse_unless_own checked it above
@@ -260,7 +266,7 @@ def run_drive(
     for driver in drivers:
         done: list[AttemptResult] = []
         for k, (attempt, seed, traffic) in enumerate(plan, start=1):
-            label = f"{attempt.name}-seed{seed}" + ("-traffic" if traffic else "")
+            label = _label(attempt, seed, traffic)
             path = out / ATTEMPTS / driver.name / f"{label}.json"
             saved = read_json(path)
             log = path.with_suffix(".mcap")
@@ -277,6 +283,10 @@ def run_drive(
                 _write_log(result, attempt, cfg.town, driver.image_size, log)
             rrd = path.with_suffix(".rrd")
             record_attempt(result, attempt, cfg.town, rrd, log if logs else None)
+            marks = [(i.x, i.y, i.kind) for i in result.interventions]
+            title = f"{driver.name} {label}: {result.distance_m:.0f} m, {len(marks)} interventions"
+            route = (attempt.path.x, attempt.path.y)
+            attempt_map(route, result.trace, marks, INTERVENTIONS, title, path.with_suffix(".png"))
             atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, seed)})
             done.append(result)
             kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"
@@ -286,7 +296,8 @@ def run_drive(
             )
         results[driver.name] = scores(done)
     atomic.write_json(out / RESULTS, results)
-    atomic.write_text(out / TABLE, results_table(results))
+    drive_summary(results, INTERVENTIONS, out / SUMMARY)
+    atomic.write_text(out / TABLE, results_page(results, cfg.to_dict(), drivers, plan))
     atomic.write_json(out / RECORD, {**record, "status": "complete"})
     return results
 
@@ -308,6 +319,50 @@ def _attempts(attempts: dict[str, dict[str, int]], route: str) -> str:
     """A route's attempts: without the pace car, and behind it where there were any."""
     static, traffic = (attempts[group].get(route, 0) for group in ("manoeuvres", "traffic_follow"))
     return f"{static} (+{traffic} traffic)" if traffic else str(static)
+
+
+def _label(attempt: Attempt, seed: int, traffic: bool) -> str:
+    """An attempt's file name: its route, direction, seed, and whether the pace car led."""
+    return f"{attempt.name}-seed{seed}" + ("-traffic" if traffic else "")
+
+
+def results_page(
+    results: dict[str, Any],
+    config: dict[str, Any],
+    drivers: list[_Driver],
+    plan: list[tuple[Attempt, int, bool]],
+) -> str:
+    """DRIVES/results.md: a title, the settings, Table 1's closed-loop columns, what the
+    columns mean, and links to the summary figure and each attempt's map and recording."""
+    settings = ", ".join(f"{k} {v}" for k, v in config.items() if v is not None)
+    lines = [
+        "# Closed loop in the test town",
+        "",
+        f"Settings: {settings}. Policies: {', '.join(d.name for d in drivers)}.",
+        "",
+        results_table(results).rstrip("\n"),
+        "",
+        "m/int: metres the policy drove per intervention, with a 95 % interval; LF: lane "
+        "following (the stretches under the straight command); traffic follow: behind the pace "
+        "car. Turn and stop success: the share of turns taken and of the pace car's stops "
+        "stopped behind, with the number judged; completed: attempts that reached the route's "
+        "end. docs/drive.md states every rule.",
+        "",
+        f"![metres per intervention and interventions by type]({SUMMARY})",
+        "",
+        "Attempts (map: the route in grey, the car green where the policy drove and red where "
+        "the safety driver did, each intervention marked by type; recording: `rerun FILE`):",
+        "",
+    ]
+    for driver in drivers:
+        names = [_label(*step) for step in plan]
+        links = ", ".join(
+            f"{n} ([map]({ATTEMPTS}/{driver.name}/{n}.png), "
+            f"[recording]({ATTEMPTS}/{driver.name}/{n}.rrd))"
+            for n in names
+        )
+        lines.append(f"- {driver.name}: {links}")
+    return "\n".join(lines) + "\n"
 
 
 def results_table(results: dict[str, Any]) -> str:

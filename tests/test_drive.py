@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -460,3 +461,31 @@ def test_the_last_intervention_inside_a_turn_fails_the_turn() -> None:
     assert INTERVENTIONS[intervention.kind] == "disobeyed_navigation"
     assert left.s_start <= intervention.s_m <= left.s_end and not result.completed
     assert result.turns == [(LEFT, False)]
+
+
+def test_an_attempts_map_and_the_summary_figure_draw_from_plain_numbers(tmp_path: Path) -> None:
+    """The closed loop's pictures (issue 36, item 7) from hand-made numbers: a map with both
+    drivers and two intervention types, and a summary with and without interventions."""
+    from drivelog.drive.safety import INTERVENTIONS
+    from pipelines.figures import attempt_map, drive_summary
+
+    t = np.linspace(0, 1, 200)
+    trace = {"x": 100 * t, "y": 10 * np.sin(6 * t), "engaged": (t < 0.5) | (t > 0.7)}
+    marks = [(50.0, 1.0, 1), (80.0, -2.0, 3)]
+    attempt_map((100 * t, 0 * t), trace, marks, INTERVENTIONS, "A-forward", tmp_path / "a.png")
+    assert (tmp_path / "a.png").read_bytes().startswith(b"\x89PNG")
+    interval = {"value": 120.0, "low": 60.0, "high": 240.0}
+    none = {"value": None, "low": 300.0, "high": None}
+    results = {
+        name: {
+            "m_per_intervention": {
+                "manoeuvres": interval,
+                "lane_following": none,
+                "traffic_follow": {"value": None, "low": None, "high": None},
+            },
+            "interventions": {"by_type": {k: n for k in INTERVENTIONS}},
+        }
+        for name, n in (("expert", 0), ("sv", 2))
+    }
+    drive_summary(results, INTERVENTIONS, tmp_path / "summary.png")
+    assert (tmp_path / "summary.png").read_bytes().startswith(b"\x89PNG")

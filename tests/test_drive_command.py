@@ -89,6 +89,24 @@ def test_each_attempt_has_a_recording_that_rerun_verifies(drives: tuple[Path, di
 
 
 @pytest.mark.slow  # the drives fixture: 12 attempts through the command line (60 s)
+def test_the_pictures_are_there_and_results_md_links_to_them(drives: tuple[Path, dict]) -> None:
+    """A map per attempt, the summary figure, and a results.md whose every link resolves, and
+    attempt records that name their intervention types (issue 36, item 7)."""
+    import re
+
+    out, _ = drives
+    for record in (out / "attempts").glob("*/*.json"):
+        assert record.with_suffix(".png").read_bytes().startswith(b"\x89PNG"), record
+        for intervention in json.loads(record.read_text())["result"]["interventions"]:
+            assert intervention["type"] == INTERVENTIONS[intervention["kind"]]
+    assert (out / "summary.png").read_bytes().startswith(b"\x89PNG")
+    page = (out / "results.md").read_text()
+    assert page.startswith("# Closed loop in the test town") and "Settings: town 1000" in page
+    links = re.findall(r"\]\(([^)]+)\)", page)
+    assert len(links) == 1 + 2 * 12 and all((out / link).is_file() for link in links)
+
+
+@pytest.mark.slow  # the drives fixture: 12 attempts through the command line (60 s)
 def test_a_second_run_drives_nothing_again(
     drives: tuple[Path, dict], run: Path, training_shards: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

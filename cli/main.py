@@ -10,6 +10,7 @@ from pathlib import Path
 
 from cli import (
     balance,
+    check,
     demo,
     drive,
     evaluate,
@@ -45,6 +46,7 @@ COMMANDS = (
     experiment,
     view,
     info,
+    check,
     synth,
     demo,
 )

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.logs import LogReader, log_size_bytes, open_log
+from drivelog.profile import CAN_TYPES
 
 logger = logging.getLogger(__name__)
 
@@ -76,7 +77,7 @@ def _stats(topic: str, msgtype: str, r: _Running) -> TopicStats:
 
 def is_can_type(msgtype: str) -> bool:
     """Whether a message type is a raw CAN frame (`can_msgs/msg/Frame`, ROS 1 or 2 spelling)."""
-    return msgtype in ("can_msgs/msg/Frame", "can_msgs/Frame")
+    return msgtype in CAN_TYPES
 
 
 def _can_ids(log: LogReader, topics: list[str], dbc: Any) -> dict[str, _Running]:

@@ -18,17 +18,19 @@ import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from drivelog.can import CanFrames, decode_signals, find_message, find_signals
+from drivelog.can import CanFrames, decode_signals, find_message, find_signals, load_dbc
 from drivelog.config import INGEST_UNIT_S
 from drivelog.errors import CanError, DrivelogError, ProfileError
 from drivelog.images import ImageError, Transcoder, label_png
 from drivelog.logs import LogMessage, get_field
-from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile
+from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile, load_profile
+from drivelog.records import files_hash
 from drivelog.sync import latest_at_or_before, nearest_within
 
 log = logging.getLogger(__name__)
@@ -204,6 +206,23 @@ def check_can_names(profile: VehicleProfile, dbc: Any) -> None:
                 find_signals(dbc, str(sig.can_message), sig.can_signals)
             except CanError as err:
                 raise ProfileError(f"{profile.path}: [signals.{name}] {err}") from None
+
+
+_DBCS: dict[str, Any] = {}  # parsed DBC files by their content's hash: parsing is the cost
+
+
+def profile_and_dbc(path: str | Path) -> tuple[VehicleProfile, Any]:
+    """Load a profile and its DBC (parsed once per process for the same content), and check
+    the profile's CAN names against the DBC."""
+    profile = load_profile(path)
+    if profile.can is None:
+        return profile, None
+    dbc_file = profile.can.dbc_path(profile.path)
+    key = files_hash([dbc_file]) if dbc_file.is_file() else str(dbc_file)
+    if key not in _DBCS:
+        _DBCS[key] = load_dbc(dbc_file)
+    check_can_names(profile, _DBCS[key])
+    return profile, _DBCS[key]
 
 
 def _unit_samples(

@@ -196,6 +196,14 @@ class VehicleProfile:
                 )
         if not isinstance(log_topics, Mapping):
             return
+        if self.can is not None:
+            msgtype = str(getattr(log_topics.get(self.can.topic), "msgtype", ""))
+            if msgtype not in CAN_TYPES:
+                kind = msgtype or "topic of unknown type"
+                raise ProfileError(
+                    f"{self.path}: can.topic = '{self.can.topic}' is a {kind} in {log_name}; "
+                    f"[can] reads {' or '.join(CAN_TYPES)} messages"
+                )
         images = [(f"cameras.{r}", getattr(self.cameras, r), "cameras") for r in CAMERA_ROLES]
         images += [(f"labels.{k}", t, "labels") for k, t in self.label_topics().items()]
         for key, topic, kind in images:
@@ -213,6 +221,8 @@ class VehicleProfile:
         return out
 
 
+#: The raw CAN frame type, in its ROS 2 and ROS 1 spellings.
+CAN_TYPES = ("can_msgs/msg/Frame", "can_msgs/Frame")
 #: The message types (by their last name) that a camera and a label topic can be.
 _IMAGE_TYPES = {
     "cameras": ("CompressedImage", "Image", "RawImage"),

@@ -26,7 +26,6 @@ import numpy as np
 import pandas as pd
 
 from drivelog import __version__, atomic
-from drivelog.can import load_dbc
 from drivelog.dataset import (
     FORMAT,
     FORMAT_VERSION,
@@ -48,12 +47,12 @@ from drivelog.ingest import (
     Unit,
     UnitAssembler,
     UnitResult,
-    check_can_names,
     front_clusters,
     plan_units,
+    profile_and_dbc,
 )
 from drivelog.logs import LogReader, open_log
-from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
+from drivelog.profile import CAMERA_ROLES, VehicleProfile
 from drivelog.progress import Progress, counted
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
 from drivelog.storage import StoragePath, as_path, in_this_process, remove
@@ -91,30 +90,13 @@ def log_key(path: Path) -> str:
     return f"{stem}-{digest}"
 
 
-_DBCS: dict[str, Any] = {}  # parsed DBC files by their content's hash: parsing is the cost
-
-
-def _profile_and_dbc(path: str) -> tuple[VehicleProfile, Any]:
-    """Load a profile and its DBC (parsed once per process for the same content), and check
-    the profile's CAN names against the DBC."""
-    profile = load_profile(path)
-    if profile.can is None:
-        return profile, None
-    dbc_file = profile.can.dbc_path(profile.path)
-    key = files_hash([dbc_file]) if dbc_file.is_file() else str(dbc_file)
-    if key not in _DBCS:
-        _DBCS[key] = load_dbc(dbc_file)
-    check_can_names(profile, _DBCS[key])
-    return profile, _DBCS[key]
-
-
 def _run_task(task: _Task) -> _TaskResult:
     """Ingest some units of one log (in a worker process)."""
     # A unit allocates many small objects (one per message) that all live until it finishes:
     # the cyclic garbage collector would only rescan them, over and over.
     gc.disable()
     try:
-        profile, dbc = _profile_and_dbc(task.profile)
+        profile, dbc = profile_and_dbc(task.profile)
         out = as_path(task.out)
 
         def write_images(unit: Unit, stamps: np.ndarray, images: dict[str, list[bytes]]) -> None:
@@ -452,7 +434,7 @@ def _ingest(
 ) -> dict[str, Any]:
     if len({log_key(p) for p in logs}) != len(logs):
         raise DrivelogError("a log is given twice")
-    profile, _ = _profile_and_dbc(str(profile_path))
+    profile, _ = profile_and_dbc(str(profile_path))
     dbc_files = [profile.can.dbc_path(profile.path)] if profile.can else []
     stage_config = {"unit_s": cfg.unit_s, "profile": profile.to_dict()}
     profile_sha = files_hash([profile.path, *dbc_files])

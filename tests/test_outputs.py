@@ -263,9 +263,9 @@ def _writers() -> list[tuple[str, argparse.ArgumentParser, argparse.Action]]:
 WRITERS = _writers()
 
 
-def test_every_command_but_info_declares_what_it_writes() -> None:
+def test_every_command_but_info_and_check_declares_what_it_writes() -> None:
     (group,) = (a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(group.choices) - {command for command, _, _ in WRITERS} == {"info"}
+    assert set(group.choices) - {command for command, _, _ in WRITERS} == {"info", "check"}
 
 
 def _argv(

@@ -29,6 +29,7 @@ from drivelog.config import INGEST_UNIT_S
 from drivelog.errors import CanError, DrivelogError, ProfileError
 from drivelog.images import ImageError, Transcoder, label_png
 from drivelog.logs import LogMessage, get_field
+from drivelog.logs.base import number_fields
 from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile, load_profile
 from drivelog.records import files_hash
 from drivelog.sync import latest_at_or_before, nearest_within
@@ -336,7 +337,10 @@ class UnitAssembler:
         try:
             value = get_field(message.message, field_path)
         except (AttributeError, KeyError, TypeError):
-            found = f"has no field '{field_path}'"
+            there = number_fields(message.message)
+            found = f"has no field '{field_path}'; its number fields: " + (
+                ", ".join(there[:20]) + (", ..." if len(there) > 20 else "") if there else "none"
+            )
         else:
             try:
                 return float(value)

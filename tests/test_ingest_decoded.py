@@ -106,3 +106,23 @@ def test_routes_from_odometry_find_the_left_turn(log: tuple[Path, Path], tmp_pat
     assert record["config"]["source"] == "odometry"
     assert [e["direction"] for e in record["events"]] == ["left"]
     assert record["events"][0]["angle_deg"] == pytest.approx(90, abs=5)
+
+
+def test_a_misspelt_field_lists_the_fields_there_are(
+    log: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A misspelt `field` said only that the field was missing (issue 36)."""
+    from drivelog.errors import DrivelogError
+
+    path, profile = log
+    odometry_speed = tmp_path / "p.toml"
+    odometry_speed.write_text(
+        profile.read_text().replace(
+            'topic = "/speed"\nfield = "data"', 'topic = "/odom"\nfield = "twist.twist.linaer.x"'
+        )
+    )
+    with pytest.raises(DrivelogError) as err:
+        run_ingest([path], odometry_speed, tmp_path / "ds", IngestConfig(workers=1))
+    message = str(err.value)
+    assert "has no field 'twist.twist.linaer.x'; its number fields: " in message
+    assert "twist.twist.linear.x" in message and "pose.pose.position.x" in message

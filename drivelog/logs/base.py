@@ -142,6 +142,27 @@ def get_field(message: Any, path: str) -> Any:
     return value
 
 
+def number_fields(message: Any, prefix: str = "", depth: int = 5) -> list[str]:
+    """The dotted paths of a decoded message's number fields (what a profile's `field` may
+    name), nested messages followed `depth` deep; arrays and strings left out."""
+    if isinstance(message, dict):
+        items = list(message.items())
+    elif hasattr(message, "__dataclass_fields__"):
+        items = [(name, getattr(message, name)) for name in message.__dataclass_fields__]
+    elif hasattr(message, "__slots__"):
+        items = [(name, getattr(message, name, None)) for name in message.__slots__]
+    else:
+        return []
+    paths = []
+    for name, value in items:
+        path = f"{prefix}{name}"
+        if isinstance(value, bool | int | float) and not isinstance(value, str):
+            paths.append(path)
+        elif depth > 1 and not isinstance(value, str | bytes | list | tuple):
+            paths += number_fields(value, f"{path}.", depth - 1)
+    return paths
+
+
 def log_size_bytes(path: Path) -> int:
     """Bytes on disk of a log file or bag folder."""
     if path.is_dir():

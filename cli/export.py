@@ -164,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     for split, info in manifest["splits"].items():
         print(
             f"{split:5s}: {info['rows']:7d} rows, {counted(info['episodes'], 'episode')}, "
-            f"{len(info['shards'])} shards"
+            f"{counted(len(info['shards']), 'shard')}"
         )
     print(f"manifest: {args.out / 'manifest.json'} (horizon {manifest['horizon_frames']} frames)")
     return 0

@@ -22,6 +22,7 @@ from cli import (
     ingest,
     pretrain,
     routes,
+    stats,
     synth,
     train,
     view,
@@ -47,6 +48,7 @@ COMMANDS = (
     view,
     info,
     check,
+    stats,
     synth,
     demo,
 )

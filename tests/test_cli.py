@@ -158,7 +158,7 @@ def test_every_commands_help_loads_no_torch_cv2_or_pandas() -> None:
         "from cli.main import build_parser\n"
         "parser = build_parser()\n"
         "(commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]\n"
-        "assert len(commands.choices) == 16\n"
+        "assert len(commands.choices) == 17\n"
         "for args in [['--help']] + [[name, '--help'] for name in commands.choices]:\n"
         "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
         "        parser.parse_args(args)\n"

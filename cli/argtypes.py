@@ -94,4 +94,25 @@ class OutputPath:
         self.__name__ = "path"
 
     def __call__(self, text: str) -> StoragePath:
+        if self.in_place and not text.strip():  # what it adds to is read first: as an input
+            raise argparse.ArgumentTypeError("an empty path; give . for the current folder")
         return as_path(text) if self.url else Path(text)
+
+
+class InputPath:
+    """The type of an argument that names what a command reads: a local path or, with `url`,
+    any fsspec URL. An empty one is a usage error: `Path("")` is the current directory, which
+    `view ""` once read as a log and wrote its recording into."""
+
+    def __init__(self, *, url: bool = False) -> None:
+        self.url = url
+        self.__name__ = "path"
+
+    def __call__(self, text: str) -> StoragePath:
+        if not text.strip():
+            raise argparse.ArgumentTypeError("an empty path; give . for the current folder")
+        return as_path(text) if self.url else Path(text)
+
+
+#: The two input kinds, as the commands take them.
+LOCAL, ANYWHERE = InputPath(), InputPath(url=True)

@@ -6,10 +6,9 @@ import argparse
 import json
 import math
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import number
+from cli.argtypes import LOCAL, number
 from drivelog.settings import Range
 
 #: How much of a log check assembles, by default and at most.
@@ -27,8 +26,8 @@ def register(commands: Any) -> None:
         "each message the profile reads was seen on its topic, and which ids were. Writes "
         "nothing; exit 1 with one line per problem if the profile does not fit the log.",
     )
-    parser.add_argument("log", type=Path, metavar="LOG", help="an MCAP, ROS 1 or ROS 2 log")
-    parser.add_argument("--profile", type=Path, required=True, help="vehicle profile (TOML)")
+    parser.add_argument("log", type=LOCAL, metavar="LOG", help="an MCAP, ROS 1 or ROS 2 log")
+    parser.add_argument("--profile", type=LOCAL, required=True, help="vehicle profile (TOML)")
     parser.add_argument(
         "--seconds",
         type=number(float, SECONDS),

@@ -6,10 +6,9 @@ import argparse
 import json
 from typing import Any
 
-from cli.argtypes import OutputPath, camera_size, setting
+from cli.argtypes import ANYWHERE, OutputPath, camera_size, setting
 from drivelog.config import ClosedLoopConfig, RouteConfig
 from drivelog.settings import from_args
-from drivelog.storage import as_path
 
 
 def register(commands: Any) -> None:
@@ -65,7 +64,7 @@ def register(commands: Any) -> None:
         f"{RouteConfig.lookahead_m:g})",
     )
     parser.add_argument(
-        "--shards", type=as_path, metavar="SHARDS", help="for constant: its training mean"
+        "--shards", type=ANYWHERE, metavar="SHARDS", help="for constant: its training mean"
     )
     parser.add_argument(
         "--logs",

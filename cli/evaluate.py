@@ -6,10 +6,9 @@ import argparse
 import json
 from typing import Any
 
-from cli.argtypes import OutputPath, number
+from cli.argtypes import ANYWHERE, OutputPath, number
 from drivelog.progress import Progress
 from drivelog.settings import WORKERS
-from drivelog.storage import as_path
 from pipelines.config import BASELINE
 
 
@@ -32,7 +31,11 @@ def register(commands: Any) -> None:
         help="finished drivelog train runs",
     )
     parser.add_argument(
-        "--shards", type=as_path, required=True, metavar="SHARDS", help="the shards (folder or URL)"
+        "--shards",
+        type=ANYWHERE,
+        required=True,
+        metavar="SHARDS",
+        help="the shards (folder or URL)",
     )
     parser.add_argument("--split", default="test", help="test (default), val or train")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import OutputPath
+from cli.argtypes import LOCAL, OutputPath
 from pipelines.config import PLANS
 
 
@@ -22,7 +21,7 @@ def register(commands: Any) -> None:
         f"again and it finishes only what is missing. Plans: {PLANS}/small.toml (synthetic "
         "drives, CPU) and paper.toml (your datasets, GPU). See docs/experiment.md.",
     )
-    parser.add_argument("plan", type=Path, metavar="PLAN.toml", help="the plan to run")
+    parser.add_argument("plan", type=LOCAL, metavar="PLAN.toml", help="the plan to run")
     parser.add_argument(
         "--out",
         type=OutputPath("folder"),

@@ -5,12 +5,11 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import OutputPath, setting
+from cli.argtypes import ANYWHERE, OutputPath, setting
 from drivelog.config import RELABELS, ExportConfig, LeRobotConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
-from drivelog.storage import as_path
 
 
 def register(commands: Any) -> None:
@@ -29,7 +28,7 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "datasets",
         nargs="+",
-        type=as_path,
+        type=ANYWHERE,
         metavar="DATASET",
         help="training datasets (folders or URLs)",
     )
@@ -49,7 +48,7 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--test",
         nargs="+",
-        type=as_path,
+        type=ANYWHERE,
         default=[],
         metavar="DATASET",
         help="held-out datasets for the test split",

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import OutputPath, number
+from cli.argtypes import ANYWHERE, LOCAL, OutputPath, number
 from drivelog.config import FEATURE_DTYPES
 from drivelog.settings import BATCH, WIDTH
-from drivelog.storage import as_path
 
 
 def register(commands: Any) -> None:
@@ -24,11 +22,11 @@ def register(commands: Any) -> None:
         "See docs/features.md.",
     )
     parser.add_argument(
-        "shards", type=as_path, metavar="SHARDS", help="made by drivelog export (folder or URL)"
+        "shards", type=ANYWHERE, metavar="SHARDS", help="made by drivelog export (folder or URL)"
     )
     parser.add_argument(
         "--perception",
-        type=Path,
+        type=LOCAL,
         required=True,
         metavar="WEIGHTS",
         help="encoder weights: drivelog pretrain's output, a checkpoint, or your own file",

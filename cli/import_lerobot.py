@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import OutputPath, setting
+from cli.argtypes import LOCAL, OutputPath, setting
 from drivelog.config import ImportConfig
 from drivelog.progress import Progress, counted
 
@@ -29,7 +28,7 @@ def register(commands: Any) -> None:
         "dataset can then be route-annotated, balanced, exported and trained on. Features are "
         "found by drivelog's names; --camera and --signal name others. See docs/lerobot.md.",
     )
-    parser.add_argument("source", type=Path, metavar="LEROBOT", help="the LeRobot dataset folder")
+    parser.add_argument("source", type=LOCAL, metavar="LEROBOT", help="the LeRobot dataset folder")
     parser.add_argument(
         "--out",
         type=OutputPath("folder"),

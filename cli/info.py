@@ -6,9 +6,9 @@ import argparse
 import datetime as dt
 import json
 import sys
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cli.argtypes import LOCAL
 from drivelog.errors import DrivelogError
 
 if TYPE_CHECKING:
@@ -27,7 +27,7 @@ def register(commands: Any) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON (a list, one per log)")
     parser.add_argument(
         "--dbc",
-        type=Path,
+        type=LOCAL,
         default=None,
         help="name the CAN ids of raw CAN topics (can_msgs/msg/Frame) from this DBC file",
     )

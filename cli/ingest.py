@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import OutputPath, setting
+from cli.argtypes import LOCAL, OutputPath, setting
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
@@ -26,9 +25,9 @@ def register(commands: Any) -> None:
         "DATASET (docs/dataset.md). Logs whose fingerprint and profile are unchanged are skipped.",
     )
     parser.add_argument(
-        "logs", nargs="+", type=Path, metavar="LOG", help="log files or bag folders"
+        "logs", nargs="+", type=LOCAL, metavar="LOG", help="log files or bag folders"
     )
-    parser.add_argument("--profile", type=Path, required=True, help="vehicle profile (TOML)")
+    parser.add_argument("--profile", type=LOCAL, required=True, help="vehicle profile (TOML)")
     parser.add_argument(
         "--out",
         type=OutputPath("folder", url=True),

@@ -6,7 +6,6 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 from cli import (
     balance,
@@ -27,11 +26,10 @@ from cli import (
     train,
     view,
 )
-from cli.argtypes import OutputPath
+from cli.argtypes import InputPath, OutputPath
 from drivelog import __version__, atomic
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
-from drivelog.storage import as_path
 
 COMMANDS = (
     ingest,
@@ -113,7 +111,7 @@ def _reads(action: argparse.Action) -> bool:
     included), or a positional without a type (RUN names, `expert` among them)."""
     if isinstance(action.type, OutputPath):
         return action.type.in_place
-    return action.type in (Path, as_path) or (action.type is None and not action.option_strings)
+    return isinstance(action.type, InputPath) or (action.type is None and not action.option_strings)
 
 
 def _guard_outputs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:

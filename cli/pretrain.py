@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import OutputPath, setting
+from cli.argtypes import ANYWHERE, OutputPath, setting
 from drivelog.errors import DrivelogError
 from drivelog.settings import from_args
-from drivelog.storage import as_path
 from pipelines.config import PretrainConfig
 
 
@@ -26,7 +25,7 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "datasets",
         nargs="+",
-        type=as_path,
+        type=ANYWHERE,
         metavar="DATASET",
         help="ingested datasets (folders or URLs)",
     )
@@ -77,7 +76,7 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--heldout",
         nargs="+",
-        type=as_path,
+        type=ANYWHERE,
         default=[],
         metavar="DATASET",
         help="with --flow: score the learned flow's end-point error against these datasets' "

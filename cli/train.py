@@ -5,14 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from pathlib import Path
 from typing import Any
 
-from cli.argtypes import OutputPath, number, setting
+from cli.argtypes import ANYWHERE, LOCAL, OutputPath, number, setting
 from drivelog.config import MODELS, TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.settings import COUNT, from_args
-from drivelog.storage import as_path
 
 
 def register(commands: Any) -> None:
@@ -30,7 +28,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "shards",
-        type=as_path,
+        type=ANYWHERE,
         nargs="?",
         metavar="SHARDS",
         help="made by drivelog export (folder or URL); required, except with --dry-run",
@@ -65,7 +63,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--perception-weights",
-        type=Path,
+        type=LOCAL,
         metavar="FILE",
         help="encoder weights: drivelog pretrain's output, a checkpoint, or your own file",
     )
@@ -77,7 +75,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--features",
-        type=as_path,
+        type=ANYWHERE,
         metavar="FEATURES",
         help="cached perception features (drivelog features; default: SHARDS/features)",
     )
@@ -88,7 +86,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "--from-run",
-        type=Path,
+        type=LOCAL,
         metavar="RUN",
         help="start from another run's final model (e.g. the E2E fine-tune stage of SVE2EFT)",
     )

@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import OutputPath
-from drivelog.storage import as_path
+from cli.argtypes import ANYWHERE, OutputPath
 
 
 def register(commands: Any) -> None:
@@ -21,7 +20,7 @@ def register(commands: Any) -> None:
     )
     parser.add_argument(
         "target",
-        type=as_path,
+        type=ANYWHERE,
         metavar="LOG|DATASET|RUN",
         help="what to record (a dataset may be at a URL)",
     )

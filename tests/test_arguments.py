@@ -20,12 +20,11 @@ from typing import Any
 
 import pytest
 
-from cli.argtypes import OutputPath
+from cli.argtypes import InputPath, OutputPath
 from cli.main import COMMANDS, build_parser, main
 from drivelog.errors import DrivelogError
 from drivelog.profile import VehicleProfile
 from drivelog.settings import build
-from drivelog.storage import as_path
 from pipelines.experiment import Plan
 
 #: Values no number option accepts: empty, not a number, not finite, or absurdly large.
@@ -200,7 +199,7 @@ def test_hostile_numbers_in_a_table_are_one_error(cls: type[Any], name: str) -> 
 def _reads(action: argparse.Action) -> bool:
     if isinstance(action.type, OutputPath):
         return action.type.in_place
-    return action.type in (Path, as_path) or (
+    return isinstance(action.type, InputPath) or (
         action.type is None and not action.option_strings and action.nargs is not None
     )
 
@@ -249,7 +248,10 @@ def test_a_hostile_input_path_is_one_line(
             if given is None:
                 given = str(tmp_path / "fresh" / other.dest)  # a new output, or a missing input
             words += [*other.option_strings[:1], given]
-        code = main(words)
+        try:
+            code = main(words)
+        except SystemExit as usage:  # argparse's: an empty path is a usage error
+            code = usage.code
         err = capsys.readouterr().err.strip().splitlines()
         assert code in (1, 2) and err, (words, code, err)
         if code == 1:

@@ -20,7 +20,10 @@ from tests.conftest import files
 
 
 def run(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, list[str]]:
-    code = main([str(a) for a in args])
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as usage:  # argparse's usage error (exit 2): an empty in-place folder
+        code = int(usage.code or 0)
     return code, capsys.readouterr().err.splitlines()
 
 
@@ -334,9 +337,11 @@ def test_no_hostile_output_loses_a_user_byte(
         for force in forces:
             argv = [*_argv(command, sub, output, value, tmp_path), *force]
             code, err = run(capsys, *argv)
-            assert code == 1 and len(err) == 1, (argv, err)
-            assert err[0].startswith(f"drivelog {command}: error: ") and words in err[0], (
-                argv,
-                err,
-            )
+            if code == 2:  # a usage error: argparse's usage lines, then its one error line
+                assert output.type.in_place and value == "", (argv, err)
+                assert err[-1].startswith(f"drivelog {command}: error: argument "), (argv, err)
+            else:
+                assert code == 1 and len(err) == 1, (argv, err)
+                assert err[0].startswith(f"drivelog {command}: error: "), (argv, err)
+                assert words in err[0], (argv, err)
             assert files(tmp_path) == before, argv

@@ -173,12 +173,18 @@ class Dataset:
 
     def not_current(self) -> dict[str, str]:
         """Each later stage's table that this dataset lacks, with why: "none" (the stage never
-        ran) or "stale" (it ran on the dataset before its last ingest)."""
-        return {
+        ran), "stale" (it ran on the dataset before its last ingest) or "routes changed" (weights
+        balanced within each command, from route commands annotated again since)."""
+        missing = {
             table: "stale" if (self.path / table).is_file() else "none"
             for table, record, _ in STAGE_TABLES
             if self.stage_record(record) is None
         }
+        balance, routes = self.stage_record(BALANCE_RECORD), self.stage_record(ROUTES_RECORD)
+        made_from = (balance or {}).get("config", {}).get("routes_sha256", False)
+        if made_from is not False and made_from != (routes or {}).get("stage_sha256"):
+            missing[BALANCE] = "routes changed"  # balanced within commands annotated again since
+        return missing
 
     def write_stage(self, table: str, frames: pd.DataFrame, record: str, data: Any) -> None:
         """Write a later stage's table, then its record: a record is there only for a whole

@@ -19,7 +19,7 @@ from drivelog.balance import (
     check_equal_products,
     product_deviation,
 )
-from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, open_dataset
+from drivelog.dataset import BALANCE, BALANCE_RECORD, KEY, ROUTES_RECORD, open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.progress import counted
 from drivelog.routes import COMMANDS
@@ -124,6 +124,16 @@ def plot_report(path: StoragePath, hist: dict[str, dict[str, Any]], title: str) 
     plt.close(fig)
 
 
+def _config(dataset: Any, cfg: BalanceConfig) -> dict[str, Any]:
+    """What the weights are made from besides the dataset: the settings and, balanced within
+    each command, the route commands' own stage hash (weights of other commands are stale)."""
+    config: dict[str, Any] = asdict(cfg)
+    if cfg.within == "command":
+        routes = dataset.stage_record(ROUTES_RECORD)
+        config["routes_sha256"] = routes["stage_sha256"] if routes is not None else None
+    return config
+
+
 #: Weights this extreme are warned of: a weighted set worth under a tenth of its frames, or
 #: one frame with more than 5 % of the weight (the real RAV4 highway segment: 14 of 1,199 and
 #: 18.6 %; a 2-minute synthetic drive: 33 of 1,774 and 16 %, from speed bins of one frame).
@@ -168,7 +178,8 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
     """
     cfg = cfg or BalanceConfig()
     dataset = open_dataset(dataset_path)
-    old = dataset.current_stage(BALANCE, BALANCE_RECORD, asdict(cfg))
+    config = _config(dataset, cfg)
+    old = dataset.current_stage(BALANCE, BALANCE_RECORD, config)
     if old is not None:
         return old
     frames = dataset.frames()
@@ -210,8 +221,8 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
         "stage": "balance",
         "drivelog_version": __version__,
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "config": asdict(cfg),
-        "stage_sha256": dataset.stage_sha(asdict(cfg)),
+        "config": config,
+        "stage_sha256": dataset.stage_sha(config),
         "frames": len(frames),
         "relabelled_frames": relabelled,
         "total_weight": float(weights.sum()),

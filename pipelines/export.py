@@ -57,7 +57,11 @@ def unannotated(dataset: Any) -> list[str]:
     missing = []
     for table, state in dataset.not_current().items():
         command, what = STAGE_MAKERS[table]
-        made = "made before its last ingest" if state == "stale" else "none"
+        made = {
+            "none": "none",
+            "stale": "made before its last ingest",
+            "routes changed": "balanced within commands annotated again since",
+        }[state]
         missing.append(f"{what}: {made} (drivelog {command} {dataset.path})")
     return missing
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
-from drivelog.config import ExportConfig, TrainConfig
+from drivelog.config import ExportConfig, RouteConfig, TrainConfig
 from drivelog.errors import DrivelogError
 from pipelines.balance import run_balance
 from pipelines.config import BalanceConfig
@@ -89,3 +89,19 @@ def test_train_refuses_shards_whose_dataset_changed_since_export(
     with pytest.raises(DrivelogError, match="which was ingested and annotated and balanced again"):
         run_train(shards, tmp_path / "run", tiny, echo=lambda _: None)
     assert not (tmp_path / "run").exists()
+
+
+def test_weights_balanced_within_commands_go_stale_with_the_commands(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path
+) -> None:
+    out = tmp_path / "ds"
+    run_ingest([synth_logs["mcap"].log], synth_logs["mcap"].profile, out, ONE)
+    run_routes(out)
+    run_balance(out, BalanceConfig(within="command"))
+    run_export([out], tmp_path / "a")
+    run_routes(out, cfg=RouteConfig(lookahead_m=5))  # the commands come on elsewhere now
+    with pytest.raises(DrivelogError, match="weights: balanced within commands annotated again"):
+        run_export([out], tmp_path / "b")
+    record = run_balance(out, BalanceConfig(within="command"))  # balanced again: current
+    assert record["config"]["routes_sha256"] is not None
+    run_export([out], tmp_path / "c")

@@ -342,7 +342,11 @@ def results_page(
         "",
         results_table(results).rstrip("\n"),
         "",
-        "m/int: metres the policy drove per intervention, with a 95 % interval; LF: lane "
+        "Attempts A, B: drives of each route, each direction one (so --attempts 1 gives 2 "
+        "each, and traffic drives are counted apart: (+N traffic)). Distance: metres the "
+        "policy drove on manoeuvre attempts (lane following among them). "
+        "m/int: metres the policy drove per intervention, with a 95 % interval (> N (none): "
+        "no intervention, so only a lower bound is known); LF: lane "
         "following (the stretches under the straight command); traffic follow: behind the pace "
         "car. Turn and stop success: the share of turns taken and of the pace car's stops "
         "stopped behind, with the number judged; completed: attempts that reached the route's "

@@ -236,6 +236,12 @@ def _check_shards(shards: StoragePath, cfg: TrainConfig, world: int) -> None:
     refuse_stale(shards, manifest)
     if manifest["splits"].get("train", {}).get("rows", 0) == 0:
         raise DrivelogError(f"{shards}: the train split is empty")
+    if manifest["splits"].get("val", {}).get("rows", 0) == 0 and os.environ.get("RANK", "0") == "0":
+        log.warning(
+            "%s: the validation split is empty (one training episode, or --val-fraction 0): "
+            "training logs no validation metrics; export more episodes to see them",
+            shards,
+        )
     if cfg.batch_size % world:
         raise DrivelogError(f"--batch-size {cfg.batch_size} does not split over {world} ranks")
     if len(manifest["splits"]["train"]["shards"]) < world:

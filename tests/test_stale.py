@@ -105,3 +105,17 @@ def test_weights_balanced_within_commands_go_stale_with_the_commands(
     record = run_balance(out, BalanceConfig(within="command"))  # balanced again: current
     assert record["config"]["routes_sha256"] is not None
     run_export([out], tmp_path / "c")
+
+
+def test_training_without_a_validation_split_says_so(
+    synth_logs: dict[str, SynthOutputs], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """One drive gave an empty validation split, and train then logged no validation metrics
+    without a word (issue 36)."""
+    out = annotated(synth_logs, tmp_path / "ds")
+    shards = tmp_path / "shards"
+    run_export([out], shards, cfg=ExportConfig(val_fraction=0))
+    caplog.set_level(logging.WARNING)
+    tiny = TrainConfig(steps=1, batch_size=4, width=0.125, workers=0, log_every=1)
+    run_train(shards, tmp_path / "run", tiny, echo=lambda _: None)
+    assert f"{shards}: the validation split is empty" in caplog.text

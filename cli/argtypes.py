@@ -94,9 +94,8 @@ class OutputPath:
         self.__name__ = "path"
 
     def __call__(self, text: str) -> StoragePath:
-        if self.in_place and not text.strip():  # what it adds to is read first: as an input
-            raise argparse.ArgumentTypeError("an empty path; give . for the current folder")
-        return as_path(text) if self.url else Path(text)
+        # What it adds to is read first, so an empty one is refused as an input's is.
+        return _path(text, self.url) if self.in_place else as_path(text) if self.url else Path(text)
 
 
 class InputPath:
@@ -109,9 +108,14 @@ class InputPath:
         self.__name__ = "path"
 
     def __call__(self, text: str) -> StoragePath:
-        if not text.strip():
-            raise argparse.ArgumentTypeError("an empty path; give . for the current folder")
-        return as_path(text) if self.url else Path(text)
+        return _path(text, self.url)
+
+
+def _path(text: str, url: bool) -> StoragePath:
+    """A path that something is read from: never empty."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path; give . for the current folder")
+    return as_path(text) if url else Path(text)
 
 
 #: The two input kinds, as the commands take them.

@@ -28,7 +28,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 #: The names written under before a rename: `.TARGET.partial-PID`, and `.TARGET.old-PID` for a
 #: folder moved aside. A stage cleaning up after a killed run matches only these.
-TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?:partial|old)-\d+$")
+TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?P<kind>partial|old)-(?P<pid>\d+)$")
 
 
 def _temporary(path: P, kind: str = "partial") -> P:
@@ -91,7 +91,7 @@ def refuse_unless_own(path: P, what: str, is_own: Callable[[P], bool]) -> None:
     Raises:
         DrivelogError: `path` holds something else.
     """
-    if not path.exists() or (path.is_dir() and not any(path.iterdir())) or is_own(path):
+    if not path.exists() or _empty_folder(path) or is_own(path):
         return
     raise DrivelogError(
         f"{path}: not {what}; drivelog replaces only what it wrote, so give another output"
@@ -215,13 +215,9 @@ def clear_killed(output: StoragePath) -> None:
         return
     for path in sorted(output.parent.glob(f".{glob.escape(output.name)}.*-*")):
         found = TEMPORARY.match(path.name)
-        if found is None or found["target"] != output.name:
+        if found is None or found["target"] != output.name or _alive(int(found["pid"])):
             continue
-        if _alive(int(path.name.rsplit("-", 1)[1])):
-            continue
-        if path.name.startswith(f".{output.name}.old-") and (
-            not output.exists() or _empty_folder(output)
-        ):
+        if found["kind"] == "old" and (not output.exists() or _empty_folder(output)):
             remove(output)
             move(path, output)
         else:

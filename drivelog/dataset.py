@@ -175,14 +175,14 @@ class Dataset:
         """Each later stage's table that this dataset lacks, with why: "none" (the stage never
         ran), "stale" (it ran on the dataset before its last ingest) or "routes changed" (weights
         balanced within each command, from route commands annotated again since)."""
+        records = {table: self.stage_record(record) for table, record, _ in STAGE_TABLES}
         missing = {
             table: "stale" if (self.path / table).is_file() else "none"
-            for table, record, _ in STAGE_TABLES
-            if self.stage_record(record) is None
+            for table, record in records.items()
+            if record is None
         }
-        balance, routes = self.stage_record(BALANCE_RECORD), self.stage_record(ROUTES_RECORD)
-        made_from = (balance or {}).get("config", {}).get("routes_sha256", False)
-        if made_from is not False and made_from != (routes or {}).get("stage_sha256"):
+        made_from = (records[BALANCE] or {}).get("config", {}).get("routes_sha256", False)
+        if made_from is not False and made_from != (records[ROUTES] or {}).get("stage_sha256"):
             missing[BALANCE] = "routes changed"  # balanced within commands annotated again since
         return missing
 

@@ -50,10 +50,15 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
+def _is_raw(message: Any) -> bool:
+    """Whether an image message is raw pixels (Image, RawImage), not compressed."""
+    return hasattr(message, "encoding") and hasattr(message, "step")
+
+
 def image_size(message: Any) -> tuple[int, int] | None:
     """(width, height) of an image message without decoding its pixels: a raw image's fields,
     a JPEG's frame header or a PNG's IHDR; None where it cannot be told."""
-    if hasattr(message, "encoding") and hasattr(message, "step"):
+    if _is_raw(message):
         return int(message.width), int(message.height)
     data = bytes(getattr(message, "data", b"")[:4096])
     if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
@@ -141,7 +146,7 @@ class Transcoder:
 
     def message(self, message: Any) -> bytes:
         """Any supported image message: CompressedImage (ROS or Foxglove), Image, RawImage."""
-        if hasattr(message, "encoding") and hasattr(message, "step"):
+        if _is_raw(message):
             return self._encode(
                 raw_to_bgr(
                     str(message.encoding),

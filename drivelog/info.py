@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from drivelog.logs import LogReader, log_size_bytes, open_log
 from drivelog.profile import CAN_TYPES
 
@@ -130,3 +132,17 @@ def summarize_log(path: str | Path, dbc: Any = None) -> LogSummary:
         can_ids=can_stats,
         damage=damage,
     )
+
+
+def spread(values: Any) -> dict[str, float | None]:
+    """A signal's min, median and max over its finite values (None for all three where it has
+    none): what `drivelog check` and `drivelog stats` show of each signal."""
+    finite = np.asarray(values, dtype=np.float64)
+    finite = finite[np.isfinite(finite)]
+    if not len(finite):
+        return {"min": None, "median": None, "max": None}
+    return {
+        "min": float(finite.min()),
+        "median": float(np.median(finite)),
+        "max": float(finite.max()),
+    }

@@ -30,7 +30,7 @@ from drivelog.errors import CanError, DrivelogError, ProfileError
 from drivelog.images import ImageError, Transcoder, label_png
 from drivelog.logs import LogMessage, get_field
 from drivelog.logs.base import number_fields
-from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile, load_profile
+from drivelog.profile import CAMERA_ROLES, SignalConfig, VehicleProfile, load_profile, type_name
 from drivelog.records import files_hash
 from drivelog.sync import latest_at_or_before, nearest_within
 
@@ -174,7 +174,7 @@ SignalWriter = Callable[[Unit, dict[str, NDArray[Any]]], None]
 
 
 def _position_kind(msgtype: str) -> str:
-    name = msgtype.rsplit("/", 1)[-1].rsplit(".", 1)[-1]
+    name = type_name(msgtype)
     if name in ("NavSatFix", "LocationFix"):
         return "gnss"
     if name in ("Odometry", "PoseStamped", "PoseWithCovarianceStamped"):

@@ -208,7 +208,7 @@ class VehicleProfile:
         images += [(f"labels.{k}", t, "labels") for k, t in self.label_topics().items()]
         for key, topic, kind in images:
             msgtype = str(getattr(log_topics.get(topic), "msgtype", "")) if topic else ""
-            if topic and msgtype.rsplit("/", 1)[-1].rsplit(".", 1)[-1] not in _IMAGE_TYPES[kind]:
+            if topic and type_name(msgtype) not in _IMAGE_TYPES[kind]:
                 raise ProfileError(
                     f"{self.path}: {key} = '{topic}' is a {msgtype or 'topic of unknown type'} "
                     f"in {log_name}; {kind} read {', '.join(_IMAGE_TYPES[kind])} messages"
@@ -219,6 +219,12 @@ class VehicleProfile:
         out = dataclasses.asdict(self)
         out["path"] = str(self.path)
         return out
+
+
+def type_name(msgtype: str) -> str:
+    """A message type's own name, whatever its package and schema spelling:
+    `sensor_msgs/msg/Image`, `sensor_msgs/Image` and `foxglove.RawImage` give Image, RawImage."""
+    return msgtype.rsplit("/", 1)[-1].rsplit(".", 1)[-1]
 
 
 #: The raw CAN frame type, in its ROS 2 and ROS 1 spellings.

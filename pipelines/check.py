@@ -9,16 +9,13 @@ is written. Every problem is one line; the report is whole even so.
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from drivelog.errors import DrivelogError
-from drivelog.info import summarize_log
+from drivelog.info import spread, summarize_log
 from drivelog.ingest import FAR, Unit, UnitAssembler, profile_and_dbc
 from drivelog.logs import open_log
 from drivelog.profile import CAMERA_ROLES, VehicleProfile
@@ -144,11 +141,4 @@ def _assemble(
     check.front_frames, check.kept_frames = result.front_frames, result.kept
     check.dropped = dict(Counter(result.drops).most_common())
     for name in profile.signals:
-        values = np.asarray(result.columns.get(name, []), dtype=np.float64)
-        values = values[np.isfinite(values)]
-        check.values[name] = {
-            "unit": UNITS.get(name, ""),
-            "min": float(values.min()) if len(values) else math.nan,
-            "median": float(np.median(values)) if len(values) else math.nan,
-            "max": float(values.max()) if len(values) else math.nan,
-        }
+        check.values[name] = {"unit": UNITS.get(name, ""), **spread(result.columns.get(name, []))}

@@ -17,6 +17,7 @@ import pandas as pd
 
 from drivelog import __version__, atomic
 from drivelog.dataset import BALANCE_RECORD, ROUTES_RECORD, open_dataset
+from drivelog.info import spread
 from drivelog.progress import counted
 from drivelog.records import read_json
 from drivelog.routes import COMMANDS
@@ -63,7 +64,7 @@ def _write(dataset: Any, folder: Path) -> dict[str, Any]:
         "counts": dataset.record["counts"],
         "episodes": {int(e): row.to_dict() for e, row in per_episode.iterrows()},
         "signals": {
-            name: _summary(frames[name].to_numpy(np.float64)) for name in SIGNALS if name in frames
+            name: spread(frames[name].to_numpy(np.float64)) for name in SIGNALS if name in frames
         },
     }
     if "command" in frames:
@@ -86,17 +87,6 @@ def _write(dataset: Any, folder: Path) -> dict[str, Any]:
         atomic.write_json(tmp / RECORD, numbers)
         (tmp / "index.html").write_text(_page(numbers, track))
     return numbers
-
-
-def _summary(values: np.ndarray) -> dict[str, float | None]:
-    values = values[np.isfinite(values)]
-    if not len(values):
-        return {"min": None, "median": None, "max": None}
-    return {
-        "min": float(values.min()),
-        "median": float(np.median(values)),
-        "max": float(values.max()),
-    }
 
 
 def _episodes_png(frames: pd.DataFrame, path: Path) -> None:

@@ -20,8 +20,7 @@ from typing import Any
 
 import pytest
 
-from cli.argtypes import InputPath, OutputPath
-from cli.main import COMMANDS, build_parser, main
+from cli.main import COMMANDS, _reads, build_parser, main
 from drivelog.errors import DrivelogError
 from drivelog.profile import VehicleProfile
 from drivelog.settings import build
@@ -194,14 +193,6 @@ def test_hostile_numbers_in_a_table_are_one_error(cls: type[Any], name: str) -> 
 
 
 # -- path arguments: what a command reads ------------------------------------------------------
-
-
-def _reads(action: argparse.Action) -> bool:
-    if isinstance(action.type, OutputPath):
-        return action.type.in_place
-    return isinstance(action.type, InputPath) or (
-        action.type is None and not action.option_strings and action.nargs is not None
-    )
 
 
 PATH_INPUTS = [

@@ -15,8 +15,8 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from drivelog.dataset import KEY
-from drivelog.drive.safety import TAKEOVER
 from drivelog.errors import DrivelogError
+from drivelog.sim.safety import TAKEOVER
 
 SPLITS = ("train", "val", "test")
 

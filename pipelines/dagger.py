@@ -29,9 +29,9 @@ from drivelog.config import (
     Relabel,
     TrainConfig,
 )
-from drivelog.drive.safety import INTERVENTIONS
 from drivelog.settings import COUNT, SEED, Range, number
 from drivelog.shards import is_shards, read_manifest
+from drivelog.sim.safety import INTERVENTIONS
 from pipelines.balance import run_balance
 from pipelines.drive import ATTEMPTS, PROFILE, m_per_intervention_text, run_drive
 from pipelines.export import run_export

@@ -20,17 +20,18 @@ from typing import Any
 from drivelog import __version__, atomic
 from drivelog.config import ClosedLoopConfig, SynthConfig
 from drivelog.drive.logs import SIGNALS_TOML, write_attempt_log
-from drivelog.drive.loop import AttemptResult, Intervention, LoopConfig, drive_attempt
 from drivelog.drive.policies import one_thread, policy_for
-from drivelog.drive.safety import INTERVENTIONS
+from drivelog.drive.referee import AttemptResult, Intervention, drive_attempt
 from drivelog.drive.scores import scores
-from drivelog.drive.town import Attempt, town_attempts
 from drivelog.errors import DrivelogError
 from drivelog.images import jpeg_size
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy
 from drivelog.records import files_hash, read_json
 from drivelog.shards import MANIFEST, read_manifest
+from drivelog.sim.env import LoopConfig
+from drivelog.sim.safety import INTERVENTIONS
+from drivelog.sim.town import Attempt, Town, town_attempts
 from drivelog.storage import as_path, parquet_file, remove, remove_if_empty
 from drivelog.synth.log import DBC_NAME, dbc_path, profile_toml
 from drivelog.train import model_from_checkpoint, target_stats
@@ -102,16 +103,14 @@ class _Driver:
         self, attempt: Attempt, seed: int, cfg: ClosedLoopConfig, traffic: bool
     ) -> AttemptResult:
         policy = policy_for(
-            self.name if self.model is None else "run",
-            attempt,
-            cfg.town,
-            seed,
-            model=self.model,
-            size=self.image_size,
-            means=self.means,
+            self.name if self.model is None else "run", model=self.model, means=self.means
         )
         loop = LoopConfig(traffic=traffic, command_onset_m=self.onset)
-        return drive_attempt(attempt, policy, loop, seed)
+        cameras = self.model.cfg.cameras if self.model is not None else ()
+        world = Town(cfg.town)
+        return drive_attempt(
+            attempt, policy, loop, seed, world=world, cameras=cameras, size=self.image_size
+        )
 
 
 def _write_log(

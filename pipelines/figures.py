@@ -30,7 +30,7 @@ def pyplot() -> Any:
 
 #: Who drove, on the maps: the policy, or the safety driver after a takeover.
 DRIVER_COLOURS = {"policy": "#2ca02c", "safety driver": "#d62728"}
-#: One marker per intervention type (drivelog.drive.safety.INTERVENTIONS' order), as Fig. 5b.
+#: One marker per intervention type (drivelog.sim.safety.INTERVENTIONS' order), as Fig. 5b.
 TYPE_MARKERS = ("s", "o", "^", "v", "D", "X")
 TYPE_COLOURS = ("#8c564b", "#1f77b4", "#9467bd", "#ff7f0e", "#e377c2", "#7f7f7f")
 

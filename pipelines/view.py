@@ -36,9 +36,7 @@ from numpy.typing import NDArray
 
 from drivelog import atomic, open_dataset
 from drivelog.dataset import IMAGE_LOCATION, UnitImages, read_parquet
-from drivelog.drive.loop import AttemptResult
-from drivelog.drive.safety import INTERVENTIONS
-from drivelog.drive.town import Attempt
+from drivelog.drive.referee import AttemptResult
 from drivelog.errors import DrivelogError
 from drivelog.flow import FlowNet, dis_flow, flow_colours
 from drivelog.images import decode_flow, decode_jpeg
@@ -47,8 +45,11 @@ from drivelog.model import SIGNALS
 from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
 from drivelog.shards import FLOW_SOURCE, read_manifest
+from drivelog.sim.car import STEERING_FULL_SCALE_DEG
+from drivelog.sim.safety import INTERVENTIONS
+from drivelog.sim.town import Attempt
 from drivelog.storage import StoragePath, as_path
-from drivelog.synth.log import CAMERA_TOPICS, STEERING_FULL_SCALE_DEG, start_time_ns, to_lat_lon
+from drivelog.synth.log import CAMERA_TOPICS, start_time_ns, to_lat_lon
 from drivelog.train import model_from_checkpoint
 from pipelines.config import RECORDING
 from pipelines.evaluate import evaluation_files

@@ -6,26 +6,18 @@ import itertools
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from drivelog.config import RouteConfig
-from drivelog.drive.car import CAN_HZ, WHEELBASE_M, Car, CarLimits
-from drivelog.drive.loop import (
-    AttemptResult,
-    Expert,
-    LoopConfig,
-    Plan,
-    View,
-    drive_attempt,
-    turn_spans,
-)
-from drivelog.drive.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
+from drivelog.drive.referee import AttemptResult, drive_attempt, turn_spans
 from drivelog.drive.scores import per_intervention, scores, success_rate
-from drivelog.drive.town import Attempt, route_commands, town_attempts
-from drivelog.synth.drive import nearest_index
-from drivelog.synth.route import (
+from drivelog.sim.car import CAN_HZ, WHEELBASE_M, Car, CarLimits, Plan
+from drivelog.sim.driver import Expert, nearest_index
+from drivelog.sim.env import LoopConfig
+from drivelog.sim.route import (
     LEFT,
     RIGHT,
     STRAIGHT,
@@ -33,7 +25,9 @@ from drivelog.synth.route import (
     reverse_actions,
     route_through,
 )
-from drivelog.synth.world import StreetGrid
+from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
+from drivelog.sim.town import Attempt, route_commands, town_attempts
+from drivelog.sim.world import StreetGrid
 
 DT = 1 / CAN_HZ
 LIMITS = CarLimits()
@@ -142,17 +136,22 @@ class ExpertPolicy:
         self.expert, self.path, self.own, self.i = Expert(path, 0), path, own_path, 0
         self.ignore_standing, self.ignore_all = ignore_standing_car, ignore_pace_car
 
-    def plan(self, view: View) -> Plan:
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+        car, i, gap, lead_v = (
+            info["car"],
+            info["route_index"],
+            info["lead_gap_m"],
+            info["lead_speed"],
+        )
         if self.own:
-            self.i = nearest_index(self.path, view.car.x, view.car.y, self.i)
-            view = replace(view, index=self.i)
-        if self.ignore_all or (self.ignore_standing and view.lead_v < 0.05):
-            view = replace(view, lead_gap_m=float("inf"))
-        return self.expert.plan(view)
+            i = self.i = nearest_index(self.path, car.x, car.y, self.i)
+        if self.ignore_all or (self.ignore_standing and lead_v < 0.05):
+            gap = float("inf")
+        return self.expert.plan(car, i, gap, lead_v)
 
 
 class SteerStraight:
-    def plan(self, view: View) -> Plan:
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
         return Plan(7.0, 0.0, 0.0, 0.0)
 
 
@@ -163,9 +162,9 @@ class Bias(ExpertPolicy):
         super().__init__(path)
         self.between, self.bias = between_m, bias
 
-    def plan(self, view: View) -> Plan:
-        plan = super().plan(view)
-        inside = self.between[0] <= self.path.s[view.index] <= self.between[1]
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+        plan = super().plan(observation, info)
+        inside = self.between[0] <= info["route_s"] <= self.between[1]
         return replace(plan, steering=plan.steering + self.bias) if inside else plan
 
 
@@ -175,11 +174,11 @@ class Switching:
     def __init__(self, first: ExpertPolicy, then: ExpertPolicy) -> None:
         self.first, self.then, self.last_t = first, then, 0.0
 
-    def plan(self, view: View) -> Plan:
-        if view.t - self.last_t > 0.2:  # frames stopped: the safety driver drove meanwhile
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+        if info["t"] - self.last_t > 0.2:  # frames stopped: the safety driver drove meanwhile
             self.first = self.then
-        self.last_t = view.t
-        return self.first.plan(view)
+        self.last_t = info["t"]
+        return self.first.plan(observation, info)
 
 
 @pytest.fixture(scope="module")
@@ -277,9 +276,9 @@ def test_the_loops_commands_come_on_at_the_configured_onset_before_each_turn() -
             super().__init__(path)
             self.seen: list[tuple[float, int]] = []
 
-        def plan(self, view: View) -> Plan:
-            self.seen.append((float(self.path.s[view.index]), view.command))
-            return super().plan(view)
+        def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+            self.seen.append((float(info["route_s"]), observation["command"]))
+            return super().plan(observation, info)
 
     first = {}
     for onset in (20.0, 5.0):
@@ -390,7 +389,7 @@ def test_the_expert_scores_perfectly_and_steering_straight_badly(
 
 
 class Parked:
-    def plan(self, view: View) -> Plan:
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
         return Plan(0.0, 0.0, 0.0, 0.0)
 
 
@@ -424,9 +423,9 @@ def test_a_policy_that_stops_for_good_after_a_while_is_taken_over_as_a_stall() -
         def __init__(self, s_m: float) -> None:
             self.s_m = s_m
 
-        def plan(self, view: View) -> Plan:
-            if attempt.path.s[view.index] < self.s_m:
-                return policy.plan(view)
+        def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+            if info["route_s"] < self.s_m:
+                return policy.plan(observation, info)
             return Plan(0.0, -3.0, 0.0, 0.0)
 
     result = drive_attempt(attempt, StopsAt(200.0), LoopConfig(max_interventions=1))
@@ -466,7 +465,7 @@ def test_the_last_intervention_inside_a_turn_fails_the_turn() -> None:
 def test_an_attempts_map_and_the_summary_figure_draw_from_plain_numbers(tmp_path: Path) -> None:
     """The closed loop's pictures (issue 36, item 7) from hand-made numbers: a map with both
     drivers and two intervention types, and a summary with and without interventions."""
-    from drivelog.drive.safety import INTERVENTIONS
+    from drivelog.sim.safety import INTERVENTIONS
     from pipelines.figures import attempt_map, drive_summary
 
     t = np.linspace(0, 1, 200)

@@ -6,6 +6,7 @@ import contextlib
 import io
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,16 +14,19 @@ import pytest
 from cli.main import main
 from drivelog import open_dataset, open_log
 from drivelog.config import ClosedLoopConfig, SynthConfig, TrainConfig
-from drivelog.drive.car import Car
 from drivelog.drive.logs import ENGAGED_TOPIC, INTERVENTION_TOPIC
-from drivelog.drive.loop import LoopConfig, Plan, View, drive_attempt
-from drivelog.drive.policies import Cameras, one_thread
-from drivelog.drive.safety import INTERVENTIONS
-from drivelog.drive.town import Attempt
+from drivelog.drive.policies import one_thread
+from drivelog.drive.referee import drive_attempt
 from drivelog.images import decode_jpeg
+from drivelog.sim.cameras import Cameras
+from drivelog.sim.car import Plan
+from drivelog.sim.env import LoopConfig
+from drivelog.sim.render import daylight
+from drivelog.sim.route import LEFT, STRAIGHT, route_through
+from drivelog.sim.safety import INTERVENTIONS
+from drivelog.sim.town import Attempt
+from drivelog.sim.world import StreetGrid
 from drivelog.synth.log import CAMERA_TOPICS, SyntheticDrive
-from drivelog.synth.route import LEFT, STRAIGHT, route_through
-from drivelog.synth.world import StreetGrid
 from pipelines.drive import PROFILE, _write_log
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
@@ -175,16 +179,16 @@ def test_a_policy_sees_the_very_pixels_that_synth_logs_hold(tmp_path: Path) -> N
         first = next(iter(log.messages([CAMERA_TOPICS["front"]])))
     drive = SyntheticDrive(cfg)
     t = (first.header_stamp_ns - drive.t0_ns) / 1e9
-    car = Car(*(float(drive.timeline.at(t, name)) for name in ("x", "y", "yaw")))
-    view = View(t, 0, car, 0, float("inf"), 0.0, drive.lead_pose(t))
-    (seen,) = Cameras(cfg.seed, ("front",), (160, 90)).images(view)
+    pose = drive.pose(t)
+    sensor = Cameras(StreetGrid(seed=cfg.seed), daylight(cfg.seed), ("front",), (160, 90))
+    (seen,) = sensor.images(pose, drive.lead_pose(t))
     logged = decode_jpeg(bytes(first.message.data))
     assert np.array_equal(seen, logged)
 
 
 def test_an_attempts_log_ingests_with_its_profile_and_says_who_drove(tmp_path: Path) -> None:
     class SteerStraight:
-        def plan(self, view: View) -> Plan:
+        def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
             return Plan(7.0, 0.0, 0.0, 0.0)
 
     path = route_through(StreetGrid(seed=1000), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT])

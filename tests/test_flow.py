@@ -23,10 +23,10 @@ from drivelog.flow import (
     warp,
 )
 from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.sim import world
+from drivelog.sim.render import RIG, CameraRenderer
 from drivelog.storage import as_path
-from drivelog.synth import world
 from drivelog.synth.log import SyntheticDrive
-from drivelog.synth.render import RIG, CameraRenderer
 from drivelog.train import load_flow
 from pipelines.config import PretrainConfig
 from pipelines.ingest import IngestConfig, run_ingest

@@ -16,12 +16,16 @@ import pytest
 from drivelog import open_dataset
 from drivelog.balance import balance_weights
 from drivelog.config import ExportConfig, SynthConfig
-from drivelog.drive.loop import LoopConfig, Plan, View, drive_attempt
-from drivelog.drive.safety import TAKEOVER
-from drivelog.drive.town import Attempt
+from drivelog.drive.referee import drive_attempt
 from drivelog.errors import DrivelogError
 from drivelog.export import expert_frames, near_takeover, takeovers
 from drivelog.loader import ShardDataset
+from drivelog.sim.car import Plan
+from drivelog.sim.env import LoopConfig
+from drivelog.sim.route import LEFT, STRAIGHT, route_through
+from drivelog.sim.safety import TAKEOVER
+from drivelog.sim.town import Attempt
+from drivelog.sim.world import StreetGrid
 from drivelog.synth.log import (
     DBC_NAME,
     SyntheticDrive,
@@ -30,8 +34,6 @@ from drivelog.synth.log import (
     start_time_ns,
     write_log,
 )
-from drivelog.synth.route import LEFT, STRAIGHT, route_through
-from drivelog.synth.world import StreetGrid
 from pipelines.balance import run_balance
 from pipelines.drive import PROFILE, _write_log
 from pipelines.export import run_export
@@ -149,7 +151,7 @@ def test_a_drives_log_keeps_who_drove_through_ingest_export_and_the_loader(
     tmp_path: Path,
 ) -> None:
     class SteerStraight:  # off the road at the first turn: the safety driver takes over
-        def plan(self, view: View) -> Plan:
+        def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
             return Plan(7.0, 0.0, 0.0, 0.0)
 
     path = route_through(StreetGrid(seed=1000), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT])

@@ -14,8 +14,8 @@ from drivelog.dataset import read_parquet
 from drivelog.errors import ProfileError
 from drivelog.images import ImageError, decode_flow, decode_label, label_png
 from drivelog.profile import load_profile
+from drivelog.sim.render import PALETTE
 from drivelog.synth.log import LABEL_TOPICS
-from drivelog.synth.render import PALETTE
 from pipelines.config import PretrainConfig
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.pretrain import run_pretrain

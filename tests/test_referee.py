@@ -21,11 +21,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivelog.drive.loop import Expert, LoopConfig, Plan, Policy, View, drive_attempt, turn_spans
-from drivelog.drive.safety import INTERVENTIONS, SafetyConfig
+from drivelog.drive.referee import Policy, drive_attempt, turn_spans
 from drivelog.drive.scores import scores
-from drivelog.drive.town import route_commands, town_attempts
-from drivelog.synth.route import RoutePath
+from drivelog.sim.car import Plan
+from drivelog.sim.env import LoopConfig
+from drivelog.sim.route import RoutePath
+from drivelog.sim.safety import INTERVENTIONS, SafetyConfig
+from drivelog.sim.town import route_commands, town_attempts
 from tests.test_drive import ExpertPolicy
 
 FRAME_HZ = 15
@@ -37,14 +39,14 @@ class Drifting:
     constant, seeded, so that each step scales the very same wander."""
 
     def __init__(self, path: RoutePath, sigma: float) -> None:
-        self.expert, self.sigma, self.offset = Expert(path, 0), sigma, 0.0
+        self.sigma, self.offset = sigma, 0.0
         self.rng = np.random.default_rng(0)
         self.keep = float(np.exp(-1.0 / FRAME_HZ))
 
-    def plan(self, view: View) -> Plan:
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
         shock = float(self.rng.standard_normal()) * np.sqrt(1 - self.keep**2)
         self.offset = self.keep * self.offset + self.sigma * shock
-        plan = self.expert.plan(view)
+        plan = info["expert"]
         return replace(plan, steering=plan.steering + self.offset)
 
 
@@ -52,11 +54,10 @@ class Late:
     """The expert's plan from `lag_s` earlier (whole frames), on top of the loop's latency."""
 
     def __init__(self, path: RoutePath, lag_s: float) -> None:
-        self.expert = Expert(path, 0)
         self.plans: deque[Plan] = deque(maxlen=round(lag_s * FRAME_HZ) + 1)
 
-    def plan(self, view: View) -> Plan:
-        self.plans.append(self.expert.plan(view))
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+        self.plans.append(info["expert"])
         return self.plans[0]
 
 
@@ -65,14 +66,13 @@ class IgnoresTurns:
     seeded order of the route's turns, so that a larger share ignores the same turns and more."""
 
     def __init__(self, path: RoutePath, share: float) -> None:
-        self.expert, self.path = Expert(path, 0), path
         spans = turn_spans(path, route_commands(path), SafetyConfig())
         order = np.random.default_rng(0).permutation(sorted(spans))
         self.ignored = [spans[int(k)] for k in order[: round(share * len(order))]]
 
-    def plan(self, view: View) -> Plan:
-        plan = self.expert.plan(view)
-        s = self.path.s[view.index]
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+        plan = info["expert"]
+        s = info["route_s"]
         if any(start <= s <= end for start, end in self.ignored):
             return replace(plan, steering=0.0, steering_slope=0.0)
         return plan

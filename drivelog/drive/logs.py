@@ -5,7 +5,7 @@ from drivelog.synth's own writer, fed the attempt's 100 Hz trace instead of the 
 so that `drivelog ingest` reads the log with the synth profile at that size. Two more topics
 (std_msgs/Float32, at every front-camera frame): ENGAGED_TOPIC, 1 while the policy drove and 0
 while the safety driver did (from a takeover's frame on); INTERVENTION_TOPIC, at the first frame
-at or after a takeover its type's code (drivelog.drive.safety's INTERVENTIONS, numbered from
+at or after a takeover its type's code (drivelog.sim.safety's INTERVENTIONS, numbered from
 0), else -1. And the expert's plan from each frame's state, whoever drove (DAgger's labels):
 EXPERT_STEERING_TOPIC (the profile's steering unit) and EXPERT_ACCEL_TOPIC (m/s², the slope
 of its speed plan, whose value is the car's speed).
@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from drivelog.config import SynthConfig
-from drivelog.drive.loop import TRACED, AttemptResult
-from drivelog.drive.town import Attempt
-from drivelog.synth.drive import DriveTrace
+from drivelog.drive.referee import TRACED, AttemptResult
+from drivelog.sim.driver import DriveTrace
+from drivelog.sim.town import Attempt
 from drivelog.synth.log import SyntheticDrive, write_log
 
 ENGAGED_TOPIC = "/drive/engaged"

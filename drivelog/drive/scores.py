@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from drivelog.drive.loop import AttemptResult
-from drivelog.drive.safety import INTERVENTIONS
-from drivelog.synth.route import LEFT, RIGHT, STRAIGHT
+from drivelog.drive.referee import AttemptResult
+from drivelog.sim.route import LEFT, RIGHT, STRAIGHT
+from drivelog.sim.safety import INTERVENTIONS
 
 Z95 = 1.959963984540054
 

@@ -23,20 +23,21 @@ from numpy.typing import NDArray
 
 from drivelog.can import encode_signals, load_dbc
 from drivelog.config import LogFormat, SynthConfig
-from drivelog.drive.car import CAN_HZ, STEERING_RATIO, WHEELBASE_M
 from drivelog.logs.write import RosLogWriter
-from drivelog.synth.drive import DriveTrace, simulate_drive
-from drivelog.synth.render import (
+from drivelog.sim.car import CAN_HZ, STEERING_FULL_SCALE_DEG, STEERING_RATIO, WHEELBASE_M
+from drivelog.sim.driver import DriveTrace, simulate_drive
+from drivelog.sim.render import (
     PALETTE,
     RIG,
     CameraRenderer,
     Frame,
+    daylight,
     flow_to_size,
     render_size,
     to_size,
 )
-from drivelog.synth.route import STRAIGHT, RoutePath, build_route
-from drivelog.synth.world import StreetGrid
+from drivelog.sim.route import STRAIGHT, RoutePath, build_route
+from drivelog.sim.world import StreetGrid
 
 DBC_NAME = "drivelog-synth.dbc"
 CAMERA_TOPICS = {c.name: f"/camera/{c.name}/image/compressed" for c in RIG}
@@ -54,7 +55,6 @@ CAMERA_HZ = 15.0
 GNSS_HZ = 10.0
 ORIGIN_LAT_LON = (51.5200, -0.1000)
 EARTH_RADIUS_M = 6_378_137.0
-STEERING_FULL_SCALE_DEG = 450.0
 COMMAND_NAMES = ("straight", "left", "right")
 
 
@@ -67,12 +67,6 @@ def start_time_ns(seed: int) -> int:
     """Log start: 1 June 2026, at an hour between 07:00 and 18:00 that the seed picks."""
     start = dt.datetime(2026, 6, 1, 7 + seed % 12, tzinfo=dt.timezone.utc)
     return int(start.timestamp()) * 1_000_000_000
-
-
-def daylight(seed: int) -> float:
-    """The brightness of a seed's drive, by the hour it starts: dimmer early and late."""
-    hour = 7 + seed % 12
-    return float(0.75 + 0.25 * np.sin(np.pi * (hour - 6) / 13))
 
 
 def to_lat_lon(x: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[Any, Any]:
@@ -220,8 +214,7 @@ class SyntheticDrive:
         lead_s = float(np.interp(t, self.trace.t, self.trace.lead_s))
         if not np.isfinite(lead_s):
             return None
-        i = int(self.route.index_at(lead_s))
-        return float(self.route.x[i]), float(self.route.y[i]), float(self.route.heading[i])
+        return self.route.pose_at(lead_s)
 
     @property
     def front_frame_count(self) -> int:

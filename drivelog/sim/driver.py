@@ -1,7 +1,7 @@
 """A human-like driver on the route: pure-pursuit steering with weave, speed from curvature,
 stops at some junctions, a lead car to follow and stop behind, starts from standstill.
 
-The vehicle is drivelog.drive.car's kinematic bicycle at 100 Hz, the CAN rate: the car a
+The vehicle is drivelog.sim.car's kinematic bicycle at 100 Hz, the CAN rate: the car a
 policy drives closed loop.
 """
 
@@ -12,12 +12,22 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivelog.drive.car import CAN_HZ, STEERING_RATIO, WHEELBASE_M, Car, CarLimits
-from drivelog.synth.route import STRAIGHT, RoutePath
+from drivelog.sim.car import (
+    CAN_HZ,
+    STEERING_RATIO,
+    WHEELBASE_M,
+    Car,
+    CarLimits,
+    Plan,
+    wheel_to_steering,
+)
+from drivelog.sim.route import STRAIGHT, RoutePath
+from drivelog.sim.traffic import LENGTH_M as PACE_LENGTH_M
+from drivelog.sim.traffic import PaceCar
 
 FloatArray = NDArray[np.float64]
 
-LEAD_LENGTH_M = 4.5
+LEAD_MAX_MPS = 7.5  # the lead car of the training drives
 
 
 @dataclass(frozen=True)
@@ -137,7 +147,8 @@ def simulate_drive(
     s_idx = 0
     weave = 0.0
     stop_k, dwell = 0, 0.0
-    lead_s, lead_v, lead_until, lead_pause = np.nan, 0.0, 0.0, 0.0
+    lead: PaceCar | None = None
+    lead_until = 0.0
     next_lead_t = rng.exponential(40.0)
     search = int(4.0 / path.step_m)
     last = len(path.s) - 1
@@ -167,25 +178,15 @@ def simulate_drive(
             elif gap < -2.0:  # passed it (e.g. at standstill behind the lead)
                 stop_k, dwell = stop_k + 1, 0.0
         a_cmd = 1.2 * (target - v)
-        if np.isnan(lead_s) and t >= next_lead_t:
-            lead_s, lead_v = s + 25.0, max(v, 4.0)
+        if lead is None and t >= next_lead_t:
+            lead = PaceCar(path, env, s + 25.0, max(v, 4.0), LEAD_MAX_MPS, rng)
             lead_until = t + rng.uniform(40.0, 90.0)
-        if not np.isnan(lead_s):
-            lead_i = path.index_at(lead_s)
-            lead_target = min(float(env[lead_i]), 7.5)
-            if lead_pause > 0:
-                # The pace car brakes to a halt, then waits there for the pause.
-                lead_target = 0.0
-                if lead_v < 0.05:
-                    lead_pause -= dt
-            elif rng.random() < dt / 25.0:  # the pace car stops now and then
-                lead_pause = rng.uniform(2.0, 6.0)
-            lead_v = max(lead_v + float(np.clip(lead_target - lead_v, -3.0, 1.2)) * dt, 0.0)
-            lead_s += lead_v * dt
-            gap = lead_s - s - LEAD_LENGTH_M
-            a_cmd = min(a_cmd, follow_accel(v, lead_v, gap, target, cfg.max_accel_mps2))
-            if (t > lead_until and gap > 35.0) or lead_s > path.s[-1]:
-                lead_s = np.nan
+        if lead is not None:
+            lead.step(dt)
+            gap = lead.s - s - PACE_LENGTH_M
+            a_cmd = min(a_cmd, follow_accel(v, lead.v, gap, target, cfg.max_accel_mps2))
+            if (t > lead_until and gap > 35.0) or lead.s > path.s[-1]:
+                lead = None
                 next_lead_t = t + rng.exponential(40.0 * (1 - cfg.lead_share) / cfg.lead_share)
         a_cmd = car.step(want, a_cmd, limits, dt, tremor)
         v = car.v
@@ -195,7 +196,30 @@ def simulate_drive(
         out["speed"][k], out["accel"][k], out["yaw_rate"][k] = v, car.accel, car.yaw_rate
         out["steering_wheel_deg"][k] = np.degrees(car.delta) * STEERING_RATIO
         out["s"][k] = s
-        out["lead_s"][k] = lead_s
+        out["lead_s"][k] = lead.s if lead is not None else np.nan
         if s_idx >= last - search:
             raise ValueError("the route is too short for the drive; build a longer one")
     return DriveTrace(**out)
+
+
+class Expert:
+    """The synth driver's controls for a route, as a function of the moment (no weave, no
+    junction stops): what the safety driver does, and the plan the `expert` baseline drives."""
+
+    def __init__(self, path: RoutePath, seed: int, cfg: DriveConfig | None = None) -> None:
+        self.path, self.cfg = path, cfg or DriveConfig()
+        self.envelope = speed_envelope(path, self.cfg, np.random.default_rng([seed, 0xE7]))
+
+    def controls(self, car: Car, i: int, gap_m: float, lead_v: float) -> tuple[float, float]:
+        """(road-wheel angle, acceleration) wanted now, at the route's sample `i`, `gap_m`
+        bumper to bumper behind a car going `lead_v` (inf: none)."""
+        target = float(self.envelope[i])
+        accel = 1.2 * (target - car.v)
+        if np.isfinite(gap_m):
+            accel = min(accel, follow_accel(car.v, lead_v, gap_m, target, self.cfg.max_accel_mps2))
+        return pursuit_angle(self.path, i, car), accel
+
+    def plan(self, car: Car, i: int, gap_m: float, lead_v: float) -> Plan:
+        """The same as a plan: the car's speed with the acceleration as its slope."""
+        delta, accel = self.controls(car, i, gap_m, lead_v)
+        return Plan(car.v, accel, wheel_to_steering(delta), 0.0)

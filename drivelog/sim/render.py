@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from drivelog.synth import world as w
-from drivelog.synth.world import StreetGrid
+from drivelog.sim import world as w
+from drivelog.sim.world import StreetGrid
 
 FloatArray = NDArray[np.float64]
 
@@ -255,6 +255,12 @@ class CameraRenderer:
             spot = np.zeros(cls.shape, dtype=np.uint8)
             cv2.circle(spot, tuple(int(c) for c in np.round(light[0])), radius, 1, -1)
             image[(spot == 1) & body] = (30, 30, 255)
+
+
+def daylight(seed: int) -> float:
+    """The brightness of a seed's drive, by the hour it starts: dimmer early and late."""
+    hour = 7 + seed % 12
+    return float(0.75 + 0.25 * np.sin(np.pi * (hour - 6) / 13))
 
 
 def render_size(width: int, height: int, limit: int = 480) -> tuple[int, int]:

@@ -10,13 +10,16 @@ The other direction is the same streets driven back, in the other lane, every le
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from drivelog.config import ClosedLoopConfig, RouteConfig
 from drivelog.routes import commands_for, detect_turns, heading_from_yaw
-from drivelog.synth.route import (
+from drivelog.sim.render import daylight
+from drivelog.sim.route import (
     HEADINGS,
     LEFT,
     RIGHT,
@@ -25,7 +28,7 @@ from drivelog.synth.route import (
     reverse_actions,
     route_through,
 )
-from drivelog.synth.world import StreetGrid
+from drivelog.sim.world import StreetGrid
 
 ROUTE_M = 1000.0
 #: Straight, left, right at a junction of a test route.
@@ -45,6 +48,38 @@ class Attempt:
     @property
     def name(self) -> str:
         return f"{self.route}-{self.direction}"
+
+
+class World(Protocol):
+    """What the environment needs of a world: the streets its cameras see, the light, and the
+    attempts (routes, each driven in one direction) a policy may be asked to drive."""
+
+    @property
+    def grid(self) -> StreetGrid: ...
+
+    @property
+    def brightness(self) -> float: ...
+
+    def attempts(self) -> list[Attempt]: ...
+
+
+@dataclass(frozen=True)
+class Town:
+    """The test town of a seed: routes A and B, each both ways (`town_attempts`)."""
+
+    seed: int = DEFAULT_TOWN
+    route_m: float = ROUTE_M
+
+    @cached_property
+    def grid(self) -> StreetGrid:
+        return StreetGrid(seed=self.seed)
+
+    @property
+    def brightness(self) -> float:
+        return daylight(self.seed)
+
+    def attempts(self) -> list[Attempt]:
+        return town_attempts(self.seed, self.route_m)
 
 
 def town_attempts(town: int = DEFAULT_TOWN, route_m: float = ROUTE_M) -> list[Attempt]:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivelog.synth.world import StreetGrid
+from drivelog.sim.world import StreetGrid
 
 FloatArray = NDArray[np.float64]
 
@@ -47,6 +47,11 @@ class RoutePath:
 
     def index_at(self, s: float | FloatArray) -> NDArray[np.int64]:
         return np.clip(np.rint(np.asarray(s) / self.step_m).astype(np.int64), 0, len(self.s) - 1)
+
+    def pose_at(self, s: float) -> tuple[float, float, float]:
+        """x, y and heading of the lane's centre at route distance `s`."""
+        i = int(self.index_at(s))
+        return float(self.x[i]), float(self.y[i]), float(self.heading[i])
 
 
 def _lane_side(heading: int, half_lane: float) -> float:

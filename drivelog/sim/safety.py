@@ -12,7 +12,7 @@ It watches the car at 100 Hz while the policy drives and takes over on the first
 
 Two more types come from outside this function. *Obstacle* is the paper's static thing in the
 way (a parked car, road works); the test town has none yet, so none is given. *Stall* is the
-loop's (drivelog.drive.loop): the policy kept the car still with nothing ahead to wait for.
+referee's (drivelog.drive.referee): the policy kept the car still with nothing ahead to wait for.
 
 The lane is `lane_width_m` wide and the car `car_width_m`, so a wheel is over an edge when the
 car's reference point is more than (lane - car) / 2 = 0.85 m off the route's lane centre.
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivelog.synth.route import LEFT, RIGHT, STRAIGHT, RoutePath
+from drivelog.sim.route import LEFT, RIGHT, STRAIGHT, RoutePath
 
 OBSTACLE, ROAD_POSITION, DISOBEYED_NAVIGATION, FAILED_MANOEUVRE, DYNAMIC_VEHICLE, STALL = range(6)
 #: The intervention types, as `drivelog drive` reports them: the paper's Fig. 5b, and the stall.

@@ -1,5 +1,6 @@
 """The car that the synth driver drives and that a policy drives closed loop: a kinematic
-bicycle stepped at 100 Hz (the CAN rate), with the actuators' limits.
+bicycle stepped at 100 Hz (the CAN rate), with the actuators' limits; and the low-level
+controller that follows a policy's motion plan.
 
 The driver (human-like, scripted or a policy's controller) asks for a road-wheel angle and an
 acceleration; the car turns its wheels no faster than `steer_rate_rps`, never past
@@ -16,6 +17,8 @@ import numpy as np
 CAN_HZ = 100.0
 WHEELBASE_M = 2.7
 STEERING_RATIO = 15.0  # steering-wheel angle / road-wheel angle
+#: The steering unit of synth logs and of a plan: 1 at this steering-wheel angle, + left.
+STEERING_FULL_SCALE_DEG = 450.0
 
 
 @dataclass(frozen=True)
@@ -65,3 +68,32 @@ class Car:
         self.y += self.v * np.sin(self.yaw) * dt
         self.yaw += self.yaw_rate * dt
         return asked
+
+
+def steering_to_wheel(steering: float) -> float:
+    """Road-wheel angle (rad) of a steering value in the profile's unit."""
+    return float(np.radians(steering * STEERING_FULL_SCALE_DEG / STEERING_RATIO))
+
+
+def wheel_to_steering(delta: float) -> float:
+    return float(np.degrees(delta) * STEERING_RATIO / STEERING_FULL_SCALE_DEG)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A policy's motion plan at a frame: values and slopes per second of speed (m/s) and of
+    steering (1 at `STEERING_FULL_SCALE_DEG` of steering wheel, + left). The model's output."""
+
+    speed: float
+    speed_slope: float
+    steering: float
+    steering_slope: float
+
+
+def track(plan: Plan, since_s: float, car: Car, gain: float) -> tuple[float, float]:
+    """The low-level controller: (road-wheel angle, acceleration) that follow the plan's line
+    `since_s` after its frame: the wheel to the plan's steering then, and the plan's speed slope
+    plus `gain` times the gap between the plan's speed then and the car's."""
+    steering = plan.steering + plan.steering_slope * since_s
+    speed = plan.speed + plan.speed_slope * since_s
+    return steering_to_wheel(steering), plan.speed_slope + gain * (speed - car.v)

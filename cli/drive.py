@@ -64,6 +64,15 @@ def register(commands: Any) -> None:
         f"{RouteConfig.lookahead_m:g})",
     )
     parser.add_argument(
+        "--parked-cars",
+        dest="parked_cars_per_km",
+        type=setting(ClosedLoopConfig, "parked_cars_per_km"),
+        default=d.parked_cars_per_km,
+        metavar="PER_KM",
+        help="parked cars at the kerb of every route, on average PER_KM per kilometre of kerb "
+        "where they may stand (outside junctions): the paper's obstacles (default 0)",
+    )
+    parser.add_argument(
         "--shards", type=ANYWHERE, metavar="SHARDS", help="for constant: its training mean"
     )
     parser.add_argument(

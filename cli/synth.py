@@ -55,6 +55,16 @@ def register(commands: Any) -> None:
         help="also write the front camera's depth, segmentation and optical flow "
         "(for drivelog pretrain)",
     )
+    parser.add_argument(
+        "--parked-cars",
+        dest="parked_cars_per_km",
+        type=setting(SynthConfig, "parked_cars_per_km"),
+        default=0.0,
+        metavar="PER_KM",
+        help="parked cars at the kerb, on average PER_KM per kilometre of kerb where they may "
+        "stand (outside junctions), which the driver swings out around (default 0: none, and "
+        "the log is byte for byte what it was before they existed)",
+    )
     parser.add_argument("--force", action="store_true", help="replace OUT if it exists")
     parser.set_defaults(run=run)
 

@@ -30,6 +30,7 @@ ANGLE = Range(0, 180, above=True)  # degrees
 DRIVE_ATTEMPTS = Range(1, 1000)
 TAKEOVER_WEIGHT = Range(0, 1000, above=True)
 TAKEOVER_WINDOW = Range(0, 60)  # seconds
+PARKED_PER_KM = Range(0, 100)  # at most one every 10 m of kerb, more than the spacing allows
 #: Front-camera seconds in one unit of ingest's work (drivelog.ingest.plan_units).
 INGEST_UNIT_S = 20.0
 
@@ -65,6 +66,8 @@ class SynthConfig:
     gnss_noise_m: float = number(0.5, METRES)  # white noise per fix
     gnss_bias_m: float = number(1.0, METRES)  # slowly wandering bias (20 s correlation)
     labels: bool = False  # also write the front camera's depth and segmentation
+    # Parked cars at the kerb, per km of kerb where they may stand (drivelog.sim.parked).
+    parked_cars_per_km: float = number(0.0, PARKED_PER_KM)
 
 
 @dataclass(frozen=True)
@@ -190,6 +193,8 @@ class ClosedLoopConfig:
     # How far before a turn its command comes on; default: the run's training data's onset
     # (its shards' `command_onset_m`), else annotate-routes' default.
     command_onset_m: float | None = number(None, METRES)
+    # Parked cars at the kerb of every attempt's route, per km of kerb where they may stand.
+    parked_cars_per_km: float = number(0.0, PARKED_PER_KM)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -105,7 +105,11 @@ class _Driver:
         policy = policy_for(
             self.name if self.model is None else "run", model=self.model, means=self.means
         )
-        loop = LoopConfig(traffic=traffic, command_onset_m=self.onset)
+        loop = LoopConfig(
+            traffic=traffic,
+            command_onset_m=self.onset,
+            parked_cars_per_km=cfg.parked_cars_per_km,
+        )
         cameras = self.model.cfg.cameras if self.model is not None else ()
         world = Town(cfg.town)
         return drive_attempt(

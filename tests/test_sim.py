@@ -16,20 +16,26 @@ from gymnasium.utils.env_checker import check_env
 from drivelog.config import SynthConfig
 from drivelog.drive.policies import ExpertPolicy
 from drivelog.drive.referee import Referee, drive_attempt
+from drivelog.sim import parked
 from drivelog.sim.car import Plan
+from drivelog.sim.driver import Expert
 from drivelog.sim.env import ENV_ID, DrivingEnv, LoopConfig
+from drivelog.sim.parked import ParkedCar, gap_ahead, park_cars
 from drivelog.sim.route import LEFT, STRAIGHT, route_through
-from drivelog.sim.safety import INTERVENTIONS
+from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
 from drivelog.sim.town import Attempt, town_attempts
 from drivelog.sim.world import StreetGrid
+from drivelog.synth.log import SyntheticDrive
 from pipelines.synth import run_synth
 
 #: What `drivelog synth --minutes 0.5 --seed 0 --camera-size 64x36 --labels` wrote before the
-#: simulator was drivelog.sim (commit c684298, the synth driver's inline lead car): the move
-#: changed no byte. A change of the renderer, the driver or the writer changes these on purpose;
-#: then say so in the commit, and bump the format where readers must know.
+#: simulator was drivelog.sim (commit c684298, the synth driver's inline lead car): neither the
+#: move nor parked cars changed a byte of the log. The truth file gained the config's
+#: `parked_cars_per_km` and the `parked_cars` list (c684298's was 7c52194e...). A change of the
+#: renderer, the driver or the writer changes these on purpose; then say so in the commit, and
+#: bump the format where readers must know.
 PINNED_SYNTH_MCAP = "cf0b8fab0ddbc4db1f43dc6b738f0b9b39419f49864635448b8b16f5bc57412b"
-PINNED_SYNTH_TRUTH = "7c52194e41bce1727125789fa3d715a97e8fa755b433fd97edf276b7fd1c9038"
+PINNED_SYNTH_TRUTH = "3eefb0ebf035dcdba355bd6087e2dadfa93c06fb9072e3bfc8244f0e66c708d0"
 
 TURN = Attempt(
     "T", "forward", route_through(StreetGrid(seed=7), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT])
@@ -202,3 +208,111 @@ def test_the_simulator_imports_neither_synth_nor_drive() -> None:
             )
             for name in names:
                 assert not name.startswith(("drivelog.synth", "drivelog.drive")), (module, name)
+
+
+def parked_episode(
+    policy: Any, attempt: Attempt | int, per_km: float = 15.0, traffic: bool = False
+) -> Referee:
+    cfg = LoopConfig(parked_cars_per_km=per_km, traffic=traffic)
+    env = Referee(DrivingEnv(cfg=cfg, cameras=()))
+    run_episode(env, policy, seed=0, options={"attempt": attempt})
+    return env
+
+
+class LaneCentre:
+    """The expert on the lane's centre, blind to parked cars."""
+
+    def __init__(self, attempt: Attempt) -> None:
+        self.blind = Expert(attempt.path, 0)
+
+    def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+        car, i = info["car"], info["route_index"]
+        return self.blind.plan(car, i, info["lead_gap_m"], info["lead_speed"])
+
+
+def test_parked_cars_stand_at_the_kerb_clear_of_junctions_seeded_and_only_when_asked() -> None:
+    path = town_attempts()[0].path
+    assert park_cars(path, 0.0, np.random.default_rng(0)) == []
+    cars = park_cars(path, 15.0, np.random.default_rng(0))
+    assert cars == park_cars(path, 15.0, np.random.default_rng(0))
+    assert cars != park_cars(path, 15.0, np.random.default_rng(1))
+    assert len(cars) >= 3
+    assert np.all(np.diff([car.s_m for car in cars]) >= parked.MIN_SPACING_M)
+    kerb_side = -(3.5 / 2 - parked.KERB_GAP_M - parked.WIDTH_M / 2)
+    for car in cars:
+        assert car.lateral_m == pytest.approx(kerb_side)
+        for j in path.junctions:
+            before = car.s_m + parked.LENGTH_M <= j.s_start - parked.JUNCTION_CLEAR_M
+            assert before or car.s_m >= j.s_end + parked.AFTER_JUNCTION_M
+
+
+@pytest.mark.parametrize("traffic", [False, True])
+def test_the_expert_passes_every_parked_car_without_an_event(traffic: bool) -> None:
+    for k, attempt in enumerate(town_attempts()):
+        env = parked_episode(ExpertPolicy(), k, traffic=traffic)
+        assert env.result.completed and not env.result.interventions, attempt.name
+        assert len(env.result.parked_m) >= 2
+
+
+def test_a_car_that_keeps_to_the_lane_centre_is_taken_over_for_the_parked_car() -> None:
+    """The paper's obstacle: the static thing in the way. Each takeover for it comes just
+    before a parked car; the expert then swings out and the attempt goes on."""
+    attempt = town_attempts()[0]
+    result = parked_episode(LaneCentre(attempt), attempt).result
+    obstacles = [i for i in result.interventions if INTERVENTIONS[i.kind] == "obstacle"]
+    assert obstacles
+    for taken in obstacles:
+        ahead = [s - taken.s_m for s in result.parked_m if s > taken.s_m - 5]
+        assert 0 < min(ahead) < 30
+    # Without parked cars the same driver is the expert: no intervention.
+    assert not parked_episode(LaneCentre(attempt), attempt, per_km=0.0).result.interventions
+
+
+def test_the_safety_rule_names_a_parked_car_in_the_way_an_obstacle() -> None:
+    cfg = SafetyConfig()
+    calm = Situation(0.0, 0.0, 0.0, None, float("inf"), 0.0, False)
+    assert takeover(calm, cfg) is None
+    assert takeover(replace(calm, obstacle_gap_m=30.0, speed_mps=10.0), cfg) is None  # 3 s
+    ahead = replace(calm, obstacle_gap_m=12.0, speed_mps=10.0)  # 1.2 s
+    assert INTERVENTIONS[takeover(ahead, cfg) or 0] == "obstacle"
+    beside = replace(calm, obstacle_gap_m=0.0, speed_mps=0.0)
+    assert INTERVENTIONS[takeover(beside, cfg) or 0] == "obstacle"
+    close_to_the_pace_car = replace(ahead, gap_m=0.5)  # the moving car first
+    assert INTERVENTIONS[takeover(close_to_the_pace_car, cfg) or 0] == "dynamic_vehicle"
+    # Sideways: in the way only closer than the two half widths and the clearance.
+    lateral = parked.LATERAL_M + parked.WIDTH_M + cfg.obstacle_clearance_m
+    car = ParkedCar(20.0)
+    assert gap_ahead([car], 0.0, lateral - 0.01, cfg.obstacle_clearance_m) == pytest.approx(16.3)
+    assert gap_ahead([car], 0.0, lateral + 0.01, cfg.obstacle_clearance_m) == float("inf")
+    assert gap_ahead([car], 30.0, 0.0, cfg.obstacle_clearance_m) == float("inf")  # passed
+
+
+def test_the_cameras_see_the_parked_cars() -> None:
+    env = DrivingEnv(cfg=LoopConfig(parked_cars_per_km=15.0), cameras=("front",), size=(160, 90))
+    observation, info = env.reset(seed=0, options={"attempt": 0})
+    first = info["parked_m"][0]
+    red = 0
+    while info["route_s"] < first - 8:
+        observation, _, _, _, info = env.step(as_action(info["expert"]))
+        image = observation["cameras"][0].astype(int)
+        red = int(((image[..., 0] > 120) & (image[..., 1] < 70) & (image[..., 2] < 70)).sum())
+    assert red > 50  # the parked car's body, in PALETTE's vehicle red
+
+
+def test_synth_puts_parked_cars_into_training_drives_and_swings_out_around_them() -> None:
+    cfg = SynthConfig(minutes=1, seed=3, camera_width=64, camera_height=36, parked_cars_per_km=15)
+    drive = SyntheticDrive(cfg)
+    assert drive.ground_truth()["parked_cars"][0]["s_m"] == drive.parked[0].s_m
+    trace, path = drive.trace, drive.route
+    i = path.index_at(trace.s)
+    lateral = (trace.y - path.y[i]) * np.cos(path.heading[i]) - (trace.x - path.x[i]) * np.sin(
+        path.heading[i]
+    )
+    passed = [car for car in drive.parked if car.s_m + parked.LENGTH_M < trace.s[-1]]
+    assert passed
+    for car in passed:
+        beside = (trace.s > car.s_m - parked.CAR_FRONT_M) & (trace.s < car.s_m + parked.LENGTH_M)
+        clearance = np.abs(lateral[beside] - car.lateral_m) - parked.WIDTH_M
+        assert clearance.min() > 0.2
+    plain = SyntheticDrive(replace(cfg, parked_cars_per_km=0.0))
+    assert not plain.parked and plain.ground_truth()["parked_cars"] == []

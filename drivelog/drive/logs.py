@@ -20,6 +20,7 @@ import numpy as np
 from drivelog.config import SynthConfig
 from drivelog.drive.referee import TRACED, AttemptResult
 from drivelog.sim.driver import DriveTrace
+from drivelog.sim.parked import ParkedCar
 from drivelog.sim.town import Attempt
 from drivelog.synth.log import SyntheticDrive, write_log
 
@@ -56,7 +57,8 @@ def attempt_drive(
     cfg = SynthConfig(
         minutes=float(trace.t[-1]) / 60, seed=town, camera_width=size[0], camera_height=size[1]
     )
-    return SyntheticDrive(cfg, driven=(attempt.path, trace))
+    parked = [ParkedCar(s) for s in result.parked_m]
+    return SyntheticDrive(cfg, driven=(attempt.path, trace), parked=parked)
 
 
 def write_attempt_log(

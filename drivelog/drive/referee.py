@@ -67,6 +67,7 @@ class AttemptResult:
     stops: list[bool] = field(default_factory=list)  # behind the stopping pace car: succeeded
     completed: bool = False  # reached the route's end
     stalled: bool = False  # a stall among the interventions: the policy kept the car still
+    parked_m: list[float] = field(default_factory=list)  # the parked cars' rears on the route
     # At 100 Hz: drivelog.sim's DriveTrace fields, `engaged` (1 while the policy drives) and
     # `intervention` (its code at the tick the safety driver took over, else -1).
     trace: dict[str, list[float]] = field(default_factory=dict)
@@ -96,6 +97,7 @@ class Referee(gymnasium.Wrapper[dict[str, Any], NDArray[Any], dict[str, Any], ND
         sim = self.sim
         assert sim.attempt is not None
         self.result = AttemptResult(sim.attempt.name, sim.pace is not None)
+        self.result.parked_m = [car.s_m for car in sim.parked]
         self.result.trace = {name: [] for name in (*TRACED, "engaged", "intervention")}
         self.result.plans = {name: [] for name in PLANNED}
         self.result.expert = {name: [] for name in LABELLED}

@@ -40,12 +40,15 @@ class Cameras:
         self.params = [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY]
         self.seconds = 0.0  # wall time spent rendering, for the benchmark
 
-    def images(self, car: Pose, lead: Pose | None) -> list[NDArray[np.uint8]]:
-        """Each camera's RGB image from the car at `car`, with the pace car's rear at `lead`."""
+    def images(
+        self, car: Pose, lead: Pose | None, parked: Sequence[Pose] = ()
+    ) -> list[NDArray[np.uint8]]:
+        """Each camera's RGB image from the car at `car`, with the pace car's rear at `lead`
+        and parked cars' at `parked`."""
         start = time.perf_counter()
         out = []
         for renderer in self.renderers:
-            frame = renderer.render(*car, lead, self.brightness)
+            frame = renderer.render(*car, lead, self.brightness, parked)
             ok, jpeg = cv2.imencode(".jpg", to_size(frame, *self.size).bgr, self.params)
             assert ok, "OpenCV failed to encode a JPEG"
             out.append(decode_jpeg(jpeg.tobytes()))

@@ -91,12 +91,17 @@ def nearest_index(path: RoutePath, x: float, y: float, start: int, window_m: flo
     return window.start + int(np.argmin(d2))
 
 
-def pursuit_angle(path: RoutePath, i: int, car: Car, offset_m: float = 0.0) -> float:
+def pursuit_angle(
+    path: RoutePath, i: int, car: Car, offset_m: float = 0.0, line: FloatArray | None = None
+) -> float:
     """Pure pursuit: the road-wheel angle that arcs the car at path sample `i` onto the point
-    3 m + 0.6 s x speed ahead, shifted `offset_m` to the left of the path."""
+    3 m + 0.6 s x speed ahead, shifted `offset_m` to the left of the path, and `line` there
+    (per path sample: the way around parked cars, drivelog.sim.parked.passing_line)."""
     look = 3.0 + 0.6 * car.v
     i_t = min(i + int(look / path.step_m), len(path.s) - 1)
     h_t = path.heading[i_t]
+    if line is not None:
+        offset_m += float(line[i_t])
     tx = path.x[i_t] - np.sin(h_t) * offset_m
     ty = path.y[i_t] + np.cos(h_t) * offset_m
     alpha = np.arctan2(ty - car.y, tx - car.x) - car.yaw
@@ -125,9 +130,13 @@ def pedals(asked_mps2: float, v: float) -> tuple[float, float]:
 
 
 def simulate_drive(
-    path: RoutePath, duration_s: float, rng: np.random.Generator, cfg: DriveConfig | None = None
+    path: RoutePath,
+    duration_s: float,
+    rng: np.random.Generator,
+    cfg: DriveConfig | None = None,
+    line: FloatArray | None = None,
 ) -> DriveTrace:
-    """Drive `path` for `duration_s` seconds from standstill."""
+    """Drive `path` for `duration_s` seconds from standstill, on `line` around parked cars."""
     cfg = cfg or DriveConfig()
     dt = 1.0 / CAN_HZ
     n = round(duration_s * CAN_HZ)
@@ -162,7 +171,7 @@ def simulate_drive(
             -weave / cfg.weave_tau_s * dt
             + cfg.weave_m * np.sqrt(2 * dt / cfg.weave_tau_s) * rng.normal()
         )
-        want = pursuit_angle(path, s_idx, car, weave)
+        want = pursuit_angle(path, s_idx, car, weave, line)
         tremor = 0.0004 * rng.normal()
         # Speed: the envelope, the next stop line, and the lead car.
         target = env[s_idx]
@@ -179,7 +188,7 @@ def simulate_drive(
                 stop_k, dwell = stop_k + 1, 0.0
         a_cmd = 1.2 * (target - v)
         if lead is None and t >= next_lead_t:
-            lead = PaceCar(path, env, s + 25.0, max(v, 4.0), LEAD_MAX_MPS, rng)
+            lead = PaceCar(path, env, s + 25.0, max(v, 4.0), LEAD_MAX_MPS, rng, line)
             lead_until = t + rng.uniform(40.0, 90.0)
         if lead is not None:
             lead.step(dt)
@@ -206,8 +215,14 @@ class Expert:
     """The synth driver's controls for a route, as a function of the moment (no weave, no
     junction stops): what the safety driver does, and the plan the `expert` baseline drives."""
 
-    def __init__(self, path: RoutePath, seed: int, cfg: DriveConfig | None = None) -> None:
-        self.path, self.cfg = path, cfg or DriveConfig()
+    def __init__(
+        self,
+        path: RoutePath,
+        seed: int,
+        cfg: DriveConfig | None = None,
+        line: FloatArray | None = None,
+    ) -> None:
+        self.path, self.cfg, self.line = path, cfg or DriveConfig(), line
         self.envelope = speed_envelope(path, self.cfg, np.random.default_rng([seed, 0xE7]))
 
     def controls(self, car: Car, i: int, gap_m: float, lead_v: float) -> tuple[float, float]:
@@ -217,7 +232,7 @@ class Expert:
         accel = 1.2 * (target - car.v)
         if np.isfinite(gap_m):
             accel = min(accel, follow_accel(car.v, lead_v, gap_m, target, self.cfg.max_accel_mps2))
-        return pursuit_angle(self.path, i, car), accel
+        return pursuit_angle(self.path, i, car, line=self.line), accel
 
     def plan(self, car: Car, i: int, gap_m: float, lead_v: float) -> Plan:
         """The same as a plan: the car's speed with the acceleration as its slope."""

@@ -6,8 +6,8 @@ and slope per second of speed, m/s, and of steering, 1 at 450 degrees of steerin
 reaches the actuators `latency_s` later; the low-level controller follows the plan's line in time
 from its frame (`drivelog.sim.car.track`). The observation is what a policy may see at the next
 frame: the cameras' images, the route command and the car's speed. `info` holds what it may not:
-the route distance and index, the car's pose, the pace car, the expert's plan from this state
-(for baselines and for labelling, as DAgger does) and the events of the step.
+the route distance and index, the car's pose, the pace car, the parked cars, the expert's plan
+from this state (for baselines and for labelling, as DAgger does) and the events of the step.
 
 An event is what a safety driver would take over for (drivelog.sim.safety.takeover: a close call
 with another car, a wheel over the lane's edge, named by the paper's intervention types). Alone,
@@ -19,6 +19,7 @@ tick, takes over (`take_over`: the expert drives, the actions are ignored) and h
 
 from __future__ import annotations
 
+import zlib
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -33,6 +34,9 @@ from drivelog.config import RouteConfig
 from drivelog.sim.cameras import Cameras
 from drivelog.sim.car import CAN_HZ, Car, CarLimits, Plan, track
 from drivelog.sim.driver import Expert, nearest_index
+from drivelog.sim.parked import gap_ahead, park_cars, passing_line
+from drivelog.sim.parked import poses as parked_poses
+from drivelog.sim.render import MAX_RANGE_M
 from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, junction_zone, takeover
 from drivelog.sim.town import Attempt, Town, World, route_commands
 from drivelog.sim.traffic import LENGTH_M as PACE_LENGTH_M
@@ -61,6 +65,8 @@ class LoopConfig:
     # How far before each turn its command comes on: the policy's training data's own
     # (annotate-routes' lookahead_m), so that a command means in the loop what it meant there.
     command_onset_m: float = RouteConfig().lookahead_m
+    # Parked cars at the kerb of the route's lane, on average this many per km (sim.parked).
+    parked_cars_per_km: float = 0.0
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     limits: CarLimits = field(default_factory=CarLimits)
     max_interventions: int = 5  # the paper ends an attempt at five
@@ -137,7 +143,14 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
         cfg, path = self.cfg, attempt.path
         self.attempt, self.path = attempt, path
         self.commands = route_commands(path, RouteConfig(lookahead_m=cfg.command_onset_m))
-        self.expert = Expert(path, run_seed)
+        self.parked = park_cars(
+            path,
+            cfg.parked_cars_per_km,
+            np.random.default_rng([run_seed, 0x9A4C, zlib.crc32(attempt.name.encode())]),
+        )
+        self.line = passing_line(path, self.parked) if self.parked else None
+        self.parked_poses = parked_poses(path, self.parked)
+        self.expert = Expert(path, run_seed, line=self.line)
         self.pace = (
             PaceCar(
                 path,
@@ -146,6 +159,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
                 0.0,
                 PACE_CAR_MAX_MPS,
                 np.random.default_rng([run_seed, 0x9ACE]),
+                self.line,
             )
             if cfg.traffic
             else None
@@ -156,6 +170,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
         self.expert_drives = False
         self.zone: int | None = None  # the junction zone the car is in
         self.zone_yaw = 0.0  # the car's heading as it entered it
+        self.lateral = 0.0  # the car's distance left of the lane's centre
         self.i = 0  # the car's sample on the route
         self.end_i = len(path.s) - 1 - int(4.0 / path.step_m)
         # However slow the policy, an attempt ends: at 0.5 m/s on average it has stalled.
@@ -274,17 +289,19 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
     def _where(self) -> Where:
         car, path, i = self.car, self.path, self.i
         heading = path.heading[i]
-        lateral = float(
+        self.lateral = float(
             (car.y - path.y[i]) * np.cos(heading) - (car.x - path.x[i]) * np.sin(heading)
         )
         zone = junction_zone(path, float(path.s[i]), self.cfg.safety)
         if zone != self.zone:
             self.zone, self.zone_yaw = zone, car.yaw
         action = path.junctions[zone].action if zone is not None else None
-        return Where(lateral, wrap(car.yaw - heading), action)
+        from_line = self.lateral - (float(self.line[i]) if self.line is not None else 0.0)
+        return Where(from_line, wrap(car.yaw - heading), action)
 
     def _event(self, where: Where) -> int | None:
         standing = self.pace is not None and self.pace.standing
+        clearance = self.cfg.safety.obstacle_clearance_m
         situation = Situation(
             where.lateral_m,
             where.heading_error,
@@ -293,6 +310,8 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             self.gap,
             self.car.v - self.lead_v,
             standing,
+            gap_ahead(self.parked, self.route_s, self.lateral, clearance),
+            self.car.v,
         )
         return takeover(situation, self.cfg.safety)
 
@@ -307,7 +326,12 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             else:
                 pose = (self.car.x, self.car.y, self.car.yaw)
                 lead = self.pace.pose() if self.pace is not None and self.pace.on_route else None
-                observation["cameras"] = np.stack(self.sensor.images(pose, lead))
+                near = [
+                    p
+                    for car, p in zip(self.parked, self.parked_poses, strict=True)
+                    if -20.0 < car.s_m - self.route_s < MAX_RANGE_M
+                ]
+                observation["cameras"] = np.stack(self.sensor.images(pose, lead, near))
         return observation
 
     def _info(self, events: list[int]) -> dict[str, Any]:
@@ -319,6 +343,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             "car": car,
             "lead_gap_m": self.gap,
             "lead_speed": self.lead_v,
+            "parked_m": [car.s_m for car in self.parked],  # the parked cars' rears
             "expert": self.expert.plan(car, self.i, self.gap, self.lead_v),
             "expert_drives": self.expert_drives,
             "completed": self.completed,

@@ -8,6 +8,7 @@ depth targets).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -53,11 +54,14 @@ RIG = (Camera("front", 0.0), Camera("left", 55.0), Camera("right", -55.0))
 
 @dataclass(frozen=True)
 class Frame:
-    """One rendered view: BGR image, class per pixel, depth (m) per pixel."""
+    """One rendered view: BGR image, class per pixel, depth (m) per pixel, and at the render
+    size which of the vehicle pixels show the pace car (the others are parked: they do not
+    move)."""
 
     bgr: NDArray[np.uint8]
     segmentation: NDArray[np.uint8]
     depth_m: NDArray[np.float32]
+    lead: NDArray[np.bool_] | None = None
 
 
 class CameraRenderer:
@@ -103,8 +107,10 @@ class CameraRenderer:
         yaw: float,
         lead: tuple[float, float, float] | None = None,
         brightness: float = 1.0,
+        parked: Sequence[tuple[float, float, float]] = (),
     ) -> Frame:
-        """The view from the car at (x, y, yaw), with the lead car's rear at `lead` if given."""
+        """The view from the car at (x, y, yaw), with the lead car's rear at `lead` if given,
+        and parked cars with their rears at `parked`."""
         px, py = self._position(x, y, yaw)
         cy, sy = np.cos(yaw), np.sin(yaw)
         gx = px + self.ground_fwd * cy - self.ground_left * sy
@@ -140,11 +146,16 @@ class CameraRenderer:
         image[..., 0] += np.where(wall, (tint - 0.5) * 70.0, 0.0)
         image[..., 2] -= np.where(wall, (tint - 0.5) * 50.0, 0.0)
         image[cls == w.SKY] = np.broadcast_to(self.sky[:, None, :], image.shape)[cls == w.SKY]
-        if lead is not None:
-            self._draw_lead(image, cls, depth, px, py, yaw, lead)
+        for pose in parked:
+            self._draw_car(image, cls, depth, px, py, yaw, pose)
+        shown = (
+            self._draw_car(image, cls, depth, px, py, yaw, lead)
+            if lead is not None
+            else np.zeros(cls.shape, dtype=bool)
+        )
         bgr = np.clip(image * brightness, 0, 255).astype(np.uint8)
         depth_m = np.where(np.isfinite(depth), depth * self.slant, MAX_RANGE_M).astype(np.float32)
-        return Frame(bgr, cls.astype(np.uint8), np.minimum(depth_m, MAX_RANGE_M))
+        return Frame(bgr, cls.astype(np.uint8), np.minimum(depth_m, MAX_RANGE_M), shown)
 
     def true_flow(
         self,
@@ -175,7 +186,8 @@ class CameraRenderer:
             axis=-1,
         ).reshape(-1, 3)
         moved = points.copy()
-        vehicle = (frame.segmentation == w.VEHICLE).reshape(-1)
+        shown = frame.lead if frame.lead is not None else frame.segmentation == w.VEHICLE
+        vehicle = shown.reshape(-1)
         if lead is not None and next_lead is not None:
             (lx, ly, lyaw), (nx, ny, nyaw) = lead, next_lead
             turn = nyaw - lyaw
@@ -211,7 +223,7 @@ class CameraRenderer:
         )
         return uv, zc
 
-    def _draw_lead(
+    def _draw_car(
         self,
         image: FloatArray,
         cls: NDArray[np.int64],
@@ -219,9 +231,10 @@ class CameraRenderer:
         px: float,
         py: float,
         yaw: float,
-        lead: tuple[float, float, float],
-    ) -> None:
-        lx, ly, lyaw = lead
+        rear: tuple[float, float, float],
+    ) -> NDArray[np.bool_]:
+        """A car with its rear centre at `rear` (x, y, heading); returns the pixels it shows."""
+        lx, ly, lyaw = rear
         fwd = np.array([np.cos(lyaw), np.sin(lyaw)])
         side = np.array([-fwd[1], fwd[0]]) * 0.9
         corners = []
@@ -231,22 +244,20 @@ class CameraRenderer:
                     base = np.array([lx, ly]) + fwd * along + side * lateral
                     corners.append([base[0], base[1], z])
         uv, forward = self._project(np.array(corners), px, py, yaw)
-        if (forward < 1.0).any():
-            return
         distance = float(np.hypot(lx - px, ly - py))
-        if distance > MAX_RANGE_M:
-            return
+        if (forward < 1.0).any() or distance > MAX_RANGE_M:
+            return np.zeros(cls.shape, dtype=bool)
         hull = cv2.convexHull(np.round(uv).astype(np.int32))
         mask = np.zeros(cls.shape, dtype=np.uint8)
         cv2.fillConvexPoly(mask, hull, 1)
-        body = (mask == 1) & (depth > distance)
+        body: NDArray[np.bool_] = (mask == 1) & (depth > distance)
         cls[body] = w.VEHICLE
         depth[body] = distance
         image[body] = PALETTE[w.VEHICLE]
         # Rear face darker, with two tail lights near its top corners.
-        rear = cv2.convexHull(np.round(uv[:4]).astype(np.int32))
+        rear_face = cv2.convexHull(np.round(uv[:4]).astype(np.int32))
         rear_mask = np.zeros(cls.shape, dtype=np.uint8)
-        cv2.fillConvexPoly(rear_mask, rear, 1)
+        cv2.fillConvexPoly(rear_mask, rear_face, 1)
         image[(rear_mask == 1) & body] = (25, 25, 110)
         for light_offset in (-0.7, 0.7):
             centre = np.array([lx, ly]) + side / 0.9 * light_offset
@@ -255,6 +266,7 @@ class CameraRenderer:
             spot = np.zeros(cls.shape, dtype=np.uint8)
             cv2.circle(spot, tuple(int(c) for c in np.round(light[0])), radius, 1, -1)
             image[(spot == 1) & body] = (30, 30, 255)
+        return body
 
 
 def daylight(seed: int) -> float:

@@ -48,10 +48,12 @@ class RoutePath:
     def index_at(self, s: float | FloatArray) -> NDArray[np.int64]:
         return np.clip(np.rint(np.asarray(s) / self.step_m).astype(np.int64), 0, len(self.s) - 1)
 
-    def pose_at(self, s: float) -> tuple[float, float, float]:
-        """x, y and heading of the lane's centre at route distance `s`."""
+    def pose_at(self, s: float, lateral_m: float = 0.0) -> tuple[float, float, float]:
+        """x, y and heading at route distance `s`, `lateral_m` left of the lane's centre."""
         i = int(self.index_at(s))
-        return float(self.x[i]), float(self.y[i]), float(self.heading[i])
+        heading = float(self.heading[i])
+        x = float(self.x[i]) - np.sin(heading) * lateral_m
+        return float(x), float(self.y[i] + np.cos(heading) * lateral_m), heading
 
 
 def _lane_side(heading: int, half_lane: float) -> float:

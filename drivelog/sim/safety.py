@@ -5,14 +5,19 @@ It watches the car at 100 Hz while the policy drives and takes over on the first
 - *Dynamic vehicle* (the paper's "acted poorly with other traffic"): the time to collision with
   the pace car, moving or standing, under `ttc_s`, or a gap under `min_gap_m`; or a gap over
   `max_follow_gap_m` while the pace car drives (the car fell too far behind it).
+- *Obstacle* (the paper's static thing in the way): a parked car in the car's way (closer
+  sideways than `obstacle_clearance_m` between the two sides) under `ttc_s` or `min_gap_m`
+  ahead, or beside it that close (drivelog.sim.parked): a car that swerves too late is taken
+  over for the parked car, not for the line.
 - *Disobeyed navigation*: a wheel over the lane's edge at a junction, the car turning another way
   than the route (straight on a turn, a turn on straight, the other turn).
 - *Failed manoeuvre*: the same, turning the route's way (the turn attempted, not completed).
 - *Road position*: a wheel over the lane's edge anywhere else (the centre line or the kerb).
 
-Two more types come from outside this function. *Obstacle* is the paper's static thing in the
-way (a parked car, road works); the test town has none yet, so none is given. *Stall* is the
-referee's (drivelog.drive.referee): the policy kept the car still with nothing ahead to wait for.
+Around a parked car the lane is measured from the expert's line past it
+(drivelog.sim.parked.passing_line), so that passing it is no road-position fault. One more
+type comes from outside this function: *stall*, the referee's (drivelog.drive.referee): the
+policy kept the car still with nothing ahead to wait for.
 
 The lane is `lane_width_m` wide and the car `car_width_m`, so a wheel is over an edge when the
 car's reference point is more than (lane - car) / 2 = 0.85 m off the route's lane centre.
@@ -51,6 +56,7 @@ class SafetyConfig:
     car_width_m: float = 1.8
     ttc_s: float = 1.5  # a driver brakes harder than comfort at about this time to collision
     min_gap_m: float = 1.0  # bumper to bumper
+    obstacle_clearance_m: float = 0.2  # sideways, between the car's side and a parked car's
     max_follow_gap_m: float = 40.0  # beyond this, the car has stopped following
     stop_within_m: float = 30.0  # a pace car's stop this close ahead is one the car must make
     junction_zone_m: float = 12.0  # a junction's zone: its turn, and this far before and after
@@ -76,6 +82,8 @@ class Situation:
     gap_m: float  # bumper to bumper to the pace car; inf without one
     closing_mps: float  # the car's speed minus the pace car's
     lead_standing: bool
+    obstacle_gap_m: float = np.inf  # from the car's front to a parked car in its way
+    speed_mps: float = 0.0
 
 
 def takeover(s: Situation, cfg: SafetyConfig) -> int | None:
@@ -86,6 +94,10 @@ def takeover(s: Situation, cfg: SafetyConfig) -> int | None:
         fell_behind = s.gap_m > cfg.max_follow_gap_m and not s.lead_standing
         if too_close or fell_behind:
             return DYNAMIC_VEHICLE
+    if np.isfinite(s.obstacle_gap_m):
+        ttc = s.obstacle_gap_m / s.speed_mps if s.speed_mps > 0 else np.inf
+        if ttc < cfg.ttc_s or s.obstacle_gap_m < cfg.min_gap_m:
+            return OBSTACLE
     if abs(s.lateral_m) <= cfg.edge_m:
         return None
     if s.junction_action is None:

@@ -28,8 +28,10 @@ class PaceCar:
         v_mps: float,
         max_mps: float,
         rng: np.random.Generator,
+        line: NDArray[np.float64] | None = None,
     ) -> None:
         self.path, self.envelope, self.max_mps, self.rng = path, envelope, max_mps, rng
+        self.line = line  # its way around parked cars, as the expert's
         self.s, self.v, self.pause = s_m, v_mps, 0.0
         self.stops = 0  # stops begun
 
@@ -59,5 +61,13 @@ class PaceCar:
         return self.s < self.envelope.size * self.path.step_m
 
     def pose(self) -> tuple[float, float, float]:
-        """Its rear's x, y and heading: on the route's lane."""
-        return self.path.pose_at(self.s)
+        """Its rear's x, y and heading: on the route's lane, or around a parked car."""
+        return line_pose(self.path, self.line, self.s)
+
+
+def line_pose(
+    path: RoutePath, line: NDArray[np.float64] | None, s_m: float
+) -> tuple[float, float, float]:
+    """x, y and heading at route distance `s_m` on `line` (+ left of the lane's centre)."""
+    offset = 0.0 if line is None else float(line[path.index_at(s_m)])
+    return path.pose_at(s_m, offset)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 import heapq
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -26,7 +26,10 @@ from drivelog.config import LogFormat, SynthConfig
 from drivelog.logs.write import RosLogWriter
 from drivelog.sim.car import CAN_HZ, STEERING_FULL_SCALE_DEG, STEERING_RATIO, WHEELBASE_M
 from drivelog.sim.driver import DriveTrace, simulate_drive
+from drivelog.sim.parked import ParkedCar, park_cars, passing_line
+from drivelog.sim.parked import poses as parked_poses
 from drivelog.sim.render import (
+    MAX_RANGE_M,
     PALETTE,
     RIG,
     CameraRenderer,
@@ -37,6 +40,7 @@ from drivelog.sim.render import (
     to_size,
 )
 from drivelog.sim.route import STRAIGHT, RoutePath, build_route
+from drivelog.sim.traffic import line_pose
 from drivelog.sim.world import StreetGrid
 
 DBC_NAME = "drivelog-synth.dbc"
@@ -132,19 +136,30 @@ class SyntheticDrive:
     """One seeded drive: the route, the simulated car, and the message streams of its log."""
 
     def __init__(
-        self, cfg: SynthConfig, driven: tuple[RoutePath, DriveTrace] | None = None
+        self,
+        cfg: SynthConfig,
+        driven: tuple[RoutePath, DriveTrace] | None = None,
+        parked: Sequence[ParkedCar] = (),
     ) -> None:
         """The drive of `cfg`, or, with `driven`, a drive that another driver made of a route
-        in the town of `cfg.seed` (a closed-loop attempt): the log of what it did."""
+        in the town of `cfg.seed` (a closed-loop attempt, past the `parked` cars it had): the
+        log of what it did."""
         self.cfg = cfg
         rng = np.random.default_rng(cfg.seed)
         self.grid = StreetGrid(cfg.seed)
         if driven is None:
             duration_s = cfg.minutes * 60.0
             self.route: RoutePath = build_route(self.grid, 13.0 * duration_s + 400.0, rng)
-            self.trace = simulate_drive(self.route, duration_s, rng)
+            # Their own generator: a drive without parked cars draws what it always drew.
+            parked_rng = np.random.default_rng([cfg.seed, 0x9A4C])
+            self.parked = park_cars(self.route, cfg.parked_cars_per_km, parked_rng)
+            self.line = passing_line(self.route, self.parked) if self.parked else None
+            self.trace = simulate_drive(self.route, duration_s, rng, line=self.line)
         else:
             self.route, self.trace = driven
+            self.parked = list(parked)
+            self.line = passing_line(self.route, self.parked) if self.parked else None
+        self.parked_poses = parked_poses(self.route, self.parked)
         self.timeline = _Timeline(self.trace)
         self.t0_ns = start_time_ns(cfg.seed)
         self.rng = rng
@@ -214,7 +229,7 @@ class SyntheticDrive:
         lead_s = float(np.interp(t, self.trace.t, self.trace.lead_s))
         if not np.isfinite(lead_s):
             return None
-        return self.route.pose_at(lead_s)
+        return line_pose(self.route, self.line, lead_s)
 
     @property
     def front_frame_count(self) -> int:
@@ -229,7 +244,13 @@ class SyntheticDrive:
 
     def render(self, renderers: dict[str, CameraRenderer], name: str, t: float) -> Frame:
         """A camera's view at time t, at the render size (render_size)."""
-        return renderers[name].render(*self.pose(t), self.lead_pose(t), self.brightness())
+        s = float(self.timeline.at(t, "s"))
+        near = [
+            pose
+            for car, pose in zip(self.parked, self.parked_poses, strict=True)
+            if -20.0 < car.s_m - s < MAX_RANGE_M
+        ]
+        return renderers[name].render(*self.pose(t), self.lead_pose(t), self.brightness(), near)
 
     def front_flow(
         self, renderer: CameraRenderer, previous: tuple[float, Frame], t: float
@@ -341,6 +362,11 @@ class SyntheticDrive:
             },
             "turns": turns,
             "crossings": crossings,
+            # The parked cars' rears (route metres and world x, y), for a user's checks.
+            "parked_cars": [
+                {"s_m": car.s_m, "x": pose[0], "y": pose[1]}
+                for car, pose in zip(self.parked, self.parked_poses, strict=True)
+            ],
         }
 
 

@@ -30,6 +30,7 @@ from drivelog.model import DrivingPolicy
 from drivelog.records import files_hash, read_json
 from drivelog.shards import MANIFEST, read_manifest
 from drivelog.sim.env import LoopConfig
+from drivelog.sim.parked import LATERAL_M
 from drivelog.sim.safety import INTERVENTIONS
 from drivelog.sim.town import Attempt, Town, town_attempts
 from drivelog.storage import as_path, parquet_file, remove, remove_if_empty
@@ -246,13 +247,11 @@ def run_drive(
                 f"{out}: drives scored by another version of the referee are there; pass --force"
             )
         now = json.loads(json.dumps(record["config"]))
-        if saved["config"] != now:
-            differ = sorted(
-                k for k in {*saved["config"], *now} if saved["config"].get(k) != now.get(k)
-            )
-            shown = ", ".join(
-                f"{k} {saved['config'].get(k)!r} there, {now.get(k)!r} asked" for k in differ
-            )
+        # A setting the record lacks did not exist when it was written: its default was done.
+        there = {**json.loads(json.dumps(ClosedLoopConfig().to_dict())), **saved["config"]}
+        if there != now:
+            differ = sorted(k for k in {*there, *now} if there.get(k) != now.get(k))
+            shown = ", ".join(f"{k} {there.get(k)!r} there, {now.get(k)!r} asked" for k in differ)
             raise DrivelogError(
                 f"{out}: drives with other settings are there ({shown}); pass --force to "
                 "replace them, or give another --out"
@@ -289,7 +288,9 @@ def run_drive(
             marks = [(i.x, i.y, i.kind) for i in result.interventions]
             title = f"{driver.name} {label}: {result.distance_m:.0f} m, {len(marks)} interventions"
             route = (attempt.path.x, attempt.path.y)
-            attempt_map(route, result.trace, marks, INTERVENTIONS, title, path.with_suffix(".png"))
+            parked = [attempt.path.pose_at(s, LATERAL_M)[:2] for s in result.parked_m]
+            png = path.with_suffix(".png")
+            attempt_map(route, result.trace, marks, INTERVENTIONS, title, png, parked)
             atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, seed)})
             done.append(result)
             kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"

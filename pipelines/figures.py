@@ -42,9 +42,11 @@ def attempt_map(
     names: tuple[str, ...],
     title: str,
     path: Path,
+    parked: list[tuple[float, float]] | None = None,
 ) -> None:
     """One closed-loop attempt seen from above: the route in grey, the car's path coloured by
-    who drove, each intervention marked by its type (`interventions`: x, y, type code)."""
+    who drove, each intervention marked by its type (`interventions`: x, y, type code), and
+    the parked cars (their rears' x, y) if there were any."""
     import numpy as np
 
     plt = pyplot()
@@ -56,6 +58,10 @@ def attempt_map(
         shown = np.where(mask, x, np.nan), np.where(mask, y, np.nan)  # gaps where the other drove
         if mask.any():
             ax.plot(*shown, color=DRIVER_COLOURS[who], linewidth=1.6, label=who)
+    if parked:
+        ax.scatter(
+            *zip(*parked, strict=True), marker="s", color="#444444", s=18, label="parked car"
+        )
     for code in sorted({kind for _, _, kind in interventions}):
         at = [(ix, iy) for ix, iy, kind in interventions if kind == code]
         name = names[code] if code < len(names) else f"type {code}"

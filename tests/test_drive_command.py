@@ -171,6 +171,24 @@ def test_drives_scored_by_the_earlier_referee_need_force(
     assert json.loads((out / "drive.json").read_text()) == old
 
 
+def test_a_setting_newer_than_the_drives_record_is_its_default_there(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Drives recorded before parked cars existed had none: they resume without --force, and
+    asking for parked cars is another setting."""
+    from pipelines.drive import FORMAT_VERSION
+
+    out = tmp_path / "d"
+    out.mkdir()
+    config = ClosedLoopConfig().to_dict()
+    del config["parked_cars_per_km"]
+    old = {"format": "drivelog-drive", "format_version": FORMAT_VERSION, "config": config}
+    (out / "drive.json").write_text(json.dumps(old))
+    assert main(["drive", "expert", "--out", str(out), "--parked-cars", "5"]) == 1
+    assert "parked_cars_per_km 0.0 there, 5.0 asked" in capsys.readouterr().err
+    assert main(["drive", "expert", "--out", str(out)]) == 0
+
+
 def test_a_policy_sees_the_very_pixels_that_synth_logs_hold(tmp_path: Path) -> None:
     """The loop's cameras against drivelog synth's front image at the same pose and time."""
     cfg = SynthConfig(minutes=0.05, seed=4, camera_width=160, camera_height=90)
@@ -234,3 +252,14 @@ def test_a_policy_drives_on_one_thread_and_the_threads_come_back() -> None:
     with one_thread():
         assert (torch.get_num_threads(), cv2.getNumThreads()) == (1, 1)
     assert (torch.get_num_threads(), cv2.getNumThreads()) == before
+
+
+def test_drive_puts_parked_cars_on_every_route_and_the_expert_passes_them(tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    assert main(["drive", "expert", "--out", str(out), "--parked-cars", "15", "--json"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["expert"]["interventions"]["total"] == 0
+    for record in (out / "attempts" / "expert").glob("*.json"):
+        assert len(json.loads(record.read_text())["result"]["parked_m"]) >= 2, record.name
+        assert record.with_suffix(".png").exists()
+    assert "parked_cars_per_km 15" in (out / "results.md").read_text()

@@ -50,11 +50,14 @@ def format_check(check: Any) -> str:
         kind = role["type"] or "(not in the log)"
         lines.append(f"  {role['key']:20s} {role['topic']}  {kind}  {role['messages']}  {rate}")
     if check.can:
-        lines += ["", "  CAN message          id      seen    rate"]
+        lines += ["", "  CAN message          id      seen    rate      topic"]
         for m in check.can:
             rate = f"{m['rate_hz']:.2f} Hz" if m["rate_hz"] is not None else "-"
-            lines.append(f"  {m['message']:20s} {m['id']:7s} {m['count']:<7d} {rate}")
-        lines.append(f"  ids on the CAN topic: {', '.join(check.can_ids_seen) or 'none'}")
+            lines.append(
+                f"  {m['message']:20s} {m['id']:7s} {m['count']:<7d} {rate:9s} {m['topic']}"
+            )
+        for topic, ids in check.can_ids_seen.items():
+            lines.append(f"  ids on {topic}: {', '.join(ids) or 'none'}")
     if check.front_frames:
         dropped = ", ".join(f"{n} {why}" for why, n in check.dropped.items()) or "none"
         lines += [

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -83,12 +84,18 @@ def is_can_type(msgtype: str) -> bool:
 
 
 def _can_ids(log: LogReader, topics: list[str], dbc: Any) -> dict[str, _Running]:
-    """Per CAN topic and arbitration id, the timing of its frames (named from the DBC if given)."""
-    names = {m.frame_id: m.name for m in dbc.messages} if dbc is not None else {}
+    """Per CAN topic and arbitration id, the timing of its frames (named from the DBC if given:
+    one for every topic, or a mapping of topic to its DBC)."""
+    per_topic = dbc if isinstance(dbc, Mapping) else dict.fromkeys(topics, dbc)
+    names = {
+        topic: {m.frame_id: m.name for m in db.messages} if db is not None else {}
+        for topic, db in per_topic.items()
+    }
     running: dict[str, _Running] = {}
     for message in log.messages(topics):
         can_id = int(message.message.id)
-        label = f"{message.topic} 0x{can_id:03X}" + (f" {names[can_id]}" if can_id in names else "")
+        name = names.get(message.topic, {}).get(can_id)
+        label = f"{message.topic} 0x{can_id:03X}" + (f" {name}" if name else "")
         running.setdefault(label, _Running()).add(message.log_time_ns)
     return running
 
@@ -97,7 +104,8 @@ def summarize_log(path: str | Path, dbc: Any = None) -> LogSummary:
     """Read every message's log time (without decoding) and summarise the log.
 
     Raw CAN topics are also broken down per arbitration id (decoding their frames), with the
-    message names of `dbc` (a cantools database) when one is given.
+    message names of `dbc` when one is given (a cantools database for every CAN topic, or a
+    mapping of topic to database).
 
     Raises:
         LogError: the log cannot be opened, or a CAN topic cannot be decoded.

@@ -16,8 +16,8 @@ import itertools
 import logging
 import math
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -195,35 +195,53 @@ def _position(kind: str, message: Any) -> tuple[float, float]:
     return float(pose.position.x), float(pose.position.y)
 
 
-def check_can_names(profile: VehicleProfile, dbc: Any) -> None:
-    """Fail before any log is read if a CAN signal of the profile names what the DBC lacks.
+def resolve_can_topics(profile: VehicleProfile, dbcs: Mapping[str, Any]) -> VehicleProfile:
+    """The profile with each CAN signal's bus filled in: its `can_topic`, else the one CAN
+    topic whose DBC has its message. Fails before any log is read if a CAN signal names what
+    its DBC lacks, or a message that several buses' DBCs have without saying which.
 
     Raises:
-        ProfileError: naming the profile, the key and what the DBC has.
+        ProfileError: naming the profile, the key and what the DBCs have.
     """
+    signals = dict(profile.signals)
     for name, sig in profile.signals.items():
-        if sig.from_can:
-            try:
-                find_signals(dbc, str(sig.can_message), sig.can_signals)
-            except CanError as err:
-                raise ProfileError(f"{profile.path}: [signals.{name}] {err}") from None
+        if not sig.from_can:
+            continue
+        where = f"{profile.path}: [signals.{name}]"
+        message = str(sig.can_message)
+        topics = [sig.can_topic] if sig.can_topic else list(dbcs)
+        having = [t for t in topics if message in {m.name for m in dbcs[t].messages}]
+        if len(having) > 1:
+            raise ProfileError(
+                f"{where} message {message} is in the DBCs of {', '.join(having)}; "
+                "say which with can_topic"
+            )
+        topic = having[0] if having else topics[0]
+        try:
+            find_signals(dbcs[topic], message, sig.can_signals)
+        except CanError as err:
+            on = f" (on {topic})" if len(dbcs) > 1 else ""
+            raise ProfileError(f"{where} {err}{on}") from None
+        signals[name] = replace(sig, can_topic=topic)
+    return replace(profile, signals=signals)
 
 
 _DBCS: dict[str, Any] = {}  # parsed DBC files by their content's hash: parsing is the cost
 
 
-def profile_and_dbc(path: str | Path) -> tuple[VehicleProfile, Any]:
-    """Load a profile and its DBC (parsed once per process for the same content), and check
-    the profile's CAN names against the DBC."""
+def profile_and_dbc(path: str | Path) -> tuple[VehicleProfile, dict[str, Any]]:
+    """Load a profile and the DBC of each of its CAN topics (parsed once per process for the
+    same content), and check its CAN names against them: the profile comes back with each CAN
+    signal's topic filled in (`resolve_can_topics`)."""
     profile = load_profile(path)
-    if profile.can is None:
-        return profile, None
-    dbc_file = profile.can.dbc_path(profile.path)
-    key = files_hash([dbc_file]) if dbc_file.is_file() else str(dbc_file)
-    if key not in _DBCS:
-        _DBCS[key] = load_dbc(dbc_file)
-    check_can_names(profile, _DBCS[key])
-    return profile, _DBCS[key]
+    dbcs = {}
+    for bus in profile.can:
+        dbc_file = bus.dbc_path(profile.path)
+        key = files_hash([dbc_file]) if dbc_file.is_file() else str(dbc_file)
+        if key not in _DBCS:
+            _DBCS[key] = load_dbc(dbc_file)
+        dbcs[bus.topic] = _DBCS[key]
+    return resolve_can_topics(profile, dbcs), dbcs
 
 
 def _unit_samples(
@@ -250,13 +268,13 @@ class UnitAssembler:
     def __init__(
         self,
         profile: VehicleProfile,
-        dbc: Any,
+        dbcs: Mapping[str, Any],
         topic_types: dict[str, str],
         units: list[Unit],
         write_images: ImageWriter,
         write_signals: SignalWriter | None = None,
     ) -> None:
-        self.profile, self.dbc, self.units = profile, dbc, list(units)
+        self.profile, self.dbcs, self.units = profile, dbcs, list(units)
         self.write_images, self.write_signals = write_images, write_signals
         self.use_header = profile.clock.source == "header"
         self.cameras = {
@@ -271,10 +289,11 @@ class UnitAssembler:
         for name, sig in profile.signals.items():
             if sig.topic:
                 self.topic_signals.setdefault(sig.topic, []).append(name)
-        self.can_ids: set[int] = set()
+        self.can_ids: dict[str, set[int]] = {bus.topic: set() for bus in profile.can}
         for sig in profile.signals.values():
             if sig.from_can:
-                self.can_ids.add(find_message(dbc, str(sig.can_message)).frame_id)
+                topic = str(sig.can_topic)
+                self.can_ids[topic].add(find_message(dbcs[topic], str(sig.can_message)).frame_id)
         self.position_kind = (
             _position_kind(topic_types[profile.position.topic]) if profile.position else None
         )
@@ -291,7 +310,7 @@ class UnitAssembler:
         }
         self.lookback_ns = max([*self.max_age_ns.values(), POSITION_MAX_AGE_NS]) + SKEW_NS
         self._frames: dict[str, list[tuple[int, int, Any]]] = {role: [] for role in self.cameras}
-        self._can: list[tuple[int, int, bytes]] = []
+        self._can: list[tuple[int, str, int, bytes]] = []  # time, topic, id, data
         self._signals: dict[str, list[tuple[int, float]]] = {n: [] for n in profile.signals}
         self._position: list[tuple[int, float, float]] = []
 
@@ -323,10 +342,10 @@ class UnitAssembler:
         kind = self.label_topic.get(topic)
         if kind is not None:
             self._labels[kind].append((t, message.message))
-        if self.profile.can is not None and topic == self.profile.can.topic:
+        if topic in self.can_ids:
             can_id = int(message.message.id)
-            if can_id in self.can_ids:
-                self._can.append((t, can_id, bytes(message.message.data)))
+            if can_id in self.can_ids[topic]:
+                self._can.append((t, topic, can_id, bytes(message.message.data)))
         for name in self.topic_signals.get(topic, ()):
             self._signals[name].append((t, self._signal_value(name, message)))
         if self.profile.position is not None and topic == self.profile.position.topic:
@@ -370,13 +389,15 @@ class UnitAssembler:
     def _signal_series(self) -> dict[str, tuple[NDArray[np.int64], NDArray[np.float64]]]:
         """Each signal's samples, sorted by time, in its unit."""
         out: dict[str, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
-        frames = None
-        if self._can:
-            t, ids, data = zip(*self._can, strict=True)
-            frames = CanFrames.from_arrays(t, ids, list(data))
+        frames = {}
+        for bus in self.can_ids:
+            on_bus = [(t, i, d) for t, topic, i, d in self._can if topic == bus]
+            if on_bus:
+                t, ids, data = zip(*on_bus, strict=True)
+                frames[bus] = CanFrames.from_arrays(t, ids, list(data))
         for name, sig in self.profile.signals.items():
             if sig.from_can:
-                times, values = self._can_signal(sig, frames)
+                times, values = self._can_signal(sig, frames.get(str(sig.can_topic)))
             elif self._signals[name]:
                 times_l, values_l = zip(*self._signals[name], strict=True)
                 times = np.asarray(times_l, np.int64)
@@ -392,7 +413,8 @@ class UnitAssembler:
     ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         if frames is None:
             return np.zeros(0, np.int64), np.zeros(0)
-        times, parts = decode_signals(self.dbc, frames, str(sig.can_message), sig.can_signals)
+        dbc = self.dbcs[str(sig.can_topic)]
+        times, parts = decode_signals(dbc, frames, str(sig.can_message), sig.can_signals)
         stacked = np.stack([parts[s] for s in sig.can_signals])
         combined = stacked.sum(axis=0) if sig.reduce == "sum" else stacked.mean(axis=0)
         return times, sig.convert(combined)

@@ -86,7 +86,7 @@ class LabelConfig:
 
 @dataclass(frozen=True)
 class CanConfig:
-    """The raw CAN topic (`can_msgs/msg/Frame`) and the DBC that describes it."""
+    """A raw CAN topic (`can_msgs/msg/Frame`, one bus) and the DBC that describes it."""
 
     topic: str
     dbc: str  # relative to the profile file
@@ -107,6 +107,9 @@ class SignalConfig:
     field: str | None = None
     can_message: str | None = None
     can_signals: tuple[str, ...] = ()
+    # The CAN topic (bus) of can_message, where several buses' DBCs have a message of its name;
+    # else the one whose DBC has it (drivelog.ingest.profile_and_dbc fills it in).
+    can_topic: str | None = None
     reduce: Literal["sum", "mean"] = "sum"
     scale: float = number(1.0, FACTOR)
     offset: float = number(0.0, Range(0, 1e12, either_sign=True))
@@ -151,7 +154,7 @@ class VehicleProfile:
     signals: Mapping[str, SignalConfig]
     clock: ClockConfig = field(default_factory=ClockConfig)
     images: ImageConfig = field(default_factory=ImageConfig)
-    can: CanConfig | None = None
+    can: tuple[CanConfig, ...] = ()  # one per CAN topic (bus), each with its DBC
     position: PositionConfig | None = None
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     labels: LabelConfig = field(default_factory=LabelConfig)
@@ -172,8 +175,8 @@ class VehicleProfile:
             topic = getattr(self.cameras, role)
             if topic:
                 out[topic] = f"cameras.{role}"
-        if self.can is not None:
-            out[self.can.topic] = "can.topic"
+        for bus in self.can:
+            out[bus.topic] = "can.topic" if len(self.can) == 1 else f'can."{bus.topic}"'
         for name, sig in self.signals.items():
             if sig.topic:
                 out[sig.topic] = f"signals.{name}.topic"
@@ -196,12 +199,13 @@ class VehicleProfile:
                 )
         if not isinstance(log_topics, Mapping):
             return
-        if self.can is not None:
-            msgtype = str(getattr(log_topics.get(self.can.topic), "msgtype", ""))
+        for bus in self.can:
+            msgtype = str(getattr(log_topics.get(bus.topic), "msgtype", ""))
             if msgtype not in CAN_TYPES:
                 kind = msgtype or "topic of unknown type"
+                key = "can.topic" if len(self.can) == 1 else "a [can] topic"
                 raise ProfileError(
-                    f"{self.path}: can.topic = '{self.can.topic}' is a {kind} in {log_name}; "
+                    f"{self.path}: {key} = '{bus.topic}' is a {kind} in {log_name}; "
                     f"[can] reads {' or '.join(CAN_TYPES)} messages"
                 )
         images = [(f"cameras.{r}", getattr(self.cameras, r), "cameras") for r in CAMERA_ROLES]
@@ -215,9 +219,14 @@ class VehicleProfile:
                 )
 
     def to_dict(self) -> dict[str, Any]:
-        """The profile as plain data, for the record of an output."""
+        """The profile as plain data, for the record of an output: as a profile of one CAN bus
+        was written before several could be (so that its outputs' records stay the same)."""
         out = dataclasses.asdict(self)
         out["path"] = str(self.path)
+        out["can"] = out["can"][0] if len(self.can) == 1 else out["can"] or None
+        for signal in out["signals"].values():
+            if signal["can_topic"] is None:
+                del signal["can_topic"]
         return out
 
 
@@ -241,7 +250,7 @@ def _table(cls: type[Any], table: Any, where: str, source: Path) -> Any:
     return build(cls, table, where, source, ProfileError)
 
 
-def _check_signal(name: str, sig: SignalConfig, has_can: bool, source: Path) -> None:
+def _check_signal(name: str, sig: SignalConfig, buses: tuple[str, ...], source: Path) -> None:
     where = f"{source}: [signals.{name}]"
     if sig.from_can == (sig.topic is not None):
         raise ProfileError(f"{where} needs either topic and field, or can_message and can_signals")
@@ -251,8 +260,15 @@ def _check_signal(name: str, sig: SignalConfig, has_can: bool, source: Path) -> 
         twice = sorted({s for s in sig.can_signals if sig.can_signals.count(s) > 1})
         if twice:  # summed twice, a wheel-speed pair would double the speed
             raise ProfileError(f"{where} can_signals names {twice[0]} twice")
-        if not has_can:
+        if not buses:
             raise ProfileError(f"{where} reads CAN but the profile has no [can] table")
+        if sig.can_topic is not None and sig.can_topic not in buses:
+            raise ProfileError(
+                f"{where} can_topic = '{sig.can_topic}' is not a [can] topic; they are: "
+                + ", ".join(buses)
+            )
+    elif sig.can_topic is not None:
+        raise ProfileError(f"{where} can_topic needs can_message")
     elif sig.field is None:
         raise ProfileError(f"{where} topic needs field (a dotted path, e.g. 'data')")
 
@@ -278,7 +294,7 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
         raise ProfileError(f"{path}: unknown table [{unknown[0]}]; allowed: {', '.join(_SECTIONS)}")
     if "cameras" not in data:
         raise ProfileError(f"{path}: missing table [cameras] (front is required)")
-    can = _table(CanConfig, data["can"], "can", path) if "can" in data else None
+    can = _can_buses(data["can"], path) if "can" in data else ()
     signal_tables = data.get("signals", {})
     if not isinstance(signal_tables, dict):
         raise ProfileError(f"{path}: [signals] must hold tables such as [signals.speed]")
@@ -289,7 +305,7 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
                 f"{path}: unknown signal [signals.{name}]; allowed: {', '.join(SIGNAL_ROLES)}"
             )
         signals[name] = _table(SignalConfig, table, f"signals.{name}", path)
-        _check_signal(name, signals[name], can is not None, path)
+        _check_signal(name, signals[name], tuple(bus.topic for bus in can), path)
     for name in REQUIRED_SIGNALS:
         if name not in signals:
             raise ProfileError(f"{path}: missing required signal [signals.{name}]")
@@ -313,6 +329,26 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
         )
     _check_cameras(profile.cameras, path)
     return profile
+
+
+def _can_buses(table: Any, source: Path) -> tuple[CanConfig, ...]:
+    """`[can]`: one bus (`topic`, `dbc`), or a table per CAN topic with its `dbc`
+    (`[can."/can/powertrain"]`), for a car whose buses each have their own DBC."""
+    if not isinstance(table, dict):
+        raise ProfileError(f"{source}: [can] must be a table")
+    if "topic" in table or not table:
+        return (_table(CanConfig, table, "can", source),)
+    buses = []
+    for topic, bus in table.items():
+        if not isinstance(bus, dict):
+            raise ProfileError(
+                f"{source}: [can] holds either topic and dbc, or a table per CAN topic such as "
+                f'[can."/can/rx"] with its dbc; {topic} is neither'
+            )
+        if "topic" in bus:
+            raise ProfileError(f'{source}: [can."{topic}"] is the topic; it takes only dbc')
+        buses.append(_table(CanConfig, {"topic": topic, **bus}, f'can."{topic}"', source))
+    return tuple(buses)
 
 
 def _check_cameras(cameras: CameraConfig, source: Path) -> None:

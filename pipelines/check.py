@@ -46,15 +46,14 @@ class Check:
     dropped: dict[str, int] = field(default_factory=dict)
     values: dict[str, dict[str, Any]] = field(default_factory=dict)
     can: list[dict[str, Any]] = field(default_factory=list)
-    can_ids_seen: list[str] = field(default_factory=list)
+    can_ids_seen: dict[str, list[str]] = field(default_factory=dict)  # per CAN topic
     problems: list[str] = field(default_factory=list)
 
 
 def role_topics(profile: VehicleProfile) -> list[tuple[str, str]]:
     """(key, topic) for every topic the profile reads, in the profile's order."""
     pairs = [(f"cameras.{r}", getattr(profile.cameras, r)) for r in CAMERA_ROLES]
-    if profile.can is not None:
-        pairs.append(("can.topic", profile.can.topic))
+    pairs += [(key, topic) for topic, key in profile.topics().items() if key.startswith("can")]
     pairs += [(f"signals.{n}.topic", s.topic) for n, s in profile.signals.items()]
     if profile.position is not None:
         pairs.append(("position.topic", profile.position.topic))
@@ -69,8 +68,8 @@ def run_check(log_path: Path, profile_path: Path, seconds: float = 60.0) -> Chec
         DrivelogError: the log cannot be read, or the profile cannot be loaded (its own
             mistakes are one line each, as at ingest).
     """
-    profile, dbc = profile_and_dbc(profile_path)
-    summary = summarize_log(log_path, dbc)
+    profile, dbcs = profile_and_dbc(profile_path)
+    summary = summarize_log(log_path, dbcs)
     check = Check(str(log_path), seconds)
     topics = {t.topic: t for t in summary.topics}
     for key, topic in role_topics(profile):
@@ -90,44 +89,47 @@ def run_check(log_path: Path, profile_path: Path, seconds: float = 60.0) -> Chec
             profile.check_topics(types, str(log_path))
         except DrivelogError as err:
             check.problems.append(str(err))
-        _check_can(check, profile, dbc, summary)
+        _check_can(check, profile, dbcs, summary)
         if not check.problems:
-            _assemble(check, log, profile, dbc, {t: i.msgtype for t, i in types.items()})
+            _assemble(check, log, profile, dbcs, {t: i.msgtype for t, i in types.items()})
     if check.front_frames and not check.kept_frames:
         reasons = ", ".join(f"{n} {why}" for why, n in check.dropped.items())
         check.problems.append(f"{log_path}: ingest would keep no frame ({reasons})")
     return check
 
 
-def _check_can(check: Check, profile: VehicleProfile, dbc: Any, summary: Any) -> None:
+def _check_can(check: Check, profile: VehicleProfile, dbcs: dict[str, Any], summary: Any) -> None:
     """Each CAN message the profile reads: seen on its topic, and how often."""
-    if profile.can is None or dbc is None:
-        return
-    prefix = f"{profile.can.topic} 0x"
-    seen = {s.topic.split()[1]: s for s in summary.can_ids if s.topic.startswith(prefix)}
-    check.can_ids_seen = sorted(seen)
-    wanted = {s.can_message for s in profile.signals.values() if s.can_message}
-    for name in sorted(wanted):
-        frame_id = f"0x{dbc.get_message_by_name(name).frame_id:03X}"
-        stats = seen.get(frame_id)
+    seen: dict[str, dict[str, Any]] = {}
+    for bus in profile.can:
+        prefix = f"{bus.topic} 0x"
+        seen[bus.topic] = {
+            s.topic.split()[1]: s for s in summary.can_ids if s.topic.startswith(prefix)
+        }
+        check.can_ids_seen[bus.topic] = sorted(seen[bus.topic])
+    wanted = {(s.can_message, s.can_topic) for s in profile.signals.values() if s.can_message}
+    for name, topic in sorted(wanted, key=str):
+        frame_id = f"0x{dbcs[str(topic)].get_message_by_name(name).frame_id:03X}"
+        stats = seen[str(topic)].get(frame_id)
         check.can.append(
             {
                 "message": name,
+                "topic": topic,
                 "id": frame_id,
                 "count": stats.count if stats else 0,
                 "rate_hz": stats.rate_hz if stats else None,
             }
         )
         if stats is None:
-            ids = ", ".join(check.can_ids_seen) or "none"
+            ids = ", ".join(check.can_ids_seen[str(topic)]) or "none"
             check.problems.append(
                 f"{check.log}: CAN message {name} ({frame_id}) never appears on "
-                f"{profile.can.topic} (ids there: {ids}); is [can] topic the bus it is sent on?"
+                f"{topic} (ids there: {ids}); is [can] topic the bus it is sent on?"
             )
 
 
 def _assemble(
-    check: Check, log: Any, profile: VehicleProfile, dbc: Any, types: dict[str, str]
+    check: Check, log: Any, profile: VehicleProfile, dbcs: dict[str, Any], types: dict[str, str]
 ) -> None:
     """Ingest's own assembly over the first seconds of front frames, writing nothing."""
     first = next(iter(log.messages([profile.cameras.front], decode=False)), None)
@@ -135,7 +137,7 @@ def _assemble(
         return
     start = first.log_time_ns  # open below: a frame stamped just before it is the first too
     unit = Unit(0, -FAR, start + int(check.seconds * 1e9), read_from_ns=start)
-    assembler = UnitAssembler(profile, dbc, types, [unit], lambda *_: None)
+    assembler = UnitAssembler(profile, dbcs, types, [unit], lambda *_: None)
     begin, end = assembler.read_range(unit)
     (result,) = assembler.run(log.messages(assembler.topics(), start_ns=begin, end_ns=end))
     check.front_frames, check.kept_frames = result.front_frames, result.kept

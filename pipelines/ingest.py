@@ -52,7 +52,7 @@ from drivelog.ingest import (
     profile_and_dbc,
 )
 from drivelog.logs import LogReader, open_log
-from drivelog.profile import CAMERA_ROLES, VehicleProfile
+from drivelog.profile import CAMERA_ROLES, VehicleProfile, load_profile
 from drivelog.progress import Progress, counted
 from drivelog.records import config_hash, files_hash, fingerprint, read_json
 from drivelog.storage import StoragePath, as_path, in_this_process, remove
@@ -96,7 +96,7 @@ def _run_task(task: _Task) -> _TaskResult:
     # the cyclic garbage collector would only rescan them, over and over.
     gc.disable()
     try:
-        profile, dbc = profile_and_dbc(task.profile)
+        profile, dbcs = profile_and_dbc(task.profile)
         out = as_path(task.out)
 
         def write_images(unit: Unit, stamps: np.ndarray, images: dict[str, list[bytes]]) -> None:
@@ -110,7 +110,7 @@ def _run_task(task: _Task) -> _TaskResult:
         with open_log(task.log) as log:
             types = {t: info.msgtype for t, info in log.topics().items()}
             assembler = UnitAssembler(
-                profile, dbc, types, list(task.units), write_images, write_signals
+                profile, dbcs, types, list(task.units), write_images, write_signals
             )
             if task.ranged:
                 start, end = assembler.read_range(task.units[0])
@@ -434,8 +434,9 @@ def _ingest(
 ) -> dict[str, Any]:
     if len({log_key(p) for p in logs}) != len(logs):
         raise DrivelogError("a log is given twice")
-    profile, _ = profile_and_dbc(str(profile_path))
-    dbc_files = [profile.can.dbc_path(profile.path)] if profile.can else []
+    profile_and_dbc(str(profile_path))  # checked before any work
+    profile = load_profile(profile_path)  # as written: the record names what the user wrote
+    dbc_files = [bus.dbc_path(profile.path) for bus in profile.can]
     stage_config = {"unit_s": cfg.unit_s, "profile": profile.to_dict()}
     profile_sha = files_hash([profile.path, *dbc_files])
     # "signal_samples": logs ingested before each unit kept its raw samples are ingested again.

@@ -104,10 +104,9 @@ def synth_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SynthOutpu
     return {fmt: run_synth(root / fmt / name, fmt, SMALL) for fmt, name in names.items()}
 
 
-@pytest.fixture(scope="session")
-def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """The real RAV4 segment packed into an MCAP log: CAN bus 0, GNSS, a 20 Hz front camera."""
-    root = tmp_path_factory.mktemp("rav4")
+def pack_rav4(log: Path, buses: dict[int, str]) -> None:
+    """The real RAV4 segment packed into an MCAP log: each CAN bus of `buses` (comma's `src`)
+    on its topic, GNSS, a 20 Hz front camera."""
     raw = RAV4 / "processed_log" / "CAN" / "raw_can"
     t, address, src, data = (np.load(raw / n) for n in ("t", "address", "src", "data"))
     gnss = RAV4 / "processed_log" / "GNSS" / "live_gnss_ublox"
@@ -119,18 +118,18 @@ def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         1
     ].tobytes()
     ns = lambda seconds: np.round(np.asarray(seconds) * 1e9).astype(np.int64)  # noqa: E731
-    events = [(int(s), "/can", k) for k, s in enumerate(ns(t)) if src[k] == 0]
+    events = [(int(s), buses[src[k]], k) for k, s in enumerate(ns(t)) if src[k] in buses]
     events += [(int(s), "/gnss", k) for k, s in enumerate(ns(gnss_t))]
     events += [(int(s), "/camera", k) for k, s in enumerate(ns(frame_t))]
     events.sort()
-    log = root / "rav4.mcap"
     with RosLogWriter(log, "mcap") as writer:
-        writer.add_topic("/can", "can_msgs/msg/Frame")
+        for topic in buses.values():
+            writer.add_topic(topic, "can_msgs/msg/Frame")
         writer.add_topic("/gnss", "sensor_msgs/msg/NavSatFix")
         writer.add_topic("/camera", "sensor_msgs/msg/CompressedImage")
         make = writer.messages
         for time_ns, topic, k in events:
-            if topic == "/can":
+            if topic in buses.values():
                 payload = np.frombuffer(data[k].ljust(8, b"\0"), np.uint8)
                 msg = make.can_frame(time_ns, "can0", int(address[k]), payload)
             elif topic == "/gnss":
@@ -140,16 +139,30 @@ def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
             else:
                 msg = make.compressed_image(time_ns, "front", "png", png)
             writer.write(topic, time_ns, msg)
+
+
+#: The RAV4 profile's signals, from the powertrain bus.
+RAV4_SIGNALS = (
+    '[signals.speed]\ncan_message = "WHEEL_SPEEDS"\n'
+    'can_signals = ["WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR"]\n'
+    f'reduce = "mean"\nscale = {1 / 3.6!r}\n'
+    "[signals.steering]           # in degrees here, to compare with comma\n"
+    'can_message = "STEER_ANGLE_SENSOR"\ncan_signals = ["STEER_ANGLE", "STEER_FRACTION"]\n'
+)
+
+
+@pytest.fixture(scope="session")
+def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The real RAV4 segment packed into an MCAP log: CAN bus 0, GNSS, a 20 Hz front camera."""
+    root = tmp_path_factory.mktemp("rav4")
+    log = root / "rav4.mcap"
+    pack_rav4(log, {0: "/can"})
     profile = root / "rav4.toml"
     profile.write_text(
         '[images]\nwidth = 80\nheight = 60\n[cameras]\nfront = "/camera"\n'
         f'[can]\ntopic = "/can"\ndbc = "{DBC / "toyota_nodsu_pt_generated.dbc"}"\n'
-        '[signals.speed]\ncan_message = "WHEEL_SPEEDS"\n'
-        'can_signals = ["WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR"]\n'
-        f'reduce = "mean"\nscale = {1 / 3.6!r}\n'
-        "[signals.steering]           # in degrees here, to compare with comma\n"
-        'can_message = "STEER_ANGLE_SENSOR"\ncan_signals = ["STEER_ANGLE", "STEER_FRACTION"]\n'
-        '[position]\ntopic = "/gnss"\n'
+        + RAV4_SIGNALS
+        + '[position]\ntopic = "/gnss"\n'
     )
     return log, profile
 

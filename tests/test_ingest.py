@@ -18,11 +18,15 @@ import pytest
 from drivelog import atomic
 from drivelog.dataset import open_dataset
 from drivelog.errors import DrivelogError, ProfileError
+from drivelog.info import summarize_log
+from drivelog.ingest import profile_and_dbc
 from drivelog.logs.write import RosLogWriter
+from drivelog.profile import load_profile
 from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC
+from pipelines.check import run_check
 from pipelines.ingest import IngestConfig, log_key, run_ingest
 from pipelines.synth import SynthOutputs
-from tests.conftest import RAV4, REPO, read_with_mcap, stamp
+from tests.conftest import DBC, RAV4, RAV4_SIGNALS, REPO, pack_rav4, read_with_mcap, stamp
 
 ONE = IngestConfig(workers=1)
 
@@ -341,15 +345,8 @@ def test_out_of_order_messages_are_put_back_in_order(tmp_path: Path) -> None:
     assert len(frames) == 40
 
 
-@pytest.mark.shared_data
-def test_the_rav4_segment_ingests_with_commas_own_values(
-    rav4_log: tuple[Path, Path], tmp_path: Path
-) -> None:
-    log, profile = rav4_log
-    record = run_ingest([log], profile, tmp_path / "ds", ONE)
-    frames = open_dataset(tmp_path / "ds").frames()
-    assert record["counts"]["front_frames"] == 1200
-    assert len(frames) > 1150
+def assert_commas_own_values(frames: pd.DataFrame) -> None:
+    """Each frame's speed and steering are comma's own latest `speed` and `steering_angle`."""
     t = frames["timestamp_ns"].to_numpy()
     processed = RAV4 / "processed_log" / "CAN"
     for name, column, tolerance in (("steering_angle", "steering", 0.0), ("speed", "speed", 1e-9)):
@@ -359,6 +356,115 @@ def test_the_rav4_segment_ingests_with_commas_own_values(
         np.testing.assert_allclose(
             frames[column].to_numpy(), values[latest], rtol=0, atol=tolerance
         )
+
+
+#: A stand-in for the RAV4's radar bus DBC (not in ../shared/data): one of its track messages.
+RADAR_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: RADAR
+BO_ 528 TRACK_A_0: 8 RADAR
+ SG_ LONG_DIST : 7|11@0+ (0.04,0) [0|327.6] "m" XXX
+"""
+
+
+@pytest.fixture(scope="module")
+def two_buses(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The RAV4 segment with its powertrain bus (0) and radar bus (1) on topics of their own."""
+    root = tmp_path_factory.mktemp("buses")
+    pack_rav4(root / "rav4.mcap", {0: "/can/pt", 1: "/can/radar"})
+    (root / "radar.dbc").write_text(RADAR_DBC)
+    return root
+
+
+def two_bus_profile(root: Path, radar_dbc: str, extra: str = "") -> Path:
+    profile = root / "buses.toml"
+    profile.write_text(
+        '[images]\nwidth = 80\nheight = 60\n[cameras]\nfront = "/camera"\n'
+        f'[can."/can/pt"]\ndbc = "{DBC / "toyota_nodsu_pt_generated.dbc"}"\n'
+        f'[can."/can/radar"]\ndbc = "{radar_dbc}"\n' + RAV4_SIGNALS + extra
+    )
+    return profile
+
+
+@pytest.mark.shared_data
+def test_each_can_topic_is_decoded_with_its_own_dbc(two_buses: Path, tmp_path: Path) -> None:
+    """Before, one DBC named every CAN topic's ids: the radar bus's 0x226 was the powertrain's
+    BRAKE_MODULE. Now each topic has its own, and each signal is read from the bus whose DBC
+    has its message."""
+    profile = two_bus_profile(two_buses, "radar.dbc")
+    loaded, dbcs = profile_and_dbc(profile)
+    assert {s.can_topic for s in loaded.signals.values()} == {"/can/pt"}
+    labels = {s.topic for s in summarize_log(two_buses / "rav4.mcap", dbcs).can_ids}
+    assert "/can/radar 0x210 TRACK_A_0" in labels and "/can/pt 0x0AA WHEEL_SPEEDS" in labels
+    assert "/can/radar 0x226" in labels  # not the powertrain's BRAKE_MODULE
+    check = run_check(two_buses / "rav4.mcap", profile, seconds=10.0)
+    assert not check.problems and set(check.can_ids_seen) == {"/can/pt", "/can/radar"}
+    assert "0x210" in check.can_ids_seen["/can/radar"] and "0x0AA" in check.can_ids_seen["/can/pt"]
+    assert {m["topic"] for m in check.can} == {"/can/pt"}
+    run_ingest([two_buses / "rav4.mcap"], profile, tmp_path / "ds", ONE)
+    assert_commas_own_values(open_dataset(tmp_path / "ds").frames())
+
+
+@pytest.mark.shared_data
+def test_a_message_in_two_buses_dbcs_needs_its_topic_named(two_buses: Path) -> None:
+    pt = DBC / "toyota_nodsu_pt_generated.dbc"
+    profile = two_bus_profile(two_buses, str(pt))
+    with pytest.raises(
+        ProfileError,
+        match=r"\[signals.speed\] message WHEEL_SPEEDS is in the DBCs "
+        r"of /can/pt, /can/radar; say which with can_topic",
+    ):
+        profile_and_dbc(profile)
+    text = (
+        profile.read_text()
+        .replace(
+            'can_message = "WHEEL_SPEEDS"', 'can_message = "WHEEL_SPEEDS"\ncan_topic = "/can/radar"'
+        )
+        .replace(
+            'can_message = "STEER_ANGLE_SENSOR"',
+            'can_message = "STEER_ANGLE_SENSOR"\ncan_topic = "/can/pt"',
+        )
+    )
+    profile.write_text(text)
+    loaded, _ = profile_and_dbc(profile)
+    assert loaded.signals["speed"].can_topic == "/can/radar"
+    profile.write_text(text.replace('can_topic = "/can/radar"', 'can_topic = "/can/body"'))
+    with pytest.raises(
+        ProfileError,
+        match="can_topic = '/can/body' is not a \\[can\\] topic; they are: /can/pt, /can/radar",
+    ):
+        profile_and_dbc(profile)
+
+
+def test_can_is_one_bus_or_a_table_per_topic(tmp_path: Path) -> None:
+    base = '[cameras]\nfront = "/f"\n[signals.speed]\ntopic = "/s"\nfield = "data"\n'
+    base += '[signals.steering]\ntopic = "/s"\nfield = "data"\n'
+    for can, error in (
+        ('[can]\ntopic = "/can"\n', "missing"),
+        ('[can]\ndbc = "a.dbc"\n"/can/pt" = { dbc = "b.dbc" }\n', "a table per CAN topic"),
+        ('[can."/can/pt"]\ndbc = "b.dbc"\ntopic = "/x"\n', "it takes only dbc"),
+    ):
+        (tmp_path / "p.toml").write_text(base + can)
+        with pytest.raises(ProfileError, match=error):
+            load_profile(tmp_path / "p.toml")
+    (tmp_path / "p.toml").write_text(
+        base + '[can."/can/pt"]\ndbc = "pt.dbc"\n[can."/can/radar"]\ndbc = "radar.dbc"\n'
+    )
+    buses = load_profile(tmp_path / "p.toml").can
+    assert [(b.topic, b.dbc) for b in buses] == [("/can/pt", "pt.dbc"), ("/can/radar", "radar.dbc")]
+
+
+@pytest.mark.shared_data
+def test_the_rav4_segment_ingests_with_commas_own_values(
+    rav4_log: tuple[Path, Path], tmp_path: Path
+) -> None:
+    log, profile = rav4_log
+    record = run_ingest([log], profile, tmp_path / "ds", ONE)
+    frames = open_dataset(tmp_path / "ds").frames()
+    assert record["counts"]["front_frames"] == 1200
+    assert len(frames) > 1150
+    assert_commas_own_values(frames)
     # No position before the first fix: left empty, never a dropped frame.
     assert frames["lat"].notna().mean() > 0.99
     assert frames["lat"].dropna().between(37.0, 38.5).all()

@@ -64,7 +64,8 @@ def test_the_documented_example_loads(tmp_path: Path) -> None:
     assert profile.signals["speed"].can_signals[3] == "WHEEL_SPEED_RR"
     assert profile.signals["steering"].full_scale == 450.0
     assert profile.signals["throttle"].field == "data"
-    assert profile.can is not None and profile.can.dbc_path(profile.path) == tmp_path / "car.dbc"
+    (bus,) = profile.can
+    assert bus.dbc_path(profile.path) == tmp_path / "car.dbc"
     assert profile.clock.camera_tolerance_ms == 5.0
     assert profile.images.width == 320
 

@@ -122,8 +122,8 @@ def test_profile_beside_the_log_reads_it(synth_logs: dict) -> None:
     profile = load_profile(outputs.profile)
     summary = summarize_log(outputs.log)
     profile.check_topics([t.topic for t in summary.topics], outputs.log.name)
-    assert profile.can is not None
-    db = load_dbc(profile.can.dbc_path(profile.path))
+    (bus,) = profile.can
+    db = load_dbc(bus.dbc_path(profile.path))
     messages = read_with_rosbags(outputs.log, ros1=True)
     can = [m for t, m in messages if t == CAN_TOPIC]
     frames = CanFrames.from_arrays(

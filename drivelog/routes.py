@@ -12,6 +12,7 @@ fitted over several metres of path rather than differenced fix to fix.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,8 +21,18 @@ from drivelog.config import RouteConfig
 from drivelog.errors import DrivelogError
 
 FloatArray = NDArray[np.float64]
-STRAIGHT, LEFT, RIGHT = 0, 1, 2
-COMMANDS = ("straight", "left", "right")
+
+
+class RouteCommand(IntEnum):
+    """A frame's route command (the paper's straight, left, right), as the shards store it."""
+
+    STRAIGHT = 0
+    LEFT = 1
+    RIGHT = 2
+
+
+STRAIGHT, LEFT, RIGHT = RouteCommand
+COMMANDS = tuple(command.name.lower() for command in RouteCommand)  # by value
 EARTH_RADIUS_M = 6_378_137.0
 
 

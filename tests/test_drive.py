@@ -14,17 +14,11 @@ import pytest
 from drivelog.config import RouteConfig
 from drivelog.drive.referee import AttemptResult, drive_attempt, turn_spans
 from drivelog.drive.scores import per_intervention, scores, success_rate
+from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.sim.car import CAN_HZ, WHEELBASE_M, Car, CarLimits, Plan
 from drivelog.sim.driver import Expert, nearest_index
 from drivelog.sim.env import LoopConfig
-from drivelog.sim.route import (
-    LEFT,
-    RIGHT,
-    STRAIGHT,
-    RoutePath,
-    reverse_actions,
-    route_through,
-)
+from drivelog.sim.route import RoutePath, reverse_actions, route_through
 from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
 from drivelog.sim.town import Attempt, route_commands, town_attempts
 from drivelog.sim.world import StreetGrid

@@ -18,11 +18,12 @@ from drivelog.drive.logs import ENGAGED_TOPIC, INTERVENTION_TOPIC
 from drivelog.drive.policies import one_thread
 from drivelog.drive.referee import drive_attempt
 from drivelog.images import decode_jpeg
+from drivelog.routes import LEFT, STRAIGHT
 from drivelog.sim.cameras import Cameras
 from drivelog.sim.car import Plan
 from drivelog.sim.env import LoopConfig
 from drivelog.sim.render import daylight
-from drivelog.sim.route import LEFT, STRAIGHT, route_through
+from drivelog.sim.route import route_through
 from drivelog.sim.safety import INTERVENTIONS
 from drivelog.sim.town import Attempt
 from drivelog.sim.world import StreetGrid

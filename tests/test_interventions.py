@@ -20,9 +20,10 @@ from drivelog.drive.referee import drive_attempt
 from drivelog.errors import DrivelogError
 from drivelog.export import expert_frames, near_takeover, takeovers
 from drivelog.loader import ShardDataset
+from drivelog.routes import LEFT, STRAIGHT
 from drivelog.sim.car import Plan
 from drivelog.sim.env import LoopConfig
-from drivelog.sim.route import LEFT, STRAIGHT, route_through
+from drivelog.sim.route import route_through
 from drivelog.sim.safety import TAKEOVER
 from drivelog.sim.town import Attempt
 from drivelog.sim.world import StreetGrid

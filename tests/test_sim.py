@@ -16,12 +16,13 @@ from gymnasium.utils.env_checker import check_env
 from drivelog.config import SynthConfig
 from drivelog.drive.policies import ExpertPolicy
 from drivelog.drive.referee import Referee, drive_attempt
+from drivelog.routes import LEFT, STRAIGHT
 from drivelog.sim import parked
 from drivelog.sim.car import Plan
 from drivelog.sim.driver import Expert
 from drivelog.sim.env import ENV_ID, DrivingEnv, LoopConfig
 from drivelog.sim.parked import ParkedCar, gap_ahead, park_cars
-from drivelog.sim.route import LEFT, STRAIGHT, route_through
+from drivelog.sim.route import route_through
 from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
 from drivelog.sim.town import Attempt, town_attempts
 from drivelog.sim.world import StreetGrid

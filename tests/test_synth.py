@@ -14,7 +14,7 @@ from drivelog.can import CanFrames, decode_signals, load_dbc
 from drivelog.config import SynthConfig
 from drivelog.info import summarize_log
 from drivelog.profile import load_profile
-from drivelog.sim.route import LEFT, RIGHT, STRAIGHT
+from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC, GNSS_TOPIC, SyntheticDrive
 from pipelines.synth import SynthOutputs, run_synth
 from tests.conftest import SMALL, read_with_mcap, stamp

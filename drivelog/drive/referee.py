@@ -25,10 +25,11 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.routes import STRAIGHT
 from drivelog.sim.car import STEERING_RATIO, Plan
 from drivelog.sim.driver import DriveTrace, pedals
 from drivelog.sim.env import DrivingEnv, LoopConfig, Tick, Where
-from drivelog.sim.route import STRAIGHT, RoutePath
+from drivelog.sim.route import RoutePath
 from drivelog.sim.safety import STALL, SafetyConfig
 from drivelog.sim.town import Attempt, World
 

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from drivelog.drive.referee import AttemptResult
-from drivelog.sim.route import LEFT, RIGHT, STRAIGHT
+from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.sim.safety import INTERVENTIONS
 
 Z95 = 1.959963984540054

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.routes import STRAIGHT
 from drivelog.sim.car import (
     CAN_HZ,
     STEERING_RATIO,
@@ -21,7 +22,7 @@ from drivelog.sim.car import (
     Plan,
     wheel_to_steering,
 )
-from drivelog.sim.route import STRAIGHT, RoutePath
+from drivelog.sim.route import RoutePath
 from drivelog.sim.traffic import LENGTH_M as PACE_LENGTH_M
 from drivelog.sim.traffic import PaceCar
 

@@ -11,12 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.sim.world import StreetGrid
 
 FloatArray = NDArray[np.float64]
 
 HEADINGS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])  # E, N, W, S
-STRAIGHT, LEFT, RIGHT = 0, 1, 2  # the route command values
+# A junction's action is the route command of its turn.
 ACTION_PROBABILITIES = (0.5, 0.25, 0.25)
 
 
@@ -133,7 +134,7 @@ def reverse_actions(
         i, j = i + int(HEADINGS[h][0]), j + int(HEADINGS[h][1])
         h = _turned(h, action)
     i, j = i + int(HEADINGS[h][0]), j + int(HEADINGS[h][1])
-    mirrored = {STRAIGHT: STRAIGHT, LEFT: RIGHT, RIGHT: LEFT}
+    mirrored: dict[int, int] = {STRAIGHT: STRAIGHT, LEFT: RIGHT, RIGHT: LEFT}
     return (i, j), (h + 2) % 4, [mirrored[a] for a in reversed(actions)]
 
 
@@ -155,7 +156,7 @@ class _Walk:
         start_along: float = 0.0,
     ) -> None:
         self.grid, self.step = grid, step_m
-        self.radius = {LEFT: left_radius_m, RIGHT: right_radius_m}
+        self.radius: dict[int, float] = {LEFT: left_radius_m, RIGHT: right_radius_m}
         self.heading = heading
         self.jx, self.jy = start[0] * grid.block_m, start[1] * grid.block_m
         self.start_along = start_along

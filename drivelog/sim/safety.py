@@ -27,21 +27,31 @@ docs/drive.md gives the reasons for each threshold.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 
-from drivelog.sim.route import LEFT, RIGHT, STRAIGHT, RoutePath
+from drivelog.routes import LEFT, RIGHT, STRAIGHT
+from drivelog.sim.route import RoutePath
 
-OBSTACLE, ROAD_POSITION, DISOBEYED_NAVIGATION, FAILED_MANOEUVRE, DYNAMIC_VEHICLE, STALL = range(6)
-#: The intervention types, as `drivelog drive` reports them: the paper's Fig. 5b, and the stall.
-INTERVENTIONS = (
-    "obstacle",
-    "road_position",
-    "disobeyed_navigation",
-    "failed_manoeuvre",
-    "dynamic_vehicle",
-    "stall",
+
+class InterventionKind(IntEnum):
+    """The intervention types, as `drivelog drive` reports them and logs and shards code them:
+    the paper's Fig. 5b, and the stall."""
+
+    OBSTACLE = 0
+    ROAD_POSITION = 1
+    DISOBEYED_NAVIGATION = 2
+    FAILED_MANOEUVRE = 3
+    DYNAMIC_VEHICLE = 4
+    STALL = 5
+
+
+OBSTACLE, ROAD_POSITION, DISOBEYED_NAVIGATION, FAILED_MANOEUVRE, DYNAMIC_VEHICLE, STALL = (
+    InterventionKind
 )
+#: Their names, by code.
+INTERVENTIONS = tuple(kind.name.lower() for kind in InterventionKind)
 #: The code of a takeover whose type the log does not say (a fleet's logs that mark only who
 #: drove): what export gives the frame where `engaged` turns 0. Codes: INTERVENTIONS' indices,
 #: then this (6; it was 5 before the stall had a code, shards format version 2); -1 for none.

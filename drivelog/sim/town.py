@@ -17,17 +17,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivelog.config import ClosedLoopConfig, RouteConfig
-from drivelog.routes import commands_for, detect_turns, heading_from_yaw
+from drivelog.routes import LEFT, RIGHT, STRAIGHT, commands_for, detect_turns, heading_from_yaw
 from drivelog.sim.render import daylight
-from drivelog.sim.route import (
-    HEADINGS,
-    LEFT,
-    RIGHT,
-    STRAIGHT,
-    RoutePath,
-    reverse_actions,
-    route_through,
-)
+from drivelog.sim.route import HEADINGS, RoutePath, reverse_actions, route_through
 from drivelog.sim.world import StreetGrid
 
 ROUTE_M = 1000.0

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from drivelog.can import encode_signals, load_dbc
 from drivelog.config import LogFormat, SynthConfig
 from drivelog.logs.write import RosLogWriter
+from drivelog.routes import COMMANDS, STRAIGHT
 from drivelog.sim.car import CAN_HZ, STEERING_FULL_SCALE_DEG, STEERING_RATIO, WHEELBASE_M
 from drivelog.sim.driver import DriveTrace, simulate_drive
 from drivelog.sim.parked import ParkedCar, park_cars, passing_line
@@ -39,7 +40,7 @@ from drivelog.sim.render import (
     render_size,
     to_size,
 )
-from drivelog.sim.route import STRAIGHT, RoutePath, build_route
+from drivelog.sim.route import RoutePath, build_route
 from drivelog.sim.traffic import line_pose
 from drivelog.sim.world import StreetGrid
 
@@ -59,7 +60,6 @@ CAMERA_HZ = 15.0
 GNSS_HZ = 10.0
 ORIGIN_LAT_LON = (51.5200, -0.1000)
 EARTH_RADIUS_M = 6_378_137.0
-COMMAND_NAMES = ("straight", "left", "right")
 
 
 def dbc_path() -> Path:
@@ -338,7 +338,7 @@ class SyntheticDrive:
             turns.append(
                 {
                     "id": turn_id,
-                    "direction": COMMAND_NAMES[junction.action],
+                    "direction": COMMANDS[junction.action],
                     "command": junction.action,
                     "command_start_ns": self.stamp_ns(time_at(start_s) or 0.0),
                     "start_ns": self.stamp_ns(time_at(junction.s_start) or 0.0),
@@ -354,7 +354,7 @@ class SyntheticDrive:
             "minutes": cfg.minutes,
             "origin_lat_lon": list(ORIGIN_LAT_LON),
             "command_lookahead_m": cfg.command_lookahead_m,
-            "commands": {str(i): name for i, name in enumerate(COMMAND_NAMES)},
+            "commands": {str(i): name for i, name in enumerate(COMMANDS)},
             "frames": {
                 "timestamp_ns": [self.stamp_ns(float(t)) for t in frame_t],
                 "command": command.tolist(),

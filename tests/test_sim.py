@@ -70,6 +70,17 @@ def test_the_environment_passes_gymnasiums_own_checker(cameras: tuple[str, ...])
     check_env(DrivingEnv(cameras=cameras, size=(64, 36)), skip_render_check=True)
 
 
+def test_it_renders_the_front_camera_for_videos() -> None:
+    env = DrivingEnv(cameras=(), render_mode="rgb_array")
+    check_env(env)  # with the render checks
+    env.reset(seed=0, options={"attempt": 0})
+    frame = env.render()
+    assert frame is not None and frame.shape == (180, 320, 3) and frame.dtype == np.uint8
+    assert DrivingEnv(cameras=()).render() is None
+    with pytest.raises(ValueError, match="render_mode must be None or 'rgb_array'"):
+        DrivingEnv(render_mode="human")
+
+
 def test_a_policy_sees_its_cameras_the_command_and_its_speed_and_nothing_else() -> None:
     env = DrivingEnv(cameras=("front", "left"), size=(64, 36))
     observation, info = env.reset(seed=0, options={"attempt": "A-forward"})

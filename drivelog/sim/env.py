@@ -31,7 +31,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from drivelog.config import RouteConfig
-from drivelog.sim.cameras import Cameras
+from drivelog.sim.cameras import Cameras, Pose
 from drivelog.sim.car import CAN_HZ, Car, CarLimits, Plan, track
 from drivelog.sim.driver import Expert, nearest_index
 from drivelog.sim.parked import gap_ahead, park_cars, passing_line
@@ -52,6 +52,7 @@ PACE_CAR_MAX_MPS = 15 / 3.6  # the paper's pace car: up to 15 km/h
 ACTION_LOW = np.array([-50.0, -50.0, -2.0, -50.0], dtype=np.float32)
 ACTION_HIGH = -ACTION_LOW
 MAX_SPEED_MPS = 50.0  # the observation's bound
+RENDER_SIZE = (320, 180)
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
     """A policy drives an attempt of `world` (default: the test town), seen by `cameras` (some
     of front, left, right; none: no images) at `size` (width, height)."""
 
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Env declares it so)
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": FRAME_HZ}  # noqa: RUF012
 
     def __init__(
         self,
@@ -112,6 +113,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
         cfg: LoopConfig | None = None,
         cameras: Sequence[str] = ("front",),
         size: tuple[int, int] = (160, 90),
+        render_mode: str | None = None,
     ) -> None:
         self.world = world or Town()
         self.cfg = cfg or LoopConfig()
@@ -127,6 +129,15 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             observation["cameras"] = spaces.Box(0, 255, self.camera_shape, np.uint8)
         self.observation_space = spaces.Dict(observation)
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
+        self.render_mode = render_mode
+        # What render() shows: the front camera at 320x180, whoever drives.
+        self.viewer = (
+            Cameras(self.world.grid, self.world.brightness, ("front",), RENDER_SIZE)
+            if render_mode
+            else None
+        )
         self.supervisor: Supervisor | None = None
         self.attempt: Attempt | None = None
         self.over = True
@@ -212,6 +223,12 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
         self.over = terminated or truncated
         reward = float(self.path.s[self.i]) - start
         return self._observe(), reward, terminated, truncated, self._info(events)
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """With render_mode "rgb_array": the front camera's RGB image now, at 320x180."""
+        if self.viewer is None or self.attempt is None:
+            return None
+        return self.viewer.images(*self._scene())[0]
 
     def take_over(self) -> None:
         """The expert drives from now on; the plans on their way are dropped."""
@@ -324,15 +341,19 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             if self.expert_drives:  # no policy looks: not rendered
                 observation["cameras"] = np.zeros(self.camera_shape, np.uint8)
             else:
-                pose = (self.car.x, self.car.y, self.car.yaw)
-                lead = self.pace.pose() if self.pace is not None and self.pace.on_route else None
-                near = [
-                    p
-                    for car, p in zip(self.parked, self.parked_poses, strict=True)
-                    if -20.0 < car.s_m - self.route_s < MAX_RANGE_M
-                ]
-                observation["cameras"] = np.stack(self.sensor.images(pose, lead, near))
+                observation["cameras"] = np.stack(self.sensor.images(*self._scene()))
         return observation
+
+    def _scene(self) -> tuple[Pose, Pose | None, list[Pose]]:
+        """What the cameras see: the car's pose, the pace car's, the parked cars near."""
+        pose = (self.car.x, self.car.y, self.car.yaw)
+        lead = self.pace.pose() if self.pace is not None and self.pace.on_route else None
+        near = [
+            p
+            for car, p in zip(self.parked, self.parked_poses, strict=True)
+            if -20.0 < car.s_m - self.route_s < MAX_RANGE_M
+        ]
+        return pose, lead, near
 
     def _info(self, events: list[int]) -> dict[str, Any]:
         car = replace(self.car)

@@ -10,7 +10,7 @@ from cli.argtypes import OutputPath, camera_size, setting
 from drivelog.config import FORMATS, SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
-from drivelog.settings import from_args
+from drivelog.settings import IMAGE_SIZE, from_args
 
 
 def register(commands: Any) -> None:
@@ -45,9 +45,9 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--camera-size",
         type=camera_size,
-        default=(320, 180),
+        default=IMAGE_SIZE,
         metavar="WxH",
-        help="camera image size (default 320x180)",
+        help=f"camera image size (default {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]})",
     )
     parser.add_argument(
         "--labels",

@@ -13,6 +13,7 @@ from drivelog.settings import (
     BATCH,
     COUNT,
     IMAGE_SIDE,
+    IMAGE_SIZE,
     LEARNING_RATE,
     METRES,
     PERCENT,
@@ -55,8 +56,8 @@ class SynthConfig:
 
     minutes: float = number(2.0, MINUTES)
     seed: int = number(0, SEED)
-    camera_width: int = number(320, IMAGE_SIDE)
-    camera_height: int = number(180, IMAGE_SIDE)
+    camera_width: int = number(IMAGE_SIZE[0], IMAGE_SIDE)
+    camera_height: int = number(IMAGE_SIZE[1], IMAGE_SIDE)
     jpeg_quality: int = number(90, PERCENT)
     # A turn's command starts this far before its arc.
     command_lookahead_m: float = number(20.0, METRES)

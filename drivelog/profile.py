@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from drivelog.errors import ProfileError
 from drivelog.records import read_toml
-from drivelog.settings import IMAGE_SIDE, PERCENT, Range, build, number
+from drivelog.settings import IMAGE_SIDE, IMAGE_SIZE, PERCENT, Range, build, number
 
 #: The roles a signal can fill; each becomes a column of the frame table. `engaged` (1 while an
 #: autonomy stack drove, 0 while a person did) and `intervention` (a takeover's type code at its
@@ -54,8 +54,8 @@ class ClockConfig:
 class ImageConfig:
     """The size and quality of the images the dataset stores."""
 
-    width: int = number(320, IMAGE_SIDE)
-    height: int = number(180, IMAGE_SIDE)
+    width: int = number(IMAGE_SIZE[0], IMAGE_SIDE)
+    height: int = number(IMAGE_SIZE[1], IMAGE_SIDE)
     jpeg_quality: int = number(90, PERCENT)
 
 

@@ -55,6 +55,8 @@ SEED = Range(0, 2**32 - 1)  # numpy's seeds (and so every town's)
 SHARE = Range(0, 1, above=True)  # a fraction of the data, some of it kept
 PERCENT = Range(1, 100)  # JPEG quality
 IMAGE_SIDE = Range(8, 4096)  # pixels of a stored or rendered image, each side
+#: The image size (width, height) that synth logs and ingest's stored images default to.
+IMAGE_SIZE = (320, 180)
 WIDTH = Range(0, 8, above=True)  # the model's channel multiplier
 BATCH = Range(1, 4096)
 LEARNING_RATE = Range(0, 10, above=True)

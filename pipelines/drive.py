@@ -28,6 +28,7 @@ from drivelog.images import jpeg_size
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy
 from drivelog.records import files_hash, read_json
+from drivelog.settings import IMAGE_SIZE
 from drivelog.shards import MANIFEST, read_manifest
 from drivelog.sim.env import LoopConfig
 from drivelog.sim.parked import LATERAL_M
@@ -87,8 +88,8 @@ class _Driver:
 
     @property
     def image_size(self) -> tuple[int, int]:
-        """What the policy sees at (a baseline sees nothing: its logs are at 320x180)."""
-        return (int(self.size[0]), int(self.size[1])) if self.size else (320, 180)
+        """What the policy sees at (a baseline sees nothing: its logs are at synth's size)."""
+        return (int(self.size[0]), int(self.size[1])) if self.size else IMAGE_SIZE
 
     def record(self) -> dict[str, Any]:
         size = list(self.size) if self.size else None

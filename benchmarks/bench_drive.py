@@ -18,7 +18,6 @@ import sys
 import time
 from typing import Any
 
-import numpy as np
 import torch
 
 from drivelog.drive.policies import ExpertPolicy, RunPolicy, one_thread
@@ -40,8 +39,7 @@ def drive(env: DrivingEnv, policy: Any) -> tuple[float, float]:
     observation, info = referee.reset(seed=0, options={"attempt": town_attempts()[0]})
     done = False
     while not done:
-        plan = policy.plan(observation, info)
-        action = np.array([plan.speed, plan.speed_slope, plan.steering, plan.steering_slope])
+        action = policy.plan(observation, info).action()
         observation, _, terminated, truncated, info = referee.step(action)
         done = terminated or truncated
     wall = time.perf_counter() - start

@@ -31,7 +31,8 @@ from drivelog.records import files_hash, read_json
 from drivelog.settings import IMAGE_SIZE
 from drivelog.shards import MANIFEST, read_manifest
 from drivelog.sim.env import LoopConfig
-from drivelog.sim.parked import LATERAL_M
+from drivelog.sim.parked import ParkedCar
+from drivelog.sim.parked import poses as parked_poses
 from drivelog.sim.safety import INTERVENTIONS
 from drivelog.sim.town import Attempt, Town, town_attempts
 from drivelog.storage import as_path, parquet_file, remove, remove_if_empty
@@ -289,7 +290,8 @@ def run_drive(
             marks = [(i.x, i.y, i.kind) for i in result.interventions]
             title = f"{driver.name} {label}: {result.distance_m:.0f} m, {len(marks)} interventions"
             route = (attempt.path.x, attempt.path.y)
-            parked = [attempt.path.pose_at(s, LATERAL_M)[:2] for s in result.parked_m]
+            cars = [ParkedCar(s) for s in result.parked_m]
+            parked = [pose[:2] for pose in parked_poses(attempt.path, cars)]
             png = path.with_suffix(".png")
             attempt_map(route, result.trace, marks, INTERVENTIONS, title, png, parked)
             atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, seed)})

@@ -43,16 +43,12 @@ TURN = Attempt(
 )
 
 
-def as_action(plan: Plan) -> np.ndarray:
-    return np.array([plan.speed, plan.speed_slope, plan.steering, plan.steering_slope])
-
-
 def run_episode(env: gymnasium.Env[Any, Any], policy: Any, **reset: Any) -> dict[str, Any]:
     observation, info = env.reset(**reset)
     steps, reward, events = 0, 0.0, []
     while True:
         observation, r, terminated, truncated, info = env.step(
-            as_action(policy.plan(observation, info))
+            policy.plan(observation, info).action()
         )
         steps, reward = steps + 1, reward + r
         events += info.get("events", [])
@@ -88,7 +84,7 @@ def test_a_policy_sees_its_cameras_the_command_and_its_speed_and_nothing_else() 
     assert observation["cameras"].shape == (2, 36, 64, 3)
     assert env.observation_space.contains(observation)
     for _ in range(30):
-        observation, _, _, _, info = env.step(as_action(info["expert"]))
+        observation, _, _, _, info = env.step(info["expert"].action())
         assert env.observation_space.contains(observation)
     assert observation["speed"][0] == pytest.approx(info["car"].v, abs=1e-6)
     assert info["car"].v > 0
@@ -102,7 +98,7 @@ def test_a_step_is_one_front_camera_frame() -> None:
     _, info = env.reset(seed=0, options={"attempt": 0})
     times = [info["t"]]
     for _ in range(45):
-        _, _, _, _, info = env.step(as_action(info["expert"]))
+        _, _, _, _, info = env.step(info["expert"].action())
         times.append(info["t"])
     assert times[-1] == pytest.approx(3.0)  # 45 frames at 15 Hz
     assert set(np.round(np.diff(times), 2)) == {0.06, 0.07}  # 6 or 7 ticks at 100 Hz
@@ -172,7 +168,7 @@ def test_the_policy_sees_only_the_frames_it_drives_and_is_told_when_it_resumes()
     resumed, gaps, last = [], [], info["t"]
     done = False
     while not done:
-        _, _, terminated, truncated, info = env.step(as_action(SteerStraight().plan({}, info)))
+        _, _, terminated, truncated, info = env.step(SteerStraight().plan({}, info).action())
         done = terminated or truncated
         if not done:
             resumed.append(info["resumed"])
@@ -305,7 +301,7 @@ def test_the_cameras_see_the_parked_cars() -> None:
     first = info["parked_m"][0]
     red = 0
     while info["route_s"] < first - 8:
-        observation, _, _, _, info = env.step(as_action(info["expert"]))
+        observation, _, _, _, info = env.step(info["expert"].action())
         image = observation["cameras"][0].astype(int)
         red = int(((image[..., 0] > 120) & (image[..., 1] < 70) & (image[..., 2] < 70)).sum())
     assert red > 50  # the parked car's body, in PALETTE's vehicle red

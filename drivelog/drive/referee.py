@@ -98,7 +98,7 @@ class Referee(gymnasium.Wrapper[dict[str, Any], NDArray[Any], dict[str, Any], ND
         sim = self.sim
         assert sim.attempt is not None
         self.result = AttemptResult(sim.attempt.name, sim.pace is not None)
-        self.result.parked_m = [car.s_m for car in sim.parked]
+        self.result.parked_m = info["parked_m"]
         self.result.trace = {name: [] for name in (*TRACED, "engaged", "intervention")}
         self.result.plans = {name: [] for name in PLANNED}
         self.result.expert = {name: [] for name in LABELLED}
@@ -299,10 +299,7 @@ def drive_attempt(
     observation, info = env.reset(seed=seed, options={"attempt": attempt})
     done = False
     while not done:
-        plan = policy.plan(observation, info)
-        action = np.array(
-            [plan.speed, plan.speed_slope, plan.steering, plan.steering_slope], dtype=np.float64
-        )
+        action = policy.plan(observation, info).action()
         observation, _, terminated, truncated, info = env.step(action)
         done = terminated or truncated
     return env.result

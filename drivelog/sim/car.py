@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 CAN_HZ = 100.0
 WHEELBASE_M = 2.7
@@ -89,6 +90,10 @@ class Plan:
     steering: float
     steering_slope: float
 
+    def action(self) -> NDArray[np.float64]:
+        """The plan as the environment's action: its four numbers, in this order."""
+        return np.array([self.speed, self.speed_slope, self.steering, self.steering_slope])
+
 
 def track(plan: Plan, since_s: float, car: Car, gain: float) -> tuple[float, float]:
     """The low-level controller: (road-wheel angle, acceleration) that follow the plan's line
@@ -97,3 +102,8 @@ def track(plan: Plan, since_s: float, car: Car, gain: float) -> tuple[float, flo
     steering = plan.steering + plan.steering_slope * since_s
     speed = plan.speed + plan.speed_slope * since_s
     return steering_to_wheel(steering), plan.speed_slope + gain * (speed - car.v)
+
+
+def wrap(angle: float) -> float:
+    """An angle in [-pi, pi)."""
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)

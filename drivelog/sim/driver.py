@@ -21,6 +21,7 @@ from drivelog.sim.car import (
     CarLimits,
     Plan,
     wheel_to_steering,
+    wrap,
 )
 from drivelog.sim.route import RoutePath
 from drivelog.sim.traffic import LENGTH_M as PACE_LENGTH_M
@@ -105,8 +106,7 @@ def pursuit_angle(
         offset_m += float(line[i_t])
     tx = path.x[i_t] - np.sin(h_t) * offset_m
     ty = path.y[i_t] + np.cos(h_t) * offset_m
-    alpha = np.arctan2(ty - car.y, tx - car.x) - car.yaw
-    alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+    alpha = wrap(np.arctan2(ty - car.y, tx - car.x) - car.yaw)
     return float(np.arctan2(2 * WHEELBASE_M * np.sin(alpha), look))
 
 

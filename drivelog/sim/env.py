@@ -32,11 +32,10 @@ from numpy.typing import NDArray
 
 from drivelog.config import RouteConfig
 from drivelog.sim.cameras import Cameras, Pose
-from drivelog.sim.car import CAN_HZ, Car, CarLimits, Plan, track
+from drivelog.sim.car import CAN_HZ, Car, CarLimits, Plan, track, wrap
 from drivelog.sim.driver import Expert, nearest_index
-from drivelog.sim.parked import gap_ahead, park_cars, passing_line
+from drivelog.sim.parked import gap_ahead, near, park_cars, passing_line
 from drivelog.sim.parked import poses as parked_poses
-from drivelog.sim.render import MAX_RANGE_M
 from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, junction_zone, takeover
 from drivelog.sim.town import Attempt, Town, World, route_commands
 from drivelog.sim.traffic import LENGTH_M as PACE_LENGTH_M
@@ -159,7 +158,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             cfg.parked_cars_per_km,
             np.random.default_rng([run_seed, 0x9A4C, zlib.crc32(attempt.name.encode())]),
         )
-        self.line = passing_line(path, self.parked) if self.parked else None
+        self.line = passing_line(path, self.parked)
         self.parked_poses = parked_poses(path, self.parked)
         self.expert = Expert(path, run_seed, line=self.line)
         self.pace = (
@@ -199,10 +198,9 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
         if self.over:
             raise RuntimeError("the episode is over; reset the environment")
         values = np.clip(np.asarray(action, dtype=np.float64), ACTION_LOW, ACTION_HIGH)
-        t = self.k * DT
+        t, start = self.t, self.route_s
         if not self.expert_drives:
             self.pending.append((t + self.cfg.latency_s, t, Plan(*map(float, values))))
-        start = float(self.path.s[self.i])
         events: list[int] = []
         terminated = truncated = False
         while True:
@@ -221,7 +219,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             if self._frame():
                 break
         self.over = terminated or truncated
-        reward = float(self.path.s[self.i]) - start
+        reward = self.route_s - start
         return self._observe(), reward, terminated, truncated, self._info(events)
 
     def render(self) -> NDArray[np.uint8] | None:
@@ -348,12 +346,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
         """What the cameras see: the car's pose, the pace car's, the parked cars near."""
         pose = (self.car.x, self.car.y, self.car.yaw)
         lead = self.pace.pose() if self.pace is not None and self.pace.on_route else None
-        near = [
-            p
-            for car, p in zip(self.parked, self.parked_poses, strict=True)
-            if -20.0 < car.s_m - self.route_s < MAX_RANGE_M
-        ]
-        return pose, lead, near
+        return pose, lead, near(self.parked, self.parked_poses, self.route_s)
 
     def _info(self, events: list[int]) -> dict[str, Any]:
         car = replace(self.car)
@@ -364,17 +357,12 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
             "car": car,
             "lead_gap_m": self.gap,
             "lead_speed": self.lead_v,
-            "parked_m": [car.s_m for car in self.parked],  # the parked cars' rears
+            "parked_m": [parked.s_m for parked in self.parked],  # the parked cars' rears
             "expert": self.expert.plan(car, self.i, self.gap, self.lead_v),
             "expert_drives": self.expert_drives,
             "completed": self.completed,
             "events": [INTERVENTIONS[kind] for kind in events],
         }
-
-
-def wrap(angle: float) -> float:
-    """An angle in [-pi, pi)."""
-    return float((angle + np.pi) % (2 * np.pi) - np.pi)
 
 
 if ENV_ID not in gymnasium.registry:

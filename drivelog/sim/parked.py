@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.sim.render import MAX_RANGE_M
 from drivelog.sim.route import RoutePath
 
 LENGTH_M, WIDTH_M = 4.5, 1.8  # as the pace car
@@ -72,9 +73,11 @@ def park_cars(path: RoutePath, per_km: float, rng: np.random.Generator) -> list[
         cars.append(ParkedCar(free[k][0] + u - float(starts[k])))
 
 
-def passing_line(path: RoutePath, cars: Sequence[ParkedCar]) -> NDArray[np.float64]:
+def passing_line(path: RoutePath, cars: Sequence[ParkedCar]) -> NDArray[np.float64] | None:
     """The expert's line at every path sample, + left of the lane's centre: 0 but around the
-    parked cars."""
+    parked cars; None without any (the lane's centre)."""
+    if not cars:
+        return None
     line = np.zeros(len(path.s))
     for car in cars:
         rear, front = car.s_m, car.s_m + LENGTH_M
@@ -101,6 +104,18 @@ def gap_ahead(cars: Sequence[ParkedCar], s_m: float, lateral_m: float, clearance
 def poses(path: RoutePath, cars: Sequence[ParkedCar]) -> list[tuple[float, float, float]]:
     """Each parked car's rear centre and heading, as the renderer draws a car."""
     return [path.pose_at(car.s_m, car.lateral_m) for car in cars]
+
+
+def near(
+    cars: Sequence[ParkedCar], car_poses: Sequence[tuple[float, float, float]], s_m: float
+) -> list[tuple[float, float, float]]:
+    """The poses of the parked cars a camera at route distance `s_m` may see: from just behind
+    it to the renderer's range ahead."""
+    return [
+        pose
+        for car, pose in zip(cars, car_poses, strict=True)
+        if -20.0 < car.s_m - s_m < MAX_RANGE_M
+    ]
 
 
 def _smoothstep(u: NDArray[np.float64]) -> NDArray[np.float64]:

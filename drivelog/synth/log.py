@@ -27,10 +27,9 @@ from drivelog.logs.write import RosLogWriter
 from drivelog.routes import COMMANDS, STRAIGHT
 from drivelog.sim.car import CAN_HZ, STEERING_FULL_SCALE_DEG, STEERING_RATIO, WHEELBASE_M
 from drivelog.sim.driver import DriveTrace, simulate_drive
-from drivelog.sim.parked import ParkedCar, park_cars, passing_line
+from drivelog.sim.parked import ParkedCar, near, park_cars, passing_line
 from drivelog.sim.parked import poses as parked_poses
 from drivelog.sim.render import (
-    MAX_RANGE_M,
     PALETTE,
     RIG,
     CameraRenderer,
@@ -153,12 +152,12 @@ class SyntheticDrive:
             # Their own generator: a drive without parked cars draws what it always drew.
             parked_rng = np.random.default_rng([cfg.seed, 0x9A4C])
             self.parked = park_cars(self.route, cfg.parked_cars_per_km, parked_rng)
-            self.line = passing_line(self.route, self.parked) if self.parked else None
+            self.line = passing_line(self.route, self.parked)
             self.trace = simulate_drive(self.route, duration_s, rng, line=self.line)
         else:
             self.route, self.trace = driven
             self.parked = list(parked)
-            self.line = passing_line(self.route, self.parked) if self.parked else None
+            self.line = passing_line(self.route, self.parked)
         self.parked_poses = parked_poses(self.route, self.parked)
         self.timeline = _Timeline(self.trace)
         self.t0_ns = start_time_ns(cfg.seed)
@@ -244,13 +243,8 @@ class SyntheticDrive:
 
     def render(self, renderers: dict[str, CameraRenderer], name: str, t: float) -> Frame:
         """A camera's view at time t, at the render size (render_size)."""
-        s = float(self.timeline.at(t, "s"))
-        near = [
-            pose
-            for car, pose in zip(self.parked, self.parked_poses, strict=True)
-            if -20.0 < car.s_m - s < MAX_RANGE_M
-        ]
-        return renderers[name].render(*self.pose(t), self.lead_pose(t), self.brightness(), near)
+        seen = near(self.parked, self.parked_poses, float(self.timeline.at(t, "s")))
+        return renderers[name].render(*self.pose(t), self.lead_pose(t), self.brightness(), seen)
 
     def front_flow(
         self, renderer: CameraRenderer, previous: tuple[float, Frame], t: float

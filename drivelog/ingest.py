@@ -283,6 +283,12 @@ class UnitAssembler:
             if getattr(profile.cameras, role)
         }
         self.camera_topic = {topic: role for role, topic in self.cameras.items()}
+        # Without cameras, frames lie on multiples of this period within the clock topic's
+        # times (`_clock_frames`); multiples, so that units read apart agree on them.
+        rate = profile.clock.rate_hz
+        self.period_ns = None if self.cameras else max(1, round(1e9 / float(rate or 1)))
+        self.clock_topic = profile.clock_topic
+        self._clock_span: tuple[int, int] | None = None
         self.label_topic = {topic: kind for kind, topic in profile.label_topics().items()}
         self._labels: dict[str, list[tuple[int, Any]]] = {k: [] for k in self.label_topic.values()}
         self.topic_signals: dict[str, list[str]] = {}
@@ -339,6 +345,9 @@ class UnitAssembler:
         role = self.camera_topic.get(topic)
         if role is not None:
             self._frames[role].append((t, message.log_time_ns, message.message))
+        if self.period_ns is not None and topic == self.clock_topic:
+            span = self._clock_span or (t, t)
+            self._clock_span = min(span[0], t), max(span[1], t)
         kind = self.label_topic.get(topic)
         if kind is not None:
             self._labels[kind].append((t, message.message))
@@ -421,14 +430,19 @@ class UnitAssembler:
 
     def finish(self, unit: Unit) -> UnitResult:
         """Synchronise, filter and transcode one unit's front frames; trim the buffers."""
-        disordered = self._drop_disordered(unit)
-        front_all = sorted(self._frames["front"], key=lambda f: f[0])
-        front = [f for f in front_all if unit.start_ns <= f[0] < unit.end_ns]
-        # A front frame of an earlier unit that arrived after that unit was finished.
-        late = sum(
-            1 for t, lt, _ in front_all if t < unit.start_ns and lt >= unit.start_ns + LOOKAHEAD_NS
-        )
-        self._check_clock(front)
+        if self.period_ns is None:
+            disordered = self._drop_disordered(unit)
+            front_all = sorted(self._frames["front"], key=lambda f: f[0])
+            front = [f for f in front_all if unit.start_ns <= f[0] < unit.end_ns]
+            # A front frame of an earlier unit that arrived after that unit was finished.
+            late = sum(
+                1
+                for t, lt, _ in front_all
+                if t < unit.start_ns and lt >= unit.start_ns + LOOKAHEAD_NS
+            )
+            self._check_clock(front)
+        else:
+            front, late, disordered = self._clock_frames(unit, self.period_ns), 0, 0
         frame_t = np.asarray([f[0] for f in front], dtype=np.int64)
         result = UnitResult(unit.index, {}, len(front) + late + disordered)
         if late:
@@ -467,7 +481,7 @@ class UnitAssembler:
             side_index[role] = nearest_within(side_t, frame_t, self.tolerance_ns)
             reason[(reason == "") & (side_index[role] < 0)] = f"no_{role}_within_tolerance"
         images: dict[str, list[bytes]] = {role: [] for role in self.cameras}
-        for k in np.flatnonzero(reason == ""):
+        for k in np.flatnonzero(reason == "") if self.cameras else ():
             try:
                 encoded = {"front": self.transcoder.message(front[k][2])}
                 for role, index in side_index.items():
@@ -484,12 +498,22 @@ class UnitAssembler:
         columns = {name: col[keep] for name, col in columns.items()}
         columns.update(self._positions(columns["timestamp_ns"]))
         result.columns = columns
-        if keep.any():
+        if keep.any() and self.cameras:
             self.write_images(unit, columns["timestamp_ns"], images)
         if self.write_signals is not None:
             self.write_signals(unit, _unit_samples(series, unit))
         self._trim(unit.end_ns)
         return result
+
+    def _clock_frames(self, unit: Unit, period_ns: int) -> list[tuple[int, int, Any]]:
+        """A profile without cameras: the unit's frames, at the multiples of the period that lie
+        between the clock topic's first and last time read (as front frames without images)."""
+        if self._clock_span is None:
+            return []
+        first = max(unit.start_ns, self._clock_span[0])
+        last = min(unit.end_ns - 1, self._clock_span[1])
+        ticks = range(-(-first // period_ns), last // period_ns + 1)
+        return [(k * period_ns, k * period_ns, None) for k in ticks]
 
     def _label_images(
         self, frame_t: NDArray[np.int64], result: UnitResult

@@ -48,6 +48,9 @@ class ClockConfig:
     max_signal_age_ms: float = number(50.0, SIGNAL_AGE)
     # A longer front-camera gap starts a new episode (15 frames at 15 Hz).
     max_gap_s: float = number(1.0, Range(0, 3600, above=True))
+    # A profile without cameras: frames at this rate (Hz), on multiples of its period in the
+    # log's clock, wherever the speed signal has samples. A front camera is its own clock.
+    rate_hz: float | None = number(None, Range(0, 1000, above=True))
 
 
 @dataclass(frozen=True)
@@ -61,9 +64,10 @@ class ImageConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """Camera topics by role; the front camera is the clock and is required."""
+    """Camera topics by role; the front camera is the clock. A profile without cameras (CAN
+    and GNSS only: routes and signal statistics, no images) sets `[clock] rate_hz` instead."""
 
-    front: str
+    front: str | None = None
     left: str | None = None
     right: str | None = None
 
@@ -168,10 +172,20 @@ class VehicleProfile:
         }
         return {kind: topic for kind, topic in kinds.items() if topic}
 
+    @property
+    def clock_topic(self) -> str:
+        """The topic whose times frame a log: the front camera, or, in a profile without
+        cameras, the speed signal's topic (its CAN bus once `resolve_can_topics` has named it;
+        the one [can] topic before)."""
+        if self.cameras.front:
+            return self.cameras.front
+        speed = self.signals["speed"]
+        return str(speed.topic or speed.can_topic or self.can[0].topic)
+
     def topics(self) -> dict[str, str]:
         """Every topic the profile reads, mapped to the key that names it."""
-        out = {self.cameras.front: "cameras.front"}
-        for role in CAMERA_ROLES[1:]:
+        out = {}
+        for role in CAMERA_ROLES:
             topic = getattr(self.cameras, role)
             if topic:
                 out[topic] = f"cameras.{role}"
@@ -292,8 +306,6 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         raise ProfileError(f"{path}: unknown table [{unknown[0]}]; allowed: {', '.join(_SECTIONS)}")
-    if "cameras" not in data:
-        raise ProfileError(f"{path}: missing table [cameras] (front is required)")
     can = _can_buses(data["can"], path) if "can" in data else ()
     signal_tables = data.get("signals", {})
     if not isinstance(signal_tables, dict):
@@ -311,7 +323,7 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
             raise ProfileError(f"{path}: missing required signal [signals.{name}]")
     profile = VehicleProfile(
         path=path,
-        cameras=_table(CameraConfig, data["cameras"], "cameras", path),
+        cameras=_table(CameraConfig, data.get("cameras", {}), "cameras", path),
         signals=signals,
         clock=_table(ClockConfig, data.get("clock", {}), "clock", path),
         images=_table(ImageConfig, data.get("images", {}), "images", path),
@@ -327,7 +339,7 @@ def profile_from_dict(data: Mapping[str, Any], path: Path) -> VehicleProfile:
         raise ProfileError(
             f"{path}: [labels] segmentation needs segmentation_classes, from 2 to 256"
         )
-    _check_cameras(profile.cameras, path)
+    _check_cameras(profile, "cameras" in data)
     return profile
 
 
@@ -351,8 +363,23 @@ def _can_buses(table: Any, source: Path) -> tuple[CanConfig, ...]:
     return tuple(buses)
 
 
-def _check_cameras(cameras: CameraConfig, source: Path) -> None:
-    """Each camera role needs a topic of its own: one topic in two roles keeps no frame."""
+def _check_cameras(profile: VehicleProfile, has_table: bool) -> None:
+    """The front camera is the clock, or `[clock] rate_hz` is where there is none; each camera
+    role needs a topic of its own: one topic in two roles keeps no frame."""
+    cameras, source, rate = profile.cameras, profile.path, profile.clock.rate_hz
+    if cameras.front and rate is not None:
+        raise ProfileError(
+            f"{source}: [clock] rate_hz is the clock of a profile without cameras; "
+            "this one's front camera is its clock: remove rate_hz"
+        )
+    if not cameras.front:
+        if has_table or profile.label_topics():
+            raise ProfileError(f"{source}: cameras.front is required: it is the frames' clock")
+        if rate is None:
+            raise ProfileError(
+                f"{source}: missing table [cameras] (front is required), or, for a log without "
+                "cameras (CAN and GNSS: routes and statistics, no images), [clock] rate_hz"
+            )
     seen: dict[str, str] = {}
     for role in CAMERA_ROLES:
         topic = getattr(cameras, role)

@@ -132,7 +132,7 @@ def _assemble(
     check: Check, log: Any, profile: VehicleProfile, dbcs: dict[str, Any], types: dict[str, str]
 ) -> None:
     """Ingest's own assembly over the first seconds of front frames, writing nothing."""
-    first = next(iter(log.messages([profile.cameras.front], decode=False)), None)
+    first = next(iter(log.messages([profile.clock_topic], decode=False)), None)
     if first is None:
         return
     start = first.log_time_ns  # open below: a frame stamped just before it is the first too

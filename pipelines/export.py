@@ -132,6 +132,13 @@ def command_onset(datasets: list[Any]) -> float | None:
 
 
 def common_cameras(datasets: list[Any]) -> list[str]:
+    """The camera roles every dataset has; the front camera among them."""
+    blind = [str(d.path) for d in datasets if not d.cameras]
+    if blind:
+        raise DrivelogError(
+            f"{', '.join(blind)}: ingested without cameras (a profile with [clock] rate_hz), so "
+            "there is no image to export; annotate-routes, balance, stats and view read it"
+        )
     cameras = [c for c in CAMERA_ROLES if all(c in d.cameras for d in datasets)]
     if "front" not in cameras:
         raise DrivelogError("the datasets share no front camera")

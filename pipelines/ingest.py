@@ -312,7 +312,7 @@ def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int, workers: int) -
         span = log.time_span_ns()
         clusters, far_off, far_messages = None, 0, 0
         if span is not None and span[1] - span[0] > FAR_SPAN_NS:
-            clusters, far_off, far_messages = _front_clusters(log, profile.cameras.front, span)
+            clusters, far_off, far_messages = _front_clusters(log, profile.clock_topic, span)
             logger.warning(
                 "%s: its messages span %s; units are planned over its front frames' %s, and "
                 "%s at far-off times not read (%d of them front frames, dropped)",
@@ -336,6 +336,8 @@ FAR_MARGIN_NS = 60 * 10**9
 def _warn_if_stretched(path: Path, log: LogReader, profile: VehicleProfile) -> None:
     """Say when the front camera's shape is not the stored images' (a 4:3 camera at 320x180):
     its images are stretched to fit, which the model would learn."""
+    if not profile.cameras.front:
+        return
     first = next(iter(log.messages([profile.cameras.front])), None)
     size = image_size(first.message) if first is not None else None
     width, height = profile.images.width, profile.images.height
@@ -434,7 +436,7 @@ def _ingest(
 ) -> dict[str, Any]:
     if len({log_key(p) for p in logs}) != len(logs):
         raise DrivelogError("a log is given twice")
-    profile_and_dbc(str(profile_path))  # checked before any work
+    resolved, _ = profile_and_dbc(str(profile_path))  # checked before any work
     profile = load_profile(profile_path)  # as written: the record names what the user wrote
     dbc_files = [bus.dbc_path(profile.path) for bus in profile.can]
     stage_config = {"unit_s": cfg.unit_s, "profile": profile.to_dict()}
@@ -476,7 +478,7 @@ def _ingest(
                 )
             continue
         try:
-            planned = _plan_log(path, profile, int(cfg.unit_s * 1e9), executor.workers)
+            planned = _plan_log(path, resolved, int(cfg.unit_s * 1e9), executor.workers)
         except DrivelogError as err:
             if len(logs) == 1:
                 raise  # nothing else to ingest; the dataset is left as it was

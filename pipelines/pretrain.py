@@ -51,7 +51,10 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
             for image_file in sorted(found, key=lambda p: tuple(p.parts)):
                 self.files.append((image_file, dataset.cameras, labels))
         if not self.files:
-            raise DrivelogError(f"{', '.join(map(str, datasets))}: no images to pretrain on")
+            raise DrivelogError(
+                f"{', '.join(map(str, datasets))}: no images to pretrain on (a dataset ingested "
+                "without cameras has none)"
+            )
         self.seed, self.epoch = seed, 0
 
     def _sample(self, jpeg: bytes, depth: bytes, classes: bytes) -> dict[str, torch.Tensor]:

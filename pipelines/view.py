@@ -186,7 +186,8 @@ def _dataset(rr: Any, rec: Any, path: StoragePath) -> Any:
     cameras = [c for c in CAMERA_ROLES if c in dataset.cameras]
     jpegs: dict[str, list[bytes]] = {c: [] for c in cameras}
     images_of = UnitImages(cameras, keep=1)
-    for log, unit, row in table[list(IMAGE_LOCATION)].itertuples(index=False):
+    locations = table[list(IMAGE_LOCATION)].itertuples(index=False) if cameras else ()
+    for log, unit, row in locations:  # a dataset without cameras has no image files
         images = images_of(path, str(log), int(unit))
         for camera in cameras:
             jpegs[camera].append(bytes(images[camera].iloc[int(row)]))

@@ -96,7 +96,7 @@ def test_defaults_fill_what_is_left_out(tmp_path: Path) -> None:
         (("[position]", "[positions]"), r"unknown table \[positions\]; allowed"),
         (
             ('front = "/camera/front/image/compressed"\n', ""),
-            r"\[cameras\] missing required key 'front'",
+            r"cameras.front is required: it is the frames' clock",
         ),
         (('field = "data"', ""), r"\[signals\.throttle\] topic needs field"),
         (

@@ -34,12 +34,14 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from drivelog.progress import counted
     from pipelines.stats import FOLDER, run_stats
 
     numbers = run_stats(args.dataset, args.out)
     where = args.out if args.out is not None else f"{args.dataset}/{FOLDER}"
     counts = numbers["counts"]
     print(
-        f"{where}/index.html: {counts['kept_frames']} frames, {len(numbers['episodes'])} episodes"
+        f"{where}/index.html: {counted(counts['kept_frames'], 'frame')}, "
+        f"{counted(len(numbers['episodes']), 'episode')}"
     )
     return 0

@@ -28,6 +28,7 @@ from pipelines.balance import run_balance
 from pipelines.export import run_export
 from pipelines.features import run_features
 from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import run_train
 
@@ -59,6 +60,7 @@ def main() -> int:
     try:
         synth = run_synth(root / "drive.mcap", "mcap", SynthConfig(minutes=1.0, seed=5))
         run_ingest([synth.log], synth.profile, root / "ds", IngestConfig(workers=2))
+        run_routes(root / "ds")
         run_balance(root / "ds")
         shards = root / "shards"
         run_export([root / "ds"], shards, cfg=ExportConfig(val_fraction=0, shard_mb=4))

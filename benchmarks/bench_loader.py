@@ -73,9 +73,9 @@ def main() -> int:
     try:
         synth = run_synth(root / "drive.mcap", "mcap", SynthConfig(minutes=1.0, seed=4))
         run_ingest([synth.log], synth.profile, root / "ds", IngestConfig(workers=2))
-        manifest = run_export(
-            [root / "ds"], root / "shards", cfg=ExportConfig(val_fraction=0, shard_mb=4)
-        )
+        # Commands and weights play no part in decoding speed: exported as straight, weight 1.
+        unannotated = ExportConfig(val_fraction=0, shard_mb=4, allow_unannotated=True)
+        manifest = run_export([root / "ds"], root / "shards", cfg=unannotated)
         cameras = manifest["cameras"]
         rows = [
             tuple(bytes(b) for b in values)

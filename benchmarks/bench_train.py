@@ -5,9 +5,16 @@ A one-minute synthetic drive at 320x180 is ingested, balanced and exported; then
 at full width, perception frozen) is timed against a loop that trains the same model on one
 ready-made batch of the same shape, in the same process. Warm-up steps are left out of both;
 the two alternate, best of 2 rounds each (the machine's load varies), and so does the data path
-with the loader's block reuse off (drivelog.blocks), for reference. Prints the rates and the
-ratio of the data path as it ships to the ready tensors (the bar: the data path costs at most
-10 %, ratio >= 0.9).
+with the loader's block reuse off (drivelog.blocks), for reference.
+
+The second case is where the loader, not the model, sets the pace: a small SV (width 0.25) on
+cached features (`drivelog features`, of an untrained encoder: the speed is the same), with
+small epochs (128 samples, 4 batches) so that the run crosses an epoch every 4 steps: the
+loader's workers persist across epochs (before, each epoch started two new ones). Against the
+same model on a ready batch of cached features.
+
+Prints the rates and each case's ratio of the data path as it ships to the ready tensors (the
+bar for both: the data path costs at most 10 %, ratio >= 0.9).
 """
 
 from __future__ import annotations
@@ -18,16 +25,22 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
+
+import torch
+from safetensors.torch import save_file
 
 from drivelog.blocks import REUSE_SWITCH
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
-from drivelog.loader import ShardDataset
+from drivelog.loader import FeatureSet, ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
-from drivelog.train import batch_loss, make_optimizer
+from drivelog.train import batch_loss, load_perception, make_optimizer
 from pipelines.balance import run_balance
 from pipelines.export import run_export
+from pipelines.features import cached_features, run_features
 from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import METRICS, run_train
 
@@ -36,10 +49,26 @@ BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5
 ROUNDS = 2
 
 
-def ready_tensor_rate(shards: Path, cfg: TrainConfig) -> float:
-    """Samples/s of the same training step on one batch already in memory."""
-    batch = next(iter(ShardDataset(shards, "train", cameras=["front"], batch_size=BATCH)))
+SMALL_WIDTH, SMALL_EPOCH = 0.25, 128
+
+
+def ready_tensor_rate(
+    shards: Path, cfg: TrainConfig, weights: Path | None = None, features: bool = False
+) -> float:
+    """Samples/s of the same training step on one batch already in memory (of cached
+    features, with `features`)."""
     policy = DrivingPolicy(ModelConfig(kind=cfg.model, width=cfg.width))
+    feature_set: FeatureSet | None = None
+    if weights is not None:
+        load_perception(policy, weights)
+    if features:
+        feature_set, _ = cached_features(shards, policy, True)
+        assert feature_set is not None, "the features were not made"
+    batch = next(
+        iter(
+            ShardDataset(shards, "train", cameras=["front"], batch_size=BATCH, features=feature_set)
+        )
+    )
     optimizer, _ = make_optimizer(policy, cfg)
     policy.train()
     for step in range(WARMUP + STEPS):
@@ -61,10 +90,19 @@ def logged_rate(run: Path, warmup: int, log_every: int, batch: int) -> float:
     return len(timed) * log_every * batch / seconds
 
 
-def data_path_rate(shards: Path, out: Path, cfg: TrainConfig) -> float:
+def data_path_rate(shards: Path, out: Path, cfg: TrainConfig, weights: Path | None = None) -> float:
     """Samples/s that run_train logs, over the steps after the warm-up."""
-    run_train(shards, out, cfg, echo=lambda _: None)
+    record = run_train(shards, out, cfg, perception_weights=weights, echo=lambda _: None)
+    assert record["inputs"].startswith("cached") == (weights is not None), record["inputs"]
     return logged_rate(out, WARMUP, LOG_EVERY, BATCH)
+
+
+def encoder_weights(path: Path, width: float) -> Path:
+    """An untrained encoder as a user's weights file: what `drivelog features` caches from."""
+    torch.manual_seed(0)
+    encoder = DrivingPolicy(ModelConfig(width=width)).encoder.state_dict()
+    save_file({f"encoder.{k}": v.contiguous() for k, v in encoder.items()}, str(path))
+    return path
 
 
 def main() -> int:
@@ -72,6 +110,7 @@ def main() -> int:
     try:
         synth = run_synth(root / "drive.mcap", "mcap", SynthConfig(minutes=1.0, seed=5))
         run_ingest([synth.log], synth.profile, root / "ds", IngestConfig(workers=2))
+        run_routes(root / "ds")
         run_balance(root / "ds")
         run_export([root / "ds"], root / "shards", cfg=ExportConfig(val_fraction=0, shard_mb=4))
         cfg = TrainConfig(
@@ -81,7 +120,10 @@ def main() -> int:
             val_every=10**9,
             checkpoint_every=10**9,
         )
-        loaded = ready = fresh = 0.0
+        weights = encoder_weights(root / "encoder.safetensors", SMALL_WIDTH)
+        run_features(root / "shards", weights, width=SMALL_WIDTH, echo=lambda _: None)
+        small = replace(cfg, width=SMALL_WIDTH, epoch_size=SMALL_EPOCH)
+        loaded = ready = fresh = small_loaded = small_ready = 0.0
         for k in range(ROUNDS):
             loaded = max(loaded, data_path_rate(root / "shards", root / f"run{k}", cfg))
             ready = max(ready, ready_tensor_rate(root / "shards", cfg))
@@ -90,13 +132,20 @@ def main() -> int:
                 fresh = max(fresh, data_path_rate(root / "shards", root / f"fresh{k}", cfg))
             finally:
                 del os.environ[REUSE_SWITCH]
-        ratio = loaded / ready
+            run = root / f"small{k}"
+            small_loaded = max(small_loaded, data_path_rate(root / "shards", run, small, weights))
+            small_ready = max(small_ready, ready_tensor_rate(root / "shards", small, weights, True))
+        ratio, small_ratio = loaded / ready, small_loaded / small_ready
         print(f"training, SV at 320x180, batch {BATCH}, perception frozen, CPU")
         print(f"  ready tensors:  {ready:8.1f} samples/s")
         print(f"  data path:      {loaded:8.1f} samples/s (2 loader workers)")
         print(f"  without reuse:  {fresh:8.1f} samples/s (the loader's block reuse off)")
         print(f"  ratio:          {ratio:8.3f} (required >= {REQUIRED})")
-        return 0 if ratio >= REQUIRED else 1
+        print(f"SV at width {SMALL_WIDTH:g} on cached features, epochs of {SMALL_EPOCH} samples")
+        print(f"  ready features: {small_ready:8.1f} samples/s")
+        print(f"  data path:      {small_loaded:8.1f} samples/s (2 persistent loader workers)")
+        print(f"  ratio:          {small_ratio:8.3f} (required >= {REQUIRED})")
+        return 0 if min(ratio, small_ratio) >= REQUIRED else 1
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

@@ -102,6 +102,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         first_worker: int = 0,
         reuse_blocks: bool | None = None,
         features: FeatureSet | None = None,
+        passes_advance_epochs: bool = False,
     ) -> None:
         self.root = as_path(shards)
         self.manifest = read_manifest(self.root)
@@ -150,6 +151,11 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         # must be the reader whose batch was next, or the order (and the losses) would differ.
         self.first_worker = first_worker
         self.epoch = 0
+        # Each pass after the first plays the next epoch from its start (skip_batches and
+        # first_worker are the first pass's): a persistent DataLoader worker iterates its own
+        # copy once per epoch, which set_epoch in the trainer's process cannot reach.
+        self.passes_advance_epochs = passes_advance_epochs
+        self._passes = 0
         # Where the DataLoader workers' batch blocks come from (drivelog.blocks: reused unless off).
         self.blocks = BlockPool(reuse_blocks)
 
@@ -167,7 +173,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def set_epoch(self, epoch: int) -> None:
         """Reshuffle for a new epoch (call before iterating, like DistributedSampler)."""
-        self.epoch = epoch
+        self.epoch, self._passes = epoch, 0
 
     def my_shards(self) -> list[str]:
         """The shards this process (rank) and DataLoader worker read this epoch."""
@@ -269,6 +275,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         return copies
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        if self.passes_advance_epochs and self._passes:
+            self.epoch, self.skip_batches, self.first_worker = self.epoch + 1, {}, 0
+        self._passes += 1
         if self.batch_size is None:
             return self._samples()
         return self._batches(self.batch_size)

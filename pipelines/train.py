@@ -344,7 +344,7 @@ def _resume(
     return _Position(step, int(data["epoch"]), consumed, int(data.get("next_worker", 0)))
 
 
-def _epoch_loader(
+def _run_loader(
     shards: StoragePath,
     cfg: TrainConfig,
     policy: DrivingPolicy,
@@ -352,8 +352,10 @@ def _epoch_loader(
     world: int,
     features: FeatureSet | None,
 ) -> tuple[DataLoader[Any], int]:
-    """The loader of this rank for the epoch at `pos`, past the batches already consumed in
-    it, and its worker count."""
+    """The loader of this rank for the rest of the run, and its worker count: one pass per
+    epoch, the first from the epoch at `pos` past the batches already consumed in it. Its
+    workers persist from epoch to epoch (each worker's dataset plays the next epoch on each
+    pass), so a small epoch does not pay for starting them again."""
     data = ShardDataset(
         shards,
         "train",
@@ -366,12 +368,16 @@ def _epoch_loader(
         skip_batches=pos.consumed,
         first_worker=pos.next_worker,
         features=features,
+        passes_advance_epochs=True,
     )
     data.set_epoch(pos.epoch)
     # No more workers than this rank has shards (the same count on resume: it keys the skip).
     workers = min(cfg.workers, max(len(data.shards) // world, 1))
     pin = policy.device.type == "cuda"
-    return DataLoader(data, batch_size=None, num_workers=workers, pin_memory=pin), workers
+    loader = DataLoader(
+        data, batch_size=None, num_workers=workers, pin_memory=pin, persistent_workers=workers > 0
+    )
+    return loader, workers
 
 
 def _train_steps(
@@ -388,8 +394,8 @@ def _train_steps(
 ) -> Iterator[tuple[Tensor, float]]:
     """Optimizer steps up to step `stop`, epoch after epoch, advancing `pos`; yields after each
     step its per-signal losses (averaged over the ranks) and the learning rate it used."""
+    loader, workers = _run_loader(shards, cfg, policy, pos, world, features)
     while pos.step < stop:
-        loader, workers = _epoch_loader(shards, cfg, policy, pos, world, features)
         delivered = False
         for batch in loader:
             delivered = True

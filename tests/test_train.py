@@ -111,6 +111,35 @@ def test_two_halves_with_a_restart_equal_one_straight_run(
         assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a if k.startswith("model."))
 
 
+def _frames_of(batches: object) -> list[list[int]]:
+    return [b["frame"].tolist() for b in batches]  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_persistent_loader_plays_epoch_after_epoch_as_new_loaders_did(
+    training_shards: Path, workers: int
+) -> None:
+    """The trainer's one loader per run: each pass of a dataset with passes_advance_epochs is
+    the next epoch, as a new dataset per epoch was; the skip (a resume mid-epoch) holds for the
+    first pass only. With workers, their copies persist and advance on their own."""
+    options = {"batch_size": 8, "epoch_size": 64, "seed": 3}
+
+    def fresh(epoch: int, **more: object) -> list[list[int]]:
+        data = ShardDataset(training_shards, "train", **options, **more)  # type: ignore[arg-type]
+        data.set_epoch(epoch)
+        return _frames_of(DataLoader(data, batch_size=None, num_workers=workers))
+
+    skip = {0: 1, 1: 1} if workers else {0: 2}
+    data = ShardDataset(
+        training_shards, "train", skip_batches=skip, passes_advance_epochs=True, **options
+    )
+    data.set_epoch(4)
+    loader = DataLoader(data, batch_size=None, num_workers=workers, persistent_workers=workers > 0)
+    passes = [_frames_of(loader) for _ in range(3)]
+    assert passes == [fresh(4, skip_batches=skip), fresh(5), fresh(6)]
+    assert passes[1] != passes[2] and len(passes[1]) > len(passes[0])
+
+
 def test_a_checkpoint_holds_the_model_optimizer_schedule_and_rng(
     training_shards: Path, tmp_path: Path
 ) -> None:

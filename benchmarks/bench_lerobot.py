@@ -12,6 +12,7 @@ camera after camera. Prints both rates and their ratio (the bar: 0.5).
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import tempfile
@@ -33,9 +34,10 @@ from pipelines.synth import run_synth
 REQUIRED = 0.5
 
 
-def encode_alone(root: Path, frames: dict[str, list[np.ndarray]], crf: int) -> float:
-    """Seconds to encode every camera's frames as export does (one episode per camera)."""
-    start = time.perf_counter()
+def encode_alone(root: Path, frames: dict[str, list[np.ndarray]], crf: int) -> tuple[float, float]:
+    """Seconds to encode every camera's frames as export does (one episode per camera), and
+    the CPU seconds it took (the encoder's own threads included)."""
+    start, cpu = time.perf_counter(), time.process_time()
     for camera, images in frames.items():
         height, width = images[0].shape[:2]
         writer = VideoWriter(root, f"bare.{camera}", 15, (width, height), crf)
@@ -44,7 +46,7 @@ def encode_alone(root: Path, frames: dict[str, list[np.ndarray]], crf: int) -> f
             writer.add(rgb)
         writer.end_episode()
         writer.close()
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
 def main() -> int:
@@ -64,11 +66,14 @@ def main() -> int:
         settings = LeRobotConfig()
         # Each twice, alternating, best of two: the machine's other load comes and goes.
         export_s = bare_s = float("inf")
+        bare_cpu = 0.0
         for attempt in range(2):
             start = time.perf_counter()
             info = run_export_lerobot([root / "ds"], root / f"lerobot{attempt}", cfg=settings)
             export_s = min(export_s, time.perf_counter() - start)
-            bare_s = min(bare_s, encode_alone(root / f"bare{attempt}", frames, settings.crf))
+            wall, cpu = encode_alone(root / f"bare{attempt}", frames, settings.crf)
+            if wall < bare_s:
+                bare_s, bare_cpu = wall, cpu
     finally:
         shutil.rmtree(root, ignore_errors=True)
     n = info["total_frames"]
@@ -77,6 +82,9 @@ def main() -> int:
     print(f"dataset: {n} frames, {len(frames)} cameras at 320x180, {codec}")
     print(f"export --format lerobot: {n / export_s:7.1f} frames/s ({export_s:.1f} s)")
     print(f"video encode alone:      {n / bare_s:7.1f} frames/s ({bare_s:.1f} s)")
+    # Why cameras encoded in parallel processes gain nothing here: the encoder's own threads
+    # already keep every core busy (docs/lerobot.md).
+    print(f"the encoder's cores: {bare_cpu / bare_s:.2f} of {os.cpu_count()} (CPU s / wall s)")
     print(f"ratio export / encode alone: {ratio:.2f} (required: {REQUIRED})")
     return 0 if ratio >= REQUIRED else 1
 

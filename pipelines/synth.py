@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from drivelog import __version__, atomic
 from drivelog.config import FORMATS, LogFormat, SynthConfig
@@ -18,6 +24,42 @@ from drivelog.synth.log import (
     profile_toml,
     write_log,
 )
+
+#: Front frames per task when the cameras are rendered in worker processes (4 s at 15 Hz).
+CHUNK_FRAMES = 60
+#: Camera pixels to render (front frames x width x height) below which a drive renders in one
+#: process by default: a minute at 160x90, about 8 s of rendering, where starting the workers
+#: costs about one.
+PARALLEL_MIN_PIXELS = 900 * 160 * 90
+_DRIVE: list[SyntheticDrive] = []  # the worker process's drive (set by _hold)
+
+
+def _hold(drive: SyntheticDrive) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one process per core already
+    _DRIVE[:] = [drive]
+
+
+def _render(frames: range) -> list[Any]:
+    return list(_DRIVE[0].camera_events(frames))
+
+
+def parallel_camera_events(drive: SyntheticDrive, workers: int) -> Iterator[Any]:
+    """`drive.camera_events()`, rendered in `workers` processes a chunk of front frames at a
+    time and given back in order: the same events, so the same bytes. At most two chunks per
+    worker are in flight (a slow writer holds no more than that in memory)."""
+    n = drive.front_t.size
+    chunks = [range(a, min(a + CHUNK_FRAMES, n)) for a in range(0, n, CHUNK_FRAMES)]
+    context = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(workers, context, initializer=_hold, initargs=(drive,)) as pool:
+        pending: deque[Future[list[Any]]] = deque()
+        for chunk in chunks:
+            pending.append(pool.submit(_render, chunk))
+            if len(pending) >= 2 * workers:
+                yield from pending.popleft().result()
+        while pending:
+            yield from pending.popleft().result()
 
 
 @dataclass(frozen=True)
@@ -73,8 +115,11 @@ def run_synth(
     *,
     force: bool = False,
     progress: Progress | None = None,
+    workers: int | None = None,
 ) -> SynthOutputs:
-    """Simulate the drive and write the log and its side files, each atomically."""
+    """Simulate the drive and write the log and its side files, each atomically; `workers`
+    processes render the cameras (the log's bytes are the same for any number). None: one per
+    core, for a drive of PARALLEL_MIN_PIXELS or more; one below that."""
     log_format = format_for(out, fmt)
     atomic.refuse_existing(out, "synth", force, folder=None)
     atomic.refuse_unless_own(out, f"a drivelog synth log (no {side_paths(out)[1].name})", is_synth)
@@ -84,7 +129,12 @@ def run_synth(
     if progress is not None:
         progress.start(out.name, drive.front_frame_count)
     with atomic.atomic_path(out, same_name=log_format == "ros2") as tmp:
-        messages = write_log(drive, tmp, log_format, progress.update if progress else None)
+        if workers is None:
+            pixels = drive.front_t.size * cfg.camera_width * cfg.camera_height
+            workers = (os.cpu_count() or 1) if pixels >= PARALLEL_MIN_PIXELS else 1
+        cameras = parallel_camera_events(drive, workers) if workers > 1 else None
+        on_frame = progress.update if progress else None
+        messages = write_log(drive, tmp, log_format, on_frame, cameras=cameras)
     if progress is not None:
         progress.finish()
     profile, truth, dbc = side_paths(out)

@@ -203,3 +203,19 @@ def test_some_streets_bend_gently_between_junctions(long_drive: SyntheticDrive) 
         straight_legs[(route.s > j.s_start - 20) & (route.s < j.s_end + 20)] = False
     wander = np.degrees(np.abs(route.heading - np.round(route.heading / (np.pi / 2)) * np.pi / 2))
     assert 4.0 < wander[straight_legs].max() < 20.0
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros2"])
+def test_cameras_rendered_in_worker_processes_give_the_same_bytes(tmp_path: Path, fmt: str) -> None:
+    """`drivelog synth --workers`: chunks of front frames rendered apart, the flow label of a
+    chunk's first frame from the frame before it, and given back in order."""
+    cfg = SynthConfig(minutes=0.3, seed=9, camera_width=48, camera_height=27, labels=True)
+    name = "d.mcap" if fmt == "mcap" else "d"
+    made = {n: run_synth(tmp_path / str(n) / name, fmt, cfg, workers=n) for n in (1, 3)}
+    assert made[1].messages == made[3].messages
+    one, three = (sorted(p for p in (tmp_path / str(n)).rglob("*") if p.is_file()) for n in (1, 3))
+    assert [p.relative_to(tmp_path / "1") for p in one] == [
+        p.relative_to(tmp_path / "3") for p in three
+    ]
+    for a, b in zip(one, three, strict=True):
+        assert a.read_bytes() == b.read_bytes(), a.name

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 import heapq
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -257,13 +257,21 @@ class SyntheticDrive:
         )
         return flow_to_size(flow, self.cfg.camera_width, self.cfg.camera_height)
 
-    def _camera_events(self) -> Iterator[_Event]:
+    def camera_events(self, frames: range | None = None) -> Iterator[_Event]:
+        """The camera (and label) messages of the front frames `frames` (all by default), frame
+        after frame. Each frame is a pure function of its time, so any range gives the bytes
+        the whole drive gives there: ranges can be rendered apart (`drivelog synth --workers`)."""
         cfg = self.cfg
+        frames = range(self.front_t.size) if frames is None else frames
         width, height = render_size(cfg.camera_width, cfg.camera_height)
         renderers = {c.name: CameraRenderer(self.grid, c, width, height) for c in RIG}
         params = [int(cv2.IMWRITE_JPEG_QUALITY), cfg.jpeg_quality]
         previous: tuple[float, Frame] | None = None  # the last front frame written
-        for k in range(self.front_t.size):
+        written = np.flatnonzero(self.camera_kept["front"][: frames.start])
+        if cfg.labels and len(written):  # the flow label of the range's first frame needs it
+            t = float(self.front_t[written[-1]])
+            previous = (t, self.render(renderers, "front", t))
+        for k in frames:
             batch = []
             for row, name in enumerate(CAMERA_TOPICS):
                 if not self.camera_kept[name][k]:
@@ -290,12 +298,13 @@ class SyntheticDrive:
                     previous = (t, rendered)
             yield from sorted(batch, key=lambda e: (e.log_time_ns, e.order))
 
-    def events(self) -> Iterator[_Event]:
-        """Every message of the log, in log-time order."""
+    def events(self, cameras: Iterable[_Event] | None = None) -> Iterator[_Event]:
+        """Every message of the log, in log-time order; `cameras`: `camera_events()` as made
+        elsewhere (in worker processes), else made here."""
         return heapq.merge(
             self._can_events(),
             self._gnss_events(),
-            self._camera_events(),
+            self.camera_events() if cameras is None else cameras,
             key=lambda e: (e.log_time_ns, e.order),
         )
 
@@ -370,11 +379,13 @@ def write_log(
     fmt: LogFormat,
     on_frame: Callable[[int], None] | None = None,
     floats: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None,
+    cameras: Iterable[_Event] | None = None,
 ) -> int:
     """Write the drive's log to `path` in `fmt`; returns the number of messages.
 
     `on_frame` is called with the number of front frames written so far, after each one.
     `floats` adds topics of std_msgs/Float32: per topic, (seconds from the start, value).
+    `cameras`: the drive's `camera_events()`, made elsewhere (in worker processes).
     """
     count = frames = 0
     floats = floats or {}
@@ -384,7 +395,7 @@ def write_log(
         for t, v in zip(times, series, strict=True)
     ]
     extra.sort(key=lambda e: (e.log_time_ns, e.order))
-    events = heapq.merge(drive.events(), extra, key=lambda e: (e.log_time_ns, e.order))
+    events = heapq.merge(drive.events(cameras), extra, key=lambda e: (e.log_time_ns, e.order))
     with RosLogWriter(path, fmt) as writer:
         for topic in floats:
             writer.add_topic(topic, "std_msgs/msg/Float32")

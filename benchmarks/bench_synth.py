@@ -1,0 +1,88 @@
+"""`drivelog synth` throughput against JPEG encoding alone, in the same run, on the same frames.
+
+For three cameras at 160x90 and at 320x180: a synthetic drive of `--minutes` written with one
+process and with `--workers` processes (the bytes must be the same), against the floor that
+no renderer can go under, encoding the same frames as JPEG (decoded from the log first, so the
+encode sees the very pixels the log holds). Prints camera frames per second for each, the
+ratio of one process to the floor, and the gain of the workers over one process (the bar:
+1.5x with 2 workers on 2 cores).
+
+    python benchmarks/bench_synth.py [--minutes M] [--workers N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivelog.config import SynthConfig
+from drivelog.logs import open_log
+from drivelog.synth.log import CAMERA_TOPICS
+from pipelines.synth import run_synth
+
+REQUIRED = 1.5
+SIZES = ((160, 90), (320, 180))
+
+
+def jpeg_alone(log: Path, quality: int) -> tuple[float, int]:
+    """Seconds to JPEG-encode every camera frame of the log (decoded first, not timed)."""
+    with open_log(log) as reader:
+        frames = [
+            cv2.imdecode(np.frombuffer(bytes(m.message.data), np.uint8), cv2.IMREAD_COLOR)
+            for m in reader.messages(list(CAMERA_TOPICS.values()))
+        ]
+    params = [int(cv2.IMWRITE_JPEG_QUALITY), quality]
+    start = time.perf_counter()
+    for bgr in frames:
+        cv2.imencode(".jpg", bgr, params)
+    return time.perf_counter() - start, len(frames)
+
+
+def timed_synth(out: Path, cfg: SynthConfig, workers: int) -> float:
+    start = time.perf_counter()
+    run_synth(out, "mcap", cfg, workers=workers)
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=0.5)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="bench-synth-"))
+    gains = []
+    try:
+        for width, height in SIZES:
+            cfg = SynthConfig(
+                minutes=args.minutes, seed=3, camera_width=width, camera_height=height
+            )
+            one = timed_synth(root / f"{width}-1" / "d.mcap", cfg, 1)
+            many = timed_synth(root / f"{width}-n" / "d.mcap", cfg, args.workers)
+            same = (root / f"{width}-1" / "d.mcap").read_bytes() == (
+                root / f"{width}-n" / "d.mcap"
+            ).read_bytes()
+            encode, frames = jpeg_alone(root / f"{width}-1" / "d.mcap", cfg.jpeg_quality)
+            gains.append(one / many if same else 0.0)
+            print(f"three cameras at {width}x{height}, {frames} camera frames:")
+            print(f"  synth, 1 process:     {frames / one:8.1f} frames/s")
+            rate = frames / many
+            print(f"  synth, {args.workers} processes:   {rate:8.1f} frames/s (same bytes: {same})")
+            print(f"  JPEG encoding alone:  {frames / encode:8.1f} frames/s (the floor)")
+            print(f"  1 process / floor:    {encode / one:8.3f}")
+            print(
+                f"  gain of {args.workers} processes:  {one / many:8.2f}x (required >= {REQUIRED})"
+            )
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    return 0 if min(gains) >= REQUIRED else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -52,9 +52,13 @@ test: lint
 test-all: lint
 	$(PY) -m pytest -q
 
-# Every benchmark runs and prints its figures; the target fails if any missed its bar.
+# Every benchmark runs and prints its figures, and docs/benchmarks.md is written from them
+# (benchmarks/table.py); the target fails if any missed its bar.
+BENCH_ROWS = .bench-rows.jsonl
 bench: $(STAMP)
-	status=0; for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || status=1; done; exit $$status
+	rm -f $(BENCH_ROWS); status=0; for b in benchmarks/bench_*.py; do echo "== $$b"; \
+		DRIVELOG_BENCH_ROWS=$(BENCH_ROWS) $(PY) $$b || status=1; done; \
+	$(PY) benchmarks/table.py $(BENCH_ROWS) docs/benchmarks.md; rm -f $(BENCH_ROWS); exit $$status
 
 clean:
 	rm -rf $(VENV) .venv-lock demo .pytest_cache .mypy_cache .ruff_cache

@@ -11,6 +11,7 @@ import sys
 import time
 
 import numpy as np
+from table import record
 
 from drivelog.balance import balance_weights, check_equal_products
 
@@ -40,7 +41,13 @@ def main() -> int:
     print(f"numpy.sort:      {sort_s * 1e3:7.1f} ms")
     print(f"balance_weights: {balance_s * 1e3:7.1f} ms")
     print(f"ratio: {balance_s / sort_s:.1f} (limit: {LIMIT:.0f})")
-    return 0 if balance_s / sort_s <= LIMIT else 1
+    met = record(
+        "balance / one sort, time",
+        balance_s / sort_s,
+        "a sort of the steering column",
+        at_most=LIMIT,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

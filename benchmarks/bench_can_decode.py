@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from table import record
 
 from drivelog.can import CanFrames, decode_signals, load_dbc
 
@@ -56,7 +57,13 @@ def main() -> int:
     print(f"vectorised (numpy):     {fast * 1e3:8.2f} ms")
     print(f"frame by frame (cantools): {slow * 1e3:8.2f} ms")
     print(f"speed-up: {ratio:.1f}x (required: {REQUIRED_RATIO:.0f}x)")
-    return 0 if ratio >= REQUIRED_RATIO else 1
+    met = record(
+        "vectorised CAN decode speed-up",
+        ratio,
+        "cantools decoding frame by frame",
+        at_least=REQUIRED_RATIO,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+from table import record
+
 ROUNDS = 7
 BAR_S = 0.5
 
@@ -38,7 +40,8 @@ def main() -> int:
     print(f"drivelog --help:        {d:6.3f} s")
     print(f"drivelog train --help:  {t:6.3f} s")
     print(f"drivelog --help beyond bare Python: {d - b:.3f} s (bar: under {BAR_S} s)")
-    return 0 if d - b < BAR_S else 1
+    met = record("drivelog --help, s beyond bare Python", d - b, "python -c pass", at_most=BAR_S)
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import time
 from typing import Any
 
 import torch
+from table import record
 
 from drivelog.drive.policies import ExpertPolicy, RunPolicy, one_thread
 from drivelog.drive.referee import Referee
@@ -88,7 +89,16 @@ def main() -> int:
         f"ratio (SV, 160x90, one core): {ratios['sv']:.2f} (required: at least "
         f"{REQUIRED_REAL_TIME:g})"
     )
-    return 0 if ticks >= REQUIRED_TICKS and ratios["sv"] >= REQUIRED_REAL_TIME else 1
+    met = record(
+        "env ticks per wall s, no cameras", ticks, "100 Hz real time", at_least=REQUIRED_TICKS
+    )
+    met &= record(
+        "SV closed loop, simulated s per wall s (160x90)",
+        ratios["sv"],
+        "real time",
+        at_least=REQUIRED_REAL_TIME,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 from bench_train import logged_rate  # the benchmarks' folder is on the path of a script
 from safetensors.torch import save_file
+from table import record
 
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.model import DrivingPolicy, ModelConfig
@@ -88,7 +89,13 @@ def main() -> int:
             f"{frame_bytes * FRAMES_PER_HOUR / 1e9:.2f} GB per camera-hour at 15 Hz"
         )
         print(f"  ratio:          {ratio:8.1f} (required >= {REQUIRED:g})")
-        return 0 if ratio >= REQUIRED else 1
+        met = record(
+            "training on cached features / on images",
+            ratio,
+            "the same training from images",
+            at_least=REQUIRED,
+        )
+        return 0 if met else 1
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

@@ -96,7 +96,13 @@ def main() -> int:
         f"reduced-size decoding: {len(sample) / reduced_s:.0f} images/s against "
         f"{len(sample) / full_s:.0f} full decoding: {full_s / reduced_s:.1f}x faster"
     )
-    return 0 if ratio >= REQUIRED else 1
+    met = record(
+        "ingest / bare transcode loop",
+        ratio,
+        "decode-resize-encode of the same JPEGs, same workers",
+        at_least=REQUIRED,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from table import record
+
 from drivelog.config import SynthConfig
 from pipelines.synth import run_synth
 
@@ -52,7 +54,13 @@ def main() -> int:
         shutil.rmtree(root, ignore_errors=True)
     short, long = peaks[args.minutes], peaks[3 * args.minutes]
     print(f"peak memory ratio, 3x longer log: {long / short:.2f}")
-    return 0 if long / short < 1.25 else 1
+    met = record(
+        "ingest peak memory, 3x longer log",
+        long / short,
+        "the same ingest of a log a third as long",
+        at_most=1.25,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

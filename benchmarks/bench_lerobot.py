@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from table import record
 
 from drivelog import open_dataset
 from drivelog.config import LeRobotConfig, SynthConfig
@@ -86,7 +87,13 @@ def main() -> int:
     # already keep every core busy (docs/lerobot.md).
     print(f"the encoder's cores: {bare_cpu / bare_s:.2f} of {os.cpu_count()} (CPU s / wall s)")
     print(f"ratio export / encode alone: {ratio:.2f} (required: {REQUIRED})")
-    return 0 if ratio >= REQUIRED else 1
+    met = record(
+        "LeRobot export / video encode alone",
+        ratio,
+        "encoding the same frames, same encoder",
+        at_least=REQUIRED,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

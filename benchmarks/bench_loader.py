@@ -20,6 +20,7 @@ from typing import Any
 
 import cv2
 import torch
+from table import record
 
 from drivelog.config import ExportConfig, SynthConfig
 from drivelog.dataset import read_parquet
@@ -114,7 +115,13 @@ def main() -> int:
         f"{4 * len(rows) / returned_s:.0f} samples/s"
     )
     print(f"ratio: {ratio:.2f} (required: {REQUIRED})")
-    return 0 if ratio >= REQUIRED else 1
+    met = record(
+        "shard loader / bare decode loop",
+        ratio,
+        "decoding the same JPEGs in as many processes",
+        at_least=REQUIRED,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

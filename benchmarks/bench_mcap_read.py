@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mcap.reader import SeekingReader
+from table import record
 
 from drivelog.config import SynthConfig
 from drivelog.logs.mcap import McapLog
@@ -53,7 +54,13 @@ def main() -> int:
     print(f"drivelog (CRCs and index checked): {ours * 1e3:8.1f} ms")
     print(f"mcap SeekingReader (no checks):    {theirs * 1e3:8.1f} ms")
     print(f"time ratio: {ratio:.2f} (allowed: {ALLOWED_RATIO:.2f})")
-    return 0 if ratio <= ALLOWED_RATIO else 1
+    met = record(
+        "MCAP read time / mcap's SeekingReader",
+        ratio,
+        "mcap's own reader, no CRC checks",
+        at_most=ALLOWED_RATIO,
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

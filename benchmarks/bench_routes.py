@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from table import record
 
 from drivelog.config import SynthConfig
 from drivelog.dataset import FRAMES, RECORD, open_dataset, read_parquet, write_parquet
@@ -103,6 +104,25 @@ def main() -> int:
         shutil.rmtree(root, ignore_errors=True)
     table = pd.DataFrame(rows)
     print(table.groupby("variant")[["precision", "recall", "frame_agreement"]].min().to_string())
+    worst = table.groupby("variant")[["precision", "recall", "frame_agreement"]].min()
+    ok &= record(
+        "routes: worst turn precision",
+        float(worst["precision"].min()),
+        "the drives' ground truth",
+        at_least=0.97,
+    )
+    ok &= record(
+        "routes: worst turn recall",
+        float(worst["recall"].min()),
+        "the drives' ground truth",
+        at_least=0.97,
+    )
+    ok &= record(
+        "routes: worst frame agreement",
+        float(worst["frame_agreement"].min()),
+        "the drives' ground truth",
+        at_least=0.95,
+    )
     return 0 if ok else 1
 
 

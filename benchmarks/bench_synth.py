@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from table import record
 
 from drivelog.config import SynthConfig
 from drivelog.logs import open_log
@@ -81,7 +82,16 @@ def main() -> int:
             )
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    return 0 if min(gains) >= REQUIRED else 1
+    met = all(
+        record(
+            f"synth, {args.workers} processes / 1 at {w}x{h}",
+            g,
+            "synth in one process",
+            at_least=REQUIRED,
+        )
+        for (w, h), g in zip(SIZES, gains, strict=True)
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -189,6 +190,8 @@ def test_the_rav4_highway_segment_has_no_turn(rav4_log: tuple[Path, Path], tmp_p
 
 
 def _bench_routes() -> object:
+    if str(REPO / "benchmarks") not in sys.path:  # its `table`, as when run as a script
+        sys.path.insert(0, str(REPO / "benchmarks"))
     spec = importlib.util.spec_from_file_location(
         "bench_routes", REPO / "benchmarks" / "bench_routes.py"
     )

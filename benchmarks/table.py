@@ -1,0 +1,79 @@
+"""Every benchmark's figures in one table, written by `make bench` itself (docs/benchmarks.md).
+
+A benchmark calls `record(...)` for each figure that has a bar: the line goes to stdout, and,
+where `DRIVELOG_BENCH_ROWS` names a file, a JSON row is added to it. `python benchmarks/table.py
+ROWS OUT.md` then writes the table, with the commit and the machine that measured it, so the
+docs never drift from the code: they are what the last `make bench` measured.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROWS_VARIABLE = "DRIVELOG_BENCH_ROWS"
+
+
+def record(
+    figure: str,
+    measured: float,
+    baseline: str,
+    *,
+    at_least: float | None = None,
+    at_most: float | None = None,
+) -> bool:
+    """Say a figure against its bar, and keep it for the table; whether it met its bar."""
+    met = (at_least is None or measured >= at_least) and (at_most is None or measured <= at_most)
+    bar = f">= {at_least:g}" if at_least is not None else f"<= {at_most:g}"
+    print(f"{figure}: {measured:.3g} (bar {bar}; {'met' if met else 'NOT MET'})")
+    rows = os.environ.get(ROWS_VARIABLE)
+    if rows:
+        bench = Path(sys.argv[0]).stem
+        row = {"bench": bench, "figure": figure, "baseline": baseline, "bar": bar}
+        with Path(rows).open("a") as out:
+            out.write(json.dumps({**row, "measured": measured, "met": met}) + "\n")
+    return met
+
+
+def _commit() -> str:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], capture_output=True, text=True).stdout.strip()
+
+    head = git("rev-parse", "--short", "HEAD") or "unknown"
+    return head + (" with uncommitted changes" if git("status", "--porcelain", "-uno") else "")
+
+
+def write_table(rows: Path, out: Path) -> None:
+    found = [json.loads(line) for line in rows.read_text().splitlines()] if rows.is_file() else []
+    lines = [
+        "# Benchmarks",
+        "",
+        "Written by `make bench` (benchmarks/table.py), not by hand: each benchmark in",
+        "`benchmarks/` measures its figure against a baseline run in the same process on the same",
+        "data, and this table is what the last run measured. Each benchmark's docstring says what",
+        "it runs; the docs of its stage say why the figure is what it is.",
+        "",
+        f"Measured at {_commit()}, {time.strftime('%Y-%m-%d')}, on {platform.machine()} with "
+        f"{os.cpu_count()} cores ({platform.python_implementation()} {platform.python_version()}).",
+        "",
+        "| benchmark | figure | baseline | bar | measured | met |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in found:
+        met = "yes" if r["met"] else "**no**"
+        lines.append(
+            f"| `{r['bench']}` | {r['figure']} | {r['baseline']} | {r['bar']} | "
+            f"{r['measured']:.3g} | {met} |"
+        )
+    if not found:
+        lines.append("| (none recorded) | | | | | |")
+    out.write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    write_table(Path(sys.argv[1]), Path(sys.argv[2]))

@@ -90,6 +90,7 @@ class CameraRenderer:
         self.slant = np.sqrt(1 + self.elevation**2)
         sky_t = np.clip(np.arange(height)[:, None] / (height / 2), 0, 1)
         self.sky = (1 - sky_t) * np.array([235, 195, 140]) + sky_t * np.array([250, 232, 215])
+        self.sky_image = np.broadcast_to(self.sky[:, None, :], (height, width, 3))
         self.focal = f
         self.pitch, self.yaw = pitch, yaw
         rng = np.random.default_rng(grid.seed + 1)
@@ -133,19 +134,16 @@ class CameraRenderer:
         wall = (wall_m[None, :] < depth) & (height_m >= 0) & (height_m <= tall)
         cls[wall] = w.BUILDING
         depth = np.where(wall, np.broadcast_to(wall_m, depth.shape), depth)
-        windows = (
-            (np.mod(face, 3.5)[None, :] < 1.8)
-            & (np.mod(height_m, 3.2) > 1.0)
-            & (np.mod(height_m, 3.2) < 2.2)
-            & (height_m > 2.0)
-        )
+        storey = np.mod(height_m, 3.2)
+        windows = (np.mod(face, 3.5)[None, :] < 1.8) & (storey > 1.0) & (storey < 2.2)
+        windows &= height_m > 2.0
         tint = self.grid.building_tint(bi, bj)[None, :]
         shade = np.where(wall, np.where(windows, -55.0, 0.0), shade)
         image = PALETTE[cls] + shade[..., None]
         # Facade colour per block: shift the blue and red channels in opposite directions.
         image[..., 0] += np.where(wall, (tint - 0.5) * 70.0, 0.0)
         image[..., 2] -= np.where(wall, (tint - 0.5) * 50.0, 0.0)
-        image[cls == w.SKY] = np.broadcast_to(self.sky[:, None, :], image.shape)[cls == w.SKY]
+        np.copyto(image, self.sky_image, where=(cls == w.SKY)[..., None])
         for pose in parked:
             self._draw_car(image, cls, depth, px, py, yaw, pose)
         shown = (
@@ -153,7 +151,8 @@ class CameraRenderer:
             if lead is not None
             else np.zeros(cls.shape, dtype=bool)
         )
-        bgr = np.clip(image * brightness, 0, 255).astype(np.uint8)
+        np.multiply(image, brightness, out=image)
+        bgr = np.clip(image, 0, 255, out=image).astype(np.uint8)
         depth_m = np.where(np.isfinite(depth), depth * self.slant, MAX_RANGE_M).astype(np.float32)
         return Frame(bgr, cls.astype(np.uint8), np.minimum(depth_m, MAX_RANGE_M), shown)
 

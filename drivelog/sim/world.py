@@ -63,30 +63,41 @@ class StreetGrid:
         ]
         return shift
 
-    def _bump(self, along: FloatArray) -> tuple[IntArray, FloatArray, FloatArray]:
-        """Block index, bump shape (0..1) and its slope (per metre) at `along`."""
+    def _bump(
+        self, along: FloatArray, slope: bool = True
+    ) -> tuple[IntArray, FloatArray, FloatArray | None]:
+        """Block index, bump shape (0..1) and, with `slope`, its slope (per metre) at `along`."""
         block = np.floor(along / self.block_m).astype(np.int64)
         local = along - block * self.block_m - self.junction_clear_m
         span = self.block_m - 2 * self.junction_clear_m
         inside = (local > 0) & (local < span)
         phase = np.pi * np.clip(local, 0, span) / span
         shape = np.where(inside, np.sin(phase) ** 2, 0.0)
-        slope = np.where(inside, np.pi / span * np.sin(2 * phase), 0.0)
-        return block, shape, slope
+        if not slope:  # the renderer's many ground points need the shift only
+            return block, shape, None
+        return block, shape, np.where(inside, np.pi / span * np.sin(2 * phase), 0.0)
 
     def bend(self, axis: int, street: IntArray, along: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Centreline shift of a street at `along`, and its slope d(shift)/d(along)."""
         block, shape, slope = self._bump(np.asarray(along, dtype=np.float64))
         amplitude = self.bend_amplitude(axis, np.asarray(street), block)
+        assert slope is not None
         return amplitude * shape, amplitude * slope
+
+    def shift(self, axis: int, street: IntArray, along: FloatArray) -> FloatArray:
+        """Centreline shift of a street at `along` (`bend` without the slope)."""
+        block, shape, _ = self._bump(np.asarray(along, dtype=np.float64), slope=False)
+        shifted: FloatArray = self.bend_amplitude(axis, np.asarray(street), block) * shape
+        return shifted
 
     def lateral(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Signed distance of world points from the nearest horizontal and vertical centreline."""
         j = np.rint(y / self.block_m).astype(np.int64)
         i = np.rint(x / self.block_m).astype(np.int64)
-        bend_h, _ = self.bend(0, j, x)
-        bend_v, _ = self.bend(1, i, y)
-        return y - j * self.block_m - bend_h, x - i * self.block_m - bend_v
+        return (
+            y - j * self.block_m - self.shift(0, j, x),
+            x - i * self.block_m - self.shift(1, i, y),
+        )
 
     def classify_ground(self, x: FloatArray, y: FloatArray) -> IntArray:
         """Surface class of ground points: road, lane marking, kerb, sidewalk or terrain."""

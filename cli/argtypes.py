@@ -44,6 +44,11 @@ def number(kind: type[int] | type[float], accepts: Range) -> NumberType:
     return NumberType(kind, accepts)
 
 
+def add_workers(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """`--workers N` (1 to 256, default None: the command's own default): processes at once."""
+    parser.add_argument("--workers", type=number(int, Range(1, 256)), default=None, help=help_text)
+
+
 def setting(cls: type[Any], name: str) -> NumberType:
     """The type of the option that sets `cls.name`: the field's own kind and declared range."""
     found = {f.name: f for f in dataclasses.fields(cls)}[name]

@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from cli.argtypes import ANYWHERE, OutputPath, camera_size, setting
+from cli.argtypes import ANYWHERE, OutputPath, add_workers, camera_size, setting
 from drivelog.config import ClosedLoopConfig, RouteConfig
 from drivelog.settings import from_args
 
@@ -81,17 +81,28 @@ def register(commands: Any) -> None:
         help="also write each attempt's MCAP log, which drivelog ingest reads with the "
         "drive.profile.toml beside it",
     )
+    add_workers(
+        parser,
+        "attempts driven at once, in worker processes (default: one per core; every "
+        "attempt is the same to the bit whichever drives it)",
+    )
     parser.add_argument("--json", action="store_true", help="print the scores as JSON")
     parser.add_argument("--force", action="store_true", help="replace DRIVES' earlier drives")
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipelines.drive import results_table, run_drive
+    from pipelines.drive import CORES, results_table, run_drive
 
     cfg = from_args(ClosedLoopConfig, args, command_onset_m="command_onset")
     results = run_drive(
-        args.runs, args.out, cfg, shards=args.shards, force=args.force, logs=args.logs
+        args.runs,
+        args.out,
+        cfg,
+        shards=args.shards,
+        force=args.force,
+        logs=args.logs,
+        workers=args.workers or CORES,
     )
     print(json.dumps(results, indent=2) if args.json else results_table(results), end="")
     if args.json:

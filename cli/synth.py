@@ -6,11 +6,11 @@ import argparse
 from dataclasses import replace
 from typing import Any
 
-from cli.argtypes import OutputPath, camera_size, number, setting
+from cli.argtypes import OutputPath, add_workers, camera_size, setting
 from drivelog.config import FORMATS, SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
-from drivelog.settings import IMAGE_SIZE, Range, from_args
+from drivelog.settings import IMAGE_SIZE, from_args
 
 
 def register(commands: Any) -> None:
@@ -65,11 +65,9 @@ def register(commands: Any) -> None:
         "stand (outside junctions), which the driver swings out around (default 0: none, and "
         "the log is byte for byte what it was before they existed)",
     )
-    parser.add_argument(
-        "--workers",
-        type=number(int, Range(1, 256)),
-        default=None,
-        help="processes that render the cameras (default: one per core for a drive of a minute "
+    add_workers(
+        parser,
+        "processes that render the cameras (default: one per core for a drive of a minute "
         "at 160x90 or more, else 1; the log's bytes are the same for any number)",
     )
     parser.add_argument("--force", action="store_true", help="replace OUT if it exists")

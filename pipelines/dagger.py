@@ -33,7 +33,7 @@ from drivelog.settings import COUNT, SEED, Range, number
 from drivelog.shards import is_shards, read_manifest
 from drivelog.sim.safety import INTERVENTIONS
 from pipelines.balance import run_balance
-from pipelines.drive import ATTEMPTS, PROFILE, m_per_intervention_text, run_drive
+from pipelines.drive import ATTEMPTS, CORES, PROFILE, m_per_intervention_text, run_drive
 from pipelines.export import run_export
 from pipelines.features import run_features
 from pipelines.figures import save_png
@@ -95,7 +95,9 @@ def run_dagger(
         runs.append(_train_round(spec, inputs, shards, runs[-1], root / "runs" / f"round-{r}"))
         echo(f"dagger: trained round {r} on {len(drives)} drive datasets")
         rounds.append(_round(r, shards, [*inputs.train, *drives]))
-    scores = run_drive([str(run) for run in runs], root / "heldout", inputs.heldout, echo=echo)
+    scores = run_drive(
+        [str(run) for run in runs], root / "heldout", inputs.heldout, echo=echo, workers=CORES
+    )
     table = [_round(0, inputs.shards, inputs.train), *rounds]
     for row, run in zip(table, runs, strict=True):
         row["run"], row["closed_loop"] = str(run), scores[run.name]
@@ -113,7 +115,7 @@ def _drive_towns(
         if (dataset / "balance.json").is_file():
             continue
         cfg = ClosedLoopConfig(town=town, attempts=spec.attempts)
-        run_drive([str(run)], drives, cfg, logs=True, echo=echo)
+        run_drive([str(run)], drives, cfg, logs=True, echo=echo, workers=CORES)
         logs = drives / ATTEMPTS / run.name
         run_ingest(sorted(logs.glob("*.mcap")), logs / PROFILE, dataset, IngestConfig())
         run_routes(dataset)

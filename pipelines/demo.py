@@ -26,7 +26,7 @@ from drivelog.progress import Progress
 from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, REPORT, DemoConfig, PretrainConfig
-from pipelines.drive import results_table, run_drive
+from pipelines.drive import CORES, results_table, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.features import run_features
@@ -126,7 +126,9 @@ def run_demo(
     echo(f"run:         {run}  (model {run / 'model.safetensors'})")
     results = run_evaluate([run], shards, "test", progress=progress)
     echo(f"\nheld-out drive (test split), open loop:\n{format_table(results)}\n")
-    closed = run_drive([str(run), BASELINE], out / "drives", shards=shards, force=True, echo=echo)
+    closed = run_drive(
+        [str(run), BASELINE], out / "drives", shards=shards, force=True, echo=echo, workers=CORES
+    )
     echo(f"\nclosed loop in a town it never saw (docs/drive.md):\n{results_table(closed)}")
     for target in (out / "dataset", run):
         echo(f"recording:   {run_view(target)}  (open it with: rerun FILE)")

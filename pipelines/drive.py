@@ -11,9 +11,10 @@ columns). docs/drive.md.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,7 @@ from drivelog.storage import as_path, parquet_file, remove, remove_if_empty
 from drivelog.synth.log import DBC_NAME, dbc_path, profile_toml
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
+from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.figures import attempt_map, drive_summary
 from pipelines.train import RUN_RECORD, final_model
 from pipelines.view import record_attempt
@@ -118,6 +120,58 @@ class _Driver:
         return drive_attempt(
             attempt, policy, loop, seed, world=world, cameras=cameras, size=self.image_size
         )
+
+
+@dataclass(frozen=True)
+class _AttemptTask:
+    """One attempt of one policy to drive and write, in a worker process or here."""
+
+    given: str
+    identity: str  # the policy's: a driver made for it serves while it is the same
+    cfg: ClosedLoopConfig
+    shards: Path | None
+    attempt: int  # in town_attempts(cfg.town)
+    seed: int
+    traffic: bool
+    path: str = ""  # its record (ATTEMPTS/POLICY/LABEL.json), written last
+    logs: bool = False
+
+    @property
+    def driver_key(self) -> tuple[str, str, str]:
+        """What makes a driver: the policy, its identity, the settings it drives with."""
+        return self.given, self.identity, repr(self.cfg)
+
+
+#: Attempts at once for the stages that drive (demo, experiment, dagger): one per core.
+CORES = os.cpu_count() or 1
+#: Drivers made in this process, by their task's key: a model is loaded once per process.
+_DRIVERS: dict[tuple[str, str, str], _Driver] = {}
+
+
+def _drive_and_write(task: _AttemptTask) -> AttemptResult:
+    """Drive one attempt and write its files: the log (with logs), the recording, the map
+    and, last, its record (the attempt is done once that is there)."""
+    key = task.driver_key
+    driver = _DRIVERS.get(key)
+    if driver is None:
+        driver = _DRIVERS[key] = _Driver(task.given, task.cfg, task.shards)
+    cfg, path = task.cfg, Path(task.path)
+    attempt = town_attempts(cfg.town)[task.attempt]
+    with one_thread():
+        result = driver.drive(attempt, task.seed, cfg, task.traffic)
+    log = path.with_suffix(".mcap")
+    if task.logs:
+        _write_log(result, attempt, cfg.town, driver.image_size, log)
+    record_attempt(result, attempt, cfg.town, path.with_suffix(".rrd"), log if task.logs else None)
+    marks = [(i.x, i.y, i.kind) for i in result.interventions]
+    label = _label(attempt, task.seed, task.traffic)
+    title = f"{driver.name} {label}: {result.distance_m:.0f} m, {len(marks)} interventions"
+    cars = [ParkedCar(s) for s in result.parked_m]
+    parked = [pose[:2] for pose in parked_poses(attempt.path, cars)]
+    route = (attempt.path.x, attempt.path.y)
+    attempt_map(route, result.trace, marks, INTERVENTIONS, title, path.with_suffix(".png"), parked)
+    atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, task.seed)})
+    return result
 
 
 def _write_log(
@@ -212,11 +266,13 @@ def run_drive(
     force: bool = False,
     logs: bool = False,
     echo: Callable[[str], None] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Drive each policy (a run folder, `expert` or `constant`) through every attempt of the
     test town; returns the scores per policy name. Resumes where an earlier run stopped.
     `logs`: also write each attempt's MCAP log (drivelog.drive.logs), which `drivelog ingest`
-    reads with the drive.profile.toml beside it.
+    reads with the drive.profile.toml beside it. `workers`: attempts driven at once, in worker
+    processes (each attempt is the same to the bit wherever it is driven).
 
     Raises:
         DrivelogError: a run without a final model, `constant` without shards, DRIVES holding
@@ -266,42 +322,41 @@ def run_drive(
         for traffic in ((False, True) if cfg.traffic else (False,))
         for attempt in attempts
     ]
-    results = {}
-    for driver in drivers:
-        done: list[AttemptResult] = []
-        for k, (attempt, seed, traffic) in enumerate(plan, start=1):
-            label = _label(attempt, seed, traffic)
-            path = out / ATTEMPTS / driver.name / f"{label}.json"
+    done: dict[tuple[int, int], AttemptResult] = {}  # by (driver, attempt in the plan)
+    tasks: list[tuple[int, int, _AttemptTask]] = []
+    for d, driver in enumerate(drivers):
+        for k, (attempt, seed, traffic) in enumerate(plan):
+            path = out / ATTEMPTS / driver.name / f"{_label(attempt, seed, traffic)}.json"
             saved = read_json(path)
-            log = path.with_suffix(".mcap")
             if (
                 isinstance(saved, dict)
                 and saved.get("identity") == driver.identity
-                and (log.is_file() or not logs)
+                and (path.with_suffix(".mcap").is_file() or not logs)
             ):
-                done.append(_from_json(saved["result"]))
+                done[d, k] = _from_json(saved["result"])
                 continue
-            with one_thread():
-                result = driver.drive(attempt, seed, cfg, traffic)
-            if logs:
-                _write_log(result, attempt, cfg.town, driver.image_size, log)
-            rrd = path.with_suffix(".rrd")
-            record_attempt(result, attempt, cfg.town, rrd, log if logs else None)
-            marks = [(i.x, i.y, i.kind) for i in result.interventions]
-            title = f"{driver.name} {label}: {result.distance_m:.0f} m, {len(marks)} interventions"
-            route = (attempt.path.x, attempt.path.y)
-            cars = [ParkedCar(s) for s in result.parked_m]
-            parked = [pose[:2] for pose in parked_poses(attempt.path, cars)]
-            png = path.with_suffix(".png")
-            attempt_map(route, result.trace, marks, INTERVENTIONS, title, png, parked)
-            atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, seed)})
-            done.append(result)
+            index = attempts.index(attempt)
+            task = _AttemptTask(driver.given, driver.identity, cfg, shards, index, seed, traffic)
+            tasks.append((d, k, replace(task, path=str(path), logs=logs)))
+    _DRIVERS.clear()  # in this process, the drivers made above serve (and no earlier call's)
+    for d, _, task in tasks:
+        _DRIVERS[task.driver_key] = drivers[d]
+    with open_executor(ExecutorConfig("local", workers), ["pipelines.drive"]) as executor:
+        for i, result in executor.map(_drive_and_write, [task for _, _, task in tasks]):
+            d, k, task = tasks[i]
+            label = _label(*plan[k])
+            if isinstance(result, Failure):
+                raise DrivelogError(f"{drivers[d].name} {label}: {result.error}")
+            done[d, k] = result
             kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"
             echo(
-                f"[{k}/{len(plan)}] {driver.name} {label}: {result.distance_m:.0f} m, "
+                f"[{k + 1}/{len(plan)}] {drivers[d].name} {label}: {result.distance_m:.0f} m, "
                 f"interventions: {kinds}"
             )
-        results[driver.name] = scores(done)
+    results = {
+        driver.name: scores([done[d, k] for k in range(len(plan))])
+        for d, driver in enumerate(drivers)
+    }
     atomic.write_json(out / RESULTS, results)
     drive_summary(results, INTERVENTIONS, out / SUMMARY)
     atomic.write_text(out / TABLE, results_page(results, cfg.to_dict(), drivers, plan))

@@ -47,7 +47,7 @@ from pipelines.dagger import Dagger, run_dagger
 from pipelines.dagger import Inputs as DaggerInputs
 from pipelines.dagger import plot as dagger_plot
 from pipelines.dagger import report as dagger_report
-from pipelines.drive import m_per_intervention_text, results_table, run_drive
+from pipelines.drive import CORES, m_per_intervention_text, results_table, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.features import run_features
@@ -368,8 +368,9 @@ def _drive(
     for given, folder, behind in ((static, "drives", False), (followed, "drives-traffic", True)):
         if given:
             with_baseline = [*given, BASELINE] if behind or not followed else given
+            behind_cfg = replace(cfg, traffic=behind)
             scores |= run_drive(
-                with_baseline, out / folder, replace(cfg, traffic=behind), shards=shards, echo=echo
+                with_baseline, out / folder, behind_cfg, shards=shards, echo=echo, workers=CORES
             )
     return scores
 

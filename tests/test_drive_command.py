@@ -264,3 +264,28 @@ def test_drive_puts_parked_cars_on_every_route_and_the_expert_passes_them(tmp_pa
         assert len(json.loads(record.read_text())["result"]["parked_m"]) >= 2, record.name
         assert record.with_suffix(".png").exists()
     assert "parked_cars_per_km 15" in (out / "results.md").read_text()
+
+
+def test_attempts_driven_in_worker_processes_are_the_same_to_the_bit(
+    run: Path, tmp_path: Path
+) -> None:
+    """`--workers`: each attempt is driven and written in a worker process; the scores and every
+    attempt's record are those of one process, and the echo says each attempt once."""
+    from pipelines.drive import ATTEMPTS, run_drive
+
+    cfg = ClosedLoopConfig(attempts=1)
+    lines: dict[int, list[str]] = {1: [], 2: []}
+    scored = {
+        n: run_drive(["expert", str(run)], tmp_path / str(n), cfg, echo=lines[n].append, workers=n)
+        for n in (1, 2)
+    }
+    assert scored[1] == scored[2]
+    records = {
+        n: {
+            p.relative_to(tmp_path / str(n)): p.read_bytes()
+            for p in (tmp_path / str(n) / ATTEMPTS).rglob("*.json")
+        }
+        for n in (1, 2)
+    }
+    assert records[1] == records[2] and len(records[1]) == 8
+    assert sorted(lines[1]) == sorted(lines[2]) and len(lines[2]) == 8

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from drivelog import atomic
 from drivelog.errors import DrivelogError
-from drivelog.images import decode_jpeg
+from drivelog.images import decode_jpeg, jpeg_size
 from drivelog.records import config_hash, files_hash, read_json
 from drivelog.storage import StoragePath, as_path, parquet_file, write_parquet_file
 
@@ -126,6 +126,20 @@ class Dataset:
     @property
     def cameras(self) -> list[str]:
         return list(self.record["cameras"])
+
+    @cached_property
+    def image_size(self) -> tuple[int, int] | None:
+        """(width, height) of the stored images: the profile's [images], else (an imported
+        dataset) its first image's; None without cameras or frames."""
+        images = self.record.get("config", {}).get("profile", {}).get("images")
+        if isinstance(images, dict) and {"width", "height"} <= images.keys():
+            return int(images["width"]), int(images["height"])
+        if not self.cameras or not len(self._frames):
+            return None
+        first = self._frames.iloc[0]
+        return jpeg_size(
+            self.image_bytes(self.cameras[0], int(first["episode"]), int(first["frame"]))
+        )
 
     @property
     def labels(self) -> list[str]:

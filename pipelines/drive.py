@@ -188,8 +188,12 @@ def _write_log(
 
 
 def _training_size(run: Path) -> tuple[int, int]:
-    """The image size a run was trained on: its shards' front camera images."""
+    """The image size a run was trained on: its record's, else (a run from before the record
+    held it) its shards' front camera images."""
     record = read_json(run / RUN_RECORD)
+    recorded = (record or {}).get("images", {}).get("size") if isinstance(record, dict) else None
+    if recorded:
+        return int(recorded[0]), int(recorded[1])
     size = None
     try:
         shards = Path(record["shards"]["path"])

@@ -131,6 +131,11 @@ def command_onset(datasets: list[Any]) -> float | None:
     return onsets.pop() if onsets else None
 
 
+def _image_size(datasets: list[Any]) -> list[int] | None:
+    sizes = {d.image_size for d in datasets}
+    return list(sizes.pop()) if len(sizes) == 1 and None not in sizes else None
+
+
 def common_cameras(datasets: list[Any]) -> list[str]:
     """The camera roles every dataset has; the front camera among them."""
     blind = [str(d.path) for d in datasets if not d.cameras]
@@ -251,6 +256,8 @@ def run_export(
         "config": asdict(cfg),
         "horizon_frames": n,
         "cameras": cameras,
+        # The stored images' (width, height), where every dataset's is the same.
+        "image_size": _image_size(train_sets + test_sets),
         "command_onset_m": command_onset(train_sets),
         "datasets": {
             "train": [d.identity() for d in train_sets],

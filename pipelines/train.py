@@ -202,6 +202,11 @@ def _record(
         "parameters": counts,
         "trainable_parameters": sum(counts[g] for g in trainable),
         "perception": perception,
+        # What the policy sees (`drivelog drive` renders its cameras at this size).
+        "images": {
+            "cameras": list(policy.cfg.cameras),
+            "size": read_manifest(shards).get("image_size"),
+        },
         "shards": {
             "path": str(shards.resolve()),
             "sha256": files_hash([shards / MANIFEST]),

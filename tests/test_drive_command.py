@@ -289,3 +289,23 @@ def test_attempts_driven_in_worker_processes_are_the_same_to_the_bit(
     }
     assert records[1] == records[2] and len(records[1]) == 8
     assert sorted(lines[1]) == sorted(lines[2]) and len(lines[2]) == 8
+
+
+def test_a_run_records_the_image_size_its_policy_sees(
+    run: Path, training_shards: Path, tmp_path: Path
+) -> None:
+    """The shards' manifest and the run's record say what the cameras are; drive reads the
+    run's record, and no longer needs the shards to find it."""
+    import shutil
+
+    from drivelog.shards import read_manifest
+    from pipelines.drive import _training_size
+    from pipelines.train import RUN_RECORD
+
+    assert read_manifest(training_shards)["image_size"] == [64, 36]
+    copy = Path(shutil.copytree(run, tmp_path / "sv"))
+    record = json.loads((copy / RUN_RECORD).read_text())
+    assert record["images"] == {"cameras": ["front"], "size": [64, 36]}
+    record["shards"]["path"] = str(tmp_path / "gone")
+    (copy / RUN_RECORD).write_text(json.dumps(record))
+    assert _training_size(copy) == (64, 36)

@@ -49,6 +49,25 @@ def add_workers(parser: argparse.ArgumentParser, help_text: str) -> None:
     parser.add_argument("--workers", type=number(int, Range(1, 256)), default=None, help=help_text)
 
 
+def add_executor(parser: argparse.ArgumentParser, what: str) -> None:
+    """`--executor local|ray` and `--ray-address`: where a command's tasks (`what`) run."""
+    from pipelines.executor import EXECUTORS
+
+    parser.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help=f"run the {what} in processes here (local) or as Ray tasks on a cluster (ray; "
+        "pip install -e '.[ray]'); docs/scale.md",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDRESS",
+        help="the Ray cluster (host:port or ray://host:port); default: RAY_ADDRESS, the cluster "
+        "`ray start` made on this machine, or else a new one here",
+    )
+
+
 def setting(cls: type[Any], name: str) -> NumberType:
     """The type of the option that sets `cls.name`: the field's own kind and declared range."""
     found = {f.name: f for f in dataclasses.fields(cls)}[name]

@@ -6,8 +6,9 @@ import argparse
 import json
 from typing import Any
 
-from cli.argtypes import ANYWHERE, OutputPath, add_workers, camera_size, setting
+from cli.argtypes import ANYWHERE, OutputPath, add_executor, add_workers, camera_size, setting
 from drivelog.config import ClosedLoopConfig, RouteConfig
+from drivelog.errors import DrivelogError
 from drivelog.settings import from_args
 
 
@@ -83,9 +84,11 @@ def register(commands: Any) -> None:
     )
     add_workers(
         parser,
-        "attempts driven at once, in worker processes (default: one per core; every "
-        "attempt is the same to the bit whichever drives it)",
+        "attempts driven at once: worker processes (default: one per core), or with "
+        "--executor ray, Ray tasks (default: the cluster's CPUs); every attempt is the same "
+        "to the bit wherever it is driven",
     )
+    add_executor(parser, "attempts")
     parser.add_argument("--json", action="store_true", help="print the scores as JSON")
     parser.add_argument("--force", action="store_true", help="replace DRIVES' earlier drives")
     parser.set_defaults(run=run)
@@ -93,6 +96,10 @@ def register(commands: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from pipelines.drive import CORES, results_table, run_drive
+    from pipelines.executor import ExecutorConfig
+
+    if args.ray_address and args.executor != "ray":
+        raise DrivelogError("--ray-address needs --executor ray")
 
     cfg = from_args(ClosedLoopConfig, args, command_onset_m="command_onset")
     results = run_drive(
@@ -102,7 +109,11 @@ def run(args: argparse.Namespace) -> int:
         shards=args.shards,
         force=args.force,
         logs=args.logs,
-        workers=args.workers or CORES,
+        executor=ExecutorConfig(
+            args.executor,
+            args.workers or (None if args.executor == "ray" else CORES),
+            args.ray_address,
+        ),
     )
     print(json.dumps(results, indent=2) if args.json else results_table(results), end="")
     if args.json:

@@ -6,12 +6,11 @@ import argparse
 import sys
 from typing import Any
 
-from cli.argtypes import LOCAL, OutputPath, setting
+from cli.argtypes import LOCAL, OutputPath, add_executor, setting
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
 from pipelines.config import IngestConfig
-from pipelines.executor import EXECUTORS
 
 
 def register(commands: Any) -> None:
@@ -41,19 +40,7 @@ def register(commands: Any) -> None:
         help="units at once: worker processes (default: one per core), or with --executor ray, "
         "Ray tasks (default: the cluster's CPUs)",
     )
-    parser.add_argument(
-        "--executor",
-        choices=EXECUTORS,
-        default="local",
-        help="run the units in processes here (local) or as Ray tasks on a cluster (ray; "
-        "pip install 'drivelog[ray]'); docs/scale.md",
-    )
-    parser.add_argument(
-        "--ray-address",
-        metavar="ADDRESS",
-        help="the Ray cluster (host:port or ray://host:port); default: RAY_ADDRESS, the cluster "
-        "`ray start` made on this machine, or else a new one here",
-    )
+    add_executor(parser, "units")
     parser.add_argument(
         "--retries",
         type=setting(IngestConfig, "retries"),

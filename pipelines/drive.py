@@ -271,12 +271,14 @@ def run_drive(
     logs: bool = False,
     echo: Callable[[str], None] | None = None,
     workers: int = 1,
+    executor: ExecutorConfig | None = None,
 ) -> dict[str, Any]:
     """Drive each policy (a run folder, `expert` or `constant`) through every attempt of the
     test town; returns the scores per policy name. Resumes where an earlier run stopped.
     `logs`: also write each attempt's MCAP log (drivelog.drive.logs), which `drivelog ingest`
     reads with the drive.profile.toml beside it. `workers`: attempts driven at once, in worker
-    processes (each attempt is the same to the bit wherever it is driven).
+    processes (each attempt is the same to the bit wherever it is driven); `executor`, where
+    given, says where instead (Ray tasks: DRIVES must then be a folder every node writes to).
 
     Raises:
         DrivelogError: a run without a final model, `constant` without shards, DRIVES holding
@@ -345,8 +347,9 @@ def run_drive(
     _DRIVERS.clear()  # in this process, the drivers made above serve (and no earlier call's)
     for d, _, task in tasks:
         _DRIVERS[task.driver_key] = drivers[d]
-    with open_executor(ExecutorConfig("local", workers), ["pipelines.drive"]) as executor:
-        for i, result in executor.map(_drive_and_write, [task for _, _, task in tasks]):
+    where = executor or ExecutorConfig("local", workers)
+    with open_executor(where, ["pipelines.drive"]) as running:
+        for i, result in running.map(_drive_and_write, [task for _, _, task in tasks]):
             d, k, task = tasks[i]
             label = _label(*plan[k])
             if isinstance(result, Failure):

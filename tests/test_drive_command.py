@@ -148,6 +148,12 @@ def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str
         with pytest.raises(SystemExit) as info:
             main(["drive", "expert", "--out", str(tmp_path / "d"), "--command-onset", onset])
         assert info.value.code == 2
+    for workers in ("0", "-1", "1.5", "x"):
+        with pytest.raises(SystemExit) as info:
+            main(["drive", "expert", "--out", str(tmp_path / "d"), "--workers", workers])
+        assert info.value.code == 2
+    assert main(["drive", "expert", "--out", str(tmp_path / "d"), "--ray-address", "h:1"]) == 1
+    assert "--ray-address needs --executor ray" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
     (tmp_path / "run").mkdir()
     assert main(["drive", str(tmp_path / "run"), "--out", str(tmp_path / "d")]) == 1

@@ -332,3 +332,27 @@ def test_local_workers_that_cannot_start_fail_every_task_instead_of_looping(
         results = dict(executor.map(_double, [(str(tmp_path), i) for i in range(4)]))
     assert sorted(results) == [0, 1, 2, 3]
     assert all(isinstance(r, Failure) and "died 2 times" in r.error for r in results.values())
+
+
+@pytest.mark.slow  # a minute: eight attempts, each with its recording and map
+def test_attempts_driven_as_ray_tasks_are_the_local_ones(ray_address: str, tmp_path: Path) -> None:
+    """`drivelog drive --executor ray`: each attempt a Ray task, driven and written there; the
+    scores and every attempt's record are the local run's."""
+    from drivelog.config import ClosedLoopConfig
+    from pipelines.drive import ATTEMPTS, run_drive
+
+    cfg = ClosedLoopConfig(attempts=1)
+    where = ExecutorConfig("ray", workers=2, ray_address=ray_address)
+    scored = {
+        "local": run_drive(["expert"], tmp_path / "local", cfg, echo=lambda _: None),
+        "ray": run_drive(["expert"], tmp_path / "ray", cfg, echo=lambda _: None, executor=where),
+    }
+    assert scored["local"] == scored["ray"]
+    records = {
+        kind: {
+            p.relative_to(tmp_path / kind): p.read_bytes()
+            for p in (tmp_path / kind / ATTEMPTS).rglob("*.json")
+        }
+        for kind in scored
+    }
+    assert records["local"] == records["ray"] and len(records["ray"]) == 4

@@ -131,10 +131,12 @@ class Dataset:
     def image_size(self) -> tuple[int, int] | None:
         """(width, height) of the stored images: the profile's [images], else (an imported
         dataset) its first image's; None without cameras or frames."""
+        if not self.cameras:
+            return None
         images = self.record.get("config", {}).get("profile", {}).get("images")
         if isinstance(images, dict) and {"width", "height"} <= images.keys():
             return int(images["width"]), int(images["height"])
-        if not self.cameras or not len(self._frames):
+        if not len(self._frames):
             return None
         first = self._frames.iloc[0]
         return jpeg_size(

@@ -79,7 +79,7 @@ def test_the_segment_ingests_without_a_camera_with_commas_own_values(tmp_path: P
     dataset = open_dataset(out)
     frames = dataset.frames()
     t = frames["timestamp_ns"].to_numpy()
-    assert dataset.cameras == [] and record["cameras"] == []
+    assert dataset.cameras == [] and record["cameras"] == [] and dataset.image_size is None
     assert (t % 50_000_000 == 0).all() and (np.diff(t) == 50_000_000).all()
     assert record["counts"]["front_frames"] == 1200 and len(frames) >= 1195
     assert_commas_own_values(frames)

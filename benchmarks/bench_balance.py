@@ -11,7 +11,7 @@ import sys
 import time
 
 import numpy as np
-from table import record
+from table import report_figure
 
 from drivelog.balance import balance_weights, check_equal_products
 
@@ -41,7 +41,7 @@ def main() -> int:
     print(f"numpy.sort:      {sort_s * 1e3:7.1f} ms")
     print(f"balance_weights: {balance_s * 1e3:7.1f} ms")
     print(f"ratio: {balance_s / sort_s:.1f} (limit: {LIMIT:.0f})")
-    met = record(
+    met = report_figure(
         "balance / one sort, time",
         balance_s / sort_s,
         "a sort of the steering column",

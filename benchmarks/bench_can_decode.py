@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from table import record
+from table import report_figure
 
 from drivelog.can import CanFrames, decode_signals, load_dbc
 
@@ -57,7 +57,7 @@ def main() -> int:
     print(f"vectorised (numpy):     {fast * 1e3:8.2f} ms")
     print(f"frame by frame (cantools): {slow * 1e3:8.2f} ms")
     print(f"speed-up: {ratio:.1f}x (required: {REQUIRED_RATIO:.0f}x)")
-    met = record(
+    met = report_figure(
         "vectorised CAN decode speed-up",
         ratio,
         "cantools decoding frame by frame",

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from table import record
+from table import report_figure
 
 ROUNDS = 7
 BAR_S = 0.5
@@ -40,7 +40,9 @@ def main() -> int:
     print(f"drivelog --help:        {d:6.3f} s")
     print(f"drivelog train --help:  {t:6.3f} s")
     print(f"drivelog --help beyond bare Python: {d - b:.3f} s (bar: under {BAR_S} s)")
-    met = record("drivelog --help, s beyond bare Python", d - b, "python -c pass", at_most=BAR_S)
+    met = report_figure(
+        "drivelog --help, s beyond bare Python", d - b, "python -c pass", at_most=BAR_S
+    )
     return 0 if met else 1
 
 

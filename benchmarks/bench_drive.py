@@ -19,7 +19,7 @@ import time
 from typing import Any
 
 import torch
-from table import record
+from table import report_figure
 
 from drivelog.drive.policies import ExpertPolicy, RunPolicy, one_thread
 from drivelog.drive.referee import Referee
@@ -89,10 +89,10 @@ def main() -> int:
         f"ratio (SV, 160x90, one core): {ratios['sv']:.2f} (required: at least "
         f"{REQUIRED_REAL_TIME:g})"
     )
-    met = record(
+    met = report_figure(
         "env ticks per wall s, no cameras", ticks, "100 Hz real time", at_least=REQUIRED_TICKS
     )
-    met &= record(
+    met &= report_figure(
         "SV closed loop, simulated s per wall s (160x90)",
         ratios["sv"],
         "real time",

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 from bench_train import logged_rate  # the benchmarks' folder is on the path of a script
 from safetensors.torch import save_file
-from table import record
+from table import report_figure
 
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.model import DrivingPolicy, ModelConfig
@@ -89,7 +89,7 @@ def main() -> int:
             f"{frame_bytes * FRAMES_PER_HOUR / 1e9:.2f} GB per camera-hour at 15 Hz"
         )
         print(f"  ratio:          {ratio:8.1f} (required >= {REQUIRED:g})")
-        met = record(
+        met = report_figure(
             "training on cached features / on images",
             ratio,
             "the same training from images",

@@ -19,6 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from table import report_figure
+
 from drivelog.config import SynthConfig
 from drivelog.images import Transcoder
 from drivelog.logs import open_log
@@ -96,7 +98,7 @@ def main() -> int:
         f"reduced-size decoding: {len(sample) / reduced_s:.0f} images/s against "
         f"{len(sample) / full_s:.0f} full decoding: {full_s / reduced_s:.1f}x faster"
     )
-    met = record(
+    met = report_figure(
         "ingest / bare transcode loop",
         ratio,
         "decode-resize-encode of the same JPEGs, same workers",

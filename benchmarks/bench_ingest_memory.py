@@ -16,7 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from table import record
+from table import report_figure
 
 from drivelog.config import SynthConfig
 from pipelines.synth import run_synth
@@ -54,7 +54,7 @@ def main() -> int:
         shutil.rmtree(root, ignore_errors=True)
     short, long = peaks[args.minutes], peaks[3 * args.minutes]
     print(f"peak memory ratio, 3x longer log: {long / short:.2f}")
-    met = record(
+    met = report_figure(
         "ingest peak memory, 3x longer log",
         long / short,
         "the same ingest of a log a third as long",

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from table import record
+from table import report_figure
 
 from drivelog import open_dataset
 from drivelog.config import LeRobotConfig, SynthConfig
@@ -87,7 +87,7 @@ def main() -> int:
     # already keep every core busy (docs/lerobot.md).
     print(f"the encoder's cores: {bare_cpu / bare_s:.2f} of {os.cpu_count()} (CPU s / wall s)")
     print(f"ratio export / encode alone: {ratio:.2f} (required: {REQUIRED})")
-    met = record(
+    met = report_figure(
         "LeRobot export / video encode alone",
         ratio,
         "encoding the same frames, same encoder",

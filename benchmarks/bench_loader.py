@@ -20,7 +20,7 @@ from typing import Any
 
 import cv2
 import torch
-from table import record
+from table import report_figure
 
 from drivelog.config import ExportConfig, SynthConfig
 from drivelog.dataset import read_parquet
@@ -115,7 +115,7 @@ def main() -> int:
         f"{4 * len(rows) / returned_s:.0f} samples/s"
     )
     print(f"ratio: {ratio:.2f} (required: {REQUIRED})")
-    met = record(
+    met = report_figure(
         "shard loader / bare decode loop",
         ratio,
         "decoding the same JPEGs in as many processes",

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mcap.reader import SeekingReader
-from table import record
+from table import report_figure
 
 from drivelog.config import SynthConfig
 from drivelog.logs.mcap import McapLog
@@ -54,7 +54,7 @@ def main() -> int:
     print(f"drivelog (CRCs and index checked): {ours * 1e3:8.1f} ms")
     print(f"mcap SeekingReader (no checks):    {theirs * 1e3:8.1f} ms")
     print(f"time ratio: {ratio:.2f} (allowed: {ALLOWED_RATIO:.2f})")
-    met = record(
+    met = report_figure(
         "MCAP read time / mcap's SeekingReader",
         ratio,
         "mcap's own reader, no CRC checks",

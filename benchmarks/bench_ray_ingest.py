@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import ray
-from table import record
+from table import report_figure
 
 from drivelog.config import SynthConfig
 from pipelines.ingest import IngestConfig, run_ingest
@@ -67,7 +67,7 @@ def main() -> int:
     for workers, s in seconds.items():
         print(f"ray, {workers} worker(s): {frames / s:7.1f} frames/s ({s:.1f} s)")
     print(f"speed-up 2 / 1 workers: {speed_up:.2f} (required: {REQUIRED})")
-    met = record(
+    met = report_figure(
         "Ray ingest, 2 workers / 1", speed_up, "the same ingest on 1 Ray worker", at_least=REQUIRED
     )
     return 0 if met else 1

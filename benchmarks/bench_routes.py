@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from table import record
+from table import report_figure
 
 from drivelog.config import SynthConfig
 from drivelog.dataset import FRAMES, RECORD, open_dataset, read_parquet, write_parquet
@@ -105,19 +105,19 @@ def main() -> int:
     table = pd.DataFrame(rows)
     print(table.groupby("variant")[["precision", "recall", "frame_agreement"]].min().to_string())
     worst = table.groupby("variant")[["precision", "recall", "frame_agreement"]].min()
-    ok &= record(
+    ok &= report_figure(
         "routes: worst turn precision",
         float(worst["precision"].min()),
         "the drives' ground truth",
         at_least=0.97,
     )
-    ok &= record(
+    ok &= report_figure(
         "routes: worst turn recall",
         float(worst["recall"].min()),
         "the drives' ground truth",
         at_least=0.97,
     )
-    ok &= record(
+    ok &= report_figure(
         "routes: worst frame agreement",
         float(worst["frame_agreement"].min()),
         "the drives' ground truth",

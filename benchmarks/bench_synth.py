@@ -21,7 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from table import record
+from table import report_figure
 
 from drivelog.config import SynthConfig
 from drivelog.logs import open_log
@@ -83,7 +83,7 @@ def main() -> int:
     finally:
         shutil.rmtree(root, ignore_errors=True)
     met = all(
-        record(
+        report_figure(
             f"synth, {args.workers} processes / 1 at {w}x{h}",
             g,
             "synth in one process",

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import save_file
-from table import record
+from table import report_figure
 
 from drivelog.blocks import REUSE_SWITCH
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
@@ -146,13 +146,13 @@ def main() -> int:
         print(f"  ready features: {small_ready:8.1f} samples/s")
         print(f"  data path:      {small_loaded:8.1f} samples/s (2 persistent loader workers)")
         print(f"  ratio:          {small_ratio:8.3f} (required >= {REQUIRED})")
-        met = record(
+        met = report_figure(
             "training data path / ready tensors (SV, images)",
             ratio,
             "the same model on a batch in memory",
             at_least=REQUIRED,
         )
-        met &= record(
+        met &= report_figure(
             "training data path / ready tensors (small SV, cached features)",
             small_ratio,
             "the same model on a batch of features in memory",

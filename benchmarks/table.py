@@ -1,6 +1,6 @@
 """Every benchmark's figures in one table, written by `make bench` itself (docs/benchmarks.md).
 
-A benchmark calls `record(...)` for each figure that has a bar: the line goes to stdout, and,
+A benchmark calls `report_figure(...)` for each figure that has a bar: the line goes to stdout, and,
 where `DRIVELOG_BENCH_ROWS` names a file, a JSON row is added to it. `python benchmarks/table.py
 ROWS OUT.md` then writes the table, with the commit and the machine that measured it, so the
 docs never drift from the code: they are what the last `make bench` measured.
@@ -19,7 +19,7 @@ from pathlib import Path
 ROWS_VARIABLE = "DRIVELOG_BENCH_ROWS"
 
 
-def record(
+def report_figure(
     figure: str,
     measured: float,
     baseline: str,

@@ -36,6 +36,7 @@ from drivelog.blocks import REUSE_SWITCH
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.loader import FeatureSet, ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.runs import METRICS
 from drivelog.train import batch_loss, load_perception, make_optimizer
 from pipelines.balance import run_balance
 from pipelines.export import run_export
@@ -43,7 +44,7 @@ from pipelines.features import cached_features, run_features
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
-from pipelines.train import METRICS, run_train
+from pipelines.train import run_train
 
 REQUIRED = 0.9
 BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5

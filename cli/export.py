@@ -156,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
         return _run_lerobot(args)
     if args.signal_window != LeRobotConfig.signal_window or args.crf != LeRobotConfig.crf:
         raise DrivelogError("--signal-window and --crf are for --format lerobot")
+    from drivelog.shards import MANIFEST
     from pipelines.export import run_export
 
     cfg = from_args(ExportConfig, args, horizon_s="horizon", takeover_window_s="takeover_window")
@@ -165,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
             f"{split:5s}: {info['rows']:7d} rows, {counted(info['episodes'], 'episode')}, "
             f"{counted(len(info['shards']), 'shard')}"
         )
-    print(f"manifest: {args.out / 'manifest.json'} (horizon {manifest['horizon_frames']} frames)")
+    print(f"manifest: {args.out / MANIFEST} (horizon {manifest['horizon_frames']} frames)")
     return 0
 
 

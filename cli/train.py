@@ -166,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.shards is None or args.out is None:
         raise DrivelogError("give SHARDS and --out RUN (or --dry-run)")
+    from drivelog.runs import final_model
     from pipelines.train import run_train
 
     record = run_train(
@@ -184,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
         return 0  # under torchrun, rank 0 reports
     print(f"run: {args.out} ({record['status']}, {record['steps_done']} steps)")
     if record["status"] == "complete":
-        print(f"model: {args.out / 'model.safetensors'}")
+        print(f"model: {final_model(args.out)}")
     if "validation" in record:
         v = record["validation"]
         print(

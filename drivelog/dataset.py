@@ -46,6 +46,8 @@ STAGE_TABLES = (
 #: The command that makes each later stage's table, and what the table holds, in words.
 STAGE_MAKERS = {ROUTES: ("annotate-routes", "route commands"), BALANCE: ("balance", "weights")}
 LOGS = "logs"
+#: Each log's record in LOGS/<key>/: what ingest read and wrote of it (skip and resume).
+LOG_RECORD = "record.json"
 KEY = ["episode", "frame"]
 #: Where a frame's images are: its log's folder, the ingest unit's image file, the row in it.
 IMAGE_LOCATION = ("log", "unit", "image_row")

@@ -24,10 +24,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg
 from drivelog.model import DrivingPolicy
-from drivelog.records import files_hash, read_json
+from drivelog.records import files_hash, read_versioned
 from drivelog.shards import MANIFEST
 from drivelog.storage import StoragePath
 
@@ -83,14 +82,14 @@ def read_feature_set(folder: StoragePath) -> FeatureSet:
     Raises:
         DrivelogError: no record, one that is not drivelog's, or another format version.
     """
-    record = read_json(folder / RECORD)
-    if not isinstance(record, dict) or record.get("format") != FORMAT:
-        raise DrivelogError(f"{folder}: not drivelog features (no {RECORD} of them)")
-    if record.get("format_version") != FORMAT_VERSION:
-        raise DrivelogError(
-            f"{folder}: features of format version {record.get('format_version')}; this "
-            f"drivelog reads version {FORMAT_VERSION}: make them again with drivelog features"
-        )
+    record = read_versioned(
+        folder / RECORD,
+        FORMAT,
+        FORMAT_VERSION,
+        f"{folder}: not drivelog features (no {RECORD} of them)",
+        f"{folder}: features of format version {{found}}; this drivelog reads version "
+        f"{FORMAT_VERSION}: make them again with drivelog features",
+    )
     return FeatureSet(
         folder,
         str(record["encoder"]["fingerprint"]),

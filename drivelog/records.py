@@ -71,6 +71,24 @@ def read_json(path: StoragePath) -> Any:
         return None
 
 
+def read_versioned(
+    path: StoragePath, format_name: str, version: int, foreign: str, other_version: str
+) -> dict[str, Any]:
+    """The JSON record at `path` of format `format_name` at `version`, as its owner reads it.
+
+    Raises:
+        DrivelogError: `foreign` where it is missing, unreadable or of another format;
+            `other_version` (with {found} for the version there) where of another version.
+    """
+    record = read_json(path)
+    if not isinstance(record, dict) or record.get("format") != format_name:
+        raise DrivelogError(foreign)
+    found = record.get("format_version")
+    if found != version:
+        raise DrivelogError(other_version.replace("{found}", str(found)))  # a path may hold braces
+    return record
+
+
 def read_toml(path: Path, what: str, error: type[DrivelogError] = DrivelogError) -> dict[str, Any]:
     """A TOML file as a dict; one line naming the file when it is missing or not TOML."""
     try:

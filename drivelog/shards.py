@@ -21,7 +21,7 @@ import pandas as pd
 
 from drivelog.dataset import RECORD, open_dataset
 from drivelog.errors import DrivelogError
-from drivelog.records import read_json
+from drivelog.records import read_json, read_versioned
 from drivelog.storage import StoragePath, write_parquet_file
 
 FORMAT = "drivelog-shards"
@@ -56,16 +56,14 @@ def read_manifest(shards: StoragePath) -> dict[str, Any]:
     path = shards / MANIFEST
     if not path.is_file():
         raise DrivelogError(f"{shards}: no {MANIFEST}; make shards with drivelog export")
-    manifest = read_json(path)
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DrivelogError(f"{path}: not the manifest of drivelog shards")
-    version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        raise DrivelogError(
-            f"{shards}: shards of format version {version}; this drivelog reads version "
-            f"{FORMAT_VERSION}: export them again with it"
-        )
-    return manifest
+    return read_versioned(
+        path,
+        FORMAT,
+        FORMAT_VERSION,
+        f"{path}: not the manifest of drivelog shards",
+        f"{shards}: shards of format version {{found}}; this drivelog reads version "
+        f"{FORMAT_VERSION}: export them again with it",
+    )
 
 
 class ShardWriter:

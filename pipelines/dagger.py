@@ -29,6 +29,8 @@ from drivelog.config import (
     Relabel,
     TrainConfig,
 )
+from drivelog.dataset import BALANCE_RECORD
+from drivelog.runs import has_record
 from drivelog.settings import COUNT, SEED, Range, number
 from drivelog.shards import is_shards, read_manifest
 from drivelog.sim.safety import INTERVENTIONS
@@ -39,7 +41,7 @@ from pipelines.features import run_features
 from pipelines.figures import save_png
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
-from pipelines.train import RUN_RECORD, run_train
+from pipelines.train import run_train
 
 FOLDER = "dagger"
 #: Round r's m/int on the held-out town against round 0's that the issue asks of two rounds.
@@ -112,7 +114,7 @@ def _drive_towns(
     for town in towns:
         drives, dataset = folder / f"drives-town-{town}", folder / f"data-town-{town}"
         datasets.append(dataset)
-        if (dataset / "balance.json").is_file():
+        if (dataset / BALANCE_RECORD).is_file():
             continue
         cfg = ClosedLoopConfig(town=town, attempts=spec.attempts)
         run_drive([str(run)], drives, cfg, logs=True, echo=echo, workers=CORES)
@@ -129,7 +131,7 @@ def _train_round(spec: Dagger, inputs: Inputs, shards: Path, previous: Path, run
         shards,
         run,
         inputs.training,
-        resume=(run / RUN_RECORD).is_file(),
+        resume=has_record(run),
         perception_weights=None if go_on else inputs.perception,
         init_run=previous if go_on else None,
         echo=lambda _: None,

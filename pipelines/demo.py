@@ -23,6 +23,7 @@ from drivelog.can import load_dbc
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.info import summarize_log
 from drivelog.progress import Progress
+from drivelog.runs import final_model
 from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, REPORT, DemoConfig, PretrainConfig
@@ -123,7 +124,7 @@ def run_demo(
         checkpoint_every=max(cfg.steps // 2, 1),
     )
     run_train(shards, run, train, force=True, perception_weights=weights, echo=echo)
-    echo(f"run:         {run}  (model {run / 'model.safetensors'})")
+    echo(f"run:         {run}  (model {final_model(run)})")
     results = run_evaluate([run], shards, "test", progress=progress)
     echo(f"\nheld-out drive (test split), open loop:\n{format_table(results)}\n")
     closed = run_drive(

@@ -29,6 +29,7 @@ from drivelog.images import jpeg_size
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy
 from drivelog.records import files_hash, read_json
+from drivelog.runs import final_model, read_run
 from drivelog.settings import IMAGE_SIZE
 from drivelog.shards import MANIFEST, read_manifest
 from drivelog.sim.env import LoopConfig
@@ -42,7 +43,6 @@ from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
 from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.figures import attempt_map, drive_summary
-from pipelines.train import RUN_RECORD, final_model
 from pipelines.view import record_attempt
 
 FORMAT = "drivelog-drive"
@@ -190,15 +190,13 @@ def _write_log(
 def _training_size(run: Path) -> tuple[int, int]:
     """The image size a run was trained on: its record's, else (a run from before the record
     held it) its shards' front camera images."""
-    record = read_json(run / RUN_RECORD)
-    recorded = (record or {}).get("images", {}).get("size") if isinstance(record, dict) else None
-    if recorded:
-        return int(recorded[0]), int(recorded[1])
+    record = read_run(run)
+    if record.image_size:
+        return record.image_size
     size = None
     try:
-        shards = Path(record["shards"]["path"])
-        first = read_manifest(shards)["splits"]["train"]["shards"][0]
-        jpeg = parquet_file(shards / first).to_pandas(columns=["front"])["front"].iloc[0]
+        first = read_manifest(record.shards)["splits"]["train"]["shards"][0]
+        jpeg = parquet_file(record.shards / first).to_pandas(columns=["front"])["front"].iloc[0]
         size = jpeg_size(bytes(jpeg))
     except (DrivelogError, OSError, KeyError, IndexError, TypeError):
         pass
@@ -212,10 +210,9 @@ def _training_size(run: Path) -> tuple[int, int]:
 def _training_onset(run: Path) -> float:
     """How far before a turn the run's training commands came on (its shards' record), else
     annotate-routes' default: shards from before the manifest recorded it used that."""
-    record = read_json(run / RUN_RECORD)
     try:
-        onset = read_manifest(Path(record["shards"]["path"])).get("command_onset_m")
-    except (DrivelogError, KeyError, TypeError):
+        onset = read_manifest(read_run(run).shards).get("command_onset_m")
+    except DrivelogError:
         onset = None
     return float(onset) if onset is not None else LoopConfig().command_onset_m
 

@@ -26,12 +26,12 @@ from drivelog.loader import ShardDataset
 from drivelog.model import SIGNALS, DrivingPolicy
 from drivelog.progress import Progress
 from drivelog.records import files_hash
+from drivelog.runs import final_model
 from drivelog.shards import MANIFEST, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE, EVAL, EVAL_FILES
 from pipelines.features import cached_features
-from pipelines.train import final_model
 
 
 def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:

@@ -35,10 +35,12 @@ from drivelog.config import (
     SynthConfig,
     TrainConfig,
 )
+from drivelog.dataset import RECORD as DATASET_RECORD
 from drivelog.drive.scores import success_rate
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from drivelog.records import read_toml
+from drivelog.runs import has_record
 from drivelog.settings import BATCH, COUNT, IMAGE_SIDE, METRES, SEED, WIDTH, build, number
 from drivelog.shards import is_shards, read_manifest, refuse_stale
 from pipelines.balance import run_balance
@@ -62,7 +64,7 @@ from pipelines.pretrain import run_pretrain
 from pipelines.pretrain_flow import flow_errors_of, is_current_flow_weights, run_pretrain_flow
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
-from pipelines.train import RUN_RECORD, run_train
+from pipelines.train import run_train
 
 #: What marks a folder as an experiment's (`drivelog experiment` resumes in it).
 RECORD = "experiment.json"
@@ -217,7 +219,7 @@ def _synth_data(plan: Plan, out: Path, echo: Callable[[str], None]) -> tuple[Pat
     ):
         dataset = out / "data" / name
         folders[name] = dataset
-        if (dataset / "dataset.json").is_file():
+        if (dataset / DATASET_RECORD).is_file():
             run_routes(dataset, cfg=routes)
             run_balance(dataset, plan.balance)
             continue
@@ -260,7 +262,7 @@ def _train_variant(
     run = out / "runs" / run_name(variant, seed)
     steps = plan.training.fine_tune_steps if perception == "SV" else plan.training.steps
     cfg = _train_config(plan, spec, steps, seed)
-    resume = (run / RUN_RECORD).is_file()
+    resume = has_record(run)
     run_train(
         shards,
         run,

@@ -31,6 +31,7 @@ from drivelog.dataset import (
     FORMAT_VERSION,
     FRAMES,
     IMAGE_LOCATION,
+    LOG_RECORD,
     LOGS,
     RECORD,
     STAGE_MAKERS,
@@ -61,8 +62,6 @@ from pipelines.config import IngestConfig
 from pipelines.executor import Executor, Failure, open_executor
 
 logger = logging.getLogger(__name__)
-
-LOG_RECORD = "record.json"
 
 
 @dataclass(frozen=True)

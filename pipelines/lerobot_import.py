@@ -26,6 +26,7 @@ from drivelog.dataset import (
     FORMAT,
     FORMAT_VERSION,
     FRAMES,
+    LOG_RECORD,
     LOGS,
     RECORD,
     ROUTES,
@@ -291,7 +292,7 @@ def _write_dataset(
         "damage": None,
     }
     write_parquet(root / LOGS / key / FRAMES, frames)
-    atomic.write_json(root / LOGS / key / "record.json", log_record)
+    atomic.write_json(root / LOGS / key / LOG_RECORD, log_record)
     table = frames.rename(columns={"log_episode": "episode"})
     table.insert(len(table.columns) - 2, "log", key)
     write_parquet(root / FRAMES, table)

@@ -2,8 +2,9 @@
 
 RUN/run.json (the record: config, shards, parameter counts, status), RUN/metrics.jsonl (one JSON
 object per logged step and per validation), RUN/checkpoints/step-NNNNNNNN.safetensors (every
-`checkpoint_every` steps) and RUN/model.safetensors (the final checkpoint). Under torchrun every
-rank trains on its own part of the shards; rank 0 alone writes.
+`checkpoint_every` steps) and RUN/model.safetensors (the final checkpoint): the run folder's
+format, drivelog.runs. Under torchrun every rank trains on its own part of the shards; rank 0
+alone writes.
 """
 
 from __future__ import annotations
@@ -30,7 +31,21 @@ from drivelog.export import SPLITS
 from drivelog.features import FeatureSet
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
-from drivelog.records import files_hash, read_json
+from drivelog.records import files_hash
+from drivelog.runs import (
+    CHECKPOINTS,
+    FINAL,
+    METRICS,
+    RECORD,
+    checkpoint_path,
+    final_model,
+    has_record,
+    header,
+    is_run,
+    latest_checkpoint,
+    read_run,
+    write_record,
+)
 from drivelog.shards import MANIFEST, read_manifest, refuse_stale
 from drivelog.storage import StoragePath, remove, remove_files
 from drivelog.train import (
@@ -49,26 +64,8 @@ from pipelines.features import cached_features
 
 log = logging.getLogger("drivelog.train")
 
-RUN_FORMAT = "drivelog-run"
-RUN_RECORD = "run.json"
 #: `--flow-weights random`: MVF on an untrained flow model, asked for by name.
 RANDOM_FLOW = "random"
-METRICS = "metrics.jsonl"
-FINAL = "model.safetensors"
-CHECKPOINTS = "checkpoints"
-
-
-def final_model(run: Path) -> Path:
-    """A run's final checkpoint; one clear error when the run is not finished."""
-    path = run / FINAL
-    if not path.is_file():
-        raise DrivelogError(f"{run}: no {FINAL}; is it a finished drivelog train run?")
-    return path
-
-
-def _is_run(out: Path) -> bool:
-    record = read_json(out / RUN_RECORD)
-    return isinstance(record, dict) and record.get("format") == RUN_FORMAT
 
 
 def _remove_run(out: Path) -> None:
@@ -78,14 +75,14 @@ def _remove_run(out: Path) -> None:
     Raises:
         DrivelogError: `out` holds something that is not a drivelog run.
     """
-    atomic.refuse_unless_own(out, f"a drivelog run (no {RUN_RECORD} of one)", _is_run)
+    atomic.refuse_unless_own(out, f"a drivelog run (no {RECORD} of one)", is_run)
     if not out.exists():
         return
     for name in (METRICS, FINAL, RECORDING):
         remove(out / name)
     remove_files(out / CHECKPOINTS, ("step-*.safetensors",))
     remove_files(out / EVAL, tuple(f"{s}{end}" for s in SPLITS for end in EVAL_FILES))
-    remove(out / RUN_RECORD)  # the record last
+    remove(out / RECORD)  # the record last
 
 
 def distributed() -> tuple[int, int, torch.device]:
@@ -102,10 +99,6 @@ def distributed() -> tuple[int, int, torch.device]:
     return rank, world, device
 
 
-def _checkpoint_path(run: Path, pos: _Position) -> Path:
-    return run / CHECKPOINTS / f"step-{pos.step:08d}.safetensors"
-
-
 def _save(
     path: Path,
     policy: DrivingPolicy,
@@ -114,11 +107,6 @@ def _save(
     pos: _Position,
 ) -> None:
     save_checkpoint(path, policy, optimizer, schedule, pos.step, pos.data_state())
-
-
-def latest_checkpoint(run: Path) -> Path | None:
-    found = sorted((run / CHECKPOINTS).glob("step-*.safetensors"))
-    return found[-1] if found else None
 
 
 def _logged_step(line: str) -> int | None:
@@ -194,8 +182,7 @@ def _record(
     trainable = trainable_groups(cfg)
     counts = policy.parameter_counts()
     return {
-        "format": RUN_FORMAT,
-        "format_version": 1,
+        **header(),
         "drivelog_version": __version__,
         "config": cfg.to_dict(),
         "model": policy.cfg.to_dict(),
@@ -319,17 +306,17 @@ def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
     Raises:
         DrivelogError: the saved record is damaged or has another configuration.
     """
-    if not (out / RUN_RECORD).exists():
+    if not has_record(out):
         return None
-    saved = read_json(out / RUN_RECORD)
-    if not _is_run(out):
+    try:
+        saved = read_run(out)
+    except DrivelogError as e:
         raise DrivelogError(
-            f"{out / RUN_RECORD}: damaged (not a drivelog run record), so the run cannot be "
-            "resumed; move the folder aside and train again"
-        )
-    if saved["config"] != json.loads(json.dumps(record["config"])):
+            f"{e}, so the run cannot be resumed; move the folder aside and train again"
+        ) from None
+    if saved.config != json.loads(json.dumps(record["config"])):
         raise DrivelogError(f"{out}: --resume with another configuration than the run's")
-    return dict(saved) if saved.get("status") == "complete" else None
+    return dict(saved.data) if saved.complete else None
 
 
 def _resume(
@@ -502,7 +489,7 @@ def run_train(
     rank, world, device = distributed()
     master_process = rank == 0  # it alone writes: the record, metrics, checkpoints
     _check_shards(shards, cfg, world)
-    if (out / RUN_RECORD).exists() and not (resume or force):
+    if has_record(out) and not (resume or force):
         raise DrivelogError(f"{out}: a run is there; pass --resume to continue or --force")
     if force and not resume and master_process:
         _remove_run(out)
@@ -534,7 +521,7 @@ def run_train(
     if master_process:
         report = _Log(_Metrics(out / METRICS, pos.step), cfg, stop, pos.step, echo)
         (out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
-        atomic.write_json(out / RUN_RECORD, {**record, "status": "running", "steps_done": pos.step})
+        write_record(out, {**record, "status": "running", "steps_done": pos.step})
 
     t0, first = time.monotonic(), pos.step
     validation: dict[str, Any] | None = None
@@ -550,10 +537,10 @@ def run_train(
             if validation is not None:
                 report.validation(pos.step, validation)
         if pos.step % cfg.checkpoint_every == 0 and pos.step < stop:
-            _save(_checkpoint_path(out, pos), policy, optimizer, schedule, pos)
+            _save(checkpoint_path(out, pos.step), policy, optimizer, schedule, pos)
 
     if master_process:
-        _save(_checkpoint_path(out, pos), policy, optimizer, schedule, pos)
+        _save(checkpoint_path(out, pos.step), policy, optimizer, schedule, pos)
     complete = pos.step >= cfg.steps
     record.update(
         status="complete" if complete else "stopped",
@@ -567,7 +554,7 @@ def run_train(
     if master_process:
         if complete:
             _save(out / FINAL, policy, optimizer, schedule, pos)
-        atomic.write_json(out / RUN_RECORD, record)
+        write_record(out, record)
     if world > 1:
         torch.distributed.barrier()
     return record

@@ -21,7 +21,6 @@ The blueprint puts the cameras side by side above the time series and the map.
 
 from __future__ import annotations
 
-import json
 import logging
 import tempfile
 from collections.abc import Callable
@@ -36,6 +35,7 @@ from numpy.typing import NDArray
 
 from drivelog import atomic, open_dataset
 from drivelog.dataset import IMAGE_LOCATION, UnitImages, read_parquet
+from drivelog.dataset import RECORD as DATASET_RECORD
 from drivelog.drive.referee import AttemptResult
 from drivelog.errors import DrivelogError
 from drivelog.flow import FlowNet, dis_flow, flow_colours
@@ -44,17 +44,17 @@ from drivelog.logs import open_log
 from drivelog.model import SIGNALS
 from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
+from drivelog.runs import final_model, has_record, read_run
 from drivelog.shards import FLOW_SOURCE, read_manifest
 from drivelog.sim.car import STEERING_FULL_SCALE_DEG
 from drivelog.sim.safety import INTERVENTIONS
 from drivelog.sim.town import Attempt
-from drivelog.storage import StoragePath, as_path
+from drivelog.storage import StoragePath
 from drivelog.synth.log import CAMERA_TOPICS, start_time_ns, to_lat_lon
 from drivelog.train import model_from_checkpoint
 from pipelines.config import RECORDING
 from pipelines.evaluate import evaluation_files
 from pipelines.pretrain_flow import FLOW_LABEL
-from pipelines.train import RUN_RECORD, final_model
 
 logger = logging.getLogger(__name__)
 
@@ -224,8 +224,8 @@ def _true_flows(
 
 
 def _run(rr: Any, rec: Any, path: Path) -> Any:
-    record = json.loads((path / RUN_RECORD).read_text())
-    shards = as_path(record["shards"]["path"])
+    record = read_run(path)
+    shards = record.shards
     found = [s for s in ("test", "val") if evaluation_files(path, s)[1].is_file()]
     if not found:
         raise DrivelogError(f"{path}: no predictions; run drivelog evaluate {path} --shards ...")
@@ -236,7 +236,7 @@ def _run(rr: Any, rec: Any, path: Path) -> Any:
     columns = ["episode", "frame", "timestamp_ns", "front"]
     columns += [f"{k}_{i}" for k in ("delta", *SIGNALS) for i in range(n)]
     flow_model = None
-    if record["model"]["kind"] == "mvf" and FLOW_SOURCE in manifest.get("columns", []):
+    if record.model["kind"] == "mvf" and FLOW_SOURCE in manifest.get("columns", []):
         columns.append(FLOW_SOURCE)
         flow_model = model_from_checkpoint(final_model(path)).flow_net
     shard_rows = pd.concat(
@@ -325,9 +325,9 @@ def _log(rr: Any, rec: Any, path: Path) -> Any:
 
 
 def kind_of(target: StoragePath) -> str:
-    if (target / RUN_RECORD).is_file():
+    if has_record(target):
         return "run"
-    if (target / "dataset.json").is_file():
+    if (target / DATASET_RECORD).is_file():
         return "dataset"
     if target.exists():
         return "log"

@@ -304,9 +304,9 @@ def test_a_run_records_the_image_size_its_policy_sees(
     run's record, and no longer needs the shards to find it."""
     import shutil
 
+    from drivelog.runs import RECORD as RUN_RECORD
     from drivelog.shards import read_manifest
     from pipelines.drive import _training_size
-    from pipelines.train import RUN_RECORD
 
     assert read_manifest(training_shards)["image_size"] == [64, 36]
     copy = Path(shutil.copytree(run, tmp_path / "sv"))

@@ -24,13 +24,13 @@ from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg, jpeg_size
 from drivelog.loader import ShardDataset, deal_shards
+from drivelog.runs import header, write_record
 from pipelines.balance import run_balance
 from pipelines.drive import _training_onset
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
 from pipelines.synth import SynthOutputs
-from pipelines.train import RUN_RECORD
 
 N = 15  # 1 s at 15 Hz
 
@@ -321,7 +321,7 @@ def test_the_manifest_says_where_commands_come_on_and_one_training_set_has_one_o
     assert manifest(shards)["command_onset_m"] == RouteConfig().lookahead_m
     run = tmp_path / "run"
     run.mkdir()
-    (run / RUN_RECORD).write_text(json.dumps({"shards": {"path": str(shards)}}))
+    write_record(run, {**header(), "model": {}, "config": {}, "shards": {"path": str(shards)}})
     assert _training_onset(run) == RouteConfig().lookahead_m
     other = tmp_path / "other"
     shutil.copytree(datasets[1], other)
@@ -331,7 +331,8 @@ def test_the_manifest_says_where_commands_come_on_and_one_training_set_has_one_o
     assert not (tmp_path / "mixed").exists()
     five = run_export([other], tmp_path / "five", cfg=ExportConfig(val_fraction=0))
     assert five["command_onset_m"] == 5.0
-    (run / RUN_RECORD).write_text(json.dumps({"shards": {"path": str(tmp_path / "five")}}))
+    five_run = {**header(), "model": {}, "config": {}, "shards": {"path": str(tmp_path / "five")}}
+    write_record(run, five_run)
     assert _training_onset(run) == 5.0
 
 

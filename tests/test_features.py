@@ -19,11 +19,12 @@ from drivelog.errors import DrivelogError
 from drivelog.features import RECORD, encoder_fingerprint, folder_name
 from drivelog.images import decode_jpeg
 from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.runs import METRICS
 from drivelog.shards import read_manifest
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.features import run_features
-from pipelines.train import METRICS, run_train
+from pipelines.train import run_train
 
 WIDTH = 0.125
 QUIET = {"echo": lambda _: None}

@@ -20,6 +20,7 @@ from drivelog.errors import DrivelogError
 from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
+from drivelog.runs import METRICS, final_model, latest_checkpoint, read_run
 from drivelog.train import (
     TrainConfig,
     batch_loss,
@@ -31,7 +32,7 @@ from drivelog.train import (
 )
 from pipelines.config import PretrainConfig
 from pipelines.pretrain import run_pretrain
-from pipelines.train import METRICS, run_train
+from pipelines.train import run_train
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = {"width": 0.125, "workers": 2, "checkpoint_every": 10**6, "val_every": 10**6}
@@ -276,6 +277,41 @@ def test_force_replaces_a_run_and_keeps_the_users_files_and_any_other_folder(
     assert main([*base, "2", "--out", str(thesis), "--force"]) == 1
     assert "not a drivelog run" in capsys.readouterr().err
     assert [p.name for p in thesis.iterdir()] == ["chapter1.tex"]
+
+
+def test_the_run_record_reads_as_a_typed_record_and_others_are_one_line(
+    training_shards: Path, tmp_path: Path
+) -> None:
+    """drivelog.runs owns the run folder: a finished run reads as a RunRecord with what drive
+    and view need, and a missing, foreign, damaged or other-version record is one line."""
+    run = tmp_path / "run"
+    cfg = TrainConfig(steps=2, batch_size=4, width=0.125, val_every=2, checkpoint_every=2)
+    run_train(training_shards, run, cfg, echo=lambda _: None)
+    record = read_run(run)
+    assert record.complete and record.steps_done == 2
+    assert record.cameras == ("front",) and record.image_size == (64, 36)
+    assert record.shards == training_shards.resolve() and record.model["kind"] == "sv"
+    assert final_model(run) == run / "model.safetensors"
+    assert latest_checkpoint(run) == run / "checkpoints" / "step-00000002.safetensors"
+
+    saved = json.loads((run / "run.json").read_text())
+    cases = {
+        "no run.json; is it a drivelog train run": None,
+        r"damaged \(not a drivelog run record\)": {"format": "someone-elses"},
+        "run format version 9, this drivelog reads 1; train it again with drivelog train": {
+            **saved,
+            "format_version": 9,
+        },
+        r"damaged \(a drivelog run record without 'shards'\)": {
+            k: v for k, v in saved.items() if k != "shards"
+        },
+    }
+    for message, content in cases.items():
+        (run / "run.json").unlink(missing_ok=True)
+        if content is not None:
+            (run / "run.json").write_text(json.dumps(content))
+        with pytest.raises(DrivelogError, match=message):
+            read_run(run)
 
 
 def test_mvf_needs_shards_with_previous_frames(tmp_path: Path, training_shards: Path) -> None:

@@ -77,10 +77,10 @@ def main() -> int:
         # Commands and weights play no part in decoding speed: exported as straight, weight 1.
         unannotated = ExportConfig(val_fraction=0, shard_mb=4, allow_unannotated=True)
         manifest = run_export([root / "ds"], root / "shards", cfg=unannotated)
-        cameras = manifest["cameras"]
+        cameras = list(manifest.cameras)
         rows = [
             tuple(bytes(b) for b in values)
-            for name in manifest["splits"]["train"]["shards"]
+            for name in manifest.splits["train"].shards
             for values in read_parquet(root / "shards" / name, cameras).itertuples(index=False)
         ]
         context = multiprocessing.get_context("forkserver")

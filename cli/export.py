@@ -161,12 +161,12 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = from_args(ExportConfig, args, horizon_s="horizon", takeover_window_s="takeover_window")
     manifest = run_export(args.datasets, args.out, args.test, cfg, Progress(unit="rows"))
-    for split, info in manifest["splits"].items():
+    for split, info in manifest.splits.items():
         print(
-            f"{split:5s}: {info['rows']:7d} rows, {counted(info['episodes'], 'episode')}, "
-            f"{counted(len(info['shards']), 'shard')}"
+            f"{split:5s}: {info.rows:7d} rows, {counted(info.episodes, 'episode')}, "
+            f"{counted(len(info.shards), 'shard')}"
         )
-    print(f"manifest: {args.out / MANIFEST} (horizon {manifest['horizon_frames']} frames)")
+    print(f"manifest: {args.out / MANIFEST} (horizon {manifest.horizon_frames} frames)")
     return 0
 
 

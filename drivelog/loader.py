@@ -106,25 +106,25 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     ) -> None:
         self.root = as_path(shards)
         self.manifest = read_manifest(self.root)
-        if split not in self.manifest["splits"]:
+        if split not in self.manifest.splits:
             raise DrivelogError(
-                f"{self.root}: no split '{split}'; it has {', '.join(self.manifest['splits'])}"
+                f"{self.root}: no split '{split}'; it has {', '.join(self.manifest.splits)}"
             )
         self.split = split
-        info = self.manifest["splits"][split]
-        self.shards: list[str] = list(info["shards"])
-        self.cameras = list(self.manifest["cameras"] if cameras is None else cameras)
-        unknown = set(self.cameras) - set(self.manifest["cameras"])
+        info = self.manifest.splits[split]
+        self.shards: list[str] = list(info.shards)
+        self.cameras = list(self.manifest.cameras if cameras is None else cameras)
+        unknown = set(self.cameras) - set(self.manifest.cameras)
         if unknown:
             raise DrivelogError(
-                f"{self.root}: no camera {sorted(unknown)[0]}; it has {self.manifest['cameras']}"
+                f"{self.root}: no camera {sorted(unknown)[0]}; it has {list(self.manifest.cameras)}"
             )
-        self.n = int(self.manifest["horizon_frames"])
+        self.n = self.manifest.horizon_frames
         self.weighted, self.shuffle, self.seed = weighted, shuffle, seed
         self.buffer_size = buffer_size if shuffle else 1
-        self.epoch_size = epoch_size if epoch_size is not None else int(info["rows"])
-        stats = info["stats"].get("weight", {"mean": 1.0})
-        self.total_weight = float(stats["mean"]) * int(info["rows"])
+        self.epoch_size = epoch_size if epoch_size is not None else info.rows
+        stats = info.stats.get("weight", {"mean": 1.0})
+        self.total_weight = float(stats["mean"]) * info.rows
         # The earliest share of the split in time (SV75...): later rows are never drawn.
         self.until_ns: int | None = None
         if data_fraction < 1:
@@ -139,7 +139,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         self.features = features
         if features is not None and flow:
             raise DrivelogError("cached features stand for the images; MVF's flow needs them")
-        if flow and FLOW_SOURCE not in self.manifest.get("columns", []):
+        if flow and not self.manifest.has_flow:
             raise DrivelogError(
                 f"{self.root}: no previous front frames for optical flow; export with --flow"
             )

@@ -7,13 +7,14 @@
       val/shard-00000.parquet        ROW_COLUMNS, target_columns(N), one JPEG column per camera,
       test/shard-00000.parquet       and FLOW_SOURCE when exported with --flow
 
-Each split's shards are listed in `manifest["splits"][split]["shards"]`, with its row count,
-episode count and feature statistics. Only this module spells the names; readers go through
-`read_manifest`, which refuses shards of another format version in one line.
+Each split's shards are listed in the manifest's `splits`, with its row count, episode count
+and feature statistics. Only this module spells the names; readers go through `read_manifest`
+(a ShardManifest), which refuses shards of another format version in one line.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,16 +48,70 @@ def is_shards(folder: StoragePath) -> bool:
     return isinstance(manifest, dict) and manifest.get("format") == FORMAT
 
 
-def read_manifest(shards: StoragePath) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Split:
+    """One split of the shards: its rows, episodes and shard files (relative to SHARDS)."""
+
+    rows: int
+    episodes: int
+    shards: tuple[str, ...]
+    #: Per column: count, mean, std, min, max over the split's rows (docs/shards.md).
+    stats: dict[str, dict[str, float]]
+
+
+@dataclass(frozen=True)
+class ShardManifest:
+    """What readers of SHARDS read of its manifest; `data` is the whole record as saved."""
+
+    folder: StoragePath
+    horizon_frames: int
+    cameras: tuple[str, ...]
+    #: The cameras' (width, height); None for shards without images or of mixed sizes.
+    image_size: tuple[int, int] | None
+    #: How far before a turn its command came on (None: shards from before it was recorded).
+    command_onset_m: float | None
+    columns: tuple[str, ...]
+    splits: dict[str, Split]
+    data: dict[str, Any]
+
+    @classmethod
+    def from_record(cls, folder: StoragePath, record: dict[str, Any]) -> ShardManifest:
+        size, onset = record.get("image_size"), record.get("command_onset_m")
+        return cls(
+            folder=folder,
+            horizon_frames=int(record["horizon_frames"]),
+            cameras=tuple(record["cameras"]),
+            image_size=(int(size[0]), int(size[1])) if size else None,
+            command_onset_m=float(onset) if onset is not None else None,
+            columns=tuple(record.get("columns", ())),
+            splits={
+                name: Split(int(s["rows"]), int(s["episodes"]), tuple(s["shards"]), s["stats"])
+                for name, s in record["splits"].items()
+            },
+            data=record,
+        )
+
+    def rows(self, split: str) -> int:
+        """The split's row count; 0 for a split the shards do not have."""
+        return self.splits[split].rows if split in self.splits else 0
+
+    @property
+    def has_flow(self) -> bool:
+        """Whether each row holds the front frame before it (exported with --flow)."""
+        return FLOW_SOURCE in self.columns
+
+
+def read_manifest(shards: StoragePath) -> ShardManifest:
     """The manifest of SHARDS.
 
     Raises:
-        DrivelogError: no manifest, one that is not drivelog's, or another format version.
+        DrivelogError: no manifest, one that is not drivelog's, another format version, or a
+            damaged one.
     """
     path = shards / MANIFEST
     if not path.is_file():
         raise DrivelogError(f"{shards}: no {MANIFEST}; make shards with drivelog export")
-    return read_versioned(
+    record = read_versioned(
         path,
         FORMAT,
         FORMAT_VERSION,
@@ -64,6 +119,10 @@ def read_manifest(shards: StoragePath) -> dict[str, Any]:
         f"{shards}: shards of format version {{found}}; this drivelog reads version "
         f"{FORMAT_VERSION}: export them again with it",
     )
+    try:
+        return ShardManifest.from_record(shards, record)
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise DrivelogError(f"{path}: damaged (a drivelog manifest without {e})") from None
 
 
 class ShardWriter:
@@ -120,7 +179,7 @@ _REDONE = {"sha256": "ingested", "routes_sha256": "annotated", "balance_sha256":
 
 def refuse_stale(
     shards: StoragePath,
-    manifest: dict[str, Any],
+    manifest: ShardManifest,
     paths: list[Path] | None = None,
     advice: str = "export it again",
 ) -> None:
@@ -131,7 +190,7 @@ def refuse_stale(
     Raises:
         DrivelogError: naming the dataset and what changed.
     """
-    made = [*manifest["datasets"]["train"], *manifest["datasets"]["test"]]
+    made = [*manifest.data["datasets"]["train"], *manifest.data["datasets"]["test"]]
     for saved, path in zip(made, paths or [Path(d["path"]) for d in made], strict=False):
         if not (path / RECORD).is_file():
             continue

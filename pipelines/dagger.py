@@ -147,9 +147,9 @@ def _round(r: int, shards: Path, datasets: list[Path]) -> dict[str, Any]:
         "round": r,
         "shards": str(shards),
         "datasets": [str(d) for d in datasets],
-        "rows": {split: info["rows"] for split, info in manifest["splits"].items()},
+        "rows": {split: info.rows for split, info in manifest.splits.items()},
         # None: shards exported before export counted them
-        "policy_frames": manifest.get("policy_frames", {}).get("train_and_val"),
+        "policy_frames": manifest.data.get("policy_frames", {}).get("train_and_val"),
     }
 
 

@@ -99,7 +99,7 @@ def run_demo(
         cfg=ExportConfig(shard_mb=4, val_fraction=0.34),  # one drive of three
         progress=Progress(unit="rows"),
     )
-    splits = ", ".join(f"{s} {v['rows']} rows" for s, v in manifest["splits"].items())
+    splits = ", ".join(f"{s} {v.rows} rows" for s, v in manifest.splits.items())
     echo(f"shards:      {shards}  ({splits})")
     weights = out / "perception.safetensors"
     pretrained = run_pretrain(

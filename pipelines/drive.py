@@ -195,7 +195,7 @@ def _training_size(run: Path) -> tuple[int, int]:
         return record.image_size
     size = None
     try:
-        first = read_manifest(record.shards)["splits"]["train"]["shards"][0]
+        first = read_manifest(record.shards).splits["train"].shards[0]
         jpeg = parquet_file(record.shards / first).to_pandas(columns=["front"])["front"].iloc[0]
         size = jpeg_size(bytes(jpeg))
     except (DrivelogError, OSError, KeyError, IndexError, TypeError):
@@ -211,7 +211,7 @@ def _training_onset(run: Path) -> float:
     """How far before a turn the run's training commands came on (its shards' record), else
     annotate-routes' default: shards from before the manifest recorded it used that."""
     try:
-        onset = read_manifest(read_run(run).shards).get("command_onset_m")
+        onset = read_manifest(read_run(run).shards).command_onset_m
     except DrivelogError:
         onset = None
     return float(onset) if onset is not None else LoopConfig().command_onset_m

@@ -27,7 +27,7 @@ from drivelog.model import SIGNALS, DrivingPolicy
 from drivelog.progress import Progress
 from drivelog.records import files_hash
 from drivelog.runs import final_model
-from drivelog.shards import MANIFEST, read_manifest
+from drivelog.shards import MANIFEST, ShardManifest, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE, EVAL, EVAL_FILES
@@ -84,10 +84,10 @@ def run_evaluate(
             csv, "a CSV that drivelog evaluate wrote (its header)", is_rows_csv
         )
     manifest = read_manifest(shards)
-    if split not in manifest["splits"] or manifest["splits"][split]["rows"] == 0:
-        have = [s for s, v in manifest["splits"].items() if v["rows"]]
+    if manifest.rows(split) == 0:
+        have = [s for s, v in manifest.splits.items() if v.rows]
         raise DrivelogError(f"{shards}: no rows in split '{split}'; it has {', '.join(have)}")
-    unbalanced = manifest["filled_defaults"]["test" if split == "test" else "train"]["weight"]
+    unbalanced = manifest.data["filled_defaults"]["test" if split == "test" else "train"]["weight"]
     if unbalanced and not unweighted:
         raise DrivelogError(
             f"{shards}: {unbalanced} frames of the datasets of split '{split}' have no balance "
@@ -117,7 +117,7 @@ def _write_rows(path: Path, flat: list[dict[str, Any]]) -> None:
 def _evaluate(
     models: dict[str, DrivingPolicy],
     shards: StoragePath,
-    manifest: dict[str, Any],
+    manifest: ShardManifest,
     split: str,
     weights: str,
     workers: int,
@@ -148,7 +148,7 @@ def _evaluate(
         workers_used = min(workers, len(data.shards))
         if progress is not None:
             label = f"evaluate {name}" + (" from cached features" if features else "")
-            progress.start(label, manifest["splits"][split]["rows"])
+            progress.start(label, manifest.rows(split))
         batches = DataLoader(data, batch_size=None, num_workers=workers_used)
         table = predict(policy.to(device), _counted(batches, progress), device)
         if progress is not None:

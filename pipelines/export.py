@@ -41,6 +41,7 @@ from drivelog.shards import (
     FORMAT_VERSION,
     MANIFEST,
     ROW_COLUMNS,
+    ShardManifest,
     ShardWriter,
     is_shards,
     target_columns,
@@ -202,7 +203,7 @@ def run_export(
     test: Sequence[StoragePath] | None = None,
     cfg: ExportConfig | None = None,
     progress: Progress | None = None,
-) -> dict[str, Any]:
+) -> ShardManifest:
     """Export datasets to SHARDS (train and val from `train`, test from `test`); the manifest.
 
     Raises:
@@ -299,7 +300,7 @@ def run_export(
         manifest["schema"] = _schema(tmp, manifest)
         manifest["columns"] = list(manifest["schema"])
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    return manifest
+    return ShardManifest.from_record(out, manifest)
 
 
 def _schema(folder: StoragePath, manifest: dict[str, Any]) -> dict[str, str]:

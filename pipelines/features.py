@@ -171,7 +171,7 @@ def run_features(
     fingerprint = encoder_fingerprint(policy.encoder)
     root = features_root(shards, out)
     folder = root / folder_name(fingerprint)
-    cameras = list(manifest["cameras"])
+    cameras = list(manifest.cameras)
     with atomic.sole_writer(root, "features"):
         # The same test of currency that training applies to a cache before it reads one.
         current, _ = find_feature_set(root, shards, fingerprint, cameras)
@@ -189,15 +189,15 @@ def run_features(
         shape: list[int] = []
         with atomic.atomic_path(folder) as tmp:
             tmp.mkdir(parents=True)
-            for split, info in manifest["splits"].items():
-                for shard in info["shards"]:
+            for split, info in manifest.splits.items():
+                for shard in info.shards:
                     done, shape = _write_shard(
                         shards / shard, tmp / shard, policy, cameras, dtype, batch_size
                     )
                     rows += done
                     rate = rows * len(cameras) / max(time.monotonic() - t0, 1e-9)
                     echo(f"features: {shard} ({rows} rows so far, {rate:.0f} images/s)")
-                splits[split] = {"rows": int(info["rows"]), "shards": list(info["shards"])}
+                splits[split] = {"rows": info.rows, "shards": list(info.shards)}
             record = {
                 "format": FORMAT,
                 "format_version": FORMAT_VERSION,

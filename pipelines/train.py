@@ -151,7 +151,7 @@ def _validate(
     features: FeatureSet | None,
 ) -> dict[str, Any] | None:
     manifest = read_manifest(shards)
-    if manifest["splits"].get("val", {}).get("rows", 0) == 0:
+    if manifest.rows("val") == 0:
         return None
     data = ShardDataset(
         shards,
@@ -192,7 +192,7 @@ def _record(
         # What the policy sees (`drivelog drive` renders its cameras at this size).
         "images": {
             "cameras": list(policy.cfg.cameras),
-            "size": read_manifest(shards).get("image_size"),
+            "size": read_manifest(shards).image_size,
         },
         "shards": {
             "path": str(shards.resolve()),
@@ -226,9 +226,9 @@ class _Position:
 def _check_shards(shards: StoragePath, cfg: TrainConfig, world: int) -> None:
     manifest = read_manifest(shards)
     refuse_stale(shards, manifest)
-    if manifest["splits"].get("train", {}).get("rows", 0) == 0:
+    if manifest.rows("train") == 0:
         raise DrivelogError(f"{shards}: the train split is empty")
-    if manifest["splits"].get("val", {}).get("rows", 0) == 0 and os.environ.get("RANK", "0") == "0":
+    if manifest.rows("val") == 0 and os.environ.get("RANK", "0") == "0":
         log.warning(
             "%s: the validation split is empty (one training episode, or --val-fraction 0): "
             "training logs no validation metrics; export more episodes to see them",
@@ -236,9 +236,9 @@ def _check_shards(shards: StoragePath, cfg: TrainConfig, world: int) -> None:
         )
     if cfg.batch_size % world:
         raise DrivelogError(f"--batch-size {cfg.batch_size} does not split over {world} ranks")
-    if len(manifest["splits"]["train"]["shards"]) < world:
+    if len(manifest.splits["train"].shards) < world:
         raise DrivelogError(
-            f"{shards}: {len(manifest['splits']['train']['shards'])} training shards for "
+            f"{shards}: {len(manifest.splits['train'].shards)} training shards for "
             f"{world} ranks; export with a smaller --shard-mb"
         )
 

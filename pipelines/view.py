@@ -232,15 +232,15 @@ def _run(rr: Any, rec: Any, path: Path) -> Any:
     split = found[0]
     predictions = read_parquet(evaluation_files(path, split)[1])
     manifest = read_manifest(shards)
-    n = int(manifest["horizon_frames"])
+    n = manifest.horizon_frames
     columns = ["episode", "frame", "timestamp_ns", "front"]
     columns += [f"{k}_{i}" for k in ("delta", *SIGNALS) for i in range(n)]
     flow_model = None
-    if record.model["kind"] == "mvf" and FLOW_SOURCE in manifest.get("columns", []):
+    if record.model["kind"] == "mvf" and manifest.has_flow:
         columns.append(FLOW_SOURCE)
         flow_model = model_from_checkpoint(final_model(path)).flow_net
     shard_rows = pd.concat(
-        [read_parquet(shards / name, columns) for name in manifest["splits"][split]["shards"]],
+        [read_parquet(shards / name, columns) for name in manifest.splits[split].shards],
         ignore_index=True,
     )
     table = predictions.merge(shard_rows, on=["episode", "frame"], how="inner")

@@ -308,7 +308,7 @@ def test_a_run_records_the_image_size_its_policy_sees(
     from drivelog.shards import read_manifest
     from pipelines.drive import _training_size
 
-    assert read_manifest(training_shards)["image_size"] == [64, 36]
+    assert read_manifest(training_shards).image_size == (64, 36)
     copy = Path(shutil.copytree(run, tmp_path / "sv"))
     record = json.loads((copy / RUN_RECORD).read_text())
     assert record["images"] == {"cameras": ["front"], "size": [64, 36]}

@@ -326,10 +326,10 @@ def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
         # The aggregate: the plan's training data and every round's drives so far, once each.
         manifest = read_manifest(folder / "shards")
         exported = [plan_train, *drives[:r]]
-        assert [d["path"] for d in manifest["datasets"]["train"]] == [
+        assert [d["path"] for d in manifest.data["datasets"]["train"]] == [
             str(p.resolve()) for p in exported
         ]
-        assert [d["path"] for d in manifest["datasets"]["test"]] == [str(plan_test.resolve())]
+        assert [d["path"] for d in manifest.data["datasets"]["test"]] == [str(plan_test.resolve())]
     held = json.loads((out / "dagger" / "heldout" / "drive.json").read_text())
     assert held["config"]["town"] == 1000 and not list((out / "dagger").rglob("heldout/**/*.mcap"))
 
@@ -342,7 +342,7 @@ def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
     keys = [(int(s["episode"]), int(s["frame"])) for s in samples]
     assert len(set(keys)) == len(keys)  # no frame twice
     manifest = read_manifest(shards)
-    assert len(keys) == manifest["splits"]["train"]["rows"] + manifest["splits"]["val"]["rows"]
+    assert len(keys) == manifest.rows("train") + manifest.rows("val")
     # The weights as documented: a frame's balance weight, three times within 3 s of a
     # takeover; the frames the policy drove carry the expert's steering as their targets.
     offsets = _episode_offsets([plan_train, *drives])
@@ -361,8 +361,8 @@ def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
             assert steering == pytest.approx(np.full(steering.shape, frame["expert_steering"]))
             relabelled += 1
         checked += near
-    assert relabelled == manifest["policy_frames"]["train_and_val"]["relabelled"] > 0
-    assert checked == manifest["policy_frames"]["train_and_val"]["near_takeover"] > 0
+    assert relabelled == manifest.data["policy_frames"]["train_and_val"]["relabelled"] > 0
+    assert checked == manifest.data["policy_frames"]["train_and_val"]["near_takeover"] > 0
     report = (out / "report.md").read_text()
     assert "## Learning from interventions (DAgger)" in report
     assert f"After the last round: {rounds['verdict']}." in report

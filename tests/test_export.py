@@ -130,7 +130,7 @@ def test_splits_are_by_episode_and_seeded(datasets: list[Path], tmp_path: Path) 
     two = run_export(datasets, tmp_path / "b", cfg=cfg)
     train, val = all_rows(tmp_path / "a", "train"), all_rows(tmp_path / "a", "val")
     assert set(train["episode"]).isdisjoint(val["episode"]) and len(val) > 0
-    assert one["splits"] == two["splits"]
+    assert one.splits == two.splits
 
 
 def test_data_fraction_keeps_the_earliest_frames(datasets: list[Path], tmp_path: Path) -> None:
@@ -138,9 +138,7 @@ def test_data_fraction_keeps_the_earliest_frames(datasets: list[Path], tmp_path:
     half = run_export(
         datasets[:1], tmp_path / "half", cfg=ExportConfig(val_fraction=0, data_fraction=0.5)
     )
-    assert half["splits"]["train"]["rows"] == pytest.approx(
-        full["splits"]["train"]["rows"] / 2, abs=2
-    )
+    assert half.rows("train") == pytest.approx(full.rows("train") / 2, abs=2)
     early = all_rows(tmp_path / "half", "train")["timestamp_ns"].max()
     assert early <= np.median(all_rows(tmp_path / "full", "train")["timestamp_ns"])
 
@@ -330,7 +328,7 @@ def test_the_manifest_says_where_commands_come_on_and_one_training_set_has_one_o
         run_export([datasets[0], other], tmp_path / "mixed")
     assert not (tmp_path / "mixed").exists()
     five = run_export([other], tmp_path / "five", cfg=ExportConfig(val_fraction=0))
-    assert five["command_onset_m"] == 5.0
+    assert five.command_onset_m == 5.0
     five_run = {**header(), "model": {}, "config": {}, "shards": {"path": str(tmp_path / "five")}}
     write_record(run, five_run)
     assert _training_onset(run) == 5.0

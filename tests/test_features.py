@@ -133,12 +133,12 @@ def test_the_cache_holds_the_encoders_output_row_for_row(shards: Path, weights: 
     record = json.loads((folder / RECORD).read_text())
     manifest = read_manifest(shards)
     assert record["encoder"]["fingerprint"] == fingerprint
-    assert record["cameras"] == manifest["cameras"] == ["front", "left", "right"]
+    assert record["cameras"] == list(manifest.cameras) == ["front", "left", "right"]
     assert record["dtype"] == "float16" and len(record["shape"]) == 3
-    assert record["splits"].keys() == manifest["splits"].keys()
-    for split, info in manifest["splits"].items():
-        assert record["splits"][split]["shards"] == info["shards"]
-        for shard in info["shards"]:
+    assert record["splits"].keys() == manifest.splits.keys()
+    for split, info in manifest.splits.items():
+        assert record["splits"][split]["shards"] == list(info.shards)
+        for shard in info.shards:
             ours, theirs = pq.ParquetFile(folder / shard), pq.ParquetFile(shards / shard)
             sizes = [ours.metadata.row_group(i).num_rows for i in range(ours.num_row_groups)]
             assert sizes == [
@@ -147,8 +147,8 @@ def test_the_cache_holds_the_encoders_output_row_for_row(shards: Path, weights: 
             cached, source = ours.read().to_pandas(), theirs.read().to_pandas()
             assert (cached["frame"] == source["frame"]).all()
             assert (cached["episode"] == source["episode"]).all()
-    cached = pq.read_table(folder / manifest["splits"]["test"]["shards"][0]).to_pandas()
-    source = pq.read_table(shards / manifest["splits"]["test"]["shards"][0]).to_pandas()
+    cached = pq.read_table(folder / manifest.splits["test"].shards[0]).to_pandas()
+    source = pq.read_table(shards / manifest.splits["test"].shards[0]).to_pandas()
     for camera in record["cameras"]:
         images = torch.from_numpy(np.stack([decode_jpeg(j) for j in source[camera][:16]]))
         with torch.no_grad():
@@ -191,7 +191,8 @@ def test_features_of_other_shards_are_stale_refused_and_made_again(
     matches them, so training reads images and says why; drivelog features makes it anew."""
     shards, features = tmp_path / "shards", tmp_path / "features"
     manifest = read_manifest(training_shards)
-    datasets = {s: [Path(d["path"]) for d in manifest["datasets"][s]] for s in ("train", "test")}
+    made = manifest.data["datasets"]
+    datasets = {s: [Path(d["path"]) for d in made[s]] for s in ("train", "test")}
 
     def export(val_fraction: float) -> None:
         cfg = ExportConfig(shard_mb=0.3, val_fraction=val_fraction)
@@ -251,12 +252,12 @@ def test_damaged_or_foreign_features_are_one_line(
 ) -> None:
     made = run_features(shards, weights, width=WIDTH, **QUIET)
     folder = Path(str(made["folder"]))
-    for shard in read_manifest(shards)["splits"]["train"]["shards"]:
+    for shard in read_manifest(shards).splits["train"].shards:
         table = pq.read_table(folder / shard)
         pq.write_table(table.slice(0, len(table) - 1), folder / shard)  # a row short
     with pytest.raises(DrivelogError, match="the features are damaged"):
         train(shards, tmp_path / "run", weights, steps=2, model="sv")
-    for shard in read_manifest(shards)["splits"]["train"]["shards"]:
+    for shard in read_manifest(shards).splits["train"].shards:
         (folder / shard).unlink()
     with pytest.raises(DrivelogError, match="missing; make the features again"):
         train(shards, tmp_path / "run1", weights, steps=2, model="sv")

@@ -192,8 +192,8 @@ def test_a_drives_log_keeps_who_drove_through_ingest_export_and_the_loader(
     labels = kept["expert_steering"].to_numpy(dtype=np.float32)[policy]
     assert np.array([t[-1] for t in rows["steering_targets"][policy]]) == pytest.approx(labels)
     manifest = ShardDataset(tmp_path / "shards", "train", cameras=[]).manifest
-    assert manifest["filled_defaults"]["train"]["engaged"] == 0
-    assert manifest["policy_frames"]["train_and_val"]["relabelled"] == policy.sum() > 0
+    assert manifest.data["filled_defaults"]["train"]["engaged"] == 0
+    assert manifest.data["policy_frames"]["train_and_val"]["relabelled"] == policy.sum() > 0
 
 
 @pytest.fixture
@@ -224,7 +224,8 @@ def test_a_fleets_engaged_signal_marks_its_takeovers(
     # The frames the autonomy drove carry no expert: they are left out, and counted.
     assert set(rows["engaged"]) == {0}
     manifest = ShardDataset(tmp_path / "shards", "train", cameras=[]).manifest
-    assert manifest["policy_frames"]["train_and_val"]["policy"] == (frames["engaged"] == 1).sum()
+    policy_frames = manifest.data["policy_frames"]["train_and_val"]
+    assert policy_frames["policy"] == (frames["engaged"] == 1).sum()
     stamps = frames.set_index(["episode", "frame"])["timestamp_ns"]
     taken = rows[rows["intervention"] == TAKEOVER]
     handed = stamps.loc[keys(taken)].to_numpy()
@@ -237,9 +238,9 @@ def test_a_fleets_engaged_signal_marks_its_takeovers(
     near = (np.abs(stamp[:, None] - handed[None, :]) <= 3e9).any(axis=1)
     factor = np.where(near, 3.0, 1.0)
     assert rows["weight"].to_numpy() == pytest.approx(balance.loc[keys(rows)] * factor, rel=1e-6)
-    assert near.sum() == manifest["policy_frames"]["train_and_val"]["near_takeover"] > 0
-    assert manifest["filled_defaults"]["train"]["engaged"] == 0
-    assert manifest["filled_defaults"]["train"]["intervention"] == len(frames)
+    assert near.sum() == manifest.data["policy_frames"]["train_and_val"]["near_takeover"] > 0
+    assert manifest.data["filled_defaults"]["train"]["engaged"] == 0
+    assert manifest.data["filled_defaults"]["train"]["intervention"] == len(frames)
 
 
 def test_a_demonstration_says_a_person_drove_every_frame(training_shards: Path) -> None:
@@ -247,7 +248,6 @@ def test_a_demonstration_says_a_person_drove_every_frame(training_shards: Path) 
     sample = next(iter(rows))
     assert int(sample["engaged"]) == 0 and int(sample["intervention"]) == -1
     assert (
-        rows.manifest["filled_defaults"]["test"]["engaged"]
-        == rows.manifest["splits"]["test"]["rows"]
-        + rows.manifest["dropped_without_horizon"]["test"]
+        rows.manifest.data["filled_defaults"]["test"]["engaged"]
+        == rows.manifest.rows("test") + rows.manifest.data["dropped_without_horizon"]["test"]
     )

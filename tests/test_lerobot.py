@@ -283,7 +283,7 @@ def test_the_imported_dataset_annotates_balances_and_exports(export: Path, tmp_p
 
     run_import(export, tmp_path / "back")
     manifest = run_export([tmp_path / "back"], tmp_path / "shards")
-    assert manifest["filled_defaults"]["train"]["weight"] == 0  # its weights came along
+    assert manifest.data["filled_defaults"]["train"]["weight"] == 0  # its weights came along
     assert run_routes(tmp_path / "back")["stage"] == "annotate-routes"
     assert run_balance(tmp_path / "back")["frames"] == len(open_dataset(tmp_path / "back").frames())
 

@@ -72,7 +72,7 @@ def test_export_refuses_missing_or_stale_routes_and_balance(
     assert code == 1 and len(err_lines) == 1 and "--allow-unannotated" in err_lines[0]
     assert not (tmp_path / "e").exists()
     manifest = run_export([out], tmp_path / "f", cfg=ExportConfig(allow_unannotated=True))
-    assert manifest["filled_defaults"]["train"]["command"] > 0  # as the user asked, counted
+    assert manifest.data["filled_defaults"]["train"]["command"] > 0  # as the user asked, counted
 
 
 def test_train_refuses_shards_whose_dataset_changed_since_export(

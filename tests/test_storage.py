@@ -89,13 +89,14 @@ def test_every_stage_and_the_loader_work_on_an_in_memory_filesystem(
         "front", 0, 3
     )
     theirs = json.loads((local_shards / "manifest.json").read_text())
-    assert manifest["splits"] == theirs["splits"] and manifest["schema"] == theirs["schema"]
-    assert manifest["datasets"]["train"][0]["path"] == str(ds)
+    assert manifest.data["splits"] == theirs["splits"]
+    assert manifest.data["schema"] == theirs["schema"]
+    assert manifest.data["datasets"]["train"][0]["path"] == str(ds)
 
     ours = ShardDataset(shards, "train", weighted=False, shuffle=False)
     reference = ShardDataset(local_shards, "train", weighted=False, shuffle=False)
     pairs = list(zip(ours, reference, strict=True))
-    assert len(pairs) == manifest["splits"]["train"]["rows"] > 0
+    assert len(pairs) == manifest.rows("train") > 0
     for a, b in pairs:
         for key in ("cameras", "targets", "command", "weight"):
             np.testing.assert_array_equal(a[key].numpy(), b[key].numpy())

@@ -74,6 +74,15 @@ def read_parquet(path: StoragePath, columns: list[str] | None = None) -> pd.Data
     return parquet_file(path).to_pandas(columns=columns)
 
 
+def label_column(kind: str) -> str:
+    """The image column of the front camera's label of `kind` (depth, segmentation, flow)."""
+    return f"front_{kind}"
+
+
+#: Where synth's optical-flow label is: the flow from the frame before to this one.
+FLOW_LABEL = label_column("flow")
+
+
 def image_file(log_key: str, unit: int) -> str:
     """The image file of one ingest unit, relative to the dataset folder."""
     return f"{LOGS}/{log_key}/images/{unit:05d}.parquet"
@@ -124,6 +133,11 @@ class Dataset:
                 f"this drivelog reads {FORMAT} v{FORMAT_VERSION}: ingest again"
             )
         self.record: dict[str, Any] = record
+
+    def image_files(self) -> list[StoragePath]:
+        """Every ingest unit's image file, by log key and unit."""
+        found = (self.path / LOGS).glob("*/images/*.parquet")
+        return sorted(found, key=lambda p: tuple(p.parts))
 
     @property
     def cameras(self) -> list[str]:

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from drivelog.can import CanFrames, decode_signals, find_message, find_signals, load_dbc
 from drivelog.config import INGEST_UNIT_S
+from drivelog.dataset import label_column
 from drivelog.errors import CanError, DrivelogError, ProfileError
 from drivelog.images import ImageError, Transcoder, label_png
 from drivelog.logs import LogMessage, get_field
@@ -430,19 +431,7 @@ class UnitAssembler:
 
     def finish(self, unit: Unit) -> UnitResult:
         """Synchronise, filter and transcode one unit's front frames; trim the buffers."""
-        if self.period_ns is None:
-            disordered = self._drop_disordered(unit)
-            front_all = sorted(self._frames["front"], key=lambda f: f[0])
-            front = [f for f in front_all if unit.start_ns <= f[0] < unit.end_ns]
-            # A front frame of an earlier unit that arrived after that unit was finished.
-            late = sum(
-                1
-                for t, lt, _ in front_all
-                if t < unit.start_ns and lt >= unit.start_ns + LOOKAHEAD_NS
-            )
-            self._check_clock(front)
-        else:
-            front, late, disordered = self._clock_frames(unit, self.period_ns), 0, 0
+        front, late, disordered = self._front_frames(unit)
         frame_t = np.asarray([f[0] for f in front], dtype=np.int64)
         result = UnitResult(unit.index, {}, len(front) + late + disordered)
         if late:
@@ -505,6 +494,21 @@ class UnitAssembler:
         self._trim(unit.end_ns)
         return result
 
+    def _front_frames(self, unit: Unit) -> tuple[list[tuple[int, int, Any]], int, int]:
+        """The unit's frames in time order, and the front frames dropped as late and as out of
+        order: the front camera's, or, without cameras, the clock's ticks (never dropped)."""
+        if self.period_ns is not None:
+            return self._clock_frames(unit, self.period_ns), 0, 0
+        disordered = self._drop_disordered(unit)
+        front_all = sorted(self._frames["front"], key=lambda f: f[0])
+        front = [f for f in front_all if unit.start_ns <= f[0] < unit.end_ns]
+        # A front frame of an earlier unit that arrived after that unit was finished.
+        late = sum(
+            1 for t, lt, _ in front_all if t < unit.start_ns and lt >= unit.start_ns + LOOKAHEAD_NS
+        )
+        self._check_clock(front)
+        return front, late, disordered
+
     def _clock_frames(self, unit: Unit, period_ns: int) -> list[tuple[int, int, Any]]:
         """A profile without cameras: the unit's frames, at the multiples of the period that lie
         between the clock topic's first and last time read (as front frames without images)."""
@@ -537,7 +541,7 @@ class UnitAssembler:
                     column.append(b"")
                 if not column[-1]:
                     result.missing_labels[kind] += 1
-            out[f"front_{kind}"] = column
+            out[label_column(kind)] = column
         return out
 
     def _positions(self, frame_t: NDArray[np.int64]) -> dict[str, NDArray[np.float64]]:

@@ -23,6 +23,9 @@ RECORD = "run.json"
 METRICS = "metrics.jsonl"
 FINAL = "model.safetensors"
 CHECKPOINTS = "checkpoints"
+#: What `drivelog evaluate` adds: RUN/eval/SPLIT.json (metrics), SPLIT-predictions.parquet.
+EVAL = "eval"
+EVAL_FILES = (".json", "-predictions.parquet")
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,12 @@ def final_model(run: Path) -> Path:
     if not path.is_file():
         raise DrivelogError(f"{run}: no {FINAL}; is it a finished drivelog train run?")
     return path
+
+
+def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:
+    """Where `evaluate` writes a run's metrics and predictions for a split."""
+    metrics, predictions = (run / EVAL / f"{split}{end}" for end in EVAL_FILES)
+    return metrics, predictions
 
 
 def checkpoint_path(run: Path, step: int) -> Path:

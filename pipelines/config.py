@@ -30,9 +30,7 @@ REPORT = "balance.png"
 PLANS = Path(__file__).parent / "plans"
 #: The name of the constant predictor beside the evaluated runs.
 BASELINE = "constant"
-#: What later stages add to a folder: evaluations of a run, and a Rerun recording.
-EVAL = "eval"
-EVAL_FILES = (".json", "-predictions.parquet")  # RUN/eval/SPLIT.json, SPLIT-predictions.parquet
+#: What `drivelog view` adds to a folder it shows (a run's, a dataset's): its Rerun recording.
 RECORDING = "view.rrd"
 
 

@@ -14,7 +14,7 @@ import json
 import os
 import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -133,8 +133,8 @@ class _AttemptTask:
     attempt: int  # in town_attempts(cfg.town)
     seed: int
     traffic: bool
-    path: str = ""  # its record (ATTEMPTS/POLICY/LABEL.json), written last
-    logs: bool = False
+    path: str  # its record (ATTEMPTS/POLICY/LABEL.json), written last
+    logs: bool
 
     @property
     def driver_key(self) -> tuple[str, str, str]:
@@ -339,8 +339,10 @@ def run_drive(
                 done[d, k] = _from_json(saved["result"])
                 continue
             index = attempts.index(attempt)
-            task = _AttemptTask(driver.given, driver.identity, cfg, shards, index, seed, traffic)
-            tasks.append((d, k, replace(task, path=str(path), logs=logs)))
+            task = _AttemptTask(
+                driver.given, driver.identity, cfg, shards, index, seed, traffic, str(path), logs
+            )
+            tasks.append((d, k, task))
     _DRIVERS.clear()  # in this process, the drivers made above serve (and no earlier call's)
     for d, _, task in tasks:
         _DRIVERS[task.driver_key] = drivers[d]

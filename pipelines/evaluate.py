@@ -26,19 +26,12 @@ from drivelog.loader import ShardDataset
 from drivelog.model import SIGNALS, DrivingPolicy
 from drivelog.progress import Progress
 from drivelog.records import files_hash
-from drivelog.runs import final_model
+from drivelog.runs import evaluation_files, final_model
 from drivelog.shards import MANIFEST, ShardManifest, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
-from pipelines.config import BASELINE, EVAL, EVAL_FILES
+from pipelines.config import BASELINE
 from pipelines.features import cached_features
-
-
-def evaluation_files(run: Path, split: str) -> tuple[Path, Path]:
-    """Where `evaluate` writes a run's metrics and predictions for a split."""
-    metrics, predictions = (run / EVAL / f"{split}{end}" for end in EVAL_FILES)
-    return metrics, predictions
-
 
 #: The columns of `evaluate --csv`: one row per run and subset (`rows`).
 CSV_COLUMNS = (

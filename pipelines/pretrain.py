@@ -21,7 +21,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from drivelog import __version__, atomic
-from drivelog.dataset import open_dataset, read_parquet
+from drivelog.dataset import label_column, open_dataset, read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
@@ -44,11 +44,10 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
         for path in datasets:
             dataset = open_dataset(path)
             kinds = [k for k in dataset.labels if k in ("depth", "segmentation")]
-            labels = [f"front_{kind}" for kind in kinds]
+            labels = [label_column(kind) for kind in kinds]
             self.depth |= "depth" in dataset.labels
             self.classes = max(self.classes, dataset.segmentation_classes if labels else 0)
-            found: list[StoragePath] = list((dataset.path / "logs").glob("*/images/*.parquet"))
-            for image_file in sorted(found, key=lambda p: tuple(p.parts)):
+            for image_file in dataset.image_files():
                 self.files.append((image_file, dataset.cameras, labels))
         if not self.files:
             raise DrivelogError(
@@ -82,8 +81,8 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
             for camera in cameras:
                 # Only the front camera has labels; the others get none of either kind.
                 columns = {
-                    kind: table[f"front_{kind}"]
-                    if camera == "front" and f"front_{kind}" in table
+                    kind: table[label_column(kind)]
+                    if camera == "front" and label_column(kind) in table
                     else none
                     for kind in ("depth", "segmentation")
                 }

@@ -22,7 +22,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from drivelog import __version__, atomic
-from drivelog.dataset import UnitImages, open_dataset
+from drivelog.dataset import FLOW_LABEL, UnitImages, open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.flow import WEIGHTS_VERSION, FlowNet, dis_flow, supervised_loss, unsupervised_loss
 from drivelog.images import decode_flow, decode_jpeg
@@ -33,7 +33,6 @@ from pipelines.config import PretrainConfig
 from pipelines.pretrain import has_format
 
 FLOW_FORMAT = "drivelog-flow"
-FLOW_LABEL = "front_flow"
 #: Pairs further apart than this many median frame periods are not labelled by the later
 #: frame's flow (a frame between them was dropped).
 PAIR_GAP = 1.5

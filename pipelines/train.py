@@ -34,6 +34,8 @@ from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash
 from drivelog.runs import (
     CHECKPOINTS,
+    EVAL,
+    EVAL_FILES,
     FINAL,
     METRICS,
     RECORD,
@@ -59,7 +61,7 @@ from drivelog.train import (
     target_stats,
     trainable_groups,
 )
-from pipelines.config import EVAL, EVAL_FILES, RECORDING
+from pipelines.config import RECORDING
 from pipelines.features import cached_features
 
 log = logging.getLogger("drivelog.train")

@@ -34,7 +34,7 @@ import torch
 from numpy.typing import NDArray
 
 from drivelog import atomic, open_dataset
-from drivelog.dataset import IMAGE_LOCATION, UnitImages, read_parquet
+from drivelog.dataset import FLOW_LABEL, IMAGE_LOCATION, UnitImages, read_parquet
 from drivelog.dataset import RECORD as DATASET_RECORD
 from drivelog.drive.referee import AttemptResult
 from drivelog.errors import DrivelogError
@@ -44,7 +44,7 @@ from drivelog.logs import open_log
 from drivelog.model import SIGNALS
 from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
-from drivelog.runs import final_model, has_record, read_run
+from drivelog.runs import evaluation_files, final_model, has_record, read_run
 from drivelog.shards import FLOW_SOURCE, read_manifest
 from drivelog.sim.car import STEERING_FULL_SCALE_DEG
 from drivelog.sim.safety import INTERVENTIONS
@@ -53,8 +53,6 @@ from drivelog.storage import StoragePath
 from drivelog.synth.log import CAMERA_TOPICS, start_time_ns, to_lat_lon
 from drivelog.train import model_from_checkpoint
 from pipelines.config import RECORDING
-from pipelines.evaluate import evaluation_files
-from pipelines.pretrain_flow import FLOW_LABEL
 
 logger = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ from cli.main import main
 from drivelog import atomic
 from drivelog.config import TrainConfig
 from drivelog.evaluate import errors, open_loop_metrics
-from pipelines.evaluate import evaluation_files
+from drivelog.runs import evaluation_files
 from pipelines.train import run_train
 from tests.conftest import entities
 

@@ -37,7 +37,8 @@ from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.loader import FeatureSet, ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.runs import METRICS
-from drivelog.train import batch_loss, load_perception, make_optimizer
+from drivelog.train import batch_loss, make_optimizer
+from drivelog.weights import load_perception
 from pipelines.balance import run_balance
 from pipelines.export import run_export
 from pipelines.features import cached_features, run_features

@@ -22,7 +22,6 @@ from torch import Tensor, nn
 from drivelog import atomic
 from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.flow import WEIGHTS_VERSION
 from drivelog.loader import ShardDataset
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, motion_plan_loss, plan_of
 
@@ -176,77 +175,6 @@ def load_checkpoint(
         if states:
             torch.cuda.set_rng_state_all(states)
     return int(metadata["step"]), json.loads(metadata["state"])
-
-
-def load_perception(policy: DrivingPolicy, path: Path) -> int:
-    """Load encoder weights into the policy: from `drivelog pretrain` weights, a drivelog
-    checkpoint, or a user's own safetensors / torch state dict whose keys match the encoder's
-    (with or without an `encoder.` prefix). Returns the number of tensors loaded."""
-    if not path.is_file():
-        raise DrivelogError(f"{path}: no such perception weights file")
-    if path.suffix == ".safetensors":
-        read_metadata(path)
-        tensors = load_file(str(path))
-    else:
-        try:
-            tensors = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:
-            raise DrivelogError(f"{path}: not a torch state dict ({err})") from err
-        if not isinstance(tensors, dict) or not all(
-            isinstance(v, torch.Tensor) for v in tensors.values()
-        ):
-            raise DrivelogError(
-                f"{path}: holds a {type(tensors).__name__}, not a state dict of tensors"
-            )
-    wanted = policy.encoder.state_dict()
-    loaded = {}
-    for prefix in ("model.encoder.", "encoder.", ""):
-        loaded = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-        loaded = {k: v for k, v in loaded.items() if k in wanted}
-        if loaded:
-            break
-    missing = sorted(set(wanted) - set(loaded))
-    if missing:
-        raise DrivelogError(
-            f"{path}: the weights do not fit this encoder (missing {missing[0]} and "
-            f"{len(missing) - 1} more; was it made with another --width?)"
-        )
-    for key, value in loaded.items():
-        if value.shape != wanted[key].shape:
-            raise DrivelogError(
-                f"{path}: {key} has shape {tuple(value.shape)}, the encoder needs "
-                f"{tuple(wanted[key].shape)} (another --width?)"
-            )
-    policy.encoder.load_state_dict(loaded)
-    return len(loaded)
-
-
-def load_flow(policy: DrivingPolicy, path: Path) -> int:
-    """Load `drivelog pretrain --flow` weights into MVF's flow model; returns the number of
-    tensors loaded."""
-    if policy.flow_net is None:
-        raise DrivelogError(
-            f"{path}: flow weights are for MVF; a {policy.cfg.kind} has no flow model"
-        )
-    if not path.is_file():
-        raise DrivelogError(f"{path}: no such optical-flow weights file")
-    version = read_metadata(path).get("format_version")
-    if version != json.dumps(WEIGHTS_VERSION):
-        raise DrivelogError(
-            f"{path}: optical-flow weights of version {version or 1}, this drivelog needs "
-            f"{WEIGHTS_VERSION} (the flow's scale was mended): run drivelog pretrain --flow again"
-        )
-    tensors = {
-        k[len("flow.") :]: v for k, v in load_file(str(path)).items() if k.startswith("flow.")
-    }
-    wanted = policy.flow_net.state_dict()
-    if set(tensors) != set(wanted) or any(v.shape != wanted[k].shape for k, v in tensors.items()):
-        raise DrivelogError(
-            f"{path}: not optical-flow weights that fit this model (drivelog pretrain --flow, "
-            "with the policy's --width)"
-        )
-    policy.flow_net.load_state_dict(tensors)
-    return len(tensors)
 
 
 def target_stats(data: ShardDataset) -> dict[str, tuple[float, float]]:

@@ -43,6 +43,7 @@ from drivelog.records import read_toml
 from drivelog.runs import has_record
 from drivelog.settings import BATCH, COUNT, IMAGE_SIDE, METRES, SEED, WIDTH, build, number
 from drivelog.shards import is_shards, read_manifest, refuse_stale
+from drivelog.weights import flow_errors_of, is_current_flow_weights
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, BalanceConfig, PretrainConfig
 from pipelines.dagger import Dagger, run_dagger
@@ -61,7 +62,7 @@ from pipelines.open_closed import report as open_closed_report
 from pipelines.paper import TABLE1 as PAPER
 from pipelines.paper import closed_loop_figures
 from pipelines.pretrain import run_pretrain
-from pipelines.pretrain_flow import flow_errors_of, is_current_flow_weights, run_pretrain_flow
+from pipelines.pretrain_flow import run_pretrain_flow
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth
 from pipelines.train import run_train

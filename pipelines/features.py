@@ -38,7 +38,8 @@ from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import read_json
 from drivelog.shards import read_manifest
 from drivelog.storage import StoragePath, parquet_file, remove, write_parquet_file
-from drivelog.train import load_perception, read_metadata
+from drivelog.train import read_metadata
+from drivelog.weights import load_perception
 
 
 def perception_width(weights: Path, width: float | None) -> float:

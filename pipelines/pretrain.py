@@ -8,7 +8,6 @@ encoder's weights as safetensors, with the model configuration in the file's met
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -27,10 +26,8 @@ from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
 from drivelog.pretrain import Autoencoder, pretrain_losses
 from drivelog.storage import StoragePath
-from drivelog.train import read_metadata, write_safetensors
+from drivelog.weights import ENCODER, PERCEPTION_FORMAT, is_perception_weights, write_weights
 from pipelines.config import PretrainConfig
-
-WEIGHTS_FORMAT = "drivelog-perception"
 
 
 class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
@@ -96,19 +93,6 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
                 yield self._sample(*items[int(k)])
 
 
-def has_format(path: Path, name: str) -> bool:
-    """Whether a file is a safetensors file that `drivelog pretrain` wrote in format `name`."""
-    try:
-        return path.is_file() and read_metadata(path).get("format") == json.dumps(name)
-    except DrivelogError:  # not a safetensors file
-        return False
-
-
-def is_weights(path: Path) -> bool:
-    """Whether a file is perception weights that `drivelog pretrain` wrote."""
-    return has_format(path, WEIGHTS_FORMAT)
-
-
 @atomic.writes_to("out", "pretrain", folder=False, inputs=("datasets",))
 def run_pretrain(
     datasets: Sequence[StoragePath],
@@ -118,7 +102,7 @@ def run_pretrain(
 ) -> dict[str, Any]:
     """Pretrain the encoder on the datasets' images; write WEIGHTS; return a summary."""
     cfg = cfg or PretrainConfig()
-    atomic.refuse_unless_own(out, "drivelog perception weights", is_weights)
+    atomic.refuse_unless_own(out, "drivelog perception weights", is_perception_weights)
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     torch.manual_seed(cfg.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -157,7 +141,7 @@ def run_pretrain(
             raise DrivelogError(f"fewer images than one batch of {cfg.batch_size}")
         images.epoch += 1
     summary = {
-        "format": WEIGHTS_FORMAT,
+        "format": PERCEPTION_FORMAT,
         "drivelog_version": __version__,
         "config": asdict(cfg),
         "model_config": model_cfg.to_dict(),
@@ -168,8 +152,5 @@ def run_pretrain(
             k: {"first": v[0], "final": float(np.mean(v[-50:]))} for k, v in head_losses.items()
         },
     }
-    tensors = {
-        f"encoder.{k}": v.detach().cpu().contiguous() for k, v in model.encoder.state_dict().items()
-    }
-    write_safetensors(out, tensors, {k: json.dumps(v) for k, v in summary.items()})
+    write_weights(out, ENCODER, model.encoder, summary)
     return summary

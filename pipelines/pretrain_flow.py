@@ -9,7 +9,6 @@ and, with `heldout`, its end-point error beside DIS's in the file's metadata.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -28,11 +27,9 @@ from drivelog.flow import WEIGHTS_VERSION, FlowNet, dis_flow, supervised_loss, u
 from drivelog.images import decode_flow, decode_jpeg
 from drivelog.model import ModelConfig
 from drivelog.storage import StoragePath
-from drivelog.train import read_metadata, write_safetensors
+from drivelog.weights import FLOW, FLOW_FORMAT, is_flow_weights, write_weights
 from pipelines.config import PretrainConfig
-from pipelines.pretrain import has_format
 
-FLOW_FORMAT = "drivelog-flow"
 #: Pairs further apart than this many median frame periods are not labelled by the later
 #: frame's flow (a frame between them was dropped).
 PAIR_GAP = 1.5
@@ -116,24 +113,6 @@ class FramePairs(IterableDataset[dict[str, torch.Tensor]]):
             block = blocks[int(b)]
             for k in rng.permutation(len(block)):
                 yield self.sample(block[int(k)], units)
-
-
-def is_flow_weights(path: Path) -> bool:
-    """Whether a file is optical-flow weights that `drivelog pretrain --flow` wrote."""
-    return has_format(path, FLOW_FORMAT)
-
-
-def is_current_flow_weights(path: Path) -> bool:
-    """Whether a file is flow weights of this drivelog's version (WEIGHTS_VERSION)."""
-    return is_flow_weights(path) and read_metadata(path).get("format_version") == json.dumps(
-        WEIGHTS_VERSION
-    )
-
-
-def flow_errors_of(path: Path) -> dict[str, Any] | None:
-    """The end-point errors that `drivelog pretrain --flow --heldout` stored in its weights."""
-    stored = read_metadata(path).get("end_point_error")
-    return json.loads(stored) if stored else None
 
 
 def flow_errors(
@@ -234,8 +213,7 @@ def run_pretrain_flow(
             "datasets": [str(p.resolve()) for p in heldout],
             **flow_errors(model, heldout),
         }
-    tensors = {f"flow.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    write_safetensors(out, tensors, {k: json.dumps(v) for k, v in summary.items()})
+    write_weights(out, FLOW, model, summary)
     return summary
 
 

@@ -53,14 +53,13 @@ from drivelog.storage import StoragePath, remove, remove_files
 from drivelog.train import (
     batch_loss,
     load_checkpoint,
-    load_flow,
-    load_perception,
     make_optimizer,
     model_from_checkpoint,
     save_checkpoint,
     target_stats,
     trainable_groups,
 )
+from drivelog.weights import load_flow, load_perception
 from pipelines.config import RECORDING
 from pipelines.features import cached_features
 

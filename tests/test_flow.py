@@ -27,10 +27,10 @@ from drivelog.sim import world
 from drivelog.sim.render import RIG, CameraRenderer
 from drivelog.storage import as_path
 from drivelog.synth.log import SyntheticDrive
-from drivelog.train import load_flow
+from drivelog.weights import is_flow_weights, load_flow
 from pipelines.config import PretrainConfig
 from pipelines.ingest import IngestConfig, run_ingest
-from pipelines.pretrain_flow import FramePairs, flow_errors, is_flow_weights, run_pretrain_flow
+from pipelines.pretrain_flow import FramePairs, flow_errors, run_pretrain_flow
 from pipelines.synth import run_synth
 from pipelines.view import run_view
 from tests.conftest import SMALL, entities

@@ -24,12 +24,12 @@ from drivelog.runs import METRICS, final_model, latest_checkpoint, read_run
 from drivelog.train import (
     TrainConfig,
     batch_loss,
-    load_perception,
     make_optimizer,
     model_from_checkpoint,
     read_metadata,
     write_safetensors,
 )
+from drivelog.weights import load_perception
 from pipelines.config import PretrainConfig
 from pipelines.pretrain import run_pretrain
 from pipelines.train import run_train

@@ -51,3 +51,10 @@ def test_the_owners_spell_their_names_once_so_the_rule_above_can_fail() -> None:
     for owner, names in OWNERS.items():
         text = (ROOT / owner).read_text()
         assert all(text.count(f'"{name}"') == 1 for name in names), owner
+
+
+def test_the_weights_prefixes_are_parsed_by_their_owner_alone() -> None:
+    prefix = re.compile(r"[\"'](?:encoder|flow)\.(?:[\"']|\{)")
+    owner = ROOT / "drivelog" / "weights.py"
+    assert prefix.search(owner.read_text())
+    assert [s.name for s in _sources() if s != owner and prefix.search(s.read_text())] == []

@@ -95,7 +95,8 @@ def register(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipelines.drive import CORES, results_table, run_drive
+    from drivelog.drive.results import results_table
+    from pipelines.drive import CORES, run_drive
     from pipelines.executor import ExecutorConfig
 
     if args.ray_address and args.executor != "ray":

@@ -30,12 +30,13 @@ from drivelog.config import (
     TrainConfig,
 )
 from drivelog.dataset import BALANCE_RECORD
+from drivelog.drive.results import ATTEMPTS, PROFILE, m_per_intervention_text
 from drivelog.runs import has_record
 from drivelog.settings import COUNT, SEED, Range, number
 from drivelog.shards import is_shards, read_manifest
 from drivelog.sim.safety import INTERVENTIONS
 from pipelines.balance import run_balance
-from pipelines.drive import ATTEMPTS, CORES, PROFILE, m_per_intervention_text, run_drive
+from pipelines.drive import CORES, run_drive
 from pipelines.export import run_export
 from pipelines.features import run_features
 from pipelines.figures import save_png

@@ -21,13 +21,14 @@ from typing import Any
 from drivelog import atomic
 from drivelog.can import load_dbc
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
+from drivelog.drive.results import results_table
 from drivelog.info import summarize_log
 from drivelog.progress import Progress
 from drivelog.runs import final_model
 from drivelog.shards import is_shards
 from pipelines.balance import run_balance
 from pipelines.config import BASELINE, REPORT, DemoConfig, PretrainConfig
-from pipelines.drive import CORES, results_table, run_drive
+from pipelines.drive import CORES, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.features import run_features

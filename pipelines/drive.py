@@ -14,7 +14,7 @@ import json
 import os
 import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,22 @@ from drivelog import __version__, atomic
 from drivelog.config import ClosedLoopConfig, SynthConfig
 from drivelog.drive.logs import SIGNALS_TOML, write_attempt_log
 from drivelog.drive.policies import one_thread, policy_for
-from drivelog.drive.referee import AttemptResult, Intervention, drive_attempt
+from drivelog.drive.referee import AttemptResult, drive_attempt
+from drivelog.drive.results import (
+    ATTEMPTS,
+    FORMAT,
+    FORMAT_VERSION,
+    PROFILE,
+    RECORD,
+    RESULTS,
+    SUMMARY,
+    TABLE,
+    attempt_from_json,
+    attempt_label,
+    attempt_to_json,
+    is_drives,
+    results_table,
+)
 from drivelog.drive.scores import scores
 from drivelog.errors import DrivelogError
 from drivelog.images import jpeg_size
@@ -45,20 +60,7 @@ from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.figures import attempt_map, drive_summary
 from pipelines.view import record_attempt
 
-FORMAT = "drivelog-drive"
-#: 2: the referee of issue 32 (close calls with the pace car are dynamic_vehicle, stops scored
-#: from the pace car's slowing, stalls are interventions, turns judged from their command's onset)
-FORMAT_VERSION = 2
-RECORD = "drive.json"
-ATTEMPTS = "attempts"
-RESULTS, TABLE, SUMMARY = "results.json", "results.md", "summary.png"
-PROFILE = "drive.profile.toml"
 EXPERT = "expert"
-
-
-def _is_drives(out: Path) -> bool:
-    record = read_json(out / RECORD)
-    return isinstance(record, dict) and record.get("format") == FORMAT
 
 
 class _Driver:
@@ -164,13 +166,15 @@ def _drive_and_write(task: _AttemptTask) -> AttemptResult:
         _write_log(result, attempt, cfg.town, driver.image_size, log)
     record_attempt(result, attempt, cfg.town, path.with_suffix(".rrd"), log if task.logs else None)
     marks = [(i.x, i.y, i.kind) for i in result.interventions]
-    label = _label(attempt, task.seed, task.traffic)
+    label = attempt_label(attempt, task.seed, task.traffic)
     title = f"{driver.name} {label}: {result.distance_m:.0f} m, {len(marks)} interventions"
     cars = [ParkedCar(s) for s in result.parked_m]
     parked = [pose[:2] for pose in parked_poses(attempt.path, cars)]
     route = (attempt.path.x, attempt.path.y)
     attempt_map(route, result.trace, marks, INTERVENTIONS, title, path.with_suffix(".png"), parked)
-    atomic.write_json(path, {"identity": driver.identity, "result": _to_json(result, task.seed)})
+    atomic.write_json(
+        path, {"identity": driver.identity, "result": attempt_to_json(result, task.seed)}
+    )
     return result
 
 
@@ -237,26 +241,6 @@ def _remove_own_attempts(folder: Path) -> None:
     remove_if_empty(folder)
 
 
-def _to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
-    out = asdict(result)
-    for series in ("trace", "plans", "expert"):
-        out.pop(series)
-    out["seed"] = seed
-    for intervention in out["interventions"]:  # the type by name beside its code
-        intervention["type"] = INTERVENTIONS[intervention["kind"]]
-    return out
-
-
-def _from_json(data: dict[str, Any]) -> AttemptResult:
-    data = dict(data)
-    data.pop("seed")
-    data["interventions"] = [
-        Intervention(**{k: v for k, v in i.items() if k != "type"}) for i in data["interventions"]
-    ]
-    data["turns"] = [tuple(t) for t in data["turns"]]
-    return AttemptResult(**data)
-
-
 @atomic.writes_to("out", "drive", inputs=("policies", "shards"))
 def run_drive(
     policies: list[str],
@@ -296,7 +280,7 @@ def run_drive(
         "policies": [d.record() for d in drivers],
     }
     # A folder of the user's is never written into, with --force or without.
-    atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", _is_drives)
+    atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", is_drives)
     if force:
         _remove_own_attempts(out / ATTEMPTS)
         for name in (RESULTS, TABLE, SUMMARY, RECORD):
@@ -329,14 +313,14 @@ def run_drive(
     tasks: list[tuple[int, int, _AttemptTask]] = []
     for d, driver in enumerate(drivers):
         for k, (attempt, seed, traffic) in enumerate(plan):
-            path = out / ATTEMPTS / driver.name / f"{_label(attempt, seed, traffic)}.json"
+            path = out / ATTEMPTS / driver.name / f"{attempt_label(attempt, seed, traffic)}.json"
             saved = read_json(path)
             if (
                 isinstance(saved, dict)
                 and saved.get("identity") == driver.identity
                 and (path.with_suffix(".mcap").is_file() or not logs)
             ):
-                done[d, k] = _from_json(saved["result"])
+                done[d, k] = attempt_from_json(saved["result"])
                 continue
             index = attempts.index(attempt)
             task = _AttemptTask(
@@ -350,7 +334,7 @@ def run_drive(
     with open_executor(where, ["pipelines.drive"]) as running:
         for i, result in running.map(_drive_and_write, [task for _, _, task in tasks]):
             d, k, task = tasks[i]
-            label = _label(*plan[k])
+            label = attempt_label(*plan[k])
             if isinstance(result, Failure):
                 raise DrivelogError(f"{drivers[d].name} {label}: {result.error}")
             done[d, k] = result
@@ -368,30 +352,6 @@ def run_drive(
     atomic.write_text(out / TABLE, results_page(results, cfg.to_dict(), drivers, plan))
     atomic.write_json(out / RECORD, {**record, "status": "complete"})
     return results
-
-
-def m_per_intervention_text(value: dict[str, Any], unit: str = "") -> str:
-    """Metres per intervention as the tables print it: value [low, high], or a lower bound."""
-    if value["low"] is None:
-        return "-"
-    if value["value"] is None:
-        return f"> {value['low']:.0f}{unit} (none)"
-    return f"{value['value']:.0f}{unit} [{value['low']:.0f}, {value['high']:.0f}]"
-
-
-def _rate(value: dict[str, Any]) -> str:
-    return "-" if value["rate"] is None else f"{100 * value['rate']:.0f} % (n={value['n']})"
-
-
-def _attempts(attempts: dict[str, dict[str, int]], route: str) -> str:
-    """A route's attempts: without the pace car, and behind it where there were any."""
-    static, traffic = (attempts[group].get(route, 0) for group in ("manoeuvres", "traffic_follow"))
-    return f"{static} (+{traffic} traffic)" if traffic else str(static)
-
-
-def _label(attempt: Attempt, seed: int, traffic: bool) -> str:
-    """An attempt's file name: its route, direction, seed, and whether the pace car led."""
-    return f"{attempt.name}-seed{seed}" + ("-traffic" if traffic else "")
 
 
 def results_page(
@@ -427,44 +387,11 @@ def results_page(
         "",
     ]
     for driver in drivers:
-        names = [_label(*step) for step in plan]
+        names = [attempt_label(*step) for step in plan]
         links = ", ".join(
             f"{n} ([map]({ATTEMPTS}/{driver.name}/{n}.png), "
             f"[recording]({ATTEMPTS}/{driver.name}/{n}.rrd))"
             for n in names
         )
         lines.append(f"- {driver.name}: {links}")
-    return "\n".join(lines) + "\n"
-
-
-def results_table(results: dict[str, Any]) -> str:
-    """Table 1's closed-loop columns in Markdown, one row per policy."""
-    lines = [
-        "| policy | attempts A | attempts B | distance (m): manoeuvres (LF only) | traffic follow "
-        "| m/int: manoeuvres | m/int: LF only | m/int: traffic follow | turn left | turn right "
-        "| stop: car | completed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for name, s in results.items():
-        d, m, ok = s["distance_m"], s["m_per_intervention"], s["success"]
-        cells = [
-            name,
-            *(_attempts(s["attempts"], route) for route in "AB"),
-            f"{d['manoeuvres']:.0f} ({d['lane_following']:.0f})",
-            f"{d['traffic_follow']:.0f}",
-            m_per_intervention_text(m["manoeuvres"]),
-            m_per_intervention_text(m["lane_following"]),
-            m_per_intervention_text(m["traffic_follow"]),
-            _rate(ok["left"]),
-            _rate(ok["right"]),
-            _rate(ok["stop_car"]),
-            _rate(s["completed"]["manoeuvres"]),
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Interventions by type:", ""]
-    lines += ["| policy | " + " | ".join(INTERVENTIONS) + " | total |"]
-    lines += ["|---|" + "---|" * (len(INTERVENTIONS) + 1)]
-    for name, s in results.items():
-        counts = [str(s["interventions"]["by_type"][k]) for k in INTERVENTIONS]
-        lines.append(f"| {name} | " + " | ".join(counts) + f" | {s['interventions']['total']} |")
     return "\n".join(lines) + "\n"

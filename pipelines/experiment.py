@@ -36,6 +36,7 @@ from drivelog.config import (
     TrainConfig,
 )
 from drivelog.dataset import RECORD as DATASET_RECORD
+from drivelog.drive.results import m_per_intervention_text, results_table
 from drivelog.drive.scores import success_rate
 from drivelog.errors import DrivelogError
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
@@ -50,7 +51,7 @@ from pipelines.dagger import Dagger, run_dagger
 from pipelines.dagger import Inputs as DaggerInputs
 from pipelines.dagger import plot as dagger_plot
 from pipelines.dagger import report as dagger_report
-from pipelines.drive import CORES, m_per_intervention_text, results_table, run_drive
+from pipelines.drive import CORES, run_drive
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.features import run_features

@@ -17,6 +17,7 @@ from drivelog.config import ClosedLoopConfig, SynthConfig, TrainConfig
 from drivelog.drive.logs import ENGAGED_TOPIC, INTERVENTION_TOPIC
 from drivelog.drive.policies import one_thread
 from drivelog.drive.referee import drive_attempt
+from drivelog.drive.results import PROFILE
 from drivelog.images import decode_jpeg
 from drivelog.routes import LEFT, STRAIGHT
 from drivelog.sim.cameras import Cameras
@@ -28,7 +29,7 @@ from drivelog.sim.safety import INTERVENTIONS
 from drivelog.sim.town import Attempt
 from drivelog.sim.world import StreetGrid
 from drivelog.synth.log import CAMERA_TOPICS, SyntheticDrive
-from pipelines.drive import PROFILE, _write_log
+from pipelines.drive import _write_log
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
 from pipelines.train import run_train
@@ -183,7 +184,7 @@ def test_a_setting_newer_than_the_drives_record_is_its_default_there(
 ) -> None:
     """Drives recorded before parked cars existed had none: they resume without --force, and
     asking for parked cars is another setting."""
-    from pipelines.drive import FORMAT_VERSION
+    from drivelog.drive.results import FORMAT_VERSION
 
     out = tmp_path / "d"
     out.mkdir()
@@ -277,7 +278,8 @@ def test_attempts_driven_in_worker_processes_are_the_same_to_the_bit(
 ) -> None:
     """`--workers`: each attempt is driven and written in a worker process; the scores and every
     attempt's record are those of one process, and the echo says each attempt once."""
-    from pipelines.drive import ATTEMPTS, run_drive
+    from drivelog.drive.results import ATTEMPTS
+    from pipelines.drive import run_drive
 
     cfg = ClosedLoopConfig(attempts=1)
     lines: dict[int, list[str]] = {1: [], 2: []}

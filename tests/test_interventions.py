@@ -17,6 +17,7 @@ from drivelog import open_dataset
 from drivelog.balance import balance_weights
 from drivelog.config import ExportConfig, SynthConfig
 from drivelog.drive.referee import drive_attempt
+from drivelog.drive.results import PROFILE
 from drivelog.errors import DrivelogError
 from drivelog.export import expert_frames, near_takeover, takeovers
 from drivelog.loader import ShardDataset
@@ -36,7 +37,7 @@ from drivelog.synth.log import (
     write_log,
 )
 from pipelines.balance import run_balance
-from pipelines.drive import PROFILE, _write_log
+from pipelines.drive import _write_log
 from pipelines.export import run_export
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes

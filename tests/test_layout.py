@@ -21,7 +21,7 @@ OWNERS = {
         "record.json",
     ),
     "drivelog/features.py": ("features.json",),
-    "pipelines/drive.py": ("drive.json", "results.json"),
+    "drivelog/drive/results.py": ("drive.json", "results.json", "drive.profile.toml"),
 }
 
 

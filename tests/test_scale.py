@@ -339,7 +339,8 @@ def test_attempts_driven_as_ray_tasks_are_the_local_ones(ray_address: str, tmp_p
     """`drivelog drive --executor ray`: each attempt a Ray task, driven and written there; the
     scores and every attempt's record are the local run's."""
     from drivelog.config import ClosedLoopConfig
-    from pipelines.drive import ATTEMPTS, run_drive
+    from drivelog.drive.results import ATTEMPTS
+    from pipelines.drive import run_drive
 
     cfg = ClosedLoopConfig(attempts=1)
     where = ExecutorConfig("ray", workers=2, ray_address=ray_address)

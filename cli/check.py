@@ -62,8 +62,8 @@ def format_check(check: Any) -> str:
         dropped = ", ".join(f"{n} {why}" for why, n in check.dropped.items()) or "none"
         lines += [
             "",
-            f"  first {check.seconds:g} s: {check.kept_frames} of {check.front_frames} front "
-            f"frames kept; dropped: {dropped}",
+            f"  first {check.seconds:g} s: {check.kept_frames} of {check.front_frames} "
+            f"{check.frames_are} kept; dropped: {dropped}",
             "",
             "  signal               min      median   max      unit",
         ]

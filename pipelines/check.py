@@ -43,6 +43,9 @@ class Check:
     roles: list[dict[str, Any]] = field(default_factory=list)
     front_frames: int = 0
     kept_frames: int = 0
+    #: What frames the log is framed by: its front camera's, or (a profile without cameras)
+    #: the [clock]'s ticks.
+    frames_are: str = "front frames"
     dropped: dict[str, int] = field(default_factory=dict)
     values: dict[str, dict[str, Any]] = field(default_factory=dict)
     can: list[dict[str, Any]] = field(default_factory=list)
@@ -141,6 +144,8 @@ def _assemble(
     begin, end = assembler.read_range(unit)
     (result,) = assembler.run(log.messages(assembler.topics(), start_ns=begin, end_ns=end))
     check.front_frames, check.kept_frames = result.front_frames, result.kept
+    if profile.cameras.front is None:
+        check.frames_are = "clock ticks"
     check.dropped = dict(Counter(result.drops).most_common())
     for name in profile.signals:
         check.values[name] = {"unit": UNITS.get(name, ""), **spread(result.columns.get(name, []))}

@@ -96,6 +96,17 @@ def test_the_segment_ingests_without_a_camera_with_commas_own_values(tmp_path: P
 
 
 @pytest.mark.shared_data
+def test_check_counts_a_camera_less_profiles_clock_ticks(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cli.main import main
+
+    assert main(["check", str(RAV4), "--profile", str(rav4_profile(tmp_path))]) == 0
+    kept = [line for line in capsys.readouterr().out.splitlines() if "kept; dropped" in line]
+    assert len(kept) == 1 and " clock ticks kept" in kept[0] and "front" not in kept[0]
+
+
+@pytest.mark.shared_data
 def test_a_segment_with_video_gives_its_frames_at_their_frame_times(tmp_path: Path) -> None:
     """comma2k19's segments hold video.hevc beside the arrays (../shared/data's does not): its
     frames are the front camera at global_pose/frame_times, frame k at time k. Each frame of

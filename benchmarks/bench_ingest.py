@@ -3,10 +3,12 @@
 The log: a synthetic drive with 1280x720 camera JPEGs. Ingest stores them at 320x180. The
 baseline does only the image work ingest cannot avoid: decode, resize and encode the same images
 (with the same reduced-size decoding), with the same number of worker processes, from bytes
-already in memory. Both include starting their process pool. Prints both rates and their ratio
-(the bar: 0.8), and the gain of reduced-size JPEG decoding over full decoding.
+already in memory. Both include starting their process pool. Each repeat runs both, one after
+the other; the figure is the median of the repeats' ratios (the bar: 0.9), so that one run
+disturbed by the machine's other load neither fails nor passes it. Prints each repeat's rates,
+the median, and the gain of reduced-size JPEG decoding over full decoding.
 
-    python benchmarks/bench_ingest.py [--minutes M] [--workers N]
+    python benchmarks/bench_ingest.py [--minutes M] [--workers N] [--repeats R]
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from table import report_figure
 
 from drivelog.config import SynthConfig
@@ -30,7 +33,7 @@ from pipelines.synth import run_synth
 
 TARGET = Transcoder(320, 180, 90)
 FULL = Transcoder(320, 180, 90, reduced_decoding=False)
-REQUIRED = 0.8
+REQUIRED = 0.9
 
 
 def _transcode(data: bytes) -> int:
@@ -52,6 +55,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=0.75)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
     try:
@@ -61,20 +65,20 @@ def main() -> int:
             images = [bytes(m.message.data) for m in log.messages(list(CAMERA_TOPICS.values()))]
         fronts = len(images) // 3
 
-        # Each twice, alternating, best of two: the first run of either also starts the
-        # process server, and the machine's other load comes and goes.
-        ingest_s = bare_s = float("inf")
-        for attempt in range(2):
+        # Alternating, after one unmeasured run of each (the first starts the process server);
+        # the median of the repeats' ratios, as the machine's other load comes and goes.
+        rates: list[tuple[float, float]] = []
+        for attempt in range(args.repeats + 1):
+            shutil.rmtree(root / "ds", ignore_errors=True)
             start = time.perf_counter()
             record = run_ingest(
-                [synth.log],
-                synth.profile,
-                root / f"ds{attempt}",
-                IngestConfig(workers=args.workers),
+                [synth.log], synth.profile, root / "ds", IngestConfig(workers=args.workers)
             )
-            ingest_s = min(ingest_s, time.perf_counter() - start)
-            bare_s = min(bare_s, bare_loop(images, args.workers))
-        frames = record["counts"]["front_frames"]
+            ingest_s = time.perf_counter() - start
+            bare_s = bare_loop(images, args.workers)
+            frames = record["counts"]["front_frames"]
+            if attempt:
+                rates.append((frames / ingest_s, fronts / bare_s))
 
         sample = images[: min(len(images), 150)]
         t0 = time.perf_counter()
@@ -88,18 +92,20 @@ def main() -> int:
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
-    ingest_fps, bare_fps = frames / ingest_s, fronts / bare_s
-    ratio = ingest_fps / bare_fps
     print(f"log: {frames} front frames, {len(images)} images of 1280x720 -> 320x180")
-    print(f"ingest ({args.workers} workers):    {ingest_fps:7.1f} frames/s ({ingest_s:.1f} s)")
-    print(f"bare loop ({args.workers} workers): {bare_fps:7.1f} frames/s ({bare_s:.1f} s)")
-    print(f"ratio ingest / bare loop: {ratio:.2f} (required: {REQUIRED})")
+    for k, (ingest_fps, bare_fps) in enumerate(rates, 1):
+        print(
+            f"repeat {k}: ingest {ingest_fps:6.1f} frames/s, bare loop {bare_fps:6.1f} frames/s "
+            f"({args.workers} workers): {ingest_fps / bare_fps:.2f}"
+        )
+    ratio = float(np.median([i / b for i, b in rates]))
+    print(f"ratio ingest / bare loop, median of {len(rates)}: {ratio:.2f} (required: {REQUIRED})")
     print(
         f"reduced-size decoding: {len(sample) / reduced_s:.0f} images/s against "
         f"{len(sample) / full_s:.0f} full decoding: {full_s / reduced_s:.1f}x faster"
     )
     met = report_figure(
-        "ingest / bare transcode loop",
+        "ingest / bare transcode loop (median of repeats)",
         ratio,
         "decode-resize-encode of the same JPEGs, same workers",
         at_least=REQUIRED,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -159,13 +160,27 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
     plans = {p.relative_to(PLANS).as_posix(): load_plan(p) for p in PLANS.rglob("*.toml")}
     assert {"small.toml", "paper.toml", "dagger.toml", "turns/onset20.toml"} <= set(plans)
     rows = {name: plan for name, plan in plans.items() if name.startswith("turns/")}
+    control = rows["turns/onset20.toml"]
+    assert control.data.synth is not None
     for name, plan in rows.items():
         assert plan.variants == ("SV",) and plan.routes is not None and plan.drive is not None
-        assert plan.data == rows["turns/onset20.toml"].data  # one dataset for every row
-        onset = float(name.split("onset")[1].split("-")[0].removesuffix(".toml"))
+        stem = name.removeprefix("turns/").removesuffix(".toml")
+        if stem.startswith("data"):  # dataM-...: M minutes of data, the 20 m onset
+            assert plan.data.synth is not None, name
+            minutes = float(stem.split("-")[0].removeprefix("data"))
+            assert len(plan.data.synth.train_seeds) * plan.data.synth.minutes == minutes, name
+            seeds = plan.data.synth.train_seeds
+            assert seeds[: len(control.data.synth.train_seeds)] == control.data.synth.train_seeds
+            assert replace(plan.data.synth, train_seeds=control.data.synth.train_seeds) == (
+                control.data.synth
+            ), name
+            onset = 20.0
+        else:  # onsetN-...: one dataset for every onset row
+            assert plan.data == control.data, name
+            onset = float(stem.split("-")[0].removeprefix("onset"))
         assert plan.routes.lookahead_m == onset, name
-        steps = {"long": 9600, "longer": 38400}.get(name.removesuffix(".toml").split("-")[-1])
-        assert plan.training.steps == (steps or 2400), name
+        budget = {"long": 9600, "longer": 38400, "longest": 76800}
+        assert plan.training.steps == budget.get(stem.split("-")[-1], 2400), name
 
 
 def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None:

@@ -233,6 +233,7 @@ def test_frames_without_cameras_carry_the_latest_value_at_or_before_them(
         np.testing.assert_array_equal(frames[name].to_numpy(), values[latest])
 
 
+@pytest.mark.shared_data
 def test_the_tutorial_shows_a_comma2k19_segment_as_written(tmp_path: Path) -> None:
     """docs/tutorial.md's comma2k19 step: its profile and commands, on ../shared/data's
     segment (the only change: where the segment and the DBC lie)."""

@@ -71,15 +71,29 @@ def read_json(path: StoragePath) -> Any:
         return None
 
 
+def is_record(path: StoragePath, format_name: str) -> bool:
+    """Whether `path` holds a JSON record of format `format_name`, of any version."""
+    record = read_json(path)
+    return isinstance(record, dict) and record.get("format") == format_name
+
+
 def read_versioned(
-    path: StoragePath, format_name: str, version: int, foreign: str, other_version: str
+    path: StoragePath,
+    format_name: str,
+    version: int,
+    foreign: str,
+    other_version: str,
+    missing: str | None = None,
 ) -> dict[str, Any]:
     """The JSON record at `path` of format `format_name` at `version`, as its owner reads it.
 
     Raises:
-        DrivelogError: `foreign` where it is missing, unreadable or of another format;
-            `other_version` (with {found} for the version there) where of another version.
+        DrivelogError: `missing` where there is no file (if given; else `foreign`); `foreign`
+            where it is unreadable or of another format; `other_version` (with {found} for
+            the version there) where of another version.
     """
+    if missing is not None and not path.is_file():
+        raise DrivelogError(missing)
     record = read_json(path)
     if not isinstance(record, dict) or record.get("format") != format_name:
         raise DrivelogError(foreign)

@@ -14,7 +14,7 @@ from typing import Any
 
 from drivelog import atomic
 from drivelog.errors import DrivelogError
-from drivelog.records import read_json, read_versioned
+from drivelog.records import is_record, read_versioned
 from drivelog.storage import StoragePath, as_path
 
 FORMAT = "drivelog-run"
@@ -55,8 +55,7 @@ def has_record(run: StoragePath) -> bool:
 
 
 def is_run(run: Path) -> bool:
-    record = read_json(run / RECORD)
-    return isinstance(record, dict) and record.get("format") == FORMAT
+    return is_record(run / RECORD, FORMAT)
 
 
 def read_run(run: Path) -> RunRecord:
@@ -67,8 +66,6 @@ def read_run(run: Path) -> RunRecord:
             format version this drivelog does not read.
     """
     path = run / RECORD
-    if not path.is_file():
-        raise DrivelogError(f"{run}: no {RECORD}; is it a drivelog train run?")
     saved = read_versioned(
         path,
         FORMAT,
@@ -76,6 +73,7 @@ def read_run(run: Path) -> RunRecord:
         f"{path}: damaged (not a drivelog run record)",
         f"{path}: run format version {{found}}, this drivelog reads {FORMAT_VERSION}; train it "
         "again with drivelog train",
+        missing=f"{run}: no {RECORD}; is it a drivelog train run?",
     )
     try:
         images = saved.get("images") or {}

@@ -22,7 +22,7 @@ import pandas as pd
 
 from drivelog.dataset import RECORD, open_dataset
 from drivelog.errors import DrivelogError
-from drivelog.records import read_json, read_versioned
+from drivelog.records import is_record, read_versioned
 from drivelog.storage import StoragePath, write_parquet_file
 
 FORMAT = "drivelog-shards"
@@ -44,8 +44,7 @@ def target_columns(n: int) -> list[str]:
 
 def is_shards(folder: StoragePath) -> bool:
     """Whether a folder is shards that drivelog exported (its manifest says so)."""
-    manifest = read_json(folder / MANIFEST)
-    return isinstance(manifest, dict) and manifest.get("format") == FORMAT
+    return is_record(folder / MANIFEST, FORMAT)
 
 
 @dataclass(frozen=True)
@@ -109,8 +108,6 @@ def read_manifest(shards: StoragePath) -> ShardManifest:
             damaged one.
     """
     path = shards / MANIFEST
-    if not path.is_file():
-        raise DrivelogError(f"{shards}: no {MANIFEST}; make shards with drivelog export")
     record = read_versioned(
         path,
         FORMAT,
@@ -118,6 +115,7 @@ def read_manifest(shards: StoragePath) -> ShardManifest:
         f"{path}: not the manifest of drivelog shards",
         f"{shards}: shards of format version {{found}}; this drivelog reads version "
         f"{FORMAT_VERSION}: export them again with it",
+        missing=f"{shards}: no {MANIFEST}; make shards with drivelog export",
     )
     try:
         return ShardManifest.from_record(shards, record)

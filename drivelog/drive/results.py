@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.drive.referee import AttemptResult, Intervention
-from drivelog.records import read_json
+from drivelog.records import is_record
 from drivelog.sim.safety import INTERVENTIONS
 from drivelog.sim.town import Attempt
 
@@ -29,8 +29,7 @@ PROFILE = "drive.profile.toml"
 
 
 def is_drives(out: Path) -> bool:
-    record = read_json(out / RECORD)
-    return isinstance(record, dict) and record.get("format") == FORMAT
+    return is_record(out / RECORD, FORMAT)
 
 
 def attempt_label(attempt: Attempt, seed: int, traffic: bool) -> str:

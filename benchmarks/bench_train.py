@@ -34,14 +34,15 @@ from table import report_figure
 
 from drivelog.blocks import REUSE_SWITCH
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
-from drivelog.loader import FeatureSet, ShardDataset
+from drivelog.features import FeatureSet, cached_features
+from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.runs import METRICS
 from drivelog.train import batch_loss, make_optimizer
 from drivelog.weights import load_perception
 from pipelines.balance import run_balance
 from pipelines.export import run_export
-from pipelines.features import cached_features, run_features
+from pipelines.features import run_features
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.routes import run_routes
 from pipelines.synth import run_synth

@@ -8,15 +8,18 @@ without N frames left in its episode is dropped (and counted).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from drivelog.dataset import KEY
+from drivelog.dataset import KEY, ROUTES_RECORD, STAGE_MAKERS, open_dataset
 from drivelog.errors import DrivelogError
+from drivelog.profile import CAMERA_ROLES
 from drivelog.sim.safety import TAKEOVER
+from drivelog.storage import StoragePath
 
 SPLITS = ("train", "val", "test")
 
@@ -174,3 +177,102 @@ def feature_stats(table: pd.DataFrame, columns: list[str]) -> dict[str, dict[str
             **{f"q{p:02d}": float(x) for p, x in zip((1, 5, 25, 50, 75, 95, 99), q, strict=True)},
         }
     return out
+
+
+def unannotated(dataset: Any) -> list[str]:
+    """What a dataset's later stages lack, in words naming the command that makes each."""
+    missing = []
+    for table, state in dataset.not_current().items():
+        command, what = STAGE_MAKERS[table]
+        made = {
+            "none": "none",
+            "stale": "made before its last ingest",
+            "routes changed": "balanced within commands annotated again since",
+        }[state]
+        missing.append(f"{what}: {made} (drivelog {command} {dataset.path})")
+    return missing
+
+
+def load_datasets(
+    paths: Sequence[StoragePath],
+    first_episode: int,
+    first_index: int = 0,
+    *,
+    allow_unannotated: bool = False,
+) -> tuple[list[Any], pd.DataFrame, dict[str, int]]:
+    """Datasets' frames with commands and weights, episodes renumbered to be unique.
+
+    Raises:
+        DrivelogError: a dataset without current route commands or balance weights, unless
+            `allow_unannotated` (its frames are then straight, of weight 1, and counted).
+    """
+    datasets, tables = [], []
+    filled = {"command": 0, "manoeuvre": 0, "weight": 0, "engaged": 0, "intervention": 0}
+    for index, path in enumerate(paths, start=first_index):
+        dataset = open_dataset(path)
+        missing = unannotated(dataset)
+        if missing and not allow_unannotated:
+            raise DrivelogError(
+                f"{path}: {'; '.join(missing)}; run what it names, or pass --allow-unannotated "
+                "to export its frames as straight, of weight 1"
+            )
+        frames = dataset.frames()
+        for column, default in (("command", 0), ("manoeuvre", -1), ("weight", 1.0)):
+            if column not in frames:
+                frames[column] = default
+                filled[column] += len(frames)
+        frames["dataset"] = index
+        frames = previous_frame(frames)
+        # Who drove: a person, in logs that do not say (demonstrations); where a log marks
+        # only `engaged`, its takeovers are where it turns 0.
+        if "engaged" not in frames:
+            frames["engaged"] = 0.0
+            filled["engaged"] += len(frames)
+        if "intervention" not in frames:
+            frames["intervention"] = takeovers(frames)
+            filled["intervention"] += len(frames)
+        frames["episode"] = frames["episode"] + first_episode
+        first_episode = int(frames["episode"].max()) + 1 if len(frames) else first_episode
+        datasets.append(dataset)
+        tables.append(frames)
+    return datasets, pd.concat(tables, ignore_index=True), filled
+
+
+def command_onset(datasets: list[Any]) -> float | None:
+    """How far before a turn the datasets' route commands come on (annotate-routes'
+    `lookahead_m`), None where none is annotated. A command must mean one thing in one training
+    set, so datasets annotated with different onsets are refused."""
+    onsets = set()
+    for dataset in datasets:
+        record = dataset.stage_record(ROUTES_RECORD)
+        # Commands that came from elsewhere (drivelog import) have no onset of ours to say.
+        onset = (record or {}).get("config", {}).get("lookahead_m")
+        if onset is not None:
+            onsets.add(float(onset))
+    if len(onsets) > 1:
+        shown = ", ".join(f"{v:g} m" for v in sorted(onsets))
+        raise DrivelogError(
+            f"the datasets' route commands come on at different distances before a turn "
+            f"({shown}): run drivelog annotate-routes on them with one --lookahead"
+        )
+    return onsets.pop() if onsets else None
+
+
+def common_image_size(datasets: list[Any]) -> list[int] | None:
+    """The image size every dataset shares, [width, height]; None where they differ."""
+    sizes = {d.image_size for d in datasets}
+    return list(sizes.pop()) if len(sizes) == 1 and None not in sizes else None
+
+
+def common_cameras(datasets: list[Any]) -> list[str]:
+    """The camera roles every dataset has; the front camera among them."""
+    blind = [str(d.path) for d in datasets if not d.cameras]
+    if blind:
+        raise DrivelogError(
+            f"{', '.join(blind)}: ingested without cameras (a profile with [clock] rate_hz), so "
+            "there is no image to export; annotate-routes, balance, stats and view read it"
+        )
+    cameras = [c for c in CAMERA_ROLES if all(c in d.cameras for d in datasets)]
+    if "front" not in cameras:
+        raise DrivelogError("the datasets share no front camera")
+    return cameras

@@ -134,3 +134,30 @@ def encode_jpegs(
         out += [np.ascontiguousarray(f).tobytes() for f in features]
         shape = list(features.shape[1:])
     return out, shape
+
+
+def features_root(shards: StoragePath, out: StoragePath | None) -> StoragePath:
+    return out if out is not None else shards / FOLDER
+
+
+def cached_features(
+    shards: StoragePath,
+    policy: DrivingPolicy,
+    features: StoragePath | bool,
+    images_because: str | None = None,
+) -> tuple[FeatureSet | None, str]:
+    """The cache that serves this policy in place of the images, if one does, and what is read:
+    "cached features FOLDER" or "images: WHY". `features`: FEATURES, True for SHARDS/features,
+    False for images; `images_because` says why images must be read whatever is cached."""
+    if images_because is None and features is False:
+        images_because = "as asked (--no-features)"
+    if images_because is None and policy.cfg.flow:
+        images_because = "MVF's optical flow is computed from them"
+    if images_because is not None:
+        return None, f"images: {images_because}"
+    root = features_root(shards, None if isinstance(features, bool) else features)
+    fingerprint = encoder_fingerprint(policy.encoder)
+    found, why = find_feature_set(root, shards, fingerprint, list(policy.cfg.cameras))
+    if found is None:
+        return None, f"images: {why}"
+    return found, f"cached features {found.folder}"

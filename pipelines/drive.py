@@ -58,7 +58,7 @@ from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
 from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.figures import attempt_map, drive_summary
-from pipelines.view import record_attempt
+from pipelines.recording import record_attempt
 
 EXPERT = "expert"
 

@@ -22,6 +22,7 @@ from drivelog import atomic
 from drivelog.dataset import write_parquet
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
+from drivelog.features import cached_features
 from drivelog.loader import ShardDataset
 from drivelog.model import SIGNALS, DrivingPolicy
 from drivelog.progress import Progress
@@ -31,7 +32,6 @@ from drivelog.shards import MANIFEST, ShardManifest, read_manifest
 from drivelog.storage import StoragePath
 from drivelog.train import model_from_checkpoint, target_stats
 from pipelines.config import BASELINE
-from pipelines.features import cached_features
 
 #: The columns of `evaluate --csv`: one row per run and subset (`rows`).
 CSV_COLUMNS = (

@@ -23,13 +23,12 @@ from drivelog import __version__, atomic
 from drivelog.config import FEATURE_DTYPES
 from drivelog.errors import DrivelogError
 from drivelog.features import (
-    FOLDER,
     FORMAT,
     FORMAT_VERSION,
     RECORD,
-    FeatureSet,
     encode_jpegs,
     encoder_fingerprint,
+    features_root,
     find_feature_set,
     folder_name,
     shards_hash,
@@ -51,33 +50,6 @@ def perception_width(weights: Path, width: float | None) -> float:
         if model is not None:
             return float(json.loads(model)["width"])
     return 1.0
-
-
-def features_root(shards: StoragePath, out: StoragePath | None) -> StoragePath:
-    return out if out is not None else shards / FOLDER
-
-
-def cached_features(
-    shards: StoragePath,
-    policy: DrivingPolicy,
-    features: StoragePath | bool,
-    images_because: str | None = None,
-) -> tuple[FeatureSet | None, str]:
-    """The cache that serves this policy in place of the images, if one does, and what is read:
-    "cached features FOLDER" or "images: WHY". `features`: FEATURES, True for SHARDS/features,
-    False for images; `images_because` says why images must be read whatever is cached."""
-    if images_because is None and features is False:
-        images_because = "as asked (--no-features)"
-    if images_because is None and policy.cfg.flow:
-        images_because = "MVF's optical flow is computed from them"
-    if images_because is not None:
-        return None, f"images: {images_because}"
-    root = features_root(shards, None if isinstance(features, bool) else features)
-    fingerprint = encoder_fingerprint(policy.encoder)
-    found, why = find_feature_set(root, shards, fingerprint, list(policy.cfg.cameras))
-    if found is None:
-        return None, f"images: {why}"
-    return found, f"cached features {found.folder}"
 
 
 def _remove_partials(root: StoragePath, name: str) -> None:

@@ -21,7 +21,13 @@ from drivelog import __version__, atomic
 from drivelog.config import LeRobotConfig
 from drivelog.dataset import KEY, UnitImages
 from drivelog.errors import DrivelogError
-from drivelog.export import SPLITS, earliest_fraction, validation_episodes
+from drivelog.export import (
+    SPLITS,
+    common_cameras,
+    earliest_fraction,
+    load_datasets,
+    validation_episodes,
+)
 from drivelog.images import decode_jpeg
 from drivelog.lerobot import (
     ACTION,
@@ -58,7 +64,6 @@ from drivelog.progress import Progress
 from drivelog.records import files_hash
 from drivelog.storage import StoragePath
 from drivelog.sync import sample_window, samples_per_interval
-from pipelines.export import common_cameras, load_datasets
 
 log = logging.getLogger("drivelog.export")
 

@@ -28,7 +28,7 @@ from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import open_loop_metrics, predict
 from drivelog.export import SPLITS
-from drivelog.features import FeatureSet
+from drivelog.features import FeatureSet, cached_features
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import files_hash
@@ -61,7 +61,6 @@ from drivelog.train import (
 )
 from drivelog.weights import load_flow, load_perception
 from pipelines.config import RECORDING
-from pipelines.features import cached_features
 
 log = logging.getLogger("drivelog.train")
 

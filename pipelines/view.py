@@ -36,7 +36,6 @@ from numpy.typing import NDArray
 from drivelog import atomic, open_dataset
 from drivelog.dataset import FLOW_LABEL, IMAGE_LOCATION, UnitImages, read_parquet
 from drivelog.dataset import RECORD as DATASET_RECORD
-from drivelog.drive.referee import AttemptResult
 from drivelog.errors import DrivelogError
 from drivelog.flow import FlowNet, dis_flow, flow_colours
 from drivelog.images import decode_flow, decode_jpeg
@@ -46,13 +45,10 @@ from drivelog.profile import CAMERA_ROLES
 from drivelog.routes import COMMANDS
 from drivelog.runs import evaluation_files, final_model, has_record, read_run
 from drivelog.shards import FLOW_SOURCE, read_manifest
-from drivelog.sim.car import STEERING_FULL_SCALE_DEG
-from drivelog.sim.safety import INTERVENTIONS
-from drivelog.sim.town import Attempt
 from drivelog.storage import StoragePath
-from drivelog.synth.log import CAMERA_TOPICS, start_time_ns, to_lat_lon
 from drivelog.train import model_from_checkpoint
 from pipelines.config import RECORDING
+from pipelines.recording import send_images, send_series
 
 logger = logging.getLogger(__name__)
 
@@ -103,18 +99,6 @@ def _times(rr: Any, frames: np.ndarray, stamps: np.ndarray) -> list[Any]:
     ]
 
 
-def _series(rr: Any, rec: Any, path: str, times: list[Any], values: np.ndarray) -> None:
-    rec.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
-
-
-def _images(rr: Any, rec: Any, path: str, times: list[Any], jpegs: list[bytes]) -> None:
-    rec.send_columns(
-        path,
-        indexes=times,
-        columns=rr.EncodedImage.columns(blob=jpegs, media_type=["image/jpeg"] * len(jpegs)),
-    )
-
-
 def _flows(
     rr: Any,
     rec: Any,
@@ -138,23 +122,23 @@ def _flows(
                 rgb = flow_colours(flows[name][k], limit)
                 pictures[name].append(simplejpeg.encode_jpeg(rgb, quality=90))
     for name, jpegs in pictures.items():
-        _images(rr, rec, f"flow/{name}", times, jpegs)
+        send_images(rr, rec, f"flow/{name}", times, jpegs)
     return tuple(pictures)
 
 
 def _route_and_track(rr: Any, rec: Any, table: pd.DataFrame, times: list[Any]) -> bool:
     """Commands, manoeuvres, weights and the GNSS track; returns whether there is a map."""
     if "command" in table:
-        _series(rr, rec, "route/command", times, table["command"].to_numpy(np.float64))
+        send_series(rr, rec, "route/command", times, table["command"].to_numpy(np.float64))
         starts = table["command"].ne(table["command"].shift()) & table["command"].gt(0)
         for _, row in table[starts].iterrows():
             rec.set_time("frame", sequence=int(row["row"]))
             rec.set_time("log_time", timestamp=np.datetime64(int(row["timestamp_ns"]), "ns"))
             rec.log("route/events", rr.TextLog(f"turn {COMMANDS[int(row['command'])]} ahead"))
     if "manoeuvre" in table:
-        _series(rr, rec, "route/manoeuvre", times, table["manoeuvre"].to_numpy(np.float64))
+        send_series(rr, rec, "route/manoeuvre", times, table["manoeuvre"].to_numpy(np.float64))
     if "weight" in table:
-        _series(rr, rec, "balance/weight", times, table["weight"].to_numpy(np.float64))
+        send_series(rr, rec, "balance/weight", times, table["weight"].to_numpy(np.float64))
     if not {"lat", "lon"} <= set(table.columns):
         return False
     fixes = table[["lat", "lon"]].dropna().to_numpy(np.float64)
@@ -190,10 +174,10 @@ def _dataset(rr: Any, rec: Any, path: StoragePath) -> Any:
         for camera in cameras:
             jpegs[camera].append(bytes(images[camera].iloc[int(row)]))
     for camera in cameras:
-        _images(rr, rec, f"cameras/{camera}", times, jpegs[camera])
+        send_images(rr, rec, f"cameras/{camera}", times, jpegs[camera])
     series = [s for s in SIGNAL_COLUMNS if s in table]
     for signal in series:
-        _series(rr, rec, f"signals/{signal}", times, table[signal].to_numpy(np.float64))
+        send_series(rr, rec, f"signals/{signal}", times, table[signal].to_numpy(np.float64))
     has_map = _route_and_track(rr, rec, table, times)
     flows = _true_flows(rr, rec, path, table, jpegs["front"]) if "flow" in dataset.labels else ()
     return _blueprint(cameras, series, has_map, run=False, flows=flows)
@@ -244,7 +228,7 @@ def _run(rr: Any, rec: Any, path: Path) -> Any:
     table = predictions.merge(shard_rows, on=["episode", "frame"], how="inner")
     table["row"] = np.arange(len(table))
     times = _times(rr, *_index(table))
-    _images(rr, rec, "cameras/front", times, [bytes(b) for b in table["front"]])
+    send_images(rr, rec, "cameras/front", times, [bytes(b) for b in table["front"]])
     flows: tuple[str, ...] = ()
     if flow_model is not None:
         pairs = [
@@ -252,10 +236,10 @@ def _run(rr: Any, rec: Any, path: Path) -> Any:
         ]
         flows = _flows(rr, rec, times, pairs, {"learned": _learned(flow_model, pairs)})
     for signal in SIGNALS:
-        _series(rr, rec, f"plan/{signal}/expert", times, table[signal].to_numpy(np.float64))
+        send_series(rr, rec, f"plan/{signal}/expert", times, table[signal].to_numpy(np.float64))
         predicted = table[f"predicted_{signal}"].to_numpy(np.float64)
-        _series(rr, rec, f"plan/{signal}/predicted", times, predicted)
-        _series(rr, rec, f"signals/{signal}", times, table[signal].to_numpy(np.float64))
+        send_series(rr, rec, f"plan/{signal}/predicted", times, predicted)
+        send_series(rr, rec, f"signals/{signal}", times, table[signal].to_numpy(np.float64))
         delta = table[[f"delta_{i}" for i in range(n)]].to_numpy(np.float64)
         expert = table[[f"{signal}_{i}" for i in range(n)]].to_numpy(np.float64)
         slope = table[f"predicted_{signal}_slope"].to_numpy(np.float64)
@@ -385,78 +369,3 @@ def _serve(rr: Any, recording: Path) -> None:
     print(f"serving {recording}: open the web viewer printed above (Ctrl-C stops)", flush=True)
     while True:
         time.sleep(1)
-
-
-def record_attempt(
-    result: AttemptResult, attempt: Attempt, town: int, out: Path, log: Path | None = None
-) -> None:
-    """A closed-loop attempt's recording (`drivelog drive`): the route and the car's path on the
-    map, coloured by who drove, the interventions marked on the map and in a text log, the car's
-    speed and steering, the policy's plan against the expert's at every frame it was asked, and
-    the front camera from the attempt's log where there is one."""
-    import rerun as rr
-
-    rec = rr.RecordingStream("drivelog", recording_id=f"attempt:{out.resolve()}")
-    with atomic.atomic_path(out) as tmp:
-        rec.save(str(tmp))
-        route = np.stack(to_lat_lon(attempt.path.x, attempt.path.y), axis=1)
-        rec.log(
-            "map/route", rr.GeoLineStrings(lat_lon=[route], colors=[(150, 150, 150)]), static=True
-        )
-        trace = {name: np.asarray(values) for name, values in result.trace.items()}
-        where = np.stack(to_lat_lon(trace["x"], trace["y"]), axis=1)
-        engaged = trace["engaged"] > 0.5
-        for who, mask, colour in (
-            ("policy", engaged, (40, 200, 80)),
-            ("safety_driver", ~engaged, (230, 60, 40)),
-        ):
-            runs = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
-            strips = [
-                where[a:b:10] for a, b in zip(runs[::2], runs[1::2], strict=True) if b - a > 10
-            ]
-            if strips:
-                rec.log(
-                    f"map/{who}", rr.GeoLineStrings(lat_lon=strips, colors=[colour]), static=True
-                )
-        if result.interventions:
-            points = np.stack(
-                to_lat_lon(
-                    np.array([i.x for i in result.interventions]),
-                    np.array([i.y for i in result.interventions]),
-                ),
-                axis=1,
-            )
-            rec.log(
-                "map/interventions", rr.GeoPoints(lat_lon=points, colors=[(255, 0, 0)]), static=True
-            )
-        for intervention in result.interventions:
-            rec.set_time("time", duration=intervention.t)
-            rec.log(
-                "interventions",
-                rr.TextLog(f"{INTERVENTIONS[intervention.kind]} at {intervention.s_m:.0f} m"),
-            )
-        ticks = [rr.TimeColumn("time", duration=trace["t"])]
-        _series(rr, rec, "car/speed", ticks, trace["speed"])
-        _series(
-            rr, rec, "car/steering", ticks, trace["steering_wheel_deg"] / STEERING_FULL_SCALE_DEG
-        )
-        for who, series in (("policy", result.plans), ("expert", result.expert)):
-            values = {name: np.asarray(v) for name, v in series.items()}
-            if len(values["t"]):
-                frames = [rr.TimeColumn("time", duration=values["t"])]
-                for signal in SIGNALS:
-                    _series(rr, rec, f"plan/{signal}/{who}", frames, values[signal])
-        if log is not None:
-            t0 = start_time_ns(town)
-            with open_log(log) as opened:
-                front = list(opened.messages([CAMERA_TOPICS["front"]]))
-            stamps = np.array([(int(m.header_stamp_ns or 0) - t0) / 1e9 for m in front])
-            _images(
-                rr,
-                rec,
-                "cameras/front",
-                [rr.TimeColumn("time", duration=stamps)],
-                [bytes(m.message.data) for m in front],
-            )
-        rec.flush()
-        rec.disconnect()

@@ -31,9 +31,9 @@ from drivelog.sim.world import StreetGrid
 from drivelog.synth.log import CAMERA_TOPICS, SyntheticDrive
 from pipelines.drive import _write_log
 from pipelines.ingest import IngestConfig, run_ingest
+from pipelines.recording import record_attempt
 from pipelines.synth import run_synth
 from pipelines.train import run_train
-from pipelines.view import record_attempt
 from tests.conftest import entities
 
 SCORE_KEYS = {

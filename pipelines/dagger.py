@@ -13,7 +13,6 @@ A finished stage of a round is never done again: an interrupted plan goes on.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -29,20 +28,12 @@ from drivelog.config import (
     Relabel,
     TrainConfig,
 )
-from drivelog.dataset import BALANCE_RECORD
 from drivelog.drive.results import ATTEMPTS, PROFILE, m_per_intervention_text
-from drivelog.runs import has_record
 from drivelog.settings import COUNT, SEED, Range, number
-from drivelog.shards import is_shards, read_manifest
+from drivelog.shards import read_manifest
 from drivelog.sim.safety import INTERVENTIONS
-from pipelines.balance import run_balance
-from pipelines.drive import CORES, run_drive
-from pipelines.export import run_export
-from pipelines.features import run_features
+from pipelines.chain import Chain
 from pipelines.figures import save_png
-from pipelines.ingest import IngestConfig, run_ingest
-from pipelines.routes import run_routes
-from pipelines.train import run_train
 
 FOLDER = "dagger"
 #: Round r's m/int on the held-out town against round 0's that the issue asks of two rounds.
@@ -78,29 +69,35 @@ class Inputs:
 
 
 def run_dagger(
-    spec: Dagger, towns: tuple[int, ...], inputs: Inputs, out: Path, echo: Callable[[str], None]
+    spec: Dagger, towns: tuple[int, ...], inputs: Inputs, out: Path, chain: Chain
 ) -> dict[str, Any]:
     """Run the rounds into OUT/dagger; return each round's run, data and held-out scores."""
     root = out / FOLDER
     runs, drives, rounds = [inputs.first], [], []
     for r in range(1, spec.rounds + 1):
         folder = root / f"round-{r}"
-        drives += _drive_towns(spec, towns, runs[-1], folder, echo)
+        drives += _drive_towns(spec, towns, runs[-1], folder, chain)
         shards = folder / "shards"
-        if not is_shards(shards):
-            cfg = ExportConfig(
-                relabel=spec.relabel,
-                takeover_weight=spec.takeover_weight,
-                takeover_window_s=spec.takeover_window_s,
+        cfg = ExportConfig(
+            relabel=spec.relabel,
+            takeover_weight=spec.takeover_weight,
+            takeover_window_s=spec.takeover_window_s,
+        )
+        chain.shards([*inputs.train, *drives], shards, inputs.test, cfg)
+        chain.features(shards, inputs.perception, inputs.training.width)
+        go_on = spec.retrain == "continue"
+        runs.append(
+            chain.run(
+                shards,
+                root / "runs" / f"round-{r}",
+                inputs.training,
+                perception=None if go_on else inputs.perception,
+                init_run=runs[-1] if go_on else None,
             )
-            run_export([*inputs.train, *drives], shards, test=inputs.test, cfg=cfg)
-        run_features(shards, inputs.perception, width=inputs.training.width, echo=lambda _: None)
-        runs.append(_train_round(spec, inputs, shards, runs[-1], root / "runs" / f"round-{r}"))
-        echo(f"dagger: trained round {r} on {len(drives)} drive datasets")
+        )
+        chain.echo(f"dagger: trained round {r} on {len(drives)} drive datasets")
         rounds.append(_round(r, shards, [*inputs.train, *drives]))
-    scores = run_drive(
-        [str(run) for run in runs], root / "heldout", inputs.heldout, echo=echo, workers=CORES
-    )
+    scores = chain.drives([str(run) for run in runs], root / "heldout", inputs.heldout)
     table = [_round(0, inputs.shards, inputs.train), *rounds]
     for row, run in zip(table, runs, strict=True):
         row["run"], row["closed_loop"] = str(run), scores[run.name]
@@ -108,36 +105,18 @@ def run_dagger(
 
 
 def _drive_towns(
-    spec: Dagger, towns: tuple[int, ...], run: Path, folder: Path, echo: Callable[[str], None]
+    spec: Dagger, towns: tuple[int, ...], run: Path, folder: Path, chain: Chain
 ) -> list[Path]:
     """Drive `run` in each training town with logs, and make each town's drives a dataset."""
     datasets = []
     for town in towns:
         drives, dataset = folder / f"drives-town-{town}", folder / f"data-town-{town}"
         datasets.append(dataset)
-        if (dataset / BALANCE_RECORD).is_file():
-            continue
         cfg = ClosedLoopConfig(town=town, attempts=spec.attempts)
-        run_drive([str(run)], drives, cfg, logs=True, echo=echo, workers=CORES)
+        chain.drives([str(run)], drives, cfg, logs=True)
         logs = drives / ATTEMPTS / run.name
-        run_ingest(sorted(logs.glob("*.mcap")), logs / PROFILE, dataset, IngestConfig())
-        run_routes(dataset)
-        run_balance(dataset)
+        chain.dataset(sorted(logs.glob("*.mcap")), logs / PROFILE, dataset)
     return datasets
-
-
-def _train_round(spec: Dagger, inputs: Inputs, shards: Path, previous: Path, run: Path) -> Path:
-    go_on = spec.retrain == "continue"
-    run_train(
-        shards,
-        run,
-        inputs.training,
-        resume=has_record(run),
-        perception_weights=None if go_on else inputs.perception,
-        init_run=previous if go_on else None,
-        echo=lambda _: None,
-    )
-    return run
 
 
 def _round(r: int, shards: Path, datasets: list[Path]) -> dict[str, Any]:

@@ -26,18 +26,8 @@ from drivelog.info import summarize_log
 from drivelog.progress import Progress
 from drivelog.runs import final_model
 from drivelog.shards import is_shards
-from pipelines.balance import run_balance
-from pipelines.config import BASELINE, REPORT, DemoConfig, PretrainConfig
-from pipelines.drive import CORES, run_drive
-from pipelines.evaluate import run_evaluate
-from pipelines.export import run_export
-from pipelines.features import run_features
-from pipelines.ingest import IngestConfig, run_ingest
-from pipelines.pretrain import run_pretrain
-from pipelines.routes import run_routes
-from pipelines.synth import run_synth
-from pipelines.train import run_train
-from pipelines.view import run_view
+from pipelines.chain import Chain
+from pipelines.config import BASELINE, REPORT, DemoConfig, IngestConfig, PretrainConfig
 
 TRAINING_SEEDS, HELD_OUT_SEED = (0, 2, 3), 1
 
@@ -57,65 +47,68 @@ def run_demo(
     """Run every stage into `out` (empty, or the demo's: its RECORD); print where each output
     is; return the evaluation."""
     atomic.claim(out, RECORD, "demo", lambda f: is_shards(f / "shards"))
-    workers = os.cpu_count() or 1
+    chain = Chain(echo=echo, fresh=True)
     progress = Progress()
+    drives = _drives(out, cfg, chain, progress)
+    first = drives["dataset"][0]
+    echo(f"sample logs: {', '.join(str(d.log) for v in drives.values() for d in v)}")
+    echo(f"profile:     {first.profile}\ntruth:       {first.truth}\n")
+    echo(format_summary(summarize_log(first.log, load_dbc(first.dbc))) + "\n")
+    ingest = IngestConfig(workers=os.cpu_count() or 1)
+    for name, drive_outputs in drives.items():
+        dataset = out / name
+        logs = [o.log for o in drive_outputs]
+        made = chain.dataset(
+            logs, drive_outputs[0].profile, dataset, ingest=ingest, progress=progress
+        )
+        counts, turns = made.ingest["counts"], made.routes["turns"]
+        echo(
+            f"dataset:     {dataset}  ({counts['kept_frames']} of {counts['front_frames']} "
+            f"frames kept, {counts['episodes']} episodes; {turns['left']} left, "
+            f"{turns['right']} right turns; balance report {dataset / REPORT}, "
+            f"effective sample size {made.balance['effective_sample_size']:.0f})"
+        )
+    shards = out / "shards"
+    export = ExportConfig(shard_mb=4, val_fraction=0.34)  # one drive of three
+    manifest = chain.shards(
+        [out / "dataset"], shards, [out / "heldout"], export, Progress(unit="rows")
+    )
+    splits = ", ".join(f"{s} {v.rows} rows" for s, v in manifest.splits.items())
+    echo(f"shards:      {shards}  ({splits})")
+    run = _train(out, cfg, chain, echo)
+    results = chain.evaluate([run], shards, progress=progress)
+    echo(f"\nheld-out drive (test split), open loop:\n{format_table(results)}\n")
+    closed = chain.drives([str(run), BASELINE], out / "drives", shards=shards)
+    echo(f"\nclosed loop in a town it never saw (docs/drive.md):\n{results_table(closed)}")
+    for target in (out / "dataset", run):
+        echo(f"recording:   {chain.recording(target)}  (open it with: rerun FILE)")
+    return results
+
+
+def _drives(out: Path, cfg: DemoConfig, chain: Chain, progress: Progress) -> dict[str, list[Any]]:
+    """The three training drives and the held-out one, as logs."""
     synth = SynthConfig(camera_width=cfg.camera_width, camera_height=cfg.camera_height, labels=True)
     drives: dict[str, list[Any]] = {"dataset": [], "heldout": []}
     for seed in (*TRAINING_SEEDS, HELD_OUT_SEED):
         held_out = seed == HELD_OUT_SEED
         minutes = min(1.0, cfg.minutes) if held_out else cfg.minutes
         name = f"heldout-{seed}.mcap" if held_out else f"drive-{seed}.mcap"
-        outputs = run_synth(
-            out / name,
-            "mcap",
-            replace(synth, minutes=minutes, seed=seed),
-            force=True,
-            progress=progress,
-        )
-        drives["heldout" if held_out else "dataset"].append(outputs)
-    first = drives["dataset"][0]
-    echo(f"sample logs: {', '.join(str(d.log) for v in drives.values() for d in v)}")
-    echo(f"profile:     {first.profile}\ntruth:       {first.truth}\n")
-    echo(format_summary(summarize_log(first.log, load_dbc(first.dbc))) + "\n")
-    for name, drive_outputs in drives.items():
-        dataset = out / name
-        logs = [o.log for o in drive_outputs]
-        record = run_ingest(
-            logs, drive_outputs[0].profile, dataset, IngestConfig(workers=workers), progress
-        )
-        counts = record["counts"]
-        routes = run_routes(dataset)
-        balance = run_balance(dataset)
-        echo(
-            f"dataset:     {dataset}  ({counts['kept_frames']} of {counts['front_frames']} "
-            f"frames kept, {counts['episodes']} episodes; {routes['turns']['left']} left, "
-            f"{routes['turns']['right']} right turns; balance report {dataset / REPORT}, "
-            f"effective sample size {balance['effective_sample_size']:.0f})"
-        )
-    shards = out / "shards"
-    manifest = run_export(
-        [out / "dataset"],
-        shards,
-        test=[out / "heldout"],
-        cfg=ExportConfig(shard_mb=4, val_fraction=0.34),  # one drive of three
-        progress=Progress(unit="rows"),
-    )
-    splits = ", ".join(f"{s} {v.rows} rows" for s, v in manifest.splits.items())
-    echo(f"shards:      {shards}  ({splits})")
+        made = chain.logs(out / name, replace(synth, minutes=minutes, seed=seed), progress)
+        drives["heldout" if held_out else "dataset"].append(made)
+    return drives
+
+
+def _train(out: Path, cfg: DemoConfig, chain: Chain, echo: Callable[[str], None]) -> Path:
+    """Perception pretrained on the training drives, its features cached, and SV trained."""
     weights = out / "perception.safetensors"
-    pretrained = run_pretrain(
-        [out / "dataset"],
-        weights,
-        PretrainConfig(steps=cfg.pretrain_steps, batch_size=16, width=cfg.width, workers=2),
-        echo,
-    )
+    pretrain = PretrainConfig(steps=cfg.pretrain_steps, batch_size=16, width=cfg.width, workers=2)
+    pretrained = chain.perception([out / "dataset"], weights, pretrain)
     heads = ", ".join(
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in pretrained["heads"].items()
     )
     echo(f"perception:  {weights}  (pretraining losses: {heads})")
-    cached = run_features(shards, weights, width=cfg.width, echo=lambda line: None)
+    cached = chain.features(out / "shards", weights, cfg.width)
     echo(f"features:    {cached['folder']}  (the frozen encoder's output, for training)")
-    run = out / "run-sv"
     train = TrainConfig(
         steps=cfg.steps,
         batch_size=32,
@@ -124,14 +117,6 @@ def run_demo(
         val_every=max(cfg.steps // 2, 1),
         checkpoint_every=max(cfg.steps // 2, 1),
     )
-    run_train(shards, run, train, force=True, perception_weights=weights, echo=echo)
+    run = chain.run(out / "shards", out / "run-sv", train, perception=weights, echo=echo)
     echo(f"run:         {run}  (model {final_model(run)})")
-    results = run_evaluate([run], shards, "test", progress=progress)
-    echo(f"\nheld-out drive (test split), open loop:\n{format_table(results)}\n")
-    closed = run_drive(
-        [str(run), BASELINE], out / "drives", shards=shards, force=True, echo=echo, workers=CORES
-    )
-    echo(f"\nclosed loop in a town it never saw (docs/drive.md):\n{results_table(closed)}")
-    for target in (out / "dataset", run):
-        echo(f"recording:   {run_view(target)}  (open it with: rerun FILE)")
-    return results
+    return run

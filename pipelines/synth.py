@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 from collections import deque
@@ -70,7 +71,7 @@ class SynthOutputs:
     profile: Path
     truth: Path
     dbc: Path
-    messages: int
+    messages: int | None  # None: made by an earlier run, which counted them
 
 
 def format_for(out: Path, fmt: str | None) -> LogFormat:
@@ -145,4 +146,18 @@ def run_synth(
     return SynthOutputs(out, profile, truth, dbc, messages)
 
 
-__all__ = ["SynthOutputs", "format_for", "run_synth", "side_paths"]
+def made_by_synth(out: Path, cfg: SynthConfig) -> SynthOutputs | None:
+    """The outputs of an earlier `run_synth(out, ..., cfg)` by this drivelog, where its record
+    (the ground truth beside the log) says so; None otherwise."""
+    profile, truth, dbc = side_paths(out)
+    if not (is_synth(out) and out.exists() and profile.is_file() and dbc.is_file()):
+        return None
+    record = read_json(truth)
+    if record.get("drivelog_version") != __version__:
+        return None
+    if record.get("config") != json.loads(json.dumps(asdict(cfg))):
+        return None
+    return SynthOutputs(out, profile, truth, dbc, None)
+
+
+__all__ = ["SynthOutputs", "format_for", "made_by_synth", "run_synth", "side_paths"]

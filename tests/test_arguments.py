@@ -24,7 +24,7 @@ from cli.main import COMMANDS, _reads, build_parser, main
 from drivelog.errors import DrivelogError
 from drivelog.profile import VehicleProfile
 from drivelog.settings import build
-from pipelines.experiment import Plan
+from pipelines.experiment_plan import Plan
 
 #: Values no number option accepts: empty, not a number, not finite, or absurdly large.
 REFUSED = ["", "abc", "1,5", "nan", "inf", "-inf", "1e308", "-1e308", "1e30", "9" * 30]

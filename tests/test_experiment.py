@@ -17,14 +17,9 @@ from drivelog.errors import DrivelogError
 from drivelog.loader import ShardDataset
 from drivelog.shards import read_manifest
 from pipelines.config import PLANS
-from pipelines.experiment import (
-    VARIANTS,
-    _findings,
-    _verdict,
-    load_plan,
-    run_experiment,
-    run_name,
-)
+from pipelines.experiment import run_experiment
+from pipelines.experiment_plan import VARIANTS, load_plan, run_name
+from pipelines.experiment_report import findings, interval_verdict
 
 MICRO = """
 variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]
@@ -145,8 +140,7 @@ def test_a_plans_routes_and_balance_reach_its_drives_and_stale_shards_are_refuse
     plan.write_text(MICRO + '[routes]\nlookahead_m = 5\n[balance]\nwithin = "command"\n')
     with pytest.raises(
         DrivelogError,
-        match=r"annotated.* again since; the plan annotates or balances it otherwise now: "
-        "give another --out",
+        match=r"annotated.* again since; the plan makes it otherwise now: give another --out",
     ):
         run_experiment(plan, out, lambda _: None)
     train = out / "data" / "train"
@@ -390,12 +384,12 @@ def _rate(value: float | None, low: float, high: float | None) -> dict:
 
 def test_a_finding_is_reproduced_only_when_the_intervals_part() -> None:
     far, near = _rate(222, 170, 290), _rate(30, 18, 48)
-    assert _verdict(far, near).startswith("reproduced")
-    assert _verdict(_rate(120, 60, 210), _rate(90, 45, 170)).startswith("same direction")
-    assert _verdict(near, far) == "not reproduced"
-    assert _verdict(_rate(None, 400, None), near).startswith("reproduced")  # none in 1.5 km
-    assert _verdict(_rate(None, 400, None), _rate(None, 300, None)).startswith("cannot")
-    assert _verdict(_rate(None, None, None), near).startswith("cannot be judged")
+    assert interval_verdict(far, near).startswith("reproduced")
+    assert interval_verdict(_rate(120, 60, 210), _rate(90, 45, 170)).startswith("same direction")
+    assert interval_verdict(near, far) == "not reproduced"
+    assert interval_verdict(_rate(None, 400, None), near).startswith("reproduced")  # none in 1.5 km
+    assert interval_verdict(_rate(None, 400, None), _rate(None, 300, None)).startswith("cannot")
+    assert interval_verdict(_rate(None, None, None), near).startswith("cannot be judged")
 
 
 def test_the_data_quantity_finding_reads_the_trend() -> None:
@@ -407,7 +401,7 @@ def test_the_data_quantity_finding_reads_the_trend() -> None:
         }
 
     def finding(means: list[float], std: float) -> str:
-        (line,) = _findings({}, trend(means, std))
+        (line,) = findings({}, trend(means, std))
         return line
 
     assert "reproduced (rising" in finding([44, 67, 154, 222], 10)
@@ -425,7 +419,7 @@ def test_the_turn_finding_reads_the_turns_taken() -> None:
         return {"success": side}
 
     def finding(sv: dict, mv: dict) -> str:
-        (line,) = _findings({"SV": sv, "MV": mv}, {})
+        (line,) = findings({"SV": sv, "MV": mv}, {})
         return line
 
     assert "reproduced (the 95 %" in finding(score((1, 5), (1, 5)), score((5, 5), (4, 5)))

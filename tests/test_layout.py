@@ -3,6 +3,7 @@ spelled by its owner module alone, and the other modules reach them through its 
 
 from __future__ import annotations
 
+import ast
 import re
 from pathlib import Path
 
@@ -58,3 +59,88 @@ def test_the_weights_prefixes_are_parsed_by_their_owner_alone() -> None:
     owner = ROOT / "drivelog" / "weights.py"
     assert prefix.search(owner.read_text())
     assert [s.name for s in _sources() if s != owner and prefix.search(s.read_text())] == []
+
+
+#: pipelines/ modules that are no command's stage: what stages share (settings, executors,
+#: figures, recordings, the paper's figures), the chain of stages, and the experiment's parts.
+HELPERS = {
+    "config",
+    "executor",
+    "figures",
+    "paper",
+    "open_closed",
+    "recording",
+    "chain",
+    "dagger",
+    "experiment_plan",
+    "experiment_report",
+}
+#: The functions of pipelines/ and cli/ still over 60 lines, at their length now: the list
+#: only shrinks (issue 35 asks for none; the CLI's registrations go with its item 4).
+LONG = {
+    "pipelines/ingest.py:_ingest": 138,
+    "cli/train.py:register": 138,
+    "cli/export.py:register": 121,
+    "pipelines/drive.py:run_drive": 110,
+    "pipelines/export.py:run_export": 104,
+    "pipelines/train.py:run_train": 103,
+    "pipelines/routes.py:run_routes": 95,
+    "pipelines/lerobot.py:_write": 90,
+    "pipelines/lerobot.py:run_export_lerobot": 80,
+    "cli/drive.py:register": 80,
+    "pipelines/lerobot_import.py:run_import": 76,
+    "pipelines/recording.py:record_attempt": 73,
+    "pipelines/features.py:run_features": 73,
+    "cli/pretrain.py:register": 73,
+    "pipelines/balance.py:run_balance": 71,
+    "pipelines/pretrain_flow.py:run_pretrain_flow": 64,
+    "pipelines/ingest.py:_write_dataset": 61,
+    "pipelines/evaluate.py:_evaluate": 61,
+}
+
+
+def _pipelines_imported(source: Path) -> set[str]:
+    """The pipelines/ modules a source imports, at its top or inside a function."""
+    found = set()
+    for node in ast.walk(ast.parse(source.read_text())):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("pipelines."):
+            found.add(node.module.split(".")[1])  # type: ignore[union-attr]
+    return found
+
+
+def test_no_stage_imports_another_but_the_chain() -> None:
+    """A stage reaches another's output through drivelog's formats; the chain alone runs
+    stages one after another (pipelines/chain.py)."""
+    modules = {p.stem for p in (ROOT / "pipelines").glob("*.py")} - {"__init__"}
+    stages = modules - HELPERS
+    assert {"ingest", "train", "drive", "demo", "experiment"} <= stages
+    crossings = [
+        f"{name} imports {other}"
+        for name in sorted(modules - {"chain"})
+        for other in sorted(_pipelines_imported(ROOT / "pipelines" / f"{name}.py") & stages)
+    ]
+    assert crossings == []
+    assert _pipelines_imported(ROOT / "pipelines" / "chain.py") & stages >= {"ingest", "train"}
+
+
+def _function_lengths() -> dict[str, int]:
+    lengths = {}
+    for layer in ("pipelines", "cli"):
+        for source in sorted((ROOT / layer).glob("*.py")):
+            for node in ast.walk(ast.parse(source.read_text())):
+                if isinstance(node, ast.FunctionDef):
+                    name = f"{source.relative_to(ROOT).as_posix()}:{node.name}"
+                    lengths[name] = max(lengths.get(name, 0), node.end_lineno - node.lineno + 1)  # type: ignore[operator]
+    return lengths
+
+
+def test_no_function_of_pipelines_or_cli_grows_past_60_lines() -> None:
+    lengths = _function_lengths()
+    over = {name: n for name, n in lengths.items() if n > 60}
+    assert {name: n for name, n in over.items() if n > LONG.get(name, 60)} == {}
+    assert set(LONG) <= set(over), "a function of LONG is short now: strike it from the list"
+
+
+def test_the_experiment_is_orchestration_alone() -> None:
+    lines = (ROOT / "pipelines" / "experiment.py").read_text().count("\n")
+    assert lines < 300

@@ -13,7 +13,7 @@ from drivelog.config import ExportConfig, LeRobotConfig, RouteConfig, SynthConfi
 from drivelog.errors import DrivelogError
 from drivelog.settings import COUNT, SEED, Range, build, number
 from pipelines.config import BalanceConfig, DemoConfig, PretrainConfig
-from pipelines.experiment import load_plan
+from pipelines.experiment_plan import load_plan
 from pipelines.ingest import IngestConfig
 
 

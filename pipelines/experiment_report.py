@@ -1,0 +1,417 @@
+"""An experiment's report: Table 1 (open and closed loop, beside the paper's as ratios to SV),
+Table 2, the data-quantity trend (Fig. 5a) and which of the paper's findings the drives
+reproduce, as Markdown and figures (docs/experiment.md)."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivelog import atomic
+from drivelog.config import MODELS
+from drivelog.drive.results import m_per_intervention_text, results_table
+from drivelog.drive.scores import success_rate
+from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
+from pipelines.config import BASELINE
+from pipelines.dagger import plot as dagger_plot
+from pipelines.dagger import report as dagger_report
+from pipelines.experiment_plan import TREND, Drive, Plan, run_name
+from pipelines.figures import save_png
+from pipelines.open_closed import open_closed
+from pipelines.open_closed import plot as plot_open_closed
+from pipelines.open_closed import report as open_closed_report
+from pipelines.paper import TABLE1 as PAPER
+from pipelines.paper import closed_loop_figures
+
+
+def parameter_table(width: float = 1.0) -> dict[str, dict[str, int]]:
+    """Table 2: parameters per group for each model (all groups, as the paper counts them)."""
+    return {
+        kind.upper(): DrivingPolicy(ModelConfig(kind=kind, width=width)).parameter_counts()
+        for kind in MODELS
+    }
+
+
+def trend_table(
+    metrics: dict[str, Any], closed: dict[str, Any] | None, plan: Plan
+) -> dict[str, Any]:
+    """Balanced MAE (and, driven, metres per intervention on the manoeuvre attempts) against
+    data fraction: per fraction, the values over seeds, mean and std."""
+    out: dict[str, Any] = {}
+    for variant, fraction in TREND.items():
+        if variant not in plan.variants:
+            continue
+        runs = [run_name(variant, s) for s in plan.trend.seeds]
+        series = {signal: [metrics[r][signal]["balanced_mae"] for r in runs] for signal in SIGNALS}
+        if closed is not None:
+            figures = [_figure(closed[r], "m_per_intervention", "manoeuvres") for r in runs]
+            series["m_per_intervention"] = [f or 0.0 for f in figures]  # None: drove nowhere
+        row: dict[str, Any] = {"fraction": fraction}
+        for name, values in series.items():
+            row[name] = {
+                "values": values,
+                "mean": float(np.mean(values)),
+                "std": float(np.std(values)),
+            }
+        out[variant] = row
+    return out
+
+
+def plot_trend(trend: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(trend.values(), key=lambda r: r["fraction"])
+    panels = [(s, f"{s} balanced MAE") for s in SIGNALS]
+    if "m_per_intervention" in rows[0]:
+        panels.append(("m_per_intervention", "m per intervention (closed loop)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.5))
+    x = [100 * r["fraction"] for r in rows]
+    for ax, (name, label) in zip(axes, panels, strict=True):
+        mean = np.array([r[name]["mean"] for r in rows])
+        std = np.array([r[name]["std"] for r in rows])
+        ax.errorbar(x, mean, yerr=std, marker="o", capsize=4)
+        ax.set_xlabel("training data used (%)")
+        ax.set_ylabel(label)
+        ax.set_title("mean and s.d. over seeds")
+        ax.grid(alpha=0.3)
+    save_png(fig, path)
+
+
+def _open_loop_table(table1: dict[str, Any]) -> list[str]:
+    """Table 1's open-loop figures per model and subset (all, each command, lane following)."""
+
+    def cell(m: dict[str, Any], signal: str) -> str:
+        return " | ".join(_number(m[signal][kind]) for kind in ("mae", "balanced_mae"))
+
+    lines = [
+        "## Table 1: open loop on the test split",
+        "",
+        "| model | subset | frames | speed MAE | speed balanced MAE | steering MAE | "
+        "steering balanced MAE |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, m in table1.items():
+        subsets = {"all": m, **m["commands"], "lane following": m["lane_following"]}
+        for subset, values in subsets.items():
+            lines.append(
+                f"| {name} | {subset} | {values['frames']} | {cell(values, 'speed')} | "
+                f"{cell(values, 'steering')} |"
+            )
+    return lines
+
+
+def report(
+    plan: Plan,
+    plan_path: Path,
+    table1: dict[str, Any],
+    table2: dict[str, dict[str, int]],
+    trend: dict[str, Any],
+    closed: dict[str, Any] | None,
+) -> str:
+    """The report's Markdown: the plan's budget, Tables 1 and 2, the trend, SV against SVE2E
+    and, driven, the closed loop beside the paper."""
+    t, seeds = plan.training, plan.trend.seeds
+    lines = [
+        f"# Experiment report: {plan_path.name}",
+        "",
+        f"Training: {t.steps} steps, batch {t.batch_size}, width {t.width:g}; perception "
+        f"pretrained for {t.pretrain_steps} steps; SVE2EFT fine-tuned for {t.fine_tune_steps} "
+        f"steps. Table 1 uses seed {seeds[0]}; the trend all seeds ({', '.join(map(str, seeds))}).",
+        "",
+        *_open_loop_table(table1),
+    ]
+    lines += _open_loop_beside_paper(table1)
+    lines += [
+        "",
+        "## Table 2: parameters per group",
+        "",
+        "| model | perception | sensor fusion | control | total |",
+        "|---|---|---|---|---|",
+    ]
+    for model, counts in table2.items():
+        cells = " | ".join(f"{counts[g]:,}" for g in (*GROUPS, "total"))
+        lines.append(f"| {model} | {cells} |")
+    lines += ["", "## Data quantity (Fig. 5a, open loop)", "", "![trend](trend.png)", ""]
+    lines += ["| data | speed balanced MAE | steering balanced MAE |", "|---|---|---|"]
+    for row in sorted(trend.values(), key=lambda r: -r["fraction"]):
+        cells = " | ".join(f"{row[s]['mean']:.4f} ± {row[s]['std']:.4f}" for s in SIGNALS)
+        lines.append(f"| {100 * row['fraction']:.0f} % | {cells} |")
+    if "SV" in table1 and "SVE2E" in table1:
+        sv, e2e = (table1[n]["steering"]["balanced_mae"] for n in ("SV", "SVE2E"))
+        verdict = "beats" if sv < e2e else "does not beat"
+        lines += [
+            "",
+            "## SV against SVE2E",
+            "",
+            f"SV (pretrained, frozen perception) {verdict} SVE2E (random initialisation, end "
+            f"to end) on steering balanced MAE: {sv:.4f} against {e2e:.4f} "
+            f"({100 * (e2e - sv) / e2e:+.1f} % of SVE2E's).",
+        ]
+    if closed is not None:
+        assert plan.drive is not None
+        lines += _closed_loop_report(plan.drive, closed, trend)
+    return "\n".join(lines) + "\n"
+
+
+def _open_loop_beside_paper(table1: dict[str, Any]) -> list[str]:
+    """Table 1's open-loop columns as the paper gives them (one MAE, one balanced MAE per
+    model), each variant's ratio to SV beside the paper's."""
+    scale = ", ".join(f"{s} {v:.4g}" for s, v in next(iter(table1.values()))["scale"].items())
+    lines = [
+        "",
+        "## Table 1 in the paper's form: open loop",
+        "",
+        "One MAE and one balanced MAE per model: speed and steering each in units of the "
+        f"training split's weighted standard deviation ({scale}), averaged. The paper states "
+        "no normalisation, so its absolute figures and ours are not on one scale; the ratios "
+        "to SV are.",
+        "",
+        "| model | MAE | Bal-MAE | the paper's MAE | the paper's Bal-MAE | MAE / SV's: ours, "
+        "the paper's | Bal-MAE / SV's: ours, the paper's |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    sv = table1.get("SV", {}).get("combined")
+    for name, metrics in table1.items():
+        ours = metrics["combined"]
+        paper = PAPER[name].open_loop if name in PAPER else None
+        cells = [_number(ours["mae"]), _number(ours["balanced_mae"])]
+        cells += [_number(paper[0]), _number(paper[1])] if paper else ["-", "-"]
+        for k, kind in enumerate(("mae", "balanced_mae")):
+            mine = _number(ours[kind] / sv[kind], 2) if sv and ours[kind] and sv[kind] else "-"
+            theirs = _number(paper[k] / PAPER["SV"].open_loop[k], 2) if paper else "-"
+            cells.append(f"{mine}, {theirs}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _number(value: float | None, digits: int = 4) -> str:
+    return f"{value:.{digits}f}" if value is not None else "-"
+
+
+def _closed_loop_report(drive: Drive, closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
+    """Table 1's closed-loop columns, Fig. 5a and 5b closed loop, the paper's figures beside
+    ours as ratios to SV, and which of its findings these drives reproduce."""
+    lines = [
+        "",
+        f"## Table 1: closed loop in the test town (town {drive.town})",
+        "",
+        f"Every run driven by `drivelog drive` (docs/drive.md): {drive.attempts} attempt(s) of "
+        "each route direction, routes A and B; "
+        + (f"{', '.join(drive.traffic)} also behind the pace car. " if drive.traffic else "")
+        + "Rates with their 95 % intervals. The last table is Fig. 5b, interventions by type.",
+        "",
+        results_table(closed).rstrip("\n"),
+    ]
+    if trend and "m_per_intervention" in next(iter(trend.values())):
+        lines += ["", "## Data quantity (Fig. 5a, closed loop)", ""]
+        lines += ["| data | m per intervention (manoeuvres) | per seed |", "|---|---|---|"]
+        for row in sorted(trend.values(), key=lambda r: -r["fraction"]):
+            m = row["m_per_intervention"]
+            seeds = ", ".join(f"{v:.0f}" for v in m["values"])
+            lines.append(
+                f"| {100 * row['fraction']:.0f} % | {m['mean']:.0f} ± {m['std']:.0f} | {seeds} |"
+            )
+    if "SV" in closed:
+        lines += _beside_paper(closed)
+    lines += ["", "## The paper's findings, closed loop", ""]
+    lines += [f"- {finding}" for finding in findings(closed, trend)]
+    return lines
+
+
+_RATIOS = (
+    ("m/int: manoeuvres", "m_per_intervention", "manoeuvres"),
+    ("m/int: LF only", "m_per_intervention", "lane_following"),
+    ("m/int: traffic follow", "m_per_intervention", "traffic_follow"),
+    ("turn left", "success", "left"),
+    ("turn right", "success", "right"),
+    ("stop: car", "success", "stop_car"),
+)
+
+
+def _figure(score: dict[str, Any], group: str, key: str) -> float | None:
+    """One closed-loop figure of drivelog's scores as the paper prints it (m/int, or a rate).
+    With no intervention, m/int is the distance itself (the rate had the next metre brought
+    one: a lower bound, so that seeds can be averaged and ratios taken)."""
+    if group == "success":
+        rate: float | None = score["success"][key]["rate"]
+        return rate
+    if score["distance_m"][key] <= 0:
+        return None
+    value = score["m_per_intervention"][key]["value"]
+    return float(value) if value is not None else float(score["distance_m"][key])
+
+
+def _beside_paper(closed: dict[str, Any]) -> list[str]:
+    def ratio(value: float | None, sv: float | None) -> str:
+        return "-" if value is None or not sv else f"{value / sv:.2f}"
+
+    lines = [
+        "",
+        "## Beside the paper: ratios to SV",
+        "",
+        "Each cell is the variant's figure over SV's, ours / the paper's (its Table 1). "
+        "A run with no intervention counts its distance as its m/int (a lower bound).",
+        "",
+        "| model | " + " | ".join(label for label, _, _ in _RATIOS) + " |",
+        "|---|" + "---|" * len(_RATIOS),
+    ]
+    paper_sv = closed_loop_figures(PAPER["SV"])
+    for name in (n for n in PAPER if n in closed):
+        paper = closed_loop_figures(PAPER[name])
+        cells = []
+        for _, group, key in _RATIOS:
+            ours = ratio(_figure(closed[name], group, key), _figure(closed["SV"], group, key))
+            theirs = ratio(paper[group][key], paper_sv[group][key])
+            cells.append(f"{ours} / {theirs}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def interval_verdict(
+    better: dict[str, Any], worse: dict[str, Any], missing: str = "a policy drove no distance"
+) -> str:
+    """Whether `better`'s figure (m/int, or a success rate) is above `worse`'s: by the 95 %
+    intervals, by the point figures only, or not. `missing` says why a figure can be absent."""
+    low, high = better["low"], worse["high"]
+    if low is None or worse["low"] is None:
+        return f"cannot be judged ({missing})"
+    if better["value"] is None and worse["value"] is None:
+        return "cannot be judged (neither had an intervention)"
+    if high is not None and low > high:
+        return "reproduced (the 95 % intervals do not overlap)"
+    point = better["value"] if better["value"] is not None else np.inf
+    other = worse["value"] if worse["value"] is not None else np.inf
+    if point > other:
+        return "same direction, within noise (the 95 % intervals overlap)"
+    return "not reproduced"
+
+
+def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
+    """The paper's three closed-loop findings that the plan's variants can test, each judged."""
+    out = []
+    if "SV" in closed and "SVE2E" in closed:
+        sv, e2e = (closed[n]["m_per_intervention"]["manoeuvres"] for n in ("SV", "SVE2E"))
+        out.append(
+            "SV ahead of SVE2E (paper: 222 against 30 m/int on manoeuvres): "
+            + interval_verdict(sv, e2e)
+            + f"; here {_m(sv)} against {_m(e2e)}."
+        )
+    if trend and "m_per_intervention" in next(iter(trend.values())):
+        rows = sorted(trend.values(), key=lambda r: r["fraction"])
+        means = [r["m_per_intervention"]["mean"] for r in rows]
+        spread = rows[0]["m_per_intervention"]["std"] + rows[-1]["m_per_intervention"]["std"]
+        rising = all(b >= a for a, b in itertools.pairwise(means))
+        if means[-1] - means[0] > spread and rising:
+            verdict = "reproduced (rising at every step, the ends apart by more than their s.d.)"
+        elif means[-1] > means[0]:
+            verdict = (
+                "same direction, within noise (more data drives farther, but not at every "
+                "step or not beyond the s.d.)"
+            )
+        else:
+            verdict = "not reproduced"
+        shown = ", ".join(
+            f"{100 * r['fraction']:.0f} %: {m:.0f}" for r, m in zip(rows, means, strict=True)
+        )
+        out.append(
+            f"More data drives farther (paper: 44, 67, 154, 222 m/int): {verdict}; here {shown}."
+        )
+    if "SV" in closed and "MV" in closed:
+        turns = {n: _turn_success(closed[n]) for n in ("SV", "MV")}
+        out.append(
+            "MV takes turns better than SV (paper: SV drives past narrow side roads and cuts "
+            "the kerb, MV does not; its success rates, left 70 % and right 86 %, are about "
+            "SV's 74 % and 87 %), as the success rate of left and right turns together: "
+            + interval_verdict(turns["MV"], turns["SV"], "a policy reached no turn")
+            + f"; here MV {_percent(turns['MV'])} against SV {_percent(turns['SV'])}."
+        )
+    return out or ["none: the plan lacks the variants that the paper's findings compare"]
+
+
+def _turn_success(score: dict[str, Any]) -> dict[str, Any]:
+    """The success rate of left and right turns together, with its Wilson interval."""
+    outcomes = []
+    for side in ("left", "right"):
+        rate, n = score["success"][side]["rate"], score["success"][side]["n"]
+        done = round(rate * n) if n else 0
+        outcomes += [True] * done + [False] * (n - done)
+    rate = success_rate(outcomes)
+    return {**rate, "value": rate["rate"]}
+
+
+def _percent(value: dict[str, Any]) -> str:
+    if value["value"] is None:
+        return "- (no turn)"
+    return (
+        f"{100 * value['value']:.0f} % [{100 * value['low']:.0f}, {100 * value['high']:.0f}] "
+        f"(n={value['n']})"
+    )
+
+
+def _m(value: dict[str, Any]) -> str:
+    return m_per_intervention_text(value, " m")
+
+
+def flow_report(scores: dict[str, Any]) -> list[str]:
+    return [
+        "",
+        "## MVF's flow model",
+        "",
+        f"End-point error against the test drive's true flow, over {scores['pairs']} frame "
+        f"pairs (docs/flow.md): learned {scores['learned']:.2f} px, DIS "
+        f"{scores['dis']:.2f} px, zero flow {scores['zero']:.2f} px.",
+    ]
+
+
+def write_report(
+    plan: Plan,
+    plan_path: Path,
+    out: Path,
+    metrics: dict[str, Any],
+    closed: dict[str, Any] | None,
+    dagger: dict[str, Any] | None,
+    flow: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """Table 1, Table 2, the trend, the DAgger rounds, the flow model's errors and open loop
+    against closed loop into OUT (JSON, figures, report.md); return what run_experiment does.
+    `metrics` and `closed` hold every run's scores by name, and the constant predictor's."""
+    first = {v: run_name(v, plan.trend.seeds[0]) for v in plan.variants}
+    table1 = {v: metrics[name] for v, name in first.items()}
+    table1["constant"] = metrics[BASELINE]
+    closed_table = None
+    if closed is not None:
+        closed_table = {v: closed[name] for v, name in first.items()}
+        closed_table["constant"] = closed[BASELINE]
+        for v, score in closed_table.items():
+            table1[v] = {**table1[v], "closed_loop": score}
+    table2 = parameter_table(plan.training.width)
+    runs = {name: m for name, m in metrics.items() if name != BASELINE}
+    trend = trend_table(runs, closed, plan)
+    atomic.write_json(out / "table1.json", table1)
+    atomic.write_json(out / "table2.json", {"width": plan.training.width, "models": table2})
+    atomic.write_json(out / "trend.json", trend)
+    if trend:
+        plot_trend(trend, out / "trend.png")
+    text = report(plan, plan_path, table1, table2, trend, closed_table)
+    if dagger is not None:
+        atomic.write_json(out / "dagger.json", dagger)
+        dagger_plot(dagger, out / "dagger.png")
+        text += "\n".join(dagger_report(dagger)) + "\n"
+    if flow is not None:
+        text += "\n".join(flow_report(flow)) + "\n"
+    if closed is not None:
+        against = open_closed(metrics, closed)
+        atomic.write_json(out / "open_closed.json", against)
+        plot_open_closed(against, out / "open_closed.png")
+        text += "\n".join(open_closed_report(against, "open_closed.png")) + "\n"
+    atomic.write_text(out / "report.md", text)
+    result = {"table1": table1, "table2": table2, "trend": trend, "runs": runs}
+    if flow is not None:
+        result["flow"] = flow
+    return result | ({"dagger": dagger} if dagger is not None else {})

@@ -65,6 +65,14 @@ def register(commands: Any) -> None:
         "stand (outside junctions), which the driver swings out around (default 0: none, and "
         "the log is byte for byte what it was before they existed)",
     )
+    parser.add_argument(
+        "--turn-share",
+        type=setting(SynthConfig, "turn_share"),
+        default=0.5,
+        metavar="SHARE",
+        help="the share of junctions where the route turns, half of them left (default 0.5; "
+        "the held-out test town's routes turn at 0.6; docs/turns.md)",
+    )
     add_workers(
         parser,
         "processes that render the cameras (default: one per core for a drive of a minute "

@@ -17,6 +17,7 @@ from drivelog.settings import (
     LEARNING_RATE,
     METRES,
     PERCENT,
+    PROPORTION,
     SEED,
     SHARE,
     WIDTH,
@@ -69,6 +70,8 @@ class SynthConfig:
     labels: bool = False  # also write the front camera's depth and segmentation
     # Parked cars at the kerb, per km of kerb where they may stand (drivelog.sim.parked).
     parked_cars_per_km: float = number(0.0, PARKED_PER_KM)
+    # The share of junctions where the route turns, half of them left (the test town's: 0.6).
+    turn_share: float = number(0.5, PROPORTION)
 
 
 @dataclass(frozen=True)

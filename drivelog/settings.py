@@ -53,6 +53,7 @@ def _bound(value: float) -> str:
 COUNT = Range(1, 10**9)  # steps, intervals, attempts
 SEED = Range(0, 2**32 - 1)  # numpy's seeds (and so every town's)
 SHARE = Range(0, 1, above=True)  # a fraction of the data, some of it kept
+PROPORTION = Range(0, 1)  # a fraction, none or all of it too
 PERCENT = Range(1, 100)  # JPEG quality
 IMAGE_SIDE = Range(8, 4096)  # pixels of a stored or rendered image, each side
 #: The image size (width, height) that synth logs and ingest's stored images default to.

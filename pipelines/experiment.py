@@ -54,15 +54,16 @@ def _synth_data(plan: Plan, out: Path, chain: Chain) -> tuple[Path, Path]:
     width, height = spec.camera_size
     base = SynthConfig(minutes=spec.minutes, camera_width=width, camera_height=height, labels=True)
     folders = []
-    for name, seeds, minutes in (
-        ("train", spec.train_seeds, spec.minutes),
-        ("test", (spec.test_seed,), spec.test_minutes),
+    for name, seeds, minutes, share in (
+        ("train", spec.train_seeds, spec.minutes, spec.turn_share),
+        ("test", (spec.test_seed,), spec.test_minutes, base.turn_share),
     ):
         dataset = out / "data" / name
         made = not (dataset / DATASET_RECORD).is_file()
         drives = [
             chain.logs(
-                out / "data" / f"{name}-{seed}.mcap", replace(base, minutes=minutes, seed=seed)
+                out / "data" / f"{name}-{seed}.mcap",
+                replace(base, minutes=minutes, seed=seed, turn_share=share),
             )
             for seed in seeds
         ]

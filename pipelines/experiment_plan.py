@@ -7,10 +7,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivelog.config import DRIVE_ATTEMPTS, MINUTES, ClosedLoopConfig, RouteConfig, TrainConfig
+from drivelog.config import (
+    DRIVE_ATTEMPTS,
+    MINUTES,
+    ClosedLoopConfig,
+    RouteConfig,
+    SynthConfig,
+    TrainConfig,
+)
 from drivelog.errors import DrivelogError
 from drivelog.records import read_toml
-from drivelog.settings import BATCH, COUNT, IMAGE_SIDE, METRES, SEED, WIDTH, build, number
+from drivelog.settings import (
+    BATCH,
+    COUNT,
+    IMAGE_SIDE,
+    METRES,
+    PROPORTION,
+    SEED,
+    WIDTH,
+    build,
+    number,
+)
 from pipelines.config import BalanceConfig
 from pipelines.dagger import Dagger
 
@@ -40,6 +57,8 @@ class SynthData:
     minutes: float = number(1.5, MINUTES)  # each training drive
     test_minutes: float = number(1.0, MINUTES)
     camera_size: tuple[int, ...] = number((160, 90), IMAGE_SIDE)  # width, height
+    # Of the training drives' junctions, where the route turns (the test drive keeps synth's).
+    turn_share: float = number(SynthConfig().turn_share, PROPORTION)
 
 
 @dataclass(frozen=True)

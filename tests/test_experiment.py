@@ -169,6 +169,11 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
                 control.data.synth
             ), name
             onset = 20.0
+        elif stem.startswith("turns"):  # turnsP-...: the control's data turning at P % of junctions
+            assert plan.data.synth is not None and control.data.synth is not None, name
+            share = float(stem.split("-")[0].removeprefix("turns")) / 100
+            assert plan.data.synth == replace(control.data.synth, turn_share=share), name
+            onset = 20.0
         else:  # onsetN-...: one dataset for every onset row
             assert plan.data == control.data, name
             onset = float(stem.split("-")[0].removeprefix("onset"))

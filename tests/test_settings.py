@@ -81,7 +81,15 @@ FROM_COMMAND_LINE = {
     ("synth", "o.mcap"): (
         SynthConfig,
         {f.name for f in dataclasses.fields(SynthConfig)}
-        - {"minutes", "seed", "labels", "camera_width", "camera_height", "parked_cars_per_km"},
+        - {
+            "minutes",
+            "seed",
+            "labels",
+            "camera_width",
+            "camera_height",
+            "parked_cars_per_km",
+            "turn_share",
+        },
     ),
 }
 

@@ -16,13 +16,13 @@ from gymnasium.utils.env_checker import check_env
 from drivelog.config import SynthConfig
 from drivelog.drive.policies import ExpertPolicy
 from drivelog.drive.referee import Referee, drive_attempt
-from drivelog.routes import LEFT, STRAIGHT
+from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.sim import parked
 from drivelog.sim.car import Plan
 from drivelog.sim.driver import Expert
 from drivelog.sim.env import ENV_ID, DrivingEnv, LoopConfig
 from drivelog.sim.parked import ParkedCar, gap_ahead, park_cars
-from drivelog.sim.route import route_through
+from drivelog.sim.route import build_route, route_through
 from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
 from drivelog.sim.town import Attempt, town_attempts
 from drivelog.sim.world import StreetGrid
@@ -43,7 +43,9 @@ PINNED_SYNTH_MCAP = (
     "cf0b8fab0ddbc4db1f43dc6b738f0b9b39419f49864635448b8b16f5bc57412b",
     "4fbaa00addb6c793fadad9c1cdf32383b72103c1504eda070515b9196e707343",
 )
-PINNED_SYNTH_TRUTH = "3eefb0ebf035dcdba355bd6087e2dadfa93c06fb9072e3bfc8244f0e66c708d0"
+#: The truth's config gained `turn_share` (its default: the log's bytes as before); without
+#: that key the file is what it was, 3eefb0eb...
+PINNED_SYNTH_TRUTH = "b5e9cdc52696ec585fad909149792eaa0b3e058b6ac4276617a8ef675cbe3f0a"
 
 TURN = Attempt(
     "T", "forward", route_through(StreetGrid(seed=7), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT])
@@ -207,6 +209,21 @@ def test_synth_logs_are_byte_for_byte_what_they_were_before_the_simulator_moved(
     made = run_synth(tmp_path / "d.mcap", "mcap", cfg)
     assert hashlib.sha256(made.log.read_bytes()).hexdigest() in PINNED_SYNTH_MCAP
     assert hashlib.sha256(made.truth.read_bytes()).hexdigest() == PINNED_SYNTH_TRUTH
+
+
+def test_a_route_turns_at_its_turn_share_of_junctions_as_often_left_as_right() -> None:
+    grid = StreetGrid(3)
+    counts = {}
+    for share in (0.0, 0.5, 0.9, 1.0):
+        route = build_route(grid, 60_000.0, np.random.default_rng(0), turn_share=share)
+        actions = np.array([j.action for j in route.junctions])
+        counts[share] = [int((actions == a).sum()) for a in (STRAIGHT, LEFT, RIGHT)]
+        turned = (actions != STRAIGHT).mean()
+        assert abs(turned - share) < 0.04, (share, turned)
+        if share > 0:
+            left, right = counts[share][1:]
+            assert abs(left - right) < 0.15 * (left + right), (share, left, right)
+    assert counts[0.0][1:] == [0, 0] and counts[1.0][0] == 0
 
 
 def test_the_simulator_imports_neither_synth_nor_drive() -> None:

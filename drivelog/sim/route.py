@@ -18,7 +18,6 @@ FloatArray = NDArray[np.float64]
 
 HEADINGS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])  # E, N, W, S
 # A junction's action is the route command of its turn.
-ACTION_PROBABILITIES = (0.5, 0.25, 0.25)
 
 
 @dataclass(frozen=True)
@@ -95,11 +94,14 @@ def build_route(
     step_m: float = 0.25,
     left_radius_m: float = 10.0,
     right_radius_m: float = 7.0,
+    turn_share: float = 0.5,
 ) -> RoutePath:
-    """A route of at least `length_m`, starting at junction (0, 0) heading east."""
+    """A route of at least `length_m`, starting at junction (0, 0) heading east, that turns
+    at `turn_share` of its junctions, as often left as right."""
     walk = _Walk(grid, step_m, left_radius_m, right_radius_m)
+    actions = (1 - turn_share, turn_share / 2, turn_share / 2)  # straight, left, right
     while walk.total < length_m:
-        walk.through(int(rng.choice(3, p=ACTION_PROBABILITIES)))
+        walk.through(int(rng.choice(3, p=actions)))
     return walk.path()
 
 

@@ -148,7 +148,9 @@ class SyntheticDrive:
         self.grid = StreetGrid(cfg.seed)
         if driven is None:
             duration_s = cfg.minutes * 60.0
-            self.route: RoutePath = build_route(self.grid, 13.0 * duration_s + 400.0, rng)
+            self.route: RoutePath = build_route(
+                self.grid, 13.0 * duration_s + 400.0, rng, turn_share=cfg.turn_share
+            )
             # Their own generator: a drive without parked cars draws what it always drew.
             parked_rng = np.random.default_rng([cfg.seed, 0x9A4C])
             self.parked = park_cars(self.route, cfg.parked_cars_per_km, parked_rng)

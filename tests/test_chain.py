@@ -4,6 +4,7 @@ and the same inputs give the same bytes."""
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,48 +38,67 @@ def _stamps(*paths: Path) -> list[int]:
     return [p.stat().st_mtime_ns for p in paths]
 
 
-def test_a_current_step_is_not_done_again_and_one_made_otherwise_is_refused(
-    tmp_path: Path,
-) -> None:
-    chain = Chain(advice="give another --out")
-    made = _made(chain, tmp_path)
-    manifest = made["shards"] / "manifest.json"
-    weights, model = tmp_path / "w.safetensors", final_model(made["run"])
-    before = _stamps(made["log"], manifest, weights, model)
-    again = _made(chain, tmp_path)
-    assert again == made and _stamps(made["log"], manifest, weights, model) == before
+@pytest.fixture(scope="module")
+def made(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return _made(Chain(), tmp_path_factory.mktemp("chain"))
 
+
+def _outputs(made: dict[str, Path]) -> list[Path]:
+    root = made["shards"].parent
+    return [
+        made["log"],
+        made["shards"] / "manifest.json",
+        root / "w.safetensors",
+        final_model(made["run"]),
+    ]
+
+
+def test_a_current_step_is_not_done_again_and_one_made_otherwise_is_refused(
+    made: dict[str, Path],
+) -> None:
+    chain, root = Chain(advice="give another --out"), made["shards"].parent
+    before = _stamps(*_outputs(made))
+    assert _made(chain, root) == made and _stamps(*_outputs(made)) == before
+    weights = root / "w.safetensors"
     other_export = replace(EXPORT, horizon_s=0.5)
     with pytest.raises(DrivelogError, match="made from other inputs or settings; give another"):
-        chain.shards([tmp_path / "ds"], made["shards"], [], other_export)
+        chain.shards([root / "ds"], made["shards"], [], other_export)
     with pytest.raises(DrivelogError, match="made from other inputs or settings; give another"):
-        chain.perception([tmp_path / "ds"], weights, replace(PRETRAIN, steps=3))
+        chain.perception([root / "ds"], weights, replace(PRETRAIN, steps=3))
     with pytest.raises(DrivelogError, match="another configuration"):
         chain.run(made["shards"], made["run"], replace(TRAIN, steps=12), perception=weights)
-    assert _stamps(made["log"], manifest, weights, model) == before
-
-    # A log is made again whenever its record does not match: nothing trains on a log itself.
-    chain.logs(made["log"], replace(DRIVE, seed=1))
-    assert _stamps(made["log"])[0] != before[0]
+    assert _stamps(*_outputs(made)) == before
 
 
-def test_a_fresh_chain_makes_every_step_again(tmp_path: Path) -> None:
-    made = _made(Chain(), tmp_path)
-    weights, model = tmp_path / "w.safetensors", final_model(made["run"])
-    before = _stamps(made["log"], made["shards"] / "manifest.json", weights, model)
-    _made(Chain(fresh=True), tmp_path)
-    after = _stamps(made["log"], made["shards"] / "manifest.json", weights, model)
-    assert all(a != b for a, b in zip(after, before, strict=True))
+def test_a_log_is_made_again_whenever_its_record_does_not_match(tmp_path: Path) -> None:
+    """Nothing trains on a log itself: a log of other settings is simply made again."""
+    short = replace(DRIVE, minutes=0.1)
+    log = Chain().logs(tmp_path / "d.mcap", short).log
+    first = log.read_bytes()
+    assert Chain().logs(log, short).messages is None  # current: the earlier run's
+    Chain().logs(log, replace(short, seed=1))
+    assert log.read_bytes() != first
 
 
-def test_the_same_inputs_give_the_same_bytes(tmp_path: Path) -> None:
-    """The small chain twice, in two folders: the same log, shards and trained weights."""
-    first, second = (_made(Chain(), tmp_path / name) for name in ("a", "b"))
+def test_a_fresh_chain_makes_every_step_again(made: dict[str, Path], tmp_path: Path) -> None:
+    shutil.copytree(made["shards"].parent, tmp_path / "copy")  # with its times
+    copy = {
+        name: tmp_path / "copy" / path.relative_to(made["shards"].parent)
+        for name, path in made.items()
+    }
+    before = _stamps(*_outputs(copy))
+    _made(Chain(fresh=True), tmp_path / "copy")
+    assert all(a != b for a, b in zip(_stamps(*_outputs(copy)), before, strict=True))
+
+
+def test_the_same_inputs_give_the_same_bytes(made: dict[str, Path], tmp_path: Path) -> None:
+    """The small chain again, in another folder: the same log, shards and trained weights."""
+    first, second = made, _made(Chain(), tmp_path)
     assert first["log"].read_bytes() == second["log"].read_bytes()
     shards = sorted(p.relative_to(first["shards"]) for p in first["shards"].rglob("*.parquet"))
     assert shards and all(
         (first["shards"] / s).read_bytes() == (second["shards"] / s).read_bytes() for s in shards
     )
-    weights = [load_file(final_model(made["run"])) for made in (first, second)]
+    weights = [load_file(final_model(m["run"])) for m in (first, second)]
     assert weights[0].keys() == weights[1].keys()
     assert all(weights[0][k].equal(weights[1][k]) for k in weights[0])

@@ -58,6 +58,9 @@ PERCENT = Range(1, 100)  # JPEG quality
 IMAGE_SIDE = Range(8, 4096)  # pixels of a stored or rendered image, each side
 #: The image size (width, height) that synth logs and ingest's stored images default to.
 IMAGE_SIZE = (320, 180)
+#: The smaller size that runs on two CPU cores: the demo's and the plans' cameras, and the
+#: simulator's when nothing says otherwise (a run's own size wins in drivelog drive).
+CPU_IMAGE_SIZE = (160, 90)
 WIDTH = Range(0, 8, above=True)  # the model's channel multiplier
 BATCH = Range(1, 4096)
 LEARNING_RATE = Range(0, 10, above=True)

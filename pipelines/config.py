@@ -14,6 +14,7 @@ from drivelog.settings import (
     BATCH,
     BINS,
     COUNT,
+    CPU_IMAGE_SIZE,
     IMAGE_SIDE,
     LEARNING_RATE,
     SEED,
@@ -66,8 +67,8 @@ class DemoConfig:
     steps: int = number(2400, COUNT)
     pretrain_steps: int = number(300, COUNT)
     width: float = number(0.25, WIDTH)  # the model's channel multiplier
-    camera_width: int = number(160, IMAGE_SIDE)
-    camera_height: int = number(90, IMAGE_SIDE)
+    camera_width: int = number(CPU_IMAGE_SIZE[0], IMAGE_SIDE)
+    camera_height: int = number(CPU_IMAGE_SIZE[1], IMAGE_SIDE)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from drivelog.records import read_toml
 from drivelog.settings import (
     BATCH,
     COUNT,
+    CPU_IMAGE_SIZE,
     IMAGE_SIDE,
     METRES,
     PROPORTION,
@@ -56,7 +57,7 @@ class SynthData:
     test_seed: int = number(1, SEED)  # another town than the training drives'
     minutes: float = number(1.5, MINUTES)  # each training drive
     test_minutes: float = number(1.0, MINUTES)
-    camera_size: tuple[int, ...] = number((160, 90), IMAGE_SIDE)  # width, height
+    camera_size: tuple[int, ...] = number(CPU_IMAGE_SIZE, IMAGE_SIDE)  # width, height
     # Of the training drives' junctions, where the route turns (the test drive keeps synth's).
     turn_share: float = number(SynthConfig().turn_share, PROPORTION)
 

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivelog.routes import STRAIGHT
+from drivelog.settings import CPU_IMAGE_SIZE
 from drivelog.sim.car import STEERING_RATIO, Plan
 from drivelog.sim.driver import DriveTrace, pedals
 from drivelog.sim.env import DrivingEnv, LoopConfig, Tick, Where
@@ -291,7 +292,7 @@ def drive_attempt(
     *,
     world: World | None = None,
     cameras: Sequence[str] = (),
-    size: tuple[int, int] = (160, 90),
+    size: tuple[int, int] = CPU_IMAGE_SIZE,
 ) -> AttemptResult:
     """Drive one attempt with `policy`, seen by `cameras` of `world` (default: the test town)
     at `size`; the same inputs give the same result, bit for bit."""

@@ -31,6 +31,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from drivelog.config import RouteConfig
+from drivelog.settings import CPU_IMAGE_SIZE
 from drivelog.sim.cameras import Cameras, Pose
 from drivelog.sim.car import CAN_HZ, Car, CarLimits, Plan, track, wrap
 from drivelog.sim.driver import Expert, nearest_index
@@ -111,7 +112,7 @@ class DrivingEnv(gymnasium.Env[dict[str, Any], NDArray[Any]]):
         world: World | None = None,
         cfg: LoopConfig | None = None,
         cameras: Sequence[str] = ("front",),
-        size: tuple[int, int] = (160, 90),
+        size: tuple[int, int] = CPU_IMAGE_SIZE,
         render_mode: str | None = None,
     ) -> None:
         self.world = world or Town()

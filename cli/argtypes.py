@@ -76,6 +76,35 @@ def setting(cls: type[Any], name: str) -> NumberType:
     return NumberType(kinds[0], found.metadata["range"])
 
 
+def add_settings(
+    parser: argparse.ArgumentParser,
+    cls: type[Any],
+    *names: str,
+    flags: dict[str, str] | None = None,
+    dests: dict[str, str] | None = None,
+) -> None:
+    """One option per number field of `cls` named, in order: `--the-name` (or the flag that
+    `flags` gives for it, and the destination `dests` gives), the field's kind and range as
+    its type, the field's default, and the help and metavar that the field declares (its
+    `{default}` filled in)."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    defaults = cls()
+    for name in names:
+        meta, default = fields[name].metadata, getattr(defaults, name)
+        if meta.get("help") is None:
+            raise TypeError(f"{cls.__name__}.{name} declares no help for its option")
+        extra = {"metavar": meta["metavar"]} if meta.get("metavar") else {}
+        if dests and name in dests:
+            extra["dest"] = dests[name]
+        parser.add_argument(
+            (flags or {}).get(name, "--" + name.replace("_", "-")),
+            type=setting(cls, name),
+            default=default,
+            help=meta["help"].format(default=default),
+            **extra,
+        )
+
+
 def camera_size(text: str) -> tuple[int, int]:
     """WIDTHxHEIGHT, each side within the image range."""
     side = NumberType(int, IMAGE_SIDE)

@@ -6,14 +6,20 @@ import argparse
 import json
 from typing import Any
 
-from cli.argtypes import ANYWHERE, OutputPath, add_executor, add_workers, camera_size, setting
-from drivelog.config import ClosedLoopConfig, RouteConfig
+from cli.argtypes import (
+    ANYWHERE,
+    OutputPath,
+    add_executor,
+    add_settings,
+    add_workers,
+    camera_size,
+)
+from drivelog.config import ClosedLoopConfig
 from drivelog.errors import DrivelogError
 from drivelog.settings import from_args
 
 
 def register(commands: Any) -> None:
-    d = ClosedLoopConfig()
     parser = commands.add_parser(
         "drive",
         help="drive trained policies closed loop in a synthetic town, with a safety driver",
@@ -32,19 +38,7 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--out", type=OutputPath("folder"), required=True, metavar="DRIVES", help="the folder"
     )
-    parser.add_argument(
-        "--town",
-        type=setting(ClosedLoopConfig, "town"),
-        default=d.town,
-        help=f"test town seed ({d.town})",
-    )
-    parser.add_argument(
-        "--attempts",
-        type=setting(ClosedLoopConfig, "attempts"),
-        default=d.attempts,
-        metavar="N",
-        help="drives of each route direction, each with its own seed (default 1)",
-    )
+    add_settings(parser, ClosedLoopConfig, "town", "attempts")
     parser.add_argument(
         "--traffic",
         action="store_true",
@@ -56,22 +50,13 @@ def register(commands: Any) -> None:
         metavar="WxH",
         help="the policy's image size (default: the size its run was trained on)",
     )
-    parser.add_argument(
-        "--command-onset",
-        type=setting(ClosedLoopConfig, "command_onset_m"),
-        metavar="M",
-        help="metres before a turn where its command comes on (default: where it came on in "
-        "the run's training data, annotate-routes --lookahead; else "
-        f"{RouteConfig.lookahead_m:g})",
-    )
-    parser.add_argument(
-        "--parked-cars",
-        dest="parked_cars_per_km",
-        type=setting(ClosedLoopConfig, "parked_cars_per_km"),
-        default=d.parked_cars_per_km,
-        metavar="PER_KM",
-        help="parked cars at the kerb of every route, on average PER_KM per kilometre of kerb "
-        "where they may stand (outside junctions): the paper's obstacles (default 0)",
+    add_settings(
+        parser,
+        ClosedLoopConfig,
+        "command_onset_m",
+        "parked_cars_per_km",
+        flags={"command_onset_m": "--command-onset", "parked_cars_per_km": "--parked-cars"},
+        dests={"parked_cars_per_km": "parked_cars_per_km"},
     )
     parser.add_argument(
         "--shards", type=ANYWHERE, metavar="SHARDS", help="for constant: its training mean"

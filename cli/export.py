@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import ANYWHERE, OutputPath, setting
+from cli.argtypes import ANYWHERE, OutputPath, add_settings
 from drivelog.config import RELABELS, ExportConfig, LeRobotConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress, counted
@@ -13,7 +13,7 @@ from drivelog.settings import from_args
 
 
 def register(commands: Any) -> None:
-    defaults, lerobot = ExportConfig(), LeRobotConfig()
+    defaults = ExportConfig()
     parser = commands.add_parser(
         "export",
         help="write training shards (Parquet) with motion-plan targets, or a LeRobot dataset",
@@ -53,31 +53,14 @@ def register(commands: Any) -> None:
         metavar="DATASET",
         help="held-out datasets for the test split",
     )
-    parser.add_argument(
-        "--val-fraction",
-        type=setting(ExportConfig, "val_fraction"),
-        default=defaults.val_fraction,
-        help=f"share of training episodes for validation (default {defaults.val_fraction:g})",
-    )
-    parser.add_argument(
-        "--shard-mb",
-        type=setting(ExportConfig, "shard_mb"),
-        default=defaults.shard_mb,
-        help=f"target shard size in MB (default {defaults.shard_mb:g})",
-    )
-    parser.add_argument(
-        "--horizon",
-        type=setting(ExportConfig, "horizon_s"),
-        default=defaults.horizon_s,
-        metavar="S",
-        help=f"motion-plan horizon in seconds (default {defaults.horizon_s:g})",
-    )
-    parser.add_argument(
-        "--data-fraction",
-        type=setting(ExportConfig, "data_fraction"),
-        default=defaults.data_fraction,
-        metavar="F",
-        help="keep only the earliest share of the training frames (SV75: 0.75)",
+    add_settings(
+        parser,
+        ExportConfig,
+        "val_fraction",
+        "shard_mb",
+        "horizon_s",
+        "data_fraction",
+        flags={"horizon_s": "--horizon"},
     )
     parser.add_argument(
         "--flow",
@@ -97,40 +80,15 @@ def register(commands: Any) -> None:
         help="frames a policy drove (engaged): none leaves them out, expert gives them the "
         "expert's plan from their state as targets (drivelog drive's logs; docs/dagger.md)",
     )
-    parser.add_argument(
-        "--takeover-weight",
-        type=setting(ExportConfig, "takeover_weight"),
-        default=defaults.takeover_weight,
-        metavar="F",
-        help="multiply the weight of frames near a takeover by F "
-        f"(default {defaults.takeover_weight:g})",
+    add_settings(
+        parser,
+        ExportConfig,
+        "takeover_weight",
+        "takeover_window_s",
+        flags={"takeover_window_s": "--takeover-window"},
     )
-    parser.add_argument(
-        "--takeover-window",
-        type=setting(ExportConfig, "takeover_window_s"),
-        default=defaults.takeover_window_s,
-        metavar="S",
-        help=f"near: within S seconds of it (default {defaults.takeover_window_s:g})",
-    )
-    parser.add_argument(
-        "--signal-window",
-        type=setting(LeRobotConfig, "signal_window"),
-        default=lerobot.signal_window,
-        metavar="K",
-        help="lerobot: raw samples per frame and signal (default 0: as many as hold them all)",
-    )
-    parser.add_argument(
-        "--crf",
-        type=setting(LeRobotConfig, "crf"),
-        default=lerobot.crf,
-        help=f"lerobot: the video encoder's quality, lower is better (default {lerobot.crf})",
-    )
-    parser.add_argument(
-        "--seed",
-        type=setting(ExportConfig, "seed"),
-        default=defaults.seed,
-        help="split seed (default 0)",
-    )
+    add_settings(parser, LeRobotConfig, "signal_window", "crf")
+    add_settings(parser, ExportConfig, "seed")
     parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
     parser.set_defaults(run=run)
 

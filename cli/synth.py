@@ -6,7 +6,7 @@ import argparse
 from dataclasses import replace
 from typing import Any
 
-from cli.argtypes import OutputPath, add_workers, camera_size, setting
+from cli.argtypes import OutputPath, add_settings, add_workers, camera_size
 from drivelog.config import FORMATS, SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
@@ -33,15 +33,7 @@ def register(commands: Any) -> None:
         default=None,
         help="mcap, ros1 (.bag) or ros2 (bag folder, sqlite3); default: from OUT's suffix",
     )
-    parser.add_argument(
-        "--minutes",
-        type=setting(SynthConfig, "minutes"),
-        default=2.0,
-        help="drive length (default 2)",
-    )
-    parser.add_argument(
-        "--seed", type=setting(SynthConfig, "seed"), default=0, help="random seed (default 0)"
-    )
+    add_settings(parser, SynthConfig, "minutes", "seed")
     parser.add_argument(
         "--camera-size",
         type=camera_size,
@@ -55,23 +47,13 @@ def register(commands: Any) -> None:
         help="also write the front camera's depth, segmentation and optical flow "
         "(for drivelog pretrain)",
     )
-    parser.add_argument(
-        "--parked-cars",
-        dest="parked_cars_per_km",
-        type=setting(SynthConfig, "parked_cars_per_km"),
-        default=0.0,
-        metavar="PER_KM",
-        help="parked cars at the kerb, on average PER_KM per kilometre of kerb where they may "
-        "stand (outside junctions), which the driver swings out around (default 0: none, and "
-        "the log is byte for byte what it was before they existed)",
-    )
-    parser.add_argument(
-        "--turn-share",
-        type=setting(SynthConfig, "turn_share"),
-        default=0.5,
-        metavar="SHARE",
-        help="the share of junctions where the route turns, half of them left (default 0.5; "
-        "the held-out test town's routes turn at 0.6; docs/turns.md)",
+    add_settings(
+        parser,
+        SynthConfig,
+        "parked_cars_per_km",
+        "turn_share",
+        flags={"parked_cars_per_km": "--parked-cars"},
+        dests={"parked_cars_per_km": "parked_cars_per_km"},
     )
     add_workers(
         parser,

@@ -7,7 +7,7 @@ import json
 import os
 from typing import Any
 
-from cli.argtypes import ANYWHERE, LOCAL, OutputPath, number, setting
+from cli.argtypes import ANYWHERE, LOCAL, OutputPath, add_settings, number
 from drivelog.config import MODELS, TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.settings import COUNT, from_args
@@ -40,24 +40,7 @@ def register(commands: Any) -> None:
         metavar="RUN",
         help="the run folder; required, except with --dry-run",
     )
-    parser.add_argument(
-        "--steps", type=setting(TrainConfig, "steps"), default=d.steps, help=f"default {d.steps}"
-    )
-    parser.add_argument(
-        "--batch-size",
-        type=setting(TrainConfig, "batch_size"),
-        default=d.batch_size,
-        help=f"global (default {d.batch_size})",
-    )
-    parser.add_argument(
-        "--lr", type=setting(TrainConfig, "lr"), default=d.lr, help=f"initial (default {d.lr:g})"
-    )
-    parser.add_argument(
-        "--gamma",
-        type=setting(TrainConfig, "gamma"),
-        default=d.gamma,
-        help=f"loss discount per second ({d.gamma:g})",
-    )
+    add_settings(parser, TrainConfig, "steps", "batch_size", "lr", "gamma")
     parser.add_argument(
         "--e2e", action="store_true", help="train perception too (end to end; SVE2E, SVE2EPT)"
     )
@@ -90,51 +73,16 @@ def register(commands: Any) -> None:
         metavar="RUN",
         help="start from another run's final model (e.g. the E2E fine-tune stage of SVE2EFT)",
     )
-    parser.add_argument(
-        "--data-fraction",
-        type=setting(TrainConfig, "data_fraction"),
-        default=1.0,
-        metavar="F",
-        help="train on the earliest share F of the training data in time (SV75: 0.75)",
-    )
-    parser.add_argument(
-        "--width",
-        type=setting(TrainConfig, "width"),
-        default=d.width,
-        help="channel multiplier (1: the paper's sizes)",
-    )
-    parser.add_argument(
-        "--workers",
-        type=setting(TrainConfig, "workers"),
-        default=d.workers,
-        help="loader workers (2)",
-    )
-    parser.add_argument(
-        "--seed",
-        type=setting(TrainConfig, "seed"),
-        default=d.seed,
-        help="model initialisation and sampling (0)",
-    )
-    parser.add_argument(
-        "--checkpoint-every",
-        type=setting(TrainConfig, "checkpoint_every"),
-        default=d.checkpoint_every,
-        metavar="K",
-        help=f"write a checkpoint every K steps ({d.checkpoint_every})",
-    )
-    parser.add_argument(
-        "--val-every",
-        type=setting(TrainConfig, "val_every"),
-        default=d.val_every,
-        metavar="K",
-        help=f"validation MAE every K steps ({d.val_every})",
-    )
-    parser.add_argument(
-        "--log-every",
-        type=setting(TrainConfig, "log_every"),
-        default=d.log_every,
-        metavar="K",
-        help=f"progress line and metrics row every K steps ({d.log_every})",
+    add_settings(
+        parser,
+        TrainConfig,
+        "data_fraction",
+        "width",
+        "workers",
+        "seed",
+        "checkpoint_every",
+        "val_every",
+        "log_every",
     )
     parser.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
     parser.add_argument("--force", action="store_true", help="replace RUN if it exists")

@@ -55,8 +55,8 @@ RELABELS: tuple[Relabel, ...] = ("none", "expert")
 class SynthConfig:
     """What `drivelog synth` makes."""
 
-    minutes: float = number(2.0, MINUTES)
-    seed: int = number(0, SEED)
+    minutes: float = number(2.0, MINUTES, "drive length (default {default:g})")
+    seed: int = number(0, SEED, "random seed (default {default})")
     camera_width: int = number(IMAGE_SIZE[0], IMAGE_SIDE)
     camera_height: int = number(IMAGE_SIZE[1], IMAGE_SIDE)
     jpeg_quality: int = number(90, PERCENT)
@@ -69,9 +69,21 @@ class SynthConfig:
     gnss_bias_m: float = number(1.0, METRES)  # slowly wandering bias (20 s correlation)
     labels: bool = False  # also write the front camera's depth and segmentation
     # Parked cars at the kerb, per km of kerb where they may stand (drivelog.sim.parked).
-    parked_cars_per_km: float = number(0.0, PARKED_PER_KM)
-    # The share of junctions where the route turns, half of them left (the test town's: 0.6).
-    turn_share: float = number(0.5, PROPORTION)
+    parked_cars_per_km: float = number(
+        0.0,
+        PARKED_PER_KM,
+        "parked cars at the kerb, on average PER_KM per kilometre of kerb where they may "
+        "stand (outside junctions), which the driver swings out around (default 0: none, and "
+        "the log is byte for byte what it was before they existed)",
+        metavar="PER_KM",
+    )
+    turn_share: float = number(
+        0.5,
+        PROPORTION,
+        "the share of junctions where the route turns, half of them left (default {default:g}; "
+        "the held-out test town's routes turn at 0.6; docs/turns.md)",
+        metavar="SHARE",
+    )
 
 
 @dataclass(frozen=True)
@@ -106,13 +118,24 @@ class ExportConfig:
     """What `drivelog export` makes."""
 
     # The motion plan's horizon (the paper: 1 s)
-    horizon_s: float = number(1.0, Range(0, 10, above=True))
-    val_fraction: float = number(0.1, Range(0, 0.9))  # of the training datasets' episodes
-    shard_mb: float = number(256.0, Range(0, 65536, above=True))  # target shard size
+    horizon_s: float = number(
+        1.0,
+        Range(0, 10, above=True),
+        "motion-plan horizon in seconds (default {default:g})",
+        metavar="S",
+    )
+    val_fraction: float = number(
+        0.1, Range(0, 0.9), "share of training episodes for validation (default {default:g})"
+    )
+    shard_mb: float = number(
+        256.0, Range(0, 65536, above=True), "target shard size in MB (default {default:g})"
+    )
     # Parquet row group: the unit a loader streams.
     rows_per_group: int = number(256, Range(1, 65536))
-    seed: int = number(0, SEED)
-    data_fraction: float = number(1.0, SHARE)  # keep only the earliest share of the training frames
+    seed: int = number(0, SEED, "split seed (default {default})")
+    data_fraction: float = number(
+        1.0, SHARE, "keep only the earliest share of the training frames (SV75: 0.75)", metavar="F"
+    )
     flow: bool = False  # also store each row's previous front frame (for MVF's optical flow)
     # Frames the policy drove (`engaged` 1): "none" leaves them out, "expert" gives them the
     # expert's plan from their state as targets (drive logs only; docs/dagger.md).
@@ -121,8 +144,15 @@ class ExportConfig:
     # and balance never run, or run before its last ingest): its frames straight, weight 1.
     allow_unannotated: bool = False
     # Multiplies the weight of frames within takeover_window_s seconds of a takeover.
-    takeover_weight: float = number(3.0, TAKEOVER_WEIGHT)
-    takeover_window_s: float = number(3.0, TAKEOVER_WINDOW)
+    takeover_weight: float = number(
+        3.0,
+        TAKEOVER_WEIGHT,
+        "multiply the weight of frames near a takeover by F (default {default:g})",
+        metavar="F",
+    )
+    takeover_window_s: float = number(
+        3.0, TAKEOVER_WINDOW, "near: within S seconds of it (default {default:g})", metavar="S"
+    )
 
 
 @dataclass(frozen=True)
@@ -137,10 +167,19 @@ class LeRobotConfig:
     # Raw signal samples per frame and signal: 0 takes the fewest that hold every sample of
     # every episode (7 for 100 Hz CAN at 15 Hz frames, 14 across a dropped frame); fewer
     # leave some out, counted.
-    signal_window: int = number(0, Range(0, 1000))
+    signal_window: int = number(
+        0,
+        Range(0, 1000),
+        "lerobot: raw samples per frame and signal (default 0: as many as hold them all)",
+        metavar="K",
+    )
     allow_unannotated: bool = False  # as ExportConfig's
     # The video encoder's constant rate factor (LeRobot's default: 30)
-    crf: int = number(30, Range(0, 63))
+    crf: int = number(
+        30,
+        Range(0, 63),
+        "lerobot: the video encoder's quality, lower is better (default {default})",
+    )
 
 
 @dataclass(frozen=True)
@@ -159,26 +198,36 @@ class TrainConfig:
     """How `drivelog train` trains; the defaults are the paper's."""
 
     model: str = "sv"
-    steps: int = number(200_000, COUNT)
-    batch_size: int = number(256, BATCH)  # global: divided between distributed ranks
-    lr: float = number(0.01, LEARNING_RATE)
+    steps: int = number(200_000, COUNT, "default {default}")
+    # Global: divided between distributed ranks.
+    batch_size: int = number(256, BATCH, "global (default {default})")
+    lr: float = number(0.01, LEARNING_RATE, "initial (default {default:g})")
     momentum: float = number(0.9, Range(0, 1))
     weight_decay: float = number(1e-4, Range(0, 1))
     # The loss's discount per second of look-ahead (the paper gives none)
-    gamma: float = number(0.8, Range(0, 1, above=True))
+    gamma: float = number(0.8, Range(0, 1, above=True), "loss discount per second ({default:g})")
     # Speed, steering (standardised units)
     loss_weights: tuple[float, float] = number((1.0, 1.0), Range(0, 1000))
     e2e: bool = False  # train perception too (SVE2E, SVE2EPT, the fine-tune stage of SVE2EFT)
-    width: float = number(1.0, WIDTH)  # the model's channel multiplier (1: Table 2)
-    workers: int = number(2, WORKERS)  # DataLoader workers per process
-    seed: int = number(0, SEED)
-    checkpoint_every: int = number(5000, COUNT)
-    val_every: int = number(1000, COUNT)
-    log_every: int = number(50, COUNT)
+    # The model's channel multiplier (1: Table 2).
+    width: float = number(1.0, WIDTH, "channel multiplier (1: the paper's sizes)")
+    workers: int = number(2, WORKERS, "loader workers ({default})")  # per process
+    seed: int = number(0, SEED, "model initialisation and sampling ({default})")
+    checkpoint_every: int = number(
+        5000, COUNT, "write a checkpoint every K steps ({default})", metavar="K"
+    )
+    val_every: int = number(1000, COUNT, "validation MAE every K steps ({default})", metavar="K")
+    log_every: int = number(
+        50, COUNT, "progress line and metrics row every K steps ({default})", metavar="K"
+    )
     # Samples per epoch (default: the training rows)
     epoch_size: int | None = number(None, Range(1, 10**12))
-    # The earliest share of the training data in time (SV75...)
-    data_fraction: float = number(1.0, SHARE)
+    data_fraction: float = number(
+        1.0,
+        SHARE,
+        "train on the earliest share F of the training data in time (SV75: 0.75)",
+        metavar="F",
+    )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -188,17 +237,34 @@ class TrainConfig:
 class ClosedLoopConfig:
     """How `drivelog drive` drives (docs/drive.md)."""
 
-    town: int = number(1000, SEED)  # the test town's seed; synth drives use their own seed's town
-    # Drives of each route direction, each with its own seed.
-    attempts: int = number(1, DRIVE_ATTEMPTS)
+    # The test town's seed; synth drives use their own seed's town.
+    town: int = number(1000, SEED, "test town seed ({default})")
+    attempts: int = number(
+        1,
+        DRIVE_ATTEMPTS,
+        "drives of each route direction, each with its own seed (default {default})",
+        metavar="N",
+    )
     traffic: bool = False  # also drive every attempt behind a pace car
     # Width, height; default: the run's images.
     camera_size: tuple[int, ...] | None = number(None, IMAGE_SIDE)
     # How far before a turn its command comes on; default: the run's training data's onset
     # (its shards' `command_onset_m`), else annotate-routes' default.
-    command_onset_m: float | None = number(None, METRES)
+    command_onset_m: float | None = number(
+        None,
+        METRES,
+        "metres before a turn where its command comes on (default: where it came on in the "
+        f"run's training data, annotate-routes --lookahead; else {RouteConfig.lookahead_m:g})",
+        metavar="M",
+    )
     # Parked cars at the kerb of every attempt's route, per km of kerb where they may stand.
-    parked_cars_per_km: float = number(0.0, PARKED_PER_KM)
+    parked_cars_per_km: float = number(
+        0.0,
+        PARKED_PER_KM,
+        "parked cars at the kerb of every route, on average PER_KM per kilometre of kerb "
+        "where they may stand (outside junctions): the paper's obstacles (default 0)",
+        metavar="PER_KM",
+    )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -69,9 +69,15 @@ METRES = Range(0, 1000)  # a distance along a route
 BINS = Range(1, 1000)
 
 
-def number(default: Any, accepts: Range) -> Any:
-    """A number key with its default and the range that `build` checks it against."""
-    return dataclasses.field(default=default, metadata={"range": accepts})
+def number(
+    default: Any, accepts: Range, help: str | None = None, metavar: str | None = None
+) -> Any:
+    """A number key with its default and the range that `build` checks it against; `help`
+    (which may say `{default}`) and `metavar` are its command-line option's, where it has one
+    (cli.argtypes.add_settings)."""
+    return dataclasses.field(
+        default=default, metadata={"range": accepts, "help": help, "metavar": metavar}
+    )
 
 
 def shown(value: Any, limit: int = 60) -> str:

@@ -76,18 +76,18 @@ HELPERS = {
     "experiment_report",
 }
 #: The functions of pipelines/ and cli/ still over 60 lines, at their length now: the list
-#: only shrinks (issue 35 asks for none; the CLI's registrations go with its item 4).
+#: only shrinks (issue 35 asks for none; the CLI's registrations shrink as their options come
+#: from the settings: cli.argtypes.add_settings).
 LONG = {
     "pipelines/ingest.py:_ingest": 138,
-    "cli/train.py:register": 138,
-    "cli/export.py:register": 121,
+    "cli/train.py:register": 86,
+    "cli/export.py:register": 79,
     "pipelines/drive.py:run_drive": 110,
     "pipelines/export.py:run_export": 104,
     "pipelines/train.py:run_train": 103,
     "pipelines/routes.py:run_routes": 95,
     "pipelines/lerobot.py:_write": 90,
     "pipelines/lerobot.py:run_export_lerobot": 80,
-    "cli/drive.py:register": 80,
     "pipelines/lerobot_import.py:run_import": 76,
     "pipelines/recording.py:record_attempt": 73,
     "pipelines/features.py:run_features": 73,

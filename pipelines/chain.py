@@ -158,18 +158,25 @@ class Chain:
             return read_manifest(out)
         return run_export(train, out, test=test, cfg=cfg, progress=progress)
 
-    def perception(self, train: list[Path], out: Path, cfg: PretrainConfig) -> dict[str, Any]:
-        """The encoder pretrained on the training datasets' images; the weights' record."""
+    def perception(
+        self,
+        train: list[Path],
+        out: Path,
+        cfg: PretrainConfig,
+        echo: Callable[[str], None] = _quiet,
+    ) -> dict[str, Any]:
+        """The encoder pretrained on the training datasets' images; the weights' record.
+        `echo` takes its progress lines."""
         if self._current(out, is_perception_weights(out), lambda: _made_from(out, cfg, train)):
             return {k: json.loads(v) for k, v in read_metadata(out).items()}
-        return run_pretrain(train, out, cfg, echo=self.echo)
+        return run_pretrain(train, out, cfg, echo=echo)
 
     def flow(self, train: list[Path], out: Path, cfg: PretrainConfig, heldout: list[Path]) -> Path:
         """MVF's flow model, pretrained on the training data, scored on `heldout`'s true flow."""
         if not self._current(
             out, is_current_flow_weights(out), lambda: _made_from(out, cfg, train)
         ):
-            run_pretrain_flow(train, out, cfg, heldout=heldout, echo=self.echo)
+            run_pretrain_flow(train, out, cfg, heldout=heldout, echo=_quiet)
         return out
 
     def features(self, shards: Path, weights: Path, width: float) -> dict[str, Any]:

@@ -102,7 +102,7 @@ def _train(out: Path, cfg: DemoConfig, chain: Chain, echo: Callable[[str], None]
     """Perception pretrained on the training drives, its features cached, and SV trained."""
     weights = out / "perception.safetensors"
     pretrain = PretrainConfig(steps=cfg.pretrain_steps, batch_size=16, width=cfg.width, workers=2)
-    pretrained = chain.perception([out / "dataset"], weights, pretrain)
+    pretrained = chain.perception([out / "dataset"], weights, pretrain, echo)
     heads = ", ".join(
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in pretrained["heads"].items()
     )

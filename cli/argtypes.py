@@ -26,6 +26,7 @@ class NumberType:
     def __init__(self, kind: type[int] | type[float], accepts: Range) -> None:
         self.kind = kind
         self.accepts = accepts
+        self.field: str | None = None  # the settings field it sets, if it sets one
         self.__name__ = kind.__name__  # argparse names the type in its "invalid int value"
 
     def __call__(self, text: str) -> int | float:
@@ -73,7 +74,9 @@ def setting(cls: type[Any], name: str) -> NumberType:
     found = {f.name: f for f in dataclasses.fields(cls)}[name]
     hint = typing.get_type_hints(cls)[name]
     kinds = [k for k in (int, float) if k is hint or k in typing.get_args(hint)]
-    return NumberType(kinds[0], found.metadata["range"])
+    made = NumberType(kinds[0], found.metadata["range"])
+    made.field = name  # the settings key it sets: what `--config FILE.toml` names it by
+    return made
 
 
 def add_settings(

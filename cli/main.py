@@ -27,6 +27,7 @@ from cli import (
     view,
 )
 from cli.argtypes import InputPath, OutputPath
+from cli.config_file import add_config, with_config
 from drivelog import __version__, atomic
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
@@ -68,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
         module.register(commands)
+        add_config(list(commands.choices.values())[-1])
     return parser
 
 
@@ -135,10 +137,13 @@ def _guard_outputs(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     _show_warnings(args.debug)
     Progress.quiet = args.quiet
     try:
+        (group,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        args = with_config(parser, group.choices[args.command], argv)
         _guard_outputs(parser, args)
         code: int = args.run(args)
     except (DrivelogError, OSError) as err:

@@ -5,14 +5,13 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import ANYWHERE, OutputPath, setting
+from cli.argtypes import ANYWHERE, OutputPath, add_settings
 from drivelog.errors import DrivelogError
 from drivelog.settings import from_args
 from pipelines.config import PretrainConfig
 
 
 def register(commands: Any) -> None:
-    d = PretrainConfig()
     parser = commands.add_parser(
         "pretrain",
         help="pretrain the perception encoder by reconstructing the datasets' images",
@@ -36,36 +35,7 @@ def register(commands: Any) -> None:
         metavar="WEIGHTS",
         help="the .safetensors to write",
     )
-    parser.add_argument(
-        "--steps", type=setting(PretrainConfig, "steps"), default=d.steps, help=f"default {d.steps}"
-    )
-    parser.add_argument(
-        "--batch-size",
-        type=setting(PretrainConfig, "batch_size"),
-        default=d.batch_size,
-        help=f"default {d.batch_size}",
-    )
-    parser.add_argument(
-        "--lr", type=setting(PretrainConfig, "lr"), default=d.lr, help=f"AdamW (default {d.lr:g})"
-    )
-    parser.add_argument(
-        "--width",
-        type=setting(PretrainConfig, "width"),
-        default=d.width,
-        help="the policy's --width",
-    )
-    parser.add_argument(
-        "--workers",
-        type=setting(PretrainConfig, "workers"),
-        default=d.workers,
-        help=f"loader workers ({d.workers})",
-    )
-    parser.add_argument(
-        "--seed",
-        type=setting(PretrainConfig, "seed"),
-        default=d.seed,
-        help="random seed (default 0)",
-    )
+    add_settings(parser, PretrainConfig, "steps", "batch_size", "lr", "width", "workers", "seed")
     parser.add_argument(
         "--flow",
         action="store_true",

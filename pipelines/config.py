@@ -49,13 +49,13 @@ class BalanceConfig:
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    steps: int = number(5000, COUNT)
-    batch_size: int = number(32, BATCH)
+    steps: int = number(5000, COUNT, "default {default}")
+    batch_size: int = number(32, BATCH, "default {default}")
     # AdamW: reconstruction trains faster with it than with SGD.
-    lr: float = number(1e-3, LEARNING_RATE)
-    width: float = number(1.0, WIDTH)  # must match the policy's --width
-    workers: int = number(2, WORKERS)
-    seed: int = number(0, SEED)
+    lr: float = number(1e-3, LEARNING_RATE, "AdamW (default {default:g})")
+    width: float = number(1.0, WIDTH, "the policy's --width")  # must match the policy's
+    workers: int = number(2, WORKERS, "loader workers ({default})")
+    seed: int = number(0, SEED, "random seed (default {default})")
 
 
 @dataclass(frozen=True)

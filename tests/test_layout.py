@@ -91,7 +91,6 @@ LONG = {
     "pipelines/lerobot_import.py:run_import": 76,
     "pipelines/recording.py:record_attempt": 73,
     "pipelines/features.py:run_features": 73,
-    "cli/pretrain.py:register": 73,
     "pipelines/balance.py:run_balance": 71,
     "pipelines/pretrain_flow.py:run_pretrain_flow": 64,
     "pipelines/ingest.py:_write_dataset": 61,

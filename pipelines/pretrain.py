@@ -9,7 +9,6 @@ encoder's weights as safetensors, with the model configuration in the file's met
 from __future__ import annotations
 
 import sys
-import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import IterableDataset, get_worker_info
 
 from drivelog import __version__, atomic
 from drivelog.dataset import label_column, open_dataset, read_parquet
@@ -26,6 +25,7 @@ from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
 from drivelog.pretrain import Autoencoder, pretrain_losses
 from drivelog.storage import StoragePath
+from drivelog.trainer import Budget, fit
 from drivelog.weights import ENCODER, PERCEPTION_FORMAT, is_perception_weights, write_weights
 from pipelines.config import PretrainConfig
 
@@ -109,37 +109,19 @@ def run_pretrain(
     model_cfg = ModelConfig(width=cfg.width)
     images = CameraImages(datasets, cfg.seed)
     model = Autoencoder(model_cfg, images.depth, images.classes).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
-    step, losses, t0, last = 0, [], time.monotonic(), time.monotonic()
-    head_losses: dict[str, list[float]] = {}
-    model.train()
-    while step < cfg.steps:
-        loader = DataLoader(
-            images, batch_size=cfg.batch_size, num_workers=cfg.workers, drop_last=True
-        )
-        got = 0
-        for batch in loader:
-            got += 1
-            batch = {k: v.to(device) for k, v in batch.items()}
-            parts = pretrain_losses(model(batch["image"]), batch)
-            loss = torch.stack(list(parts.values())).sum()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            losses.append(parts["rgb"].item())
-            for name, value in parts.items():
-                head_losses.setdefault(name, []).append(value.item())
-            if time.monotonic() - last >= 5 or step in (1, cfg.steps):
-                last = time.monotonic()
-                rate = step * cfg.batch_size / max(last - t0, 1e-9)
-                recent = ", ".join(f"{k} {np.mean(v[-50:]):.4f}" for k, v in head_losses.items())
-                echo(f"pretrain step {step}/{cfg.steps}: {recent}, {rate:.0f} images/s")
-            if step >= cfg.steps:
-                break
-        if got == 0:
-            raise DrivelogError(f"fewer images than one batch of {cfg.batch_size}")
-        images.epoch += 1
+
+    def loss(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        parts = pretrain_losses(model(batch["image"]), batch)
+        return torch.stack(list(parts.values())).sum(), {k: v.item() for k, v in parts.items()}
+
+    def report(step: int, rate: float, seen: dict[str, list[float]]) -> None:
+        recent = ", ".join(f"{k} {np.mean(v[-50:]):.4f}" for k, v in seen.items())
+        echo(f"pretrain step {step}/{cfg.steps}: {recent}, {rate:.0f} images/s")
+
+    empty = f"fewer images than one batch of {cfg.batch_size}"
+    budget = Budget(cfg.steps, cfg.batch_size, cfg.workers, cfg.lr, drop_last=True, empty=empty)
+    head_losses = fit(model, images, loss, budget, report)
+    losses = head_losses["rgb"]
     summary = {
         "format": PERCEPTION_FORMAT,
         "drivelog_version": __version__,

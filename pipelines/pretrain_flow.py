@@ -10,7 +10,6 @@ and, with `heldout`, its end-point error beside DIS's in the file's metadata.
 from __future__ import annotations
 
 import sys
-import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -18,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import IterableDataset, get_worker_info
 
 from drivelog import __version__, atomic
 from drivelog.dataset import FLOW_LABEL, UnitImages, open_dataset
@@ -27,12 +26,15 @@ from drivelog.flow import WEIGHTS_VERSION, FlowNet, dis_flow, supervised_loss, u
 from drivelog.images import decode_flow, decode_jpeg
 from drivelog.model import ModelConfig
 from drivelog.storage import StoragePath
+from drivelog.trainer import Budget, fit
 from drivelog.weights import FLOW, FLOW_FORMAT, is_flow_weights, write_weights
 from pipelines.config import PretrainConfig
 
 #: Pairs further apart than this many median frame periods are not labelled by the later
 #: frame's flow (a frame between them was dropped).
 PAIR_GAP = 1.5
+#: The flow loss's parts, in the order the progress line shows them.
+PARTS = ("supervised", "photometric")
 
 #: (dataset, log, unit, row of the first frame, log, unit, row of the second, labelled)
 Pair = tuple[StoragePath, str, int, int, str, int, int, bool]
@@ -169,33 +171,20 @@ def run_pretrain_flow(
     pairs = FramePairs(datasets, cfg.seed)
     echo(f"flow: {len(pairs.pairs)} frame pairs, {pairs.labelled} with true flow")
     model = FlowNet(model_cfg.scaled).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
-    parts_seen: dict[str, list[float]] = {"supervised": [], "photometric": []}
-    step, t0, last = 0, time.monotonic(), 0.0
-    model.train()
-    while step < cfg.steps:
-        loader = DataLoader(pairs, batch_size=cfg.batch_size, num_workers=cfg.workers)
-        got = 0
-        for batch in loader:
-            got += 1
-            batch = {k: v.to(device) for k, v in batch.items()}
-            loss = _flow_loss(model, batch, parts_seen)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            if time.monotonic() - last >= 5 or step in (1, cfg.steps):
-                last = time.monotonic()
-                rate = step * cfg.batch_size / max(last - t0, 1e-9)
-                recent = ", ".join(
-                    f"{k} {np.mean(v[-50:]):.3f}" for k, v in parts_seen.items() if v
-                )
-                echo(f"pretrain flow step {step}/{cfg.steps}: {recent}, {rate:.1f} pairs/s")
-            if step >= cfg.steps:
-                break
-        if got == 0:
-            raise DrivelogError("no frame pairs to train on")
-        pairs.epoch += 1
+
+    def report(step: int, rate: float, seen: dict[str, list[float]]) -> None:
+        recent = ", ".join(f"{k} {np.mean(seen[k][-50:]):.3f}" for k in PARTS if seen.get(k))
+        echo(f"pretrain flow step {step}/{cfg.steps}: {recent}, {rate:.1f} pairs/s")
+
+    budget = Budget(
+        cfg.steps,
+        cfg.batch_size,
+        cfg.workers,
+        cfg.lr,
+        drop_last=False,
+        empty="no frame pairs to train on",
+    )
+    parts_seen = fit(model, pairs, lambda batch: _flow_loss(model, batch), budget, report)
     summary: dict[str, Any] = {
         "format": FLOW_FORMAT,
         "format_version": WEIGHTS_VERSION,
@@ -205,7 +194,9 @@ def run_pretrain_flow(
         "datasets": [str(p.resolve()) for p in datasets],
         "pairs": {"all": len(pairs.pairs), "labelled": pairs.labelled},
         "losses": {
-            k: {"first": v[0], "final": float(np.mean(v[-50:]))} for k, v in parts_seen.items() if v
+            k: {"first": parts_seen[k][0], "final": float(np.mean(parts_seen[k][-50:]))}
+            for k in PARTS
+            if parts_seen.get(k)
         },
     }
     if heldout:
@@ -218,19 +209,21 @@ def run_pretrain_flow(
 
 
 def _flow_loss(
-    model: FlowNet, batch: dict[str, torch.Tensor], seen: dict[str, list[float]]
-) -> torch.Tensor:
-    """Supervised on the labelled pairs of the batch, photometric on the rest."""
+    model: FlowNet, batch: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Supervised on the labelled pairs of the batch, photometric on the rest; the loss and
+    the parts the batch had."""
     labelled = batch["labelled"]
     loss = batch["first"].new_zeros((), dtype=torch.float32)
+    parts = {}
     if labelled.any():
         flows = model(batch["first"][labelled], batch["second"][labelled])
         part = supervised_loss(flows, batch["flow"][labelled], batch["valid"][labelled])
-        seen["supervised"].append(part.item())
+        parts["supervised"] = part.item()
         loss = loss + part * labelled.float().mean()
     if not labelled.all():
         rest = ~labelled
         part = unsupervised_loss(model, batch["first"][rest], batch["second"][rest])
-        seen["photometric"].append(part.item())
+        parts["photometric"] = part.item()
         loss = loss + part * rest.float().mean()
-    return loss
+    return loss, parts

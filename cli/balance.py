@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import OutputPath, setting
+from cli.argtypes import OutputPath, add_settings
 from drivelog.settings import from_args
 from pipelines.config import REPORT, BalanceConfig
 
@@ -27,17 +27,8 @@ def register(commands: Any) -> None:
         metavar="DATASET",
         help="an ingested dataset folder or URL",
     )
-    parser.add_argument(
-        "--bins",
-        type=setting(BalanceConfig, "steering_bins"),
-        default=10,
-        help="steering bins K (default 10)",
-    )
-    parser.add_argument(
-        "--speed-bins",
-        type=setting(BalanceConfig, "speed_bins"),
-        default=5,
-        help="speed bins K2 per steering bin (default 5)",
+    add_settings(
+        parser, BalanceConfig, "steering_bins", "speed_bins", flags={"steering_bins": "--bins"}
     )
     parser.add_argument(
         "--within",

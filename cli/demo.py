@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cli.argtypes import OutputPath, setting
+from cli.argtypes import OutputPath, add_settings
 from cli.evaluate import format_table
 from cli.info import format_summary
 from drivelog.settings import from_args
@@ -14,7 +14,6 @@ from pipelines.config import DemoConfig
 
 
 def register(commands: Any) -> None:
-    d = DemoConfig()
     parser = commands.add_parser(
         "demo",
         help="run drivelog end to end on built-in synthetic drives",
@@ -29,24 +28,7 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--out", type=OutputPath("folder"), default=Path("demo"), help="folder (default ./demo)"
     )
-    parser.add_argument(
-        "--minutes",
-        type=setting(DemoConfig, "minutes"),
-        default=d.minutes,
-        help=f"each training drive ({d.minutes:g})",
-    )
-    parser.add_argument(
-        "--steps",
-        type=setting(DemoConfig, "steps"),
-        default=d.steps,
-        help=f"training steps ({d.steps})",
-    )
-    parser.add_argument(
-        "--pretrain-steps",
-        type=setting(DemoConfig, "pretrain_steps"),
-        default=d.pretrain_steps,
-        help=f"perception pretraining steps ({d.pretrain_steps})",
-    )
+    add_settings(parser, DemoConfig, "minutes", "steps", "pretrain_steps")
     parser.set_defaults(run=run)
 
 

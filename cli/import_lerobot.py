@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import LOCAL, OutputPath, setting
+from cli.argtypes import LOCAL, OutputPath, add_settings
 from drivelog.config import ImportConfig
 from drivelog.progress import Progress, counted
 
@@ -18,7 +18,6 @@ def _mapping(text: str) -> tuple[str, str]:
 
 
 def register(commands: Any) -> None:
-    defaults = ImportConfig()
     parser = commands.add_parser(
         "import",
         help="read a LeRobot v3 dataset (a Hub download, or drivelog's export) as a dataset",
@@ -55,12 +54,7 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--profile", metavar="PROFILE", help="a vehicle profile for its [vehicle] geometry"
     )
-    parser.add_argument(
-        "--jpeg-quality",
-        type=setting(ImportConfig, "jpeg_quality"),
-        default=defaults.jpeg_quality,
-        help=f"the stored images' JPEG quality (default {defaults.jpeg_quality})",
-    )
+    add_settings(parser, ImportConfig, "jpeg_quality")
     parser.add_argument("--force", action="store_true", help="replace DATASET if it exists")
     parser.set_defaults(run=run)
 

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from cli.argtypes import LOCAL, OutputPath, add_executor, setting
+from cli.argtypes import LOCAL, OutputPath, add_executor, add_settings
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
@@ -34,19 +34,9 @@ def register(commands: Any) -> None:
         metavar="DATASET",
         help="dataset folder or URL",
     )
-    parser.add_argument(
-        "--workers",
-        type=setting(IngestConfig, "workers"),
-        help="units at once: worker processes (default: one per core), or with --executor ray, "
-        "Ray tasks (default: the cluster's CPUs)",
-    )
+    add_settings(parser, IngestConfig, "workers")
     add_executor(parser, "units")
-    parser.add_argument(
-        "--retries",
-        type=setting(IngestConfig, "retries"),
-        default=3,
-        help="extra tries for a unit whose worker process dies (default: 3)",
-    )
+    add_settings(parser, IngestConfig, "retries")
     parser.add_argument("--force", action="store_true", help="redo logs that are already ingested")
     parser.set_defaults(run=run)
 

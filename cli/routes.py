@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import OutputPath, setting
+from cli.argtypes import OutputPath, add_settings
 from drivelog.config import SOURCES, RouteConfig
 from drivelog.settings import from_args
 
@@ -33,19 +33,12 @@ def register(commands: Any) -> None:
         help="trajectory source (default: gnss if the dataset has lat/lon, else odometry "
         "if it has x/y, else dead-reckoning)",
     )
-    parser.add_argument(
-        "--lookahead",
-        type=setting(RouteConfig, "lookahead_m"),
-        default=RouteConfig.lookahead_m,
-        metavar="M",
-        help=f"metres before a turn where its command starts (default {RouteConfig.lookahead_m:g})",
-    )
-    parser.add_argument(
-        "--turn-angle",
-        type=setting(RouteConfig, "turn_angle_deg"),
-        default=RouteConfig.turn_angle_deg,
-        metavar="DEG",
-        help=f"smallest heading change that is a turn (default {RouteConfig.turn_angle_deg:g})",
+    add_settings(
+        parser,
+        RouteConfig,
+        "lookahead_m",
+        "turn_angle_deg",
+        flags={"lookahead_m": "--lookahead", "turn_angle_deg": "--turn-angle"},
     )
     parser.set_defaults(run=run)
 

@@ -90,10 +90,19 @@ class SynthConfig:
 class RouteConfig:
     """Thresholds of turn detection; docs/routes.md justifies the defaults."""
 
-    turn_angle_deg: float = number(45.0, ANGLE)  # a manoeuvre turning less than this is not a turn
+    # A manoeuvre turning less than this is not a turn.
+    turn_angle_deg: float = number(
+        45.0, ANGLE, "smallest heading change that is a turn (default {default:g})", metavar="DEG"
+    )
     # Path curvature that marks a manoeuvre (radius < 30 m)
     curvature_per_m: float = number(1 / 30, Range(0, 10, above=True))
-    lookahead_m: float = number(20.0, METRES)  # the command starts this far before the turn
+    # The command starts this far before the turn.
+    lookahead_m: float = number(
+        20.0,
+        METRES,
+        "metres before a turn where its command starts (default {default:g})",
+        metavar="M",
+    )
     # Positions are fitted over +- this much path.
     smoothing_m: float = number(8.0, Range(0, 1000, above=True))
     # Heading change is measured this far beyond each end.
@@ -190,7 +199,7 @@ class ImportConfig:
     cameras: dict[str, str] = field(default_factory=dict)  # role: video feature key
     signals: dict[str, str] = field(default_factory=dict)  # name: FEATURE or FEATURE:INDEX
     profile: str | None = None  # a vehicle profile for its [vehicle] (routes' dead reckoning)
-    jpeg_quality: int = number(90, PERCENT)
+    jpeg_quality: int = number(90, PERCENT, "the stored images' JPEG quality (default {default})")
 
 
 @dataclass(frozen=True)

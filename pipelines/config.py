@@ -40,8 +40,8 @@ class BalanceConfig:
     """The bin counts and what is balanced together; see docs/balance.md for why these
     defaults."""
 
-    steering_bins: int = number(10, BINS)
-    speed_bins: int = number(5, BINS)
+    steering_bins: int = number(10, BINS, "steering bins K (default {default})")
+    speed_bins: int = number(5, BINS, "speed bins K2 per steering bin (default {default})")
     # "all": the paper's rule over every frame; "command": the same rule inside each route
     # command's frames on its own, each command keeping its frame count (needs annotate-routes).
     within: Literal["all", "command"] = "all"
@@ -63,9 +63,9 @@ class DemoConfig:
     # Each of the three training drives (the held-out drive is 1 minute), and training steps
     # of batch 32: the least data and training measured to drive five times farther per
     # intervention than the constant predictor (docs/drive.md).
-    minutes: float = number(2.0, MINUTES)
-    steps: int = number(2400, COUNT)
-    pretrain_steps: int = number(300, COUNT)
+    minutes: float = number(2.0, MINUTES, "each training drive ({default:g})")
+    steps: int = number(2400, COUNT, "training steps ({default})")
+    pretrain_steps: int = number(300, COUNT, "perception pretraining steps ({default})")
     width: float = number(0.25, WIDTH)  # the model's channel multiplier
     camera_width: int = number(CPU_IMAGE_SIZE[0], IMAGE_SIDE)
     camera_height: int = number(CPU_IMAGE_SIZE[1], IMAGE_SIDE)
@@ -77,13 +77,20 @@ class IngestConfig:
 
     # Units at once: local worker processes (default one per core), or Ray tasks (default the
     # cluster's CPUs). The same count gives the same units, so the same bytes, on either executor.
-    workers: int | None = number(None, Range(1, 256))
+    workers: int | None = number(
+        None,
+        Range(1, 256),
+        "units at once: worker processes (default: one per core), or with --executor ray, "
+        "Ray tasks (default: the cluster's CPUs)",
+    )
     # Front-camera seconds per unit of work.
     unit_s: float = number(INGEST_UNIT_S, Range(0, 3600, above=True))
     force: bool = False  # redo every log, even those whose record matches
     executor: str = "local"  # "local" or "ray" (pipelines.executor)
     ray_address: str | None = None
-    retries: int = number(3, Range(0, 100))  # extra tries for a unit whose worker process died
+    retries: int = number(
+        3, Range(0, 100), "extra tries for a unit whose worker process dies (default: {default})"
+    )
 
     def executor_config(self) -> ExecutorConfig:
         return ExecutorConfig(self.executor, self.workers, self.ray_address, self.retries)

@@ -124,6 +124,7 @@ def _evaluate(
     # for every run (SV25's own quarter would give it other units) and the constant predictor.
     scale = {signal: std for signal, (_, std) in stats.items()}
     common = {"split": split, "weights": weights, "scale": scale}
+    identity = {"path": str(shards.resolve()), "sha256": files_hash([shards / MANIFEST])}
     for name, policy in models.items():
         # The run's encoder, whatever trained it: where a cache of its very weights is there,
         # its features are those the images would give.
@@ -146,15 +147,7 @@ def _evaluate(
         table = predict(policy.to(device), _counted(batches, progress), device)
         if progress is not None:
             progress.finish()
-        metrics = {
-            "run": name,
-            **common,
-            "shards": {
-                "path": str(shards.resolve()),
-                "sha256": files_hash([shards / MANIFEST]),
-            },
-            **open_loop_metrics(table, scale),
-        }
+        metrics = {"run": name, **common, "shards": identity, **open_loop_metrics(table, scale)}
         json_path, predictions_path = evaluation_files(Path(name), split)
         write_parquet(predictions_path, table)
         atomic.write_json(json_path, metrics)

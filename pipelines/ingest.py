@@ -588,11 +588,8 @@ def _write_dataset(
         offset += episodes
     frames = pd.concat(tables, ignore_index=True)
     ordered = ["episode", "frame", "timestamp_ns"]
-    frames = frames[
-        ordered
-        + [c for c in frames.columns if c not in (*ordered, *IMAGE_LOCATION)]
-        + list(IMAGE_LOCATION)
-    ]
+    rest = [c for c in frames.columns if c not in (*ordered, *IMAGE_LOCATION)]
+    frames = frames[ordered + rest + list(IMAGE_LOCATION)]
     write_parquet(out / FRAMES, frames)
     for stale in owned - set(keys):
         remove(out / LOGS / stale)

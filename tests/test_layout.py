@@ -92,8 +92,6 @@ LONG = {
     "pipelines/recording.py:record_attempt": 73,
     "pipelines/features.py:run_features": 73,
     "pipelines/balance.py:run_balance": 71,
-    "pipelines/ingest.py:_write_dataset": 61,
-    "pipelines/evaluate.py:_evaluate": 61,
 }
 
 

@@ -13,6 +13,7 @@ import pytest
 
 from drivelog.config import RouteConfig
 from drivelog.drive.referee import AttemptResult, drive_attempt, turn_spans
+from drivelog.drive.results import results_table
 from drivelog.drive.scores import per_intervention, scores, success_rate
 from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.sim.car import CAN_HZ, WHEELBASE_M, Car, CarLimits, Plan
@@ -404,6 +405,16 @@ def test_a_policy_that_never_moves_the_car_stalls_and_each_stall_is_an_intervent
     assert all(b.s_m > a.s_m + 15 for a, b in itertools.pairwise(result.interventions))
     s = scores([result])
     assert s["interventions"]["by_type"]["stall"] == kinds.count("stall")
+    # Each counted once more, under the route command where it happened.
+    by_command = s["interventions"]["by_command"]
+    assert set(by_command) == {"straight", "left", "right"}
+    assert sum(c["stall"] for c in by_command.values()) == kinds.count("stall")
+    assert sum(sum(c.values()) for c in by_command.values()) == len(kinds)
+    assert by_command["straight"]["stall"] == sum(
+        INTERVENTIONS[i.kind] == "stall" and i.command == 0 for i in result.interventions
+    )
+    table = results_table({"parked": s})
+    assert "| parked | straight | " in table and "route command where they happened" in table
     assert s["m_per_intervention"]["manoeuvres"]["value"] < 20  # braking after each hand-back
     assert s["completed"]["manoeuvres"]["rate"] == 0.0
 

@@ -106,4 +106,12 @@ def results_table(results: dict[str, Any]) -> str:
     for name, s in results.items():
         counts = [str(s["interventions"]["by_type"][k]) for k in INTERVENTIONS]
         lines.append(f"| {name} | " + " | ".join(counts) + f" | {s['interventions']['total']} |")
+    lines += ["", "Interventions by the route command where they happened, by type:", ""]
+    lines += ["| policy | command | " + " | ".join(INTERVENTIONS) + " |"]
+    lines += ["|---|---|" + "---|" * len(INTERVENTIONS)]
+    for name, s in results.items():
+        for command, by_type in s["interventions"]["by_command"].items():
+            if any(by_type.values()):
+                counts = [str(by_type[k]) for k in INTERVENTIONS]
+                lines.append(f"| {name} | {command} | " + " | ".join(counts) + " |")
     return "\n".join(lines) + "\n"

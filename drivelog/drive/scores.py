@@ -23,7 +23,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from drivelog.drive.referee import AttemptResult
-from drivelog.routes import LEFT, RIGHT, STRAIGHT
+from drivelog.routes import COMMANDS, LEFT, RIGHT, STRAIGHT
 from drivelog.sim.safety import INTERVENTIONS
 
 Z95 = 1.959963984540054
@@ -80,6 +80,15 @@ def scores(results: list[AttemptResult]) -> dict[str, Any]:
             "total": len(every),
             "by_type": {
                 name: sum(i.kind == k for i in every) for k, name in enumerate(INTERVENTIONS)
+            },
+            # Where each happened: under which route command (a failed turn, or a turn taken
+            # where the route went straight on), by type.
+            "by_command": {
+                command: {
+                    name: sum(i.kind == k and i.command == c for i in every)
+                    for k, name in enumerate(INTERVENTIONS)
+                }
+                for c, command in enumerate(COMMANDS)
             },
         },
         "success": {

@@ -259,7 +259,18 @@ def command_onset(datasets: list[Any]) -> float | None:
 
 
 def common_image_size(datasets: list[Any]) -> list[int] | None:
-    """The image size every dataset shares, [width, height]; None where they differ."""
+    """The image size every dataset shares, [width, height]; None where one does not say.
+
+    Raises:
+        DrivelogError: two datasets whose images differ in size (a batch holds one size).
+    """
+    known = {d.image_size: d for d in datasets if d.image_size is not None}
+    if len(known) > 1:
+        shown = ", ".join(f"{w}x{h} in {d.path}" for (w, h), d in known.items())
+        raise DrivelogError(
+            f"the datasets' images differ in size ({shown}): a model sees one size; ingest "
+            "them with one profile [images] width and height"
+        )
     sizes = {d.image_size for d in datasets}
     return list(sizes.pop()) if len(sizes) == 1 and None not in sizes else None
 

@@ -126,6 +126,7 @@ def run_export(
         else ([], pd.DataFrame(), {})
     )
     cameras = common_cameras(train_sets + test_sets)
+    image_size = common_image_size(train_sets + test_sets)
     n = horizon_frames(train_frames, cfg.horizon_s)
     for frames in (train_frames, test_frames) if test else (train_frames,):
         frames["near_takeover"] = near_takeover(frames, cfg.takeover_window_s)
@@ -157,8 +158,8 @@ def run_export(
         "config": asdict(cfg),
         "horizon_frames": n,
         "cameras": cameras,
-        # The stored images' (width, height), where every dataset's is the same.
-        "image_size": common_image_size(train_sets + test_sets),
+        # The stored images' (width, height), where every dataset's is known.
+        "image_size": image_size,
         "command_onset_m": command_onset(train_sets),
         "datasets": {
             "train": [d.identity() for d in train_sets],

@@ -375,3 +375,29 @@ def test_each_rows_previous_front_image_is_the_frame_before_even_across_units(
         assert bytes(previous) == front[before]
         checked += 1
     assert checked == len(rows) > 100
+
+
+def test_datasets_whose_images_differ_in_size_are_refused_before_any_work(
+    datasets: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A batch holds one image size: shards of two would fail in training, late and obscure."""
+    small = tmp_path / "small"
+    shutil.copytree(datasets[1], small)
+    record = json.loads((small / "dataset.json").read_text())
+    record["config"]["profile"]["images"] = {
+        **record["config"]["profile"]["images"],
+        "width": 32,
+        "height": 18,
+    }
+    (small / "dataset.json").write_text(json.dumps(record))
+    run_routes(small)  # annotated and balanced again after the record changed
+    run_balance(small)
+    assert open_dataset(small).image_size == (32, 18) != open_dataset(datasets[0]).image_size
+    with pytest.raises(DrivelogError, match=r"images differ in size \(.*32x18 in .*small\)"):
+        run_export([datasets[0]], tmp_path / "mixed", test=[small])
+    assert not (tmp_path / "mixed").exists()
+    from cli.main import main
+
+    assert main(["export", str(datasets[0]), str(small), "--out", str(tmp_path / "m")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a model sees one size" in err[0]

@@ -80,25 +80,21 @@ def test_a_log_is_made_again_whenever_its_record_does_not_match(tmp_path: Path) 
     assert log.read_bytes() != first
 
 
-def test_a_fresh_chain_makes_every_step_again(made: dict[str, Path], tmp_path: Path) -> None:
-    shutil.copytree(made["shards"].parent, tmp_path / "copy")  # with its times
-    copy = {
-        name: tmp_path / "copy" / path.relative_to(made["shards"].parent)
-        for name, path in made.items()
-    }
+def test_a_fresh_chain_makes_every_step_again_to_the_same_bytes(
+    made: dict[str, Path], tmp_path: Path
+) -> None:
+    """Every output written anew, and the same inputs give the same log, shards and weights."""
+    root = made["shards"].parent
+    shutil.copytree(root, tmp_path / "copy")  # with its times
+    copy = {name: tmp_path / "copy" / path.relative_to(root) for name, path in made.items()}
     before = _stamps(*_outputs(copy))
     _made(Chain(fresh=True), tmp_path / "copy")
     assert all(a != b for a, b in zip(_stamps(*_outputs(copy)), before, strict=True))
-
-
-def test_the_same_inputs_give_the_same_bytes(made: dict[str, Path], tmp_path: Path) -> None:
-    """The small chain again, in another folder: the same log, shards and trained weights."""
-    first, second = made, _made(Chain(), tmp_path)
-    assert first["log"].read_bytes() == second["log"].read_bytes()
-    shards = sorted(p.relative_to(first["shards"]) for p in first["shards"].rglob("*.parquet"))
+    assert made["log"].read_bytes() == copy["log"].read_bytes()
+    shards = sorted(p.relative_to(made["shards"]) for p in made["shards"].rglob("*.parquet"))
     assert shards and all(
-        (first["shards"] / s).read_bytes() == (second["shards"] / s).read_bytes() for s in shards
+        (made["shards"] / s).read_bytes() == (copy["shards"] / s).read_bytes() for s in shards
     )
-    weights = [load_file(final_model(m["run"])) for m in (first, second)]
+    weights = [load_file(final_model(m["run"])) for m in (made, copy)]
     assert weights[0].keys() == weights[1].keys()
     assert all(weights[0][k].equal(weights[1][k]) for k in weights[0])

@@ -16,6 +16,13 @@ import pytest
 from cli.main import build_parser
 
 PIN = Path(__file__).parent / "pinned" / "cli_options.json"
+#: Where this checkout is: a help text that names a shipped file (the plans) names it here.
+ROOT = str(Path(__file__).resolve().parents[1])
+
+
+def _here(text: str | None) -> str | None:
+    """A text with this checkout's path as <repo>: the pin holds on every machine."""
+    return text.replace(ROOT, "<repo>") if text is not None else None
 
 
 def _kind(action: argparse.Action) -> str | None:
@@ -43,11 +50,11 @@ def _described(parser: argparse.ArgumentParser) -> dict[str, Any]:
                 "choices": list(action.choices) if action.choices else None,
                 "nargs": repr(action.nargs),
                 "metavar": action.metavar if isinstance(action.metavar, str) else None,
-                "help": action.help,
+                "help": _here(action.help),
                 "action": type(action).__name__,
             }
         )
-    return {"description": parser.description, "options": options}
+    return {"description": _here(parser.description), "options": options}
 
 
 def _commands() -> dict[str, Any]:

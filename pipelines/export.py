@@ -97,6 +97,14 @@ def _write_split(
 
 
 @atomic.writes_to("out", "export", inputs=("train", "test"))
+def _check(cfg: ExportConfig) -> None:
+    """The settings a caller other than the command line (which checks ranges) may get wrong."""
+    if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
+        raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
+    if cfg.takeover_weight <= 0 or cfg.takeover_window_s < 0:
+        raise DrivelogError("--takeover-weight must be above 0 and --takeover-window at least 0")
+
+
 def run_export(
     train: Sequence[StoragePath],
     out: StoragePath,
@@ -113,10 +121,7 @@ def run_export(
     test = test or []
     if not train:
         raise DrivelogError("no training dataset given")
-    if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
-        raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
-    if cfg.takeover_weight <= 0 or cfg.takeover_window_s < 0:
-        raise DrivelogError("--takeover-weight must be above 0 and --takeover-window at least 0")
+    _check(cfg)
     atomic.refuse_unless_own(out, f"drivelog shards (no {MANIFEST} of them)", is_shards)
     allow = {"allow_unannotated": cfg.allow_unannotated}
     train_sets, train_frames, filled = load_datasets(train, 0, **allow)

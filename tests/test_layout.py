@@ -83,7 +83,7 @@ LONG = {
     "cli/train.py:register": 86,
     "cli/export.py:register": 79,
     "pipelines/drive.py:run_drive": 110,
-    "pipelines/export.py:run_export": 104,
+    "pipelines/export.py:run_export": 102,
     "pipelines/train.py:run_train": 103,
     "pipelines/routes.py:run_routes": 95,
     "pipelines/lerobot.py:_write": 90,

@@ -96,7 +96,6 @@ def _write_split(
     return writer.shards
 
 
-@atomic.writes_to("out", "export", inputs=("train", "test"))
 def _check(cfg: ExportConfig) -> None:
     """The settings a caller other than the command line (which checks ranges) may get wrong."""
     if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
@@ -105,6 +104,7 @@ def _check(cfg: ExportConfig) -> None:
         raise DrivelogError("--takeover-weight must be above 0 and --takeover-window at least 0")
 
 
+@atomic.writes_to("out", "export", inputs=("train", "test"))
 def run_export(
     train: Sequence[StoragePath],
     out: StoragePath,

@@ -23,10 +23,12 @@ class NumberType:
     """An argparse type: a number of `kind` within `accepts`; `accepts` is kept for the test
     that walks every option."""
 
-    def __init__(self, kind: type[int] | type[float], accepts: Range) -> None:
+    def __init__(
+        self, kind: type[int] | type[float], accepts: Range, field: str | None = None
+    ) -> None:
         self.kind = kind
         self.accepts = accepts
-        self.field: str | None = None  # the settings field it sets, if it sets one
+        self.field = field  # the settings key it sets: what `--config FILE.toml` names it by
         self.__name__ = kind.__name__  # argparse names the type in its "invalid int value"
 
     def __call__(self, text: str) -> int | float:
@@ -74,9 +76,7 @@ def setting(cls: type[Any], name: str) -> NumberType:
     found = {f.name: f for f in dataclasses.fields(cls)}[name]
     hint = typing.get_type_hints(cls)[name]
     kinds = [k for k in (int, float) if k is hint or k in typing.get_args(hint)]
-    made = NumberType(kinds[0], found.metadata["range"])
-    made.field = name  # the settings key it sets: what `--config FILE.toml` names it by
-    return made
+    return NumberType(kinds[0], found.metadata["range"], name)
 
 
 def add_settings(

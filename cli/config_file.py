@@ -54,10 +54,13 @@ def _value(path: Path, key: str, value: Any, action: argparse.Action) -> Any:
 
 
 def with_config(
-    parser: argparse.ArgumentParser, sub: argparse.ArgumentParser, argv: list[str]
+    parser: argparse.ArgumentParser,
+    sub: argparse.ArgumentParser,
+    args: argparse.Namespace,
+    argv: list[str],
 ) -> argparse.Namespace:
-    """The command line parsed again with the file's settings as the command's defaults."""
-    args = parser.parse_args(argv)
+    """`args`, or with `--config`, the command line parsed again with the file's settings as
+    the command's defaults."""
     path = getattr(args, "config", None)
     if path is None:
         return args

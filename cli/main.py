@@ -143,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     Progress.quiet = args.quiet
     try:
         (group,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-        args = with_config(parser, group.choices[args.command], argv)
+        args = with_config(parser, group.choices[args.command], args, argv)
         _guard_outputs(parser, args)
         code: int = args.run(args)
     except (DrivelogError, OSError) as err:

@@ -63,6 +63,12 @@ def files_hash(paths: Sequence[StoragePath]) -> str:
     return digest.hexdigest()
 
 
+def as_recorded(value: Any) -> Any:
+    """A value as a JSON record holds it once read back (tuples as lists), to compare a
+    setting asked now with the one a record saved."""
+    return json.loads(json.dumps(value))
+
+
 def read_json(path: StoragePath) -> Any:
     """A JSON record, or None if missing or unreadable (a record is then rebuilt)."""
     try:

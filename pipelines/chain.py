@@ -35,7 +35,7 @@ from drivelog.dataset import RECORD as DATASET_RECORD
 from drivelog.dataset import open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
-from drivelog.records import fingerprint
+from drivelog.records import as_recorded, fingerprint
 from drivelog.runs import has_record
 from drivelog.shards import ShardManifest, is_shards, read_manifest, refuse_stale
 from drivelog.storage import StoragePath
@@ -70,11 +70,6 @@ def _quiet(line: str) -> None:
     """An echo for the stages whose progress a plan does not show."""
 
 
-def _json(value: Any) -> Any:
-    """A value as its JSON record holds it (tuples as lists)."""
-    return json.loads(json.dumps(value))
-
-
 def _made_from(path: Path, cfg: PretrainConfig, datasets: Sequence[Path]) -> bool:
     """Whether pretrained weights' record (the file's metadata) names this config and as many
     datasets. Their paths are not compared (a plan's folder may have moved with its weights),
@@ -82,7 +77,7 @@ def _made_from(path: Path, cfg: PretrainConfig, datasets: Sequence[Path]) -> boo
     the same datasets, first."""
     meta = read_metadata(path)
     there = json.loads(meta.get("config", "null")), len(json.loads(meta.get("datasets", "[]")))
-    return there == (_json(asdict(cfg)), len(datasets))
+    return there == (as_recorded(asdict(cfg)), len(datasets))
 
 
 @dataclass(frozen=True)
@@ -151,7 +146,7 @@ class Chain:
             manifest = read_manifest(out)
             refuse_stale(out, manifest, [*train, *test], self.advice)
             made = [len(manifest.data["datasets"][split]) for split in ("train", "test")]
-            same = manifest.data.get("config") == _json(asdict(cfg))
+            same = manifest.data.get("config") == as_recorded(asdict(cfg))
             return same and made == [len(train), len(test)]
 
         if self._current(out, is_shards(out), matches):

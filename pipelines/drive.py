@@ -10,7 +10,6 @@ columns). docs/drive.md.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from collections.abc import Callable
@@ -43,7 +42,7 @@ from drivelog.errors import DrivelogError
 from drivelog.images import jpeg_size
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy
-from drivelog.records import files_hash, read_json
+from drivelog.records import as_recorded, files_hash, read_json
 from drivelog.runs import final_model, read_run
 from drivelog.settings import IMAGE_SIZE
 from drivelog.shards import MANIFEST, read_manifest
@@ -291,9 +290,9 @@ def run_drive(
             raise DrivelogError(
                 f"{out}: drives scored by another version of the referee are there; pass --force"
             )
-        now = json.loads(json.dumps(record["config"]))
+        now = as_recorded(record["config"])
         # A setting the record lacks did not exist when it was written: its default was done.
-        there = {**json.loads(json.dumps(ClosedLoopConfig().to_dict())), **saved["config"]}
+        there = {**as_recorded(ClosedLoopConfig().to_dict()), **saved["config"]}
         if there != now:
             differ = sorted(k for k in {*there, *now} if there.get(k) != now.get(k))
             shown = ", ".join(f"{k} {there.get(k)!r} there, {now.get(k)!r} asked" for k in differ)

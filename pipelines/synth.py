@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import os
 from collections import deque
@@ -17,7 +16,7 @@ from drivelog.config import FORMATS, LogFormat, SynthConfig
 from drivelog.errors import DrivelogError
 from drivelog.logs.write import SUFFIXES
 from drivelog.progress import Progress
-from drivelog.records import read_json
+from drivelog.records import as_recorded, read_json
 from drivelog.synth.log import (
     DBC_NAME,
     SyntheticDrive,
@@ -155,7 +154,7 @@ def made_by_synth(out: Path, cfg: SynthConfig) -> SynthOutputs | None:
     record = read_json(truth)
     if record.get("drivelog_version") != __version__:
         return None
-    if record.get("config") != json.loads(json.dumps(asdict(cfg))):
+    if record.get("config") != as_recorded(asdict(cfg)):
         return None
     return SynthOutputs(out, profile, truth, dbc, None)
 

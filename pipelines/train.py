@@ -31,7 +31,7 @@ from drivelog.export import SPLITS
 from drivelog.features import FeatureSet, cached_features
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
-from drivelog.records import files_hash
+from drivelog.records import as_recorded, files_hash
 from drivelog.runs import (
     CHECKPOINTS,
     EVAL,
@@ -314,7 +314,7 @@ def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
         raise DrivelogError(
             f"{e}, so the run cannot be resumed; move the folder aside and train again"
         ) from None
-    if saved.config != json.loads(json.dumps(record["config"])):
+    if saved.config != as_recorded(record["config"]):
         raise DrivelogError(f"{out}: --resume with another configuration than the run's")
     return dict(saved.data) if saved.complete else None
 

@@ -16,7 +16,7 @@ from cli.main import build_parser, main
 def _parsed(argv: list[str]) -> argparse.Namespace:
     parser = build_parser()
     (group,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return with_config(parser, group.choices[argv[0]], argv)
+    return with_config(parser, group.choices[argv[0]], parser.parse_args(argv), argv)
 
 
 def test_a_files_settings_are_the_defaults_and_the_command_line_wins(tmp_path: Path) -> None:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 from typing import Any
 
-from cli.argtypes import ANYWHERE, OutputPath, add_settings
+from cli.argtypes import ANYWHERE, OutputPath, add_settings, number
 from drivelog.errors import DrivelogError
-from drivelog.settings import from_args
+from drivelog.settings import COUNT, from_args
 from pipelines.config import PretrainConfig
 
 
@@ -53,6 +54,18 @@ def register(commands: Any) -> None:
         "true flow, beside DIS's",
     )
     parser.add_argument("--force", action="store_true", help="replace WEIGHTS if it exists")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from WEIGHTS.checkpoint, which a stopped or killed pretraining leaves "
+        "(a finished one: nothing to do)",
+    )
+    parser.add_argument(
+        "--stop-after",
+        type=number(int, COUNT),
+        metavar="N",
+        help="stop after N steps of this invocation, with a checkpoint (continue with --resume)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -62,12 +75,16 @@ def run(args: argparse.Namespace) -> int:
     from pipelines.pretrain_flow import run_pretrain_flow
 
     inputs = [args.datasets, args.heldout or []]
-    atomic.refuse_existing(args.out, "pretrain", args.force, folder=False, inputs=inputs)
+    replace = args.force or args.resume  # a resume replaces nothing it did not write
+    atomic.refuse_existing(args.out, "pretrain", replace, folder=False, inputs=inputs)
     if args.heldout and not args.flow:
         raise DrivelogError("--heldout scores optical flow: it needs --flow")
     cfg = from_args(PretrainConfig, args)
+    run_options = {"resume": args.resume, "stop_after": args.stop_after}
     if args.flow:
-        summary = run_pretrain_flow(args.datasets, args.out, cfg, args.heldout)
+        summary = run_pretrain_flow(args.datasets, args.out, cfg, args.heldout, **run_options)
+        if _stopped(summary, cfg):
+            return 0
         losses = ", ".join(
             f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in summary["losses"].items()
         )
@@ -79,9 +96,21 @@ def run(args: argparse.Namespace) -> int:
                 f"DIS {e['dis']:.2f} px, zero flow {e['zero']:.2f} px"
             )
         return 0
-    summary = run_pretrain(args.datasets, args.out, cfg)
+    summary = run_pretrain(args.datasets, args.out, cfg, **run_options)
+    if _stopped(summary, cfg):
+        return 0
     heads = ", ".join(
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in summary["heads"].items()
     )
     print(f"weights: {args.out} (losses: {heads})")
     return 0
+
+
+def _stopped(summary: dict[str, Any], cfg: PretrainConfig) -> bool:
+    """Whether there is nothing more to report: stopped early, or not rank 0 under torchrun."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        return True
+    if "stopped_at" not in summary:
+        return False
+    print(f"stopped at step {summary['stopped_at']} of {cfg.steps}; continue with --resume")
+    return True

@@ -231,7 +231,7 @@ def visible(forward: Tensor, backward: Tensor) -> Tensor:
 
 
 def unsupervised_loss(
-    model: FlowNet, first: Tensor, second: Tensor, smoothness: float = 3.0
+    model: nn.Module, first: Tensor, second: Tensor, smoothness: float = 3.0
 ) -> Tensor:
     """The photometric recipe on uint8 (B, H, W, 3) frames: census distance between the first
     frame and the second warped by the flow, over the pixels both frames see, plus edge-aware

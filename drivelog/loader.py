@@ -59,7 +59,7 @@ def deal_shards(shards: list[str], seed: int, epoch: int, slot: int, slots: int)
     return [shards[i] for i in order[slot::slots]]
 
 
-def _rank_and_world() -> tuple[int, int]:
+def rank_and_world() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_rank(), torch.distributed.get_world_size()
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
@@ -177,7 +177,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def my_shards(self) -> list[str]:
         """The shards this process (rank) and DataLoader worker read this epoch."""
-        rank, world = _rank_and_world()
+        rank, world = rank_and_world()
         rank = self.rank if self.rank is not None else rank
         world = self.world_size if self.world_size is not None else world
         worker_id, workers = self._reader()
@@ -343,7 +343,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def _items(self) -> Iterator[tuple[int, dict[str, Any], int]]:
         """(shard, row group, row) in the sampled, shuffled order of this reader."""
-        rank, _ = _rank_and_world()
+        rank, _ = rank_and_world()
         rank = self.rank if self.rank is not None else rank
         rng = np.random.default_rng([self.seed, self.epoch, rank, self._reader()[0]])
         buffer: list[tuple[int, dict[str, Any], int]] = []

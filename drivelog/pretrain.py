@@ -76,6 +76,8 @@ class Autoencoder(nn.Module):
         return heads
 
 
+#: The heads' losses, in the order a summary and the progress line give them.
+HEADS = ("rgb", "depth", "segmentation")
 #: Depth targets are log(1 + metres), scaled so that the far limit of a 16-bit PNG is 1.
 DEPTH_SCALE = float(np.log1p(65.535))
 

@@ -1,17 +1,16 @@
 """The training recipe (the paper's Appendix: SGD, batch 256, 200k steps, lr 0.01 decayed
-linearly, momentum 0.9, weight decay 1e-4) and checkpoints as safetensors.
+linearly, momentum 0.9, weight decay 1e-4), and the safetensors files of checkpoints.
 
-A checkpoint holds the model, the optimizer's state, the learning-rate schedule's step, the RNG
-states and where the data stream was (epoch, batches each loader worker had delivered), so that
-`--resume` continues exactly where a run stopped. Only tensors and a JSON string metadata go
-into the file: nothing is unpickled when it is read.
+A checkpoint (written by drivelog.trainer) holds the model, the optimizer's state, the
+learning-rate schedule's step, the RNG states and where the data stream was (epoch, batches each
+loader worker had delivered), so that `--resume` continues exactly where a run stopped. Only
+tensors and a JSON string metadata go into the file: nothing is unpickled when it is read.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -65,41 +64,6 @@ def batch_loss(
     return (weights * per_signal).sum(), per_signal.detach()
 
 
-def _rng_tensors() -> dict[str, Tensor]:
-    out = {"rng.torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        for i, state in enumerate(torch.cuda.get_rng_state_all()):
-            out[f"rng.cuda.{i}"] = state
-    return out
-
-
-def save_checkpoint(
-    path: Path,
-    policy: DrivingPolicy,
-    optimizer: torch.optim.Optimizer,
-    schedule: torch.optim.lr_scheduler.LRScheduler,
-    step: int,
-    state: dict[str, Any],
-) -> None:
-    """Write a checkpoint atomically: model, optimizer, schedule, RNG, step, data position."""
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    opt = optimizer.state_dict()
-    for index, values in opt["state"].items():
-        for name, value in values.items():
-            if isinstance(value, Tensor):
-                tensors[f"optimizer.{index}.{name}"] = value.detach().cpu().contiguous()
-    tensors.update(_rng_tensors())
-    metadata = {
-        "format": CHECKPOINT_FORMAT,
-        "step": str(step),
-        "model_config": json.dumps(policy.cfg.to_dict()),
-        "param_groups": json.dumps(opt["param_groups"]),
-        "schedule": json.dumps(schedule.state_dict().get("last_epoch", step)),
-        "state": json.dumps(state),
-    }
-    write_safetensors(path, tensors, metadata)
-
-
 def write_safetensors(path: Path, tensors: dict[str, Tensor], metadata: dict[str, str]) -> None:
     """Write a safetensors file atomically.
 
@@ -133,7 +97,7 @@ def model_from_checkpoint(path: Path) -> DrivingPolicy:
     # field is gone, SV and MV load as they were, and such an MVF cannot.
     config.pop("flow_channels", None)
     policy = DrivingPolicy(ModelConfig.from_dict(config))
-    state = _model_state(load_file(str(path)))
+    state = model_state(load_file(str(path)))
     if any(k.startswith("flow_encoder.") for k in state):
         raise DrivelogError(
             f"{path}: an MVF from before its flow model (DIS flow into a random encoder); "
@@ -143,38 +107,9 @@ def model_from_checkpoint(path: Path) -> DrivingPolicy:
     return policy
 
 
-def _model_state(tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+def model_state(tensors: dict[str, Tensor]) -> dict[str, Tensor]:
     """The model's state dict inside a checkpoint's tensors (keys `model.*`)."""
     return {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
-
-
-def load_checkpoint(
-    path: Path,
-    policy: DrivingPolicy,
-    optimizer: torch.optim.Optimizer,
-    schedule: torch.optim.lr_scheduler.LRScheduler,
-) -> tuple[int, dict[str, Any]]:
-    """Restore everything `save_checkpoint` wrote; returns (step, data position)."""
-    metadata = read_metadata(path)
-    tensors = load_file(str(path))
-    policy.load_state_dict(_model_state(tensors))
-    device = policy.device
-    state: dict[int, dict[str, Tensor]] = {}
-    for key, value in tensors.items():
-        if key.startswith("optimizer."):
-            _, index, name = key.split(".", 2)
-            state.setdefault(int(index), {})[name] = value.to(device)
-    optimizer.load_state_dict(
-        {"state": state, "param_groups": json.loads(metadata["param_groups"])}
-    )
-    schedule.last_epoch = int(json.loads(metadata["schedule"]))
-    schedule._last_lr = [g["lr"] for g in optimizer.param_groups]
-    torch.set_rng_state(tensors["rng.torch"])
-    if torch.cuda.is_available():
-        states = [tensors[k] for k in sorted(tensors) if k.startswith("rng.cuda.")]
-        if states:
-            torch.cuda.set_rng_state_all(states)
-    return int(metadata["step"]), json.loads(metadata["state"])
 
 
 def target_stats(data: ShardDataset) -> dict[str, tuple[float, float]]:

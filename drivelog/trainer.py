@@ -1,74 +1,443 @@
-"""The loop that perception and flow pretraining share: epochs over an iterable dataset that
-reshuffles itself by its `epoch`, AdamW on a loss of named parts, a progress report every 5 s
-(and at the first and last step), and one error where an epoch gives no batch.
+"""The one training loop of the policy (`drivelog train`) and both pretrainings (`drivelog
+pretrain`, `--flow`): the process group under torchrun, where the data stream is, optimizer steps
+epoch after epoch with the losses averaged over the ranks, and checkpoints that hold all of it, so
+that a resumed run sees the very batches, and takes the very steps, it would have taken.
 
-(The policy's own trainer, with distributed ranks, checkpoints and exact resume, is
-pipelines/train.py; issue 35's item 3 asks for one loop for all three.)
+A data source plays one epoch per pass (a persistent loader worker iterates its own copy, which
+the trainer's process cannot reach), makes whole batches in its loader worker, names the reader
+that made each (`worker`), and passes over the batches a position says each reader delivered
+before a resume: `drivelog.loader.ShardDataset` for the policy, `Batches` over a pretraining's
+samples.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
 
+import numpy as np
 import torch
+from safetensors.torch import load_file
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, IterableDataset
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from drivelog import atomic
 from drivelog.errors import DrivelogError
+from drivelog.loader import rank_and_world
+from drivelog.train import model_state, read_metadata, write_safetensors
 
-#: A batch's loss to step on, and the named parts to keep (as floats) for the report.
-Loss = Callable[[dict[str, Tensor]], tuple[Tensor, dict[str, float]]]
-#: Told the step, the samples per second so far and every part's values so far.
-Report = Callable[[int, float, dict[str, list[float]]], None]
+#: A batch's loss to step on, and its parts (a 1-D tensor, detached) to report.
+Loss = Callable[[dict[str, Tensor]], tuple[Tensor, Tensor]]
+
+
+def distributed() -> tuple[int, int, torch.device]:
+    """(rank, world size, device); joins the process group when started by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    cuda = torch.cuda.is_available()
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    device = torch.device(f"cuda:{local}" if cuda else "cpu")
+    if world > 1 and not torch.distributed.is_initialized():
+        if cuda:
+            torch.cuda.set_device(device)
+        torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    rank = torch.distributed.get_rank() if world > 1 else 0
+    return rank, world, device
+
+
+def parallel(model: nn.Module, device: torch.device, world: int) -> nn.Module:
+    """`model` as this rank trains it: wrapped for DistributedDataParallel under torchrun."""
+    if world == 1:
+        return model
+    return nn.parallel.DistributedDataParallel(
+        model, device_ids=[device.index] if device.type == "cuda" else None
+    )
+
+
+def finish(world: int) -> None:
+    """Every rank waits here for the others (rank 0's writes) before it returns."""
+    if world > 1:
+        torch.distributed.barrier()
+
+
+@dataclass
+class Position:
+    """Where a run is: its optimizer step, and where the data stream is (the epoch, the batches
+    each loader worker has delivered in it, the worker whose batch comes next), all of which a
+    checkpoint keeps so that a resumed run sees the very batches it would have seen."""
+
+    step: int = 0
+    epoch: int = 0
+    consumed: dict[int, int] = field(default_factory=dict)
+    next_worker: int = 0
+
+    def took(self, worker: int, workers: int) -> None:
+        self.consumed[worker] = self.consumed.get(worker, 0) + 1
+        self.next_worker = (worker + 1) % max(workers, 1)
+
+    def next_epoch(self) -> None:
+        self.epoch, self.consumed, self.next_worker = self.epoch + 1, {}, 0
+
+    def data_state(self) -> dict[str, Any]:
+        return {"epoch": self.epoch, "consumed": self.consumed, "next_worker": self.next_worker}
+
+    @classmethod
+    def restored(cls, step: int, data: dict[str, Any]) -> Position:
+        consumed = {int(k): int(v) for k, v in data["consumed"].items()}
+        return cls(step, int(data["epoch"]), consumed, int(data.get("next_worker", 0)))
+
+
+class Samples(Protocol):
+    """A pretraining's samples: one epoch's share of a reader, in its seeded order."""
+
+    def pieces(self) -> tuple[int, str]:
+        """How many pieces the readers share out, and what a piece is ("image files")."""
+        ...
+
+    def stream(self, epoch: int, slot: int, slots: int, skip: int) -> Iterator[dict[str, Tensor]]:
+        """Reader `slot` of `slots`' samples of `epoch`, the first `skip` passed over (not
+        decoded, where the samples can)."""
+        ...
+
+
+class Batches(IterableDataset[dict[str, Tensor]]):
+    """Samples batched in the loader worker that reads them, as DataLoader's own batching
+    would (each reader its own batches; `drop_last`: its last, short one left out), each batch
+    naming its reader; each rank's readers read their own share (slot rank * readers + reader).
+    The first pass starts at `pos`; each later pass is the next epoch from its start."""
+
+    def __init__(self, samples: Samples, batch_size: int, drop_last: bool, pos: Position) -> None:
+        self.samples, self.batch_size, self.drop_last = samples, batch_size, drop_last
+        self.epoch, self.skip, self.first = pos.epoch, dict(pos.consumed), pos.next_worker
+        self._passes = 0
+
+    def __iter__(self) -> Iterator[dict[str, Tensor]]:
+        if self._passes:
+            self.epoch, self.skip, self.first = self.epoch + 1, {}, 0
+        self._passes += 1
+        worker = get_worker_info()
+        reader, readers = (
+            ((worker.id + self.first) % worker.num_workers, worker.num_workers)
+            if worker is not None
+            else (0, 1)
+        )
+        rank, world = rank_and_world()
+        slot, slots = rank * readers + reader, world * readers
+        skip = self.skip.get(reader, 0) * self.batch_size
+        batch: list[dict[str, Tensor]] = []
+        for sample in self.samples.stream(self.epoch, slot, slots, skip):
+            batch.append(sample)
+            if len(batch) == self.batch_size:
+                yield _collate(batch, reader)
+                batch = []
+        if batch and not self.drop_last:
+            yield _collate(batch, reader)
+
+
+def _collate(samples: list[dict[str, Tensor]], reader: int) -> dict[str, Tensor]:
+    batch = {name: torch.stack([s[name] for s in samples]) for name in samples[0]}
+    return {**batch, "worker": torch.tensor(reader)}
+
+
+def loader(data: IterableDataset[Any], workers: int, device: torch.device) -> DataLoader[Any]:
+    """The one loader of a run: its workers persist from epoch to epoch."""
+    return DataLoader(
+        data,
+        batch_size=None,
+        num_workers=workers,
+        pin_memory=device.type == "cuda",
+        persistent_workers=workers > 0,
+    )
+
+
+def steps(
+    data: DataLoader[Any],
+    readers: int,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler | None,
+    loss: Loss,
+    pos: Position,
+    stop: int,
+    empty: str,
+) -> Iterator[tuple[Tensor, float]]:
+    """Optimizer steps up to step `stop`, epoch after epoch, advancing `pos`; yields after each
+    step its loss's parts (averaged over the ranks) and the learning rate it used.
+
+    Raises:
+        DrivelogError: an epoch gave no batch (`empty` says why).
+    """
+    world = torch.distributed.get_world_size() if torch.distributed.is_initialized() else 1
+    model.train()
+    while pos.step < stop:
+        delivered = False
+        for batch in data:
+            delivered = True
+            pos.took(int(batch["worker"]), readers)
+            total, parts = loss(batch)
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            lr = float(optimizer.param_groups[0]["lr"])
+            if schedule is not None:
+                schedule.step()
+            pos.step += 1
+            if world > 1:
+                torch.distributed.all_reduce(parts)
+                parts /= world
+            yield parts, lr
+            if pos.step >= stop:
+                return
+        if not delivered and not pos.consumed:
+            raise DrivelogError(empty)
+        pos.next_epoch()
+
+
+def _rng_tensors() -> dict[str, Tensor]:
+    out = {"rng.torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, state in enumerate(torch.cuda.get_rng_state_all()):
+            out[f"rng.cuda.{i}"] = state
+    return out
+
+
+def save_checkpoint(
+    path: Path,
+    fmt: str,
+    model: nn.Module,
+    model_config: dict[str, Any],
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler | None,
+    pos: Position,
+    extra: dict[str, str] | None = None,
+) -> None:
+    """Write a checkpoint atomically: model, optimizer, schedule, RNG, step, data position
+    (and `extra` metadata: what else the run must carry over a resume)."""
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    opt = optimizer.state_dict()
+    for index, values in opt["state"].items():
+        for name, value in values.items():
+            if isinstance(value, Tensor):
+                tensors[f"optimizer.{index}.{name}"] = value.detach().cpu().contiguous()
+    tensors.update(_rng_tensors())
+    metadata = {
+        "format": fmt,
+        "step": str(pos.step),
+        "model_config": json.dumps(model_config),
+        "param_groups": json.dumps(opt["param_groups"]),
+    }
+    if schedule is not None:
+        metadata["schedule"] = json.dumps(schedule.state_dict().get("last_epoch", pos.step))
+    metadata["state"] = json.dumps(pos.data_state())
+    write_safetensors(path, tensors, {**metadata, **(extra or {})})
+
+
+def load_checkpoint(
+    path: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler | None,
+) -> tuple[Position, dict[str, str]]:
+    """Restore everything `save_checkpoint` wrote; the run's position, and the metadata."""
+    metadata = read_metadata(path)
+    tensors = load_file(str(path))
+    model.load_state_dict(model_state(tensors))
+    device = next(model.parameters()).device
+    state: dict[int, dict[str, Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optimizer."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value.to(device)
+    optimizer.load_state_dict(
+        {"state": state, "param_groups": json.loads(metadata["param_groups"])}
+    )
+    if schedule is not None:
+        schedule.last_epoch = int(json.loads(metadata["schedule"]))
+        schedule._last_lr = [g["lr"] for g in optimizer.param_groups]
+    torch.set_rng_state(tensors["rng.torch"])
+    if torch.cuda.is_available():
+        states = [tensors[k] for k in sorted(tensors) if k.startswith("rng.cuda.")]
+        if states:
+            torch.cuda.set_rng_state_all(states)
+    pos = Position.restored(int(metadata["step"]), json.loads(metadata["state"]))
+    return pos, metadata
+
+
+#: The format of a pretraining's checkpoint (`WEIGHTS.checkpoint`, beside its weights).
+PRETRAIN_CHECKPOINT = "drivelog-pretrain-checkpoint"
+#: A part's first value and this many of its latest are kept: all a summary and a report show.
+RECENT = 50
+
+
+def pretrain_checkpoint(weights: Path) -> Path:
+    """Where a pretraining keeps its checkpoint until its weights are written."""
+    return weights.with_name(weights.name + ".checkpoint")
+
+
+def is_pretrain_checkpoint(path: Path) -> bool:
+    try:
+        return path.is_file() and read_metadata(path).get("format") == PRETRAIN_CHECKPOINT
+    except DrivelogError:  # not a safetensors file
+        return False
+
+
+class Settings(Protocol):
+    """A pretraining's settings that the loop reads (pipelines.config.PretrainConfig)."""
+
+    @property
+    def steps(self) -> int: ...
+    @property
+    def batch_size(self) -> int: ...  # the global batch: under torchrun each rank its share
+    @property
+    def workers(self) -> int: ...
+    @property
+    def lr(self) -> float: ...
 
 
 @dataclass(frozen=True)
 class Budget:
-    """How long and in what batches a pretraining runs."""
+    """How long and in what batches a pretraining runs, and how it keeps its checkpoint."""
 
-    steps: int
-    batch_size: int
-    workers: int
-    lr: float
-    drop_last: bool  # an epoch's last, short batch is left out
+    settings: Settings
+    weights: Path  # what the pretraining writes; its checkpoint lies beside until then
+    run: dict[str, Any]  # what the run is (its config, its data): a resume must be the same
+    drop_last: bool  # a reader's last, short batch of an epoch is left out
     empty: str  # the error when an epoch gives not one batch
+    resume: bool = False  # from the checkpoint, where there is one
+    stop_after: int | None = None  # steps of this invocation, then a checkpoint
+    checkpoint_every: int = 500
+
+    @property
+    def checkpoint(self) -> Path:
+        return pretrain_checkpoint(self.weights)
+
+
+def first_and_final(parts: dict[str, list[float]], names: Iterable[str]) -> dict[str, Any]:
+    """For a summary: each named part's first value and the mean of its latest (RECENT)."""
+    return {
+        k: {"first": parts[k][0], "final": float(np.mean(parts[k][-RECENT:]))}
+        for k in names
+        if parts.get(k)
+    }
+
+
+@dataclass
+class Fitted:
+    """What a pretraining did: each part's first and latest values, where it stopped."""
+
+    parts: dict[str, list[float]]
+    step: int
+    complete: bool
+    master: bool  # this process is rank 0, the one that writes
+
+    @property
+    def not_written(self) -> dict[str, Any] | None:
+        """What a pretraining returns where this process writes no weights: stopped early
+        (`{"stopped_at": step}`), or under torchrun a rank other than 0 (`{}`)."""
+        if not self.complete:
+            return {"stopped_at": self.step}
+        return None if self.master else {}
+
+
+#: A pretraining's loss: the model as this rank trains it and a batch on its device, to the
+#: loss to step on and the values of its named parts (those the batch had).
+PartsLoss = Callable[[nn.Module, dict[str, Tensor]], tuple[Tensor, dict[str, float]]]
+#: Told the step, the samples per second since the start and every part's kept values.
+Report = Callable[[int, float, dict[str, list[float]]], None]
 
 
 def fit(
-    model: nn.Module, data: IterableDataset[Any], loss: Loss, budget: Budget, report: Report
-) -> dict[str, list[float]]:
-    """Train `model` for `budget.steps` steps on `data`; every part's value at every step."""
-    device = next(model.parameters()).device
-    optimizer = torch.optim.AdamW(model.parameters(), lr=budget.lr, weight_decay=1e-4)
-    seen: dict[str, list[float]] = {}
-    step, t0, last = 0, time.monotonic(), 0.0
-    model.train()
-    while step < budget.steps:
-        loader = DataLoader(
-            data,
-            batch_size=budget.batch_size,
-            num_workers=budget.workers,
-            drop_last=budget.drop_last,
+    model: nn.Module,
+    samples: Samples,
+    loss: PartsLoss,
+    names: tuple[str, ...],
+    budget: Budget,
+    report: Report,
+) -> Fitted:
+    """Pretrain `model` with AdamW for `budget.settings.steps` steps (or `stop_after` of them) on
+    `samples`, on this rank's device and share of the data; a report every 5 s (and at the
+    first and last step); a checkpoint every `checkpoint_every` steps and where it stops,
+    from which `budget.resume` continues exactly.
+
+    Raises:
+        DrivelogError: a batch that does not split over the ranks, an empty epoch, a file at
+            the checkpoint's path that is not drivelog's.
+    """
+    rank, world, device = distributed()
+    if budget.settings.batch_size % world:
+        raise DrivelogError(
+            f"--batch-size {budget.settings.batch_size} does not split over {world} ranks"
         )
-        got = 0
-        for batch in loader:
-            got += 1
-            total, parts = loss({k: v.to(device) for k, v in batch.items()})
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
-            step += 1
-            for name, value in parts.items():
-                seen.setdefault(name, []).append(value)
-            if time.monotonic() - last >= 5 or step in (1, budget.steps):
-                last = time.monotonic()
-                report(step, step * budget.batch_size / max(last - t0, 1e-9), seen)
-            if step >= budget.steps:
-                break
-        if got == 0:
-            raise DrivelogError(budget.empty)
-        data.epoch += 1  # type: ignore[attr-defined]
-    return seen
+    count, piece = samples.pieces()
+    if count < world:
+        raise DrivelogError(
+            f"{count} {piece} for {world} ranks: each rank reads its own; run fewer"
+        )
+    atomic.refuse_unless_own(
+        budget.checkpoint, "a drivelog pretraining checkpoint", is_pretrain_checkpoint
+    )
+    model.to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=budget.settings.lr, weight_decay=1e-4)
+    pos, seen = Position(), {}
+    run = json.dumps(budget.run, sort_keys=True)
+    if budget.resume and budget.checkpoint.is_file():
+        if read_metadata(budget.checkpoint).get("run") != run:
+            raise DrivelogError(
+                f"{budget.checkpoint}: --resume with another configuration or other data "
+                "than the checkpoint's"
+            )
+        pos, metadata = load_checkpoint(budget.checkpoint, model, optimizer, None)
+        seen = json.loads(metadata["parts"])
+    stop = (
+        budget.settings.steps
+        if budget.stop_after is None
+        else min(budget.settings.steps, pos.step + budget.stop_after)
+    )
+    data = loader(
+        Batches(samples, budget.settings.batch_size // world, budget.drop_last, pos),
+        budget.settings.workers,
+        device,
+    )
+    trained = parallel(model, device, world)
+
+    def batch_loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        total, parts = loss(trained, {k: v.to(device) for k, v in batch.items()})
+        values = [parts.get(name, float("nan")) for name in names]
+        return total, torch.tensor(values, dtype=torch.float64, device=device)
+
+    def save() -> None:
+        extra = {"run": run, "parts": json.dumps(seen)}
+        save_checkpoint(
+            budget.checkpoint, PRETRAIN_CHECKPOINT, model, {}, optimizer, None, pos, extra
+        )
+
+    first, t0, last = pos.step, time.monotonic(), 0.0
+    for values, _ in steps(
+        data, budget.settings.workers, trained, optimizer, None, batch_loss, pos, stop, budget.empty
+    ):
+        if rank:
+            continue  # the other ranks only train
+        for name, value in zip(names, values.tolist(), strict=True):
+            if value == value:  # not NaN: the part was in the batch (on every rank)
+                kept = seen.setdefault(name, [])
+                kept.append(value)
+                if len(kept) > RECENT + 1:
+                    del kept[1]
+        if time.monotonic() - last >= 5 or pos.step in (first + 1, budget.settings.steps):
+            last = time.monotonic()
+            report(
+                pos.step,
+                (pos.step - first) * budget.settings.batch_size / max(last - t0, 1e-9),
+                seen,
+            )
+        if pos.step % budget.checkpoint_every == 0 and pos.step < stop:
+            save()
+    complete = pos.step >= budget.settings.steps
+    if rank == 0 and not complete:
+        save()
+    finish(world)
+    return Fitted(seen, pos.step, complete, rank == 0)

@@ -11,6 +11,7 @@ own state dict.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +19,13 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
+from drivelog import atomic
 from drivelog.errors import DrivelogError
 from drivelog.flow import WEIGHTS_VERSION
 from drivelog.model import DrivingPolicy
+from drivelog.records import as_recorded
 from drivelog.train import read_metadata, write_safetensors
+from drivelog.trainer import pretrain_checkpoint
 
 PERCEPTION_FORMAT = "drivelog-perception"
 FLOW_FORMAT = "drivelog-flow"
@@ -41,6 +45,30 @@ def has_format(path: Path, name: str) -> bool:
         return path.is_file() and read_metadata(path).get("format") == json.dumps(name)
     except DrivelogError:  # not a safetensors file
         return False
+
+
+def finished_summary(
+    path: Path, what: str, is_weights: Callable[[Path], bool], run: dict[str, Any], resume: bool
+) -> dict[str, Any] | None:
+    """Before a pretraining writes `path`: refuse what drivelog did not write (`what` names
+    what it would be); with `resume`, the summary of the weights there where the pretraining
+    `run` (its config and datasets) finished them. None: it is to train (no `resume`, a
+    checkpoint to continue, or no weights yet).
+
+    Raises:
+        DrivelogError: a file drivelog did not write, or, to resume, weights of another
+            configuration or other data.
+    """
+    atomic.refuse_unless_own(path, what, is_weights)
+    if not resume or pretrain_checkpoint(path).is_file() or not is_weights(path):
+        return None
+    summary = {k: json.loads(v) for k, v in read_metadata(path).items()}
+    if {k: summary.get(k) for k in run} != as_recorded(run):
+        raise DrivelogError(
+            f"{path}: weights of another configuration or other data; --resume continues "
+            "only the same pretraining (without it, they are replaced)"
+        )
+    return summary
 
 
 def is_perception_weights(path: Path) -> bool:

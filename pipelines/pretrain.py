@@ -16,21 +16,26 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import IterableDataset, get_worker_info
 
 from drivelog import __version__, atomic
 from drivelog.dataset import label_column, open_dataset, read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
-from drivelog.pretrain import Autoencoder, pretrain_losses
-from drivelog.storage import StoragePath
-from drivelog.trainer import Budget, fit
-from drivelog.weights import ENCODER, PERCEPTION_FORMAT, is_perception_weights, write_weights
+from drivelog.pretrain import HEADS, Autoencoder, pretrain_losses
+from drivelog.storage import StoragePath, remove
+from drivelog.trainer import Budget, first_and_final, fit, pretrain_checkpoint
+from drivelog.weights import (
+    ENCODER,
+    PERCEPTION_FORMAT,
+    finished_summary,
+    is_perception_weights,
+    write_weights,
+)
 from pipelines.config import PretrainConfig
 
 
-class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
+class CameraImages:
     """Every stored camera image of some datasets, shuffled per epoch, each with its labels:
     `image` (H, W, 3) uint8 RGB, `depth` (H, W) metres and `has_depth`, `segmentation` (H, W)
     class ids (-1 where the image has none). Only front images carry labels."""
@@ -51,7 +56,7 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
                 f"{', '.join(map(str, datasets))}: no images to pretrain on (a dataset ingested "
                 "without cameras has none)"
             )
-        self.seed, self.epoch = seed, 0
+        self.seed = seed
 
     def _sample(self, jpeg: bytes, depth: bytes, classes: bytes) -> dict[str, torch.Tensor]:
         image = decode_jpeg(jpeg)
@@ -65,12 +70,17 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
             "segmentation": torch.from_numpy(np.asarray(seg, dtype=np.int64)),
         }
 
-    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
-        worker = get_worker_info()
-        wid, workers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
-        rng = np.random.default_rng([self.seed, self.epoch, wid])
-        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.files))
-        for index in order[wid::workers]:
+    def pieces(self) -> tuple[int, str]:
+        return len(self.files), "image files (ingest units)"
+
+    def stream(
+        self, epoch: int, slot: int, slots: int, skip: int
+    ) -> Iterator[dict[str, torch.Tensor]]:
+        """Reader `slot` of `slots`: its share of the files in the epoch's order, each file's
+        images in a shuffled order; the first `skip` are not decoded."""
+        rng = np.random.default_rng([self.seed, epoch, slot])
+        order = np.random.default_rng([self.seed, epoch]).permutation(len(self.files))
+        for index in order[slot::slots]:
             path, cameras, labels = self.files[int(index)]
             table = read_parquet(path, cameras + labels)
             none = [b""] * len(table)
@@ -90,7 +100,17 @@ class CameraImages(IterableDataset[dict[str, torch.Tensor]]):
                     )
                 ]
             for k in rng.permutation(len(items)):
+                if skip:
+                    skip -= 1
+                    continue
                 yield self._sample(*items[int(k)])
+
+
+def _loss(
+    trained: torch.nn.Module, batch: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, float]]:
+    parts = pretrain_losses(trained(batch["image"]), batch)
+    return torch.stack(list(parts.values())).sum(), {k: v.item() for k, v in parts.items()}
 
 
 @atomic.writes_to("out", "pretrain", folder=False, inputs=("datasets",))
@@ -99,40 +119,46 @@ def run_pretrain(
     out: Path,
     cfg: PretrainConfig | None = None,
     echo: Callable[[str], None] | None = None,
+    *,
+    resume: bool = False,
+    stop_after: int | None = None,
 ) -> dict[str, Any]:
-    """Pretrain the encoder on the datasets' images; write WEIGHTS; return a summary."""
+    """Pretrain the encoder on the datasets' images; write WEIGHTS; return a summary (or,
+    stopped by `stop_after`, `{"stopped_at": step}`; `resume` continues from the checkpoint
+    beside WEIGHTS)."""
     cfg = cfg or PretrainConfig()
-    atomic.refuse_unless_own(out, "drivelog perception weights", is_perception_weights)
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    run = {"config": asdict(cfg), "datasets": [str(p.resolve()) for p in datasets]}
+    what = "drivelog perception weights"
+    done = finished_summary(out, what, is_perception_weights, run, resume)
+    if done is not None:
+        echo(f"{out}: already trained ({cfg.steps} steps)")
+        return done
     torch.manual_seed(cfg.seed)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model_cfg = ModelConfig(width=cfg.width)
     images = CameraImages(datasets, cfg.seed)
-    model = Autoencoder(model_cfg, images.depth, images.classes).to(device)
-
-    def loss(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        parts = pretrain_losses(model(batch["image"]), batch)
-        return torch.stack(list(parts.values())).sum(), {k: v.item() for k, v in parts.items()}
+    model = Autoencoder(model_cfg, images.depth, images.classes)
 
     def report(step: int, rate: float, seen: dict[str, list[float]]) -> None:
         recent = ", ".join(f"{k} {np.mean(v[-50:]):.4f}" for k, v in seen.items())
         echo(f"pretrain step {step}/{cfg.steps}: {recent}, {rate:.0f} images/s")
 
     empty = f"fewer images than one batch of {cfg.batch_size}"
-    budget = Budget(cfg.steps, cfg.batch_size, cfg.workers, cfg.lr, drop_last=True, empty=empty)
-    head_losses = fit(model, images, loss, budget, report)
-    losses = head_losses["rgb"]
+    budget = Budget(cfg, out, run, True, empty, resume=resume, stop_after=stop_after)
+    fitted = fit(model, images, _loss, HEADS, budget, report)
+    if fitted.not_written is not None:
+        return fitted.not_written
+    heads = first_and_final(fitted.parts, fitted.parts)
     summary = {
         "format": PERCEPTION_FORMAT,
         "drivelog_version": __version__,
-        "config": asdict(cfg),
+        "config": run["config"],
         "model_config": model_cfg.to_dict(),
-        "datasets": [str(p.resolve()) for p in datasets],
-        "first_loss": losses[0],
-        "final_loss": float(np.mean(losses[-50:])),
-        "heads": {
-            k: {"first": v[0], "final": float(np.mean(v[-50:]))} for k, v in head_losses.items()
-        },
+        "datasets": run["datasets"],
+        "first_loss": heads["rgb"]["first"],
+        "final_loss": heads["rgb"]["final"],
+        "heads": heads,
     }
     write_weights(out, ENCODER, model.encoder, summary)
+    remove(pretrain_checkpoint(out))
     return summary

@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import IterableDataset, get_worker_info
 
 from drivelog import __version__, atomic
 from drivelog.dataset import FLOW_LABEL, UnitImages, open_dataset
@@ -25,9 +24,9 @@ from drivelog.errors import DrivelogError
 from drivelog.flow import WEIGHTS_VERSION, FlowNet, dis_flow, supervised_loss, unsupervised_loss
 from drivelog.images import decode_flow, decode_jpeg
 from drivelog.model import ModelConfig
-from drivelog.storage import StoragePath
-from drivelog.trainer import Budget, fit
-from drivelog.weights import FLOW, FLOW_FORMAT, is_flow_weights, write_weights
+from drivelog.storage import StoragePath, remove
+from drivelog.trainer import Budget, first_and_final, fit, pretrain_checkpoint
+from drivelog.weights import FLOW, FLOW_FORMAT, finished_summary, is_flow_weights, write_weights
 from pipelines.config import PretrainConfig
 
 #: Pairs further apart than this many median frame periods are not labelled by the later
@@ -40,7 +39,7 @@ PARTS = ("supervised", "photometric")
 Pair = tuple[StoragePath, str, int, int, str, int, int, bool]
 
 
-class FramePairs(IterableDataset[dict[str, torch.Tensor]]):
+class FramePairs:
     """Every pair of consecutive front frames of an episode, shuffled per epoch: `first`,
     `second` (H, W, 3) uint8 RGB, `flow` (2, H, W) pixels and `valid` (H, W), `labelled`."""
 
@@ -72,7 +71,7 @@ class FramePairs(IterableDataset[dict[str, torch.Tensor]]):
                 )
         if not self.pairs:
             raise DrivelogError(f"{', '.join(map(str, datasets))}: no consecutive front frames")
-        self.seed, self.epoch = seed, 0
+        self.seed = seed
 
     @property
     def labelled(self) -> int:
@@ -101,19 +100,26 @@ class FramePairs(IterableDataset[dict[str, torch.Tensor]]):
         """Image-file readers for datasets with true flow and without."""
         return {True: UnitImages(["front", FLOW_LABEL], keep=8), False: UnitImages(["front"])}
 
-    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
-        worker = get_worker_info()
-        wid, workers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
-        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.pairs))
+    def pieces(self) -> tuple[int, str]:
+        return len(self.pairs), "frame pairs"
+
+    def stream(
+        self, epoch: int, slot: int, slots: int, skip: int
+    ) -> Iterator[dict[str, torch.Tensor]]:
+        """Reader `slot` of `slots`: its share of the pairs, read unit by unit in a shuffled
+        order of units; the first `skip` are not decoded."""
+        order = np.random.default_rng([self.seed, epoch]).permutation(len(self.pairs))
         units = self.readers()
-        # Each worker a share of the pairs; read unit by unit, in a shuffled order of units.
-        mine = [self.pairs[int(i)] for i in order[wid::workers]]
+        mine = [self.pairs[int(i)] for i in order[slot::slots]]
         mine.sort(key=lambda p: (str(p[0]), p[4], p[5]))
         blocks = [mine[i : i + 256] for i in range(0, len(mine), 256)]
-        rng = np.random.default_rng([self.seed, self.epoch, wid])
+        rng = np.random.default_rng([self.seed, epoch, slot])
         for b in rng.permutation(len(blocks)):
             block = blocks[int(b)]
             for k in rng.permutation(len(block)):
+                if skip:
+                    skip -= 1
+                    continue
                 yield self.sample(block[int(k)], units)
 
 
@@ -159,45 +165,44 @@ def run_pretrain_flow(
     cfg: PretrainConfig | None = None,
     heldout: Sequence[StoragePath] = (),
     echo: Callable[[str], None] | None = None,
+    *,
+    resume: bool = False,
+    stop_after: int | None = None,
 ) -> dict[str, Any]:
     """Train the flow model on the datasets' front frame pairs; write FLOW; return a summary
-    (with `heldout`: the end-point errors there, `flow_errors`)."""
+    (with `heldout`: the end-point errors there, `flow_errors`), or, stopped by `stop_after`,
+    `{"stopped_at": step}` (`resume` continues from the checkpoint beside FLOW)."""
     cfg = cfg or PretrainConfig()
-    atomic.refuse_unless_own(out, "drivelog optical-flow weights", is_flow_weights)
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    run = {"config": asdict(cfg), "datasets": [str(p.resolve()) for p in datasets]}
+    done = finished_summary(out, "drivelog optical-flow weights", is_flow_weights, run, resume)
+    if done is not None:
+        echo(f"{out}: already trained ({cfg.steps} steps)")
+        return done
     torch.manual_seed(cfg.seed)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model_cfg = ModelConfig(kind="mvf", width=cfg.width)
     pairs = FramePairs(datasets, cfg.seed)
     echo(f"flow: {len(pairs.pairs)} frame pairs, {pairs.labelled} with true flow")
-    model = FlowNet(model_cfg.scaled).to(device)
+    model = FlowNet(model_cfg.scaled)
 
     def report(step: int, rate: float, seen: dict[str, list[float]]) -> None:
         recent = ", ".join(f"{k} {np.mean(seen[k][-50:]):.3f}" for k in PARTS if seen.get(k))
         echo(f"pretrain flow step {step}/{cfg.steps}: {recent}, {rate:.1f} pairs/s")
 
-    budget = Budget(
-        cfg.steps,
-        cfg.batch_size,
-        cfg.workers,
-        cfg.lr,
-        drop_last=False,
-        empty="no frame pairs to train on",
-    )
-    parts_seen = fit(model, pairs, lambda batch: _flow_loss(model, batch), budget, report)
+    empty = "no frame pairs to train on"
+    budget = Budget(cfg, out, run, False, empty, resume=resume, stop_after=stop_after)
+    fitted = fit(model, pairs, _flow_loss, PARTS, budget, report)
+    if fitted.not_written is not None:
+        return fitted.not_written
     summary: dict[str, Any] = {
         "format": FLOW_FORMAT,
         "format_version": WEIGHTS_VERSION,
         "drivelog_version": __version__,
-        "config": asdict(cfg),
+        "config": run["config"],
         "model_config": model_cfg.to_dict(),
-        "datasets": [str(p.resolve()) for p in datasets],
+        "datasets": run["datasets"],
         "pairs": {"all": len(pairs.pairs), "labelled": pairs.labelled},
-        "losses": {
-            k: {"first": parts_seen[k][0], "final": float(np.mean(parts_seen[k][-50:]))}
-            for k in PARTS
-            if parts_seen.get(k)
-        },
+        "losses": first_and_final(fitted.parts, PARTS),
     }
     if heldout:
         summary["end_point_error"] = {
@@ -205,11 +210,12 @@ def run_pretrain_flow(
             **flow_errors(model, heldout),
         }
     write_weights(out, FLOW, model, summary)
+    remove(pretrain_checkpoint(out))
     return summary
 
 
 def _flow_loss(
-    model: FlowNet, batch: dict[str, torch.Tensor]
+    model: torch.nn.Module, batch: dict[str, torch.Tensor]
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Supervised on the labelled pairs of the batch, photometric on the rest; the loss and
     the parts the batch had."""

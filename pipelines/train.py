@@ -14,13 +14,12 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 from torch.utils.data import DataLoader
 
 from drivelog import __version__, atomic
@@ -51,13 +50,22 @@ from drivelog.runs import (
 from drivelog.shards import MANIFEST, read_manifest, refuse_stale
 from drivelog.storage import StoragePath, remove, remove_files
 from drivelog.train import (
+    CHECKPOINT_FORMAT,
     batch_loss,
-    load_checkpoint,
     make_optimizer,
     model_from_checkpoint,
-    save_checkpoint,
     target_stats,
     trainable_groups,
+)
+from drivelog.trainer import (
+    Position,
+    distributed,
+    finish,
+    load_checkpoint,
+    loader,
+    parallel,
+    save_checkpoint,
+    steps,
 )
 from drivelog.weights import load_flow, load_perception
 from pipelines.config import RECORDING
@@ -83,30 +91,6 @@ def _remove_run(out: Path) -> None:
     remove_files(out / CHECKPOINTS, ("step-*.safetensors",))
     remove_files(out / EVAL, tuple(f"{s}{end}" for s in SPLITS for end in EVAL_FILES))
     remove(out / RECORD)  # the record last
-
-
-def distributed() -> tuple[int, int, torch.device]:
-    """(rank, world size, device); joins the process group when started by torchrun."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    cuda = torch.cuda.is_available()
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    device = torch.device(f"cuda:{local}" if cuda else "cpu")
-    if world > 1 and not torch.distributed.is_initialized():
-        if cuda:
-            torch.cuda.set_device(device)
-        torch.distributed.init_process_group("nccl" if cuda else "gloo")
-    rank = torch.distributed.get_rank() if world > 1 else 0
-    return rank, world, device
-
-
-def _save(
-    path: Path,
-    policy: DrivingPolicy,
-    optimizer: torch.optim.Optimizer,
-    schedule: torch.optim.lr_scheduler.LRScheduler,
-    pos: _Position,
-) -> None:
-    save_checkpoint(path, policy, optimizer, schedule, pos.step, pos.data_state())
 
 
 def _logged_step(line: str) -> int | None:
@@ -199,28 +183,6 @@ def _record(
             "sha256": files_hash([shards / MANIFEST]),
         },
     }
-
-
-@dataclass
-class _Position:
-    """Where a run is: its optimizer step, and where the data stream is (the epoch, the batches
-    each loader worker has delivered in it, the worker whose batch comes next), all of which a
-    checkpoint keeps so that a resumed run sees the very batches it would have seen."""
-
-    step: int = 0
-    epoch: int = 0
-    consumed: dict[int, int] = field(default_factory=dict)
-    next_worker: int = 0
-
-    def took(self, worker: int, workers: int) -> None:
-        self.consumed[worker] = self.consumed.get(worker, 0) + 1
-        self.next_worker = (worker + 1) % max(workers, 1)
-
-    def next_epoch(self) -> None:
-        self.epoch, self.consumed, self.next_worker = self.epoch + 1, {}, 0
-
-    def data_state(self) -> dict[str, Any]:
-        return {"epoch": self.epoch, "consumed": self.consumed, "next_worker": self.next_worker}
 
 
 def _check_shards(shards: StoragePath, cfg: TrainConfig, world: int) -> None:
@@ -319,35 +281,16 @@ def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
     return dict(saved.data) if saved.complete else None
 
 
-def _resume(
-    out: Path,
-    policy: DrivingPolicy,
-    optimizer: torch.optim.Optimizer,
-    schedule: torch.optim.lr_scheduler.LRScheduler,
-    echo: Callable[[str], None],
-) -> _Position:
-    """The position of the run's latest checkpoint, with everything else it holds restored."""
-    checkpoint = latest_checkpoint(out)
-    if checkpoint is None:
-        return _Position()
-    step, data = load_checkpoint(checkpoint, policy, optimizer, schedule)
-    echo(f"resuming {out} at step {step}")
-    consumed = {int(k): int(v) for k, v in data["consumed"].items()}
-    return _Position(step, int(data["epoch"]), consumed, int(data.get("next_worker", 0)))
-
-
 def _run_loader(
     shards: StoragePath,
     cfg: TrainConfig,
     policy: DrivingPolicy,
-    pos: _Position,
+    pos: Position,
     world: int,
     features: FeatureSet | None,
 ) -> tuple[DataLoader[Any], int]:
     """The loader of this rank for the rest of the run, and its worker count: one pass per
-    epoch, the first from the epoch at `pos` past the batches already consumed in it. Its
-    workers persist from epoch to epoch (each worker's dataset plays the next epoch on each
-    pass), so a small epoch does not pay for starting them again."""
+    epoch, the first from the epoch at `pos` past the batches already consumed in it."""
     data = ShardDataset(
         shards,
         "train",
@@ -365,49 +308,33 @@ def _run_loader(
     data.set_epoch(pos.epoch)
     # No more workers than this rank has shards (the same count on resume: it keys the skip).
     workers = min(cfg.workers, max(len(data.shards) // world, 1))
-    pin = policy.device.type == "cuda"
-    loader = DataLoader(
-        data, batch_size=None, num_workers=workers, pin_memory=pin, persistent_workers=workers > 0
-    )
-    return loader, workers
+    return loader(data, workers, policy.device), workers
 
 
-def _train_steps(
-    model: nn.Module,
+def _save(
+    path: Path,
     policy: DrivingPolicy,
     optimizer: torch.optim.Optimizer,
     schedule: torch.optim.lr_scheduler.LRScheduler,
-    shards: StoragePath,
-    cfg: TrainConfig,
-    pos: _Position,
-    stop: int,
-    world: int,
-    features: FeatureSet | None,
-) -> Iterator[tuple[Tensor, float]]:
-    """Optimizer steps up to step `stop`, epoch after epoch, advancing `pos`; yields after each
-    step its per-signal losses (averaged over the ranks) and the learning rate it used."""
-    loader, workers = _run_loader(shards, cfg, policy, pos, world, features)
-    while pos.step < stop:
-        delivered = False
-        for batch in loader:
-            delivered = True
-            pos.took(int(batch["worker"]), workers)
-            loss, per_signal = batch_loss(model, policy, batch, cfg)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            lr = float(schedule.get_last_lr()[0])
-            schedule.step()
-            pos.step += 1
-            if world > 1:
-                torch.distributed.all_reduce(per_signal)
-                per_signal /= world
-            yield per_signal, lr
-            if pos.step >= stop:
-                return
-        if not delivered and not pos.consumed:
-            raise DrivelogError(f"{shards}: an epoch of the train split gave no batch")
-        pos.next_epoch()
+    pos: Position,
+) -> None:
+    save_checkpoint(path, CHECKPOINT_FORMAT, policy, policy.cfg.to_dict(), optimizer, schedule, pos)
+
+
+def _resume(
+    out: Path,
+    policy: DrivingPolicy,
+    optimizer: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler,
+    echo: Callable[[str], None],
+) -> Position:
+    """The position of the run's latest checkpoint, with everything else it holds restored."""
+    checkpoint = latest_checkpoint(out)
+    if checkpoint is None:
+        return Position()
+    pos, _ = load_checkpoint(checkpoint, policy, optimizer, schedule)
+    echo(f"resuming {out} at step {pos.step}")
+    return pos
 
 
 class _Log:
@@ -420,7 +347,7 @@ class _Log:
         self.metrics, self.cfg, self.stop, self.echo = metrics, cfg, stop, echo
         self.last_t, self.last_step = time.monotonic(), step
 
-    def step(self, pos: _Position, per_signal: Tensor, lr: float) -> None:
+    def step(self, pos: Position, per_signal: Tensor, lr: float) -> None:
         cfg, step = self.cfg, pos.step
         if not (step % cfg.log_every == 0 or step in (1, self.stop)):
             return
@@ -510,12 +437,8 @@ def run_train(
         if finished is not None:
             echo(f"{out}: already trained ({finished['steps_done']} steps)")
             return finished
-    pos = _resume(out, policy, optimizer, schedule, echo) if resume else _Position()
-    model: nn.Module = policy
-    if world > 1:
-        model = nn.parallel.DistributedDataParallel(
-            policy, device_ids=[device.index] if device.type == "cuda" else None
-        )
+    pos = _resume(out, policy, optimizer, schedule, echo) if resume else Position()
+    model = parallel(policy, device, world)
     stop = cfg.steps if stop_after is None else min(cfg.steps, pos.step + stop_after)
     report = None  # the master process's
     if master_process:
@@ -525,10 +448,13 @@ def run_train(
 
     t0, first = time.monotonic(), pos.step
     validation: dict[str, Any] | None = None
-    policy.train()
-    for per_signal, lr in _train_steps(
-        model, policy, optimizer, schedule, shards, cfg, pos, stop, world, feature_set
-    ):
+    data, workers = _run_loader(shards, cfg, policy, pos, world, feature_set)
+    empty = f"{shards}: an epoch of the train split gave no batch"
+
+    def loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        return batch_loss(model, policy, batch, cfg)
+
+    for per_signal, lr in steps(data, workers, model, optimizer, schedule, loss, pos, stop, empty):
         if report is None:
             continue  # the other ranks only train
         report.step(pos, per_signal, lr)
@@ -555,6 +481,5 @@ def run_train(
         if complete:
             _save(out / FINAL, policy, optimizer, schedule, pos)
         write_record(out, record)
-    if world > 1:
-        torch.distributed.barrier()
+    finish(world)
     return record

@@ -17,7 +17,7 @@ from drivelog.config import TrainConfig
 from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.train import batch_loss, make_optimizer
-from pipelines.train import distributed
+from drivelog.trainer import distributed
 
 GLOBAL_BATCH = 16
 

@@ -52,6 +52,19 @@ def add_workers(parser: argparse.ArgumentParser, help_text: str) -> None:
     parser.add_argument("--workers", type=number(int, Range(1, 256)), default=None, help=help_text)
 
 
+def add_resume(parser: argparse.ArgumentParser, resume_help: str) -> None:
+    """`--resume` and `--stop-after N`: a training that stops with a checkpoint and goes on."""
+    from drivelog.settings import COUNT
+
+    parser.add_argument("--resume", action="store_true", help=resume_help)
+    parser.add_argument(
+        "--stop-after",
+        type=number(int, COUNT),
+        metavar="N",
+        help="stop after N steps of this invocation, with a checkpoint (continue with --resume)",
+    )
+
+
 def add_executor(parser: argparse.ArgumentParser, what: str) -> None:
     """`--executor local|ray` and `--ray-address`: where a command's tasks (`what`) run."""
     from pipelines.executor import EXECUTORS

@@ -62,6 +62,15 @@ def register(commands: Any) -> None:
         "data_fraction",
         flags={"horizon_s": "--horizon"},
     )
+    _add_frame_options(parser, defaults)
+    add_settings(parser, LeRobotConfig, "signal_window", "crf")
+    add_settings(parser, ExportConfig, "seed")
+    parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
+    parser.set_defaults(run=run)
+
+
+def _add_frame_options(parser: argparse.ArgumentParser, defaults: ExportConfig) -> None:
+    """What a frame carries (the previous image), and which frames go and at what weight."""
     parser.add_argument(
         "--flow",
         action="store_true",
@@ -87,10 +96,6 @@ def register(commands: Any) -> None:
         "takeover_window_s",
         flags={"takeover_window_s": "--takeover-window"},
     )
-    add_settings(parser, LeRobotConfig, "signal_window", "crf")
-    add_settings(parser, ExportConfig, "seed")
-    parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
-    parser.set_defaults(run=run)
 
 
 #: The options that only the shards have (flag: ExportConfig's field; the destination is the

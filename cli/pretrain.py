@@ -6,9 +6,9 @@ import argparse
 import os
 from typing import Any
 
-from cli.argtypes import ANYWHERE, OutputPath, add_settings, number
+from cli.argtypes import ANYWHERE, OutputPath, add_resume, add_settings
 from drivelog.errors import DrivelogError
-from drivelog.settings import COUNT, from_args
+from drivelog.settings import from_args
 from pipelines.config import PretrainConfig
 
 
@@ -54,17 +54,10 @@ def register(commands: Any) -> None:
         "true flow, beside DIS's",
     )
     parser.add_argument("--force", action="store_true", help="replace WEIGHTS if it exists")
-    parser.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue from WEIGHTS.checkpoint, which a stopped or killed pretraining leaves "
+    add_resume(
+        parser,
+        "continue from WEIGHTS.checkpoint, which a stopped or killed pretraining leaves "
         "(a finished one: nothing to do)",
-    )
-    parser.add_argument(
-        "--stop-after",
-        type=number(int, COUNT),
-        metavar="N",
-        help="stop after N steps of this invocation, with a checkpoint (continue with --resume)",
     )
     parser.set_defaults(run=run)
 

@@ -7,10 +7,10 @@ import json
 import os
 from typing import Any
 
-from cli.argtypes import ANYWHERE, LOCAL, OutputPath, add_settings, number
+from cli.argtypes import ANYWHERE, LOCAL, OutputPath, add_resume, add_settings
 from drivelog.config import MODELS, TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.settings import COUNT, from_args
+from drivelog.settings import from_args
 
 
 def register(commands: Any) -> None:
@@ -44,6 +44,31 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--e2e", action="store_true", help="train perception too (end to end; SVE2E, SVE2EPT)"
     )
+    _add_inputs(parser)
+    add_settings(
+        parser,
+        TrainConfig,
+        "data_fraction",
+        "width",
+        "workers",
+        "seed",
+        "checkpoint_every",
+        "val_every",
+        "log_every",
+    )
+    add_resume(parser, "continue RUN from its checkpoint")
+    parser.add_argument("--force", action="store_true", help="replace RUN if it exists")
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="build the model and print its parameter counts per group; train nothing",
+    )
+    parser.add_argument("--json", action="store_true", help="with --dry-run: print JSON")
+    parser.set_defaults(run=run)
+
+
+def _add_inputs(parser: argparse.ArgumentParser) -> None:
+    """Where the weights of a run's frozen parts and its cached features come from."""
     parser.add_argument(
         "--perception-weights",
         type=LOCAL,
@@ -73,32 +98,6 @@ def register(commands: Any) -> None:
         metavar="RUN",
         help="start from another run's final model (e.g. the E2E fine-tune stage of SVE2EFT)",
     )
-    add_settings(
-        parser,
-        TrainConfig,
-        "data_fraction",
-        "width",
-        "workers",
-        "seed",
-        "checkpoint_every",
-        "val_every",
-        "log_every",
-    )
-    parser.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
-    parser.add_argument("--force", action="store_true", help="replace RUN if it exists")
-    parser.add_argument(
-        "--stop-after",
-        type=number(int, COUNT),
-        metavar="N",
-        help="stop after N steps of this invocation, with a checkpoint (continue with --resume)",
-    )
-    parser.add_argument(
-        "--dry-run",
-        action="store_true",
-        help="build the model and print its parameter counts per group; train nothing",
-    )
-    parser.add_argument("--json", action="store_true", help="with --dry-run: print JSON")
-    parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:

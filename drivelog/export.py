@@ -8,6 +8,7 @@ without N frames left in its episode is dropped (and counted).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -20,6 +21,8 @@ from drivelog.errors import DrivelogError
 from drivelog.profile import CAMERA_ROLES
 from drivelog.sim.safety import TAKEOVER
 from drivelog.storage import StoragePath
+
+log = logging.getLogger("drivelog.export")
 
 SPLITS = ("train", "val", "test")
 
@@ -147,6 +150,20 @@ def validation_episodes(episodes: NDArray[np.int64], val_fraction: float, seed: 
     order = np.random.default_rng(seed).permutation(unique)
     count = min(max(round(val_fraction * len(unique)), 1), len(unique) - 1)
     return {int(e) for e in order[:count]}
+
+
+def train_and_val(
+    frames: pd.DataFrame, val_fraction: float, seed: int, data_fraction: float
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The training datasets' frames split by episode: train (its earliest `data_fraction`)
+    and val; a warning where a single episode leaves val empty."""
+    val = validation_episodes(frames["episode"].to_numpy(), val_fraction, seed)
+    if val_fraction > 0 and not val:
+        log.warning(
+            "only one training episode: the validation split is empty (splits are by episode)"
+        )
+    is_val = frames["episode"].isin(val)
+    return earliest_fraction(frames[~is_val], data_fraction), frames[is_val]
 
 
 def earliest_fraction(frames: pd.DataFrame, fraction: float) -> pd.DataFrame:

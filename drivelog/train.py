@@ -70,11 +70,23 @@ def write_safetensors(path: Path, tensors: dict[str, Tensor], metadata: dict[str
     Raises:
         DrivelogError: it cannot be written (a full or read-only disk), naming the file.
     """
-    data = save(tensors, metadata=metadata)  # serialised here, written by Python: an OSError
+    data = _metadata_sorted(save(tensors, metadata=metadata))  # written by Python: an OSError
     try:
         atomic.write_bytes(path, data)
     except OSError as err:
         raise DrivelogError(f"cannot write {path}: {err.strerror or err}") from err
+
+
+def _metadata_sorted(data: bytes) -> bytes:
+    """The same file with its metadata's keys in sorted order: safetensors writes them in the
+    order of a hash map, another each time, so that equal files would differ in their bytes."""
+    size = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + size])
+    if "__metadata__" in header:
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 8)  # the tensors start 8-byte aligned, as safetensors has it
+    return len(text).to_bytes(8, "little") + text + data[8 + size :]
 
 
 def read_metadata(path: Path) -> dict[str, str]:

@@ -167,6 +167,38 @@ def _warn_if_extreme(
     )
 
 
+def _weights(
+    dataset_path: StoragePath,
+    frames: pd.DataFrame,
+    steering: np.ndarray,
+    speed: np.ndarray,
+    cfg: BalanceConfig,
+    table: pd.DataFrame,
+) -> tuple[np.ndarray, dict[str, Any], np.ndarray | None]:
+    """The frames' weights, the bins' record, and (within commands) each frame's command; each
+    frame's bins go into `table`."""
+    if cfg.within != "command":
+        result: Balance = balance_weights(steering, speed, cfg.steering_bins, cfg.speed_bins)
+        table["steering_bin"], table["speed_bin"] = result.steering_bin, result.speed_bin
+        return result.weights, _balance_bins(result), None
+    if "command" not in frames or frames["command"].isna().any():
+        raise DrivelogError(
+            f"{dataset_path}: balancing within each command needs the route commands: "
+            "run drivelog annotate-routes on it first"
+        )
+    commands = frames["command"].to_numpy(dtype=np.int64)
+    weights, parts = balance_within(commands, steering, speed, cfg.steering_bins, cfg.speed_bins)
+    for c, part in parts.items():
+        rows = commands == c
+        table.loc[rows, "steering_bin"] = part.steering_bin
+        table.loc[rows, "speed_bin"] = part.speed_bin
+    by_command = {
+        COMMANDS[c]: {"frames": len(part.weights), **_balance_bins(part)}
+        for c, part in parts.items()
+    }
+    return weights, {"commands": by_command}, commands
+
+
 @atomic.writes_to("dataset_path", "balance")
 def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> dict[str, Any]:
     """Compute the weights of a dataset and write balance.parquet, its record and report.
@@ -186,36 +218,13 @@ def run_balance(dataset_path: StoragePath, cfg: BalanceConfig | None = None) -> 
     steering, relabelled = steering_to_balance(frames)
     speed = frames["speed"].to_numpy()
     table = frames[KEY].copy()
-    if cfg.within == "command":
-        if "command" not in frames or frames["command"].isna().any():
-            raise DrivelogError(
-                f"{dataset_path}: balancing within each command needs the route commands: "
-                "run drivelog annotate-routes on it first"
-            )
-        commands = frames["command"].to_numpy(dtype=np.int64)
-        weights, parts = balance_within(
-            commands, steering, speed, cfg.steering_bins, cfg.speed_bins
-        )
-        bins: dict[str, Any] = {
-            "commands": {
-                COMMANDS[c]: {"frames": len(part.weights), **_balance_bins(part)}
-                for c, part in parts.items()
-            }
-        }
-        for c, part in parts.items():
-            rows = commands == c
-            table.loc[rows, "steering_bin"] = part.steering_bin
-            table.loc[rows, "speed_bin"] = part.speed_bin
-    else:
-        result: Balance = balance_weights(steering, speed, cfg.steering_bins, cfg.speed_bins)
-        weights, bins = result.weights, _balance_bins(result)
-        table["steering_bin"], table["speed_bin"] = result.steering_bin, result.speed_bin
+    weights, bins, commands = _weights(dataset_path, frames, steering, speed, cfg, table)
     table["weight"] = weights
     table = table[[*KEY, "weight", "steering_bin", "speed_bin"]]
     table = table.astype({"steering_bin": np.int16, "speed_bin": np.int16})
     ess = float(weights.sum() ** 2 / np.square(weights).sum())
     share = float(weights.max() / weights.sum())
-    _warn_if_extreme(dataset.path, table, ess, share, commands if cfg.within == "command" else None)
+    _warn_if_extreme(dataset.path, table, ess, share, commands)
     hist = distributions(frames, weights)
     record = {
         "stage": "balance",

@@ -240,6 +240,101 @@ def _remove_own_attempts(folder: Path) -> None:
     remove_if_empty(folder)
 
 
+def _drive_all(
+    tasks: list[tuple[int, int, _AttemptTask]],
+    drivers: list[_Driver],
+    plan: list[tuple[Attempt, int, bool]],
+    done: dict[tuple[int, int], AttemptResult],
+    where: ExecutorConfig,
+    echo: Callable[[str], None],
+) -> None:
+    """Drive every task on the executor, each attempt written where it is driven, into
+    `done`; a line for each.
+
+    Raises:
+        DrivelogError: an attempt that failed (naming it).
+    """
+    _DRIVERS.clear()  # in this process, these drivers serve (and no earlier call's)
+    for d, _, task in tasks:
+        _DRIVERS[task.driver_key] = drivers[d]
+    with open_executor(where, ["pipelines.drive"]) as running:
+        for i, result in running.map(_drive_and_write, [task for _, _, task in tasks]):
+            d, k, task = tasks[i]
+            label = attempt_label(*plan[k])
+            if isinstance(result, Failure):
+                raise DrivelogError(f"{drivers[d].name} {label}: {result.error}")
+            done[d, k] = result
+            kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"
+            echo(
+                f"[{k + 1}/{len(plan)}] {drivers[d].name} {label}: {result.distance_m:.0f} m, "
+                f"interventions: {kinds}"
+            )
+
+
+def _claim(out: Path, record: dict[str, Any], force: bool) -> None:
+    """Make DRIVES ready for this drive: refuse a folder of the user's (with --force or
+    without); with `force`, remove drivelog's drives there; without it, refuse drives of
+    another referee or other settings.
+
+    Raises:
+        DrivelogError: what is there is not to be written into or replaced.
+    """
+    # A folder of the user's is never written into, with --force or without.
+    atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", is_drives)
+    if force:
+        _remove_own_attempts(out / ATTEMPTS)
+        for name in (RESULTS, TABLE, SUMMARY, RECORD):
+            remove(out / name)
+    elif (out / RECORD).exists():
+        saved = read_json(out / RECORD)  # drivelog's: refuse_unless_own checked it above
+        if saved.get("format_version") != FORMAT_VERSION:
+            raise DrivelogError(
+                f"{out}: drives scored by another version of the referee are there; pass --force"
+            )
+        now = as_recorded(record["config"])
+        # A setting the record lacks did not exist when it was written: its default was done.
+        there = {**as_recorded(ClosedLoopConfig().to_dict()), **saved["config"]}
+        if there != now:
+            differ = sorted(k for k in {*there, *now} if there.get(k) != now.get(k))
+            shown = ", ".join(f"{k} {there.get(k)!r} there, {now.get(k)!r} asked" for k in differ)
+            raise DrivelogError(
+                f"{out}: drives with other settings are there ({shown}); pass --force to "
+                "replace them, or give another --out"
+            )
+
+
+def _to_drive(
+    out: Path,
+    drivers: list[_Driver],
+    plan: list[tuple[Attempt, int, bool]],
+    attempts: list[Attempt],
+    cfg: ClosedLoopConfig,
+    shards: Path | None,
+    logs: bool,
+) -> tuple[dict[tuple[int, int], AttemptResult], list[tuple[int, int, _AttemptTask]]]:
+    """The attempts already driven by these very policies (read back, by driver and place in
+    the plan), and the tasks of those still to drive."""
+    done: dict[tuple[int, int], AttemptResult] = {}  # by (driver, attempt in the plan)
+    tasks: list[tuple[int, int, _AttemptTask]] = []
+    for d, driver in enumerate(drivers):
+        for k, (attempt, seed, traffic) in enumerate(plan):
+            path = out / ATTEMPTS / driver.name / f"{attempt_label(attempt, seed, traffic)}.json"
+            saved = read_json(path)
+            if (
+                isinstance(saved, dict)
+                and saved.get("identity") == driver.identity
+                and (path.with_suffix(".mcap").is_file() or not logs)
+            ):
+                done[d, k] = attempt_from_json(saved["result"])
+                continue
+            index = attempts.index(attempt)
+            task = _AttemptTask(
+                driver.given, driver.identity, cfg, shards, index, seed, traffic, str(path), logs
+            )
+            tasks.append((d, k, task))
+    return done, tasks
+
+
 @atomic.writes_to("out", "drive", inputs=("policies", "shards"))
 def run_drive(
     policies: list[str],
@@ -278,28 +373,7 @@ def run_drive(
         "config": cfg.to_dict(),
         "policies": [d.record() for d in drivers],
     }
-    # A folder of the user's is never written into, with --force or without.
-    atomic.refuse_unless_own(out, f"drivelog drives (no {RECORD} of them)", is_drives)
-    if force:
-        _remove_own_attempts(out / ATTEMPTS)
-        for name in (RESULTS, TABLE, SUMMARY, RECORD):
-            remove(out / name)
-    elif (out / RECORD).exists():
-        saved = read_json(out / RECORD)  # drivelog's: refuse_unless_own checked it above
-        if saved.get("format_version") != FORMAT_VERSION:
-            raise DrivelogError(
-                f"{out}: drives scored by another version of the referee are there; pass --force"
-            )
-        now = as_recorded(record["config"])
-        # A setting the record lacks did not exist when it was written: its default was done.
-        there = {**as_recorded(ClosedLoopConfig().to_dict()), **saved["config"]}
-        if there != now:
-            differ = sorted(k for k in {*there, *now} if there.get(k) != now.get(k))
-            shown = ", ".join(f"{k} {there.get(k)!r} there, {now.get(k)!r} asked" for k in differ)
-            raise DrivelogError(
-                f"{out}: drives with other settings are there ({shown}); pass --force to "
-                "replace them, or give another --out"
-            )
+    _claim(out, record, force)
     atomic.write_json(out / RECORD, {**record, "status": "running"})
     attempts = town_attempts(cfg.town)
     plan = [
@@ -308,40 +382,8 @@ def run_drive(
         for traffic in ((False, True) if cfg.traffic else (False,))
         for attempt in attempts
     ]
-    done: dict[tuple[int, int], AttemptResult] = {}  # by (driver, attempt in the plan)
-    tasks: list[tuple[int, int, _AttemptTask]] = []
-    for d, driver in enumerate(drivers):
-        for k, (attempt, seed, traffic) in enumerate(plan):
-            path = out / ATTEMPTS / driver.name / f"{attempt_label(attempt, seed, traffic)}.json"
-            saved = read_json(path)
-            if (
-                isinstance(saved, dict)
-                and saved.get("identity") == driver.identity
-                and (path.with_suffix(".mcap").is_file() or not logs)
-            ):
-                done[d, k] = attempt_from_json(saved["result"])
-                continue
-            index = attempts.index(attempt)
-            task = _AttemptTask(
-                driver.given, driver.identity, cfg, shards, index, seed, traffic, str(path), logs
-            )
-            tasks.append((d, k, task))
-    _DRIVERS.clear()  # in this process, the drivers made above serve (and no earlier call's)
-    for d, _, task in tasks:
-        _DRIVERS[task.driver_key] = drivers[d]
-    where = executor or ExecutorConfig("local", workers)
-    with open_executor(where, ["pipelines.drive"]) as running:
-        for i, result in running.map(_drive_and_write, [task for _, _, task in tasks]):
-            d, k, task = tasks[i]
-            label = attempt_label(*plan[k])
-            if isinstance(result, Failure):
-                raise DrivelogError(f"{drivers[d].name} {label}: {result.error}")
-            done[d, k] = result
-            kinds = ", ".join(INTERVENTIONS[i.kind] for i in result.interventions) or "none"
-            echo(
-                f"[{k + 1}/{len(plan)}] {drivers[d].name} {label}: {result.distance_m:.0f} m, "
-                f"interventions: {kinds}"
-            )
+    done, tasks = _to_drive(out, drivers, plan, attempts, cfg, shards, logs)
+    _drive_all(tasks, drivers, plan, done, executor or ExecutorConfig("local", workers), echo)
     results = {
         driver.name: scores([done[d, k] for k in range(len(plan))])
         for d, driver in enumerate(drivers)

@@ -24,13 +24,12 @@ from drivelog.export import (
     command_onset,
     common_cameras,
     common_image_size,
-    earliest_fraction,
     expert_frames,
     feature_stats,
     horizon_frames,
     load_datasets,
     near_takeover,
-    validation_episodes,
+    train_and_val,
 )
 from drivelog.progress import Progress
 from drivelog.shards import (
@@ -104,6 +103,76 @@ def _check(cfg: ExportConfig) -> None:
         raise DrivelogError("--takeover-weight must be above 0 and --takeover-window at least 0")
 
 
+def _write_shards(
+    tmp: StoragePath,
+    manifest: dict[str, Any],
+    splits: dict[str, pd.DataFrame],
+    datasets: list[Any],
+    cfg: ExportConfig,
+    progress: Progress | None,
+) -> None:
+    """Every split's shards into the folder `tmp`, and the manifest last (its splits and schema
+    filled in here)."""
+    keep, targets = list(ROW_COLUMNS), target_columns(manifest["horizon_frames"])
+    cameras = manifest["cameras"]
+    tmp.mkdir(parents=True)
+    for split in SPLITS:
+        if split not in splits:
+            continue
+        rows = splits[split][[*keep, *targets, "dataset", *IMAGE_LOCATION, *PREVIOUS]]
+        rows = rows.astype(ROW_TYPES)
+        shards = (
+            _write_split(tmp, split, rows, datasets, cameras, cfg, progress) if len(rows) else []
+        )
+        manifest["splits"][split] = {
+            "rows": len(rows),
+            "episodes": int(rows["episode"].nunique()),
+            "shards": shards,
+            "stats": feature_stats(rows, ["speed", "steering", "weight", "command", *targets]),
+        }
+    manifest["schema"] = _schema(tmp, manifest)
+    manifest["columns"] = list(manifest["schema"])
+    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+#: The stored types of the shards' row columns.
+ROW_TYPES = {
+    "command": np.int8,
+    "manoeuvre": np.int32,
+    "engaged": np.int8,
+    "intervention": np.int8,
+    "weight": np.float32,
+    "speed": np.float32,
+    "steering": np.float32,
+}
+
+
+def _splits(
+    train_frames: pd.DataFrame, test_frames: pd.DataFrame | None, n: int, cfg: ExportConfig
+) -> tuple[dict[str, pd.DataFrame], dict[str, Any]]:
+    """The train and val rows (split by episode) and the test rows, each with its targets; and
+    for the manifest, the frames dropped without a full horizon and those a policy drove.
+
+    Raises:
+        DrivelogError: no training frame has a full horizon.
+    """
+    train_frames, dropped = add_targets(train_frames, n)
+    expert = (cfg.relabel, cfg.takeover_weight)
+    train_frames, policy_frames = expert_frames(train_frames, n, *expert)
+    fractions = (cfg.val_fraction, cfg.seed, cfg.data_fraction)
+    splits = dict(zip(("train", "val"), train_and_val(train_frames, *fractions), strict=True))
+    dropped_test, test_policy_frames = 0, dict[str, int]()
+    if test_frames is not None:
+        splits["test"], dropped_test = add_targets(test_frames, n)
+        splits["test"], test_policy_frames = expert_frames(splits["test"], n, *expert)
+    if len(splits["train"]) == 0:
+        raise DrivelogError("no training frame has a full horizon in its episode")
+    return splits, {
+        "dropped_without_horizon": {"train_and_val": dropped, "test": dropped_test},
+        "policy_frames": {"train_and_val": policy_frames, "test": test_policy_frames},
+    }
+
+
 @atomic.writes_to("out", "export", inputs=("train", "test"))
 def run_export(
     train: Sequence[StoragePath],
@@ -135,27 +204,7 @@ def run_export(
     n = horizon_frames(train_frames, cfg.horizon_s)
     for frames in (train_frames, test_frames) if test else (train_frames,):
         frames["near_takeover"] = near_takeover(frames, cfg.takeover_window_s)
-    train_frames, dropped = add_targets(train_frames, n)
-    expert = (cfg.relabel, cfg.takeover_weight)
-    train_frames, policy_frames = expert_frames(train_frames, n, *expert)
-    val = validation_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
-    if cfg.val_fraction > 0 and not val:
-        log.warning(
-            "only one training episode: the validation split is empty (splits are by episode)"
-        )
-    is_val = train_frames["episode"].isin(val)
-    splits = {
-        "train": earliest_fraction(train_frames[~is_val], cfg.data_fraction),
-        "val": train_frames[is_val],
-    }
-    dropped_test, test_policy_frames = 0, dict[str, int]()
-    if test:
-        splits["test"], dropped_test = add_targets(test_frames, n)
-        splits["test"], test_policy_frames = expert_frames(splits["test"], n, *expert)
-    if len(splits["train"]) == 0:
-        raise DrivelogError("no training frame has a full horizon in its episode")
-    keep = list(ROW_COLUMNS)
-    targets = target_columns(n)
+    splits, counts = _splits(train_frames, test_frames if test else None, n, cfg)
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -171,41 +220,11 @@ def run_export(
             "test": [d.identity() for d in test_sets],
         },
         "filled_defaults": {"train": filled, "test": test_filled},
-        "dropped_without_horizon": {"train_and_val": dropped, "test": dropped_test},
-        "policy_frames": {"train_and_val": policy_frames, "test": test_policy_frames},
+        **counts,
         "splits": {},
     }
     with atomic.atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
-        for split in SPLITS:
-            if split not in splits:
-                continue
-            rows = splits[split][[*keep, *targets, "dataset", *IMAGE_LOCATION, *PREVIOUS]]
-            rows = rows.astype(
-                {
-                    "command": np.int8,
-                    "manoeuvre": np.int32,
-                    "engaged": np.int8,
-                    "intervention": np.int8,
-                    "weight": np.float32,
-                    "speed": np.float32,
-                    "steering": np.float32,
-                }
-            )
-            shards = (
-                _write_split(tmp, split, rows, train_sets + test_sets, cameras, cfg, progress)
-                if len(rows)
-                else []
-            )
-            manifest["splits"][split] = {
-                "rows": len(rows),
-                "episodes": int(rows["episode"].nunique()),
-                "shards": shards,
-                "stats": feature_stats(rows, ["speed", "steering", "weight", "command", *targets]),
-            }
-        manifest["schema"] = _schema(tmp, manifest)
-        manifest["columns"] = list(manifest["schema"])
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        _write_shards(tmp, manifest, splits, train_sets + test_sets, cfg, progress)
     return ShardManifest.from_record(out, manifest)
 
 

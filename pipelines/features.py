@@ -35,7 +35,7 @@ from drivelog.features import (
 )
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.records import read_json
-from drivelog.shards import read_manifest
+from drivelog.shards import ShardManifest, read_manifest
 from drivelog.storage import StoragePath, parquet_file, remove, write_parquet_file
 from drivelog.train import read_metadata
 from drivelog.weights import load_perception
@@ -144,10 +144,9 @@ def run_features(
     fingerprint = encoder_fingerprint(policy.encoder)
     root = features_root(shards, out)
     folder = root / folder_name(fingerprint)
-    cameras = list(manifest.cameras)
     with atomic.sole_writer(root, "features"):
         # The same test of currency that training applies to a cache before it reads one.
-        current, _ = find_feature_set(root, shards, fingerprint, cameras)
+        current, _ = find_feature_set(root, shards, fingerprint, list(manifest.cameras))
         if current is not None:
             echo(f"{folder}: already made for this encoder and these shards")
             return {**read_json(folder / RECORD), "folder": str(folder)}
@@ -157,35 +156,51 @@ def run_features(
         elif folder.exists():
             atomic.refuse_unless_own(folder, "drivelog features", lambda _: False)
         _remove_partials(root, folder.name)
-        t0, rows = time.monotonic(), 0
-        splits: dict[str, Any] = {}
-        shape: list[int] = []
         with atomic.atomic_path(folder) as tmp:
-            tmp.mkdir(parents=True)
-            for split, info in manifest.splits.items():
-                for shard in info.shards:
-                    done, shape = _write_shard(
-                        shards / shard, tmp / shard, policy, cameras, dtype, batch_size
-                    )
-                    rows += done
-                    rate = rows * len(cameras) / max(time.monotonic() - t0, 1e-9)
-                    echo(f"features: {shard} ({rows} rows so far, {rate:.0f} images/s)")
-                splits[split] = {"rows": info.rows, "shards": list(info.shards)}
-            record = {
-                "format": FORMAT,
-                "format_version": FORMAT_VERSION,
-                "drivelog_version": __version__,
-                "encoder": {
-                    "fingerprint": fingerprint,
-                    "weights": str(weights.resolve()),
-                    "model": policy.cfg.to_dict(),
-                },
-                "shards": {"path": str(shards.resolve()), "sha256": shards_hash(shards)},
-                "cameras": cameras,
-                "dtype": dtype,
-                "shape": shape,
-                "splits": splits,
-                "seconds": time.monotonic() - t0,
-            }
-            atomic.write_json(tmp / RECORD, record)
+            encoder = {"fingerprint": fingerprint, "weights": str(weights.resolve())}
+            record = _write_features(
+                shards, manifest, tmp, policy, encoder, dtype, batch_size, echo
+            )
     return {**record, "folder": str(folder)}
+
+
+def _write_features(
+    shards: StoragePath,
+    manifest: ShardManifest,
+    tmp: StoragePath,
+    policy: DrivingPolicy,
+    encoder: dict[str, str],
+    dtype: str,
+    batch_size: int,
+    echo: Callable[[str], None],
+) -> dict[str, Any]:
+    """Every shard's features into the folder `tmp`, and its record last (`encoder`: its
+    fingerprint and weights); the record."""
+    t0, rows = time.monotonic(), 0
+    splits: dict[str, Any] = {}
+    shape: list[int] = []
+    cameras = list(manifest.cameras)
+    tmp.mkdir(parents=True)
+    for split, info in manifest.splits.items():
+        for shard in info.shards:
+            done, shape = _write_shard(
+                shards / shard, tmp / shard, policy, cameras, dtype, batch_size
+            )
+            rows += done
+            rate = rows * len(cameras) / max(time.monotonic() - t0, 1e-9)
+            echo(f"features: {shard} ({rows} rows so far, {rate:.0f} images/s)")
+        splits[split] = {"rows": info.rows, "shards": list(info.shards)}
+    record = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "drivelog_version": __version__,
+        "encoder": {**encoder, "model": policy.cfg.to_dict()},
+        "shards": {"path": str(shards.resolve()), "sha256": shards_hash(shards)},
+        "cameras": cameras,
+        "dtype": dtype,
+        "shape": shape,
+        "splits": splits,
+        "seconds": time.monotonic() - t0,
+    }
+    atomic.write_json(tmp / RECORD, record)
+    return record

@@ -425,18 +425,9 @@ def run_ingest(
         return _ingest(logs, profile_path, out, cfg, executor, progress)
 
 
-def _ingest(
-    logs: list[Path],
-    profile_path: Path,
-    out: StoragePath,
-    cfg: IngestConfig,
-    executor: Executor,
-    progress: Progress | None,
-) -> dict[str, Any]:
-    if len({log_key(p) for p in logs}) != len(logs):
-        raise DrivelogError("a log is given twice")
-    resolved, _ = profile_and_dbc(str(profile_path))  # checked before any work
-    profile = load_profile(profile_path)  # as written: the record names what the user wrote
+def _stage(profile: VehicleProfile, cfg: IngestConfig) -> tuple[dict[str, Any], str]:
+    """The stage's settings as the record keeps them, and the hash a log's record must match
+    to be kept: the settings, the profile's and DBC files' bytes, the format."""
     dbc_files = [bus.dbc_path(profile.path) for bus in profile.can]
     stage_config = {"unit_s": cfg.unit_s, "profile": profile.to_dict()}
     profile_sha = files_hash([profile.path, *dbc_files])
@@ -449,13 +440,27 @@ def _ingest(
             "signal_samples": True,
         }
     )
-    _refuse_foreign_dataset_files(out)
-    atomic.refuse_unless_own(out, f"a drivelog dataset (no {RECORD} in it)", _ingests)
-    out.mkdir(parents=True, exist_ok=True)
-    owned = _owned_logs(out) | {log_key(p) for p in logs}
-    _clean_partial_files(out, owned)
+    return stage_config, stage_sha
+
+
+def _plans(
+    logs: list[Path],
+    out: StoragePath,
+    cfg: IngestConfig,
+    resolved: Any,
+    stage_sha: str,
+    workers: int,
+    progress: Progress | None,
+    records: dict[str, dict[str, Any]],
+) -> list[_LogPlan]:
+    """Each log's plan of units to ingest; a log ingested before from the same file, profile
+    and settings is kept (its record into `records`), and a log that cannot be planned is a
+    failed plan (or, alone, the error).
+
+    Raises:
+        DrivelogError: a log that does not exist, or the only log cannot be read.
+    """
     plans: list[_LogPlan] = []
-    records: dict[str, dict[str, Any]] = {}  # per log key: its record, old or new
     for path in logs:
         if not path.exists():
             raise DrivelogError(f"{path}: no such file or folder")
@@ -477,7 +482,7 @@ def _ingest(
                 )
             continue
         try:
-            planned = _plan_log(path, resolved, int(cfg.unit_s * 1e9), executor.workers)
+            planned = _plan_log(path, resolved, int(cfg.unit_s * 1e9), workers)
         except DrivelogError as err:
             if len(logs) == 1:
                 raise  # nothing else to ingest; the dataset is left as it was
@@ -496,7 +501,12 @@ def _ingest(
         plan.damage = planned.damage
         plan.tasks_left = len(planned.units) if planned.indexed else 1
         plans.append(plan)
-    tasks = [
+    return plans
+
+
+def _tasks(plans: list[_LogPlan], profile_path: Path, out: StoragePath) -> list[_Task]:
+    """A task per unit of a log read by ranges, and one per log read whole."""
+    return [
         _Task(str(p.path), str(profile_path), str(out), p.key, (u,), True)
         for p in plans
         if p.ranged
@@ -506,6 +516,63 @@ def _ingest(
         for p in plans
         if not p.ranged
     ]
+
+
+def _finish_log(
+    plan: _LogPlan,
+    out: StoragePath,
+    max_gap_ns: int,
+    stage_sha: str,
+    records: dict[str, dict[str, Any]],
+) -> None:
+    """A log whose every unit came back: its frames and record written (into `records` too),
+    warnings for damage and disorder; or, where no frame was kept, the plan's error."""
+    frames, record = _log_frames(plan, max_gap_ns)
+    if plan.damage:
+        logger.warning(
+            "%s; %d of %d front frames kept",
+            plan.damage,
+            record["kept_frames"],
+            record["front_frames"],
+        )
+    disordered = record["dropped"].get("out_of_order", 0)
+    if disordered:
+        logger.warning(
+            "%s: %d front frames are stamped earlier than a frame before them in the "
+            "log (a clock that ran backwards, or times out of order); dropped",
+            plan.path,
+            disordered,
+        )
+    if not len(frames):
+        plan.error = f"{plan.path}: no frame was kept ({_drop_summary(record)})"
+        return
+    record["stage_sha256"] = stage_sha
+    write_parquet(out / LOGS / plan.key / FRAMES, frames)
+    atomic.write_json(out / LOGS / plan.key / LOG_RECORD, record)
+    records[plan.key] = record
+
+
+def _ingest(
+    logs: list[Path],
+    profile_path: Path,
+    out: StoragePath,
+    cfg: IngestConfig,
+    executor: Executor,
+    progress: Progress | None,
+) -> dict[str, Any]:
+    if len({log_key(p) for p in logs}) != len(logs):
+        raise DrivelogError("a log is given twice")
+    resolved, _ = profile_and_dbc(str(profile_path))  # checked before any work
+    profile = load_profile(profile_path)  # as written: the record names what the user wrote
+    stage_config, stage_sha = _stage(profile, cfg)
+    _refuse_foreign_dataset_files(out)
+    atomic.refuse_unless_own(out, f"a drivelog dataset (no {RECORD} in it)", _ingests)
+    out.mkdir(parents=True, exist_ok=True)
+    owned = _owned_logs(out) | {log_key(p) for p in logs}
+    _clean_partial_files(out, owned)
+    records: dict[str, dict[str, Any]] = {}  # per log key: its record, old or new
+    plans = _plans(logs, out, cfg, resolved, stage_sha, executor.workers, progress, records)
+    tasks = _tasks(plans, profile_path, out)
     by_key = {p.key: p for p in plans}
     shown = _IngestProgress(progress, plans)
     max_gap_ns = int(profile.clock.max_gap_s * 1e9)
@@ -525,30 +592,9 @@ def _ingest(
         plan.tasks_left -= 1
         shown.update(plan)
         if plan.tasks_left == 0 and plan.error is None:
-            frames, record = _log_frames(plan, max_gap_ns)
-            if plan.damage:
-                logger.warning(
-                    "%s; %d of %d front frames kept",
-                    plan.damage,
-                    record["kept_frames"],
-                    record["front_frames"],
-                )
-            disordered = record["dropped"].get("out_of_order", 0)
-            if disordered:
-                logger.warning(
-                    "%s: %d front frames are stamped earlier than a frame before them in the "
-                    "log (a clock that ran backwards, or times out of order); dropped",
-                    plan.path,
-                    disordered,
-                )
-            if not len(frames):
-                plan.error = f"{plan.path}: no frame was kept ({_drop_summary(record)})"
-                continue
-            record["stage_sha256"] = stage_sha
-            write_parquet(out / LOGS / plan.key / FRAMES, frames)
-            atomic.write_json(out / LOGS / plan.key / LOG_RECORD, record)
-            records[plan.key] = record
-            shown.update(plan, final=True)
+            _finish_log(plan, out, max_gap_ns, stage_sha, records)
+            if plan.error is None:
+                shown.update(plan, final=True)
     _clean_partial_files(out, owned)  # what workers that were killed (and retried) left
     failed = {p.key: str(p.error) for p in plans if p.error is not None}
     for key in failed:

@@ -24,9 +24,8 @@ from drivelog.errors import DrivelogError
 from drivelog.export import (
     SPLITS,
     common_cameras,
-    earliest_fraction,
     load_datasets,
-    validation_episodes,
+    train_and_val,
 )
 from drivelog.images import decode_jpeg
 from drivelog.lerobot import (
@@ -121,6 +120,38 @@ def _columns(frames: pd.DataFrame, signals: list[str], position: tuple[str, str]
     return columns
 
 
+def _made_from(
+    cfg: LeRobotConfig, splits: dict[str, tuple[list[Any], dict[str, Any]]]
+) -> dict[str, Any]:
+    """info.json's record of the settings, and of each split's datasets and filled defaults."""
+    return {
+        "config": asdict(cfg),
+        "datasets": {split: [_source(d) for d in sets] for split, (sets, _) in splits.items()},
+        "filled_defaults": {split: filled for split, (_, filled) in splits.items()},
+    }
+
+
+def _check(train: Sequence[StoragePath], out: Path, cfg: LeRobotConfig) -> None:
+    """Refuse what cannot be exported, before any work.
+
+    Raises:
+        DrivelogError: a missing PyAV or pyarrow, a URL, no training dataset, bad settings, or
+            a folder that is not a LeRobot dataset of drivelog's.
+    """
+    need_lerobot_packages()
+    if "://" in str(out):  # PyAV writes the videos to local files
+        raise DrivelogError(f"{out}: --format lerobot writes a local folder, not a URL")
+    if not train:
+        raise DrivelogError("no training dataset given")
+    if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
+        raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
+    if cfg.signal_window < 0 or not 0 <= cfg.crf <= 63:
+        raise DrivelogError("--signal-window must be 0 or more and --crf from 0 to 63")
+    atomic.refuse_unless_own(
+        Path(out), "a LeRobot dataset of drivelog's (no meta/info.json of one)", is_drivelog_export
+    )
+
+
 @atomic.writes_to("out", "export", inputs=("train", "test"))
 def run_export_lerobot(
     train: Sequence[StoragePath],
@@ -135,21 +166,9 @@ def run_export_lerobot(
         DrivelogError: no training dataset, a dataset that cannot be read, bad settings, or
             a missing PyAV or pyarrow.
     """
-    need_lerobot_packages()
-    if "://" in str(out):  # PyAV writes the videos to local files
-        raise DrivelogError(f"{out}: --format lerobot writes a local folder, not a URL")
-    out = Path(out)
     cfg = cfg or LeRobotConfig()
-    test = list(test or [])
-    if not train:
-        raise DrivelogError("no training dataset given")
-    if not 0 <= cfg.val_fraction < 1 or not 0 < cfg.data_fraction <= 1:
-        raise DrivelogError("--val-fraction must be in [0, 1) and --data-fraction in (0, 1]")
-    if cfg.signal_window < 0 or not 0 <= cfg.crf <= 63:
-        raise DrivelogError("--signal-window must be 0 or more and --crf from 0 to 63")
-    atomic.refuse_unless_own(
-        out, "a LeRobot dataset of drivelog's (no meta/info.json of one)", is_drivelog_export
-    )
+    _check(train, out, cfg)
+    out, test = Path(out), list(test or [])
     allow = {"allow_unannotated": cfg.allow_unannotated}
     train_sets, train_frames, filled = load_datasets(train, 0, **allow)
     test_sets, test_frames, test_filled = (
@@ -159,15 +178,9 @@ def run_export_lerobot(
     )
     datasets = train_sets + test_sets
     cameras = common_cameras(datasets)
-    val = validation_episodes(train_frames["episode"].to_numpy(), cfg.val_fraction, cfg.seed)
-    if cfg.val_fraction > 0 and not val:
-        log.warning("only one training episode: the validation split is empty")
-    is_val = train_frames["episode"].isin(val)
-    parts = {
-        "train": earliest_fraction(train_frames[~is_val], cfg.data_fraction),
-        "val": train_frames[is_val],
-        "test": test_frames,
-    }
+    fractions = (cfg.val_fraction, cfg.seed, cfg.data_fraction)
+    parts = dict(zip(("train", "val"), train_and_val(train_frames, *fractions), strict=True))
+    parts["test"] = test_frames
     frames = pd.concat(
         [parts[s].sort_values(KEY).assign(split=s) for s in SPLITS if len(parts[s])],
         ignore_index=True,
@@ -190,16 +203,8 @@ def run_export_lerobot(
         info = _write(
             tmp, frames, datasets, cameras, common, window_signals, position, fps, cfg, progress
         )
-        info["drivelog"].update(
-            {
-                "config": asdict(cfg),
-                "datasets": {
-                    "train": [_source(d) for d in train_sets],
-                    "test": [_source(d) for d in test_sets],
-                },
-                "filled_defaults": {"train": filled, "test": test_filled},
-            }
-        )
+        made_from = {"train": (train_sets, filled), "test": (test_sets, test_filled)}
+        info["drivelog"].update(_made_from(cfg, made_from))
         (tmp / INFO).write_text(json.dumps(info, indent=4) + "\n")
     return info
 
@@ -241,6 +246,35 @@ def _write(
     videos, histograms, size, codec = _encode(root, frames, datasets, cameras, fps, cfg, progress)
     for c in cameras:
         features[camera_key(c)] = video_feature(size[1], size[0], fps, codec)
+    episodes = _episode_rows(bounds, tasks, columns, axes, data_file, videos, histograms, cameras)
+    rows_file = np.repeat(data_file, [b - a for a, b in bounds])
+    for f in np.unique(data_file):
+        rows = np.flatnonzero(rows_file == f)
+        table = {key: arrow_column(v[rows], features[key]["dtype"]) for key, v in columns.items()}
+        write_table(root / DATA_PATH.format(**chunk_and_file(int(f))), table)
+    write_rows(root / EPISODES_PATH.format(chunk_index=0, file_index=0), episodes)
+    write_tasks(root / TASKS, tasks)
+    stats = {key: array_stats(values, axes[key]) for key, values in columns.items()}
+    for c in cameras:
+        stats[camera_key(c)] = histogram_stats(np.sum(histograms[c], axis=0), len(frames))
+    (root / STATS).write_text(json.dumps(to_json(stats), indent=4) + "\n")
+    counts = {"episodes": len(bounds), "tasks": len(tasks)}
+    return _info(
+        frames, datasets, cameras, window_signals, features, fps, codec, k, left_out, counts
+    )
+
+
+def _episode_rows(
+    bounds: list[tuple[int, int]],
+    tasks: list[str],
+    columns: dict[str, np.ndarray],
+    axes: dict[str, Any],
+    data_file: np.ndarray,
+    videos: list[dict[str, Any]],
+    histograms: dict[str, Any],
+    cameras: list[str],
+) -> list[dict[str, Any]]:
+    """meta/episodes' row of each episode: its tasks, rows, files and statistics."""
     episodes = []
     for e, (a, b) in enumerate(bounds):
         row: dict[str, Any] = {
@@ -260,23 +294,29 @@ def _write(
                 row[f"stats/{key}/{name}"] = np.asarray(v).tolist()
         row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
         episodes.append(row)
-    rows_file = np.repeat(data_file, [b - a for a, b in bounds])
-    for f in np.unique(data_file):
-        rows = np.flatnonzero(rows_file == f)
-        table = {key: arrow_column(v[rows], features[key]["dtype"]) for key, v in columns.items()}
-        write_table(root / DATA_PATH.format(**chunk_and_file(int(f))), table)
-    write_rows(root / EPISODES_PATH.format(chunk_index=0, file_index=0), episodes)
-    write_tasks(root / TASKS, tasks)
-    stats = {key: array_stats(values, axes[key]) for key, values in columns.items()}
-    for c in cameras:
-        stats[camera_key(c)] = histogram_stats(np.sum(histograms[c], axis=0), len(frames))
-    (root / STATS).write_text(json.dumps(to_json(stats), indent=4) + "\n")
+    return episodes
+
+
+def _info(
+    frames: pd.DataFrame,
+    datasets: list[Any],
+    cameras: list[str],
+    window_signals: list[str],
+    features: dict[str, Any],
+    fps: int,
+    codec: str,
+    k: int,
+    left_out: dict[str, int],
+    counts: dict[str, int],
+) -> dict[str, Any]:
+    """info.json: the dataset's totals (`counts`: episodes and tasks), layout and features, and
+    drivelog's own part."""
     return {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": "car",
-        "total_episodes": len(bounds),
+        "total_episodes": counts["episodes"],
         "total_frames": len(frames),
-        "total_tasks": len(tasks),
+        "total_tasks": counts["tasks"],
         "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": DATA_FILE_MB,
         "video_files_size_in_mb": VIDEO_FILE_MB,

@@ -127,43 +127,25 @@ def _profile(info: dict[str, Any], cfg: ImportConfig) -> dict[str, Any]:
     return {"vehicle": asdict(VehicleConfig())}
 
 
-@atomic.writes_to("out", "import", inputs=("source",))
-def run_import(
-    source: Path, out: Path, cfg: ImportConfig | None = None, progress: Progress | None = None
-) -> dict[str, Any]:
-    """Read the LeRobot v3 dataset `source` into a new drivelog dataset `out`; its record.
+#: Columns a LeRobot dataset may hold beyond LeRobot's own: read where they are there.
+OPTIONAL_COLUMNS = (
+    "timestamp_ns",
+    "command",
+    "manoeuvre",
+    "weight",
+    "engaged",
+    "intervention",
+    "observation.position",
+    "observation.signal_window",
+    "observation.signal_window_age",
+)
 
-    Raises:
-        DrivelogError: not a LeRobot v3 dataset, features that do not map, a damaged video, or
-            an output that is not drivelog's.
-    """
-    need_lerobot_packages()
-    cfg = cfg or ImportConfig()
-    info = read_info(source)
-    features: dict[str, Any] = info["features"]
-    cameras = _cameras(features, cfg.cameras)
-    signals = _signals(features, cfg.signals)
-    atomic.refuse_unless_own(
-        out, "a dataset of drivelog import (no dataset.json of one)", _is_import
-    )
-    extra = [
-        k
-        for k in (
-            "timestamp_ns",
-            "command",
-            "manoeuvre",
-            "weight",
-            "engaged",
-            "intervention",
-            "observation.position",
-            "observation.signal_window",
-            "observation.signal_window_age",
-        )
-        if k in features
-    ]
-    keys = sorted({k for k, _ in signals.values()} | {"timestamp", "frame_index", "episode_index"})
-    data = read_columns(source, [*keys, "task_index", *extra])
-    episodes = read_episodes(source)
+
+def _frames(
+    data: dict[str, np.ndarray], features: dict[str, Any], signals: dict[str, tuple[str, int]]
+) -> pd.DataFrame:
+    """The frame table of the dataset's rows: episode, frame, time, the state signals, the
+    position, who drove (where any frame was driven), and where each frame's images lie."""
     n = len(data["timestamp"])
     episode = data["episode_index"].reshape(n).astype(np.int32)
     frame = data["frame_index"].reshape(n).astype(np.int32)
@@ -193,6 +175,33 @@ def run_import(
         )
     frames["unit"] = episode
     frames["image_row"] = frame
+    return frames
+
+
+@atomic.writes_to("out", "import", inputs=("source",))
+def run_import(
+    source: Path, out: Path, cfg: ImportConfig | None = None, progress: Progress | None = None
+) -> dict[str, Any]:
+    """Read the LeRobot v3 dataset `source` into a new drivelog dataset `out`; its record.
+
+    Raises:
+        DrivelogError: not a LeRobot v3 dataset, features that do not map, a damaged video, or
+            an output that is not drivelog's.
+    """
+    need_lerobot_packages()
+    cfg = cfg or ImportConfig()
+    info = read_info(source)
+    features: dict[str, Any] = info["features"]
+    cameras = _cameras(features, cfg.cameras)
+    signals = _signals(features, cfg.signals)
+    atomic.refuse_unless_own(
+        out, "a dataset of drivelog import (no dataset.json of one)", _is_import
+    )
+    extra = [k for k in OPTIONAL_COLUMNS if k in features]
+    keys = sorted({k for k, _ in signals.values()} | {"timestamp", "frame_index", "episode_index"})
+    data = read_columns(source, [*keys, "task_index", *extra])
+    episodes = read_episodes(source)
+    frames = _frames(data, features, signals)
     key = (
         f"{source.resolve().name}-{hashlib.sha256(str(source.resolve()).encode()).hexdigest()[:8]}"
     )

@@ -44,42 +44,14 @@ def record_attempt(
     rec = rr.RecordingStream("drivelog", recording_id=f"attempt:{out.resolve()}")
     with atomic.atomic_path(out) as tmp:
         rec.save(str(tmp))
-        route = np.stack(to_lat_lon(attempt.path.x, attempt.path.y), axis=1)
-        rec.log(
-            "map/route", rr.GeoLineStrings(lat_lon=[route], colors=[(150, 150, 150)]), static=True
-        )
-        trace = {name: np.asarray(values) for name, values in result.trace.items()}
-        where = np.stack(to_lat_lon(trace["x"], trace["y"]), axis=1)
-        engaged = trace["engaged"] > 0.5
-        for who, mask, colour in (
-            ("policy", engaged, (40, 200, 80)),
-            ("safety_driver", ~engaged, (230, 60, 40)),
-        ):
-            runs = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
-            strips = [
-                where[a:b:10] for a, b in zip(runs[::2], runs[1::2], strict=True) if b - a > 10
-            ]
-            if strips:
-                rec.log(
-                    f"map/{who}", rr.GeoLineStrings(lat_lon=strips, colors=[colour]), static=True
-                )
-        if result.interventions:
-            points = np.stack(
-                to_lat_lon(
-                    np.array([i.x for i in result.interventions]),
-                    np.array([i.y for i in result.interventions]),
-                ),
-                axis=1,
-            )
-            rec.log(
-                "map/interventions", rr.GeoPoints(lat_lon=points, colors=[(255, 0, 0)]), static=True
-            )
+        _log_map(rr, rec, result, attempt)
         for intervention in result.interventions:
             rec.set_time("time", duration=intervention.t)
             rec.log(
                 "interventions",
                 rr.TextLog(f"{INTERVENTIONS[intervention.kind]} at {intervention.s_m:.0f} m"),
             )
+        trace = {name: np.asarray(values) for name, values in result.trace.items()}
         ticks = [rr.TimeColumn("time", duration=trace["t"])]
         send_series(rr, rec, "car/speed", ticks, trace["speed"])
         send_series(
@@ -92,16 +64,49 @@ def record_attempt(
                 for signal in SIGNALS:
                     send_series(rr, rec, f"plan/{signal}/{who}", frames, values[signal])
         if log is not None:
-            t0 = start_time_ns(town)
-            with open_log(log) as opened:
-                front = list(opened.messages([CAMERA_TOPICS["front"]]))
-            stamps = np.array([(int(m.header_stamp_ns or 0) - t0) / 1e9 for m in front])
-            send_images(
-                rr,
-                rec,
-                "cameras/front",
-                [rr.TimeColumn("time", duration=stamps)],
-                [bytes(m.message.data) for m in front],
-            )
+            _log_front_camera(rr, rec, log, town)
         rec.flush()
         rec.disconnect()
+
+
+def _log_map(rr: Any, rec: Any, result: AttemptResult, attempt: Attempt) -> None:
+    """The route, the car's path coloured by who drove, and the interventions, on the map."""
+    route = np.stack(to_lat_lon(attempt.path.x, attempt.path.y), axis=1)
+    rec.log("map/route", rr.GeoLineStrings(lat_lon=[route], colors=[(150, 150, 150)]), static=True)
+    trace = {name: np.asarray(values) for name, values in result.trace.items()}
+    where = np.stack(to_lat_lon(trace["x"], trace["y"]), axis=1)
+    engaged = trace["engaged"] > 0.5
+    for who, mask, colour in (
+        ("policy", engaged, (40, 200, 80)),
+        ("safety_driver", ~engaged, (230, 60, 40)),
+    ):
+        runs = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+        strips = [where[a:b:10] for a, b in zip(runs[::2], runs[1::2], strict=True) if b - a > 10]
+        if strips:
+            rec.log(f"map/{who}", rr.GeoLineStrings(lat_lon=strips, colors=[colour]), static=True)
+    if result.interventions:
+        points = np.stack(
+            to_lat_lon(
+                np.array([i.x for i in result.interventions]),
+                np.array([i.y for i in result.interventions]),
+            ),
+            axis=1,
+        )
+        rec.log(
+            "map/interventions", rr.GeoPoints(lat_lon=points, colors=[(255, 0, 0)]), static=True
+        )
+
+
+def _log_front_camera(rr: Any, rec: Any, log: Path, town: int) -> None:
+    """The front camera's images from the attempt's log, at their times in the attempt."""
+    t0 = start_time_ns(town)
+    with open_log(log) as opened:
+        front = list(opened.messages([CAMERA_TOPICS["front"]]))
+    stamps = np.array([(int(m.header_stamp_ns or 0) - t0) / 1e9 for m in front])
+    send_images(
+        rr,
+        rec,
+        "cameras/front",
+        [rr.TimeColumn("time", duration=stamps)],
+        [bytes(m.message.data) for m in front],
+    )

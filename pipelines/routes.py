@@ -14,7 +14,9 @@ from drivelog.config import RouteConfig, Source
 from drivelog.dataset import KEY, ROUTES, ROUTES_RECORD, open_dataset
 from drivelog.routes import (
     COMMANDS,
+    HeadingProfile,
     RouteError,
+    Turn,
     bicycle_yaw_rate,
     commands_for,
     detect_turns,
@@ -52,6 +54,64 @@ def _dead_reckoning_yaw(episode: pd.DataFrame, vehicle: dict[str, float]) -> np.
     return integrate_yaw(t, rate)
 
 
+def _source(dataset_path: StoragePath, frames: pd.DataFrame, source: Source | None) -> Source:
+    """The source asked for, or the best the frames have; refused where they lack its columns."""
+    source = source or default_source(list(frames.columns))
+    needs = {"gnss": ("lat", "lon"), "odometry": ("x", "y"), "dead-reckoning": ()}[source]
+    if any(c not in frames for c in needs):
+        raise RouteError(
+            f"{dataset_path}: --source {source} needs the columns {', '.join(needs)}; the "
+            f"dataset has {', '.join(frames.columns)} (give the profile a [position] topic)"
+        )
+    return source
+
+
+def _heading(
+    episode: pd.DataFrame, source: Source, vehicle: dict[str, Any], cfg: RouteConfig, s: np.ndarray
+) -> tuple[HeadingProfile, Source, str | None]:
+    """The episode's heading profile along `s`, the source it came from, and why dead
+    reckoning stood in for the source (None: it did not)."""
+    # Dead reckoning: the heading itself, or what shapes and bridges the fixes' heading.
+    yaw = _dead_reckoning_yaw(episode, vehicle)
+    try:
+        if source == "dead-reckoning":
+            return heading_from_yaw(s, yaw, cfg), source, None
+        if source == "gnss":
+            x, y = to_local_metres(episode["lat"].to_numpy(), episode["lon"].to_numpy())
+        else:
+            x, y = episode["x"].to_numpy(), episode["y"].to_numpy()
+        return heading_from_positions(s, x, y, cfg, yaw), source, None
+    except RouteError as err:
+        return heading_from_yaw(s, yaw, cfg), "dead-reckoning", str(err)
+
+
+def _turn_events(
+    turns: list[Turn], s: np.ndarray, episode: pd.DataFrame, episode_id: int, used: str, first: int
+) -> list[dict[str, Any]]:
+    """The record's event of each turn of an episode, numbered from `first`."""
+    t = episode["timestamp_ns"].to_numpy()
+    events: list[dict[str, Any]] = []
+    for turn in turns:
+        start = int(np.searchsorted(s, turn.s_start))
+        end = min(int(np.searchsorted(s, turn.s_end)), len(s) - 1)
+        middle = (start + end) // 2
+        event = {
+            "manoeuvre": first + len(events),
+            "episode": episode_id,
+            "direction": COMMANDS[turn.command],
+            "angle_deg": round(turn.angle_deg, 2),
+            "start_ns": int(t[min(start, len(t) - 1)]),
+            "end_ns": int(t[end]),
+            "length_m": round(turn.s_end - turn.s_start, 2),
+            "source": used,
+        }
+        if "lat" in episode:
+            event["lat"] = float(episode["lat"].iloc[middle])
+            event["lon"] = float(episode["lon"].iloc[middle])
+        events.append(event)
+    return events
+
+
 @atomic.writes_to("dataset_path", "annotate-routes")
 def run_routes(
     dataset_path: StoragePath, source: Source | None = None, cfg: RouteConfig | None = None
@@ -64,14 +124,7 @@ def run_routes(
     cfg = cfg or RouteConfig()
     dataset = open_dataset(dataset_path)
     frames = dataset.frames(join=False).sort_values(KEY, ignore_index=True)
-    source = source or default_source(list(frames.columns))
-    needs = {"gnss": ("lat", "lon"), "odometry": ("x", "y"), "dead-reckoning": ()}[source]
-    missing = [c for c in needs if c not in frames]
-    if missing:
-        raise RouteError(
-            f"{dataset_path}: --source {source} needs the columns {', '.join(needs)}; the "
-            f"dataset has {', '.join(frames.columns)} (give the profile a [position] topic)"
-        )
+    source = _source(dataset_path, frames, source)
     config = {"source": source, **asdict(cfg)}
     old = dataset.current_stage(ROUTES, ROUTES_RECORD, config)
     if old is not None:
@@ -84,48 +137,17 @@ def run_routes(
     rejected = fused = 0
     for episode_id, episode in frames.groupby("episode", sort=True):
         s = travelled_distance(episode["timestamp_ns"].to_numpy(), episode["speed"].to_numpy())
-        used = source
-        # Dead reckoning: the heading itself, or what shapes and bridges the fixes' heading.
-        yaw = _dead_reckoning_yaw(episode, vehicle)
-        try:
-            if source == "dead-reckoning":
-                profile = heading_from_yaw(s, yaw, cfg)
-            else:
-                if source == "gnss":
-                    x, y = to_local_metres(episode["lat"].to_numpy(), episode["lon"].to_numpy())
-                else:
-                    x, y = episode["x"].to_numpy(), episode["y"].to_numpy()
-                profile = heading_from_positions(s, x, y, cfg, yaw)
-                rejected += profile.rejected_fixes
-                fused += profile.fused
-        except RouteError as err:
-            used = "dead-reckoning"
-            notes.append(f"episode {episode_id}: {err}; used dead reckoning")
-            log.warning("%s: episode %s: %s; using dead reckoning", dataset_path, episode_id, err)
-            profile = heading_from_yaw(s, yaw, cfg)
+        profile, used, note = _heading(episode, source, vehicle, cfg, s)
+        if note:
+            notes.append(f"episode {episode_id}: {note}; used dead reckoning")
+            log.warning("%s: episode %s: %s; using dead reckoning", dataset_path, episode_id, note)
+        rejected += profile.rejected_fixes
+        fused += profile.fused
         turns = detect_turns(profile, cfg)
         command, manoeuvre = commands_for(s, turns, cfg, len(events))
         commands.append(command)
         manoeuvres.append(manoeuvre)
-        t = episode["timestamp_ns"].to_numpy()
-        for turn in turns:
-            start = int(np.searchsorted(s, turn.s_start))
-            end = min(int(np.searchsorted(s, turn.s_end)), len(s) - 1)
-            middle = (start + end) // 2
-            event = {
-                "manoeuvre": len(events),
-                "episode": int(episode_id),
-                "direction": COMMANDS[turn.command],
-                "angle_deg": round(turn.angle_deg, 2),
-                "start_ns": int(t[min(start, len(t) - 1)]),
-                "end_ns": int(t[end]),
-                "length_m": round(turn.s_end - turn.s_start, 2),
-                "source": used,
-            }
-            if "lat" in episode:
-                event["lat"] = float(episode["lat"].iloc[middle])
-                event["lon"] = float(episode["lon"].iloc[middle])
-            events.append(event)
+        events += _turn_events(turns, s, episode, int(episode_id), used, len(events))
     table = frames[KEY].copy()
     table["command"] = np.concatenate(commands) if commands else np.zeros(0, np.int8)
     table["manoeuvre"] = np.concatenate(manoeuvres) if manoeuvres else np.zeros(0, np.int32)

@@ -15,6 +15,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -311,32 +312,6 @@ def _run_loader(
     return loader(data, workers, policy.device), workers
 
 
-def _save(
-    path: Path,
-    policy: DrivingPolicy,
-    optimizer: torch.optim.Optimizer,
-    schedule: torch.optim.lr_scheduler.LRScheduler,
-    pos: Position,
-) -> None:
-    save_checkpoint(path, CHECKPOINT_FORMAT, policy, policy.cfg.to_dict(), optimizer, schedule, pos)
-
-
-def _resume(
-    out: Path,
-    policy: DrivingPolicy,
-    optimizer: torch.optim.Optimizer,
-    schedule: torch.optim.lr_scheduler.LRScheduler,
-    echo: Callable[[str], None],
-) -> Position:
-    """The position of the run's latest checkpoint, with everything else it holds restored."""
-    checkpoint = latest_checkpoint(out)
-    if checkpoint is None:
-        return Position()
-    pos, _ = load_checkpoint(checkpoint, policy, optimizer, schedule)
-    echo(f"resuming {out} at step {pos.step}")
-    return pos
-
-
 class _Log:
     """What the master process reports: a metrics row and a progress line every
     `cfg.log_every` steps (and at the first and last), with the rate since the last one."""
@@ -381,6 +356,127 @@ class _Log:
         )
 
 
+@dataclass
+class _Session:
+    """One invocation of a run on this rank: what it trains, from what, into where."""
+
+    shards: StoragePath
+    out: Path
+    cfg: TrainConfig
+    policy: DrivingPolicy
+    optimizer: torch.optim.Optimizer
+    schedule: torch.optim.lr_scheduler.LRScheduler
+    world: int
+    features: FeatureSet | None
+
+    def save(self, path: Path, pos: Position) -> None:
+        policy = self.policy
+        save_checkpoint(
+            path,
+            CHECKPOINT_FORMAT,
+            policy,
+            policy.cfg.to_dict(),
+            self.optimizer,
+            self.schedule,
+            pos,
+        )
+
+    def resume(self, echo: Callable[[str], None]) -> Position:
+        """The position of the run's latest checkpoint, with everything else it holds restored."""
+        checkpoint = latest_checkpoint(self.out)
+        if checkpoint is None:
+            return Position()
+        pos, _ = load_checkpoint(checkpoint, self.policy, self.optimizer, self.schedule)
+        echo(f"resuming {self.out} at step {pos.step}")
+        return pos
+
+    def train(self, pos: Position, stop: int, report: _Log | None) -> dict[str, Any] | None:
+        """Steps up to `stop`; rank 0 (with `report`) logs, validates and checkpoints as it
+        goes. The last validation."""
+        cfg, policy = self.cfg, self.policy
+        model = parallel(policy, policy.device, self.world)
+        data, workers = _run_loader(self.shards, cfg, policy, pos, self.world, self.features)
+        empty = f"{self.shards}: an epoch of the train split gave no batch"
+
+        def loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+            return batch_loss(model, policy, batch, cfg)
+
+        validation = None
+        for per_signal, lr in steps(
+            data, workers, model, self.optimizer, self.schedule, loss, pos, stop, empty
+        ):
+            if report is None:
+                continue  # the other ranks only train
+            report.step(pos, per_signal, lr)
+            if pos.step % cfg.val_every == 0 or pos.step == cfg.steps:
+                validation = _validate(policy, self.shards, cfg, policy.device, self.features)
+                if validation is not None:
+                    report.validation(pos.step, validation)
+            if pos.step % cfg.checkpoint_every == 0 and pos.step < stop:
+                self.save(checkpoint_path(self.out, pos.step), pos)
+        return validation
+
+    def finish(
+        self,
+        record: dict[str, Any],
+        validation: dict[str, Any] | None,
+        pos: Position,
+        master: bool,
+    ) -> dict[str, Any]:
+        """Rank 0's last checkpoint, final model (when complete) and record, with the last
+        validation; every rank's record, once rank 0 has written."""
+        if validation is not None:
+            record["validation"] = validation
+        if master:
+            self.save(checkpoint_path(self.out, pos.step), pos)
+            if record["status"] == "complete":
+                self.save(self.out / FINAL, pos)
+            write_record(self.out, record)
+        finish(self.world)
+        return record
+
+
+def _start(
+    shards: StoragePath, out: Path, cfg: TrainConfig, world: int, resume: bool, force: bool
+) -> None:
+    """Refuse shards that cannot train this run and a run folder in the way; with `force`,
+    rank 0 removes the run that is there."""
+    _check_shards(shards, cfg, world)
+    if has_record(out) and not (resume or force):
+        raise DrivelogError(f"{out}: a run is there; pass --resume to continue or --force")
+    if force and not resume and int(os.environ.get("RANK", "0")) == 0:
+        _remove_run(out)
+
+
+def _setup(
+    shards: StoragePath,
+    out: Path,
+    cfg: TrainConfig,
+    world: int,
+    device: torch.device,
+    perception_weights: Path | None,
+    flow_weights: Path | str | None,
+    init_run: Path | None,
+    features: StoragePath | bool,
+    echo: Callable[[str], None],
+) -> tuple[_Session, dict[str, Any]]:
+    """The policy on its device with its optimizer and what it reads (cached features or
+    images), and the run's record."""
+    master_process = torch.distributed.get_rank() == 0 if world > 1 else True
+    torch.manual_seed(cfg.seed)
+    policy, perception, flow = _build_policy(
+        shards, cfg, perception_weights, init_run, master_process, flow_weights
+    )
+    policy.to(device)
+    optimizer, schedule = make_optimizer(policy, cfg)
+    end_to_end = "perception trains end to end" if cfg.e2e else None
+    feature_set, inputs = cached_features(shards, policy, features, end_to_end)
+    if master_process:
+        echo(f"training from {inputs}")
+    record = {**_record(shards, cfg, policy, perception), "flow": flow, "inputs": inputs}
+    return _Session(shards, out, cfg, policy, optimizer, schedule, world, feature_set), record
+
+
 @atomic.writes_to("out", "train", inputs=("shards", "perception_weights", "init_run"))
 def run_train(
     shards: StoragePath,
@@ -415,71 +511,29 @@ def run_train(
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     rank, world, device = distributed()
     master_process = rank == 0  # it alone writes: the record, metrics, checkpoints
-    _check_shards(shards, cfg, world)
-    if has_record(out) and not (resume or force):
-        raise DrivelogError(f"{out}: a run is there; pass --resume to continue or --force")
-    if force and not resume and master_process:
-        _remove_run(out)
-
-    torch.manual_seed(cfg.seed)
-    policy, perception, flow = _build_policy(
-        shards, cfg, perception_weights, init_run, master_process, flow_weights
+    _start(shards, out, cfg, world, resume, force)
+    session, record = _setup(
+        shards, out, cfg, world, device, perception_weights, flow_weights, init_run, features, echo
     )
-    policy.to(device)
-    optimizer, schedule = make_optimizer(policy, cfg)
-    end_to_end = "perception trains end to end" if cfg.e2e else None
-    feature_set, inputs = cached_features(shards, policy, features, end_to_end)
-    if master_process:
-        echo(f"training from {inputs}")
-    record = {**_record(shards, cfg, policy, perception), "flow": flow, "inputs": inputs}
     if resume:
         finished = _finished_run(out, record)
         if finished is not None:
             echo(f"{out}: already trained ({finished['steps_done']} steps)")
             return finished
-    pos = _resume(out, policy, optimizer, schedule, echo) if resume else Position()
-    model = parallel(policy, device, world)
+    pos = session.resume(echo) if resume else Position()
     stop = cfg.steps if stop_after is None else min(cfg.steps, pos.step + stop_after)
     report = None  # the master process's
     if master_process:
         report = _Log(_Metrics(out / METRICS, pos.step), cfg, stop, pos.step, echo)
         (out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
         write_record(out, {**record, "status": "running", "steps_done": pos.step})
-
     t0, first = time.monotonic(), pos.step
-    validation: dict[str, Any] | None = None
-    data, workers = _run_loader(shards, cfg, policy, pos, world, feature_set)
-    empty = f"{shards}: an epoch of the train split gave no batch"
-
-    def loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        return batch_loss(model, policy, batch, cfg)
-
-    for per_signal, lr in steps(data, workers, model, optimizer, schedule, loss, pos, stop, empty):
-        if report is None:
-            continue  # the other ranks only train
-        report.step(pos, per_signal, lr)
-        if pos.step % cfg.val_every == 0 or pos.step == cfg.steps:
-            validation = _validate(policy, shards, cfg, device, feature_set)
-            if validation is not None:
-                report.validation(pos.step, validation)
-        if pos.step % cfg.checkpoint_every == 0 and pos.step < stop:
-            _save(checkpoint_path(out, pos.step), policy, optimizer, schedule, pos)
-
-    if master_process:
-        _save(checkpoint_path(out, pos.step), policy, optimizer, schedule, pos)
-    complete = pos.step >= cfg.steps
+    validation = session.train(pos, stop, report)
     record.update(
-        status="complete" if complete else "stopped",
+        status="complete" if pos.step >= cfg.steps else "stopped",
         steps_done=pos.step,
         seconds=time.monotonic() - t0,
         steps_this_run=pos.step - first,
         world_size=world,
     )
-    if validation is not None:
-        record["validation"] = validation
-    if master_process:
-        if complete:
-            _save(out / FINAL, policy, optimizer, schedule, pos)
-        write_record(out, record)
-    finish(world)
-    return record
+    return session.finish(record, validation, pos, master_process)

@@ -9,7 +9,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from safetensors.torch import load_file
 
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
@@ -95,6 +94,4 @@ def test_a_fresh_chain_makes_every_step_again_to_the_same_bytes(
     assert shards and all(
         (made["shards"] / s).read_bytes() == (copy["shards"] / s).read_bytes() for s in shards
     )
-    weights = [load_file(final_model(m["run"])) for m in (made, copy)]
-    assert weights[0].keys() == weights[1].keys()
-    assert all(weights[0][k].equal(weights[1][k]) for k in weights[0])
+    assert final_model(made["run"]).read_bytes() == final_model(copy["run"]).read_bytes()

@@ -75,24 +75,6 @@ HELPERS = {
     "experiment_plan",
     "experiment_report",
 }
-#: The functions of pipelines/ and cli/ still over 60 lines, at their length now: the list
-#: only shrinks (issue 35 asks for none; the CLI's registrations shrink as their options come
-#: from the settings: cli.argtypes.add_settings).
-LONG = {
-    "pipelines/ingest.py:_ingest": 138,
-    "cli/train.py:register": 86,
-    "cli/export.py:register": 79,
-    "pipelines/drive.py:run_drive": 110,
-    "pipelines/export.py:run_export": 102,
-    "pipelines/train.py:run_train": 103,
-    "pipelines/routes.py:run_routes": 95,
-    "pipelines/lerobot.py:_write": 90,
-    "pipelines/lerobot.py:run_export_lerobot": 80,
-    "pipelines/lerobot_import.py:run_import": 76,
-    "pipelines/recording.py:record_attempt": 73,
-    "pipelines/features.py:run_features": 73,
-    "pipelines/balance.py:run_balance": 71,
-}
 
 
 def _pipelines_imported(source: Path) -> set[str]:
@@ -130,11 +112,8 @@ def _function_lengths() -> dict[str, int]:
     return lengths
 
 
-def test_no_function_of_pipelines_or_cli_grows_past_60_lines() -> None:
-    lengths = _function_lengths()
-    over = {name: n for name, n in lengths.items() if n > 60}
-    assert {name: n for name, n in over.items() if n > LONG.get(name, 60)} == {}
-    assert set(LONG) <= set(over), "a function of LONG is short now: strike it from the list"
+def test_no_function_of_pipelines_or_cli_is_over_60_lines() -> None:
+    assert {name: n for name, n in _function_lengths().items() if n > 60} == {}
 
 
 def test_the_experiment_is_orchestration_alone() -> None:

@@ -1,5 +1,5 @@
 """`drivelog pretrain` and `pretrain --flow` on the one trainer (drivelog.trainer): stopped and
-resumed, a pretraining writes the straight one's weights to the bit; a finished one is left as it
+resumed, a pretraining writes the straight one's bytes; a finished one is left as it
 is; a resume of another configuration, or a user's file where the checkpoint goes, is refused;
 under torchrun two ranks write one file."""
 
@@ -17,7 +17,6 @@ from safetensors.torch import load_file
 
 from drivelog.errors import DrivelogError
 from drivelog.records import as_recorded
-from drivelog.train import read_metadata
 from drivelog.trainer import is_pretrain_checkpoint, pretrain_checkpoint
 from pipelines.config import PretrainConfig
 from pipelines.ingest import IngestConfig, run_ingest
@@ -43,14 +42,6 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "d"
 
 
-def same_weights(a: Path, b: Path) -> bool:
-    """The same tensors to the bit and the same metadata (safetensors writes the metadata in
-    an order of its own, so the bytes of two equal files may differ)."""
-    x, y = load_file(str(a)), load_file(str(b))
-    same = x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x)
-    return same and read_metadata(a) == read_metadata(b)
-
-
 def pretrain(kind: str, drive: Path, out: Path, cfg: PretrainConfig, **options: object) -> dict:
     if kind == "flow":
         return run_pretrain_flow([drive], out, cfg, **QUIET, **options)  # type: ignore[arg-type]
@@ -58,7 +49,7 @@ def pretrain(kind: str, drive: Path, out: Path, cfg: PretrainConfig, **options: 
 
 
 @pytest.mark.parametrize("kind", ["perception", "flow"])
-def test_a_pretraining_stopped_and_resumed_writes_the_straight_runs_weights(
+def test_a_pretraining_stopped_and_resumed_writes_the_straight_runs_bytes(
     drive: Path, tmp_path: Path, kind: str
 ) -> None:
     cfg = CFG if kind == "perception" else replace(CFG, steps=14, batch_size=8)
@@ -72,7 +63,7 @@ def test_a_pretraining_stopped_and_resumed_writes_the_straight_runs_weights(
         assert is_pretrain_checkpoint(pretrain_checkpoint(halves))
     assert stopped == {"stopped_at": 13}
     pretrain(kind, drive, halves, cfg, resume=True)
-    assert same_weights(halves, straight)
+    assert halves.read_bytes() == straight.read_bytes()
     assert not pretrain_checkpoint(halves).exists()
 
 

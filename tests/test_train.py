@@ -175,6 +175,20 @@ def test_a_checkpoint_holds_the_model_optimizer_schedule_and_rng(
         model_from_checkpoint(tmp_path / "mvf.safetensors")
 
 
+def test_equal_tensors_and_metadata_are_written_as_equal_bytes(tmp_path: Path) -> None:
+    """safetensors orders the metadata by a hash map, another order each time; drivelog's
+    files have it sorted, so the same weights are the same file."""
+    tensors = {"b": torch.ones(2, dtype=torch.float16), "a": torch.arange(3.0)}
+    metadata = {f"key{i}": f'"quoted", é, line\n{i}' for i in range(8)}
+    for i in range(5):
+        write_safetensors(tmp_path / f"{i}.safetensors", tensors, metadata)
+    files = {(tmp_path / f"{i}.safetensors").read_bytes() for i in range(5)}
+    assert len(files) == 1
+    assert read_metadata(tmp_path / "0.safetensors") == metadata
+    read = load_file(str(tmp_path / "0.safetensors"))
+    assert all(torch.equal(read[k], v) for k, v in tensors.items())
+
+
 def test_frozen_perception_stays_as_loaded_and_e2e_trains_it(
     training_shards: Path, tmp_path: Path
 ) -> None:

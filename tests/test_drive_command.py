@@ -276,15 +276,16 @@ def test_drive_puts_parked_cars_on_every_route_and_the_expert_passes_them(tmp_pa
 def test_attempts_driven_in_worker_processes_are_the_same_to_the_bit(
     run: Path, tmp_path: Path
 ) -> None:
-    """`--workers`: each attempt is driven and written in a worker process; the scores and every
-    attempt's record are those of one process, and the echo says each attempt once."""
+    """`--workers`: each attempt is driven and written in a worker process, which loads the
+    run's policy once; the scores and every attempt's record are those of one process, and the
+    echo says each attempt once."""
     from drivelog.drive.results import ATTEMPTS
     from pipelines.drive import run_drive
 
     cfg = ClosedLoopConfig(attempts=1)
     lines: dict[int, list[str]] = {1: [], 2: []}
     scored = {
-        n: run_drive(["expert", str(run)], tmp_path / str(n), cfg, echo=lines[n].append, workers=n)
+        n: run_drive([str(run)], tmp_path / str(n), cfg, echo=lines[n].append, workers=n)
         for n in (1, 2)
     }
     assert scored[1] == scored[2]
@@ -295,8 +296,8 @@ def test_attempts_driven_in_worker_processes_are_the_same_to_the_bit(
         }
         for n in (1, 2)
     }
-    assert records[1] == records[2] and len(records[1]) == 8
-    assert sorted(lines[1]) == sorted(lines[2]) and len(lines[2]) == 8
+    assert records[1] == records[2] and len(records[1]) == 4
+    assert sorted(lines[1]) == sorted(lines[2]) and len(lines[2]) == 4
 
 
 def test_a_run_records_the_image_size_its_policy_sees(

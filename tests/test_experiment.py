@@ -293,6 +293,7 @@ def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
     assert "MV takes turns better than SV" in report
 
 
+@pytest.mark.slow  # the dagger fixture: two rounds of drives, ingests and training (55 s)
 def test_a_second_run_drives_nothing_again(dagger: tuple[Path, dict]) -> None:
     out, result = dagger
     attempts = sorted((out / "drives").glob("attempts/*/*.json"))
@@ -319,6 +320,7 @@ def _episode_offsets(datasets: list[Path]) -> list[tuple[int, pd.DataFrame]]:
     return out
 
 
+@pytest.mark.slow  # the dagger fixture, as above
 def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
     dagger: tuple[Path, dict],
 ) -> None:

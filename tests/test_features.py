@@ -279,6 +279,7 @@ def test_the_command_line(
     assert out.startswith(f"features: {features}/") and "x 3 cameras, float32" in out
     run = tmp_path / "run"
     common = ["--out", str(run), "--steps", "2", "--batch-size", "8", "--width", str(WIDTH)]
+    common += ["--workers", "0"]
     train_args = ["train", str(shards), *common, "--perception-weights", str(weights)]
     assert main([*train_args, "--features", str(features)]) == 0
     assert json.loads((run / "run.json").read_text())["inputs"].startswith("cached features")

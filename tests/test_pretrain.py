@@ -15,6 +15,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from cli.main import main
 from drivelog.errors import DrivelogError
 from drivelog.records import as_recorded
 from drivelog.trainer import is_pretrain_checkpoint, pretrain_checkpoint
@@ -52,16 +53,17 @@ def pretrain(kind: str, drive: Path, out: Path, cfg: PretrainConfig, **options: 
 def test_a_pretraining_stopped_and_resumed_writes_the_straight_runs_bytes(
     drive: Path, tmp_path: Path, kind: str
 ) -> None:
-    cfg = CFG if kind == "perception" else replace(CFG, steps=14, batch_size=8)
+    # The flow's epoch (89 pairs) is longer than its run: perception's crosses epochs.
+    cfg = CFG if kind == "perception" else replace(CFG, steps=8, batch_size=8)
     straight = tmp_path / "straight.safetensors"
     pretrain(kind, drive, straight, cfg)
     assert not pretrain_checkpoint(straight).exists()  # gone once the weights are written
     halves = tmp_path / "halves.safetensors"
-    for first_part in (7, 6):  # 7: mid-epoch, a reader's batch next; then to step 13
+    for first_part in (3, 4):  # 3: a reader's batch is next, not the first reader's
         stopped = pretrain(kind, drive, halves, cfg, stop_after=first_part, resume=True)
         assert "stopped_at" in stopped and not halves.exists()
         assert is_pretrain_checkpoint(pretrain_checkpoint(halves))
-    assert stopped == {"stopped_at": 13}
+    assert stopped == {"stopped_at": 7}
     pretrain(kind, drive, halves, cfg, resume=True)
     assert halves.read_bytes() == straight.read_bytes()
     assert not pretrain_checkpoint(halves).exists()
@@ -97,22 +99,21 @@ def test_a_users_file_where_the_checkpoint_goes_is_refused_and_kept(
     assert users.read_text() == "my notes" and not weights.exists()
 
 
-def test_the_command_line_stops_and_resumes(drive: Path, tmp_path: Path) -> None:
+def test_the_command_line_stops_and_resumes(
+    drive: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     weights = tmp_path / "p.safetensors"
-    command = [sys.executable, "-m", "cli.main", "pretrain", str(drive), "--out", str(weights)]
-    command += ["--steps", "4", "--batch-size", "8", "--width", "0.125", "--workers", "0"]
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    stopped = subprocess.run(
-        [*command, "--stop-after", "2"], env=env, capture_output=True, text=True
-    )
-    assert stopped.returncode == 0, stopped.stderr
-    assert "stopped at step 2 of 4; continue with --resume" in stopped.stdout
-    # Without --resume the checkpoint's weights are not there to replace: it is refused as
-    # any existing output is not, and with it the run goes on.
-    done = subprocess.run([*command, "--resume"], env=env, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    assert "resuming" in done.stderr or "weights:" in done.stdout
+    command = ["pretrain", str(drive), "--out", str(weights), "--steps", "4"]
+    command += ["--batch-size", "8", "--width", "0.125", "--workers", "0"]
+    assert main([*command, "--stop-after", "2"]) == 0
+    assert "stopped at step 2 of 4; continue with --resume" in capsys.readouterr().out
+    # The checkpoint is no WEIGHTS to refuse: --resume goes on from it.
+    assert main([*command, "--resume"]) == 0
+    said = capsys.readouterr()
+    assert f"weights: {weights}" in said.out
     assert set(load_file(str(weights))) and not pretrain_checkpoint(weights).exists()
+    assert main([*command, "--resume"]) == 0  # finished: nothing to do
+    assert "already trained (4 steps)" in capsys.readouterr().err
 
 
 def test_more_ranks_than_pieces_of_data_is_one_line(tmp_path: Path, drive: Path) -> None:
@@ -125,7 +126,12 @@ def test_more_ranks_than_pieces_of_data_is_one_line(tmp_path: Path, drive: Path)
             pretrain("perception", drive, tmp_path / "w.safetensors", CFG)
 
 
-@pytest.mark.parametrize("flow", [False, True])
+@pytest.mark.parametrize(
+    "flow",
+    # Perception under torchrun is slow-marked: the flow model's is the case of the two that
+    # needs it (several forward passes of the model for one step under DDP).
+    [pytest.param(False, marks=pytest.mark.slow), True],
+)
 def test_two_ranks_under_torchrun_write_one_weights_file(
     drive: Path, tmp_path: Path, flow: bool
 ) -> None:

@@ -280,7 +280,10 @@ def test_parked_cars_stand_at_the_kerb_clear_of_junctions_seeded_and_only_when_a
 
 @pytest.mark.parametrize("traffic", [False, True])
 def test_the_expert_passes_every_parked_car_without_an_event(traffic: bool) -> None:
-    for k, attempt in enumerate(town_attempts()):
+    """Every attempt of the test town; behind the pace car (three times slower to simulate)
+    one route, both ways."""
+    attempts = town_attempts()
+    for k, attempt in enumerate(attempts[:2] if traffic else attempts):
         env = parked_episode(ExpertPolicy(), k, traffic=traffic)
         assert env.result.completed and not env.result.interventions, attempt.name
         assert len(env.result.parked_m) >= 2

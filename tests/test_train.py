@@ -370,6 +370,7 @@ def test_two_processes_under_torchrun_match_one_process(
     assert np.allclose(two["weights"], one["weights"], atol=1e-6)
 
 
+@pytest.mark.slow  # the fast suite runs a command line under torchrun in test_pretrain
 def test_two_nodes_under_torchrun_train_one_run_from_shards_at_a_url(
     training_shards: Path, tmp_path: Path
 ) -> None:
@@ -394,7 +395,7 @@ def test_two_nodes_under_torchrun_train_one_run_from_shards_at_a_url(
     assert sorted(losses(run)) == [1, 2, 3]  # rank 0 alone wrote the metrics
 
 
-@pytest.mark.slow  # the two-node test runs the same command line under torchrun in the fast suite
+@pytest.mark.slow
 def test_drivelog_train_under_torchrun_writes_one_run(
     training_shards: Path, tmp_path: Path
 ) -> None:

@@ -99,22 +99,29 @@ def add_settings(
     flags: dict[str, str] | None = None,
     dests: dict[str, str] | None = None,
 ) -> None:
-    """One option per number field of `cls` named, in order: `--the-name` (or the flag that
-    `flags` gives for it, and the destination `dests` gives), the field's kind and range as
-    its type, the field's default, and the help and metavar that the field declares (its
-    `{default}` filled in)."""
+    """One option per field of `cls` named, in order: `--the-name` (or the flag that `flags`
+    gives for it, and the destination `dests` gives), with the field's default and the help
+    (its `{default}` filled in) and metavar that the field declares. A number field's kind
+    and range are its type; a `bool` field is a switch (`store_true`); a `Literal` field's
+    values are its choices."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
     defaults = cls()
     for name in names:
-        meta, default = fields[name].metadata, getattr(defaults, name)
+        meta, default, hint = fields[name].metadata, getattr(defaults, name), hints[name]
         if meta.get("help") is None:
             raise TypeError(f"{cls.__name__}.{name} declares no help for its option")
-        extra = {"metavar": meta["metavar"]} if meta.get("metavar") else {}
+        extra: dict[str, Any] = {"metavar": meta["metavar"]} if meta.get("metavar") else {}
         if dests and name in dests:
             extra["dest"] = dests[name]
+        if hint is bool:
+            extra["action"] = "store_true"
+        elif typing.get_origin(hint) is Literal:
+            extra["choices"] = typing.get_args(hint)
+        else:
+            extra["type"] = setting(cls, name)
         parser.add_argument(
             (flags or {}).get(name, "--" + name.replace("_", "-")),
-            type=setting(cls, name),
             default=default,
             help=meta["help"].format(default=default),
             **extra,

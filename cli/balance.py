@@ -30,14 +30,7 @@ def register(commands: Any) -> None:
     add_settings(
         parser, BalanceConfig, "steering_bins", "speed_bins", flags={"steering_bins": "--bins"}
     )
-    parser.add_argument(
-        "--within",
-        choices=("all", "command"),
-        default="all",
-        help="balance all frames together (the paper's rule; the default), or each route "
-        "command's frames on their own, each command keeping its frame count (needs "
-        "annotate-routes first; docs/balance.md)",
-    )
+    add_settings(parser, BalanceConfig, "within")
     parser.set_defaults(run=run)
 
 

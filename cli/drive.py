@@ -39,11 +39,7 @@ def register(commands: Any) -> None:
         "--out", type=OutputPath("folder"), required=True, metavar="DRIVES", help="the folder"
     )
     add_settings(parser, ClosedLoopConfig, "town", "attempts")
-    parser.add_argument(
-        "--traffic",
-        action="store_true",
-        help="also drive every attempt behind a pace car that stops now and then",
-    )
+    add_settings(parser, ClosedLoopConfig, "traffic")
     parser.add_argument(
         "--camera-size",
         type=camera_size,

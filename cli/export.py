@@ -6,14 +6,13 @@ import argparse
 from typing import Any
 
 from cli.argtypes import ANYWHERE, OutputPath, add_settings
-from drivelog.config import RELABELS, ExportConfig, LeRobotConfig
+from drivelog.config import ExportConfig, LeRobotConfig
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
 
 
 def register(commands: Any) -> None:
-    defaults = ExportConfig()
     parser = commands.add_parser(
         "export",
         help="write training shards (Parquet) with motion-plan targets, or a LeRobot dataset",
@@ -53,49 +52,14 @@ def register(commands: Any) -> None:
         metavar="DATASET",
         help="held-out datasets for the test split",
     )
-    add_settings(
-        parser,
-        ExportConfig,
-        "val_fraction",
-        "shard_mb",
-        "horizon_s",
-        "data_fraction",
-        flags={"horizon_s": "--horizon"},
-    )
-    _add_frame_options(parser, defaults)
+    shards = ("val_fraction", "shard_mb", "horizon_s", "data_fraction", "flow")
+    frames = ("allow_unannotated", "relabel", "takeover_weight", "takeover_window_s")
+    flags = {"horizon_s": "--horizon", "takeover_window_s": "--takeover-window"}
+    add_settings(parser, ExportConfig, *shards, *frames, flags=flags)
     add_settings(parser, LeRobotConfig, "signal_window", "crf")
     add_settings(parser, ExportConfig, "seed")
     parser.add_argument("--force", action="store_true", help="replace SHARDS if it exists")
     parser.set_defaults(run=run)
-
-
-def _add_frame_options(parser: argparse.ArgumentParser, defaults: ExportConfig) -> None:
-    """What a frame carries (the previous image), and which frames go and at what weight."""
-    parser.add_argument(
-        "--flow",
-        action="store_true",
-        help="also store each frame's previous front image, for the MVF model's optical flow",
-    )
-    parser.add_argument(
-        "--allow-unannotated",
-        action="store_true",
-        help="export a dataset without current route commands or balance weights (never made, "
-        "or made before its last ingest) with its frames straight, of weight 1",
-    )
-    parser.add_argument(
-        "--relabel",
-        choices=RELABELS,
-        default=defaults.relabel,
-        help="frames a policy drove (engaged): none leaves them out, expert gives them the "
-        "expert's plan from their state as targets (drivelog drive's logs; docs/dagger.md)",
-    )
-    add_settings(
-        parser,
-        ExportConfig,
-        "takeover_weight",
-        "takeover_window_s",
-        flags={"takeover_window_s": "--takeover-window"},
-    )
 
 
 #: The options that only the shards have (flag: ExportConfig's field; the destination is the

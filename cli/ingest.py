@@ -36,8 +36,7 @@ def register(commands: Any) -> None:
     )
     add_settings(parser, IngestConfig, "workers")
     add_executor(parser, "units")
-    add_settings(parser, IngestConfig, "retries")
-    parser.add_argument("--force", action="store_true", help="redo logs that are already ingested")
+    add_settings(parser, IngestConfig, "retries", "force")
     parser.set_defaults(run=run)
 
 

@@ -41,12 +41,7 @@ def register(commands: Any) -> None:
         metavar="WxH",
         help=f"camera image size (default {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]})",
     )
-    parser.add_argument(
-        "--labels",
-        action="store_true",
-        help="also write the front camera's depth, segmentation and optical flow "
-        "(for drivelog pretrain)",
-    )
+    add_settings(parser, SynthConfig, "labels")
     add_settings(
         parser,
         SynthConfig,

@@ -8,13 +8,12 @@ import os
 from typing import Any
 
 from cli.argtypes import ANYWHERE, LOCAL, OutputPath, add_resume, add_settings
-from drivelog.config import MODELS, TrainConfig
+from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.settings import from_args
 
 
 def register(commands: Any) -> None:
-    d = TrainConfig()
     parser = commands.add_parser(
         "train",
         help="train the conditional imitation learning policy (SV, MV, MVF) on shards",
@@ -33,7 +32,7 @@ def register(commands: Any) -> None:
         metavar="SHARDS",
         help="made by drivelog export (folder or URL); required, except with --dry-run",
     )
-    parser.add_argument("--model", choices=MODELS, default=d.model, help="default sv")
+    add_settings(parser, TrainConfig, "model")
     parser.add_argument(
         "--out",
         type=OutputPath("folder"),
@@ -41,9 +40,7 @@ def register(commands: Any) -> None:
         help="the run folder; required, except with --dry-run",
     )
     add_settings(parser, TrainConfig, "steps", "batch_size", "lr", "gamma")
-    parser.add_argument(
-        "--e2e", action="store_true", help="train perception too (end to end; SVE2E, SVE2EPT)"
-    )
+    add_settings(parser, TrainConfig, "e2e")
     _add_inputs(parser)
     add_settings(
         parser,

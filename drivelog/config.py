@@ -7,7 +7,7 @@ default (`drivelog train --help`) without loading torch, OpenCV or pandas.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from drivelog.settings import (
     BATCH,
@@ -23,7 +23,9 @@ from drivelog.settings import (
     WIDTH,
     WORKERS,
     Range,
+    choice,
     number,
+    switch,
 )
 
 MINUTES = Range(0, 600, above=True)  # of driving
@@ -37,7 +39,8 @@ PARKED_PER_KM = Range(0, 100)  # at most one every 10 m of kerb, more than the s
 INGEST_UNIT_S = 20.0
 
 #: The paper's policies: single view, multi-view, multi-view with optical flow.
-MODELS = ("sv", "mv", "mvf")
+Model = Literal["sv", "mv", "mvf"]
+MODELS: tuple[str, ...] = get_args(Model)
 #: The containers drivelog writes (`drivelog synth`).
 LogFormat = Literal["mcap", "ros1", "ros2"]
 FORMATS: tuple[LogFormat, ...] = ("mcap", "ros1", "ros2")
@@ -67,7 +70,9 @@ class SynthConfig:
     side_offset_ms: float = number(3.0, MILLISECONDS)
     gnss_noise_m: float = number(0.5, METRES)  # white noise per fix
     gnss_bias_m: float = number(1.0, METRES)  # slowly wandering bias (20 s correlation)
-    labels: bool = False  # also write the front camera's depth and segmentation
+    labels: bool = switch(
+        "also write the front camera's depth, segmentation and optical flow (for drivelog pretrain)"
+    )
     # Parked cars at the kerb, per km of kerb where they may stand (drivelog.sim.parked).
     parked_cars_per_km: float = number(
         0.0,
@@ -145,13 +150,22 @@ class ExportConfig:
     data_fraction: float = number(
         1.0, SHARE, "keep only the earliest share of the training frames (SV75: 0.75)", metavar="F"
     )
-    flow: bool = False  # also store each row's previous front frame (for MVF's optical flow)
+    flow: bool = switch(
+        "also store each frame's previous front image, for the MVF model's optical flow"
+    )
     # Frames the policy drove (`engaged` 1): "none" leaves them out, "expert" gives them the
     # expert's plan from their state as targets (drive logs only; docs/dagger.md).
-    relabel: Relabel = "none"
+    relabel: Relabel = choice(  # noqa: RUF009 (a field; ruff cannot see through the alias)
+        "none",
+        "frames a policy drove (engaged): none leaves them out, expert gives them the "
+        "expert's plan from their state as targets (drivelog drive's logs; docs/dagger.md)",
+    )
     # Export a dataset without current route commands or balance weights (annotate-routes
     # and balance never run, or run before its last ingest): its frames straight, weight 1.
-    allow_unannotated: bool = False
+    allow_unannotated: bool = switch(
+        "export a dataset without current route commands or balance weights (never made, "
+        "or made before its last ingest) with its frames straight, of weight 1"
+    )
     # Multiplies the weight of frames within takeover_window_s seconds of a takeover.
     takeover_weight: float = number(
         3.0,
@@ -206,7 +220,7 @@ class ImportConfig:
 class TrainConfig:
     """How `drivelog train` trains; the defaults are the paper's."""
 
-    model: str = "sv"
+    model: Model = choice("sv", "default {default}")  # noqa: RUF009 (a field, as relabel)
     steps: int = number(200_000, COUNT, "default {default}")
     # Global: divided between distributed ranks.
     batch_size: int = number(256, BATCH, "global (default {default})")
@@ -217,7 +231,8 @@ class TrainConfig:
     gamma: float = number(0.8, Range(0, 1, above=True), "loss discount per second ({default:g})")
     # Speed, steering (standardised units)
     loss_weights: tuple[float, float] = number((1.0, 1.0), Range(0, 1000))
-    e2e: bool = False  # train perception too (SVE2E, SVE2EPT, the fine-tune stage of SVE2EFT)
+    # Train perception too (SVE2E, SVE2EPT, the fine-tune stage of SVE2EFT).
+    e2e: bool = switch("train perception too (end to end; SVE2E, SVE2EPT)")
     # The model's channel multiplier (1: Table 2).
     width: float = number(1.0, WIDTH, "channel multiplier (1: the paper's sizes)")
     workers: int = number(2, WORKERS, "loader workers ({default})")  # per process
@@ -254,7 +269,7 @@ class ClosedLoopConfig:
         "drives of each route direction, each with its own seed (default {default})",
         metavar="N",
     )
-    traffic: bool = False  # also drive every attempt behind a pace car
+    traffic: bool = switch("also drive every attempt behind a pace car that stops now and then")
     # Width, height; default: the run's images.
     camera_size: tuple[int, ...] | None = number(None, IMAGE_SIDE)
     # How far before a turn its command comes on; default: the run's training data's onset

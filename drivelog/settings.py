@@ -80,6 +80,17 @@ def number(
     )
 
 
+def switch(help: str) -> Any:
+    """A yes-or-no key, off by default; `help` is its command-line switch's."""
+    return dataclasses.field(default=False, metadata={"help": help})
+
+
+def choice(default: str, help: str) -> Any:
+    """A key of a `Literal` type with its default; `help` (which may say `{default}`) is its
+    command-line option's, whose choices are the type's values."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
 def shown(value: Any, limit: int = 60) -> str:
     """A value as an error shows it: its repr, cut short."""
     text = repr(value)

@@ -21,7 +21,9 @@ from drivelog.settings import (
     WIDTH,
     WORKERS,
     Range,
+    choice,
     number,
+    switch,
 )
 from pipelines.executor import ExecutorConfig
 
@@ -44,7 +46,12 @@ class BalanceConfig:
     speed_bins: int = number(5, BINS, "speed bins K2 per steering bin (default {default})")
     # "all": the paper's rule over every frame; "command": the same rule inside each route
     # command's frames on its own, each command keeping its frame count (needs annotate-routes).
-    within: Literal["all", "command"] = "all"
+    within: Literal["all", "command"] = choice(
+        "all",
+        "balance all frames together (the paper's rule; the default), or each route "
+        "command's frames on their own, each command keeping its frame count (needs "
+        "annotate-routes first; docs/balance.md)",
+    )
 
 
 @dataclass(frozen=True)
@@ -85,7 +92,7 @@ class IngestConfig:
     )
     # Front-camera seconds per unit of work.
     unit_s: float = number(INGEST_UNIT_S, Range(0, 3600, above=True))
-    force: bool = False  # redo every log, even those whose record matches
+    force: bool = switch("redo logs that are already ingested")  # even those whose record matches
     executor: str = "local"  # "local" or "ray" (pipelines.executor)
     ray_address: str | None = None
     retries: int = number(

@@ -357,11 +357,12 @@ def fit(
     names: tuple[str, ...],
     budget: Budget,
     report: Report,
+    echo: Callable[[str], None],
 ) -> Fitted:
     """Pretrain `model` with AdamW for `budget.settings.steps` steps (or `stop_after` of them) on
     `samples`, on this rank's device and share of the data; a report every 5 s (and at the
     first and last step); a checkpoint every `checkpoint_every` steps and where it stops,
-    from which `budget.resume` continues exactly.
+    from which `budget.resume` continues exactly (`echo` says so).
 
     Raises:
         DrivelogError: a batch that does not split over the ranks, an empty epoch, a file at
@@ -392,6 +393,8 @@ def fit(
             )
         pos, metadata = load_checkpoint(budget.checkpoint, model, optimizer, None)
         seen = json.loads(metadata["parts"])
+        if rank == 0:
+            echo(f"resuming {budget.checkpoint} at step {pos.step}")
     stop = (
         budget.settings.steps
         if budget.stop_after is None

@@ -145,7 +145,7 @@ def run_pretrain(
 
     empty = f"fewer images than one batch of {cfg.batch_size}"
     budget = Budget(cfg, out, run, True, empty, resume=resume, stop_after=stop_after)
-    fitted = fit(model, images, _loss, HEADS, budget, report)
+    fitted = fit(model, images, _loss, HEADS, budget, report, echo)
     if fitted.not_written is not None:
         return fitted.not_written
     heads = first_and_final(fitted.parts, fitted.parts)

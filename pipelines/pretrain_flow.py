@@ -191,7 +191,7 @@ def run_pretrain_flow(
 
     empty = "no frame pairs to train on"
     budget = Budget(cfg, out, run, False, empty, resume=resume, stop_after=stop_after)
-    fitted = fit(model, pairs, _flow_loss, PARTS, budget, report)
+    fitted = fit(model, pairs, _flow_loss, PARTS, budget, report, echo)
     if fitted.not_written is not None:
         return fitted.not_written
     summary: dict[str, Any] = {

@@ -110,6 +110,7 @@ def test_the_command_line_stops_and_resumes(
     # The checkpoint is no WEIGHTS to refuse: --resume goes on from it.
     assert main([*command, "--resume"]) == 0
     said = capsys.readouterr()
+    assert f"resuming {pretrain_checkpoint(weights)} at step 2" in said.err
     assert f"weights: {weights}" in said.out
     assert set(load_file(str(weights))) and not pretrain_checkpoint(weights).exists()
     assert main([*command, "--resume"]) == 0  # finished: nothing to do

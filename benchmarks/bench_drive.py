@@ -3,8 +3,8 @@ for the demo's model and camera size.
 
 First the environment alone: the expert's plan through drivelog.sim.env.DrivingEnv without
 cameras under the referee (drivelog.drive.referee), route A of the test town, in 100 Hz ticks
-per wall second; the bar: 1,000 per core. Then SV, MV and MVF at the demo's width (0.25) and
-camera size (160x90), asked for a plan at every frame of route A, on one core (torch and OpenCV
+per wall second; the bar: 1,000 per core. Then SV, MV and MVF at the demo's channel scale (0.25)
+and camera size (160x90), asked for a plan at every frame of route A, on one core (torch and OpenCV
 on one thread, as `drivelog drive` runs them: drivelog.drive.policies.one_thread), while the
 expert's plan drives the car (so that the whole route is driven with the policy's full cost
 paid at every frame, whatever the model's weights). Prints the split of the wall time between
@@ -62,8 +62,8 @@ class Shadow:
 
 def measure(kind: str) -> tuple[float, dict[str, float]]:
     demo = DemoConfig()
-    model = DrivingPolicy(ModelConfig(kind=kind, width=demo.width))
-    env = DrivingEnv(cameras=model.cfg.cameras, size=(demo.camera_width, demo.camera_height))
+    model = DrivingPolicy(ModelConfig(kind=kind, channel_scale=demo.channel_scale))
+    env = DrivingEnv(cameras=model.cfg.cameras, size=demo.camera_size)
     run = RunPolicy(model, torch.device("cpu"))
     with one_thread():
         simulated, wall = drive(env, Shadow(run))

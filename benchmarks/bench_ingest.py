@@ -59,7 +59,7 @@ def main() -> int:
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
     try:
-        cfg = SynthConfig(minutes=args.minutes, seed=5, camera_width=1280, camera_height=720)
+        cfg = SynthConfig(minutes=args.minutes, seed=5, camera_size=(1280, 720))
         synth = run_synth(root / "hd.mcap", "mcap", cfg)
         with open_log(synth.log) as log:
             images = [bytes(m.message.data) for m in log.messages(list(CAMERA_TOPICS.values()))]

@@ -45,7 +45,7 @@ def main() -> int:
     try:
         peaks = {}
         for minutes in (args.minutes, 3 * args.minutes):
-            cfg = SynthConfig(minutes=minutes, seed=2, camera_width=640, camera_height=360)
+            cfg = SynthConfig(minutes=minutes, seed=2, camera_size=(640, 360))
             synth = run_synth(root / f"drive-{minutes:g}.mcap", "mcap", cfg)
             peaks[minutes] = peak_rss_mb(synth.log, synth.profile, root / f"ds-{minutes:g}")
             size = synth.log.stat().st_size / 1e6

@@ -56,7 +56,7 @@ def main() -> int:
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-lerobot-"))
     try:
-        cfg = SynthConfig(minutes=args.minutes, seed=5, camera_width=320, camera_height=180)
+        cfg = SynthConfig(minutes=args.minutes, seed=5, camera_size=(320, 180))
         synth = run_synth(root / "drive.mcap", "mcap", cfg)
         run_ingest([synth.log], synth.profile, root / "ds", IngestConfig(workers=2))
         run_routes(root / "ds")

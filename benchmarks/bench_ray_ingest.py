@@ -38,7 +38,7 @@ def main() -> int:
         drive = run_synth(
             root / "drive.mcap",
             "mcap",
-            SynthConfig(minutes=args.minutes, seed=3, camera_width=640, camera_height=360),
+            SynthConfig(minutes=args.minutes, seed=3, camera_size=(640, 360)),
         )
         paths = [root / f"drive{i}.mcap" for i in range(args.logs)]
         for path in paths:

@@ -57,7 +57,7 @@ def evaluate(seed: int, minutes: float, variant: str, root: Path) -> RouteScore:
     """Synthesise, ingest, annotate and score one drive."""
     noise = 3.0 if variant == "gnss-noise-3m" else SynthConfig.gnss_noise_m
     cfg = replace(
-        SynthConfig(minutes=minutes, seed=seed, camera_width=32, camera_height=18),
+        SynthConfig(minutes=minutes, seed=seed, camera_size=(32, 18)),
         gnss_noise_m=noise,
     )
     name = f"drive-{seed}-{minutes:g}-{noise:g}"

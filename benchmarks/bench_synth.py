@@ -61,9 +61,7 @@ def main() -> int:
     gains = []
     try:
         for width, height in SIZES:
-            cfg = SynthConfig(
-                minutes=args.minutes, seed=3, camera_width=width, camera_height=height
-            )
+            cfg = SynthConfig(minutes=args.minutes, seed=3, camera_size=(width, height))
             one = timed_synth(root / f"{width}-1" / "d.mcap", cfg, 1)
             many = timed_synth(root / f"{width}-n" / "d.mcap", cfg, args.workers)
             same = (root / f"{width}-1" / "d.mcap").read_bytes() == (

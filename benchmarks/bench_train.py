@@ -7,8 +7,8 @@ ready-made batch of the same shape, in the same process. Warm-up steps are left 
 the two alternate, best of 2 rounds each (the machine's load varies), and so does the data path
 with the loader's block reuse off (drivelog.blocks), for reference.
 
-The second case is where the loader, not the model, sets the pace: a small SV (width 0.25) on
-cached features (`drivelog features`, of an untrained encoder: the speed is the same), with
+The second case is where the loader, not the model, sets the pace: a small SV (channel scale
+0.25) on cached features (`drivelog features`, of an untrained encoder: the speed is the same), with
 small epochs (128 samples, 4 batches) so that the run crosses an epoch every 4 steps: the
 loader's workers persist across epochs (before, each epoch started two new ones). Against the
 same model on a ready batch of cached features.
@@ -53,7 +53,7 @@ BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5
 ROUNDS = 2
 
 
-SMALL_WIDTH, SMALL_EPOCH = 0.25, 128
+SMALL_SCALE, SMALL_EPOCH = 0.25, 128
 
 
 def ready_tensor_rate(
@@ -61,7 +61,7 @@ def ready_tensor_rate(
 ) -> float:
     """Samples/s of the same training step on one batch already in memory (of cached
     features, with `features`)."""
-    policy = DrivingPolicy(ModelConfig(kind=cfg.model, width=cfg.width))
+    policy = DrivingPolicy(ModelConfig(kind=cfg.model, channel_scale=cfg.channel_scale))
     feature_set: FeatureSet | None = None
     if weights is not None:
         load_perception(policy, weights)
@@ -101,10 +101,10 @@ def data_path_rate(shards: Path, out: Path, cfg: TrainConfig, weights: Path | No
     return logged_rate(out, WARMUP, LOG_EVERY, BATCH)
 
 
-def encoder_weights(path: Path, width: float) -> Path:
+def encoder_weights(path: Path, channel_scale: float) -> Path:
     """An untrained encoder as a user's weights file: what `drivelog features` caches from."""
     torch.manual_seed(0)
-    encoder = DrivingPolicy(ModelConfig(width=width)).encoder.state_dict()
+    encoder = DrivingPolicy(ModelConfig(channel_scale=channel_scale)).encoder.state_dict()
     save_file({f"encoder.{k}": v.contiguous() for k, v in encoder.items()}, str(path))
     return path
 
@@ -124,9 +124,9 @@ def main() -> int:
             val_every=10**9,
             checkpoint_every=10**9,
         )
-        weights = encoder_weights(root / "encoder.safetensors", SMALL_WIDTH)
-        run_features(root / "shards", weights, width=SMALL_WIDTH, echo=lambda _: None)
-        small = replace(cfg, width=SMALL_WIDTH, epoch_size=SMALL_EPOCH)
+        weights = encoder_weights(root / "encoder.safetensors", SMALL_SCALE)
+        run_features(root / "shards", weights, channel_scale=SMALL_SCALE, echo=lambda _: None)
+        small = replace(cfg, channel_scale=SMALL_SCALE, epoch_size=SMALL_EPOCH)
         loaded = ready = fresh = small_loaded = small_ready = 0.0
         for k in range(ROUNDS):
             loaded = max(loaded, data_path_rate(root / "shards", root / f"run{k}", cfg))
@@ -145,7 +145,7 @@ def main() -> int:
         print(f"  data path:      {loaded:8.1f} samples/s (2 loader workers)")
         print(f"  without reuse:  {fresh:8.1f} samples/s (the loader's block reuse off)")
         print(f"  ratio:          {ratio:8.3f} (required >= {REQUIRED})")
-        print(f"SV at width {SMALL_WIDTH:g} on cached features, epochs of {SMALL_EPOCH} samples")
+        print(f"SV at channel scale {SMALL_SCALE:g} on cached features, epochs of {SMALL_EPOCH}")
         print(f"  ready features: {small_ready:8.1f} samples/s")
         print(f"  data path:      {small_loaded:8.1f} samples/s (2 persistent loader workers)")
         print(f"  ratio:          {small_ratio:8.3f} (required >= {REQUIRED})")

@@ -7,7 +7,7 @@ from typing import Any
 
 from cli.argtypes import ANYWHERE, LOCAL, OutputPath, number
 from drivelog.config import FEATURE_DTYPES
-from drivelog.settings import BATCH, WIDTH
+from drivelog.settings import BATCH, CHANNEL_SCALE
 
 
 def register(commands: Any) -> None:
@@ -38,8 +38,9 @@ def register(commands: Any) -> None:
         help="where to store them (default SHARDS/features; give it to train as --features)",
     )
     parser.add_argument(
-        "--width",
-        type=number(float, WIDTH),
+        "--channel-scale",
+        type=number(float, CHANNEL_SCALE),
+        metavar="S",
         help="the encoder's channel multiplier (default: from pretrain's weights, else 1)",
     )
     parser.add_argument(
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         args.shards,
         args.perception,
         args.out,
-        width=args.width,
+        channel_scale=args.channel_scale,
         dtype=args.dtype,
         batch_size=args.batch_size,
     )

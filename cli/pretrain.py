@@ -20,7 +20,8 @@ def register(commands: Any) -> None:
         "reconstructs every camera image of the datasets (no weights can be downloaded: the "
         "logs teach it), and write the encoder's weights as safetensors for `drivelog train "
         "--perception-weights`; or, with --flow, MVF's optical-flow model for `drivelog train "
-        "--flow-weights` (docs/flow.md). --width must match the policy's. See docs/train.md.",
+        "--flow-weights` (docs/flow.md). --channel-scale must match the policy's. See "
+        "docs/train.md.",
     )
     parser.add_argument(
         "datasets",
@@ -36,7 +37,9 @@ def register(commands: Any) -> None:
         metavar="WEIGHTS",
         help="the .safetensors to write",
     )
-    add_settings(parser, PretrainConfig, "steps", "batch_size", "lr", "width", "workers", "seed")
+    add_settings(
+        parser, PretrainConfig, "steps", "batch_size", "lr", "channel_scale", "workers", "seed"
+    )
     parser.add_argument(
         "--flow",
         action="store_true",

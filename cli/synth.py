@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from typing import Any
 
 from cli.argtypes import OutputPath, add_settings, add_workers, camera_size
@@ -62,8 +61,7 @@ def register(commands: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from pipelines.synth import run_synth
 
-    width, height = args.camera_size
-    cfg = replace(from_args(SynthConfig, args), camera_width=width, camera_height=height)
+    cfg = from_args(SynthConfig, args)
     if not args.out.name:
         raise DrivelogError("OUT needs a name")
     outputs = run_synth(

@@ -46,7 +46,7 @@ def register(commands: Any) -> None:
         parser,
         TrainConfig,
         "data_fraction",
-        "width",
+        "channel_scale",
         "workers",
         "seed",
         "checkpoint_every",
@@ -101,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.model import DrivingPolicy, ModelConfig
 
     if args.dry_run:
-        counts = DrivingPolicy(ModelConfig(kind=args.model, width=args.width)).parameter_counts()
+        counts = DrivingPolicy(
+            ModelConfig(kind=args.model, channel_scale=args.channel_scale)
+        ).parameter_counts()
         if args.json:
             print(json.dumps(counts))
         else:

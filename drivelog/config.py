@@ -11,6 +11,7 @@ from typing import Any, Literal, get_args
 
 from drivelog.settings import (
     BATCH,
+    CHANNEL_SCALE,
     COUNT,
     IMAGE_SIDE,
     IMAGE_SIZE,
@@ -20,7 +21,6 @@ from drivelog.settings import (
     PROPORTION,
     SEED,
     SHARE,
-    WIDTH,
     WORKERS,
     Range,
     choice,
@@ -60,8 +60,7 @@ class SynthConfig:
 
     minutes: float = number(2.0, MINUTES, "drive length (default {default:g})")
     seed: int = number(0, SEED, "random seed (default {default})")
-    camera_width: int = number(IMAGE_SIZE[0], IMAGE_SIDE)
-    camera_height: int = number(IMAGE_SIZE[1], IMAGE_SIDE)
+    camera_size: tuple[int, int] = number(IMAGE_SIZE, IMAGE_SIDE)  # width, height in pixels
     jpeg_quality: int = number(90, PERCENT)
     # A turn's command starts this far before its arc.
     command_lookahead_m: float = number(20.0, METRES)
@@ -234,7 +233,9 @@ class TrainConfig:
     # Train perception too (SVE2E, SVE2EPT, the fine-tune stage of SVE2EFT).
     e2e: bool = switch("train perception too (end to end; SVE2E, SVE2EPT)")
     # The model's channel multiplier (1: Table 2).
-    width: float = number(1.0, WIDTH, "channel multiplier (1: the paper's sizes)")
+    channel_scale: float = number(
+        1.0, CHANNEL_SCALE, "channel multiplier (1: the paper's sizes)", metavar="S"
+    )
     workers: int = number(2, WORKERS, "loader workers ({default})")  # per process
     seed: int = number(0, SEED, "model initialisation and sampling ({default})")
     checkpoint_every: int = number(

@@ -42,7 +42,9 @@ class ModelConfig:
     """Architecture; the defaults give Table 2's parameter counts for each model."""
 
     kind: str = "sv"
-    width: float = 1.0  # channel multiplier (a demo on CPU may use less; counts then shrink)
+    channel_scale: float = (
+        1.0  # channel multiplier (a demo on CPU may use less; counts then shrink)
+    )
     encoder_channels: tuple[int, ...] = (64, 128, 256, 480)
     branch_channels: tuple[int, int] = (256, 128)
     pool: tuple[int, int] = (4, 6)  # the fused grid: fusion's size does not depend on the input
@@ -62,13 +64,17 @@ class ModelConfig:
         return self.kind == "mvf"
 
     def scaled(self, channels: int) -> int:
-        return max(8, round(channels * self.width / 8) * 8)
+        return max(8, round(channels * self.channel_scale / 8) * 8)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
+        """The config a file recorded. Raises KeyError("width") for one recorded before the
+        channel multiplier was named `channel_scale` (its reader names the file and the fix)."""
+        if "width" in values:
+            raise KeyError("width")
         fields: dict[str, Any] = {
             k: tuple(v) if isinstance(v, list) else v for k, v in values.items()
         }

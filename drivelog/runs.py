@@ -18,7 +18,8 @@ from drivelog.records import is_record, read_versioned
 from drivelog.storage import StoragePath, as_path
 
 FORMAT = "drivelog-run"
-FORMAT_VERSION = 1
+#: 2: the model's channel multiplier is `channel_scale` (version 1 named it `width`).
+FORMAT_VERSION = 2
 RECORD = "run.json"
 METRICS = "metrics.jsonl"
 FINAL = "model.safetensors"

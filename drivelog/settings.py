@@ -61,7 +61,9 @@ IMAGE_SIZE = (320, 180)
 #: The smaller size that runs on two CPU cores: the demo's and the plans' cameras, and the
 #: simulator's when nothing says otherwise (a run's own size wins in drivelog drive).
 CPU_IMAGE_SIZE = (160, 90)
-WIDTH = Range(0, 8, above=True)  # the model's channel multiplier
+CHANNEL_SCALE = Range(0, 8, above=True)  # the model's channel multiplier
+#: Keys that settings files spelled otherwise before, by their old name: the error says the new.
+RENAMED = {"width": "channel_scale"}
 BATCH = Range(1, 4096)
 LEARNING_RATE = Range(0, 10, above=True)
 WORKERS = Range(0, 256)  # processes (0: in the calling process)
@@ -113,10 +115,13 @@ def _check_type(value: Any, hint: Any, where: str, error: type[Exception]) -> An
                 f"{where} must be one of {', '.join(map(repr, allowed))}, got {shown(value)}"
             )
         return value
-    if origin is tuple:  # tuple[T, ...]: a TOML array (or argparse's list) of T
-        item = typing.get_args(hint)[0]
+    if origin is tuple:  # tuple[T, ...] or tuple[T, T]: a TOML array (or argparse's list) of T
+        items = typing.get_args(hint)
+        item = items[0]
         if not isinstance(value, list | tuple):
             raise error(f"{where} must be a list of {_PLURAL[item]}, got {shown(value)}")
+        if Ellipsis not in items and len(value) != len(items):
+            raise error(f"{where} must be {len(items)} {_PLURAL[item]}, got {shown(value)}")
         try:
             return tuple(_check_type(v, item, where, error) for v in value)
         except error:
@@ -190,6 +195,9 @@ def build(
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(fields))
     if unknown:
+        renamed = RENAMED.get(unknown[0])
+        if renamed in fields:
+            raise error(f"{label} '{unknown[0]}' is named '{renamed}' now")
         raise error(f"{label} unknown key '{unknown[0]}'; allowed: {', '.join(fields)}")
     values = {}
     for name, f in fields.items():

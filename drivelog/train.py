@@ -108,7 +108,13 @@ def model_from_checkpoint(path: Path) -> DrivingPolicy:
     # Runs from before MVF had a flow model stored its random flow encoder's channels: the
     # field is gone, SV and MV load as they were, and such an MVF cannot.
     config.pop("flow_channels", None)
-    policy = DrivingPolicy(ModelConfig.from_dict(config))
+    try:
+        policy = DrivingPolicy(ModelConfig.from_dict(config))
+    except KeyError:
+        raise DrivelogError(
+            f"{path}: a checkpoint from before the model's width was named channel_scale; "
+            "train it again with drivelog train"
+        ) from None
     state = model_state(load_file(str(path)))
     if any(k.startswith("flow_encoder.") for k in state):
         raise DrivelogError(

@@ -125,13 +125,13 @@ def load_perception(policy: DrivingPolicy, path: Path) -> int:
     if missing:
         raise DrivelogError(
             f"{path}: the weights do not fit this encoder (missing {missing[0]} and "
-            f"{len(missing) - 1} more; was it made with another --width?)"
+            f"{len(missing) - 1} more; was it made with another --channel-scale?)"
         )
     for key, value in loaded.items():
         if value.shape != wanted[key].shape:
             raise DrivelogError(
                 f"{path}: {key} has shape {tuple(value.shape)}, the encoder needs "
-                f"{tuple(wanted[key].shape)} (another --width?)"
+                f"{tuple(wanted[key].shape)} (another --channel-scale?)"
             )
     policy.encoder.load_state_dict(loaded)
     return len(loaded)
@@ -157,7 +157,7 @@ def load_flow(policy: DrivingPolicy, path: Path) -> int:
     if set(tensors) != set(wanted) or any(v.shape != wanted[k].shape for k, v in tensors.items()):
         raise DrivelogError(
             f"{path}: not optical-flow weights that fit this model (drivelog pretrain --flow, "
-            "with the policy's --width)"
+            "with the policy's --channel-scale)"
         )
     policy.flow_net.load_state_dict(tensors)
     return len(tensors)

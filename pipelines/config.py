@@ -13,12 +13,12 @@ from drivelog.config import INGEST_UNIT_S, MINUTES
 from drivelog.settings import (
     BATCH,
     BINS,
+    CHANNEL_SCALE,
     COUNT,
     CPU_IMAGE_SIZE,
     IMAGE_SIDE,
     LEARNING_RATE,
     SEED,
-    WIDTH,
     WORKERS,
     Range,
     choice,
@@ -60,7 +60,8 @@ class PretrainConfig:
     batch_size: int = number(32, BATCH, "default {default}")
     # AdamW: reconstruction trains faster with it than with SGD.
     lr: float = number(1e-3, LEARNING_RATE, "AdamW (default {default:g})")
-    width: float = number(1.0, WIDTH, "the policy's --width")  # must match the policy's
+    # Must match the policy's: the encoder's channels are the policy's.
+    channel_scale: float = number(1.0, CHANNEL_SCALE, "the policy's --channel-scale", metavar="S")
     workers: int = number(2, WORKERS, "loader workers ({default})")
     seed: int = number(0, SEED, "random seed (default {default})")
 
@@ -73,9 +74,8 @@ class DemoConfig:
     minutes: float = number(2.0, MINUTES, "each training drive ({default:g})")
     steps: int = number(2400, COUNT, "training steps ({default})")
     pretrain_steps: int = number(300, COUNT, "perception pretraining steps ({default})")
-    width: float = number(0.25, WIDTH)  # the model's channel multiplier
-    camera_width: int = number(CPU_IMAGE_SIZE[0], IMAGE_SIDE)
-    camera_height: int = number(CPU_IMAGE_SIZE[1], IMAGE_SIDE)
+    channel_scale: float = number(0.25, CHANNEL_SCALE)  # the model's channel multiplier
+    camera_size: tuple[int, int] = number(CPU_IMAGE_SIZE, IMAGE_SIDE)  # width, height
 
 
 @dataclass(frozen=True)

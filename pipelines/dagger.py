@@ -84,7 +84,7 @@ def run_dagger(
             takeover_window_s=spec.takeover_window_s,
         )
         chain.shards([*inputs.train, *drives], shards, inputs.test, cfg)
-        chain.features(shards, inputs.perception, inputs.training.width)
+        chain.features(shards, inputs.perception, inputs.training.channel_scale)
         go_on = spec.retrain == "continue"
         runs.append(
             chain.run(

@@ -87,7 +87,7 @@ def run_demo(
 
 def _drives(out: Path, cfg: DemoConfig, chain: Chain, progress: Progress) -> dict[str, list[Any]]:
     """The three training drives and the held-out one, as logs."""
-    synth = SynthConfig(camera_width=cfg.camera_width, camera_height=cfg.camera_height, labels=True)
+    synth = SynthConfig(camera_size=cfg.camera_size, labels=True)
     drives: dict[str, list[Any]] = {"dataset": [], "heldout": []}
     for seed in (*TRAINING_SEEDS, HELD_OUT_SEED):
         held_out = seed == HELD_OUT_SEED
@@ -101,18 +101,20 @@ def _drives(out: Path, cfg: DemoConfig, chain: Chain, progress: Progress) -> dic
 def _train(out: Path, cfg: DemoConfig, chain: Chain, echo: Callable[[str], None]) -> Path:
     """Perception pretrained on the training drives, its features cached, and SV trained."""
     weights = out / "perception.safetensors"
-    pretrain = PretrainConfig(steps=cfg.pretrain_steps, batch_size=16, width=cfg.width, workers=2)
+    pretrain = PretrainConfig(
+        steps=cfg.pretrain_steps, batch_size=16, channel_scale=cfg.channel_scale, workers=2
+    )
     pretrained = chain.perception([out / "dataset"], weights, pretrain, echo)
     heads = ", ".join(
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in pretrained["heads"].items()
     )
     echo(f"perception:  {weights}  (pretraining losses: {heads})")
-    cached = chain.features(out / "shards", weights, cfg.width)
+    cached = chain.features(out / "shards", weights, cfg.channel_scale)
     echo(f"features:    {cached['folder']}  (the frozen encoder's output, for training)")
     train = TrainConfig(
         steps=cfg.steps,
         batch_size=32,
-        width=cfg.width,
+        channel_scale=cfg.channel_scale,
         log_every=50,
         val_every=max(cfg.steps // 2, 1),
         checkpoint_every=max(cfg.steps // 2, 1),

@@ -186,7 +186,7 @@ def _write_log(
     profile = log.parent / PROFILE
     if not profile.is_file():
         atomic.write_bytes(log.parent / DBC_NAME, dbc_path().read_bytes())
-        cfg = SynthConfig(seed=town, camera_width=size[0], camera_height=size[1])
+        cfg = SynthConfig(seed=town, camera_size=size)
         atomic.write_text(profile, profile_toml(cfg, DBC_NAME) + SIGNALS_TOML)
 
 

@@ -51,8 +51,7 @@ def _synth_data(plan: Plan, out: Path, chain: Chain) -> tuple[Path, Path]:
     spec = plan.data.synth
     assert spec is not None
     routes = RouteConfig(lookahead_m=(plan.routes or Routes()).lookahead_m)
-    width, height = spec.camera_size
-    base = SynthConfig(minutes=spec.minutes, camera_width=width, camera_height=height, labels=True)
+    base = SynthConfig(minutes=spec.minutes, camera_size=spec.camera_size, labels=True)
     folders = []
     for name, seeds, minutes, share in (
         ("train", spec.train_seeds, spec.minutes, spec.turn_share),
@@ -148,14 +147,18 @@ def _prepare(plan: Plan, out: Path, chain: Chain) -> tuple[list[Path], list[Path
     chain.echo(f"shards: {shards}")
     weights = out / "perception.safetensors"
     t = plan.training
-    chain.perception(train, weights, PretrainConfig(steps=t.pretrain_steps, width=t.width))
+    chain.perception(
+        train, weights, PretrainConfig(steps=t.pretrain_steps, channel_scale=t.channel_scale)
+    )
     chain.echo(f"perception: {weights}")
     flow = None
     if "MVF" in plan.variants:
-        cfg = PretrainConfig(steps=t.flow_pretrain_steps, batch_size=8, width=t.width)
+        cfg = PretrainConfig(
+            steps=t.flow_pretrain_steps, batch_size=8, channel_scale=t.channel_scale
+        )
         flow = chain.flow(train, out / "flow.safetensors", cfg, test)
     # Every variant with this frozen encoder trains from its cached output (docs/features.md).
-    cached = chain.features(shards, weights, t.width)
+    cached = chain.features(shards, weights, t.channel_scale)
     chain.echo(f"features: {cached['folder']}")
     return train, test, flow
 

@@ -19,13 +19,13 @@ from drivelog.errors import DrivelogError
 from drivelog.records import read_toml
 from drivelog.settings import (
     BATCH,
+    CHANNEL_SCALE,
     COUNT,
     CPU_IMAGE_SIZE,
     IMAGE_SIDE,
     METRES,
     PROPORTION,
     SEED,
-    WIDTH,
     build,
     number,
 )
@@ -57,7 +57,7 @@ class SynthData:
     test_seed: int = number(1, SEED)  # another town than the training drives'
     minutes: float = number(1.5, MINUTES)  # each training drive
     test_minutes: float = number(1.0, MINUTES)
-    camera_size: tuple[int, ...] = number(CPU_IMAGE_SIZE, IMAGE_SIDE)  # width, height
+    camera_size: tuple[int, int] = number(CPU_IMAGE_SIZE, IMAGE_SIDE)  # width, height
     # Of the training drives' junctions, where the route turns (the test drive keeps synth's).
     turn_share: float = number(SynthConfig().turn_share, PROPORTION)
 
@@ -77,7 +77,7 @@ class Training:
 
     steps: int = number(200_000, COUNT)
     batch_size: int = number(256, BATCH)
-    width: float = number(1.0, WIDTH)
+    channel_scale: float = number(1.0, CHANNEL_SCALE)
     pretrain_steps: int = number(5000, COUNT)
     # MVF's flow model (drivelog pretrain --flow), at PWC-Net's batch of 8.
     flow_pretrain_steps: int = number(5000, COUNT)
@@ -146,8 +146,6 @@ def load_plan(path: Path) -> Plan:
             f"{path}: [routes] and [balance] set how [data.synth]'s drives are annotated and "
             "balanced; datasets named in [data] are used as they are"
         )
-    if plan.data.synth is not None and len(plan.data.synth.camera_size) != 2:
-        raise DrivelogError(f"{path}: data.synth.camera_size must be [width, height]")
     if not plan.trend.seeds:
         raise DrivelogError(f"{path}: [trend] seeds is empty")
     for name in plan.drive.traffic if plan.drive else ():
@@ -192,7 +190,7 @@ def train_config(plan: Plan, spec: dict[str, Any], steps: int, seed: int) -> Tra
         **spec,
         steps=steps,
         batch_size=plan.training.batch_size,
-        width=plan.training.width,
+        channel_scale=plan.training.channel_scale,
         seed=seed,
         val_every=max(steps // 2, 1),
         checkpoint_every=max(steps // 4, 1),

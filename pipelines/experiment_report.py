@@ -27,10 +27,12 @@ from pipelines.paper import TABLE1 as PAPER
 from pipelines.paper import closed_loop_figures
 
 
-def parameter_table(width: float = 1.0) -> dict[str, dict[str, int]]:
+def parameter_table(channel_scale: float = 1.0) -> dict[str, dict[str, int]]:
     """Table 2: parameters per group for each model (all groups, as the paper counts them)."""
     return {
-        kind.upper(): DrivingPolicy(ModelConfig(kind=kind, width=width)).parameter_counts()
+        kind.upper(): DrivingPolicy(
+            ModelConfig(kind=kind, channel_scale=channel_scale)
+        ).parameter_counts()
         for kind in MODELS
     }
 
@@ -120,9 +122,10 @@ def report(
     lines = [
         f"# Experiment report: {plan_path.name}",
         "",
-        f"Training: {t.steps} steps, batch {t.batch_size}, width {t.width:g}; perception "
-        f"pretrained for {t.pretrain_steps} steps; SVE2EFT fine-tuned for {t.fine_tune_steps} "
-        f"steps. Table 1 uses seed {seeds[0]}; the trend all seeds ({', '.join(map(str, seeds))}).",
+        f"Training: {t.steps} steps, batch {t.batch_size}, channel scale {t.channel_scale:g}; "
+        f"perception pretrained for {t.pretrain_steps} steps; SVE2EFT fine-tuned for "
+        f"{t.fine_tune_steps} steps. Table 1 uses seed {seeds[0]}; the trend all seeds "
+        f"({', '.join(map(str, seeds))}).",
         "",
         *_open_loop_table(table1),
     ]
@@ -390,11 +393,13 @@ def write_report(
         closed_table["constant"] = closed[BASELINE]
         for v, score in closed_table.items():
             table1[v] = {**table1[v], "closed_loop": score}
-    table2 = parameter_table(plan.training.width)
+    table2 = parameter_table(plan.training.channel_scale)
     runs = {name: m for name, m in metrics.items() if name != BASELINE}
     trend = trend_table(runs, closed, plan)
     atomic.write_json(out / "table1.json", table1)
-    atomic.write_json(out / "table2.json", {"width": plan.training.width, "models": table2})
+    atomic.write_json(
+        out / "table2.json", {"channel_scale": plan.training.channel_scale, "models": table2}
+    )
     atomic.write_json(out / "trend.json", trend)
     if trend:
         plot_trend(trend, out / "trend.png")

@@ -41,14 +41,20 @@ from drivelog.train import read_metadata
 from drivelog.weights import load_perception
 
 
-def perception_width(weights: Path, width: float | None) -> float:
-    """The encoder's width: as given, else from `drivelog pretrain`'s metadata, else 1."""
-    if width is not None:
-        return width
+def perception_scale(weights: Path, channel_scale: float | None) -> float:
+    """The encoder's channel scale: as given, else from `drivelog pretrain`'s metadata, else 1."""
+    if channel_scale is not None:
+        return channel_scale
     if weights.suffix == ".safetensors" and weights.is_file():
         model = read_metadata(weights).get("model_config")
         if model is not None:
-            return float(json.loads(model)["width"])
+            try:
+                return ModelConfig.from_dict(json.loads(model)).channel_scale
+            except KeyError:
+                raise DrivelogError(
+                    f"{weights}: perception weights from before the model's width was named "
+                    "channel_scale; run drivelog pretrain again"
+                ) from None
     return 1.0
 
 
@@ -121,7 +127,7 @@ def run_features(
     weights: Path,
     out: StoragePath | None = None,
     *,
-    width: float | None = None,
+    channel_scale: float | None = None,
     dtype: str = "float16",
     batch_size: int = 16,
     echo: Callable[[str], None] | None = None,
@@ -137,7 +143,7 @@ def run_features(
     if dtype not in FEATURE_DTYPES:
         raise DrivelogError(f"--dtype {dtype}: choose one of {', '.join(FEATURE_DTYPES)}")
     manifest = read_manifest(shards)
-    policy = DrivingPolicy(ModelConfig(width=perception_width(weights, width)))
+    policy = DrivingPolicy(ModelConfig(channel_scale=perception_scale(weights, channel_scale)))
     load_perception(policy, weights)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     policy.to(device).eval()

@@ -135,7 +135,7 @@ def run_pretrain(
         echo(f"{out}: already trained ({cfg.steps} steps)")
         return done
     torch.manual_seed(cfg.seed)
-    model_cfg = ModelConfig(width=cfg.width)
+    model_cfg = ModelConfig(channel_scale=cfg.channel_scale)
     images = CameraImages(datasets, cfg.seed)
     model = Autoencoder(model_cfg, images.depth, images.classes)
 

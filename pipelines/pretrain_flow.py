@@ -180,7 +180,7 @@ def run_pretrain_flow(
         echo(f"{out}: already trained ({cfg.steps} steps)")
         return done
     torch.manual_seed(cfg.seed)
-    model_cfg = ModelConfig(kind="mvf", width=cfg.width)
+    model_cfg = ModelConfig(kind="mvf", channel_scale=cfg.channel_scale)
     pairs = FramePairs(datasets, cfg.seed)
     echo(f"flow: {len(pairs.pairs)} frame pairs, {pairs.labelled} with true flow")
     model = FlowNet(model_cfg.scaled)

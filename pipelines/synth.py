@@ -123,14 +123,14 @@ def run_synth(
     log_format = format_for(out, fmt)
     atomic.refuse_existing(out, "synth", force, folder=None)
     atomic.refuse_unless_own(out, f"a drivelog synth log (no {side_paths(out)[1].name})", is_synth)
-    if cfg.minutes <= 0 or cfg.camera_width < 16 or cfg.camera_height < 16:
+    if cfg.minutes <= 0 or min(cfg.camera_size) < 16:
         raise DrivelogError("--minutes must be positive and --camera-size at least 16x16")
     drive = SyntheticDrive(cfg)
     if progress is not None:
         progress.start(out.name, drive.front_frame_count)
     with atomic.atomic_path(out, same_name=log_format == "ros2") as tmp:
         if workers is None:
-            pixels = drive.front_t.size * cfg.camera_width * cfg.camera_height
+            pixels = drive.front_t.size * cfg.camera_size[0] * cfg.camera_size[1]
             workers = (os.cpu_count() or 1) if pixels >= PARALLEL_MIN_PIXELS else 1
         cameras = parallel_camera_events(drive, workers) if workers > 1 else None
         on_frame = progress.update if progress else None

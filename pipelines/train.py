@@ -217,7 +217,9 @@ def _build_policy(
     """The policy to train, standardised on the training split, and where its perception's
     weights and (MVF) its flow model's came from."""
     train_rows = ShardDataset(shards, "train", cameras=[], data_fraction=cfg.data_fraction)
-    policy = DrivingPolicy(ModelConfig(kind=cfg.model, width=cfg.width), target_stats(train_rows))
+    policy = DrivingPolicy(
+        ModelConfig(kind=cfg.model, channel_scale=cfg.channel_scale), target_stats(train_rows)
+    )
     perception = "random initialisation"
     if init_run is not None:
         source = model_from_checkpoint(final_model(init_run))

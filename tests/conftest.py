@@ -56,7 +56,7 @@ def files(root: StoragePath) -> dict[str, bytes]:
 
 
 #: A short, small synthetic drive: enough for every topic and a few turns.
-SMALL = SynthConfig(minutes=0.5, seed=7, camera_width=64, camera_height=36)
+SMALL = SynthConfig(minutes=0.5, seed=7, camera_size=(64, 36))
 
 
 @pytest.fixture(autouse=True)
@@ -169,7 +169,7 @@ def rav4_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 #: Drives for training: three for train/val, one held out (another town: another seed).
 TRAIN_SEEDS, TEST_SEED = (11, 12, 13), 14
-TRAINING = SynthConfig(minutes=1.0, camera_width=64, camera_height=36)
+TRAINING = SynthConfig(minutes=1.0, camera_size=(64, 36))
 
 
 @pytest.fixture(scope="session")

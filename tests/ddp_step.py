@@ -38,7 +38,7 @@ def main(shards: Path, out: Path) -> None:
     share = GLOBAL_BATCH // world
     mine = {k: v[rank * share : (rank + 1) * share] if v.dim() else v for k, v in batch.items()}
     torch.manual_seed(0)
-    policy = DrivingPolicy(ModelConfig(width=0.125))
+    policy = DrivingPolicy(ModelConfig(channel_scale=0.125))
     cfg = TrainConfig(steps=10)
     optimizer, _ = make_optimizer(policy, cfg)
     model: nn.Module = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy

@@ -168,7 +168,7 @@ def test_the_walk_finds_the_number_keys() -> None:
         "Drive.town",
         "SignalConfig.scale",
         "ClockConfig.max_gap_s",
-        "TrainConfig.width",
+        "TrainConfig.channel_scale",
     } <= names
     assert len(names) > 80
 

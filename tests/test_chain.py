@@ -16,10 +16,10 @@ from drivelog.runs import final_model
 from pipelines.chain import Chain
 from pipelines.config import PretrainConfig
 
-DRIVE = SynthConfig(minutes=0.3, seed=0, camera_width=64, camera_height=36, labels=True)
+DRIVE = SynthConfig(minutes=0.3, seed=0, camera_size=(64, 36), labels=True)
 EXPORT = ExportConfig(val_fraction=0.0, shard_mb=1)
-PRETRAIN = PretrainConfig(steps=2, batch_size=4, width=0.125, workers=0)
-TRAIN = TrainConfig(steps=10, batch_size=8, width=0.125, log_every=5, val_every=10)
+PRETRAIN = PretrainConfig(steps=2, batch_size=4, channel_scale=0.125, workers=0)
+TRAIN = TrainConfig(steps=10, batch_size=8, channel_scale=0.125, log_every=5, val_every=10)
 
 
 def _made(chain: Chain, root: Path) -> dict[str, Path]:
@@ -28,7 +28,7 @@ def _made(chain: Chain, root: Path) -> dict[str, Path]:
     chain.dataset([drive.log], drive.profile, root / "ds")
     chain.shards([root / "ds"], root / "shards", [], EXPORT)
     chain.perception([root / "ds"], root / "w.safetensors", PRETRAIN)
-    chain.features(root / "shards", root / "w.safetensors", PRETRAIN.width)
+    chain.features(root / "shards", root / "w.safetensors", PRETRAIN.channel_scale)
     run = chain.run(root / "shards", root / "run", TRAIN, perception=root / "w.safetensors")
     return {"log": drive.log, "shards": root / "shards", "run": run}
 

@@ -21,9 +21,9 @@ def _parsed(argv: list[str]) -> argparse.Namespace:
 
 def test_a_files_settings_are_the_defaults_and_the_command_line_wins(tmp_path: Path) -> None:
     config = tmp_path / "train.toml"
-    config.write_text("steps = 1000\nbatch_size = 64\nwidth = 0.5\ne2e = true\n")
+    config.write_text("steps = 1000\nbatch_size = 64\nchannel_scale = 0.5\ne2e = true\n")
     args = _parsed(["train", "S", "--out", "R", "--config", str(config), "--steps", "7"])
-    assert (args.steps, args.batch_size, args.width, args.e2e) == (7, 64, 0.5, True)
+    assert (args.steps, args.batch_size, args.channel_scale, args.e2e) == (7, 64, 0.5, True)
     plain = _parsed(["train", "S", "--out", "R"])
     assert (plain.steps, plain.batch_size, plain.e2e) == (200_000, 256, False)
     # A field whose option has another name is set by the field's (as in a plan).
@@ -35,10 +35,10 @@ def test_a_files_settings_are_the_defaults_and_the_command_line_wins(tmp_path: P
 
 def test_the_file_reaches_the_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     config = tmp_path / "small.toml"
-    config.write_text("width = 0.25\n")
+    config.write_text("channel_scale = 0.25\n")
     assert main(["train", "--dry-run", "--json", "--config", str(config)]) == 0
     from_file = json.loads(capsys.readouterr().out)
-    assert main(["train", "--dry-run", "--json", "--width", "0.25"]) == 0
+    assert main(["train", "--dry-run", "--json", "--channel-scale", "0.25"]) == 0
     assert from_file == json.loads(capsys.readouterr().out)
     assert main(["train", "--dry-run", "--json"]) == 0
     assert from_file != json.loads(capsys.readouterr().out)

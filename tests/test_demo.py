@@ -19,8 +19,8 @@ def test_a_short_demo_writes_every_output(tmp_path: Path) -> None:
     """The demo's every stage, at the tests' image size and width (the command line's options
     reach DemoConfig: test_settings)."""
     lines: list[str] = []
-    cfg = DemoConfig(minutes=0.4, steps=4, pretrain_steps=2, width=0.125)
-    cfg = replace(cfg, camera_width=64, camera_height=36)
+    cfg = DemoConfig(minutes=0.4, steps=4, pretrain_steps=2, channel_scale=0.125)
+    cfg = replace(cfg, camera_size=(64, 36))
     run_demo(tmp_path, cfg, lines.append, format_summary, format_table)
     printed = "\n".join(lines)
     for name in ("dataset", "heldout", "shards", "perception.safetensors", "run-sv"):

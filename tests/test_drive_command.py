@@ -44,7 +44,7 @@ SCORE_KEYS = {
 @pytest.fixture(scope="module")
 def run(training_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("drive-run") / "sv"
-    tiny = TrainConfig(steps=10, width=0.125, batch_size=8, checkpoint_every=10**6)
+    tiny = TrainConfig(steps=10, channel_scale=0.125, batch_size=8, checkpoint_every=10**6)
     run_train(training_shards, out, tiny, echo=lambda _: None)
     return out
 
@@ -199,7 +199,7 @@ def test_a_setting_newer_than_the_drives_record_is_its_default_there(
 
 def test_a_policy_sees_the_very_pixels_that_synth_logs_hold(tmp_path: Path) -> None:
     """The loop's cameras against drivelog synth's front image at the same pose and time."""
-    cfg = SynthConfig(minutes=0.05, seed=4, camera_width=160, camera_height=90)
+    cfg = SynthConfig(minutes=0.05, seed=4, camera_size=(160, 90))
     made = run_synth(tmp_path / "d.mcap", "mcap", cfg)
     with open_log(made.log) as log:
         first = next(iter(log.messages([CAMERA_TOPICS["front"]])))

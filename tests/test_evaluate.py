@@ -92,7 +92,7 @@ def test_one_mae_per_model_in_units_of_the_training_std() -> None:
 @pytest.fixture(scope="module")
 def runs(training_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     root = tmp_path_factory.mktemp("runs")
-    tiny = {"width": 0.125, "batch_size": 8, "checkpoint_every": 10**6, "val_every": 10**6}
+    tiny = {"channel_scale": 0.125, "batch_size": 8, "checkpoint_every": 10**6, "val_every": 10**6}
     run_train(training_shards, root / "sv", TrainConfig(steps=20, **tiny), **QUIET)
     mvf = TrainConfig(model="mvf", steps=3, **tiny)
     run_train(training_shards, root / "mvf", mvf, flow_weights="random", **QUIET)
@@ -202,7 +202,7 @@ def test_a_run_recording_shows_the_plans_against_the_expert(
     training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
-    cfg = TrainConfig(steps=2, width=0.125, batch_size=4, val_every=10**6)
+    cfg = TrainConfig(steps=2, channel_scale=0.125, batch_size=4, val_every=10**6)
     run_train(training_shards, run, cfg, **QUIET)
     assert main(["view", str(run)]) == 1
     assert "run drivelog evaluate" in capsys.readouterr().err

@@ -32,7 +32,7 @@ camera_size = [64, 36]
 [training]
 steps = 3
 batch_size = 8
-width = 0.125
+channel_scale = 0.125
 pretrain_steps = 2
 flow_pretrain_steps = 2
 fine_tune_steps = 2

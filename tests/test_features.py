@@ -26,14 +26,14 @@ from pipelines.export import run_export
 from pipelines.features import run_features
 from pipelines.train import run_train
 
-WIDTH = 0.125
+CHANNEL_SCALE = 0.125
 QUIET = {"echo": lambda _: None}
 
 
 def encoder_weights(path: Path, seed: int) -> Path:
     """A frozen encoder as a user's own weights file (what pretrain's would be, untrained)."""
     torch.manual_seed(seed)
-    encoder = DrivingPolicy(ModelConfig(width=WIDTH)).encoder.state_dict()
+    encoder = DrivingPolicy(ModelConfig(channel_scale=CHANNEL_SCALE)).encoder.state_dict()
     save_file({f"encoder.{k}": v.contiguous() for k, v in encoder.items()}, str(path))
     return path
 
@@ -56,7 +56,7 @@ def train(shards: Path, out: Path, weights: Path, **options: object) -> dict[str
         steps=int(options.pop("steps", 50)),  # type: ignore[call-overload]
         batch_size=8,
         log_every=1,
-        width=WIDTH,
+        channel_scale=CHANNEL_SCALE,
         workers=int(options.pop("workers", 0)),  # type: ignore[call-overload]
         e2e=bool(options.pop("e2e", False)),
         checkpoint_every=10**6,
@@ -103,7 +103,9 @@ def test_fifty_steps_on_cached_features_match_fifty_on_images(
     """MV: three cameras, self-attention and noise-dropout on the side views, so every part
     that follows perception sees the cached features as it saw the encoder's."""
     run, images = image_run
-    made = run_features(shards, weights, tmp_path / "features", width=WIDTH, dtype=dtype, **QUIET)
+    made = run_features(
+        shards, weights, tmp_path / "features", channel_scale=CHANNEL_SCALE, dtype=dtype, **QUIET
+    )
     cached = train(shards, tmp_path / "cached", weights, features=tmp_path / "features", workers=2)
     assert images["inputs"] == "images: as asked (--no-features)"
     assert cached["inputs"] == f"cached features {made['folder']}"
@@ -122,8 +124,8 @@ def test_fifty_steps_on_cached_features_match_fifty_on_images(
 def test_the_cache_holds_the_encoders_output_row_for_row(shards: Path, weights: Path) -> None:
     """Read back with pyarrow: per shard, the shard's rows in the shard's row groups, and each
     camera's bytes are the encoder's output for the decoded image, in float16."""
-    made = run_features(shards, weights, width=WIDTH, **QUIET)
-    policy = DrivingPolicy(ModelConfig(width=WIDTH))
+    made = run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
+    policy = DrivingPolicy(ModelConfig(channel_scale=CHANNEL_SCALE))
     policy.encoder.load_state_dict(
         {k.removeprefix("encoder."): v for k, v in load_file(str(weights)).items()}
     )
@@ -162,7 +164,7 @@ def test_the_cache_holds_the_encoders_output_row_for_row(shards: Path, weights: 
 def test_training_says_what_it_reads_and_reads_images_where_the_cache_cannot_serve(
     shards: Path, weights: Path, tmp_path: Path
 ) -> None:
-    run_features(shards, weights, width=WIDTH, **QUIET)
+    run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
     folder = next((shards / "features").iterdir())
 
     def inputs(name: str, weights: Path = weights, **options: object) -> object:
@@ -199,7 +201,7 @@ def test_features_of_other_shards_are_stale_refused_and_made_again(
         run_export(datasets["train"], shards, test=datasets["test"], cfg=cfg)
 
     export(0.34)
-    made = run_features(shards, weights, features, width=WIDTH, **QUIET)
+    made = run_features(shards, weights, features, channel_scale=CHANNEL_SCALE, **QUIET)
     export(0.5)
     said = train(shards, tmp_path / "run", weights, steps=2, model="sv", features=features)
     assert said["inputs"] == f"images: {made['folder']}: stale, made from other shards (run " + (
@@ -209,11 +211,11 @@ def test_features_of_other_shards_are_stale_refused_and_made_again(
     mine = Path(made["folder"]) / "notes.txt"
     mine.write_text("mine")
     with pytest.raises(DrivelogError, match=r"also holds notes\.txt, which drivelog features"):
-        run_features(shards, weights, features, width=WIDTH, **QUIET)
+        run_features(shards, weights, features, channel_scale=CHANNEL_SCALE, **QUIET)
     assert mine.read_text() == "mine"
     mine.unlink()
     lines: list[str] = []
-    run_features(shards, weights, features, width=WIDTH, echo=lines.append)
+    run_features(shards, weights, features, channel_scale=CHANNEL_SCALE, echo=lines.append)
     assert any("stale" in line for line in lines)
     again = train(shards, tmp_path / "run2", weights, steps=2, model="sv", features=features)
     assert again["inputs"] == f"cached features {made['folder']}"
@@ -225,13 +227,13 @@ def test_a_second_run_makes_nothing_and_only_its_own_files_are_touched(
     root = tmp_path / "features"
     root.mkdir()
     (root / "notes.txt").write_text("mine")
-    made = run_features(shards, weights, root, width=WIDTH, **QUIET)
+    made = run_features(shards, weights, root, channel_scale=CHANNEL_SCALE, **QUIET)
     folder = Path(str(made["folder"]))
     stamps = {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
     leftover = root / f".{folder.name}.partial-99999"  # what a killed run left
     leftover.mkdir()
     lines: list[str] = []
-    run_features(shards, weights, root, width=WIDTH, echo=lines.append)
+    run_features(shards, weights, root, channel_scale=CHANNEL_SCALE, echo=lines.append)
     assert lines == [f"{folder}: already made for this encoder and these shards"]
     assert {p: p.stat().st_mtime_ns for p in folder.rglob("*")} == stamps
     assert (root / "notes.txt").read_text() == "mine"
@@ -240,17 +242,17 @@ def test_a_second_run_makes_nothing_and_only_its_own_files_are_touched(
     folder.mkdir()
     (folder / "keep.txt").write_text("mine")
     with pytest.raises(DrivelogError, match="drivelog replaces only what it wrote"):
-        run_features(shards, weights, root, width=WIDTH, **QUIET)
+        run_features(shards, weights, root, channel_scale=CHANNEL_SCALE, **QUIET)
     assert (folder / "keep.txt").read_text() == "mine"
     shutil.rmtree(folder)
-    run_features(shards, weights, root, width=WIDTH, **QUIET)
+    run_features(shards, weights, root, channel_scale=CHANNEL_SCALE, **QUIET)
     assert not leftover.exists() and (root / "notes.txt").is_file()
 
 
 def test_damaged_or_foreign_features_are_one_line(
     shards: Path, weights: Path, tmp_path: Path
 ) -> None:
-    made = run_features(shards, weights, width=WIDTH, **QUIET)
+    made = run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
     folder = Path(str(made["folder"]))
     for shard in read_manifest(shards).splits["train"].shards:
         table = pq.read_table(folder / shard)
@@ -266,19 +268,37 @@ def test_damaged_or_foreign_features_are_one_line(
     with pytest.raises(DrivelogError, match="features of format version 99"):
         train(shards, tmp_path / "run2", weights, steps=2, model="sv")
     with pytest.raises(DrivelogError, match="--dtype bfloat16"):
-        run_features(shards, weights, tmp_path / "f", width=WIDTH, dtype="bfloat16", **QUIET)
+        run_features(
+            shards, weights, tmp_path / "f", channel_scale=CHANNEL_SCALE, dtype="bfloat16", **QUIET
+        )
 
 
 def test_the_command_line(
     shards: Path, weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     features = tmp_path / "features"
-    args = ["features", str(shards), "--perception", str(weights), "--width", str(WIDTH)]
+    args = [
+        "features",
+        str(shards),
+        "--perception",
+        str(weights),
+        "--channel-scale",
+        str(CHANNEL_SCALE),
+    ]
     assert main([*args, "--out", str(features), "--dtype", "float32"]) == 0
     out = capsys.readouterr().out
     assert out.startswith(f"features: {features}/") and "x 3 cameras, float32" in out
     run = tmp_path / "run"
-    common = ["--out", str(run), "--steps", "2", "--batch-size", "8", "--width", str(WIDTH)]
+    common = [
+        "--out",
+        str(run),
+        "--steps",
+        "2",
+        "--batch-size",
+        "8",
+        "--channel-scale",
+        str(CHANNEL_SCALE),
+    ]
     common += ["--workers", "0"]
     train_args = ["train", str(shards), *common, "--perception-weights", str(weights)]
     assert main([*train_args, "--features", str(features)]) == 0
@@ -288,4 +308,4 @@ def test_the_command_line(
         "images: as asked (--no-features)"
     )
     assert main(["features", str(shards), "--perception", str(weights)]) == 1  # width 1: no fit
-    assert "another --width?" in capsys.readouterr().err
+    assert "another --channel-scale?" in capsys.readouterr().err

@@ -97,7 +97,7 @@ def test_a_known_shift_is_carried_through_every_level_in_that_levels_pixels(
     torch.manual_seed(0)
     first = torch.randint(0, 255, (1, 128, 256, 3), dtype=torch.uint8)
     second = torch.roll(first, shifts=shift, dims=2)  # first(x) = second(x + shift)
-    net = FlowNet(ModelConfig(width=0.125).scaled).eval()
+    net = FlowNet(ModelConfig(channel_scale=0.125).scaled).eval()
     # Exact pyramids (average pooling is equivariant to a shift its stride divides) and
     # estimators that give the whole shift at the coarsest level and add nothing after.
     monkeypatch.setattr(
@@ -147,7 +147,7 @@ def test_a_known_shift_is_carried_through_every_level_in_that_levels_pixels(
 def test_the_flow_model_has_pwc_nets_size_and_outputs() -> None:
     net = FlowNet()
     assert sum(p.numel() for p in net.parameters()) == pytest.approx(8.75e6, rel=0.05)
-    small = FlowNet(ModelConfig(width=0.125).scaled)
+    small = FlowNet(ModelConfig(channel_scale=0.125).scaled)
     frames = torch.randint(0, 255, (2, 36, 64, 3), dtype=torch.uint8)
     flows = small(frames, frames)
     assert [tuple(f.shape[-2:]) for f in flows] == [
@@ -173,7 +173,7 @@ def test_the_true_flow_carries_each_pixel_to_where_the_next_frame_shows_it() -> 
     """At the renderer's own size, while the car moves: warping the next frame back by the
     true flow gives the frame before, on the road, the buildings and the pace car, far better
     than standing still does (what is left is resampling the town's fine texture)."""
-    drive = SyntheticDrive(SynthConfig(seed=1, minutes=0.3, camera_width=320, camera_height=180))
+    drive = SyntheticDrive(SynthConfig(seed=1, minutes=0.3, camera_size=(320, 180)))
     renderer = CameraRenderer(drive.grid, RIG[0], 320, 180)
     ys, xs = np.mgrid[0:180, 0:320]
     for k, classes in (
@@ -218,15 +218,15 @@ def test_frame_pairs_are_labelled_only_where_the_dataset_has_true_flow(
     assert len(labelled.pairs) == len(plain.pairs) > 100
     assert labelled.labelled >= len(labelled.pairs) - 5 and plain.labelled == 0
     sample = labelled.sample(labelled.pairs[10], labelled.readers())
-    assert sample["first"].shape == (SMALL.camera_height, SMALL.camera_width, 3)
-    assert sample["flow"].shape == (2, SMALL.camera_height, SMALL.camera_width)
+    assert sample["first"].shape == (SMALL.camera_size[1], SMALL.camera_size[0], 3)
+    assert sample["flow"].shape == (2, SMALL.camera_size[1], SMALL.camera_size[0])
     assert bool(sample["labelled"]) and sample["valid"].float().mean() > 0.5
 
 
 def test_pretrain_flow_learns_supervised_and_self_supervised_and_mvf_takes_it(
     flow_data: dict[str, Path], tmp_path: Path
 ) -> None:
-    cfg = PretrainConfig(steps=20, batch_size=4, width=0.125, lr=3e-4, workers=0)
+    cfg = PretrainConfig(steps=20, batch_size=4, channel_scale=0.125, lr=3e-4, workers=0)
     weights = tmp_path / "flow.safetensors"
     summary = run_pretrain_flow([flow_data["train"]], weights, cfg, [flow_data["heldout"]], **QUIET)
     losses = summary["losses"]["supervised"]
@@ -240,12 +240,12 @@ def test_pretrain_flow_learns_supervised_and_self_supervised_and_mvf_takes_it(
     )
     assert set(unlabelled["losses"]) == {"photometric"}
     # MVF takes it, frozen beside perception; other widths and models are refused.
-    policy = DrivingPolicy(ModelConfig(kind="mvf", width=0.125))
+    policy = DrivingPolicy(ModelConfig(kind="mvf", channel_scale=0.125))
     assert load_flow(policy, weights) == len(policy.flow_net.state_dict())
-    with pytest.raises(DrivelogError, match="with the policy's --width"):
-        load_flow(DrivingPolicy(ModelConfig(kind="mvf", width=0.25)), weights)
+    with pytest.raises(DrivelogError, match="with the policy's --channel-scale"):
+        load_flow(DrivingPolicy(ModelConfig(kind="mvf", channel_scale=0.25)), weights)
     with pytest.raises(DrivelogError, match="a sv has no flow model"):
-        load_flow(DrivingPolicy(ModelConfig(kind="sv", width=0.125)), weights)
+        load_flow(DrivingPolicy(ModelConfig(kind="sv", channel_scale=0.125)), weights)
     # Weights from before the flow's scale was mended (no format_version) are refused.
     with safe_open(str(weights), framework="pt") as f:
         old = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iterator)
@@ -284,11 +284,11 @@ def test_after_the_small_plans_steps_the_learned_flow_is_within_1_5x_of_dis(
     the learned flow's end-point error is no worse than 1.5x DIS's (about 3 minutes)."""
     made = {}
     for name, seed, minutes in (("t0", 0, 1.5), ("t2", 2, 1.5), ("t3", 3, 1.5), ("test", 1, 1.0)):
-        cfg = SynthConfig(seed=seed, minutes=minutes, camera_width=160, camera_height=90)
+        cfg = SynthConfig(seed=seed, minutes=minutes, camera_size=(160, 90))
         out = run_synth(tmp_path / f"{name}.mcap", "mcap", replace(cfg, labels=True))
         run_ingest([out.log], out.profile, tmp_path / name, IngestConfig(workers=2))
         made[name] = tmp_path / name
-    cfg = PretrainConfig(steps=300, batch_size=8, width=0.25)
+    cfg = PretrainConfig(steps=300, batch_size=8, channel_scale=0.25)
     train = [made["t0"], made["t2"], made["t3"]]
     summary = run_pretrain_flow(train, tmp_path / "f.safetensors", cfg, [made["test"]], **QUIET)
     errors = summary["end_point_error"]

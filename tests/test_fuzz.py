@@ -42,7 +42,7 @@ KINDS = ("truncate", "flip", "zero", "append", "swap", "duplicate", "insert", "c
 ROS2_KINDS = ("metadata", "wal")
 IN_PLACE = ("flip", "zero", "swap")  # damage that can fall inside a payload, length unchanged
 NAMES = {"mcap": "drive.mcap", "ros1": "drive.bag", "ros2": "drive_ros2"}
-DRIVE = SynthConfig(minutes=0.2, seed=3, camera_width=32, camera_height=18)
+DRIVE = SynthConfig(minutes=0.2, seed=3, camera_size=(32, 18))
 SECONDS_PER_RUN = 120  # a run that takes longer is a hang
 
 

@@ -201,7 +201,7 @@ def test_a_drives_log_keeps_who_drove_through_ingest_export_and_the_loader(
 def fleet_log(tmp_path: Path) -> tuple[Path, Path, SyntheticDrive]:
     """A synth drive as a fleet would log it: an "autonomy engaged" topic and nothing more,
     the car handed to its driver at 20 s and 40 s and back at 30 s."""
-    cfg = SynthConfig(minutes=0.8, seed=3, camera_width=64, camera_height=36)
+    cfg = SynthConfig(minutes=0.8, seed=3, camera_size=(64, 36))
     drive = SyntheticDrive(cfg)
     t = drive.front_t
     engaged = ((t < 20) | ((t >= 30) & (t < 40))).astype(float)

@@ -50,12 +50,12 @@ def test_synth_writes_depth_classes_and_flow_beside_the_front_camera(
         kind = topics[topic]
         stamps[kind].append(stamp(msg))
         if kind == "depth":
-            assert msg.encoding == "16UC1" and msg.width == SMALL.camera_width
+            assert msg.encoding == "16UC1" and msg.width == SMALL.camera_size[0]
         if kind == "segmentation":
             assert msg.encoding == "mono8"
             assert int(np.frombuffer(bytes(msg.data), np.uint8).max()) < len(PALETTE)
         if kind == "flow":
-            assert msg.encoding == "32FC2" and msg.step == SMALL.camera_width * 8
+            assert msg.encoding == "32FC2" and msg.step == SMALL.camera_size[0] * 8
     assert stamps["depth"] == stamps["front"] == stamps["segmentation"]
     assert stamps["flow"] == stamps["front"][1:]  # the first frame has none before it
     profile = load_profile(outputs.profile)
@@ -78,10 +78,10 @@ def test_ingest_keeps_the_labels_of_every_kept_frame(
         depth = decode_label(table["front_depth"].iloc[0])
         classes = decode_label(table["front_segmentation"].iloc[0])
         assert depth.dtype == np.uint16 and classes.dtype == np.uint8
-        assert depth.shape == classes.shape == (SMALL.camera_height, SMALL.camera_width)
+        assert depth.shape == classes.shape == (SMALL.camera_size[1], SMALL.camera_size[0])
         assert depth.min() > 0 and classes.max() < len(PALETTE)
         flow, valid = decode_flow(table["front_flow"].iloc[-1])
-        assert flow.shape == (2, SMALL.camera_height, SMALL.camera_width) and valid.mean() > 0.5
+        assert flow.shape == (2, SMALL.camera_size[1], SMALL.camera_size[0]) and valid.mean() > 0.5
 
 
 def test_label_images_are_resized_by_nearest_neighbour_and_converted_to_mm() -> None:
@@ -130,7 +130,7 @@ def test_pretraining_learns_depth_and_segmentation_where_the_data_has_them(
     summary = run_pretrain(
         [path],
         tmp_path / "w.safetensors",
-        PretrainConfig(steps=40, batch_size=8, width=0.125, lr=3e-3),
+        PretrainConfig(steps=40, batch_size=8, channel_scale=0.125, lr=3e-3),
         lambda _: None,
     )
     assert set(summary["heads"]) == {"rgb", "depth", "segmentation"}

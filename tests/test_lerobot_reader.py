@@ -159,7 +159,7 @@ def test_a_dataset_written_by_lerobot_imports_annotates_balances_and_trains(
     assert set(left["episode"]) == {0}
     run_balance(tmp_path / "ds")
     run_export([tmp_path / "ds"], tmp_path / "shards")
-    tiny = {"width": 0.125, "workers": 0, "checkpoint_every": 10**6, "val_every": 10**6}
+    tiny = {"channel_scale": 0.125, "workers": 0, "checkpoint_every": 10**6, "val_every": 10**6}
     summary = run_train(
         tmp_path / "shards",
         tmp_path / "run",

@@ -87,7 +87,7 @@ def test_noise_dropout_keeps_half_the_samples_and_changes_the_rest() -> None:
 
 def test_side_views_are_corrupted_in_training_only() -> None:
     torch.manual_seed(1)
-    policy = DrivingPolicy(ModelConfig(kind="mv", width=0.125))
+    policy = DrivingPolicy(ModelConfig(kind="mv", channel_scale=0.125))
     cameras = torch.randint(0, 255, (64, 3, 64, 96, 3), dtype=torch.uint8)
     command = torch.eye(3)[torch.randint(0, 3, (64,))]
     policy.eval()
@@ -103,7 +103,7 @@ def test_side_views_are_corrupted_in_training_only() -> None:
 @pytest.mark.parametrize("kind", MODELS)
 def test_the_command_reaches_every_stage(kind: str) -> None:
     torch.manual_seed(2)
-    policy = DrivingPolicy(ModelConfig(kind=kind, width=0.125)).eval()
+    policy = DrivingPolicy(ModelConfig(kind=kind, channel_scale=0.125)).eval()
     cams = len(policy.cfg.cameras)
     cameras = torch.randint(0, 255, (2, cams, 64, 96, 3), dtype=torch.uint8)
     previous = torch.randint(0, 255, (2, 64, 96, 3), dtype=torch.uint8) if kind == "mvf" else None
@@ -133,7 +133,9 @@ def test_self_attention_starts_as_identity_and_sees_the_whole_image() -> None:
 
 
 def test_outputs_come_back_in_the_signals_units() -> None:
-    policy = DrivingPolicy(ModelConfig(width=0.125), {"speed": (5.0, 2.0), "steering": (0.1, 0.5)})
+    policy = DrivingPolicy(
+        ModelConfig(channel_scale=0.125), {"speed": (5.0, 2.0), "steering": (0.1, 0.5)}
+    )
     plan = torch.tensor([[[1.0, 1.0], [-2.0, 4.0]]])
     out = policy.denormalise(plan)
     assert torch.allclose(out, torch.tensor([[[7.0, 2.0], [-0.9, 2.0]]]))
@@ -142,6 +144,6 @@ def test_outputs_come_back_in_the_signals_units() -> None:
 
 
 def test_the_wrong_camera_count_is_refused() -> None:
-    policy = DrivingPolicy(ModelConfig(kind="mv", width=0.125))
+    policy = DrivingPolicy(ModelConfig(kind="mv", channel_scale=0.125))
     with pytest.raises(ValueError, match="3 cameras"):
         policy(torch.zeros(1, 1, 64, 64, 3, dtype=torch.uint8), torch.eye(3)[:1])

@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 QUIET = {"echo": lambda _: None}
 #: Two readers, batches of 16 and 20 steps: each epoch of the small drive is a few steps, so a
 #: run crosses epochs and a stop falls in the middle of one.
-CFG = PretrainConfig(steps=20, batch_size=16, width=0.125, workers=2)
+CFG = PretrainConfig(steps=20, batch_size=16, channel_scale=0.125, workers=2)
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +104,7 @@ def test_the_command_line_stops_and_resumes(
 ) -> None:
     weights = tmp_path / "p.safetensors"
     command = ["pretrain", str(drive), "--out", str(weights), "--steps", "4"]
-    command += ["--batch-size", "8", "--width", "0.125", "--workers", "0"]
+    command += ["--batch-size", "8", "--channel-scale", "0.125", "--workers", "0"]
     assert main([*command, "--stop-after", "2"]) == 0
     assert "stopped at step 2 of 4; continue with --resume" in capsys.readouterr().out
     # The checkpoint is no WEIGHTS to refuse: --resume goes on from it.
@@ -141,7 +141,16 @@ def test_two_ranks_under_torchrun_write_one_weights_file(
     weights = tmp_path / "w.safetensors"
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
     command += ["--master-port", str(29521 + flow), "-m", "cli.main", "pretrain", str(drive)]
-    command += ["--out", str(weights), "--steps", "3", "--batch-size", "8", "--width", "0.125"]
+    command += [
+        "--out",
+        str(weights),
+        "--steps",
+        "3",
+        "--batch-size",
+        "8",
+        "--channel-scale",
+        "0.125",
+    ]
     command += ["--workers", "1", *(["--flow"] if flow else [])]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)

@@ -25,7 +25,7 @@ ray = pytest.importorskip("ray")
 BIN = Path(sys.executable).parent
 LOGS = 3
 #: Short drives: each ingest unit takes a fraction of a second.
-DRIVE = SynthConfig(minutes=0.4, camera_width=64, camera_height=36)
+DRIVE = SynthConfig(minutes=0.4, camera_size=(64, 36))
 
 
 def free_port() -> int:

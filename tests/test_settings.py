@@ -77,7 +77,7 @@ FROM_COMMAND_LINE = {
         {f.name for f in dataclasses.fields(RouteConfig)} - {"lookahead_m", "turn_angle_deg"},
     ),
     ("balance", "D"): (BalanceConfig, set()),
-    ("demo",): (DemoConfig, {"width", "camera_width", "camera_height"}),
+    ("demo",): (DemoConfig, {"channel_scale", "camera_size"}),
     ("synth", "o.mcap"): (
         SynthConfig,
         {f.name for f in dataclasses.fields(SynthConfig)}
@@ -85,8 +85,7 @@ FROM_COMMAND_LINE = {
             "minutes",
             "seed",
             "labels",
-            "camera_width",
-            "camera_height",
+            "camera_size",
             "parked_cars_per_km",
             "turn_share",
         },
@@ -100,8 +99,7 @@ def test_each_command_line_sets_exactly_its_options(argv: tuple[str, ...]) -> No
     args = build_parser().parse_args(argv)
     names = {f.name for f in dataclasses.fields(cls)}
     dests = {"horizon_s": "horizon", "steering_bins": "bins", "lookahead_m": "lookahead"}
-    dests |= {"turn_angle_deg": "turn_angle", "camera_width": "camera_size"}
-    dests |= {"camera_height": "camera_size", "takeover_window_s": "takeover_window"}
+    dests |= {"turn_angle_deg": "turn_angle", "takeover_window_s": "takeover_window"}
     set_by_line = {n for n in names if hasattr(args, dests.get(n, n))}
     assert names - set_by_line == defaults_only
 
@@ -128,13 +126,17 @@ def test_a_command_line_value_reaches_the_stage(monkeypatch: pytest.MonkeyPatch)
     [
         ("color = 1\n[data.synth]\n", "unknown key 'color'; allowed: data, routes, balance"),
         ("[training]\nstep = 3\n[data.synth]\n", r"\[training\] unknown key 'step'"),
+        (
+            "[training]\nwidth = 1\n[data.synth]\n",
+            r"\[training\] 'width' is named 'channel_scale' now",
+        ),
         ("[training]\nsteps = '3'\n[data.synth]\n", "training.steps must be a whole number"),
         (
-            "[training]\nwidth = 0\n[data.synth]\n",
-            "training.width must be above 0 and at most 8, got 0.0",
+            "[training]\nchannel_scale = 0\n[data.synth]\n",
+            "training.channel_scale must be above 0 and at most 8, got 0.0",
         ),
         ("[data.synth]\nminute = 1\n", r"\[data.synth\] unknown key 'minute'"),
-        ("[data.synth]\ncamera_size = [160]\n", "camera_size must be \\[width, height\\]"),
+        ("[data.synth]\ncamera_size = [160]\n", "camera_size must be 2 whole numbers, got"),
         ("[trend]\nseeds = []\n[data.synth]\n", r"\[trend\] seeds is empty"),
         ("[data]\ntrain = ['a']\n", r"\[data\] needs train and test datasets"),
     ],

@@ -44,8 +44,9 @@ PINNED_SYNTH_MCAP = (
     "4fbaa00addb6c793fadad9c1cdf32383b72103c1504eda070515b9196e707343",
 )
 #: The truth's config gained `turn_share` (its default: the log's bytes as before); without
-#: that key the file is what it was, 3eefb0eb...
-PINNED_SYNTH_TRUTH = "b5e9cdc52696ec585fad909149792eaa0b3e058b6ac4276617a8ef675cbe3f0a"
+#: that key the file is what it was, 3eefb0eb..., and, before `camera_width` and
+#: `camera_height` became `camera_size` (the log's bytes unchanged), b5e9cdc5...
+PINNED_SYNTH_TRUTH = "4396a67c85e699f9c5672a46beaaa664b17e9a49cbe96abc73dac6a4dd6fd5e6"
 
 TURN = Attempt(
     "T", "forward", route_through(StreetGrid(seed=7), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT])
@@ -205,7 +206,7 @@ def test_bad_arguments_are_named() -> None:
 def test_synth_logs_are_byte_for_byte_what_they_were_before_the_simulator_moved(
     tmp_path: Path,
 ) -> None:
-    cfg = SynthConfig(minutes=0.5, seed=0, camera_width=64, camera_height=36, labels=True)
+    cfg = SynthConfig(minutes=0.5, seed=0, camera_size=(64, 36), labels=True)
     made = run_synth(tmp_path / "d.mcap", "mcap", cfg)
     assert hashlib.sha256(made.log.read_bytes()).hexdigest() in PINNED_SYNTH_MCAP
     assert hashlib.sha256(made.truth.read_bytes()).hexdigest() == PINNED_SYNTH_TRUTH
@@ -335,7 +336,7 @@ def test_the_cameras_see_the_parked_cars() -> None:
 
 
 def test_synth_puts_parked_cars_into_training_drives_and_swings_out_around_them() -> None:
-    cfg = SynthConfig(minutes=1, seed=3, camera_width=64, camera_height=36, parked_cars_per_km=15)
+    cfg = SynthConfig(minutes=1, seed=3, camera_size=(64, 36), parked_cars_per_km=15)
     drive = SyntheticDrive(cfg)
     assert drive.ground_truth()["parked_cars"][0]["s_m"] == drive.parked[0].s_m
     trace, path = drive.trace, drive.route

@@ -81,7 +81,7 @@ def test_train_refuses_shards_whose_dataset_changed_since_export(
     out = annotated(synth_logs, tmp_path / "ds")
     shards = tmp_path / "shards"
     run_export([out], shards, cfg=ExportConfig(val_fraction=0))
-    tiny = TrainConfig(steps=1, batch_size=4, width=0.125, workers=0, log_every=1)
+    tiny = TrainConfig(steps=1, batch_size=4, channel_scale=0.125, workers=0, log_every=1)
     run_balance(out, BalanceConfig(steering_bins=4))  # weights of other bins
     with pytest.raises(DrivelogError, match=rf"made from {out.resolve()}, which was balanced"):
         run_train(shards, tmp_path / "run", tiny, echo=lambda _: None)
@@ -116,6 +116,6 @@ def test_training_without_a_validation_split_says_so(
     shards = tmp_path / "shards"
     run_export([out], shards, cfg=ExportConfig(val_fraction=0))
     caplog.set_level(logging.WARNING)
-    tiny = TrainConfig(steps=1, batch_size=4, width=0.125, workers=0, log_every=1)
+    tiny = TrainConfig(steps=1, batch_size=4, channel_scale=0.125, workers=0, log_every=1)
     run_train(shards, tmp_path / "run", tiny, echo=lambda _: None)
     assert f"{shards}: the validation split is empty" in caplog.text

@@ -77,7 +77,7 @@ def test_info_reports_the_same_rates(synth_logs: dict, fmt: str) -> None:
 
 
 def test_the_same_seed_gives_the_same_bytes(tmp_path: Path) -> None:
-    cfg = SynthConfig(minutes=0.1, seed=3, camera_width=32, camera_height=18)
+    cfg = SynthConfig(minutes=0.1, seed=3, camera_size=(32, 18))
     for fmt, name in (("mcap", "a.mcap"), ("ros1", "a.bag")):
         one = run_synth(tmp_path / "one" / name, fmt, cfg)
         two = run_synth(tmp_path / "two" / name, fmt, cfg)
@@ -90,7 +90,7 @@ def test_the_same_seed_gives_the_same_bytes(tmp_path: Path) -> None:
 
 
 def test_the_ros2_bag_is_seeded_to_the_byte_too(tmp_path: Path) -> None:
-    cfg = SynthConfig(minutes=0.05, seed=3, camera_width=32, camera_height=18)
+    cfg = SynthConfig(minutes=0.05, seed=3, camera_size=(32, 18))
     one = run_synth(tmp_path / "one" / "bag", "ros2", cfg)
     two = run_synth(tmp_path / "two" / "bag", "ros2", cfg)
     files = sorted(p.name for p in one.log.iterdir())
@@ -145,7 +145,7 @@ def test_images_are_jpegs_of_the_asked_size(synth_logs: dict) -> None:
     for topic, msg in read_with_mcap(synth_logs["mcap"].log)[:400]:
         if topic in CAMERA_TOPICS.values():
             image = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)  # type: ignore[attr-defined]
-            assert image.shape == (SMALL.camera_height, SMALL.camera_width, 3)
+            assert image.shape == (SMALL.camera_size[1], SMALL.camera_size[0], 3)
 
 
 def test_side_cameras_lie_within_three_ms_of_the_front(synth_logs: dict) -> None:
@@ -160,7 +160,7 @@ def test_side_cameras_lie_within_three_ms_of_the_front(synth_logs: dict) -> None
 
 @pytest.fixture(scope="module")
 def long_drive() -> SyntheticDrive:
-    return SyntheticDrive(SynthConfig(minutes=6, seed=11, camera_width=32, camera_height=18))
+    return SyntheticDrive(SynthConfig(minutes=6, seed=11, camera_size=(32, 18)))
 
 
 def test_the_drive_has_turns_both_ways_and_straight_crossings(long_drive: SyntheticDrive) -> None:
@@ -209,7 +209,7 @@ def test_some_streets_bend_gently_between_junctions(long_drive: SyntheticDrive) 
 def test_cameras_rendered_in_worker_processes_give_the_same_bytes(tmp_path: Path, fmt: str) -> None:
     """`drivelog synth --workers`: chunks of front frames rendered apart, the flow label of a
     chunk's first frame from the frame before it, and given back in order."""
-    cfg = SynthConfig(minutes=0.3, seed=9, camera_width=48, camera_height=27, labels=True)
+    cfg = SynthConfig(minutes=0.3, seed=9, camera_size=(48, 27), labels=True)
     name = "d.mcap" if fmt == "mcap" else "d"
     made = {n: run_synth(tmp_path / str(n) / name, fmt, cfg, workers=n) for n in (1, 3)}
     assert made[1].messages == made[3].messages

@@ -22,6 +22,7 @@ from drivelog.loader import ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.runs import METRICS, final_model, latest_checkpoint, read_run
 from drivelog.train import (
+    CHECKPOINT_FORMAT,
     TrainConfig,
     batch_loss,
     make_optimizer,
@@ -31,11 +32,12 @@ from drivelog.train import (
 )
 from drivelog.weights import load_perception
 from pipelines.config import PretrainConfig
+from pipelines.features import perception_scale
 from pipelines.pretrain import run_pretrain
 from pipelines.train import run_train
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = {"width": 0.125, "workers": 2, "checkpoint_every": 10**6, "val_every": 10**6}
+TINY = {"channel_scale": 0.125, "workers": 2, "checkpoint_every": 10**6, "val_every": 10**6}
 
 
 def losses(run: Path) -> dict[int, float]:
@@ -53,7 +55,7 @@ def first_batch(shards: Path, size: int, split: str = "train") -> dict[str, torc
 def test_a_tiny_model_overfits_a_small_batch(training_shards: Path) -> None:
     torch.manual_seed(0)
     batch = first_batch(training_shards, 16)
-    policy = DrivingPolicy(ModelConfig(width=0.125))
+    policy = DrivingPolicy(ModelConfig(channel_scale=0.125))
     cfg = TrainConfig(steps=150, lr=0.02, e2e=True)
     optimizer, schedule = make_optimizer(policy, cfg)
     trace = []
@@ -70,7 +72,7 @@ def test_a_tiny_model_overfits_a_small_batch(training_shards: Path) -> None:
 def test_sv_beats_the_constant_predictor_on_held_out_episodes(
     training_shards: Path, tmp_path: Path
 ) -> None:
-    cfg = TrainConfig(steps=300, batch_size=32, **{**TINY, "width": 0.25})
+    cfg = TrainConfig(steps=300, batch_size=32, **{**TINY, "channel_scale": 0.25})
     run_train(training_shards, tmp_path / "run", cfg, echo=lambda _: None)
     policy = model_from_checkpoint(tmp_path / "run" / "model.safetensors")
     test = ShardDataset(
@@ -195,7 +197,10 @@ def test_frozen_perception_stays_as_loaded_and_e2e_trains_it(
     dataset = training_shards.parent / "train"
     weights = tmp_path / "perception.safetensors"
     summary = run_pretrain(
-        [dataset], weights, PretrainConfig(steps=30, batch_size=8, width=0.125), lambda _: None
+        [dataset],
+        weights,
+        PretrainConfig(steps=30, batch_size=8, channel_scale=0.125),
+        lambda _: None,
     )
     assert summary["final_loss"] < summary["first_loss"]
     cfg = TrainConfig(steps=5, batch_size=8, **TINY)
@@ -216,13 +221,13 @@ def test_frozen_perception_stays_as_loaded_and_e2e_trains_it(
 
 
 def test_a_users_own_weights_load_and_bad_ones_are_refused(tmp_path: Path) -> None:
-    source = DrivingPolicy(ModelConfig(width=0.125))
+    source = DrivingPolicy(ModelConfig(channel_scale=0.125))
     torch.save(source.encoder.state_dict(), tmp_path / "mine.pt")
-    target = DrivingPolicy(ModelConfig(width=0.125))
+    target = DrivingPolicy(ModelConfig(channel_scale=0.125))
     assert load_perception(target, tmp_path / "mine.pt") == len(source.encoder.state_dict())
     assert torch.equal(target.encoder.stem[0].weight, source.encoder.stem[0].weight)
-    wider = DrivingPolicy(ModelConfig(width=0.25))
-    with pytest.raises(DrivelogError, match=r"has shape .*another --width"):
+    wider = DrivingPolicy(ModelConfig(channel_scale=0.25))
+    with pytest.raises(DrivelogError, match=r"has shape .*another --channel-scale"):
         load_perception(wider, tmp_path / "mine.pt")
     (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(DrivelogError, match="not a readable safetensors file"):
@@ -252,7 +257,7 @@ def test_the_data_fraction_keeps_the_earliest_frames(training_shards: Path) -> N
 def test_the_cli_refuses_what_it_cannot_do(
     training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    base = ["train", str(training_shards), "--width", "0.125", "--batch-size", "4"]
+    base = ["train", str(training_shards), "--channel-scale", "0.125", "--batch-size", "4"]
     assert main([*base, "--steps", "2", "--out", str(tmp_path / "run")]) == 0
     assert main([*base, "--steps", "2", "--out", str(tmp_path / "run")]) == 1
     assert "a run is there; pass --resume" in capsys.readouterr().err
@@ -268,7 +273,15 @@ def test_the_cli_refuses_what_it_cannot_do(
 def test_force_replaces_a_run_and_keeps_the_users_files_and_any_other_folder(
     training_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    base = ["train", str(training_shards), "--width", "0.125", "--batch-size", "4", "--steps"]
+    base = [
+        "train",
+        str(training_shards),
+        "--channel-scale",
+        "0.125",
+        "--batch-size",
+        "4",
+        "--steps",
+    ]
     run = tmp_path / "run"
     assert main([*base, "3", "--out", str(run)]) == 0
     (run / "notes.md").write_text("what I tried")
@@ -299,7 +312,7 @@ def test_the_run_record_reads_as_a_typed_record_and_others_are_one_line(
     """drivelog.runs owns the run folder: a finished run reads as a RunRecord with what drive
     and view need, and a missing, foreign, damaged or other-version record is one line."""
     run = tmp_path / "run"
-    cfg = TrainConfig(steps=2, batch_size=4, width=0.125, val_every=2, checkpoint_every=2)
+    cfg = TrainConfig(steps=2, batch_size=4, channel_scale=0.125, val_every=2, checkpoint_every=2)
     run_train(training_shards, run, cfg, echo=lambda _: None)
     record = read_run(run)
     assert record.complete and record.steps_done == 2
@@ -312,9 +325,14 @@ def test_the_run_record_reads_as_a_typed_record_and_others_are_one_line(
     cases = {
         "no run.json; is it a drivelog train run": None,
         r"damaged \(not a drivelog run record\)": {"format": "someone-elses"},
-        "run format version 9, this drivelog reads 1; train it again with drivelog train": {
+        "run format version 9, this drivelog reads 2; train it again with drivelog train": {
             **saved,
             "format_version": 9,
+        },
+        # Version 1 named the model's channel multiplier `width`.
+        "run format version 1, this drivelog reads 2; train it again with drivelog train": {
+            **saved,
+            "format_version": 1,
         },
         r"damaged \(a drivelog run record without 'shards'\)": {
             k: v for k, v in saved.items() if k != "shards"
@@ -326,6 +344,32 @@ def test_the_run_record_reads_as_a_typed_record_and_others_are_one_line(
             (run / "run.json").write_text(json.dumps(content))
         with pytest.raises(DrivelogError, match=message):
             read_run(run)
+
+
+def test_a_model_recorded_with_width_is_refused_naming_the_command_that_remakes_it(
+    tmp_path: Path,
+) -> None:
+    """Before channel_scale had its name, checkpoints and perception weights recorded the
+    model's channel multiplier as `width`: each such file is one line naming its command."""
+    checkpoint = tmp_path / "old.safetensors"
+    policy = DrivingPolicy(ModelConfig(channel_scale=0.125))
+    old = {**policy.cfg.to_dict(), "width": 0.125}
+    del old["channel_scale"]
+    tensors = {f"model.{k}": v.contiguous() for k, v in policy.state_dict().items()}
+    write_safetensors(
+        checkpoint, tensors, {"format": CHECKPOINT_FORMAT, "model_config": json.dumps(old)}
+    )
+    with pytest.raises(
+        DrivelogError,
+        match=r"old.safetensors: a checkpoint from before .*train it again with drivelog train",
+    ):
+        model_from_checkpoint(checkpoint)
+    weights = tmp_path / "perception.safetensors"
+    write_safetensors(weights, {"encoder.x": torch.zeros(1)}, {"model_config": json.dumps(old)})
+    with pytest.raises(
+        DrivelogError, match=r"perception weights from before .*run drivelog pretrain again"
+    ):
+        perception_scale(weights, None)
 
 
 def test_mvf_needs_shards_with_previous_frames(tmp_path: Path, training_shards: Path) -> None:
@@ -384,7 +428,16 @@ def test_two_nodes_under_torchrun_train_one_run_from_shards_at_a_url(
         command += ["--nproc-per-node", "1", "--node-rank", str(node)]
         command += ["--master-addr", "127.0.0.1", "--master-port", "29519"]
         command += ["-m", "cli.main", "train", f"file://{training_shards}", "--out", str(run)]
-        command += ["--width", "0.125", "--batch-size", "8", "--steps", "3", "--log-every", "1"]
+        command += [
+            "--channel-scale",
+            "0.125",
+            "--batch-size",
+            "8",
+            "--steps",
+            "3",
+            "--log-every",
+            "1",
+        ]
         command += ["--workers", "1"]
         nodes.append(subprocess.Popen(command, env=env, stderr=subprocess.PIPE, text=True))
     for node in nodes:
@@ -403,7 +456,7 @@ def test_drivelog_train_under_torchrun_writes_one_run(
     run = tmp_path / "run"
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
     command += ["--master-port", "29518", "-m", "cli.main", "train", str(training_shards)]
-    command += ["--width", "0.125", "--batch-size", "8", "--steps", "4", "--log-every", "1"]
+    command += ["--channel-scale", "0.125", "--batch-size", "8", "--steps", "4", "--log-every", "1"]
     command += ["--workers", "1", "--out", str(run)]
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
@@ -451,7 +504,16 @@ def test_a_disk_that_fills_up_during_training_is_one_line_and_no_torn_checkpoint
     small_disk: Callable[[str, bool], Path],
 ) -> None:
     run = small_disk("100k", False) / "run"
-    argv = ["train", str(training_shards), "--out", str(run), "--steps", "3", "--width", "0.125"]
+    argv = [
+        "train",
+        str(training_shards),
+        "--out",
+        str(run),
+        "--steps",
+        "3",
+        "--channel-scale",
+        "0.125",
+    ]
     assert main([*argv, "--batch-size", "4", "--workers", "0"]) == 1
     (line,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("drivelog ")]
     assert line == (

@@ -38,7 +38,9 @@ def tutorial_commands() -> list[str]:
 def test_the_tutorial_names_its_commands() -> None:
     commands = tutorial_commands()
     assert commands[0].startswith("drivelog synth drive.mcap")
-    assert any(c.startswith("drivelog train shards") and "--width 0.25" in c for c in commands)
+    assert any(
+        c.startswith("drivelog train shards") and "--channel-scale 0.25" in c for c in commands
+    )
     assert any(c.startswith("drivelog drive run-sv") for c in commands)
 
 

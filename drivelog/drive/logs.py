@@ -54,9 +54,7 @@ def attempt_drive(
 ) -> SyntheticDrive:
     """The attempt as a synth drive in its town, at the policy's image size."""
     trace = DriveTrace(**{name: np.asarray(result.trace[name]) for name in TRACED})
-    cfg = SynthConfig(
-        minutes=float(trace.t[-1]) / 60, seed=town, camera_width=size[0], camera_height=size[1]
-    )
+    cfg = SynthConfig(minutes=float(trace.t[-1]) / 60, seed=town, camera_size=size)
     parked = [ParkedCar(s) for s in result.parked_m]
     return SyntheticDrive(cfg, driven=(attempt.path, trace), parked=parked)
 

@@ -257,7 +257,7 @@ class SyntheticDrive:
         flow = renderer.true_flow(
             frame, self.pose(before), self.pose(t), self.lead_pose(before), self.lead_pose(t)
         )
-        return flow_to_size(flow, self.cfg.camera_width, self.cfg.camera_height)
+        return flow_to_size(flow, *self.cfg.camera_size)
 
     def camera_events(self, frames: range | None = None) -> Iterator[_Event]:
         """The camera (and label) messages of the front frames `frames` (all by default), frame
@@ -265,7 +265,7 @@ class SyntheticDrive:
         the whole drive gives there: ranges can be rendered apart (`drivelog synth --workers`)."""
         cfg = self.cfg
         frames = range(self.front_t.size) if frames is None else frames
-        width, height = render_size(cfg.camera_width, cfg.camera_height)
+        width, height = render_size(*cfg.camera_size)
         renderers = {c.name: CameraRenderer(self.grid, c, width, height) for c in RIG}
         params = [int(cv2.IMWRITE_JPEG_QUALITY), cfg.jpeg_quality]
         previous: tuple[float, Frame] | None = None  # the last front frame written
@@ -280,7 +280,7 @@ class SyntheticDrive:
                     continue
                 t = float(self.front_t[k] if name == "front" else self.side_t[name][k])
                 rendered = self.render(renderers, name, t)
-                frame = to_size(rendered, cfg.camera_width, cfg.camera_height)
+                frame = to_size(rendered, *cfg.camera_size)
                 ok, jpeg = cv2.imencode(".jpg", frame.bgr, params)
                 assert ok, "OpenCV failed to encode a JPEG"
                 stamp = self.stamp_ns(t)
@@ -436,7 +436,9 @@ def write_log(
 
 def profile_toml(cfg: SynthConfig, dbc_file: str) -> str:
     """The vehicle profile that reads a synthetic log."""
-    width, height = min(cfg.camera_width, 320), min(cfg.camera_height, 180)
+    width, height = (
+        min(side, most) for side, most in zip(cfg.camera_size, (320, 180), strict=True)
+    )
     return f'''# Vehicle profile for logs written by `drivelog synth`.
 [clock]
 source = "header"

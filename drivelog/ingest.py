@@ -77,8 +77,10 @@ def plan_units(
         return [Unit(0, -FAR, FAR)]
     bounds: list[list[int]] = []
     for start, end in clusters or [span_ns]:
-        count = max(1, math.ceil((end - start + 1) / unit_ns))
-        edges = [start + k * unit_ns for k in range(count)] + [end + 1]
+        # Equal units, none longer than unit_ns (no sliver of a last unit, a task of its own).
+        length = end - start + 1
+        count = max(1, math.ceil(length / unit_ns))
+        edges = [start + k * length // count for k in range(count)] + [end + 1]
         bounds += [[lo, hi] for lo, hi in itertools.pairwise(edges)]
     first, last = bounds[0][0], bounds[-1][1]
     bounds[0][0], bounds[-1][1] = -FAR, FAR

@@ -323,7 +323,8 @@ def _plan_log(path: Path, profile: VehicleProfile, unit_ns: int, workers: int) -
             )
             span = (clusters[0][0], clusters[-1][1]) if clusters else None
         if span is not None and workers > 1:
-            unit_ns = max(min(unit_ns, (span[1] - span[0]) // (2 * workers)), MIN_UNIT_NS)
+            shortest = -(-(span[1] - span[0] + 1) // (2 * workers))  # two units per worker
+            unit_ns = max(min(unit_ns, shortest), MIN_UNIT_NS)
         units = plan_units(span, unit_ns, clusters or None)
         return _Planned(units, log.indexed, far_off, far_messages, log.damage)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 import subprocess
@@ -19,12 +20,12 @@ from drivelog import atomic
 from drivelog.dataset import open_dataset
 from drivelog.errors import DrivelogError, ProfileError
 from drivelog.info import summarize_log
-from drivelog.ingest import profile_and_dbc
+from drivelog.ingest import plan_units, profile_and_dbc
 from drivelog.logs.write import RosLogWriter
 from drivelog.profile import load_profile
 from drivelog.synth.log import CAMERA_TOPICS, CAN_TOPIC
 from pipelines.check import run_check
-from pipelines.ingest import IngestConfig, log_key, run_ingest
+from pipelines.ingest import IngestConfig, _plan_log, log_key, run_ingest
 from pipelines.synth import SynthOutputs
 from tests.conftest import DBC, RAV4, RAV4_SIGNALS, REPO, pack_rav4, read_with_mcap, stamp
 
@@ -59,6 +60,29 @@ def can_series(log: Path, dbc_path: Path) -> dict[str, tuple[np.ndarray, np.ndar
         "speed": (np.asarray(speed_t), np.asarray(speed)),
         "steering": (np.asarray(steer_t), np.asarray(steer)),
     }
+
+
+def test_a_span_is_cut_into_equal_units_none_longer_than_asked() -> None:
+    """No sliver of a last unit: 40 s and one nanosecond in 20 s units were three units, the
+    third a nanosecond long and a worker's task of its own; now three equal ones. Every
+    nanosecond of the span lies in exactly one unit."""
+    units = plan_units((0, 40 * 10**9), 20 * 10**9)
+    assert len(units) == 3 and units[0].start_ns == -units[-1].end_ns  # the ends are open
+    assert all(a.end_ns == b.start_ns for a, b in itertools.pairwise(units))
+    edges = [0, *(u.end_ns for u in units[:-1]), 40 * 10**9 + 1]
+    lengths = [b - a for a, b in itertools.pairwise(edges)]
+    assert max(lengths) - min(lengths) <= 1 and max(lengths) <= 20 * 10**9
+    assert len(plan_units((0, 40 * 10**9 - 1), 20 * 10**9)) == 2
+
+
+def test_a_short_log_is_two_units_per_worker(synth_logs: dict[str, SynthOutputs]) -> None:
+    """So that both workers work to the end: a log shorter than 2 x workers units of 20 s is
+    cut into exactly 2 x workers equal units (not one more of a nanosecond)."""
+    drive = synth_logs["mcap"]
+    resolved, _ = profile_and_dbc(str(drive.profile))
+    for workers in (1, 2, 3):
+        planned = _plan_log(drive.log, resolved, 20 * 10**9, workers)
+        assert len(planned.units) == (2 * workers if workers > 1 else 2), workers
 
 
 def test_each_frame_carries_the_last_can_value_at_or_before_it(

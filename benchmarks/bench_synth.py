@@ -82,7 +82,7 @@ def main() -> int:
             )
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    met = all(
+    met = [  # every size reported, whether or not one before it met its bar
         report_figure(
             f"synth, {args.workers} processes / 1 at {w}x{h}",
             g,
@@ -90,8 +90,8 @@ def main() -> int:
             at_least=REQUIRED,
         )
         for (w, h), g in zip(SIZES, gains, strict=True)
-    )
-    return 0 if met else 1
+    ]
+    return 0 if all(met) else 1
 
 
 if __name__ == "__main__":

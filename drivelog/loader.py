@@ -14,7 +14,9 @@ Evaluation reads the same shards in order, unweighted (`weighted=False, shuffle=
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +45,63 @@ SAMPLE_FIELDS = (
     "engaged",
     "intervention",
 )
+
+
+#: The bytes of row groups a reader keeps read across epochs: a split that fits is read from disk
+#: once, not once an epoch (small epochs over a small split, cached features above all, read
+#: every row group each epoch to draw a few batches from it).
+GROUP_CACHE_BYTES = 256 * 2**20
+
+
+class GroupCache:
+    """Row groups by (shard, index), the least recently used dropped beyond `budget` bytes."""
+
+    def __init__(self, budget: int = GROUP_CACHE_BYTES) -> None:
+        self.budget, self.size = budget, 0
+        self.groups: OrderedDict[tuple[str, int], tuple[dict[str, Any], int]] = OrderedDict()
+
+    def get(self, key: tuple[str, int], read: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+        if key in self.groups:
+            self.groups.move_to_end(key)
+            return self.groups[key][0]
+        group = read()
+        size = _group_bytes(group)
+        if size <= self.budget:
+            self.groups[key] = (group, size)
+            self.size += size
+            while self.size > self.budget:
+                _, (_, dropped) = self.groups.popitem(last=False)
+                self.size -= dropped
+        return group
+
+
+def _group_bytes(group: dict[str, Any]) -> int:
+    """What a read row group holds: its tensors and arrays, and its images' or features' bytes."""
+    size = 0
+    for value in group.values():
+        if isinstance(value, torch.Tensor | np.ndarray):
+            size += value.nbytes
+        elif isinstance(value, dict):  # per camera, each row's bytes
+            size += sum(len(b) for rows in value.values() for b in rows)
+    return size
+
+
+def _gathered(items: list[tuple[int, dict[str, Any], int]]) -> dict[str, torch.Tensor]:
+    """Each sample field of the items' rows, in their order: indexed out of each row group at
+    once (a batch draws from a few groups), not row by row."""
+    groups: dict[int, tuple[dict[str, Any], list[int], list[int]]] = {}
+    for place, (_, group, k) in enumerate(items):
+        _, places, rows = groups.setdefault(id(group), (group, [], []))
+        places.append(place)
+        rows.append(k)
+    order = torch.tensor([p for _, places, _ in groups.values() for p in places])
+    back = torch.empty_like(order)
+    back[order] = torch.arange(len(order))
+    picks = [(group, torch.tensor(rows)) for group, _, rows in groups.values()]
+    return {
+        name: torch.cat([group[name][rows] for group, rows in picks])[back]
+        for name in SAMPLE_FIELDS
+    }
 
 
 def _image_shape(jpeg: bytes) -> tuple[int, int, int]:
@@ -158,6 +217,13 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         self._passes = 0
         # Where the DataLoader workers' batch blocks come from (drivelog.blocks: reused unless off).
         self.blocks = BlockPool(reuse_blocks)
+        self.groups = GroupCache()
+        self.opened: dict[str, tuple[Any, Any]] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What a DataLoader worker receives: all but the row groups read here (it reads its
+        own)."""
+        return {**self.__dict__, "groups": GroupCache(self.groups.budget), "opened": {}}
 
     def column_values(self, names: list[str]) -> list[np.ndarray]:
         """Whole columns of the split, shard after shard (no images)."""
@@ -218,6 +284,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                 name: column(name, np.int64)
                 for name in ("episode", "frame", "manoeuvre", "engaged", "intervention")
             },
+            "timestamp_ns": table["timestamp_ns"].to_numpy(np.int64),
             "images": {camera: table[camera].tolist() for camera in self._images()},
         }
 
@@ -225,21 +292,28 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         rate = self.epoch_size / self.total_weight if self.total_weight > 0 else 1.0
         for shard in self.my_shards():
             index = self.shards.index(shard)
-            pf = parquet_file(self.root / shard)
-            cached = self._feature_file(shard) if self.features is not None else None
-            groups = (
-                rng.permutation(len(pf.row_groups)) if self.shuffle else range(len(pf.row_groups))
-            )
-            for g in groups:
-                table = pf.read_row_group_file(
-                    pf.row_groups[int(g)], self._columns(), categories=None
-                )
-                group = self._group(table)
-                if cached is not None:
-                    group["features"] = self._feature_group(cached, int(g), len(table))
-                copies = self._draws(group["weight"].numpy(), table["timestamp_ns"], rate, rng)
-                for k in np.repeat(np.arange(len(table)), copies).tolist():
+            files = self._files(shard)
+            count = len(files[0].row_groups)
+            for g in rng.permutation(count).tolist() if self.shuffle else range(count):
+                group = self.groups.get((shard, g), partial(self._read_group, files, g))
+                copies = self._draws(group["weight"].numpy(), group["timestamp_ns"], rate, rng)
+                for k in np.repeat(np.arange(len(copies)), copies).tolist():
                     yield index, group, k
+
+    def _files(self, shard: str) -> tuple[Any, Any]:
+        """A shard's Parquet file and its cached features' (None without), opened once."""
+        if shard not in self.opened:
+            features = self._feature_file(shard) if self.features is not None else None
+            self.opened[shard] = (parquet_file(self.root / shard), features)
+        return self.opened[shard]
+
+    def _read_group(self, files: tuple[Any, Any], g: int) -> dict[str, Any]:
+        pf, cached = files
+        table = pf.read_row_group_file(pf.row_groups[g], self._columns(), categories=None)
+        group = self._group(table)
+        if cached is not None:
+            group["features"] = self._feature_group(cached, g, len(table))
+        return group
 
     def _feature_file(self, shard: str) -> Any:
         """The cached features of a shard, opened (fastparquet)."""
@@ -260,7 +334,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         return {camera: table[camera].tolist() for camera in self.cameras}
 
     def _draws(
-        self, weights: np.ndarray, times: Any, rate: float, rng: np.random.Generator
+        self, weights: np.ndarray, times: np.ndarray, rate: float, rng: np.random.Generator
     ) -> np.ndarray:
         """How many times each row of a row group is drawn this epoch: a Poisson number with
         mean weight * rate (weighted sampling with replacement, in expectation), or once
@@ -271,7 +345,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             else np.ones(len(weights), dtype=np.int64)
         )
         if self.until_ns is not None:
-            copies[times.to_numpy() > self.until_ns] = 0
+            copies[times > self.until_ns] = 0
         return copies
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
@@ -303,7 +377,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     def _collate(
         self, items: list[tuple[int, dict[str, Any], int]], worker: int, shared: bool
     ) -> dict[str, torch.Tensor]:
-        small = {name: torch.stack([g[name][k] for _, g, k in items]) for name in SAMPLE_FIELDS}
+        small = _gathered(items)
         small["shard"] = torch.tensor([shard for shard, _, _ in items])
         small["worker"] = torch.tensor(worker)
         shapes: Shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}

@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader
 from cli.main import main
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
-from drivelog.loader import ShardDataset
+from drivelog.loader import GroupCache, ShardDataset
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.runs import METRICS, final_model, latest_checkpoint, read_run
 from drivelog.train import (
@@ -139,6 +139,32 @@ def test_a_persistent_loader_plays_epoch_after_epoch_as_new_loaders_did(
     passes = [_frames_of(loader) for _ in range(3)]
     assert passes == [fresh(4, skip_batches=skip), fresh(5), fresh(6)]
     assert passes[1] != passes[2] and len(passes[1]) > len(passes[0])
+
+
+def test_a_reader_reads_a_split_that_fits_from_disk_once_across_epochs(
+    training_shards: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Small epochs over a small split read every row group each epoch: the reader keeps what
+    it read (GroupCache, by bytes), so that the disk is read once; beyond its budget it reads
+    again. The batches are the same either way."""
+    reads: list[tuple[int, int]] = []
+    read_group = ShardDataset._read_group
+
+    def counted(self: ShardDataset, files: tuple[object, object], g: int) -> dict[str, object]:
+        reads.append((id(files[0]), g))
+        return read_group(self, files, g)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ShardDataset, "_read_group", counted)
+    options = {"batch_size": 8, "epoch_size": 16, "passes_advance_epochs": True}
+    kept = ShardDataset(training_shards, "train", **options)  # type: ignore[arg-type]
+    passes = [_frames_of(kept) for _ in range(3)]
+    groups = len(set(reads))
+    assert len(reads) == groups and kept.groups.size > 0
+    reads.clear()
+    tight = ShardDataset(training_shards, "train", **options)  # type: ignore[arg-type]
+    tight.groups = GroupCache(budget=1)
+    assert [_frames_of(tight) for _ in range(3)] == passes
+    assert len(reads) == 3 * groups and tight.groups.size == 0
 
 
 def test_a_checkpoint_holds_the_model_optimizer_schedule_and_rng(

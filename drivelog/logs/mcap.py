@@ -21,6 +21,7 @@ from mcap.summary import Summary
 
 from drivelog.errors import LogError
 from drivelog.logs.base import Closeable, LogMessage, TopicInfo, header_stamp_ns
+from drivelog.logs.can_frame import can_frame_decoder, is_can_frame
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -35,6 +36,13 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 def _json_decoder(data: bytes) -> Any:
     return json.loads(data)
+
+
+def _is_can_frame(schema: Schema | None, channel: Channel) -> bool:
+    """Whether a channel's messages are the CDR CAN frames that drivelog reads itself."""
+    if schema is None or channel.message_encoding != "cdr" or schema.encoding != "ros2msg":
+        return False
+    return is_can_frame(schema.name, schema.data.decode(errors="replace"))
 
 
 def _decoder_factories() -> list[Any]:
@@ -271,6 +279,8 @@ class McapLog(Closeable):
                     f"{self.path}: topic {channel.topic}: cannot read the schema of "
                     f"{schema.name if schema else '?'} ({err})"
                 ) from err
+            if decoder is not None and _is_can_frame(schema, channel):
+                return can_frame_decoder(decoder)
             if decoder is not None:
                 return decoder  # type: ignore[no-any-return]  # mcap's factories are untyped
         schema_note = f"schema encoding '{schema.encoding}'" if schema else "no schema"

@@ -149,6 +149,9 @@ def test_weighted_sampling_matches_each_steering_bins_weight_share(
     rows = all_rows(shards, "train")
     bins = read_parquet(datasets[0] / "balance.parquet")
     rows = rows.merge(bins[["episode", "frame", "steering_bin"]], on=["episode", "frame"])
+    # In float64: chisquare wants the expected counts to sum to the observed within 1.5e-8,
+    # which float32 weights summed in another order can miss.
+    rows["weight"] = rows["weight"].astype(np.float64)
     share = rows.groupby("steering_bin")["weight"].sum() / rows["weight"].sum()
     key = {
         (e, f): b for e, f, b in rows[["episode", "frame", "steering_bin"]].itertuples(index=False)

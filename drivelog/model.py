@@ -42,9 +42,7 @@ class ModelConfig:
     """Architecture; the defaults give Table 2's parameter counts for each model."""
 
     kind: str = "sv"
-    channel_scale: float = (
-        1.0  # channel multiplier (a demo on CPU may use less; counts then shrink)
-    )
+    channel_scale: float = 1.0  # channel multiplier (a CPU demo uses less: counts shrink)
     encoder_channels: tuple[int, ...] = (64, 128, 256, 480)
     branch_channels: tuple[int, int] = (256, 128)
     pool: tuple[int, int] = (4, 6)  # the fused grid: fusion's size does not depend on the input

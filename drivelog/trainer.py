@@ -1,13 +1,16 @@
-"""The one training loop of the policy (`drivelog train`) and both pretrainings (`drivelog
-pretrain`, `--flow`): the process group under torchrun, where the data stream is, optimizer steps
-epoch after epoch with the losses averaged over the ranks, and checkpoints that hold all of it, so
-that a resumed run sees the very batches, and takes the very steps, it would have taken.
+"""`fit`, the one training loop of the policy (`drivelog train`) and both pretrainings
+(`drivelog pretrain`, `--flow`): each is a model, a loss, a data source, its optimizer and a
+`Course` (how far, what batches, where its checkpoints go), and a `Watch` for what its run adds
+(the policy's metrics and validation). The loop owns the rest: the process group under torchrun,
+the device, optimizer steps epoch after epoch with the losses averaged over the ranks, the
+progress line, and checkpoints that hold all of it, so that a resumed run sees the very batches,
+and takes the very steps, it would have taken.
 
 A data source plays one epoch per pass (a persistent loader worker iterates its own copy, which
 the trainer's process cannot reach), makes whole batches in its loader worker, names the reader
 that made each (`worker`), and passes over the batches a position says each reader delivered
 before a resume: `drivelog.loader.ShardDataset` for the policy, `Batches` over a pretraining's
-samples.
+samples (`pretrain`).
 """
 
 from __future__ import annotations
@@ -31,8 +34,13 @@ from drivelog.errors import DrivelogError
 from drivelog.loader import rank_and_world
 from drivelog.train import model_state, read_metadata, write_safetensors
 
-#: A batch's loss to step on, and its parts (a 1-D tensor, detached) to report.
-Loss = Callable[[dict[str, Tensor]], tuple[Tensor, Tensor]]
+#: A run's loss: the model as this rank trains it (DDP-wrapped under torchrun) and a batch, to
+#: the loss to step on and its named parts (those the batch had), to report.
+Loss = Callable[[nn.Module, dict[str, Tensor]], tuple[Tensor, dict[str, Tensor]]]
+#: The optimizer of a model, and its learning-rate schedule (None: a constant rate).
+Optimizers = Callable[
+    [nn.Module], tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler | None]
+]
 
 
 def distributed() -> tuple[int, int, torch.device]:
@@ -91,6 +99,11 @@ class Position:
         return cls(step, int(data["epoch"]), consumed, int(data.get("next_worker", 0)))
 
 
+#: A run's data from a position, under `world` ranks: one epoch per pass, whole batches, each
+#: naming its reader (`worker`); and how many loader workers read it.
+Source = Callable[[Position, int], tuple[IterableDataset[dict[str, Tensor]], int]]
+
+
 class Samples(Protocol):
     """A pretraining's samples: one epoch's share of a reader, in its seeded order."""
 
@@ -143,7 +156,7 @@ def _collate(samples: list[dict[str, Tensor]], reader: int) -> dict[str, Tensor]
     return {**batch, "worker": torch.tensor(reader)}
 
 
-def loader(data: IterableDataset[Any], workers: int, device: torch.device) -> DataLoader[Any]:
+def _loader(data: IterableDataset[Any], workers: int, device: torch.device) -> DataLoader[Any]:
     """The one loader of a run: its workers persist from epoch to epoch."""
     return DataLoader(
         data,
@@ -154,13 +167,13 @@ def loader(data: IterableDataset[Any], workers: int, device: torch.device) -> Da
     )
 
 
-def steps(
+def _steps(
     data: DataLoader[Any],
     readers: int,
     model: nn.Module,
     optimizer: torch.optim.Optimizer,
     schedule: torch.optim.lr_scheduler.LRScheduler | None,
-    loss: Loss,
+    loss: Callable[[dict[str, Tensor]], tuple[Tensor, Tensor]],
     pos: Position,
     stop: int,
     empty: str,
@@ -285,8 +298,205 @@ def is_pretrain_checkpoint(path: Path) -> bool:
         return False
 
 
+@dataclass(frozen=True)
+class Course:
+    """How a run trains: how far, in what batches, what it reports and where it checkpoints."""
+
+    steps: int  # the run's length
+    batch_size: int  # the global batch: under torchrun each rank its share
+    names: tuple[str, ...]  # the loss's parts, in the order they are kept and reported
+    checkpoint: Callable[[int], Path]  # where the checkpoint of a step goes
+    checkpoint_format: str
+    empty: str  # the error when an epoch gives not one batch
+    stop_after: int | None = None  # steps of this invocation, then a checkpoint
+    checkpoint_every: int = 500
+    log_every: int | None = None  # a progress line every K steps (None: every 5 s)
+    label: str = "step"  # the progress line's start: "pretrain step 10/300: ..."
+    unit: str = "samples"  # what the rate counts
+    model_config: dict[str, Any] = field(default_factory=dict)  # a checkpoint's record of it
+    identity: str = ""  # what the run is (its config, its data): a checkpoint's "run"
+
+    def stop(self, step: int) -> int:
+        """Where an invocation that starts at `step` stops."""
+        return self.steps if self.stop_after is None else min(self.steps, step + self.stop_after)
+
+
+class Watch:
+    """What rank 0 does as a run goes, besides stepping and checkpointing: a run overrides
+    what it adds (the policy's metrics file and validation)."""
+
+    def started(self, pos: Position) -> None:
+        """Before the first step of an invocation, from `pos` (a resume's, or step 0)."""
+
+    def describe(self, values: dict[str, float], seen: dict[str, list[float]], lr: float) -> str:
+        """A progress line's losses: by default each part's mean over its latest (RECENT)."""
+        return ", ".join(f"{k} {np.mean(v[-RECENT:]):.4f}" for k, v in seen.items())
+
+    def logged(self, pos: Position, values: dict[str, float], lr: float, rate: float) -> None:
+        """At each progress line: this step's parts, its learning rate, the rate since the
+        last line."""
+
+    def stepped(self, pos: Position) -> None:
+        """After each step, once it is reported."""
+
+
+def duration(seconds: float) -> str:
+    """A time left, as a progress line gives it ("?" when it cannot be told yet)."""
+    if seconds == float("inf"):
+        return "?"
+    minutes, s = divmod(int(seconds), 60)
+    hours, m = divmod(minutes, 60)
+    return f"{hours} h {m:02d} min" if hours else f"{m} min {s:02d} s"
+
+
+class _Progress:
+    """The progress line's rule: at an invocation's first and last step and every
+    `log_every` steps (or 5 s), with the rate since the last line and the time left."""
+
+    def __init__(self, course: Course, first: int, stop: int) -> None:
+        self.course, self.first, self.stop = course, first, stop
+        self.last_t, self.last_step = time.monotonic(), first
+
+    def due(self, step: int) -> bool:
+        every = self.course.log_every
+        regular = step % every == 0 if every else time.monotonic() - self.last_t >= 5
+        return regular or step in (self.first + 1, self.stop)
+
+    def rate(self, step: int) -> tuple[float, float]:
+        """The rate since the last line (units a second), and the seconds left to the stop."""
+        now = time.monotonic()
+        rate = (step - self.last_step) * self.course.batch_size / max(now - self.last_t, 1e-9)
+        self.last_t, self.last_step = now, step
+        left = (self.stop - step) * self.course.batch_size / rate if rate > 0 else float("inf")
+        return rate, left
+
+    def line(self, step: int, losses: str, rate: float, left: float) -> str:
+        c = self.course
+        speed = f"{rate:.0f}" if rate >= 10 else f"{rate:.1f}"
+        return f"{c.label} {step}/{c.steps}: {losses}, {speed} {c.unit}/s, {duration(left)} left"
+
+
+def _keep(seen: dict[str, list[float]], values: dict[str, float]) -> None:
+    """Each part's first value and its latest RECENT."""
+    for name, value in values.items():
+        kept = seen.setdefault(name, [])
+        kept.append(value)
+        if len(kept) > RECENT + 1:
+            del kept[1]
+
+
+@dataclass
+class Fitted:
+    """What an invocation of a run did: each part's first and latest values, where it
+    stopped, and its last checkpoint (rank 0 wrote it)."""
+
+    parts: dict[str, list[float]]
+    first: int  # the step it started from
+    step: int
+    complete: bool
+    master: bool  # this process is rank 0, the one that writes
+    checkpoint: Path
+
+    @property
+    def not_written(self) -> dict[str, Any] | None:
+        """What a pretraining returns where this process writes no weights: stopped early
+        (`{"stopped_at": step}`), or under torchrun a rank other than 0 (`{}`)."""
+        if not self.complete:
+            return {"stopped_at": self.step}
+        return None if self.master else {}
+
+
+def fit(
+    model: nn.Module,
+    loss: Loss,
+    source: Source,
+    optimizers: Optimizers,
+    course: Course,
+    watch: Watch,
+    echo: Callable[[str], None],
+    resume_from: Path | None = None,
+) -> Fitted:
+    """Train `model` on this rank's device and share of the data up to `course.steps` (or
+    `stop_after` steps of them), from the checkpoint `resume_from` where given (exactly where
+    it stopped: the model, the optimizer and its schedule, the RNG, the data's position); a
+    progress line by `course`'s rule, a checkpoint every `checkpoint_every` steps and one where
+    it stops, all of them rank 0's.
+
+    Raises:
+        DrivelogError: a batch that does not split over the ranks, an empty epoch.
+    """
+    rank, world, device = distributed()
+    if course.batch_size % world:
+        raise DrivelogError(f"--batch-size {course.batch_size} does not split over {world} ranks")
+    model.to(device)
+    optimizer, schedule = optimizers(model)
+    pos, seen = Position(), {}
+    if resume_from is not None:
+        pos, metadata = load_checkpoint(resume_from, model, optimizer, schedule)
+        seen = json.loads(metadata.get("parts", "{}"))
+        if rank == 0:
+            echo(f"resuming {resume_from} at step {pos.step}")
+    stop = course.stop(pos.step)
+    dataset, readers = source(pos, world)
+    data = _loader(dataset, readers, device)
+    trained = parallel(model, device, world)
+
+    def batch_loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        total, parts = loss(trained, {k: v.to(device) for k, v in batch.items()})
+        nan = torch.tensor(float("nan"), device=device)
+        values = [parts.get(name, nan).detach().to(torch.float64) for name in course.names]
+        return total, torch.stack(values)
+
+    def save() -> None:
+        extra = {"run": course.identity, "parts": json.dumps(seen)}
+        path = course.checkpoint(pos.step)
+        save_checkpoint(
+            path,
+            course.checkpoint_format,
+            model,
+            course.model_config,
+            optimizer,
+            schedule,
+            pos,
+            extra,
+        )
+
+    first = pos.step
+    if rank == 0:
+        watch.started(pos)
+    progress = _Progress(course, pos.step, stop)
+    for parts, lr in _steps(
+        data, readers, trained, optimizer, schedule, batch_loss, pos, stop, course.empty
+    ):
+        if rank:
+            continue  # the other ranks only train
+        # NaN: the part was not in the batch (on every rank).
+        values = {k: v for k, v in zip(course.names, parts.tolist(), strict=True) if v == v}
+        _keep(seen, values)
+        if progress.due(pos.step):
+            rate, left = progress.rate(pos.step)
+            watch.logged(pos, values, lr, rate)
+            echo(progress.line(pos.step, watch.describe(values, seen, lr), rate, left))
+        watch.stepped(pos)
+        if pos.step % course.checkpoint_every == 0 and pos.step < stop:
+            save()
+    if rank == 0:
+        save()
+    finish(world)
+    complete = pos.step >= course.steps
+    return Fitted(seen, first, pos.step, complete, rank == 0, course.checkpoint(pos.step))
+
+
+def adamw(lr: float) -> Optimizers:
+    """A pretraining's optimizer: AdamW at a constant rate."""
+    return lambda model: (
+        torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4),
+        None,
+    )
+
+
 class Settings(Protocol):
-    """A pretraining's settings that the loop reads (pipelines.config.PretrainConfig)."""
+    """A pretraining's settings that its run reads (pipelines.config.PretrainConfig)."""
 
     @property
     def steps(self) -> int: ...
@@ -307,6 +517,8 @@ class Budget:
     run: dict[str, Any]  # what the run is (its config, its data): a resume must be the same
     drop_last: bool  # a reader's last, short batch of an epoch is left out
     empty: str  # the error when an epoch gives not one batch
+    label: str  # the progress line's start ("pretrain step")
+    unit: str  # what its rate counts ("images")
     resume: bool = False  # from the checkpoint, where there is one
     stop_after: int | None = None  # steps of this invocation, then a checkpoint
     checkpoint_every: int = 500
@@ -325,54 +537,24 @@ def first_and_final(parts: dict[str, list[float]], names: Iterable[str]) -> dict
     }
 
 
-@dataclass
-class Fitted:
-    """What a pretraining did: each part's first and latest values, where it stopped."""
-
-    parts: dict[str, list[float]]
-    step: int
-    complete: bool
-    master: bool  # this process is rank 0, the one that writes
-
-    @property
-    def not_written(self) -> dict[str, Any] | None:
-        """What a pretraining returns where this process writes no weights: stopped early
-        (`{"stopped_at": step}`), or under torchrun a rank other than 0 (`{}`)."""
-        if not self.complete:
-            return {"stopped_at": self.step}
-        return None if self.master else {}
-
-
-#: A pretraining's loss: the model as this rank trains it and a batch on its device, to the
-#: loss to step on and the values of its named parts (those the batch had).
-PartsLoss = Callable[[nn.Module, dict[str, Tensor]], tuple[Tensor, dict[str, float]]]
-#: Told the step, the samples per second since the start and every part's kept values.
-Report = Callable[[int, float, dict[str, list[float]]], None]
-
-
-def fit(
+def pretrain(
     model: nn.Module,
     samples: Samples,
-    loss: PartsLoss,
+    loss: Loss,
     names: tuple[str, ...],
     budget: Budget,
-    report: Report,
     echo: Callable[[str], None],
 ) -> Fitted:
-    """Pretrain `model` with AdamW for `budget.settings.steps` steps (or `stop_after` of them) on
-    `samples`, on this rank's device and share of the data; a report every 5 s (and at the
-    first and last step); a checkpoint every `checkpoint_every` steps and where it stops,
-    from which `budget.resume` continues exactly (`echo` says so).
+    """A pretraining: `fit` with AdamW on `samples` batched in their readers, a progress line
+    every 5 s, its one checkpoint beside its weights (from which `budget.resume` continues,
+    where the run is the same), and the checkpoint left for the weights' writer to remove.
 
     Raises:
-        DrivelogError: a batch that does not split over the ranks, an empty epoch, a file at
-            the checkpoint's path that is not drivelog's.
+        DrivelogError: fewer pieces of data than ranks, a file at the checkpoint's path that
+            is not drivelog's, a resume of another run; and what `fit` raises.
     """
-    rank, world, device = distributed()
-    if budget.settings.batch_size % world:
-        raise DrivelogError(
-            f"--batch-size {budget.settings.batch_size} does not split over {world} ranks"
-        )
+    settings = budget.settings
+    _, world, _ = distributed()
     count, piece = samples.pieces()
     if count < world:
         raise DrivelogError(
@@ -381,66 +563,31 @@ def fit(
     atomic.refuse_unless_own(
         budget.checkpoint, "a drivelog pretraining checkpoint", is_pretrain_checkpoint
     )
-    model.to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=budget.settings.lr, weight_decay=1e-4)
-    pos, seen = Position(), {}
-    run = json.dumps(budget.run, sort_keys=True)
+    identity = json.dumps(budget.run, sort_keys=True)
+    resume_from = None
     if budget.resume and budget.checkpoint.is_file():
-        if read_metadata(budget.checkpoint).get("run") != run:
+        if read_metadata(budget.checkpoint).get("run") != identity:
             raise DrivelogError(
                 f"{budget.checkpoint}: --resume with another configuration or other data "
                 "than the checkpoint's"
             )
-        pos, metadata = load_checkpoint(budget.checkpoint, model, optimizer, None)
-        seen = json.loads(metadata["parts"])
-        if rank == 0:
-            echo(f"resuming {budget.checkpoint} at step {pos.step}")
-    stop = (
-        budget.settings.steps
-        if budget.stop_after is None
-        else min(budget.settings.steps, pos.step + budget.stop_after)
+        resume_from = budget.checkpoint
+
+    def source(pos: Position, world: int) -> tuple[IterableDataset[dict[str, Tensor]], int]:
+        batches = Batches(samples, settings.batch_size // world, budget.drop_last, pos)
+        return batches, settings.workers
+
+    course = Course(
+        settings.steps,
+        settings.batch_size,
+        names,
+        lambda step: budget.checkpoint,
+        PRETRAIN_CHECKPOINT,
+        budget.empty,
+        stop_after=budget.stop_after,
+        checkpoint_every=budget.checkpoint_every,
+        label=budget.label,
+        unit=budget.unit,
+        identity=identity,
     )
-    data = loader(
-        Batches(samples, budget.settings.batch_size // world, budget.drop_last, pos),
-        budget.settings.workers,
-        device,
-    )
-    trained = parallel(model, device, world)
-
-    def batch_loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        total, parts = loss(trained, {k: v.to(device) for k, v in batch.items()})
-        values = [parts.get(name, float("nan")) for name in names]
-        return total, torch.tensor(values, dtype=torch.float64, device=device)
-
-    def save() -> None:
-        extra = {"run": run, "parts": json.dumps(seen)}
-        save_checkpoint(
-            budget.checkpoint, PRETRAIN_CHECKPOINT, model, {}, optimizer, None, pos, extra
-        )
-
-    first, t0, last = pos.step, time.monotonic(), 0.0
-    for values, _ in steps(
-        data, budget.settings.workers, trained, optimizer, None, batch_loss, pos, stop, budget.empty
-    ):
-        if rank:
-            continue  # the other ranks only train
-        for name, value in zip(names, values.tolist(), strict=True):
-            if value == value:  # not NaN: the part was in the batch (on every rank)
-                kept = seen.setdefault(name, [])
-                kept.append(value)
-                if len(kept) > RECENT + 1:
-                    del kept[1]
-        if time.monotonic() - last >= 5 or pos.step in (first + 1, budget.settings.steps):
-            last = time.monotonic()
-            report(
-                pos.step,
-                (pos.step - first) * budget.settings.batch_size / max(last - t0, 1e-9),
-                seen,
-            )
-        if pos.step % budget.checkpoint_every == 0 and pos.step < stop:
-            save()
-    complete = pos.step >= budget.settings.steps
-    if rank == 0 and not complete:
-        save()
-    finish(world)
-    return Fitted(seen, pos.step, complete, rank == 0)
+    return fit(model, loss, source, adamw(settings.lr), course, Watch(), echo, resume_from)

@@ -24,7 +24,7 @@ from drivelog.images import decode_jpeg, decode_label
 from drivelog.model import ModelConfig
 from drivelog.pretrain import HEADS, Autoencoder, pretrain_losses
 from drivelog.storage import StoragePath, remove
-from drivelog.trainer import Budget, first_and_final, fit, pretrain_checkpoint
+from drivelog.trainer import Budget, first_and_final, pretrain, pretrain_checkpoint
 from drivelog.weights import (
     ENCODER,
     PERCEPTION_FORMAT,
@@ -108,9 +108,9 @@ class CameraImages:
 
 def _loss(
     trained: torch.nn.Module, batch: dict[str, torch.Tensor]
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     parts = pretrain_losses(trained(batch["image"]), batch)
-    return torch.stack(list(parts.values())).sum(), {k: v.item() for k, v in parts.items()}
+    return torch.stack(list(parts.values())).sum(), parts
 
 
 @atomic.writes_to("out", "pretrain", folder=False, inputs=("datasets",))
@@ -139,16 +139,14 @@ def run_pretrain(
     images = CameraImages(datasets, cfg.seed)
     model = Autoencoder(model_cfg, images.depth, images.classes)
 
-    def report(step: int, rate: float, seen: dict[str, list[float]]) -> None:
-        recent = ", ".join(f"{k} {np.mean(v[-50:]):.4f}" for k, v in seen.items())
-        echo(f"pretrain step {step}/{cfg.steps}: {recent}, {rate:.0f} images/s")
-
     empty = f"fewer images than one batch of {cfg.batch_size}"
-    budget = Budget(cfg, out, run, True, empty, resume=resume, stop_after=stop_after)
-    fitted = fit(model, images, _loss, HEADS, budget, report, echo)
+    budget = Budget(
+        cfg, out, run, True, empty, "pretrain step", "images", resume=resume, stop_after=stop_after
+    )
+    fitted = pretrain(model, images, _loss, HEADS, budget, echo)
     if fitted.not_written is not None:
         return fitted.not_written
-    heads = first_and_final(fitted.parts, fitted.parts)
+    heads = first_and_final(fitted.parts, HEADS)
     summary = {
         "format": PERCEPTION_FORMAT,
         "drivelog_version": __version__,

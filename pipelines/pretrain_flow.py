@@ -25,7 +25,7 @@ from drivelog.flow import WEIGHTS_VERSION, FlowNet, dis_flow, supervised_loss, u
 from drivelog.images import decode_flow, decode_jpeg
 from drivelog.model import ModelConfig
 from drivelog.storage import StoragePath, remove
-from drivelog.trainer import Budget, first_and_final, fit, pretrain_checkpoint
+from drivelog.trainer import Budget, first_and_final, pretrain, pretrain_checkpoint
 from drivelog.weights import FLOW, FLOW_FORMAT, finished_summary, is_flow_weights, write_weights
 from pipelines.config import PretrainConfig
 
@@ -185,13 +185,19 @@ def run_pretrain_flow(
     echo(f"flow: {len(pairs.pairs)} frame pairs, {pairs.labelled} with true flow")
     model = FlowNet(model_cfg.scaled)
 
-    def report(step: int, rate: float, seen: dict[str, list[float]]) -> None:
-        recent = ", ".join(f"{k} {np.mean(seen[k][-50:]):.3f}" for k in PARTS if seen.get(k))
-        echo(f"pretrain flow step {step}/{cfg.steps}: {recent}, {rate:.1f} pairs/s")
-
     empty = "no frame pairs to train on"
-    budget = Budget(cfg, out, run, False, empty, resume=resume, stop_after=stop_after)
-    fitted = fit(model, pairs, _flow_loss, PARTS, budget, report, echo)
+    budget = Budget(
+        cfg,
+        out,
+        run,
+        False,
+        empty,
+        "pretrain flow step",
+        "pairs",
+        resume=resume,
+        stop_after=stop_after,
+    )
+    fitted = pretrain(model, pairs, _flow_loss, PARTS, budget, echo)
     if fitted.not_written is not None:
         return fitted.not_written
     summary: dict[str, Any] = {
@@ -216,7 +222,7 @@ def run_pretrain_flow(
 
 def _flow_loss(
     model: torch.nn.Module, batch: dict[str, torch.Tensor]
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Supervised on the labelled pairs of the batch, photometric on the rest; the loss and
     the parts the batch had."""
     labelled = batch["labelled"]
@@ -225,11 +231,11 @@ def _flow_loss(
     if labelled.any():
         flows = model(batch["first"][labelled], batch["second"][labelled])
         part = supervised_loss(flows, batch["flow"][labelled], batch["valid"][labelled])
-        parts["supervised"] = part.item()
+        parts["supervised"] = part
         loss = loss + part * labelled.float().mean()
     if not labelled.all():
         rest = ~labelled
         part = unsupervised_loss(model, batch["first"][rest], batch["second"][rest])
-        parts["photometric"] = part.item()
+        parts["photometric"] = part
         loss = loss + part * rest.float().mean()
     return loss, parts

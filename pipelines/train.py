@@ -15,7 +15,6 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -59,14 +58,15 @@ from drivelog.train import (
     trainable_groups,
 )
 from drivelog.trainer import (
+    Course,
+    Fitted,
+    Loss,
     Position,
+    Source,
+    Watch,
     distributed,
     finish,
-    load_checkpoint,
-    loader,
-    parallel,
-    save_checkpoint,
-    steps,
+    fit,
 )
 from drivelog.weights import load_flow, load_perception
 from pipelines.config import RECORDING
@@ -151,14 +151,6 @@ def _validate(
     table = predict(policy, DataLoader(data, batch_size=None, num_workers=0), device)
     policy.train()
     return open_loop_metrics(table)
-
-
-def _duration(seconds: float) -> str:
-    if seconds == float("inf"):
-        return "?"
-    minutes, s = divmod(int(seconds), 60)
-    hours, m = divmod(minutes, 60)
-    return f"{hours} h {m:02d} min" if hours else f"{m} min {s:02d} s"
 
 
 def _record(
@@ -284,158 +276,89 @@ def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
     return dict(saved.data) if saved.complete else None
 
 
-def _run_loader(
-    shards: StoragePath,
-    cfg: TrainConfig,
-    policy: DrivingPolicy,
-    pos: Position,
-    world: int,
-    features: FeatureSet | None,
-) -> tuple[DataLoader[Any], int]:
-    """The loader of this rank for the rest of the run, and its worker count: one pass per
-    epoch, the first from the epoch at `pos` past the batches already consumed in it."""
-    data = ShardDataset(
-        shards,
-        "train",
-        cameras=list(policy.cfg.cameras),
-        seed=cfg.seed,
-        batch_size=cfg.batch_size // world,
-        epoch_size=cfg.epoch_size,
-        flow=policy.cfg.flow,
-        data_fraction=cfg.data_fraction,
-        skip_batches=pos.consumed,
-        first_worker=pos.next_worker,
-        features=features,
-        passes_advance_epochs=True,
-    )
-    data.set_epoch(pos.epoch)
-    # No more workers than this rank has shards (the same count on resume: it keys the skip).
-    workers = min(cfg.workers, max(len(data.shards) // world, 1))
-    return loader(data, workers, policy.device), workers
+def _source(
+    shards: StoragePath, cfg: TrainConfig, policy: DrivingPolicy, features: FeatureSet | None
+) -> Source:
+    """The train split as this rank reads it from a position: one pass per epoch, the first
+    from the epoch at the position past the batches already consumed in it."""
+
+    def source(pos: Position, world: int) -> tuple[ShardDataset, int]:
+        data = ShardDataset(
+            shards,
+            "train",
+            cameras=list(policy.cfg.cameras),
+            seed=cfg.seed,
+            batch_size=cfg.batch_size // world,
+            epoch_size=cfg.epoch_size,
+            flow=policy.cfg.flow,
+            data_fraction=cfg.data_fraction,
+            skip_batches=pos.consumed,
+            first_worker=pos.next_worker,
+            features=features,
+            passes_advance_epochs=True,
+        )
+        data.set_epoch(pos.epoch)
+        # No more workers than this rank has shards (the same count on resume: it keys the skip).
+        return data, min(cfg.workers, max(len(data.shards) // world, 1))
+
+    return source
 
 
-class _Log:
-    """What the master process reports: a metrics row and a progress line every
-    `cfg.log_every` steps (and at the first and last), with the rate since the last one."""
+class _Watch(Watch):
+    """What rank 0 adds to a policy's run: RUN/metrics.jsonl (a row at each progress line and
+    each validation), the running record, and validation every `cfg.val_every` steps."""
 
     def __init__(
-        self, metrics: _Metrics, cfg: TrainConfig, stop: int, step: int, echo: Callable[[str], None]
+        self,
+        out: Path,
+        record: dict[str, Any],
+        cfg: TrainConfig,
+        validate: Callable[[], dict[str, Any] | None],
+        echo: Callable[[str], None],
     ) -> None:
-        self.metrics, self.cfg, self.stop, self.echo = metrics, cfg, stop, echo
-        self.last_t, self.last_step = time.monotonic(), step
+        self.out, self.record, self.cfg, self.validate, self.echo = out, record, cfg, validate, echo
+        self.validation: dict[str, Any] | None = None
 
-    def step(self, pos: Position, per_signal: Tensor, lr: float) -> None:
-        cfg, step = self.cfg, pos.step
-        if not (step % cfg.log_every == 0 or step in (1, self.stop)):
-            return
-        now = time.monotonic()
-        rate = (step - self.last_step) * cfg.batch_size / max(now - self.last_t, 1e-9)
-        left = (self.stop - step) * cfg.batch_size / rate if rate > 0 else float("inf")
-        self.last_t, self.last_step = now, step
-        speed_loss, steering_loss = (float(x) for x in per_signal)
-        total = speed_loss * cfg.loss_weights[0] + steering_loss * cfg.loss_weights[1]
+    def started(self, pos: Position) -> None:
+        self.metrics = _Metrics(self.out / METRICS, pos.step)
+        (self.out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
+        write_record(self.out, {**self.record, "status": "running", "steps_done": pos.step})
+
+    def _total(self, values: dict[str, float]) -> float:
+        weights = self.cfg.loss_weights
+        return values["speed"] * weights[0] + values["steering"] * weights[1]
+
+    def describe(self, values: dict[str, float], seen: dict[str, list[float]], lr: float) -> str:
+        return (
+            f"loss {self._total(values):.4f} (speed {values['speed']:.4f}, steering "
+            f"{values['steering']:.4f}), lr {lr:.5f}"
+        )
+
+    def logged(self, pos: Position, values: dict[str, float], lr: float, rate: float) -> None:
         self.metrics.write(
             {
-                "step": step,
-                "loss": total,
-                "loss_speed": speed_loss,
-                "loss_steering": steering_loss,
+                "step": pos.step,
+                "loss": self._total(values),
+                "loss_speed": values["speed"],
+                "loss_steering": values["steering"],
                 "lr": lr,
                 "samples_per_s": rate,
                 "epoch": pos.epoch,
             }
         )
-        self.echo(
-            f"step {step}/{cfg.steps}: loss {total:.4f} (speed {speed_loss:.4f}, steering "
-            f"{steering_loss:.4f}), lr {lr:.5f}, {rate:.0f} samples/s, {_duration(left)} left"
-        )
 
-    def validation(self, step: int, validation: dict[str, Any]) -> None:
-        self.metrics.write({"step": step, "split": "val", **validation})
+    def stepped(self, pos: Position) -> None:
+        if not (pos.step % self.cfg.val_every == 0 or pos.step == self.cfg.steps):
+            return
+        validation = self.validate()
+        if validation is None:
+            return
+        self.validation = validation
+        self.metrics.write({"step": pos.step, "split": "val", **validation})
         self.echo(
-            f"step {step}: val balanced MAE speed {validation['speed']['balanced_mae']:.3f}, "
+            f"step {pos.step}: val balanced MAE speed {validation['speed']['balanced_mae']:.3f}, "
             f"steering {validation['steering']['balanced_mae']:.3f}"
         )
-
-
-@dataclass
-class _Session:
-    """One invocation of a run on this rank: what it trains, from what, into where."""
-
-    shards: StoragePath
-    out: Path
-    cfg: TrainConfig
-    policy: DrivingPolicy
-    optimizer: torch.optim.Optimizer
-    schedule: torch.optim.lr_scheduler.LRScheduler
-    world: int
-    features: FeatureSet | None
-
-    def save(self, path: Path, pos: Position) -> None:
-        policy = self.policy
-        save_checkpoint(
-            path,
-            CHECKPOINT_FORMAT,
-            policy,
-            policy.cfg.to_dict(),
-            self.optimizer,
-            self.schedule,
-            pos,
-        )
-
-    def resume(self, echo: Callable[[str], None]) -> Position:
-        """The position of the run's latest checkpoint, with everything else it holds restored."""
-        checkpoint = latest_checkpoint(self.out)
-        if checkpoint is None:
-            return Position()
-        pos, _ = load_checkpoint(checkpoint, self.policy, self.optimizer, self.schedule)
-        echo(f"resuming {self.out} at step {pos.step}")
-        return pos
-
-    def train(self, pos: Position, stop: int, report: _Log | None) -> dict[str, Any] | None:
-        """Steps up to `stop`; rank 0 (with `report`) logs, validates and checkpoints as it
-        goes. The last validation."""
-        cfg, policy = self.cfg, self.policy
-        model = parallel(policy, policy.device, self.world)
-        data, workers = _run_loader(self.shards, cfg, policy, pos, self.world, self.features)
-        empty = f"{self.shards}: an epoch of the train split gave no batch"
-
-        def loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-            return batch_loss(model, policy, batch, cfg)
-
-        validation = None
-        for per_signal, lr in steps(
-            data, workers, model, self.optimizer, self.schedule, loss, pos, stop, empty
-        ):
-            if report is None:
-                continue  # the other ranks only train
-            report.step(pos, per_signal, lr)
-            if pos.step % cfg.val_every == 0 or pos.step == cfg.steps:
-                validation = _validate(policy, self.shards, cfg, policy.device, self.features)
-                if validation is not None:
-                    report.validation(pos.step, validation)
-            if pos.step % cfg.checkpoint_every == 0 and pos.step < stop:
-                self.save(checkpoint_path(self.out, pos.step), pos)
-        return validation
-
-    def finish(
-        self,
-        record: dict[str, Any],
-        validation: dict[str, Any] | None,
-        pos: Position,
-        master: bool,
-    ) -> dict[str, Any]:
-        """Rank 0's last checkpoint, final model (when complete) and record, with the last
-        validation; every rank's record, once rank 0 has written."""
-        if validation is not None:
-            record["validation"] = validation
-        if master:
-            self.save(checkpoint_path(self.out, pos.step), pos)
-            if record["status"] == "complete":
-                self.save(self.out / FINAL, pos)
-            write_record(self.out, record)
-        finish(self.world)
-        return record
 
 
 def _start(
@@ -452,31 +375,78 @@ def _start(
 
 def _setup(
     shards: StoragePath,
-    out: Path,
     cfg: TrainConfig,
     world: int,
-    device: torch.device,
     perception_weights: Path | None,
     flow_weights: Path | str | None,
     init_run: Path | None,
     features: StoragePath | bool,
     echo: Callable[[str], None],
-) -> tuple[_Session, dict[str, Any]]:
-    """The policy on its device with its optimizer and what it reads (cached features or
-    images), and the run's record."""
+) -> tuple[DrivingPolicy, FeatureSet | None, dict[str, Any]]:
+    """The policy and what it reads (cached features or images), and the run's record."""
     master_process = torch.distributed.get_rank() == 0 if world > 1 else True
     torch.manual_seed(cfg.seed)
     policy, perception, flow = _build_policy(
         shards, cfg, perception_weights, init_run, master_process, flow_weights
     )
-    policy.to(device)
-    optimizer, schedule = make_optimizer(policy, cfg)
     end_to_end = "perception trains end to end" if cfg.e2e else None
     feature_set, inputs = cached_features(shards, policy, features, end_to_end)
     if master_process:
         echo(f"training from {inputs}")
     record = {**_record(shards, cfg, policy, perception), "flow": flow, "inputs": inputs}
-    return _Session(shards, out, cfg, policy, optimizer, schedule, world, feature_set), record
+    return policy, feature_set, record
+
+
+def _loss(cfg: TrainConfig, policy: DrivingPolicy) -> Loss:
+    def loss(model: torch.nn.Module, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        total, per_signal = batch_loss(model, policy, batch, cfg)
+        return total, {"speed": per_signal[0], "steering": per_signal[1]}
+
+    return loss
+
+
+def _course(
+    shards: StoragePath, out: Path, cfg: TrainConfig, policy: DrivingPolicy, stop_after: int | None
+) -> Course:
+    return Course(
+        cfg.steps,
+        cfg.batch_size,
+        ("speed", "steering"),
+        lambda step: checkpoint_path(out, step),
+        CHECKPOINT_FORMAT,
+        f"{shards}: an epoch of the train split gave no batch",
+        stop_after=stop_after,
+        checkpoint_every=cfg.checkpoint_every,
+        log_every=cfg.log_every,
+        model_config=policy.cfg.to_dict(),
+    )
+
+
+def _finish(
+    out: Path,
+    record: dict[str, Any],
+    fitted: Fitted,
+    validation: dict[str, Any] | None,
+    seconds: float,
+    world: int,
+) -> dict[str, Any]:
+    """The run's record, with the last validation; rank 0 writes it, and the final model when
+    the run is complete (its last checkpoint); every rank returns it once rank 0 has written."""
+    record.update(
+        status="complete" if fitted.complete else "stopped",
+        steps_done=fitted.step,
+        seconds=seconds,
+        steps_this_run=fitted.step - fitted.first,
+        world_size=world,
+    )
+    if validation is not None:
+        record["validation"] = validation
+    if fitted.master:
+        if fitted.complete:
+            atomic.write_bytes(out / FINAL, fitted.checkpoint.read_bytes())
+        write_record(out, record)
+    finish(world)
+    return record
 
 
 @atomic.writes_to("out", "train", inputs=("shards", "perception_weights", "init_run"))
@@ -511,31 +481,31 @@ def run_train(
     """
     cfg = cfg or TrainConfig()
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
-    rank, world, device = distributed()
-    master_process = rank == 0  # it alone writes: the record, metrics, checkpoints
+    _, world, device = distributed()
     _start(shards, out, cfg, world, resume, force)
-    session, record = _setup(
-        shards, out, cfg, world, device, perception_weights, flow_weights, init_run, features, echo
+    policy, feature_set, record = _setup(
+        shards, cfg, world, perception_weights, flow_weights, init_run, features, echo
     )
     if resume:
         finished = _finished_run(out, record)
         if finished is not None:
             echo(f"{out}: already trained ({finished['steps_done']} steps)")
             return finished
-    pos = session.resume(echo) if resume else Position()
-    stop = cfg.steps if stop_after is None else min(cfg.steps, pos.step + stop_after)
-    report = None  # the master process's
-    if master_process:
-        report = _Log(_Metrics(out / METRICS, pos.step), cfg, stop, pos.step, echo)
-        (out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
-        write_record(out, {**record, "status": "running", "steps_done": pos.step})
-    t0, first = time.monotonic(), pos.step
-    validation = session.train(pos, stop, report)
-    record.update(
-        status="complete" if pos.step >= cfg.steps else "stopped",
-        steps_done=pos.step,
-        seconds=time.monotonic() - t0,
-        steps_this_run=pos.step - first,
-        world_size=world,
+    course = _course(shards, out, cfg, policy, stop_after)
+
+    def validate() -> dict[str, Any] | None:
+        return _validate(policy, shards, cfg, device, feature_set)
+
+    watch = _Watch(out, record, cfg, validate, echo)
+    t0 = time.monotonic()
+    fitted = fit(
+        policy,
+        _loss(cfg, policy),
+        _source(shards, cfg, policy, feature_set),
+        lambda _: make_optimizer(policy, cfg),
+        course,
+        watch,
+        echo,
+        latest_checkpoint(out) if resume else None,
     )
-    return session.finish(record, validation, pos, master_process)
+    return _finish(out, record, fitted, watch.validation, time.monotonic() - t0, world)

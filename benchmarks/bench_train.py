@@ -9,9 +9,9 @@ with the loader's block reuse off (drivelog.blocks), for reference.
 
 The second case is where the loader, not the model, sets the pace: a small SV (channel scale
 0.25) on cached features (`drivelog features`, of an untrained encoder: the speed is the same), with
-small epochs (128 samples, 4 batches) so that the run crosses an epoch every 4 steps: the
-loader's workers persist across epochs (before, each epoch started two new ones). Against the
-same model on a ready batch of cached features.
+small epochs (128 samples, 4 batches) so that the run crosses an epoch every 4 steps, with the
+loader as it ships for cached features (read in the trainer's process: `--workers` unset).
+Against the same model on a ready batch of cached features.
 
 Prints the rates and each case's ratio of the data path as it ships to the ready tensors (the
 bar for both: the data path costs at most 10 %, ratio >= 0.9).
@@ -147,7 +147,7 @@ def main() -> int:
         print(f"  ratio:          {ratio:8.3f} (required >= {REQUIRED})")
         print(f"SV at channel scale {SMALL_SCALE:g} on cached features, epochs of {SMALL_EPOCH}")
         print(f"  ready features: {small_ready:8.1f} samples/s")
-        print(f"  data path:      {small_loaded:8.1f} samples/s (2 persistent loader workers)")
+        print(f"  data path:      {small_loaded:8.1f} samples/s (read in the trainer's process)")
         print(f"  ratio:          {small_ratio:8.3f} (required >= {REQUIRED})")
         met = report_figure(
             "training data path / ready tensors (SV, images)",

@@ -236,7 +236,12 @@ class TrainConfig:
     channel_scale: float = number(
         1.0, CHANNEL_SCALE, "channel multiplier (1: the paper's sizes)", metavar="S"
     )
-    workers: int = number(2, WORKERS, "loader workers ({default})")  # per process
+    # Per process. By default 2 reading images and none reading cached features: a batch of
+    # features is read in about a millisecond, and on few cores a worker process takes the CPU
+    # the trainer steps with (docs/train.md).
+    workers: int | None = number(
+        None, WORKERS, "loader workers (default: 2 reading images, 0 reading cached features)"
+    )
     seed: int = number(0, SEED, "model initialisation and sampling ({default})")
     checkpoint_every: int = number(
         5000, COUNT, "write a checkpoint every K steps ({default})", metavar="K"

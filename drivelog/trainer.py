@@ -314,7 +314,7 @@ class Course:
     label: str = "step"  # the progress line's start: "pretrain step 10/300: ..."
     unit: str = "samples"  # what the rate counts
     model_config: dict[str, Any] = field(default_factory=dict)  # a checkpoint's record of it
-    identity: str = ""  # what the run is (its config, its data): a checkpoint's "run"
+    identity: str = ""  # what the run is (its config, its data), for a checkpoint's "run"
 
     def stop(self, step: int) -> int:
         """Where an invocation that starts at `step` stops."""
@@ -448,7 +448,7 @@ def fit(
         return total, torch.stack(values)
 
     def save() -> None:
-        extra = {"run": course.identity, "parts": json.dumps(seen)}
+        extra = {"parts": json.dumps(seen)} | ({"run": course.identity} if course.identity else {})
         path = course.checkpoint(pos.step)
         save_checkpoint(
             path,

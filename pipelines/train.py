@@ -276,8 +276,28 @@ def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
     return dict(saved.data) if saved.complete else None
 
 
+#: Loader workers by default: reading images, and reading cached features (TrainConfig.workers).
+DEFAULT_WORKERS = {"images": 2, "features": 0}
+
+
+def _loader_workers(cfg: TrainConfig, features: FeatureSet | None, out: Path, resume: bool) -> int:
+    """The loader's workers: as set, else by what is read; a resumed run keeps its own count
+    whatever it reads now (the count keys which batches each worker had delivered)."""
+    if cfg.workers is not None:
+        return cfg.workers
+    if resume and has_record(out):
+        saved = read_run(out).data.get("loader_workers")
+        if isinstance(saved, int):
+            return saved
+    return DEFAULT_WORKERS["images" if features is None else "features"]
+
+
 def _source(
-    shards: StoragePath, cfg: TrainConfig, policy: DrivingPolicy, features: FeatureSet | None
+    shards: StoragePath,
+    cfg: TrainConfig,
+    policy: DrivingPolicy,
+    features: FeatureSet | None,
+    workers: int,
 ) -> Source:
     """The train split as this rank reads it from a position: one pass per epoch, the first
     from the epoch at the position past the batches already consumed in it."""
@@ -299,7 +319,7 @@ def _source(
         )
         data.set_epoch(pos.epoch)
         # No more workers than this rank has shards (the same count on resume: it keys the skip).
-        return data, min(cfg.workers, max(len(data.shards) // world, 1))
+        return data, min(workers, max(len(data.shards) // world, 1))
 
     return source
 
@@ -492,6 +512,8 @@ def run_train(
             echo(f"{out}: already trained ({finished['steps_done']} steps)")
             return finished
     course = _course(shards, out, cfg, policy, stop_after)
+    workers = _loader_workers(cfg, feature_set, out, resume)
+    record["loader_workers"] = workers
 
     def validate() -> dict[str, Any] | None:
         return _validate(policy, shards, cfg, device, feature_set)
@@ -501,7 +523,7 @@ def run_train(
     fitted = fit(
         policy,
         _loss(cfg, policy),
-        _source(shards, cfg, policy, feature_set),
+        _source(shards, cfg, policy, feature_set, workers),
         lambda _: make_optimizer(policy, cfg),
         course,
         watch,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,7 @@ def train(shards: Path, out: Path, weights: Path, **options: object) -> dict[str
         checkpoint_every=10**6,
         val_every=25,
     )
-    return run_train(shards, out, cfg, perception_weights=weights, **options, **QUIET)  # type: ignore[arg-type]
+    return run_train(shards, out, cfg, perception_weights=weights, **options, **QUIET)
 
 
 def losses(run: Path) -> np.ndarray:
@@ -309,3 +310,33 @@ def test_the_command_line(
     )
     assert main(["features", str(shards), "--perception", str(weights)]) == 1  # width 1: no fit
     assert "another --channel-scale?" in capsys.readouterr().err
+
+
+def test_a_run_reads_cached_features_in_its_own_process_by_default(
+    shards: Path, weights: Path, tmp_path: Path
+) -> None:
+    """Loader workers by default: none reading cached features (on few cores a worker takes
+    the trainer's CPU), 2 reading images; a count that is set is kept; a resumed run keeps its
+    own count whatever it reads now (the count keys the batches already delivered)."""
+    run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
+    cfg = TrainConfig(
+        model="sv", steps=4, batch_size=8, channel_scale=CHANNEL_SCALE, val_every=10**6
+    )
+
+    def loader_workers(run: str, cfg: TrainConfig = cfg, **options: object) -> object:
+        made = run_train(
+            shards, tmp_path / run, cfg, perception_weights=weights, **options, **QUIET
+        )
+        assert (
+            json.loads((tmp_path / run / "run.json").read_text())["loader_workers"]
+            == made["loader_workers"]
+        )
+        return made["loader_workers"]
+
+    assert loader_workers("features") == 0
+    assert loader_workers("images", features=False) == 2
+    assert loader_workers("set", replace(cfg, workers=1)) == 1
+    assert loader_workers("resumed", features=False, stop_after=2) == 2
+    assert loader_workers("resumed", resume=True) == 2
+    resumed = json.loads((tmp_path / "resumed" / "run.json").read_text())
+    assert resumed["inputs"].startswith("cached features") and resumed["steps_done"] == 4

@@ -94,10 +94,13 @@ def _gathered(items: list[tuple[int, dict[str, Any], int]]) -> dict[str, torch.T
         _, places, rows = groups.setdefault(id(group), (group, [], []))
         places.append(place)
         rows.append(k)
+    picks = [(group, torch.tensor(rows)) for group, _, rows in groups.values()]
+    if len(picks) == 1:  # one row group: its rows are in the items' order already
+        group, indices = picks[0]
+        return {name: group[name][indices] for name in SAMPLE_FIELDS}
     order = torch.tensor([p for _, places, _ in groups.values() for p in places])
     back = torch.empty_like(order)
     back[order] = torch.arange(len(order))
-    picks = [(group, torch.tensor(rows)) for group, _, rows in groups.values()]
     return {
         name: torch.cat([group[name][rows] for group, rows in picks])[back]
         for name in SAMPLE_FIELDS
@@ -392,9 +395,16 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             if self.flow:
                 source = group["images"][FLOW_SOURCE][k]
                 shapes["previous"] = ((len(items), *_image_shape(source)), torch.uint8)
-        batch = new_batch(shapes, self.blocks if shared else None)
-        for name, values in small.items():
-            batch[name].copy_(values)
+        batch: dict[str, torch.Tensor]
+        if shared:
+            batch = new_batch(shapes, self.blocks)
+            for name, values in small.items():
+                batch[name].copy_(values)
+        else:  # read in the trainer's process: the gathered tensors are the batch's own
+            batch = dict(small)
+            for name, (size, dtype) in shapes.items():
+                if name not in batch:
+                    batch[name] = torch.empty(size, dtype=dtype)
         if features is not None:
             out = batch["features"].numpy()
             for i, (_, group, k) in enumerate(items):

@@ -442,7 +442,8 @@ def fit(
     trained = parallel(model, device, world)
 
     def batch_loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        total, parts = loss(trained, {k: v.to(device) for k, v in batch.items()})
+        on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+        total, parts = loss(trained, on_device)
         nan = torch.tensor(float("nan"), device=device)
         values = [parts.get(name, nan).detach().to(torch.float64) for name in course.names]
         return total, torch.stack(values)

@@ -511,9 +511,7 @@ def run_train(
         if finished is not None:
             echo(f"{out}: already trained ({finished['steps_done']} steps)")
             return finished
-    course = _course(shards, out, cfg, policy, stop_after)
-    workers = _loader_workers(cfg, feature_set, out, resume)
-    record["loader_workers"] = workers
+    record["loader_workers"] = workers = _loader_workers(cfg, feature_set, out, resume)
 
     def validate() -> dict[str, Any] | None:
         return _validate(policy, shards, cfg, device, feature_set)
@@ -525,7 +523,7 @@ def run_train(
         _loss(cfg, policy),
         _source(shards, cfg, policy, feature_set, workers),
         lambda _: make_optimizer(policy, cfg),
-        course,
+        _course(shards, out, cfg, policy, stop_after),
         watch,
         echo,
         latest_checkpoint(out) if resume else None,

@@ -340,7 +340,7 @@ class Watch:
         """After each step, once it is reported."""
 
 
-def duration(seconds: float) -> str:
+def _duration(seconds: float) -> str:
     """A time left, as a progress line gives it ("?" when it cannot be told yet)."""
     if seconds == float("inf"):
         return "?"
@@ -373,7 +373,7 @@ class _Progress:
     def line(self, step: int, losses: str, rate: float, left: float) -> str:
         c = self.course
         speed = f"{rate:.0f}" if rate >= 10 else f"{rate:.1f}"
-        return f"{c.label} {step}/{c.steps}: {losses}, {speed} {c.unit}/s, {duration(left)} left"
+        return f"{c.label} {step}/{c.steps}: {losses}, {speed} {c.unit}/s, {_duration(left)} left"
 
 
 def _keep(seen: dict[str, list[float]], values: dict[str, float]) -> None:
@@ -441,10 +441,11 @@ def fit(
     data = _loader(dataset, readers, device)
     trained = parallel(model, device, world)
 
+    nan = torch.tensor(float("nan"), device=device)  # a part the batch did not have
+
     def batch_loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
         total, parts = loss(trained, on_device)
-        nan = torch.tensor(float("nan"), device=device)
         values = [parts.get(name, nan).detach().to(torch.float64) for name in course.names]
         return total, torch.stack(values)
 

@@ -38,6 +38,7 @@ from drivelog.runs import (
     FINAL,
     METRICS,
     RECORD,
+    RunRecord,
     checkpoint_path,
     final_model,
     has_record,
@@ -257,8 +258,8 @@ def _flow_source(
     )
 
 
-def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
-    """The saved record of a run that --resume finds complete; None where there is more to do.
+def _saved_run(out: Path, record: dict[str, Any]) -> RunRecord | None:
+    """The saved record of the run that --resume continues (None: none is there yet).
 
     Raises:
         DrivelogError: the saved record is damaged or has another configuration.
@@ -273,22 +274,21 @@ def _finished_run(out: Path, record: dict[str, Any]) -> dict[str, Any] | None:
         ) from None
     if saved.config != as_recorded(record["config"]):
         raise DrivelogError(f"{out}: --resume with another configuration than the run's")
-    return dict(saved.data) if saved.complete else None
+    return saved
 
 
 #: Loader workers by default: reading images, and reading cached features (TrainConfig.workers).
 DEFAULT_WORKERS = {"images": 2, "features": 0}
 
 
-def _loader_workers(cfg: TrainConfig, features: FeatureSet | None, out: Path, resume: bool) -> int:
-    """The loader's workers: as set, else by what is read; a resumed run keeps its own count
-    whatever it reads now (the count keys which batches each worker had delivered)."""
+def _loader_workers(cfg: TrainConfig, features: FeatureSet | None, saved: RunRecord | None) -> int:
+    """The loader's workers: as set, else by what is read; a resumed run (`saved`: its record)
+    keeps its own count whatever it reads now (the count keys which batches each worker had
+    delivered)."""
     if cfg.workers is not None:
         return cfg.workers
-    if resume and has_record(out):
-        saved = read_run(out).data.get("loader_workers")
-        if isinstance(saved, int):
-            return saved
+    if saved is not None and isinstance(saved.data.get("loader_workers"), int):
+        return int(saved.data["loader_workers"])
     return DEFAULT_WORKERS["images" if features is None else "features"]
 
 
@@ -506,12 +506,11 @@ def run_train(
     policy, feature_set, record = _setup(
         shards, cfg, world, perception_weights, flow_weights, init_run, features, echo
     )
-    if resume:
-        finished = _finished_run(out, record)
-        if finished is not None:
-            echo(f"{out}: already trained ({finished['steps_done']} steps)")
-            return finished
-    record["loader_workers"] = workers = _loader_workers(cfg, feature_set, out, resume)
+    saved = _saved_run(out, record) if resume else None
+    if saved is not None and saved.complete:
+        echo(f"{out}: already trained ({saved.steps_done} steps)")
+        return dict(saved.data)
+    record["loader_workers"] = workers = _loader_workers(cfg, feature_set, saved)
 
     def validate() -> dict[str, Any] | None:
         return _validate(policy, shards, cfg, device, feature_set)

@@ -22,6 +22,7 @@ from drivelog.sim.car import Plan
 from drivelog.sim.driver import Expert
 from drivelog.sim.env import ENV_ID, DrivingEnv, LoopConfig
 from drivelog.sim.parked import ParkedCar, gap_ahead, park_cars
+from drivelog.sim.render import RIG, CameraRenderer
 from drivelog.sim.route import build_route, route_through
 from drivelog.sim.safety import INTERVENTIONS, SafetyConfig, Situation, takeover
 from drivelog.sim.town import Attempt, town_attempts
@@ -47,6 +48,11 @@ PINNED_SYNTH_MCAP = (
 #: that key the file is what it was, 3eefb0eb..., and, before `camera_width` and
 #: `camera_height` became `camera_size` (the log's bytes unchanged), b5e9cdc5...
 PINNED_SYNTH_TRUTH = "4396a67c85e699f9c5672a46beaaa664b17e9a49cbe96abc73dac6a4dd6fd5e6"
+#: What the renderer drew (image, classes, depth, pace-car pixels) for the views of
+#: test_the_renderer_draws_what_it_drew_before_it_was_made_faster, at b260aee, the renderer
+#: before issue 37 made it three times faster (on the machine CI runs on; another machine may
+#: hold its own, as PINNED_SYNTH_MCAP's do).
+PINNED_RENDER = ("32fd4dc75feb69580b718ad93af65618c05cf7c1c54913b8262dde8e7337b412",)
 
 TURN = Attempt(
     "T", "forward", route_through(StreetGrid(seed=7), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT])
@@ -210,6 +216,26 @@ def test_synth_logs_are_byte_for_byte_what_they_were_before_the_simulator_moved(
     made = run_synth(tmp_path / "d.mcap", "mcap", cfg)
     assert hashlib.sha256(made.log.read_bytes()).hexdigest() in PINNED_SYNTH_MCAP
     assert hashlib.sha256(made.truth.read_bytes()).hexdigest() == PINNED_SYNTH_TRUTH
+
+
+def test_the_renderer_draws_what_it_drew_before_it_was_made_faster() -> None:
+    grid = StreetGrid(seed=4)
+    views = [  # along a street with a parked car either side, at a junction close behind the
+        # pace car, off the road among buildings, in a bend
+        ((35.0, 1.7, 0.05), (50.0, 1.9, 0.0), [(70.0, 5.0, 0.0), (41.0, -5.5, np.pi)]),
+        ((76.0, -1.5, 0.6), (79.0, 4.0, 1.4), []),
+        ((120.0, 30.0, 2.5), None, [(100.0, 45.0, 1.0)]),
+        ((1.5, 230.0, 1.5), (1.9, 236.0, 1.6), [(-3.5, 260.0, 1.57)]),
+    ]
+    drawn = hashlib.sha256()
+    for size in ((320, 180), (97, 41)):
+        for camera in RIG:
+            renderer = CameraRenderer(grid, camera, *size)
+            for pose, lead, parked_cars in views:
+                frame = renderer.render(*pose, lead, 0.9, parked_cars)
+                for layer in (frame.bgr, frame.segmentation, frame.depth_m, frame.lead):
+                    drawn.update(np.ascontiguousarray(layer).tobytes())
+    assert drawn.hexdigest() in PINNED_RENDER
 
 
 def test_a_route_turns_at_its_turn_share_of_junctions_as_often_left_as_right() -> None:

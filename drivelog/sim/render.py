@@ -64,6 +64,54 @@ class Frame:
     lead: NDArray[np.bool_] | None = None
 
 
+#: The car's corners (rear then front, each right and left side, bottom then top), then its
+#: tail lights (right and left, 1 m up).
+_CAR_ALONG = np.repeat([0.0, 4.5], 4)
+_CAR_LATERAL = np.tile(np.repeat([-1, 1], 2), 2)
+_LIGHT_OFFSET = np.array([-0.7, 0.7])
+_CAR_UP = np.concatenate([np.tile([0.25, 1.5], 4), [1.0, 1.0]])
+_REAR_FACE = (25.0, 25.0, 110.0)
+_TAIL_LIGHT = (30.0, 30.0, 255.0)
+
+
+def _pack(bgr: FloatArray) -> NDArray[np.uint32]:
+    """Colours (..., 3) as the frame's bytes (clipped, truncated to uint8), packed one per
+    uint32 (B, G, R, 0 in memory) so that a pixel is set with one store."""
+    channels = np.clip(bgr, 0, 255).astype(np.uint8)
+    packed = np.zeros((*bgr.shape[:-1], 4), dtype=np.uint8)
+    packed[..., :3] = channels
+    return packed.view(np.uint32)[..., 0]
+
+
+def _output_depth(depth: FloatArray, slant: FloatArray) -> NDArray[np.float32]:
+    """The depth images' value: along the ray (from the horizontal depth), at most the range."""
+    return np.minimum((depth * slant).astype(np.float32), MAX_RANGE_M)  # inf (sky): the range
+
+
+@dataclass
+class _Colours:
+    """The packed colours of one brightness: the sky image, the ground by class and texel,
+    the facades by window and block, and the cars."""
+
+    sky: NDArray[np.uint32]
+    ground: NDArray[np.uint32]
+    facade: NDArray[np.uint32]
+    car: np.uint32
+    rear_face: np.uint32
+    tail_light: np.uint32
+
+
+@dataclass
+class _Layers:
+    """The frame being drawn, flat row by row: packed colour, class, depth (m, horizontal) and
+    the depth image."""
+
+    colour: NDArray[np.uint32]
+    cls: NDArray[np.uint8]
+    depth: FloatArray
+    depth_m: NDArray[np.float32]
+
+
 class CameraRenderer:
     """Renders one camera of the rig at a fixed size."""
 
@@ -84,8 +132,8 @@ class CameraRenderer:
             ground = np.where(up < 0, camera.height_m / -self.elevation, np.inf)
         self.ground_m = np.where(ground < MAX_RANGE_M, ground, np.inf)
         self.is_ground = np.isfinite(self.ground_m)
-        self.ground_fwd = (self.ground_m * np.cos(self.azimuth))[self.is_ground]
-        self.ground_left = (self.ground_m * np.sin(self.azimuth))[self.is_ground]
+        ground_m, azimuth = self.ground_m[self.is_ground], self.azimuth[self.is_ground]
+        self.ground_fwd, self.ground_left = ground_m * np.cos(azimuth), ground_m * np.sin(azimuth)
         self.column_azimuth = self.azimuth[height // 2]
         self.slant = np.sqrt(1 + self.elevation**2)
         sky_t = np.clip(np.arange(height)[:, None] / (height / 2), 0, 1)
@@ -93,9 +141,16 @@ class CameraRenderer:
         self.sky_image = np.broadcast_to(self.sky[:, None, :], (height, width, 3))
         self.focal = f
         self.pitch, self.yaw = pitch, yaw
+        # What every frame starts from: the sky, and the ground's depth (flat, row by row).
+        self.ground_index = np.flatnonzero(self.is_ground)
+        self.sky_classes = np.full(width * height, w.SKY, dtype=np.uint8)
+        self.column_of = np.tile(np.arange(width), height)
+        self.farthest_ground_m = self.ground_m.max(axis=1)  # per row; inf where sky
+        self.depth_m = _output_depth(self.ground_m, self.slant).reshape(-1)
         rng = np.random.default_rng(grid.seed + 1)
         tile = cv2.GaussianBlur(rng.normal(size=(128, 128)), (0, 0), 1.2)
         self.texture = tile / np.abs(tile).max()
+        self._colours_at: tuple[float, _Colours] | None = None
 
     def _position(self, x: float, y: float, yaw: float) -> tuple[float, float]:
         c = self.camera
@@ -113,48 +168,89 @@ class CameraRenderer:
         """The view from the car at (x, y, yaw), with the lead car's rear at `lead` if given,
         and parked cars with their rears at `parked`."""
         px, py = self._position(x, y, yaw)
+        colours = self._colours(brightness)
         cy, sy = np.cos(yaw), np.sin(yaw)
         gx = px + self.ground_fwd * cy - self.ground_left * sy
         gy = py + self.ground_fwd * sy + self.ground_left * cy
-        cls = np.full((self.height, self.width), w.SKY, dtype=np.int64)
-        cls[self.is_ground] = self.grid.classify_ground(gx, gy)
-        depth = np.where(self.is_ground, self.ground_m, np.inf)
-        shade = np.zeros((self.height, self.width))
-        tex = self.texture[
-            (np.floor(gx / 0.2).astype(np.int64) & 127), (np.floor(gy / 0.2).astype(np.int64) & 127)
-        ]
-        shade[self.is_ground] = tex * 14.0
-        # Buildings: one horizontal ray per column, then the rows its face covers.
+        ground = self.grid.classify_ground(gx, gy)
+        texel = (np.floor(gx / 0.2).astype(np.int32) & 127) << 7
+        texel |= np.floor(gy / 0.2).astype(np.int32) & 127
+        layers = _Layers(
+            colours.sky.copy(),
+            self.sky_classes.copy(),
+            self.ground_m.reshape(-1).copy(),
+            self.depth_m.copy(),
+        )
+        layers.colour[self.ground_index] = np.take(
+            colours.ground, (ground.astype(np.int32) << 14) | texel
+        )
+        layers.cls[self.ground_index] = ground
+        self._draw_buildings(layers, colours, px, py, yaw)
+        for pose in parked:
+            self._draw_car(layers, colours, px, py, yaw, pose)
+        shown = np.zeros(self.height * self.width, dtype=bool)
+        if lead is not None:
+            self._draw_car(layers, colours, px, py, yaw, lead, shown)
+        size = (self.height, self.width)
+        bgrx = layers.colour.view(np.uint8).reshape(*size, 4)
+        bgr = np.asarray(cv2.cvtColor(bgrx, cv2.COLOR_BGRA2BGR), dtype=np.uint8)
+        return Frame(
+            bgr, layers.cls.reshape(size), layers.depth_m.reshape(size), shown.reshape(size)
+        )
+
+    def _colours(self, brightness: float) -> _Colours:
+        """The packed colours at `brightness`, made once per brightness (a drive has one)."""
+        if self._colours_at is None or self._colours_at[0] != brightness:
+            sky = _pack(self.sky_image * brightness)
+            shades = self.texture.reshape(-1) * 14.0
+            ground = _pack((PALETTE[:, None, :] + shades[None, :, None]) * brightness)
+            windows = np.array([0.0, -55.0])[:, None]
+            blocks = np.arange(w.TILE)
+            tint = self.grid.building_tint(blocks[:, None], blocks[None, :]).reshape(1, -1)
+            facade = np.broadcast_to(
+                PALETTE[w.BUILDING] + windows[..., None], (2, tint.size, 3)
+            ).copy()
+            facade[..., 0] += (tint - 0.5) * 70.0
+            facade[..., 2] -= (tint - 0.5) * 50.0
+            cars = _pack(np.array([PALETTE[w.VEHICLE], _REAR_FACE, _TAIL_LIGHT]) * brightness)
+            self._colours_at = (
+                brightness,
+                _Colours(
+                    sky.reshape(-1),
+                    ground.reshape(-1),
+                    _pack(facade * brightness).reshape(-1),
+                    *cars,
+                ),
+            )
+        return self._colours_at[1]
+
+    def _draw_buildings(
+        self, layers: _Layers, colours: _Colours, px: float, py: float, yaw: float
+    ) -> None:
+        """Building faces over the ground: one horizontal ray per column, then the rows its face
+        covers, with a window pattern by storey."""
         wall_m, bi, bj, face = self.grid.cast_to_buildings(
             px, py, yaw + self.column_azimuth, MAX_RANGE_M
         )
+        # No wall shows below the last row with ground beyond the nearest wall.
+        beyond = np.flatnonzero(self.farthest_ground_m > wall_m.min())
+        rows = int(beyond[-1]) + 1 if beyond.size else 0
         finite_wall = np.where(np.isfinite(wall_m), wall_m, MAX_RANGE_M)
-        height_m = self.camera.height_m + self.elevation * finite_wall[None, :]
-        tall = self.grid.building_height(bi, bj)[None, :]
-        wall = (wall_m[None, :] < depth) & (height_m >= 0) & (height_m <= tall)
-        cls[wall] = w.BUILDING
-        depth = np.where(wall, np.broadcast_to(wall_m, depth.shape), depth)
-        storey = np.mod(height_m, 3.2)
-        windows = (np.mod(face, 3.5)[None, :] < 1.8) & (storey > 1.0) & (storey < 2.2)
-        windows &= height_m > 2.0
-        tint = self.grid.building_tint(bi, bj)[None, :]
-        shade = np.where(wall, np.where(windows, -55.0, 0.0), shade)
-        image = PALETTE[cls] + shade[..., None]
-        # Facade colour per block: shift the blue and red channels in opposite directions.
-        image[..., 0] += np.where(wall, (tint - 0.5) * 70.0, 0.0)
-        image[..., 2] -= np.where(wall, (tint - 0.5) * 50.0, 0.0)
-        np.copyto(image, self.sky_image, where=(cls == w.SKY)[..., None])
-        for pose in parked:
-            self._draw_car(image, cls, depth, px, py, yaw, pose)
-        shown = (
-            self._draw_car(image, cls, depth, px, py, yaw, lead)
-            if lead is not None
-            else np.zeros(cls.shape, dtype=bool)
-        )
-        np.multiply(image, brightness, out=image)
-        bgr = np.clip(image, 0, 255, out=image).astype(np.uint8)
-        depth_m = np.where(np.isfinite(depth), depth * self.slant, MAX_RANGE_M).astype(np.float32)
-        return Frame(bgr, cls.astype(np.uint8), np.minimum(depth_m, MAX_RANGE_M), shown)
+        height_m = self.camera.height_m + self.elevation[:rows] * finite_wall
+        tall = self.grid.building_height(bi, bj)
+        at = np.flatnonzero((wall_m < self.ground_m[:rows]) & (height_m >= 0) & (height_m <= tall))
+        column = np.take(self.column_of, at)
+        height_m = height_m.reshape(-1)[at]
+        windowed = np.flatnonzero((np.mod(face, 3.5) < 1.8)[column] & (height_m > 2.0))
+        storey = np.mod(height_m[windowed], 3.2)
+        window = np.zeros(at.size, dtype=np.int64)
+        window[windowed] = (storey > 1.0) & (storey < 2.2)
+        block = ((bi & (w.TILE - 1)) * w.TILE + (bj & (w.TILE - 1)))[column]
+        layers.colour[at] = colours.facade[(window * w.TILE * w.TILE) + block]
+        layers.cls[at] = w.BUILDING
+        distance = wall_m[column]
+        layers.depth[at] = distance
+        layers.depth_m[at] = _output_depth(distance, self.slant.reshape(-1)[at])
 
     def true_flow(
         self,
@@ -224,48 +320,60 @@ class CameraRenderer:
 
     def _draw_car(
         self,
-        image: FloatArray,
-        cls: NDArray[np.int64],
-        depth: FloatArray,
+        layers: _Layers,
+        colours: _Colours,
         px: float,
         py: float,
         yaw: float,
         rear: tuple[float, float, float],
-    ) -> NDArray[np.bool_]:
-        """A car with its rear centre at `rear` (x, y, heading); returns the pixels it shows."""
+        shown: NDArray[np.bool_] | None = None,
+    ) -> None:
+        """A car with its rear centre at `rear` (x, y, heading), drawn where it is nearer than
+        what is there; `shown`, if given, gets the pixels it shows."""
         lx, ly, lyaw = rear
+        distance = float(np.hypot(lx - px, ly - py))
+        if distance > MAX_RANGE_M:
+            return
         fwd = np.array([np.cos(lyaw), np.sin(lyaw)])
         side = np.array([-fwd[1], fwd[0]]) * 0.9
-        corners = []
-        for along in (0.0, 4.5):
-            for lateral in (-1, 1):
-                for z in (0.25, 1.5):
-                    base = np.array([lx, ly]) + fwd * along + side * lateral
-                    corners.append([base[0], base[1], z])
-        uv, forward = self._project(np.array(corners), px, py, yaw)
-        distance = float(np.hypot(lx - px, ly - py))
-        if (forward < 1.0).any() or distance > MAX_RANGE_M:
-            return np.zeros(cls.shape, dtype=bool)
-        hull = cv2.convexHull(np.round(uv).astype(np.int32))
-        mask = np.zeros(cls.shape, dtype=np.uint8)
-        cv2.fillConvexPoly(mask, hull, 1)
-        body: NDArray[np.bool_] = (mask == 1) & (depth > distance)
-        cls[body] = w.VEHICLE
+        corners = np.array([lx, ly]) + fwd * _CAR_ALONG[:, None] + side * _CAR_LATERAL[:, None]
+        lights = np.array([lx, ly]) + side / 0.9 * _LIGHT_OFFSET[:, None]
+        points = np.column_stack([np.vstack([corners, lights]), _CAR_UP])
+        uv, forward = self._project(points, px, py, yaw)
+        if (forward[:8] < 1.0).any():
+            return
+        lights_uv, uv = uv[8:], uv[:8]
+        hull = cv2.convexHull(np.round(uv).astype(np.int32)).reshape(-1, 2)
+        # Draw in the hull's box only: the polygons are the same, shifted by its corner.
+        (x0, y0), (x1, y1) = np.maximum(hull.min(axis=0), 0), hull.max(axis=0) + 1
+        x1, y1 = min(int(x1), self.width), min(int(y1), self.height)
+        if x0 >= x1 or y0 >= y1:
+            return
+        box = (slice(y0, y1), slice(x0, x1))
+        corner = np.array([x0, y0], dtype=np.int32)
+        mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+        cv2.fillConvexPoly(mask, hull - corner, 1)
+        size = (self.height, self.width)
+        depth = layers.depth.reshape(size)[box]
+        body = (mask == 1) & (depth > distance)
+        layers.cls.reshape(size)[box][body] = w.VEHICLE
         depth[body] = distance
-        image[body] = PALETTE[w.VEHICLE]
+        layers.depth_m.reshape(size)[box][body] = _output_depth(
+            np.full(int(body.sum()), distance), self.slant[box][body]
+        )
+        colour = layers.colour.reshape(size)[box]
+        colour[body] = colours.car
         # Rear face darker, with two tail lights near its top corners.
-        rear_face = cv2.convexHull(np.round(uv[:4]).astype(np.int32))
-        rear_mask = np.zeros(cls.shape, dtype=np.uint8)
-        cv2.fillConvexPoly(rear_mask, rear_face, 1)
-        image[(rear_mask == 1) & body] = (25, 25, 110)
-        for light_offset in (-0.7, 0.7):
-            centre = np.array([lx, ly]) + side / 0.9 * light_offset
-            light, _ = self._project(np.array([[centre[0], centre[1], 1.0]]), px, py, yaw)
-            radius = max(round(0.15 * self.focal / max(distance, 1.0)), 1)
-            spot = np.zeros(cls.shape, dtype=np.uint8)
-            cv2.circle(spot, tuple(int(c) for c in np.round(light[0])), radius, 1, -1)
-            image[(spot == 1) & body] = (30, 30, 255)
-        return body
+        rear_mask = np.zeros_like(mask)
+        cv2.fillConvexPoly(rear_mask, cv2.convexHull(np.round(uv[:4]).astype(np.int32)) - corner, 1)
+        colour[(rear_mask == 1) & body] = colours.rear_face
+        radius = max(round(0.15 * self.focal / max(distance, 1.0)), 1)
+        spot = np.zeros_like(mask)
+        for light in np.round(lights_uv).astype(np.int64) - corner:
+            cv2.circle(spot, (int(light[0]), int(light[1])), radius, 1, -1)
+        colour[(spot == 1) & body] = colours.tail_light
+        if shown is not None:
+            shown.reshape(size)[box] |= body
 
 
 def daylight(seed: int) -> float:

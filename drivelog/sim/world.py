@@ -24,6 +24,8 @@ SKY, ROAD, MARKING, KERB, SIDEWALK, TERRAIN, BUILDING, VEHICLE = range(8)
 #: The town repeats every TILE blocks each way (5 km at 80 m blocks): per-block randomness
 #: comes from tables of this size, one gather per pixel instead of a hash.
 TILE = 64
+#: Ground classes by how many of the road, kerb and sidewalk edges a point lies within.
+_SURFACE_BY_BAND = np.array([TERRAIN, SIDEWALK, KERB, ROAD], dtype=np.uint8)
 
 
 @dataclass(frozen=True)
@@ -63,60 +65,73 @@ class StreetGrid:
         ]
         return shift
 
-    def _bump(
-        self, along: FloatArray, slope: bool = True
-    ) -> tuple[IntArray, FloatArray, FloatArray | None]:
-        """Block index, bump shape (0..1) and, with `slope`, its slope (per metre) at `along`."""
+    def _bump(self, along: FloatArray) -> tuple[IntArray, FloatArray, FloatArray]:
+        """Block index, bump shape (0..1) and its slope (per metre) at `along`."""
         block = np.floor(along / self.block_m).astype(np.int64)
         local = along - block * self.block_m - self.junction_clear_m
         span = self.block_m - 2 * self.junction_clear_m
         inside = (local > 0) & (local < span)
         phase = np.pi * np.clip(local, 0, span) / span
         shape = np.where(inside, np.sin(phase) ** 2, 0.0)
-        if not slope:  # the renderer's many ground points need the shift only
-            return block, shape, None
         return block, shape, np.where(inside, np.pi / span * np.sin(2 * phase), 0.0)
 
     def bend(self, axis: int, street: IntArray, along: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Centreline shift of a street at `along`, and its slope d(shift)/d(along)."""
         block, shape, slope = self._bump(np.asarray(along, dtype=np.float64))
         amplitude = self.bend_amplitude(axis, np.asarray(street), block)
-        assert slope is not None
         return amplitude * shape, amplitude * slope
 
-    def shift(self, axis: int, street: IntArray, along: FloatArray) -> FloatArray:
-        """Centreline shift of a street at `along` (`bend` without the slope)."""
-        block, shape, _ = self._bump(np.asarray(along, dtype=np.float64), slope=False)
-        shifted: FloatArray = self.bend_amplitude(axis, np.asarray(street), block) * shape
-        return shifted
+    def _offset(
+        self, axis: int, across: FloatArray, along: FloatArray, bent_within: float = np.inf
+    ) -> FloatArray:
+        """Signed distance of points from the nearest centreline of the streets on `axis`
+        (0: along x; 1: along y), given their coordinates across and along those streets.
+
+        The same values as centreline minus `bend`'s shift, but only the points beside a bent
+        block's bump pay for its sine: everywhere else the shift is exactly zero. Points
+        `bent_within` or more from the unbent centreline keep that distance (they are a bend
+        amplitude nearer at most).
+        """
+        b = self.block_m
+        street = np.rint(across / b)
+        offset: FloatArray = across - street * b
+        block = np.floor(along / b)
+        local = along - block * b - self.junction_clear_m
+        span = b - 2 * self.junction_clear_m
+        inside = np.flatnonzero((local > 0) & (local < span) & (np.abs(offset) < bent_within))
+        tile = (street[inside].astype(np.int32) & (TILE - 1)) * TILE
+        tile |= block[inside].astype(np.int32) & (TILE - 1)
+        amplitude = np.take(self._bends[axis].reshape(-1), tile)
+        bent = amplitude != 0
+        at = inside[bent]
+        offset[at] -= amplitude[bent] * np.sin(np.pi * local[at] / span) ** 2
+        return offset
 
     def lateral(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Signed distance of world points from the nearest horizontal and vertical centreline."""
-        j = np.rint(y / self.block_m).astype(np.int64)
-        i = np.rint(x / self.block_m).astype(np.int64)
-        return (
-            y - j * self.block_m - self.shift(0, j, x),
-            x - i * self.block_m - self.shift(1, i, y),
-        )
+        x, y = np.atleast_1d(np.asarray(x, np.float64)), np.atleast_1d(np.asarray(y, np.float64))
+        return self._offset(0, y, x), self._offset(1, x, y)
 
-    def classify_ground(self, x: FloatArray, y: FloatArray) -> IntArray:
+    def classify_ground(self, x: FloatArray, y: FloatArray) -> NDArray[np.uint8]:
         """Surface class of ground points: road, lane marking, kerb, sidewalk or terrain."""
-        lat_h, lat_v = self.lateral(x, y)
-        d_h, d_v = np.abs(lat_h), np.abs(lat_v)
-        half = self.road_half_m
+        half, kerb = self.road_half_m, self.kerb_m
+        # Beyond the sidewalk's edge by more than a bend, a point is terrain whatever the bend:
+        # its distance from that street is never compared with anything nearer.
+        beyond = half + kerb + self.sidewalk_m + self.bend_amplitude_m + 0.25
+        d_h, d_v = (np.abs(self._offset(a, u, v, beyond)) for a, u, v in ((0, y, x), (1, x, y)))
         near = np.minimum(d_h, d_v)
-        cls = np.full(x.shape, TERRAIN, dtype=np.int64)
-        cls[near < half + self.kerb_m + self.sidewalk_m] = SIDEWALK
-        cls[near < half + self.kerb_m] = KERB
-        cls[near < half] = ROAD
-        # Dashed centre line (3 m on, 3 m off) and solid edge lines, none inside a junction.
-        in_junction = (d_h < half) & (d_v < half)
-        dash_h = (np.mod(x, 6.0) < 3.0) & (d_h < 0.08)
-        dash_v = (np.mod(y, 6.0) < 3.0) & (d_v < 0.08)
-        edge_h = (d_h > half - 0.35) & (d_h < half - 0.2) & (d_v > half + self.kerb_m)
-        edge_v = (d_v > half - 0.35) & (d_v < half - 0.2) & (d_h > half + self.kerb_m)
-        marking = ((dash_h | edge_h) & (d_v > half)) | ((dash_v | edge_v) & (d_h > half))
-        cls[marking & ~in_junction & (near < half)] = MARKING
+        band = (near < half + kerb + self.sidewalk_m).view(np.uint8) + (near < half + kerb)
+        cls: NDArray[np.uint8] = np.take(_SURFACE_BY_BAND, band + (near < half))
+        # A dashed centre line (3 m on, 3 m off) and solid edge lines on each street, drawn where
+        # the crossing street's road is not (so none inside a junction).
+        for lines, crossing, along in ((d_h, d_v, x), (d_v, d_h, y)):
+            near_line = np.flatnonzero(
+                (lines < 0.08) | ((lines > half - 0.35) & (lines < half - 0.2))
+            )
+            d, other = lines[near_line], crossing[near_line]
+            dash = (d < 0.08) & (other > half) & (np.mod(along[near_line], 6.0) < 3.0)
+            edge = (d > half - 0.35) & (other > half + kerb)
+            cls[near_line[dash | edge]] = MARKING
         return cls
 
     def building_height(self, i: IntArray, j: IntArray) -> FloatArray:
@@ -135,7 +150,10 @@ class StreetGrid:
         """Horizontal rays from (px, py): distance to the first building face (inf if none).
 
         Walks the grid cells each ray crosses (a few per ray within `max_m`) and intersects the
-        building box of each, like a DDA ray caster.
+        building box of each, like a DDA ray caster, every ray's cells at once: the k-th cell is
+        k boundary crossings from the camera's, in the order the crossings come along the ray
+        (a tie crosses y first). The first box a ray hits is its answer: a later cell's box
+        starts beyond the cell before it, so it is never nearer.
 
         Returns:
             Distance, block indices (i, j) of the building hit, and the coordinate along the
@@ -145,33 +163,32 @@ class StreetGrid:
         dx = np.where(np.abs(dx) < 1e-9, 1e-9, dx)
         dy = np.where(np.abs(dy) < 1e-9, 1e-9, dy)
         b, s = self.block_m, self.building_setback_m
-        best = np.full(angle.shape, np.inf)
-        hit_i = np.zeros(angle.shape, dtype=np.int64)
-        hit_j = np.zeros(angle.shape, dtype=np.int64)
-        face = np.zeros(angle.shape)
-        ci = np.full(angle.shape, int(np.floor(px / b)), dtype=np.int64)
-        cj = np.full(angle.shape, int(np.floor(py / b)), dtype=np.int64)
-        step_i = np.where(dx > 0, 1, -1)
-        step_j = np.where(dy > 0, 1, -1)
-        for _ in range(int(max_m // b) * 2 + 3):
-            x0, x1 = ci * b + s, (ci + 1) * b - s
-            y0, y1 = cj * b + s, (cj + 1) * b - s
-            tx0, tx1 = (x0 - px) / dx, (x1 - px) / dx
-            ty0, ty1 = (y0 - py) / dy, (y1 - py) / dy
-            t_enter = np.maximum(np.minimum(tx0, tx1), np.minimum(ty0, ty1))
-            t_exit = np.minimum(np.maximum(tx0, tx1), np.maximum(ty0, ty1))
-            hit = (t_enter <= t_exit) & (t_exit > 0) & (t_enter < best)
-            t_hit = np.maximum(t_enter, 0.0)
-            best = np.where(hit, t_hit, best)
-            hit_i = np.where(hit, ci, hit_i)
-            hit_j = np.where(hit, cj, hit_j)
-            on_x_face = np.minimum(tx0, tx1) >= np.minimum(ty0, ty1)
-            face = np.where(hit, np.where(on_x_face, py + t_hit * dy, px + t_hit * dx), face)
-            # Step to the neighbouring cell whose boundary the ray crosses first.
-            next_x = np.where(dx > 0, (ci + 1) * b, ci * b)
-            next_y = np.where(dy > 0, (cj + 1) * b, cj * b)
-            cross_x = (next_x - px) / dx < (next_y - py) / dy
-            ci = np.where(cross_x, ci + step_i, ci)
-            cj = np.where(cross_x, cj, cj + step_j)
-        best = np.where(best <= max_m, best, np.inf)
-        return best, hit_i, hit_j, face
+        cells = np.arange(int(max_m // b) * 2 + 3)[:, None]  # (cell, ray) arrays below
+        steps = cells[:-1]
+        step_i, step_j = np.where(dx > 0, 1.0, -1.0), np.where(dy > 0, 1.0, -1.0)
+        i0, j0 = float(np.floor(px / b)), float(np.floor(py / b))
+        # When each ray crosses its n-th x and y cell boundary; then how many of its first k
+        # crossings are in x (a crossing's rank: its place among its own kind, plus the
+        # crossings of the other kind before it).
+        ci, cj = i0 + steps * step_i, j0 + steps * step_j
+        cross_x = (np.where(dx > 0, ci + 1, ci) * b - px) / dx
+        cross_y = (np.where(dy > 0, cj + 1, cj) * b - py) / dy
+        rank_x = steps + sum(y <= cross_x for y in cross_y)
+        in_x = sum(rank < cells for rank in rank_x)
+        ci, cj = i0 + in_x * step_i, j0 + (cells - in_x) * step_j
+        x0, x1 = ci * b + s, (ci + 1) * b - s
+        y0, y1 = cj * b + s, (cj + 1) * b - s
+        tx0, tx1 = (x0 - px) / dx, (x1 - px) / dx
+        ty0, ty1 = (y0 - py) / dy, (y1 - py) / dy
+        near_x, near_y = np.minimum(tx0, tx1), np.minimum(ty0, ty1)
+        t_enter = np.maximum(near_x, near_y)
+        t_exit = np.minimum(np.maximum(tx0, tx1), np.maximum(ty0, ty1))
+        hit = (t_enter <= t_exit) & (t_exit > 0)
+        first = np.argmax(hit, axis=0) * angle.size + np.arange(angle.size)  # flat (cell, ray)
+        any_hit = np.take(hit, first)
+        t_hit = np.maximum(np.take(t_enter, first), 0.0)
+        face = np.where(np.take(near_x >= near_y, first), py + t_hit * dy, px + t_hit * dx)
+        best = np.where(any_hit & (t_hit <= max_m), t_hit, np.inf)
+        hit_i = np.where(any_hit, np.take(ci, first), 0).astype(np.int64)
+        hit_j = np.where(any_hit, np.take(cj, first), 0).astype(np.int64)
+        return best, hit_i, hit_j, np.where(any_hit, face, 0.0)

@@ -13,8 +13,14 @@ from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
 
 from drivelog.logs import open_log
-from drivelog.logs.can_frame import CanFrame, can_frame_decoder, is_can_frame, read_can_frame
-from drivelog.logs.write import typestore_for
+from drivelog.logs.can_frame import (
+    CanFrame,
+    can_frame_decoder,
+    is_can_frame,
+    read_can_frame,
+    write_can_frame,
+)
+from drivelog.logs.write import MessageFactory, typestore_for
 from drivelog.synth.log import CAN_TOPIC
 from pipelines.synth import SynthOutputs
 
@@ -73,6 +79,24 @@ def test_frames_serialised_by_rosbags_read_alike_whatever_the_frame_id_s_padding
     generic = DecoderFactory().decoder_for("cdr", _can_schema(synth_logs["mcap"].log))
     assert _fields(read_can_frame(data)) == _fields(generic(data))
     assert read_can_frame(data).header.frame_id == frame_id
+
+
+@pytest.mark.parametrize("frame_id", ["", "c", "can", "can0", "vehicle_can_bus"])
+@pytest.mark.parametrize("can_id", [0x025, 0x7FF, 0x800, 0x1FFFFFFF])
+def test_a_frame_written_from_its_fields_has_rosbags_bytes(frame_id: str, can_id: int) -> None:
+    """What synth writes its CAN frames with (without rosbags' message objects)."""
+    payload = np.array([0, 1, 2, 127, 128, 200, 254, 255], dtype=np.uint8)
+    stamp_ns = 1_780_300_000_123_456_789
+    store = typestore_for("ros2")
+    message = MessageFactory(store, ros1=False).can_frame(stamp_ns, frame_id, can_id, payload)
+    data = write_can_frame(stamp_ns, frame_id, can_id, payload.tobytes())
+    assert data == bytes(store.serialize_cdr(message, "can_msgs/msg/Frame"))
+    assert _fields(read_can_frame(data)) == (
+        *divmod(stamp_ns, 1_000_000_000),
+        frame_id,
+        *(can_id, False, can_id > 0x7FF, False, 8),
+        payload.tobytes(),
+    )
 
 
 def test_other_layouts_and_encodings_are_left_to_the_generic_decoder(

@@ -1,11 +1,13 @@
-"""can_msgs/msg/Frame in little-endian CDR, read with two `struct` calls.
+"""can_msgs/msg/Frame in little-endian CDR, read and written with two `struct` calls.
 
 A drive log holds a hundred or more CAN frames for every camera image, and mcap_ros2's decoder
 reads each field through generic Python: on the ingest benchmark's log, decoding its 22,500
 frames took more time than the MCAP records' reading (docs/dataset.md). This reads the one
 layout that ros_canopen defines, where a schema says exactly that layout (`is_can_frame`),
 into the same fields and types that mcap_ros2 gives; any other encapsulation of a message is
-left to the generic decoder (`can_frame_decoder`).
+left to the generic decoder (`can_frame_decoder`). Writing is the same in reverse, for the
+synthetic logs, where building and serialising each frame through rosbags' types cost more
+than the frame's share of the drive's rendering (`write_can_frame`: rosbags' bytes).
 """
 
 from __future__ import annotations
@@ -88,6 +90,22 @@ def read_can_frame(data: bytes) -> CanFrame:
     can_id, rtr, extended, error, dlc, payload = _BODY.unpack_from(data, at)
     return CanFrame(
         Header(Time(sec, nanosec), frame_id), can_id, rtr, extended, error, dlc, payload
+    )
+
+
+def write_can_frame(stamp_ns: int, frame_id: str, can_id: int, payload: bytes) -> bytes:
+    """An 8-byte data frame (extended if its id needs more than 11 bits) as rosbags' CDR
+    serialiser writes it, encapsulation header first: `read_can_frame` in reverse."""
+    name = frame_id.encode() + b"\0"
+    end = 16 + len(name)
+    return b"".join(
+        (
+            CDR_LITTLE_ENDIAN + b"\0\0",
+            _STAMP_AND_LENGTH.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, len(name)),
+            name,
+            b"\0" * (-(end - 4) % 4),
+            _BODY.pack(can_id, False, can_id > 0x7FF, False, 8, payload),
+        )
     )
 
 

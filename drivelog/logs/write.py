@@ -16,6 +16,7 @@ from rosbags.typesys.store import Typestore
 
 from drivelog.config import LogFormat
 from drivelog.logs.base import Closeable
+from drivelog.logs.can_frame import write_can_frame
 
 #: The file name ending each format gets (a ROS 2 bag is a folder).
 SUFFIXES: dict[str, str] = {"mcap": ".mcap", "ros1": ".bag", "ros2": ""}
@@ -167,6 +168,27 @@ class RosLogWriter(Closeable):
     def write(self, topic: str, log_time_ns: int, message: Any) -> None:
         """Serialise and write one message, received at `log_time_ns`."""
         self.write_serialized(topic, log_time_ns, self._serialize(message, self._topics[topic][1]))
+
+    def write_can_frame(
+        self,
+        topic: str,
+        log_time_ns: int,
+        stamp_ns: int,
+        frame_id: str,
+        can_id: int,
+        payload: np.ndarray,
+    ) -> None:
+        """Write one 8-byte CAN data frame: in CDR straight from its fields (rosbags' bytes,
+        without its message objects: a synthetic log has ten of these per camera image), in
+        a ROS 1 bag through its message."""
+        if self.format == "ros1":
+            message = self.messages.can_frame(stamp_ns, frame_id, can_id, payload)
+            self.write(topic, log_time_ns, message)
+        else:
+            data = write_can_frame(
+                stamp_ns, frame_id, can_id, np.asarray(payload, np.uint8).tobytes()
+            )
+            self.write_serialized(topic, log_time_ns, data)
 
     def write_serialized(self, topic: str, log_time_ns: int, data: bytes | memoryview) -> None:
         """Write one message already serialised for this format (a log rewritten)."""

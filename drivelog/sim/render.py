@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -142,7 +143,13 @@ class CameraRenderer:
         self.focal = f
         self.pitch, self.yaw = pitch, yaw
         # What every frame starts from: the sky, and the ground's depth (flat, row by row).
-        self.ground_index = np.flatnonzero(self.is_ground)
+        # The ground's pixels are a run of whole rows but for a few near the horizon.
+        ground_index = np.flatnonzero(self.is_ground)
+        jumps = np.flatnonzero(np.diff(ground_index) != 1)
+        self.ground_split = int(jumps[-1]) + 1 if jumps.size else 0
+        self.ground_scattered = ground_index[: self.ground_split]
+        run = ground_index[self.ground_split :]
+        self.ground_run = slice(int(run[0]), int(run[-1]) + 1) if run.size else slice(0, 0)
         self.sky_classes = np.full(width * height, w.SKY, dtype=np.uint8)
         self.column_of = np.tile(np.arange(width), height)
         self.farthest_ground_m = self.ground_m.max(axis=1)  # per row; inf where sky
@@ -181,10 +188,9 @@ class CameraRenderer:
             self.ground_m.reshape(-1).copy(),
             self.depth_m.copy(),
         )
-        layers.colour[self.ground_index] = np.take(
-            colours.ground, (ground.astype(np.int32) << 14) | texel
-        )
-        layers.cls[self.ground_index] = ground
+        texel |= ground.astype(np.int32) << 14
+        self._set_ground(layers.colour, np.take(colours.ground, texel))
+        self._set_ground(layers.cls, ground)
         self._draw_buildings(layers, colours, px, py, yaw)
         for pose in parked:
             self._draw_car(layers, colours, px, py, yaw, pose)
@@ -197,6 +203,11 @@ class CameraRenderer:
         return Frame(
             bgr, layers.cls.reshape(size), layers.depth_m.reshape(size), shown.reshape(size)
         )
+
+    def _set_ground(self, layer: NDArray[Any], values: NDArray[Any]) -> None:
+        """Set a flat layer's ground pixels (row by row) to `values`."""
+        layer[self.ground_scattered] = values[: self.ground_split]
+        layer[self.ground_run] = values[self.ground_split :]
 
     def _colours(self, brightness: float) -> _Colours:
         """The packed colours at `brightness`, made once per brightness (a drive has one)."""
@@ -241,12 +252,11 @@ class CameraRenderer:
         at = np.flatnonzero((wall_m < self.ground_m[:rows]) & (height_m >= 0) & (height_m <= tall))
         column = np.take(self.column_of, at)
         height_m = height_m.reshape(-1)[at]
-        windowed = np.flatnonzero((np.mod(face, 3.5) < 1.8)[column] & (height_m > 2.0))
+        windowed = np.flatnonzero(np.take(np.mod(face, 3.5) < 1.8, column) & (height_m > 2.0))
         storey = np.mod(height_m[windowed], 3.2)
-        window = np.zeros(at.size, dtype=np.int64)
-        window[windowed] = (storey > 1.0) & (storey < 2.2)
-        block = ((bi & (w.TILE - 1)) * w.TILE + (bj & (w.TILE - 1)))[column]
-        layers.colour[at] = colours.facade[(window * w.TILE * w.TILE) + block]
+        facade = np.take((bi & (w.TILE - 1)) * w.TILE + (bj & (w.TILE - 1)), column)
+        facade[windowed[(storey > 1.0) & (storey < 2.2)]] += w.TILE * w.TILE  # a lit window
+        layers.colour[at] = np.take(colours.facade, facade)
         layers.cls[at] = w.BUILDING
         distance = wall_m[column]
         layers.depth[at] = distance

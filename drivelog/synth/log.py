@@ -411,11 +411,13 @@ def write_log(
         make = writer.messages
         sigma = float(np.hypot(drive.cfg.gnss_noise_m, drive.cfg.gnss_bias_m))
         for event in events:
+            count += 1
+            if event.topic == CAN_TOPIC:
+                stamp, can_id, payload = event.payload
+                writer.write_can_frame(CAN_TOPIC, event.log_time_ns, stamp, "can0", can_id, payload)
+                continue
             if event.topic in floats:
                 message = make.float32(event.payload)
-            elif event.topic == CAN_TOPIC:
-                stamp, can_id, payload = event.payload
-                message = make.can_frame(stamp, "can0", can_id, payload)
             elif event.topic == GNSS_TOPIC:
                 stamp, lat, lon = event.payload
                 message = make.nav_sat_fix(stamp, "gnss", lat, lon, 35.0, sigma)
@@ -430,7 +432,6 @@ def write_log(
                     if on_frame is not None:
                         on_frame(frames)
             writer.write(event.topic, event.log_time_ns, message)
-            count += 1
     return count
 
 

@@ -28,8 +28,8 @@ from drivelog.synth.log import (
 #: Front frames per task when the cameras are rendered in worker processes (4 s at 15 Hz).
 CHUNK_FRAMES = 60
 #: Camera pixels to render (front frames x width x height) below which a drive renders in one
-#: process by default: a minute at 160x90, about 8 s of rendering, where starting the workers
-#: costs about one.
+#: process by default: a minute at 160x90, about 5 s of rendering, where the workers take about
+#: two to give their first frames.
 PARALLEL_MIN_PIXELS = 900 * 160 * 90
 _DRIVE: list[SyntheticDrive] = []  # the worker process's drive (set by _hold)
 

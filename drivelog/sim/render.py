@@ -3,7 +3,8 @@
 A flat-ground ray caster: every pixel's ray is fixed in the car's frame, so each frame only
 rotates the ground hits into the world, classifies them, and casts one horizontal ray per image
 column to the building faces. It also gives each pixel's class and depth (for segmentation and
-depth targets).
+depth targets). Colours come from tables made once per brightness, so a pixel's bytes are the
+same arithmetic on the same values whichever pixels a frame computes (docs/synth.md, Speed).
 """
 
 from __future__ import annotations

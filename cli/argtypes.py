@@ -13,10 +13,14 @@ import dataclasses
 import math
 import typing
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
+from drivelog.errors import DrivelogError
 from drivelog.settings import IMAGE_SIDE, Range
 from drivelog.storage import StoragePath, as_path
+
+if TYPE_CHECKING:
+    from pipelines.executor import ExecutorConfig
 
 
 class NumberType:
@@ -82,6 +86,23 @@ def add_executor(parser: argparse.ArgumentParser, what: str) -> None:
         help="the Ray cluster (host:port or ray://host:port); default: RAY_ADDRESS, the cluster "
         "`ray start` made on this machine, or else a new one here",
     )
+
+
+def check_executor(args: argparse.Namespace) -> None:
+    """`--ray-address` only with `--executor ray`."""
+    if args.ray_address and args.executor != "ray":
+        raise DrivelogError("--ray-address needs --executor ray")
+
+
+def executor_from(args: argparse.Namespace) -> ExecutorConfig:
+    """The ExecutorConfig that `--executor`, `--ray-address` and `--workers` give (default
+    workers: one per core here, the cluster's CPUs on Ray)."""
+    from pipelines.drive import CORES
+    from pipelines.executor import ExecutorConfig
+
+    check_executor(args)
+    local = None if args.executor == "ray" else CORES
+    return ExecutorConfig(args.executor, args.workers or local, args.ray_address)
 
 
 def setting(cls: type[Any], name: str) -> NumberType:

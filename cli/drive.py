@@ -13,9 +13,9 @@ from cli.argtypes import (
     add_settings,
     add_workers,
     camera_size,
+    executor_from,
 )
 from drivelog.config import ClosedLoopConfig
-from drivelog.errors import DrivelogError
 from drivelog.settings import from_args
 
 
@@ -77,11 +77,7 @@ def register(commands: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from drivelog.drive.results import results_table
-    from pipelines.drive import CORES, run_drive
-    from pipelines.executor import ExecutorConfig
-
-    if args.ray_address and args.executor != "ray":
-        raise DrivelogError("--ray-address needs --executor ray")
+    from pipelines.drive import run_drive
 
     cfg = from_args(ClosedLoopConfig, args, command_onset_m="command_onset")
     results = run_drive(
@@ -91,11 +87,7 @@ def run(args: argparse.Namespace) -> int:
         shards=args.shards,
         force=args.force,
         logs=args.logs,
-        executor=ExecutorConfig(
-            args.executor,
-            args.workers or (None if args.executor == "ray" else CORES),
-            args.ray_address,
-        ),
+        executor=executor_from(args),
     )
     print(json.dumps(results, indent=2) if args.json else results_table(results), end="")
     if args.json:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.argtypes import LOCAL, OutputPath
+from cli.argtypes import LOCAL, OutputPath, add_executor, add_workers, executor_from
 from pipelines.config import PLANS
 
 
@@ -29,12 +29,19 @@ def register(commands: Any) -> None:
         metavar="DIR",
         help="where the runs and report go",
     )
+    add_workers(
+        parser,
+        "runs trained and attempts driven at once: worker processes (default: one per core), "
+        "or with --executor ray, Ray tasks (default: the cluster's CPUs); each run trains on "
+        "one thread, so every result is the same to the bit wherever it is made",
+    )
+    add_executor(parser, "trainings and closed-loop attempts")
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from pipelines.experiment import run_experiment
 
-    run_experiment(args.plan, args.out)
+    run_experiment(args.plan, args.out, executor=executor_from(args))
     print(f"report: {args.out / 'report.md'}")
     return 0

@@ -6,8 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from cli.argtypes import LOCAL, OutputPath, add_executor, add_settings
-from drivelog.errors import DrivelogError
+from cli.argtypes import LOCAL, OutputPath, add_executor, add_settings, check_executor
 from drivelog.progress import Progress, counted
 from drivelog.settings import from_args
 from pipelines.config import IngestConfig
@@ -43,8 +42,7 @@ def register(commands: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from pipelines.ingest import run_ingest
 
-    if args.ray_address and args.executor != "ray":
-        raise DrivelogError("--ray-address needs --executor ray")
+    check_executor(args)
     cfg = from_args(IngestConfig, args)
     record = run_ingest(args.logs, args.profile, args.out, cfg, Progress())
     counts = record["counts"]

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from drivelog.config import ClosedLoopConfig, ExportConfig, RouteConfig, SynthConfig, TrainConfig
 from drivelog.dataset import RECORD as DATASET_RECORD
 from drivelog.dataset import open_dataset
+from drivelog.drive.policies import one_thread
 from drivelog.errors import DrivelogError
 from drivelog.progress import Progress
 from drivelog.records import as_recorded, fingerprint
@@ -45,6 +46,7 @@ from pipelines.balance import run_balance
 from pipelines.config import BalanceConfig, IngestConfig, PretrainConfig
 from pipelines.drive import CORES, run_drive
 from pipelines.evaluate import run_evaluate
+from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.export import run_export
 from pipelines.features import run_features
 from pipelines.ingest import run_ingest
@@ -81,12 +83,44 @@ def _made_from(path: Path, cfg: PretrainConfig, datasets: Sequence[Path]) -> boo
 
 
 @dataclass(frozen=True)
+class RunSpec:
+    """One run of `Chain.runs`: `Chain.run`'s arguments."""
+
+    shards: Path
+    out: Path
+    cfg: TrainConfig
+    perception: Path | None = None
+    flow: Path | None = None
+    init_run: Path | None = None
+
+
+def _train_alone(task: tuple[Chain, RunSpec]) -> Path:
+    """One of `Chain.runs`, wherever it runs: on one thread, so that its sums are added in the
+    same order in a worker here, in this process and in a Ray task."""
+    chain, spec = task
+    with one_thread():
+        return chain.run(
+            spec.shards,
+            spec.out,
+            spec.cfg,
+            perception=spec.perception,
+            flow=spec.flow,
+            init_run=spec.init_run,
+        )
+
+
+@dataclass(frozen=True)
 class Chain:
-    """The steps, each skipped when current, unless `fresh`: then each is made again."""
+    """The steps, each skipped when current, unless `fresh`: then each is made again.
+    `executor`: where `runs` and `drives` run their tasks (default: a process per core here)."""
 
     echo: Callable[[str], None] = _quiet
     fresh: bool = False
     advice: str = "give another --out"
+    executor: ExecutorConfig | None = None
+
+    def _executor(self) -> ExecutorConfig:
+        return self.executor or ExecutorConfig("local", CORES)
 
     def _current(self, output: Path, made: bool, matches: Callable[[], bool]) -> bool:
         """Whether a step's output is current: there (`made`), and its record `matches`;
@@ -205,6 +239,22 @@ class Chain:
         )
         return out
 
+    def runs(self, specs: list[RunSpec]) -> None:
+        """Independent runs (none starts from another of them), trained at once as the
+        executor's tasks, each on one torch thread (`Chain.run` each: a finished run is current,
+        an unfinished one resumes). Echoes each as it finishes; a run that fails stops none of
+        the others, and then this raises with every failure's line."""
+        tasks = [(replace(self, echo=_quiet), spec) for spec in specs]
+        failed = []
+        with open_executor(self._executor(), ["pipelines.chain"]) as running:
+            for done, (index, result) in enumerate(running.map(_train_alone, tasks), start=1):
+                if isinstance(result, Failure):
+                    failed.append(f"{specs[index].out}: {result.error}")
+                else:
+                    self.echo(f"[{done}/{len(specs)}] trained {specs[index].out.name}")
+        if failed:
+            raise DrivelogError("; ".join(failed))
+
     def evaluate(
         self, runs: list[Path], shards: Path, progress: Progress | None = None
     ) -> dict[str, Any]:
@@ -220,8 +270,9 @@ class Chain:
         shards: Path | None = None,
         logs: bool = False,
     ) -> dict[str, Any]:
-        """The policies driven closed loop, one attempt per core at a time; the scores. The
-        attempts already driven with these settings are current (drivelog drive's rule)."""
+        """The policies driven closed loop, an attempt a task of the executor (default: one per
+        core here); the scores. The attempts already driven with these settings are current
+        (drivelog drive's rule)."""
         return run_drive(
             policies,
             out,
@@ -230,7 +281,7 @@ class Chain:
             force=self.fresh,
             logs=logs,
             echo=self.echo,
-            workers=CORES,
+            executor=self._executor(),
         )
 
     def recording(self, target: Path) -> StoragePath:

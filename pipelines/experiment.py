@@ -25,10 +25,11 @@ from drivelog.config import ClosedLoopConfig, ExportConfig, RouteConfig, SynthCo
 from drivelog.dataset import RECORD as DATASET_RECORD
 from drivelog.shards import is_shards
 from drivelog.weights import flow_errors_of
-from pipelines.chain import Chain
+from pipelines.chain import Chain, RunSpec
 from pipelines.config import BASELINE, PretrainConfig
 from pipelines.dagger import Inputs as DaggerInputs
 from pipelines.dagger import run_dagger
+from pipelines.executor import ExecutorConfig, open_executor
 from pipelines.experiment_plan import (
     RECORD,
     VARIANTS,
@@ -76,25 +77,25 @@ def _synth_data(plan: Plan, out: Path, chain: Chain) -> tuple[Path, Path]:
 def _train(
     plan: Plan, out: Path, chain: Chain, weights: Path, flow: Path | None
 ) -> dict[str, Path]:
-    """Every run of the plan, by name (a finished one as it is)."""
-    runs = {}
-    planned = planned_runs(plan)
-    for k, (variant, seed) in enumerate(planned, start=1):
+    """Every run of the plan, by name (a finished one as it is): at once as the chain's tasks,
+    those that fine-tune SV's perception after the SV runs they start from."""
+    specs: dict[str, RunSpec] = {}
+    for variant, seed in planned_runs(plan):
         spec = dict(VARIANTS[variant])
         perception = spec.pop("perception", "pretrained")
         steps = plan.training.fine_tune_steps if perception == "SV" else plan.training.steps
         cfg = train_config(plan, spec, steps, seed)
-        name = run_name(variant, seed)
-        runs[name] = chain.run(
+        specs[run_name(variant, seed)] = RunSpec(
             out / "shards",
-            out / "runs" / name,
+            out / "runs" / run_name(variant, seed),
             cfg,
             perception=weights if perception == "pretrained" else None,
             flow=flow if cfg.model == "mvf" else None,
             init_run=out / "runs" / run_name("SV", seed) if perception == "SV" else None,
         )
-        chain.echo(f"[{k}/{len(planned)}] trained {name}")
-    return runs
+    for first in (True, False):
+        chain.runs([spec for spec in specs.values() if (spec.init_run is None) == first])
+    return {name: spec.out for name, spec in specs.items()}
 
 
 def _drive(plan: Plan, runs: dict[str, Path], out: Path, chain: Chain) -> dict[str, Any]:
@@ -165,25 +166,38 @@ def _prepare(plan: Plan, out: Path, chain: Chain) -> tuple[list[Path], list[Path
 
 @atomic.writes_to("out", "experiment", inputs=("plan_path",))
 def run_experiment(
-    plan_path: Path, out: Path, echo: Callable[[str], None] | None = None
+    plan_path: Path,
+    out: Path,
+    echo: Callable[[str], None] | None = None,
+    executor: ExecutorConfig | None = None,
 ) -> dict[str, Any]:
     """Run a plan into OUT (resumable); return Table 1 (with each variant's `closed_loop`
     scores when the plan drives), Table 2, the trend and every run's open-loop metrics.
+    `executor`: where the runs are trained and the attempts driven (default: a process per
+    core here); the results are the same to the bit on any.
 
     OUT must be empty or an experiment's (its RECORD): the plan is checked whole before."""
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     plan = load_plan(plan_path)
-    atomic.claim(out, RECORD, "experiment", lambda f: is_shards(f / "shards"))
-    chain = Chain(echo=echo, advice=ADVICE)
-    train, test, flow = _prepare(plan, out, chain)
-    runs = _train(plan, out, chain, out / "perception.safetensors", flow)
-    results = chain.evaluate(list(runs.values()), out / "shards")
-    closed = _drive(plan, runs, out, chain) if plan.drive else None
-    dagger = _dagger(plan, out, (train, test), runs, chain) if plan.dagger else None
-    flow_scores = flow_errors_of(flow) if flow is not None else None
-    metrics = {name: results[str(path)] for name, path in runs.items()}
-    result = write_report(
-        plan, plan_path, out, {**metrics, BASELINE: results[BASELINE]}, closed, dagger, flow_scores
-    )
-    echo(f"report: {out / 'report.md'}")
+    # One connection to a Ray cluster for the whole plan: one that is not there fails now.
+    with open_executor(executor or ExecutorConfig("local")):
+        atomic.claim(out, RECORD, "experiment", lambda f: is_shards(f / "shards"))
+        chain = Chain(echo=echo, advice=ADVICE, executor=executor)
+        train, test, flow = _prepare(plan, out, chain)
+        runs = _train(plan, out, chain, out / "perception.safetensors", flow)
+        results = chain.evaluate(list(runs.values()), out / "shards")
+        closed = _drive(plan, runs, out, chain) if plan.drive else None
+        dagger = _dagger(plan, out, (train, test), runs, chain) if plan.dagger else None
+        flow_scores = flow_errors_of(flow) if flow is not None else None
+        metrics = {name: results[str(path)] for name, path in runs.items()}
+        result = write_report(
+            plan,
+            plan_path,
+            out,
+            {**metrics, BASELINE: results[BASELINE]},
+            closed,
+            dagger,
+            flow_scores,
+        )
+        echo(f"report: {out / 'report.md'}")
     return result

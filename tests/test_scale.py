@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -262,12 +264,19 @@ def test_ray_that_is_not_installed_is_one_clear_error(monkeypatch: pytest.Monkey
         pass
 
 
+@pytest.mark.parametrize("stage", ["ingest", "experiment"])
 def test_an_address_where_no_cluster_listens_fails_at_once(
-    drives: tuple[list[Path], Path], tmp_path: Path
+    stage: str, request: pytest.FixtureRequest, tmp_path: Path
 ) -> None:
-    logs, profile = drives
+    """Before any work: the experiment checks the cluster before it makes its data."""
+    if stage == "ingest":
+        logs, profile = request.getfixturevalue("drives")
+        given = [logs[0], "--profile", profile]
+    else:
+        given = [tmp_path / "study.toml"]
+        given[0].write_text(STUDY)
     port = free_port()  # nothing listens there
-    command = [BIN / "drivelog", "ingest", logs[0], "--profile", profile, "--out", tmp_path / "d"]
+    command = [BIN / "drivelog", stage, *given, "--out", tmp_path / "d"]
     done = subprocess.run(
         [*command, "--executor", "ray", "--ray-address", f"127.0.0.1:{port}"],
         capture_output=True,
@@ -276,7 +285,7 @@ def test_an_address_where_no_cluster_listens_fails_at_once(
     )
     assert done.returncode == 1
     assert done.stderr.strip().splitlines() == [
-        f"drivelog ingest: error: no Ray cluster at 127.0.0.1:{port}: "
+        f"drivelog {stage}: error: no Ray cluster at 127.0.0.1:{port}: "
         "ConnectionRefusedError: [Errno 111] Connection refused"
     ]
     assert not (tmp_path / "d").exists()
@@ -357,3 +366,76 @@ def test_attempts_driven_as_ray_tasks_are_the_local_ones(ray_address: str, tmp_p
         for kind in scored
     }
     assert records["local"] == records["ray"] and len(records["ray"]) == 4
+
+
+#: Two seeds of SV and SV25 (independent runs), and SVE2EFT, which starts from SV's seed 0;
+#: every run driven once each way of each route.
+STUDY = """
+variants = ["SV", "SV25", "SVE2EFT"]
+[data.synth]
+train_seeds = [0, 2]
+test_seed = 1
+minutes = 0.3
+test_minutes = 0.3
+camera_size = [64, 36]
+[training]
+steps = 4
+batch_size = 8
+channel_scale = 0.125
+pretrain_steps = 2
+fine_tune_steps = 2
+[trend]
+seeds = [0, 1]
+[drive]
+traffic = []
+"""
+
+
+@pytest.mark.slow  # two minutes: the micro study's data and five runs, trained and driven twice
+def test_a_study_trained_and_driven_as_ray_tasks_is_the_local_one(
+    ray_address: str, tmp_path: Path
+) -> None:
+    """`drivelog experiment --executor ray`: each run a Ray task (SVE2EFT after the SV it
+    starts from), each attempt too; every model, metric and drive is the local run's to the
+    bit. The Ray run starts from a copy of the local one's data, shards and perception, which
+    runs nowhere else."""
+    from pipelines.experiment import run_experiment
+
+    plan = tmp_path / "study.toml"
+    plan.write_text(STUDY)
+    local = run_experiment(plan, tmp_path / "local", lambda _: None)
+    shutil.copytree(tmp_path / "local", tmp_path / "ray")
+    for made in ("runs", "drives", "report.md", "table1.json"):
+        target = tmp_path / "ray" / made
+        shutil.rmtree(target) if target.is_dir() else target.unlink()
+    where = ExecutorConfig("ray", workers=2, ray_address=ray_address)
+    lines: list[str] = []
+    on_ray = run_experiment(plan, tmp_path / "ray", lines.append, executor=where)
+    trained = sorted(line.split()[-1] for line in lines if "] trained " in line)
+    runs = [f"{v}-seed{s}" for v in ("SV", "SV25") for s in (0, 1)]
+    assert trained == [*sorted(runs), "SVE2EFT-seed0"], lines
+    same = [
+        json.dumps(r).replace(str(tmp_path / k), "OUT")
+        for r, k in ((local, "local"), (on_ray, "ray"))
+    ]
+    assert same[0] == same[1]
+    made = {
+        where: {
+            p.relative_to(tmp_path / where): _timeless(p)
+            for pattern in ("runs/**/*.safetensors", "runs/*/metrics.jsonl", "drives/**/*.json")
+            for p in (tmp_path / where).glob(pattern)
+            if p.name != "drive.json"  # the runs' paths
+        }
+        for where in ("local", "ray")
+    }
+    assert made["local"] == made["ray"] and len(made["ray"]) > 30
+
+
+def _timeless(path: Path) -> bytes:
+    """A file's bytes, but for the training speed that a metrics row also keeps."""
+    if path.suffix != ".jsonl":
+        return path.read_bytes()
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    return json.dumps(
+        [{k: v for k, v in row.items() if k != "samples_per_s"} for row in rows]
+    ).encode()

@@ -92,8 +92,9 @@ def _output_depth(depth: FloatArray, slant: FloatArray) -> NDArray[np.float32]:
 
 @dataclass
 class _Colours:
-    """The packed colours of one brightness: the sky image, the ground by class and texel,
-    the facades by window and block, and the cars."""
+    """The packed colours of one brightness: the sky image, the ground by class and texture
+    cell (class << 14 | cell), the facades by block, plain then with a lit window, and the
+    cars."""
 
     sky: NDArray[np.uint32]
     ground: NDArray[np.uint32]
@@ -181,16 +182,17 @@ class CameraRenderer:
         gx = px + self.ground_fwd * cy - self.ground_left * sy
         gy = py + self.ground_fwd * sy + self.ground_left * cy
         ground = self.grid.classify_ground(gx, gy)
-        texel = (np.floor(gx / 0.2).astype(np.int32) & 127) << 7
-        texel |= np.floor(gy / 0.2).astype(np.int32) & 127
+        # A ground point's colour: its class's, shaded by its cell of the 128x128 texture.
+        colour = (np.floor(gx / 0.2).astype(np.int32) & 127) << 7
+        colour |= np.floor(gy / 0.2).astype(np.int32) & 127
+        colour |= ground.astype(np.int32) << 14
         layers = _Layers(
             colours.sky.copy(),
             self.sky_classes.copy(),
             self.ground_m.reshape(-1).copy(),
             self.depth_m.copy(),
         )
-        texel |= ground.astype(np.int32) << 14
-        self._set_ground(layers.colour, np.take(colours.ground, texel))
+        self._set_ground(layers.colour, np.take(colours.ground, colour))
         self._set_ground(layers.cls, ground)
         self._draw_buildings(layers, colours, px, py, yaw)
         for pose in parked:

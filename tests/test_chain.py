@@ -13,7 +13,7 @@ import pytest
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.runs import final_model
-from pipelines.chain import Chain
+from pipelines.chain import Chain, RunSpec
 from pipelines.config import PretrainConfig
 
 DRIVE = SynthConfig(minutes=0.3, seed=0, camera_size=(64, 36), labels=True)
@@ -67,6 +67,21 @@ def test_a_current_step_is_not_done_again_and_one_made_otherwise_is_refused(
     with pytest.raises(DrivelogError, match="another configuration"):
         chain.run(made["shards"], made["run"], replace(TRAIN, steps=12), perception=weights)
     assert _stamps(*_outputs(made)) == before
+
+
+def test_runs_trained_at_once_go_on_past_one_that_fails_and_name_it(
+    made: dict[str, Path], tmp_path: Path
+) -> None:
+    weights = made["shards"].parent / "w.safetensors"
+    refused = RunSpec(made["shards"], made["run"], replace(TRAIN, steps=12), perception=weights)
+    fresh = RunSpec(made["shards"], tmp_path / "new", replace(TRAIN, seed=5), perception=weights)
+    lines: list[str] = []
+    with pytest.raises(DrivelogError) as raised:
+        Chain(echo=lines.append).runs([refused, fresh])
+    assert str(raised.value).startswith(f"{made['run']}: DrivelogError: ")
+    assert "another configuration" in str(raised.value)
+    assert len(lines) == 1 and lines[0].endswith("/2] trained new")
+    assert final_model(tmp_path / "new").is_file()
 
 
 def test_a_log_is_made_again_whenever_its_record_does_not_match(tmp_path: Path) -> None:

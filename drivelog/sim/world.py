@@ -65,15 +65,26 @@ class StreetGrid:
         ]
         return shift
 
+    @property
+    def _bump_span_m(self) -> float:
+        """The length of a block's bump: between its junctions, clear of both."""
+        return self.block_m - 2 * self.junction_clear_m
+
+    def _in_block(self, along: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The block index (whole, as a float) at `along`, and the distance past its bump's
+        start (negative before it)."""
+        block = np.floor(along / self.block_m)
+        return block, along - block * self.block_m - self.junction_clear_m
+
     def _bump(self, along: FloatArray) -> tuple[IntArray, FloatArray, FloatArray]:
         """Block index, bump shape (0..1) and its slope (per metre) at `along`."""
-        block = np.floor(along / self.block_m).astype(np.int64)
-        local = along - block * self.block_m - self.junction_clear_m
-        span = self.block_m - 2 * self.junction_clear_m
+        block, local = self._in_block(along)
+        span = self._bump_span_m
         inside = (local > 0) & (local < span)
         phase = np.pi * np.clip(local, 0, span) / span
         shape = np.where(inside, np.sin(phase) ** 2, 0.0)
-        return block, shape, np.where(inside, np.pi / span * np.sin(2 * phase), 0.0)
+        slope = np.where(inside, np.pi / span * np.sin(2 * phase), 0.0)
+        return block.astype(np.int64), shape, slope
 
     def bend(self, axis: int, street: IntArray, along: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Centreline shift of a street at `along`, and its slope d(shift)/d(along)."""
@@ -92,16 +103,14 @@ class StreetGrid:
         `bent_within` or more from the unbent centreline keep that distance (they are a bend
         amplitude nearer at most).
         """
-        b = self.block_m
-        street = np.rint(across / b)
-        offset: FloatArray = across - street * b
-        block = np.floor(along / b)
-        local = along - block * b - self.junction_clear_m
-        span = b - 2 * self.junction_clear_m
+        street = np.rint(across / self.block_m)
+        offset: FloatArray = across - street * self.block_m
+        block, local = self._in_block(along)
+        span = self._bump_span_m
         inside = np.flatnonzero((local > 0) & (local < span) & (np.abs(offset) < bent_within))
-        tile = (street[inside].astype(np.int32) & (TILE - 1)) * TILE
-        tile |= block[inside].astype(np.int32) & (TILE - 1)
-        amplitude = np.take(self._bends[axis].reshape(-1), tile)
+        amplitude = self.bend_amplitude(
+            axis, street[inside].astype(np.int64), block[inside].astype(np.int64)
+        )
         bent = amplitude != 0
         at = inside[bent]
         offset[at] -= amplitude[bent] * np.sin(np.pi * local[at] / span) ** 2

@@ -163,11 +163,11 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
             assert plan.data.synth is not None, name
             minutes = float(stem.split("-")[0].removeprefix("data"))
             assert len(plan.data.synth.train_seeds) * plan.data.synth.minutes == minutes, name
-            seeds = plan.data.synth.train_seeds
-            assert seeds[: len(control.data.synth.train_seeds)] == control.data.synth.train_seeds
-            assert replace(plan.data.synth, train_seeds=control.data.synth.train_seeds) == (
-                control.data.synth
-            ), name
+            # The control's drives first, or the first of them: one data axis over one sequence.
+            seeds, theirs = plan.data.synth.train_seeds, control.data.synth.train_seeds
+            shared = min(len(seeds), len(theirs))
+            assert seeds[:shared] == theirs[:shared], name
+            assert replace(plan.data.synth, train_seeds=theirs) == control.data.synth, name
             onset = 20.0
         elif stem.startswith("turns"):  # turnsP-...: the control's data turning at P % of junctions
             assert plan.data.synth is not None and control.data.synth is not None, name

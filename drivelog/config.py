@@ -287,6 +287,9 @@ class ClosedLoopConfig:
         f"run's training data, annotate-routes --lookahead; else {RouteConfig.lookahead_m:g})",
         metavar="M",
     )
+    # The share of junctions where the routes turn, half of them left: a training drive's odds
+    # (synth's turn_share), for DAgger's rounds in the training towns; None: the test routes'.
+    turn_share: float | None = number(None, PROPORTION)
     # Parked cars at the kerb of every attempt's route, per km of kerb where they may stand.
     parked_cars_per_km: float = number(
         0.0,

@@ -25,7 +25,7 @@ ingest, annotate-routes and balance, which skip what is current as they always d
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -269,6 +269,7 @@ class Chain:
         *,
         shards: Path | None = None,
         logs: bool = False,
+        log_seconds: Mapping[str, float] | None = None,
     ) -> dict[str, Any]:
         """The policies driven closed loop, an attempt a task of the executor (default: one per
         core here); the scores. The attempts already driven with these settings are current
@@ -280,6 +281,7 @@ class Chain:
             shards=shards,
             force=self.fresh,
             logs=logs,
+            log_seconds=log_seconds,
             echo=self.echo,
             executor=self._executor(),
         )

@@ -33,6 +33,8 @@ REPORT = "balance.png"
 PLANS = Path(__file__).parent / "plans"
 #: The name of the constant predictor beside the evaluated runs.
 BASELINE = "constant"
+#: The synth driver's plan as a policy: `drivelog drive expert` (privileged, the referee's best).
+EXPERT = "expert"
 #: What `drivelog view` adds to a folder it shows (a run's, a dataset's): its Rerun recording.
 RECORDING = "view.rrd"
 

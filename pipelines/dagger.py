@@ -29,10 +29,14 @@ from drivelog.config import (
     TrainConfig,
 )
 from drivelog.drive.results import ATTEMPTS, PROFILE, m_per_intervention_text
+from drivelog.drive.results import RECORD as DRIVE_RECORD
+from drivelog.errors import DrivelogError
+from drivelog.records import read_json
 from drivelog.settings import COUNT, SEED, Range, number
 from drivelog.shards import read_manifest
 from drivelog.sim.safety import INTERVENTIONS
 from pipelines.chain import Chain
+from pipelines.config import EXPERT
 from pipelines.figures import save_png
 
 FOLDER = "dagger"
@@ -53,6 +57,9 @@ class Dagger:
     steps: int = number(0, Range(0, COUNT.high))  # per round; 0: [training] steps
     takeover_weight: float = number(ExportConfig().takeover_weight, TAKEOVER_WEIGHT)
     takeover_window_s: float = number(ExportConfig().takeover_window_s, TAKEOVER_WINDOW)
+    # Beside every round, its expert-only control: the expert drives each of the round's
+    # attempts for as long as the policy did, and is aggregated and trained as the round is.
+    control: bool = True
 
 
 @dataclass(frozen=True)
@@ -66,57 +73,144 @@ class Inputs:
     first: Path  # round 0: the plan's SV run
     training: TrainConfig  # how each round trains (SV's, at the round's steps)
     heldout: ClosedLoopConfig  # where every round is scored
+    turn_share: float  # of the training drives' routes: the rounds' routes turn as theirs
 
 
 def run_dagger(
     spec: Dagger, towns: tuple[int, ...], inputs: Inputs, out: Path, chain: Chain
 ) -> dict[str, Any]:
-    """Run the rounds into OUT/dagger; return each round's run, data and held-out scores."""
+    """Run the rounds (and their controls) into OUT/dagger; return each round's run, data and
+    held-out scores, each control's beside them, and the verdicts."""
     root = out / FOLDER
-    runs, drives, rounds = [inputs.first], [], []
+    runs, drives, rounds = [inputs.first], [], [_round(0, inputs.shards, inputs.train)]
+    controls, expert, checks = [inputs.first], [], [_round(0, inputs.shards, inputs.train)]
     for r in range(1, spec.rounds + 1):
         folder = root / f"round-{r}"
-        drives += _drive_towns(spec, towns, runs[-1], folder, chain)
-        shards = folder / "shards"
-        cfg = ExportConfig(
-            relabel=spec.relabel,
-            takeover_weight=spec.takeover_weight,
-            takeover_window_s=spec.takeover_window_s,
-        )
-        chain.shards([*inputs.train, *drives], shards, inputs.test, cfg)
-        chain.features(shards, inputs.perception, inputs.training.channel_scale)
-        go_on = spec.retrain == "continue"
+        drives += _drive_towns(spec, towns, runs[-1], folder, inputs.turn_share, chain)
         runs.append(
-            chain.run(
-                shards,
-                root / "runs" / f"round-{r}",
-                inputs.training,
-                perception=None if go_on else inputs.perception,
-                init_run=runs[-1] if go_on else None,
-            )
+            _train(spec, inputs, [*inputs.train, *drives], folder, f"round-{r}", runs[-1], chain)
         )
         chain.echo(f"dagger: trained round {r} on {len(drives)} drive datasets")
-        rounds.append(_round(r, shards, [*inputs.train, *drives]))
-    scores = chain.drives([str(run) for run in runs], root / "heldout", inputs.heldout)
-    table = [_round(0, inputs.shards, inputs.train), *rounds]
-    for row, run in zip(table, runs, strict=True):
+        rounds.append(_round(r, folder / "shards", [*inputs.train, *drives]))
+        if not spec.control:
+            continue
+        mirror = root / f"control-{r}"
+        expert += _expert_towns(spec, towns, runs[-2], folder, mirror, inputs.turn_share, chain)
+        controls.append(
+            _train(
+                spec, inputs, [*inputs.train, *expert], mirror, f"control-{r}", controls[-1], chain
+            )
+        )
+        chain.echo(f"dagger: trained control {r} on {len(expert)} expert drive datasets")
+        checks.append(_round(r, mirror / "shards", [*inputs.train, *expert]))
+    scores = chain.drives(
+        [str(run) for run in [*runs, *controls[1:]]], root / "heldout", inputs.heldout
+    )
+    for row, run in [*zip(rounds, runs, strict=True), *zip(checks, controls, strict=True)]:
         row["run"], row["closed_loop"] = str(run), scores[run.name]
-    return {"config": _config(spec, towns), "rounds": table, "verdict": verdict(table)}
+    return {
+        "config": _config(spec, towns),
+        "rounds": rounds,
+        "controls": checks if spec.control else [],
+        "verdict": verdict(rounds),
+        "control_verdict": control_verdict(rounds, checks) if spec.control else None,
+    }
+
+
+def _train(
+    spec: Dagger,
+    inputs: Inputs,
+    datasets: list[Path],
+    folder: Path,
+    name: str,
+    last: Path,
+    chain: Chain,
+) -> Path:
+    """Export `datasets` (the aggregate) to FOLDER/shards with the round's relabelling and
+    takeover weights, cache their features and train run `name` on them from `last` (or from
+    the pretrained encoder alone: retrain scratch)."""
+    shards = folder / "shards"
+    cfg = ExportConfig(
+        relabel=spec.relabel,
+        takeover_weight=spec.takeover_weight,
+        takeover_window_s=spec.takeover_window_s,
+    )
+    chain.shards(datasets, shards, inputs.test, cfg)
+    chain.features(shards, inputs.perception, inputs.training.channel_scale)
+    go_on = spec.retrain == "continue"
+    return chain.run(
+        shards,
+        folder.parent / "runs" / name,
+        inputs.training,
+        perception=None if go_on else inputs.perception,
+        init_run=last if go_on else None,
+    )
 
 
 def _drive_towns(
-    spec: Dagger, towns: tuple[int, ...], run: Path, folder: Path, chain: Chain
+    spec: Dagger, towns: tuple[int, ...], run: Path, folder: Path, turn_share: float, chain: Chain
 ) -> list[Path]:
-    """Drive `run` in each training town with logs, and make each town's drives a dataset."""
+    """Drive `run` in each training town with logs, its routes turning as the training drives'
+    do, and make each town's drives a dataset."""
     datasets = []
     for town in towns:
         drives, dataset = folder / f"drives-town-{town}", folder / f"data-town-{town}"
         datasets.append(dataset)
-        cfg = ClosedLoopConfig(town=town, attempts=spec.attempts)
+        cfg = ClosedLoopConfig(town=town, attempts=spec.attempts, turn_share=turn_share)
         chain.drives([str(run)], drives, cfg, logs=True)
         logs = drives / ATTEMPTS / run.name
         chain.dataset(sorted(logs.glob("*.mcap")), logs / PROFILE, dataset)
     return datasets
+
+
+def _expert_towns(
+    spec: Dagger,
+    towns: tuple[int, ...],
+    run: Path,
+    folder: Path,
+    mirror: Path,
+    turn_share: float,
+    chain: Chain,
+) -> list[Path]:
+    """The control of the round in FOLDER, whose policy `run` drove: the expert drives each of
+    its attempts in each town, logged for as long as `run` drove it (so the same frames, but
+    of the expert's states), and each town's drives a dataset in MIRROR."""
+    datasets = []
+    for town in towns:
+        drives, dataset = mirror / f"drives-town-{town}", mirror / f"data-town-{town}"
+        datasets.append(dataset)
+        driven = folder / f"drives-town-{town}"
+        seconds = _seconds_driven(driven / ATTEMPTS / run.name)
+        # The expert has no image size of its own: its cameras log at the policy's.
+        (policy,) = read_json(driven / DRIVE_RECORD)["policies"]
+        cfg = ClosedLoopConfig(
+            town=town,
+            attempts=spec.attempts,
+            turn_share=turn_share,
+            camera_size=tuple(policy["size"]),
+        )
+        chain.drives([EXPERT], drives, cfg, logs=True, log_seconds=seconds)
+        logs = drives / ATTEMPTS / EXPERT
+        chain.dataset(sorted(logs.glob("*.mcap")), logs / PROFILE, dataset)
+    return datasets
+
+
+def _seconds_driven(attempts: Path) -> dict[str, float]:
+    """How long each attempt in ATTEMPTS (a policy's records) took, by its label.
+
+    Raises:
+        DrivelogError: records from before an attempt kept its time.
+    """
+    seconds = {}
+    for path in sorted(attempts.glob("*.json")):
+        result = read_json(path)["result"]
+        if "seconds" not in result:
+            raise DrivelogError(
+                f"{path}: an attempt driven before attempts kept their time; its control cannot "
+                "be matched to it: give another --out"
+            )
+        seconds[path.stem] = float(result["seconds"])
+    return seconds
 
 
 def _round(r: int, shards: Path, datasets: list[Path]) -> dict[str, Any]:
@@ -160,6 +254,23 @@ def verdict(table: list[dict[str, Any]]) -> str:
     return f"{ratio:.2f}x round 0{bound}, the bar of {BAR:g}x {met}: {shown}"
 
 
+def control_verdict(rounds: list[dict[str, Any]], controls: list[dict[str, Any]]) -> str:
+    """The last round against its expert-only control (the same rows, of the expert's states,
+    and the same steps): whose m/int is the higher, and whether the 95 % intervals lie apart."""
+    mine, theirs = (_m_per_intervention(rows[-1]) for rows in (rounds, controls))
+    shown = (
+        f"round {rounds[-1]['round']} {m_per_intervention_text(mine, ' m')} against its control "
+        f"{m_per_intervention_text(theirs, ' m')}"
+    )
+    if mine["low"] is None or theirs["low"] is None:
+        return f"cannot be judged (one of them drove no distance): {shown}"
+    if mine["high"] is not None and mine["high"] < theirs["low"]:
+        return f"the expert's own driving helped more, beyond noise: {shown}"
+    if theirs["high"] is not None and theirs["high"] < mine["low"]:
+        return f"the states the policy drove into helped, beyond as much expert data: {shown}"
+    return f"not told apart at these intervals (they overlap): {shown}"
+
+
 def report(dagger: dict[str, Any]) -> list[str]:
     """The report's DAgger section: m/int per round with its interval, and interventions by
     type per round."""
@@ -178,15 +289,27 @@ def report(dagger: dict[str, Any]) -> list[str]:
         "| " + " | ".join(INTERVENTIONS) + " |",
         "|---|---|---|---|---|" + "---|" * len(INTERVENTIONS),
     ]
-    for row in dagger["rounds"]:
+    controls = dagger.get("controls", [])[1:]  # the first is round 0 itself
+    for label, row in [
+        *((str(row["round"]), row) for row in dagger["rounds"]),
+        *((f"control {row['round']}", row) for row in controls),
+    ]:
         s = row["closed_loop"]
         rows, policy = row["rows"]["train"], (row["policy_frames"] or {}).get("policy", "-")
         counts = " | ".join(str(s["interventions"]["by_type"][k]) for k in INTERVENTIONS)
         lines.append(
-            f"| {row['round']} | {m_per_intervention_text(_m_per_intervention(row))} | "
+            f"| {label} | {m_per_intervention_text(_m_per_intervention(row))} | "
             f"{s['distance_m']['manoeuvres']:.0f} | {rows} | {policy} | {counts} |"
         )
     lines += ["", f"After the last round: {dagger['verdict']}."]
+    if controls:
+        lines += [
+            "",
+            "Control r: round r's recipe on the expert's own driving instead of the policy's "
+            "(the expert drives each of the round's attempts for as long as the policy drove "
+            "it, so about as many rows; the frames the policy drove column counts the expert's "
+            f"there). Against its control: {dagger['control_verdict']}.",
+        ]
     return lines
 
 
@@ -200,15 +323,28 @@ def plot(dagger: dict[str, Any], path: Path) -> None:
     rows = dagger["rounds"]
     x = np.array([row["round"] for row in rows])
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
-    for k, row in enumerate(rows):
-        m = _m_per_intervention(row)
-        if m["low"] is None:
-            continue
-        value = m["value"] if m["value"] is not None else m["low"]
-        high = m["high"] if m["high"] is not None else value
-        left.errorbar(
-            [x[k]], [value], yerr=[[value - m["low"]], [high - value]], marker="o", capsize=4
-        )
+    series = [
+        ("rounds", rows, 0.0, "C0"),
+        ("expert-only controls", dagger.get("controls", [])[1:], 0.15, "C1"),
+    ]
+    for name, points, shift, colour in series:
+        for k, row in enumerate(points):
+            m = _m_per_intervention(row)
+            if m["low"] is None:
+                continue
+            value = m["value"] if m["value"] is not None else m["low"]
+            high = m["high"] if m["high"] is not None else value
+            left.errorbar(
+                [row["round"] + shift],
+                [value],
+                yerr=[[value - m["low"]], [high - value]],
+                marker="o",
+                capsize=4,
+                color=colour,
+                label=name if k == 0 else None,
+            )
+    if dagger.get("controls"):
+        left.legend(fontsize=7)
     left.set_yscale("log")  # rounds may differ by orders of magnitude, with wide intervals
     left.set_xlabel("round")
     left.set_ylabel("m per intervention (held-out town)")

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,16 +50,14 @@ from drivelog.sim.env import LoopConfig
 from drivelog.sim.parked import ParkedCar
 from drivelog.sim.parked import poses as parked_poses
 from drivelog.sim.safety import INTERVENTIONS
-from drivelog.sim.town import Attempt, Town, town_attempts
+from drivelog.sim.town import Attempt, Town
 from drivelog.storage import as_path, parquet_file, remove, remove_if_empty
 from drivelog.synth.log import DBC_NAME, dbc_path, profile_toml
 from drivelog.train import model_from_checkpoint, target_stats
-from pipelines.config import BASELINE
+from pipelines.config import BASELINE, EXPERT
 from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.figures import attempt_map, drive_summary
 from pipelines.recording import record_attempt
-
-EXPERT = "expert"
 
 
 class _Driver:
@@ -117,10 +115,15 @@ class _Driver:
             parked_cars_per_km=cfg.parked_cars_per_km,
         )
         cameras = self.model.cfg.cameras if self.model is not None else ()
-        world = Town(cfg.town)
+        world = _town(cfg)
         return drive_attempt(
             attempt, policy, loop, seed, world=world, cameras=cameras, size=self.image_size
         )
+
+
+def _town(cfg: ClosedLoopConfig) -> Town:
+    """The town the attempts drive in, its routes turning as `cfg` says."""
+    return Town(cfg.town, turn_share=cfg.turn_share)
 
 
 @dataclass(frozen=True)
@@ -131,11 +134,12 @@ class _AttemptTask:
     identity: str  # the policy's: a driver made for it serves while it is the same
     cfg: ClosedLoopConfig
     shards: Path | None
-    attempt: int  # in town_attempts(cfg.town)
+    attempt: int  # in _town(cfg).attempts()
     seed: int
     traffic: bool
     path: str  # its record (ATTEMPTS/POLICY/LABEL.json), written last
     logs: bool
+    log_s: float | None = None  # with logs: only the attempt's first seconds are logged
 
     @property
     def driver_key(self) -> tuple[str, str, str]:
@@ -157,12 +161,12 @@ def _drive_and_write(task: _AttemptTask) -> AttemptResult:
     if driver is None:
         driver = _DRIVERS[key] = _Driver(task.given, task.cfg, task.shards)
     cfg, path = task.cfg, Path(task.path)
-    attempt = town_attempts(cfg.town)[task.attempt]
+    attempt = _town(cfg).attempts()[task.attempt]
     with one_thread():
         result = driver.drive(attempt, task.seed, cfg, task.traffic)
     log = path.with_suffix(".mcap")
     if task.logs:
-        _write_log(result, attempt, cfg.town, driver.image_size, log)
+        _write_log(result, attempt, cfg.town, driver.image_size, log, task.log_s)
     record_attempt(result, attempt, cfg.town, path.with_suffix(".rrd"), log if task.logs else None)
     marks = [(i.x, i.y, i.kind) for i in result.interventions]
     label = attempt_label(attempt, task.seed, task.traffic)
@@ -178,11 +182,17 @@ def _drive_and_write(task: _AttemptTask) -> AttemptResult:
 
 
 def _write_log(
-    result: AttemptResult, attempt: Attempt, town: int, size: tuple[int, int], log: Path
+    result: AttemptResult,
+    attempt: Attempt,
+    town: int,
+    size: tuple[int, int],
+    log: Path,
+    seconds: float | None = None,
 ) -> None:
-    """The attempt's MCAP log, and beside it the profile that reads it (once per policy)."""
+    """The attempt's MCAP log (its first `seconds`, where given), and beside it the profile
+    that reads it (once per policy)."""
     with atomic.atomic_path(log) as tmp:
-        write_attempt_log(result, attempt, town, size, tmp)
+        write_attempt_log(result, attempt, town, size, tmp, seconds)
     profile = log.parent / PROFILE
     if not profile.is_file():
         atomic.write_bytes(log.parent / DBC_NAME, dbc_path().read_bytes())
@@ -311,6 +321,7 @@ def _to_drive(
     cfg: ClosedLoopConfig,
     shards: Path | None,
     logs: bool,
+    log_seconds: Mapping[str, float],
 ) -> tuple[dict[tuple[int, int], AttemptResult], list[tuple[int, int, _AttemptTask]]]:
     """The attempts already driven by these very policies (read back, by driver and place in
     the plan), and the tasks of those still to drive."""
@@ -318,7 +329,8 @@ def _to_drive(
     tasks: list[tuple[int, int, _AttemptTask]] = []
     for d, driver in enumerate(drivers):
         for k, (attempt, seed, traffic) in enumerate(plan):
-            path = out / ATTEMPTS / driver.name / f"{attempt_label(attempt, seed, traffic)}.json"
+            label = attempt_label(attempt, seed, traffic)
+            path = out / ATTEMPTS / driver.name / f"{label}.json"
             saved = read_json(path)
             if (
                 isinstance(saved, dict)
@@ -329,7 +341,16 @@ def _to_drive(
                 continue
             index = attempts.index(attempt)
             task = _AttemptTask(
-                driver.given, driver.identity, cfg, shards, index, seed, traffic, str(path), logs
+                driver.given,
+                driver.identity,
+                cfg,
+                shards,
+                index,
+                seed,
+                traffic,
+                str(path),
+                logs,
+                log_seconds.get(label),
             )
             tasks.append((d, k, task))
     return done, tasks
@@ -344,6 +365,7 @@ def run_drive(
     shards: Path | None = None,
     force: bool = False,
     logs: bool = False,
+    log_seconds: Mapping[str, float] | None = None,
     echo: Callable[[str], None] | None = None,
     workers: int = 1,
     executor: ExecutorConfig | None = None,
@@ -351,9 +373,10 @@ def run_drive(
     """Drive each policy (a run folder, `expert` or `constant`) through every attempt of the
     test town; returns the scores per policy name. Resumes where an earlier run stopped.
     `logs`: also write each attempt's MCAP log (drivelog.drive.logs), which `drivelog ingest`
-    reads with the drive.profile.toml beside it. `workers`: attempts driven at once, in worker
-    processes (each attempt is the same to the bit wherever it is driven); `executor`, where
-    given, says where instead (Ray tasks: DRIVES must then be a folder every node writes to).
+    reads with the drive.profile.toml beside it; `log_seconds`, by attempt label (its file's
+    name), logs only that attempt's first seconds (DAgger's control). `workers`: attempts driven
+    at once, in worker processes (each attempt is the same to the bit wherever it is driven);
+    `executor`, where given, says where instead (Ray tasks: DRIVES must be one folder to all).
 
     Raises:
         DrivelogError: a run without a final model, `constant` without shards, DRIVES holding
@@ -372,17 +395,18 @@ def run_drive(
         "drivelog_version": __version__,
         "config": cfg.to_dict(),
         "policies": [d.record() for d in drivers],
+        **({"log_seconds": dict(log_seconds)} if log_seconds else {}),
     }
     _claim(out, record, force)
     atomic.write_json(out / RECORD, {**record, "status": "running"})
-    attempts = town_attempts(cfg.town)
+    attempts = _town(cfg).attempts()
     plan = [
         (attempt, seed, traffic)
         for seed in range(cfg.attempts)
         for traffic in ((False, True) if cfg.traffic else (False,))
         for attempt in attempts
     ]
-    done, tasks = _to_drive(out, drivers, plan, attempts, cfg, shards, logs)
+    done, tasks = _to_drive(out, drivers, plan, attempts, cfg, shards, logs, log_seconds or {})
     _drive_all(tasks, drivers, plan, done, executor or ExecutorConfig("local", workers), echo)
     results = {
         driver.name: scores([done[d, k] for k in range(len(plan))])

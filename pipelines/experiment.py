@@ -35,6 +35,7 @@ from pipelines.experiment_plan import (
     VARIANTS,
     Plan,
     Routes,
+    SynthData,
     load_plan,
     planned_runs,
     run_name,
@@ -131,6 +132,7 @@ def _dagger(
         first=runs[run_name("SV", seed)],
         training=train_config(plan, VARIANTS["SV"], steps, seed),
         heldout=ClosedLoopConfig(town=plan.drive.town, attempts=plan.drive.attempts),
+        turn_share=(plan.data.synth or SynthData()).turn_share,
     )
     return run_dagger(plan.dagger, plan.dagger_towns, inputs, out, chain)
 

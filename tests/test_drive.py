@@ -101,6 +101,23 @@ def test_the_town_has_two_routes_of_a_kilometre_each_way_with_many_turns() -> No
     assert town_attempts()[0].path.s[-1] == attempts[0].path.s[-1]  # seeded
 
 
+def test_a_towns_routes_turn_at_a_training_drives_odds_where_asked() -> None:
+    def turning(share: float | None) -> float:
+        junctions = [
+            j
+            for town in range(40)
+            for a in town_attempts(town, turn_share=share)[::2]
+            for j in a.path.junctions
+        ]
+        return sum(j.action != STRAIGHT for j in junctions) / len(junctions)
+
+    # The test routes turn at 60 % of junctions, a training drive's (synth's 0.5) at half.
+    assert turning(None) == pytest.approx(0.6, abs=0.04)
+    assert turning(0.5) == pytest.approx(0.5, abs=0.04)
+    assert turning(0.0) == 0.0
+    assert town_attempts(turn_share=None)[0].path.s[-1] == town_attempts()[0].path.s[-1]
+
+
 def test_route_commands_follow_annotate_routes_rule_on_the_routes_turns() -> None:
     cfg = RouteConfig()
     path = route_through(StreetGrid(seed=7), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT, RIGHT])

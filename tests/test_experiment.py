@@ -302,9 +302,9 @@ def test_a_second_run_drives_nothing_again(dagger: tuple[Path, dict]) -> None:
     before = {p: p.stat().st_mtime_ns for p in attempts + dagger_files}
     run_experiment(out.parent / "dagger.toml", out, lambda _: None)
     assert before == {p: p.stat().st_mtime_ns for p in attempts + dagger_files}
-    # SV and the constant x 4 attempts; per round 4 attempts in town 2; held out, 3 rounds x
-    # 4; 2 models.
-    assert len(attempts) == 8 and len(dagger_files) == 2 * 4 + 3 * 4 + 2
+    # SV and the constant x 4 attempts; per round 4 attempts in town 2 and the expert's 4 of
+    # its control; held out, 3 rounds and 2 controls x 4; 2 rounds' and 2 controls' models.
+    assert len(attempts) == 8 and len(dagger_files) == 2 * 4 + 2 * 4 + 5 * 4 + 4
     static = json.loads((out / "drives" / "results.json").read_text())
     assert result["table1"]["SV"]["closed_loop"] == static["SV-seed0"]
 
@@ -383,6 +383,58 @@ def test_dagger_rounds_drive_training_towns_and_aggregate_every_drive_once(
     assert "## Learning from interventions (DAgger)" in report
     assert f"After the last round: {rounds['verdict']}." in report
     assert (out / "dagger.png").stat().st_size > 0
+
+
+@pytest.mark.slow  # the dagger fixture, as above
+def test_each_round_has_an_expert_only_control_of_as_many_rows_and_steps(
+    dagger: tuple[Path, dict],
+) -> None:
+    out, result = dagger
+    rounds, controls = result["dagger"]["rounds"], result["dagger"]["controls"]
+    assert [row["round"] for row in controls] == [0, 1, 2] and controls[0] == rounds[0]
+    heldout = json.loads((out / "dagger" / "heldout" / "results.json").read_text())
+    assert {"round-1", "round-2", "control-1", "control-2"} <= set(heldout)
+    plan_train = out / "data" / "train"
+    for r in (1, 2):
+        mine, theirs = out / "dagger" / f"round-{r}", out / "dagger" / f"control-{r}"
+        policy = json.loads((mine / "drives-town-2" / "drive.json").read_text())
+        expert = json.loads((theirs / "drives-town-2" / "drive.json").read_text())
+        # The same towns and attempts, on the training drives' route odds (synth's 0.5), the
+        # expert's cameras at the policy's size.
+        assert expert["config"]["camera_size"] == policy["policies"][0]["size"] == [64, 36]
+        assert {**policy["config"], "camera_size": [64, 36]} == expert["config"]
+        assert expert["config"]["turn_share"] == 0.5
+        assert [p["name"] for p in expert["policies"]] == ["expert"]
+        # Each of the expert's attempts logged for as long as the round's policy drove it.
+        driven = mine / "drives-town-2" / "attempts" / policy["policies"][0]["name"]
+        seconds = {
+            p.stem: json.loads(p.read_text())["result"]["seconds"] for p in driven.glob("*.json")
+        }
+        assert expert["log_seconds"] == seconds and len(seconds) == 4
+        # The aggregate: the plan's data and every control's expert drives so far, once each.
+        manifest = read_manifest(theirs / "shards")
+        exported = [
+            plan_train,
+            *(out / "dagger" / f"control-{k}" / "data-town-2" for k in range(1, r + 1)),
+        ]
+        assert [d["path"] for d in manifest.data["datasets"]["train"]] == [
+            str(p.resolve()) for p in exported
+        ]
+        row, check = rounds[r], controls[r]
+        total = {
+            k: sum(v.values()) for k, v in (("round", row["rows"]), ("control", check["rows"]))
+        }
+        assert abs(total["control"] - total["round"]) <= 0.05 * total["round"]
+        # The same recipe: continued from the last control, for as many steps.
+        runs = out / "dagger" / "runs"
+        record, control = (
+            json.loads((runs / f"{name}-{r}" / "run.json").read_text())
+            for name in ("round", "control")
+        )
+        assert record["config"]["steps"] == control["config"]["steps"]
+        assert check["closed_loop"] == heldout[f"control-{r}"]
+    report = (out / "report.md").read_text()
+    assert "| control 2 |" in report and result["dagger"]["control_verdict"] in report
 
 
 def _rate(value: float | None, low: float, high: float | None) -> dict:

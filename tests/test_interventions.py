@@ -197,6 +197,46 @@ def test_a_drives_log_keeps_who_drove_through_ingest_export_and_the_loader(
     assert manifest.data["policy_frames"]["train_and_val"]["relabelled"] == policy.sum() > 0
 
 
+def test_a_log_of_an_attempts_first_seconds_holds_those_frames_as_the_whole_log_did(
+    tmp_path: Path,
+) -> None:
+    """DAgger's control logs the expert's attempt for as long as the policy drove it."""
+
+    class SteerStraight:  # off the road at the first turn, and again after each hand-back
+        def plan(self, observation: dict[str, Any], info: dict[str, Any]) -> Plan:
+            return Plan(7.0, 0.0, 0.0, 0.0)
+
+    path = route_through(StreetGrid(seed=1000), (0, 0), 0, [STRAIGHT, LEFT, STRAIGHT, LEFT])
+    attempt = Attempt("T", "forward", path)
+    result = drive_attempt(attempt, SteerStraight(), LoopConfig())
+    assert len(result.interventions) >= 2
+    assert result.seconds == pytest.approx(result.trace["t"][-1], abs=0.011)
+    cut = (result.interventions[0].t + result.interventions[1].t) / 2
+    frames = {}
+    for name, seconds in (("whole", None), ("first", cut)):
+        log = tmp_path / name / "T-forward.mcap"
+        log.parent.mkdir()
+        _write_log(result, attempt, 1000, (64, 36), log, seconds)
+        run_ingest([log], log.parent / PROFILE, tmp_path / f"ds-{name}", IngestConfig(workers=1))
+        frames[name] = open_dataset(tmp_path / f"ds-{name}").frames()
+    whole, first = frames["whole"], frames["first"]
+
+    # As many frames as the whole log holds up to the cut (the cameras' timing is planned
+    # for the log's length, so not the very same instants), none after it, and only the
+    # takeovers before it.
+    def seconds(frames: pd.DataFrame) -> pd.Series:
+        return (frames["timestamp_ns"] - start_time_ns(1000)) / 1e9
+
+    assert abs(len(first) - int((seconds(whole) <= cut).sum())) <= 5 and seconds(first).max() <= cut
+    codes = first.loc[first["intervention"] >= 0, "intervention"].astype(int).tolist()
+    assert codes == [i.kind for i in result.interventions if i.t <= cut]
+    # The speed the log reports is the trace's: the same drive as far as it goes.
+    speed = pd.Series(result.trace["speed"], index=result.trace["t"])
+    assert first["speed"].to_numpy() == pytest.approx(
+        speed.reindex(seconds(first).to_numpy(), method="ffill").to_numpy(), abs=0.2
+    )
+
+
 @pytest.fixture
 def fleet_log(tmp_path: Path) -> tuple[Path, Path, SyntheticDrive]:
     """A synth drive as a fleet would log it: an "autonomy engaged" topic and nothing more,

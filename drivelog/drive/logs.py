@@ -13,6 +13,7 @@ of its speed plan, whose value is the car's speed).
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -59,10 +60,32 @@ def attempt_drive(
     return SyntheticDrive(cfg, driven=(attempt.path, trace), parked=parked)
 
 
+def first_seconds(result: AttemptResult, seconds: float) -> AttemptResult:
+    """The attempt as far as `seconds` into it: its trace, the expert's plans and the
+    interventions up to then (the scores stay the whole attempt's)."""
+    t = np.asarray(result.trace["t"])
+    n = max(int(np.searchsorted(t, seconds, side="right")), 2)  # a log needs two ticks
+    asked = int(np.searchsorted(np.asarray(result.expert["t"]), t[n - 1], side="right"))
+    return replace(
+        result,
+        trace={name: list(values[:n]) for name, values in result.trace.items()},
+        expert={name: list(values[:asked]) for name, values in result.expert.items()},
+        interventions=[i for i in result.interventions if i.t <= t[n - 1]],
+    )
+
+
 def write_attempt_log(
-    result: AttemptResult, attempt: Attempt, town: int, size: tuple[int, int], path: Path
+    result: AttemptResult,
+    attempt: Attempt,
+    town: int,
+    size: tuple[int, int],
+    path: Path,
+    seconds: float | None = None,
 ) -> int:
-    """Write the attempt's MCAP log to `path`; returns the number of messages."""
+    """Write the attempt's MCAP log to `path`, or with `seconds` its first that many seconds
+    (as long as another driver drove it: DAgger's control); returns the number of messages."""
+    if seconds is not None:
+        result = first_seconds(result, seconds)
     drive = attempt_drive(result, attempt, town, size)
     t = np.asarray(result.trace["t"])
     frames = drive.front_t

@@ -68,6 +68,7 @@ class AttemptResult:
     turns: list[tuple[int, bool]] = field(default_factory=list)  # (LEFT/RIGHT, succeeded)
     stops: list[bool] = field(default_factory=list)  # behind the stopping pace car: succeeded
     completed: bool = False  # reached the route's end
+    seconds: float = 0.0  # how long the attempt took, whoever drove
     stalled: bool = False  # a stall among the interventions: the policy kept the car still
     parked_m: list[float] = field(default_factory=list)  # the parked cars' rears on the route
     # At 100 Hz: drivelog.sim's DriveTrace fields, `engaged` (1 while the policy drives) and
@@ -259,6 +260,7 @@ class Referee(gymnasium.Wrapper[dict[str, Any], NDArray[Any], dict[str, Any], ND
         # A turn counts where the policy drove some of its span, and failed or got past its end.
         sim = self.sim
         self.result.completed = sim.completed
+        self.result.seconds = sim.t
         reached = sim.route_s
         self.result.turns = [
             (sim.path.junctions[k].action, not failed)

@@ -2,8 +2,9 @@
 A and B), each driven in both directions, every direction one attempt.
 
 A route is a walk over the town's junctions, seeded by the town: at every junction it goes
-straight, left or right (turns more often than in the training drives, so that a kilometre holds
-many manoeuvres), never back onto a street it has used and never into a junction it has passed.
+straight, left or right (by default turning more often than the training drives, so that a
+kilometre holds many manoeuvres; `turn_share` gives a training drive's odds instead, as DAgger's
+rounds drive), never back onto a street it has used and never into a junction it has passed.
 The other direction is the same streets driven back, in the other lane, every left a right.
 """
 
@@ -61,6 +62,7 @@ class Town:
 
     seed: int = DEFAULT_TOWN
     route_m: float = ROUTE_M
+    turn_share: float | None = None  # None: TEST_ACTION_PROBABILITIES
 
     @cached_property
     def grid(self) -> StreetGrid:
@@ -71,18 +73,27 @@ class Town:
         return daylight(self.seed)
 
     def attempts(self) -> list[Attempt]:
-        return town_attempts(self.seed, self.route_m)
+        return town_attempts(self.seed, self.route_m, self.turn_share)
 
 
-def town_attempts(town: int = DEFAULT_TOWN, route_m: float = ROUTE_M) -> list[Attempt]:
-    """The attempts of a town: A forward, A back, B forward, B back."""
+def town_attempts(
+    town: int = DEFAULT_TOWN, route_m: float = ROUTE_M, turn_share: float | None = None
+) -> list[Attempt]:
+    """The attempts of a town: A forward, A back, B forward, B back. Their routes turn at a
+    junction with TEST_ACTION_PROBABILITIES or, given `turn_share`, with a training drive's odds
+    (`drivelog synth --turn-share`: that share of junctions, half of them left)."""
     grid = StreetGrid(seed=town)
+    odds = (
+        TEST_ACTION_PROBABILITIES
+        if turn_share is None
+        else (1 - turn_share, turn_share / 2, turn_share / 2)
+    )
     attempts = []
     for k, route in enumerate("AB"):
         rng = np.random.default_rng([town, 0xD81E, k])
         start = (int(rng.integers(-8, 8)), int(rng.integers(-8, 8)))
         heading = int(rng.integers(4))
-        actions = _walk(start, heading, route_m / grid.block_m, rng)
+        actions = _walk(start, heading, route_m / grid.block_m, rng, odds)
         attempts.append(Attempt(route, "forward", route_through(grid, start, heading, actions)))
         back = reverse_actions(start, heading, actions)
         attempts.append(Attempt(route, "back", route_through(grid, *back)))
@@ -90,9 +101,14 @@ def town_attempts(town: int = DEFAULT_TOWN, route_m: float = ROUTE_M) -> list[At
 
 
 def _walk(
-    start: tuple[int, int], heading: int, blocks: float, rng: np.random.Generator
+    start: tuple[int, int],
+    heading: int,
+    blocks: float,
+    rng: np.random.Generator,
+    odds: tuple[float, float, float],
 ) -> list[int]:
-    """The actions of a self-avoiding walk of about `blocks` streets."""
+    """The actions of a self-avoiding walk of about `blocks` streets, choosing among the
+    actions that keep it self-avoiding by their `odds` (straight, left, right)."""
     node, h = start, heading
     seen = {node}
     actions: list[int] = []
@@ -107,7 +123,9 @@ def _walk(
                 options.append((action, turned))
         if not options:
             break
-        weights = np.array([TEST_ACTION_PROBABILITIES[a] for a, _ in options])
+        weights = np.array([odds[a] for a, _ in options])
+        if not weights.sum():  # only the turns the odds rule out are left
+            break
         action, h = options[int(rng.choice(len(options), p=weights / weights.sum()))]
         actions.append(action)
     return actions

@@ -53,7 +53,7 @@ def _synth_data(plan: Plan, out: Path, chain: Chain) -> tuple[Path, Path]:
     spec = plan.data.synth
     assert spec is not None
     routes = RouteConfig(lookahead_m=(plan.routes or Routes()).lookahead_m)
-    base = SynthConfig(minutes=spec.minutes, camera_size=spec.camera_size, labels=True)
+    base = SynthConfig(minutes=spec.minutes, camera_size=spec.camera_size, labels=spec.labels)
     folders = []
     for name, seeds, minutes, share in (
         ("train", spec.train_seeds, spec.minutes, spec.turn_share),

@@ -60,6 +60,9 @@ class SynthData:
     camera_size: tuple[int, int] = number(CPU_IMAGE_SIZE, IMAGE_SIDE)  # width, height
     # Of the training drives' junctions, where the route turns (the test drive keeps synth's).
     turn_share: float = number(SynthConfig().turn_share, PROPORTION)
+    # The front camera's depth, segmentation and flow (synth --labels), which the pretrainings
+    # learn from beside the images; false: perception pretrained by RGB reconstruction alone.
+    labels: bool = True
 
 
 @dataclass(frozen=True)

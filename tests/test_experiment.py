@@ -16,8 +16,9 @@ from drivelog import open_dataset
 from drivelog.errors import DrivelogError
 from drivelog.loader import ShardDataset
 from drivelog.shards import read_manifest
+from pipelines.chain import Chain
 from pipelines.config import PLANS
-from pipelines.experiment import run_experiment
+from pipelines.experiment import _synth_data, run_experiment
 from pipelines.experiment_plan import VARIANTS, load_plan, run_name
 from pipelines.experiment_report import findings, interval_verdict
 
@@ -174,12 +175,31 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
             share = float(stem.split("-")[0].removeprefix("turns")) / 100
             assert plan.data.synth == replace(control.data.synth, turn_share=share), name
             onset = 20.0
+        elif stem.startswith("rgb"):  # rgb-...: the control's drives without their labels
+            assert plan.data.synth is not None and control.data.synth is not None, name
+            assert plan.data.synth == replace(control.data.synth, labels=False), name
+            onset = 20.0
         else:  # onsetN-...: one dataset for every onset row
             assert plan.data == control.data, name
             onset = float(stem.split("-")[0].removeprefix("onset"))
         assert plan.routes.lookahead_m == onset, name
         budget = {"long": 9600, "longer": 38400, "longest": 76800}
         assert plan.training.steps == budget.get(stem.split("-")[-1], 2400), name
+
+
+def test_a_plans_drives_carry_labels_unless_it_says_not(tmp_path: Path) -> None:
+    synth = (
+        "[data.synth]\ntrain_seeds = [0]\nminutes = 0.1\ntest_minutes = 0.1\n"
+        "camera_size = [64, 36]\n"
+    )
+    for labels in (True, False):
+        (tmp_path / "plan.toml").write_text(
+            'variants = ["SV"]\n' + synth + f"labels = {str(labels).lower()}\n"
+        )
+        out = tmp_path / str(labels)
+        train, test = _synth_data(load_plan(tmp_path / "plan.toml"), out, Chain())
+        for dataset in (train, test):
+            assert bool(open_dataset(dataset).labels) is labels  # depth, segmentation, flow
 
 
 def test_the_shipped_plans_load_and_bad_ones_are_refused(tmp_path: Path) -> None:

@@ -57,9 +57,9 @@ class Car:
         acceleration asked of the drivetrain, after its limits. `steer_noise` is added to the
         wheel angle's change (a human hand's tremor)."""
         rate = limits.steer_rate_rps * dt
-        self.delta += np.clip(want_delta - self.delta, -rate, rate) + steer_noise
-        self.delta = float(np.clip(self.delta, -limits.max_steer_rad, limits.max_steer_rad))
-        asked = float(np.clip(want_accel, -limits.max_brake_mps2, limits.max_accel_mps2))
+        self.delta += clamp(want_delta - self.delta, -rate, rate) + steer_noise
+        self.delta = clamp(self.delta, -limits.max_steer_rad, limits.max_steer_rad)
+        asked = clamp(want_accel, -limits.max_brake_mps2, limits.max_accel_mps2)
         self.accel += (asked - self.accel) * dt / limits.accel_lag_s
         self.v = max(self.v + self.accel * dt, 0.0)
         if self.v == 0.0:
@@ -107,3 +107,9 @@ def track(plan: Plan, since_s: float, car: Car, gain: float) -> tuple[float, flo
 def wrap(angle: float) -> float:
     """An angle in [-pi, pi)."""
     return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
+def clamp(value: float, low: float, high: float) -> float:
+    """np.clip of one number, the same value, without NumPy's per-call cost (the loops clamp
+    several numbers every 100 Hz tick)."""
+    return float(min(max(value, low), high))

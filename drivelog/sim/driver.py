@@ -20,6 +20,7 @@ from drivelog.sim.car import (
     Car,
     CarLimits,
     Plan,
+    clamp,
     wheel_to_steering,
     wrap,
 )
@@ -123,8 +124,8 @@ def pedals(asked_mps2: float, v: float) -> tuple[float, float]:
     """(throttle, brake), each 0..1, of an asked acceleration at speed v: the throttle also
     overcomes the drag; a standing car holds the brake."""
     drag = 0.04 + 0.012 * v
-    throttle = np.clip((asked_mps2 + drag * 2.0) / 3.0, 0.0, 1.0) if asked_mps2 > -0.2 else 0.0
-    brake = np.clip(-asked_mps2 / 4.0, 0.0, 1.0) if asked_mps2 < -0.2 or v == 0.0 else 0.0
+    throttle = clamp((asked_mps2 + drag * 2.0) / 3.0, 0.0, 1.0) if asked_mps2 > -0.2 else 0.0
+    brake = clamp(-asked_mps2 / 4.0, 0.0, 1.0) if asked_mps2 < -0.2 or v == 0.0 else 0.0
     if v == 0.0:
         brake = max(brake, 0.3)
     return float(throttle), float(brake)

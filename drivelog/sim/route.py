@@ -48,9 +48,14 @@ class RoutePath:
     def index_at(self, s: float | FloatArray) -> NDArray[np.int64]:
         return np.clip(np.rint(np.asarray(s) / self.step_m).astype(np.int64), 0, len(self.s) - 1)
 
+    def index_of(self, s: float) -> int:
+        """`index_at` of one finite distance, without NumPy's per-call cost (the loops ask it
+        every tick): round() rounds half to even as np.rint does, so the same index."""
+        return min(max(round(s / self.step_m), 0), len(self.s) - 1)
+
     def pose_at(self, s: float, lateral_m: float = 0.0) -> tuple[float, float, float]:
         """x, y and heading at route distance `s`, `lateral_m` left of the lane's centre."""
-        i = int(self.index_at(s))
+        i = self.index_of(s)
         heading = float(self.heading[i])
         x = float(self.x[i]) - np.sin(heading) * lateral_m
         return float(x), float(self.y[i] + np.cos(heading) * lateral_m), heading

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.sim.car import clamp
 from drivelog.sim.route import RoutePath
 
 LENGTH_M = 4.5
@@ -36,7 +37,7 @@ class PaceCar:
         self.stops = 0  # stops begun
 
     def step(self, dt: float) -> None:
-        target = min(float(self.envelope[self.path.index_at(self.s)]), self.max_mps)
+        target = min(float(self.envelope[self.path.index_of(self.s)]), self.max_mps)
         if self.pause > 0:
             target = 0.0
             if self.v < 0.05:
@@ -44,7 +45,7 @@ class PaceCar:
         elif self.rng.random() < dt / STOP_EVERY_S:
             self.pause = float(self.rng.uniform(2.0, 6.0))
             self.stops += 1
-        self.v = max(self.v + float(np.clip(target - self.v, -3.0, 1.2)) * dt, 0.0)
+        self.v = max(self.v + clamp(target - self.v, -3.0, 1.2) * dt, 0.0)
         self.s += self.v * dt
 
     @property
@@ -69,5 +70,5 @@ def line_pose(
     path: RoutePath, line: NDArray[np.float64] | None, s_m: float
 ) -> tuple[float, float, float]:
     """x, y and heading at route distance `s_m` on `line` (+ left of the lane's centre)."""
-    offset = 0.0 if line is None else float(line[path.index_at(s_m)])
+    offset = 0.0 if line is None else float(line[path.index_of(s_m)])
     return path.pose_at(s_m, offset)

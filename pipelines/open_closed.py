@@ -13,12 +13,16 @@ report's other tables do.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.stats import spearmanr
 
+from drivelog import atomic
+from drivelog.records import read_json
+from pipelines.config import BASELINE
 from pipelines.figures import save_png
 
 #: Fewer runs than this say nothing about a rank correlation.
@@ -52,6 +56,25 @@ def open_closed(open_loop: dict[str, Any], closed: dict[str, Any]) -> dict[str, 
             "m_per_intervention": _m_per_intervention(closed[name]),
             "turn_success": _turn_success(closed[name]),
         }
+    return _correlated(runs)
+
+
+def across(studies: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """One correlation over many plans' runs: `studies` holds each plan's `open_closed`
+    result (its report's open_closed.json) by the plan's name; every run is named PLAN/RUN.
+    The constant predictor is left out: it is the same policy in every plan, and its copies
+    would rank as that many runs."""
+    runs = {
+        f"{plan}/{name}": run
+        for plan, result in studies.items()
+        for name, run in result["runs"].items()
+        if name != BASELINE
+    }
+    return _correlated(runs)
+
+
+def _correlated(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The runs, and the rank correlation of their balanced MAE with each closed-loop score."""
     correlations = {}
     for key in ("m_per_intervention", "turn_success"):
         pairs = [
@@ -129,3 +152,41 @@ def plot(result: dict[str, Any], path: Path) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     save_png(fig, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m pipelines.open_closed OUT... --to PREFIX`: the correlation across the
+    experiments in OUT (each `drivelog experiment`'s output folder, its plan named by the
+    folder), written as PREFIX.json and PREFIX.png; docs/turns.md's across the turn study."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m pipelines.open_closed")
+    parser.add_argument("outs", nargs="+", type=Path, help="drivelog experiment output folders")
+    parser.add_argument("--to", type=Path, required=True, help="PREFIX of the .json and .png")
+    args = parser.parse_args(argv)
+    studies = {}
+    for out in args.outs:
+        found = read_json(out / "open_closed.json")
+        if not isinstance(found, dict) or "runs" not in found:
+            print(f"{out}: no open_closed.json (not a driven drivelog experiment)", file=sys.stderr)
+            return 1
+        studies[out.name] = found
+    made, figure = args.to.with_suffix(".json"), args.to.with_suffix(".png")
+    ours = made.is_file() and "spearman" in (read_json(made) or {})
+    if (made.exists() or figure.exists()) and not ours:  # a file of someone else's
+        print(
+            f"{args.to}: {made.name} or {figure.name} is there and not this tool's; give "
+            "another --to",
+            file=sys.stderr,
+        )
+        return 1
+    result = across(studies)
+    atomic.write_json(made, result)
+    plot(result, figure)
+    for key, value in result["spearman"].items():
+        print(f"{key}: rho {value['rho']}, p {value['p']}, n {value['n']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from pipelines.open_closed import open_closed, plot, report
+from pipelines.open_closed import across, main, open_closed, plot, report
 
 
 def _open(mae: float) -> dict[str, Any]:
@@ -63,3 +64,43 @@ def test_runs_that_all_drive_alike_have_no_rank_correlation() -> None:
     open_loop = {name: _open(mae) for name, mae in (("a", 0.1), ("b", 0.2), ("c", 0.3))}
     closed = {name: _closed(1000, 5) for name in open_loop}
     assert open_closed(open_loop, closed)["spearman"]["m_per_intervention"]["rho"] is None
+
+
+def test_across_plans_every_model_run_counts_once_and_the_constant_not_at_all(
+    tmp_path: Path,
+) -> None:
+    def plan(maes: list[float], closed: list[dict[str, Any]]) -> dict[str, Any]:
+        names = [f"SV-seed{k}" for k in range(len(maes))]
+        open_loop = {n: _open(m) for n, m in zip(names, maes, strict=True)}
+        return open_closed(
+            {**open_loop, "constant": _open(0.8)},
+            {**dict(zip(names, closed, strict=True)), "constant": _closed(300, 20, (0, 4))},
+        )
+
+    # Within each plan the ranks agree; across the two, the lower errors drive farther too.
+    first = plan([0.30, 0.28], [_closed(1000, 10, (1, 4)), _closed(1000, 8, (2, 4))])
+    second = plan([0.20, 0.22], [_closed(1000, 2, (4, 4)), _closed(1000, 4, (3, 4))])
+    result = across({"one": first, "two": second})
+    assert sorted(result["runs"]) == [
+        "one/SV-seed0",
+        "one/SV-seed1",
+        "two/SV-seed0",
+        "two/SV-seed1",
+    ]
+    assert result["spearman"]["m_per_intervention"]["rho"] == pytest.approx(-1.0)
+    assert result["spearman"]["m_per_intervention"]["n"] == 4
+
+    for name, made in (("one", first), ("two", second)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "open_closed.json").write_text(json.dumps(made))
+    prefix = tmp_path / "study"
+    assert main([str(tmp_path / "one"), str(tmp_path / "two"), "--to", str(prefix)]) == 0
+    assert json.loads(prefix.with_suffix(".json").read_text()) == result
+    assert prefix.with_suffix(".png").stat().st_size > 1000
+    # Again over its own files; never over a user's, nor from a folder that is no experiment.
+    assert main([str(tmp_path / "one"), "--to", str(prefix)]) == 0
+    (tmp_path / "mine.json").write_text("{}")
+    assert main([str(tmp_path / "one"), "--to", str(tmp_path / "mine")]) == 1
+    assert (tmp_path / "mine.json").read_text() == "{}"
+    assert main([str(tmp_path), "--to", str(tmp_path / "other")]) == 1
+    assert not (tmp_path / "other.json").exists()

@@ -271,6 +271,11 @@ def control_verdict(rounds: list[dict[str, Any]], controls: list[dict[str, Any]]
     return f"not told apart at these intervals (they overlap): {shown}"
 
 
+def _taken(side: dict[str, Any]) -> str:
+    """Turns taken of those reached: k/n."""
+    return f"{round((side['rate'] or 0) * side['n'])}/{side['n']}"
+
+
 def report(dagger: dict[str, Any]) -> list[str]:
     """The report's DAgger section: m/int per round with its interval, and interventions by
     type per round."""
@@ -285,9 +290,9 @@ def report(dagger: dict[str, Any]) -> list[str]:
         f"earlier data and trains ({cfg['retrain']}). Every round is scored in the held-out "
         "town without the pace car (docs/dagger.md). ![dagger](dagger.png)",
         "",
-        "| round | m/int: manoeuvres | distance (m) | training rows | frames the policy drove "
-        "| " + " | ".join(INTERVENTIONS) + " |",
-        "|---|---|---|---|---|" + "---|" * len(INTERVENTIONS),
+        "| round | m/int: manoeuvres | distance (m) | turns left | turns right | training rows "
+        "| frames the policy drove | " + " | ".join(INTERVENTIONS) + " |",
+        "|---|---|---|---|---|---|---|" + "---|" * len(INTERVENTIONS),
     ]
     controls = dagger.get("controls", [])[1:]  # the first is round 0 itself
     for label, row in [
@@ -297,9 +302,10 @@ def report(dagger: dict[str, Any]) -> list[str]:
         s = row["closed_loop"]
         rows, policy = row["rows"]["train"], (row["policy_frames"] or {}).get("policy", "-")
         counts = " | ".join(str(s["interventions"]["by_type"][k]) for k in INTERVENTIONS)
+        turns = " | ".join(_taken(s["success"][side]) for side in ("left", "right"))
         lines.append(
             f"| {label} | {m_per_intervention_text(_m_per_intervention(row))} | "
-            f"{s['distance_m']['manoeuvres']:.0f} | {rows} | {policy} | {counts} |"
+            f"{s['distance_m']['manoeuvres']:.0f} | {turns} | {rows} | {policy} | {counts} |"
         )
     lines += ["", f"After the last round: {dagger['verdict']}."]
     if controls:

@@ -8,6 +8,9 @@ round's drive datasets so far (DAgger's aggregate: each drive once), the frames 
 drove relabelled by the expert or left out, and trains round r on them: from round r-1's
 weights (`continue`) or from the pretrained encoder alone (`scratch`). Every round's policy is
 driven in the held-out town as the plan's runs are, and scored by `drivelog drive`'s own code.
+Beside each round its control (`control`): the expert drives the round's very attempts for as
+long as the policy drove each, and those drives are aggregated and trained as the round's are,
+so that a round and its control differ in whose states the data holds, not in its amount.
 A finished stage of a round is never done again: an interrupted plan goes on.
 """
 
@@ -83,7 +86,7 @@ def run_dagger(
     held-out scores, each control's beside them, and the verdicts."""
     root = out / FOLDER
     runs, drives, rounds = [inputs.first], [], [_round(0, inputs.shards, inputs.train)]
-    controls, expert, checks = [inputs.first], [], [_round(0, inputs.shards, inputs.train)]
+    controls, expert, checks = [inputs.first], [], [dict(rounds[0])]  # round 0 starts both
     for r in range(1, spec.rounds + 1):
         folder = root / f"round-{r}"
         drives += _drive_towns(spec, towns, runs[-1], folder, inputs.turn_share, chain)

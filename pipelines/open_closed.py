@@ -21,6 +21,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from drivelog import atomic
+from drivelog.dataset import BALANCE_RECORD
 from drivelog.records import read_json
 from pipelines.config import BASELINE
 from pipelines.figures import save_png
@@ -154,6 +155,16 @@ def plot(result: dict[str, Any], path: Path) -> None:
     save_png(fig, path)
 
 
+def _test_balancing(out: Path) -> str:
+    """How an experiment's synthetic test split is balanced (its bins and rule), which weighs
+    its balanced MAE; "" where the plan named its own datasets (not known here)."""
+    record = read_json(out / "data" / "test" / BALANCE_RECORD)
+    if not isinstance(record, dict):
+        return ""
+    cfg = record.get("config", {})
+    return ", ".join(f"{k} {cfg.get(k)}" for k in ("steering_bins", "speed_bins", "within"))
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m pipelines.open_closed OUT... --to PREFIX`: the correlation across the
     experiments in OUT (each `drivelog experiment`'s output folder, its plan named by the
@@ -164,13 +175,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("outs", nargs="+", type=Path, help="drivelog experiment output folders")
     parser.add_argument("--to", type=Path, required=True, help="PREFIX of the .json and .png")
     args = parser.parse_args(argv)
-    studies = {}
+    studies, balanced = {}, {}
     for out in args.outs:
         found = read_json(out / "open_closed.json")
         if not isinstance(found, dict) or "runs" not in found:
             print(f"{out}: no open_closed.json (not a driven drivelog experiment)", file=sys.stderr)
             return 1
         studies[out.name] = found
+        balanced[out] = _test_balancing(out)
+    if len(set(balanced.values())) > 1:  # balanced MAEs weighed otherwise: not one scale
+        shown = "; ".join(f"{out}: {how}" for out, how in balanced.items())
+        print(
+            f"the test splits are balanced otherwise ({shown}): their balanced MAEs do not compare",
+            file=sys.stderr,
+        )
+        return 1
     made, figure = args.to.with_suffix(".json"), args.to.with_suffix(".png")
     ours = made.is_file() and "spearman" in (read_json(made) or {})
     if (made.exists() or figure.exists()) and not ours:  # a file of someone else's

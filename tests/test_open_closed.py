@@ -104,3 +104,10 @@ def test_across_plans_every_model_run_counts_once_and_the_constant_not_at_all(
     assert (tmp_path / "mine.json").read_text() == "{}"
     assert main([str(tmp_path), "--to", str(tmp_path / "other")]) == 1
     assert not (tmp_path / "other.json").exists()
+    # Test splits balanced otherwise weigh their balanced MAE otherwise: not pooled.
+    for name, within in (("one", "all"), ("two", "command")):
+        (tmp_path / name / "data" / "test").mkdir(parents=True)
+        record = {"config": {"steering_bins": 10, "speed_bins": 5, "within": within}}
+        (tmp_path / name / "data" / "test" / "balance.json").write_text(json.dumps(record))
+    assert main([str(tmp_path / "one"), str(tmp_path / "two"), "--to", str(tmp_path / "b")]) == 1
+    assert not (tmp_path / "b.json").exists()

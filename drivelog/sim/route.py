@@ -92,6 +92,12 @@ def _turn_geometry(action: int, half: float, radius: float) -> tuple[float, floa
     return -half - radius, half + radius
 
 
+def turn_odds(turn_share: float) -> tuple[float, float, float]:
+    """Straight, left and right odds at a junction for routes that turn at `turn_share` of
+    their junctions, as often left as right."""
+    return (1 - turn_share, turn_share / 2, turn_share / 2)
+
+
 def build_route(
     grid: StreetGrid,
     length_m: float,
@@ -104,9 +110,9 @@ def build_route(
     """A route of at least `length_m`, starting at junction (0, 0) heading east, that turns
     at `turn_share` of its junctions, as often left as right."""
     walk = _Walk(grid, step_m, left_radius_m, right_radius_m)
-    actions = (1 - turn_share, turn_share / 2, turn_share / 2)  # straight, left, right
+    odds = turn_odds(turn_share)
     while walk.total < length_m:
-        walk.through(int(rng.choice(3, p=actions)))
+        walk.through(int(rng.choice(3, p=odds)))
     return walk.path()
 
 

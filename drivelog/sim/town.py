@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from drivelog.config import ClosedLoopConfig, RouteConfig
 from drivelog.routes import LEFT, RIGHT, STRAIGHT, commands_for, detect_turns, heading_from_yaw
 from drivelog.sim.render import daylight
-from drivelog.sim.route import HEADINGS, RoutePath, reverse_actions, route_through
+from drivelog.sim.route import HEADINGS, RoutePath, reverse_actions, route_through, turn_odds
 from drivelog.sim.world import StreetGrid
 
 ROUTE_M = 1000.0
@@ -83,11 +83,7 @@ def town_attempts(
     junction with TEST_ACTION_PROBABILITIES or, given `turn_share`, with a training drive's odds
     (`drivelog synth --turn-share`: that share of junctions, half of them left)."""
     grid = StreetGrid(seed=town)
-    odds = (
-        TEST_ACTION_PROBABILITIES
-        if turn_share is None
-        else (1 - turn_share, turn_share / 2, turn_share / 2)
-    )
+    odds = TEST_ACTION_PROBABILITIES if turn_share is None else turn_odds(turn_share)
     attempts = []
     for k, route in enumerate("AB"):
         rng = np.random.default_rng([town, 0xD81E, k])

@@ -139,7 +139,7 @@ def _train(
         takeover_window_s=spec.takeover_window_s,
     )
     chain.shards(datasets, shards, inputs.test, cfg)
-    chain.features(shards, inputs.perception, inputs.training.channel_scale)
+    chain.features(shards, inputs.perception, inputs.training.channel_scale, ["front"])  # SV's
     go_on = spec.retrain == "continue"
     return chain.run(
         shards,
@@ -323,18 +323,19 @@ def report(dagger: dict[str, Any]) -> list[str]:
 
 
 def plot(dagger: dict[str, Any], path: Path) -> None:
-    """m/int per round with its 95 % interval, and interventions by type per round."""
+    """m/int per round with its 95 % interval, and interventions by type per round, each beside
+    its expert-only control where the plan has them."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = dagger["rounds"]
+    rows, controls = dagger["rounds"], dagger.get("controls", [])[1:]
     x = np.array([row["round"] for row in rows])
-    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10.5, 3.5))
     series = [
         ("rounds", rows, 0.0, "C0"),
-        ("expert-only controls", dagger.get("controls", [])[1:], 0.15, "C1"),
+        ("expert-only controls", controls, 0.15, "C1"),
     ]
     for name, points, shift, colour in series:
         for k, row in enumerate(points):
@@ -352,20 +353,33 @@ def plot(dagger: dict[str, Any], path: Path) -> None:
                 color=colour,
                 label=name if k == 0 else None,
             )
-    if dagger.get("controls"):
+    if controls:
         left.legend(fontsize=7)
     left.set_yscale("log")  # rounds may differ by orders of magnitude, with wide intervals
     left.set_xlabel("round")
     left.set_ylabel("m per intervention (held-out town)")
     left.set_xticks(x)
     left.grid(alpha=0.3)
-    bottom = np.zeros(len(rows))
-    for kind in INTERVENTIONS:
-        counts = np.array([row["closed_loop"]["interventions"]["by_type"][kind] for row in rows])
-        right.bar(x, counts, bottom=bottom, label=kind)
-        bottom += counts
+    _stacked_interventions(right, rows, -0.2 if controls else 0.0, "", label=True)
+    _stacked_interventions(right, controls, 0.2, "//", label=False)
+    right.set_title("rounds (plain), controls (hatched)" if controls else "", fontsize=8)
     right.set_xlabel("round")
     right.set_ylabel("interventions")
     right.set_xticks(x)
-    right.legend(fontsize=7)
+    right.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # clear of the bars
     save_png(fig, path)
+
+
+def _stacked_interventions(
+    axes: Any, rows: list[dict[str, Any]], shift: float, hatch: str, *, label: bool
+) -> None:
+    """One stacked bar of interventions by type per row, at its round + `shift`, each type in
+    the same colour whether round or control."""
+    x = np.array([row["round"] for row in rows]) + shift
+    bottom = np.zeros(len(rows))
+    for k, kind in enumerate(INTERVENTIONS):
+        counts = np.array([row["closed_loop"]["interventions"]["by_type"][kind] for row in rows])
+        axes.bar(
+            x, counts, 0.4, bottom=bottom, color=f"C{k}", hatch=hatch, label=kind if label else None
+        )
+        bottom += counts

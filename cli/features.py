@@ -15,8 +15,9 @@ def register(commands: Any) -> None:
         "features",
         help="run the frozen perception encoder once over the shards, for fast training",
         description="Run the perception encoder (WEIGHTS, as given to drivelog train "
-        "--perception-weights) once over every frame and camera of SHARDS and store its "
-        "output in FEATURES/<fingerprint>/ (default SHARDS/features), row for row with the "
+        "--perception-weights) once over every frame and camera (or the --cameras given) of "
+        "SHARDS and store its output in FEATURES/<fingerprint>/ (default SHARDS/features), "
+        "row for row with the "
         "shards. drivelog train then reads these in place of the images whenever the run's "
         "perception is frozen and is this encoder, which makes each step many times cheaper. "
         "See docs/features.md.",
@@ -52,6 +53,12 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--batch-size", type=number(int, BATCH), default=16, help="images per encoder pass (16)"
     )
+    parser.add_argument(
+        "--cameras",
+        nargs="+",
+        metavar="CAMERA",
+        help="the cameras to cache (default: every camera of the shards; SV reads front alone)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -65,10 +72,11 @@ def run(args: argparse.Namespace) -> int:
         channel_scale=args.channel_scale,
         dtype=args.dtype,
         batch_size=args.batch_size,
+        cameras=args.cameras,
     )
-    rows = sum(s["rows"] for s in record["splits"].values())
+    rows, cameras = sum(s["rows"] for s in record["splits"].values()), len(record["cameras"])
     print(
-        f"features: {record['folder']} ({rows} rows x {len(record['cameras'])} cameras, "
+        f"features: {record['folder']} ({rows} rows x {cameras} camera{'s' * (cameras != 1)}, "
         f"{record['dtype']} {'x'.join(map(str, record['shape']))})"
     )
     return 0

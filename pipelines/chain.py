@@ -208,10 +208,14 @@ class Chain:
             run_pretrain_flow(train, out, cfg, heldout=heldout, echo=_quiet)
         return out
 
-    def features(self, shards: Path, weights: Path, channel_scale: float) -> dict[str, Any]:
-        """The frozen encoder's output over every frame of the shards (drivelog features),
-        which skips itself when its record matches."""
-        return run_features(shards, weights, channel_scale=channel_scale, echo=_quiet)
+    def features(
+        self, shards: Path, weights: Path, channel_scale: float, cameras: list[str]
+    ) -> dict[str, Any]:
+        """The frozen encoder's output over every frame of the shards for `cameras` (drivelog
+        features), which skips itself when its record matches."""
+        return run_features(
+            shards, weights, channel_scale=channel_scale, cameras=cameras, echo=_quiet
+        )
 
     def run(
         self,

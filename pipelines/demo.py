@@ -109,7 +109,7 @@ def _train(out: Path, cfg: DemoConfig, chain: Chain, echo: Callable[[str], None]
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in pretrained["heads"].items()
     )
     echo(f"perception:  {weights}  (pretraining losses: {heads})")
-    cached = chain.features(out / "shards", weights, cfg.channel_scale)
+    cached = chain.features(out / "shards", weights, cfg.channel_scale, ["front"])  # SV's
     echo(f"features:    {cached['folder']}  (the frozen encoder's output, for training)")
     train = TrainConfig(
         steps=cfg.steps,

@@ -23,6 +23,7 @@ from typing import Any
 from drivelog import atomic
 from drivelog.config import ClosedLoopConfig, ExportConfig, RouteConfig, SynthConfig
 from drivelog.dataset import RECORD as DATASET_RECORD
+from drivelog.model import ModelConfig
 from drivelog.shards import is_shards
 from drivelog.weights import flow_errors_of
 from pipelines.chain import Chain, RunSpec
@@ -161,9 +162,21 @@ def _prepare(plan: Plan, out: Path, chain: Chain) -> tuple[list[Path], list[Path
         )
         flow = chain.flow(train, out / "flow.safetensors", cfg, test)
     # Every variant with this frozen encoder trains from its cached output (docs/features.md).
-    cached = chain.features(shards, weights, t.channel_scale)
+    cached = chain.features(shards, weights, t.channel_scale, feature_cameras(plan.variants))
     chain.echo(f"features: {cached['folder']}")
     return train, test, flow
+
+
+def feature_cameras(variants: tuple[str, ...]) -> list[str]:
+    """The cameras whose cached features the variants read: those of every variant that
+    trains on a frozen encoder without flow (MVF and the end-to-end variants read images);
+    the front camera where none does, so that a plan's cache stays one small folder."""
+    cameras = {"front"}
+    for name in variants:
+        spec = VARIANTS[name]
+        if spec["model"] != "mvf" and not spec.get("e2e", False):
+            cameras |= set(ModelConfig(kind=spec["model"]).cameras)
+    return sorted(cameras, key=ModelConfig(kind="mv").cameras.index)
 
 
 @atomic.writes_to("out", "experiment", inputs=("plan_path",))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -130,19 +130,23 @@ def run_features(
     channel_scale: float | None = None,
     dtype: str = "float16",
     batch_size: int = 16,
+    cameras: Sequence[str] | None = None,
     echo: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Cache the encoder's features over every split and camera of SHARDS; returns the record,
-    with `folder`: where they are.
+    """Cache the encoder's features over every split of SHARDS, for `cameras` (default: every
+    camera the shards have; SV reads the front camera's alone); returns the record, with
+    `folder`: where they are. A cache of these shards and encoder that holds these cameras
+    and more is current.
 
     Raises:
-        DrivelogError: no shards, weights that do not fit, an unknown dtype, or FEATURES
-            holding something that is not drivelog's.
+        DrivelogError: no shards, weights that do not fit, an unknown dtype or camera, or
+            FEATURES holding something that is not drivelog's.
     """
     echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     if dtype not in FEATURE_DTYPES:
         raise DrivelogError(f"--dtype {dtype}: choose one of {', '.join(FEATURE_DTYPES)}")
     manifest = read_manifest(shards)
+    wanted = _cameras(manifest, cameras)
     policy = DrivingPolicy(ModelConfig(channel_scale=perception_scale(weights, channel_scale)))
     load_perception(policy, weights)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -152,22 +156,41 @@ def run_features(
     folder = root / folder_name(fingerprint)
     with atomic.sole_writer(root, "features"):
         # The same test of currency that training applies to a cache before it reads one.
-        current, _ = find_feature_set(root, shards, fingerprint, list(manifest.cameras))
+        current, _ = find_feature_set(root, shards, fingerprint, wanted)
         if current is not None:
-            echo(f"{folder}: already made for this encoder and these shards")
+            echo(f"{folder}: already made for this encoder, these shards and cameras")
             return {**read_json(folder / RECORD), "folder": str(folder)}
         if (folder / RECORD).is_file():
             _refuse_foreign_files(folder)
-            echo(f"{folder}: stale (made from other shards or weights); making it again")
+            echo(
+                f"{folder}: stale (made from other shards or weights, or for fewer cameras); "
+                "making it again"
+            )
         elif folder.exists():
             atomic.refuse_unless_own(folder, "drivelog features", lambda _: False)
         _remove_partials(root, folder.name)
         with atomic.atomic_path(folder) as tmp:
             encoder = {"fingerprint": fingerprint, "weights": str(weights.resolve())}
             record = _write_features(
-                shards, manifest, tmp, policy, encoder, dtype, batch_size, echo
+                shards, manifest, tmp, policy, encoder, wanted, dtype, batch_size, echo
             )
     return {**record, "folder": str(folder)}
+
+
+def _cameras(manifest: ShardManifest, cameras: Sequence[str] | None) -> list[str]:
+    """The cameras asked for, in the shards' order; every one of the shards' by default.
+
+    Raises:
+        DrivelogError: a camera the shards do not have, or none asked for.
+    """
+    if cameras is None:
+        return list(manifest.cameras)
+    unknown = sorted(set(cameras) - set(manifest.cameras))
+    if unknown or not cameras:
+        have = ", ".join(manifest.cameras)
+        what = f"no camera {unknown[0]}" if unknown else "no camera asked for"
+        raise DrivelogError(f"--cameras: the shards have {have}; {what}")
+    return [c for c in manifest.cameras if c in cameras]
 
 
 def _write_features(
@@ -176,16 +199,16 @@ def _write_features(
     tmp: StoragePath,
     policy: DrivingPolicy,
     encoder: dict[str, str],
+    cameras: list[str],
     dtype: str,
     batch_size: int,
     echo: Callable[[str], None],
 ) -> dict[str, Any]:
-    """Every shard's features into the folder `tmp`, and its record last (`encoder`: its
-    fingerprint and weights); the record."""
+    """Every shard's features of `cameras` into the folder `tmp`, and its record last
+    (`encoder`: its fingerprint and weights); the record."""
     t0, rows = time.monotonic(), 0
     splits: dict[str, Any] = {}
     shape: list[int] = []
-    cameras = list(manifest.cameras)
     tmp.mkdir(parents=True)
     for split, info in manifest.splits.items():
         for shard in info.shards:

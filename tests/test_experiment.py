@@ -18,7 +18,7 @@ from drivelog.loader import ShardDataset
 from drivelog.shards import read_manifest
 from pipelines.chain import Chain
 from pipelines.config import PLANS
-from pipelines.experiment import _synth_data, run_experiment
+from pipelines.experiment import _synth_data, feature_cameras, run_experiment
 from pipelines.experiment_plan import VARIANTS, load_plan, run_name
 from pipelines.experiment_report import findings, interval_verdict
 
@@ -179,12 +179,27 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
             assert plan.data.synth is not None and control.data.synth is not None, name
             assert plan.data.synth == replace(control.data.synth, labels=False), name
             onset = 20.0
+        elif stem.startswith("size"):  # sizeW-...: the control's drives W pixels wide
+            assert plan.data.synth is not None and control.data.synth is not None, name
+            width = int(stem.split("-")[0].removeprefix("size"))
+            size = (width, width * 9 // 16)
+            assert plan.data.synth == replace(control.data.synth, camera_size=size), name
+            onset = 20.0
         else:  # onsetN-...: one dataset for every onset row
             assert plan.data == control.data, name
             onset = float(stem.split("-")[0].removeprefix("onset"))
         assert plan.routes.lookahead_m == onset, name
         budget = {"long": 9600, "longer": 38400, "longest": 76800}
         assert plan.training.steps == budget.get(stem.split("-")[-1], 2400), name
+
+
+def test_a_plan_caches_the_features_of_the_cameras_its_variants_read_and_no_more() -> None:
+    """SV and its trend read the front camera's features; MV the side cameras' too; MVF and the
+    end-to-end variants read images."""
+    assert feature_cameras(("SV", "SV75", "SV25")) == ["front"]
+    assert feature_cameras(("MVF", "SVE2E", "SVE2EFT", "SVE2EPT")) == ["front"]
+    assert feature_cameras(("SV", "MV", "MVF")) == ["front", "left", "right"]
+    assert feature_cameras(tuple(VARIANTS)) == ["front", "left", "right"]
 
 
 def test_a_plans_drives_carry_labels_unless_it_says_not(tmp_path: Path) -> None:

@@ -222,6 +222,43 @@ def test_features_of_other_shards_are_stale_refused_and_made_again(
     assert again["inputs"] == f"cached features {made['folder']}"
 
 
+def test_the_cameras_asked_for_alone_and_a_cache_of_more_cameras_serves_fewer(
+    shards: Path, weights: Path, tmp_path: Path
+) -> None:
+    """SV reads the front camera alone, so its plans cache that one (a third of the work); MV
+    then finds it short of its side cameras, reads images and says so, and drivelog features
+    makes the cache again with all three, which serves SV as well."""
+    made = run_features(shards, weights, channel_scale=CHANNEL_SCALE, cameras=["front"], **QUIET)
+    folder = Path(str(made["folder"]))
+    assert made["cameras"] == ["front"]
+    shard = read_manifest(shards).splits["train"].shards[0]
+    assert pq.ParquetFile(folder / shard).schema_arrow.names == [
+        "episode",
+        "frame",
+        "front",
+    ]
+    assert train(shards, tmp_path / "sv", weights, steps=2, model="sv")["inputs"] == (
+        f"cached features {folder}"
+    )
+    assert train(shards, tmp_path / "mv", weights, steps=2)["inputs"] == (
+        f"images: {folder}: no features of camera left"
+    )
+    lines: list[str] = []
+    again = run_features(shards, weights, channel_scale=CHANNEL_SCALE, echo=lines.append)
+    assert again["cameras"] == ["front", "left", "right"]
+    assert any("or for fewer cameras); making it again" in line for line in lines)
+    lines.clear()  # the three cameras' cache is current for the front one alone, in any order
+    run_features(
+        shards, weights, channel_scale=CHANNEL_SCALE, cameras=["right", "front"], echo=lines.append
+    )
+    assert lines == [f"{folder}: already made for this encoder, these shards and cameras"]
+    for cameras, why in (([], "no camera asked for"), (["rear"], "no camera rear")):
+        with pytest.raises(
+            DrivelogError, match=f"--cameras: the shards have front, left, right; {why}"
+        ):
+            run_features(shards, weights, channel_scale=CHANNEL_SCALE, cameras=cameras, **QUIET)
+
+
 def test_a_second_run_makes_nothing_and_only_its_own_files_are_touched(
     shards: Path, weights: Path, tmp_path: Path
 ) -> None:
@@ -235,7 +272,7 @@ def test_a_second_run_makes_nothing_and_only_its_own_files_are_touched(
     leftover.mkdir()
     lines: list[str] = []
     run_features(shards, weights, root, channel_scale=CHANNEL_SCALE, echo=lines.append)
-    assert lines == [f"{folder}: already made for this encoder and these shards"]
+    assert lines == [f"{folder}: already made for this encoder, these shards and cameras"]
     assert {p: p.stat().st_mtime_ns for p in folder.rglob("*")} == stamps
     assert (root / "notes.txt").read_text() == "mine"
     # A folder of the user's where the cache would go is never replaced.
@@ -310,6 +347,13 @@ def test_the_command_line(
     )
     assert main(["features", str(shards), "--perception", str(weights)]) == 1  # width 1: no fit
     assert "another --channel-scale?" in capsys.readouterr().err
+    front = ["--out", str(tmp_path / "front"), "--cameras", "front"]
+    assert main([*args, *front]) == 0
+    assert "x 1 camera, float16" in capsys.readouterr().out
+    assert main([*args, "--out", str(tmp_path / "rear"), "--cameras", "rear"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("--cameras: the shards have front, left, right; no camera rear")
+    assert len(err.splitlines()) == 1 and not (tmp_path / "rear").exists()
 
 
 def test_a_run_reads_cached_features_in_its_own_process_by_default(

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from drivelog import LogError, open_log
-from drivelog.logs.mcap import McapLog
+from drivelog.logs.mcap import McapLog, _chunk_messages
 from tests.conftest import SHARED_DATA
 
 CONFORMANCE = SHARED_DATA / "mcap-conformance"
@@ -158,6 +158,15 @@ def _with_damaged_chunk(clean: Path, out: Path, which: int) -> tuple[int, int]:
     return chunk.message_start_time, chunk.message_end_time
 
 
+def _stream_chunks(path: Path) -> list:
+    """The chunk records of an MCAP file in file order, as mcap's stream reader gives them."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    with path.open("rb") as f:
+        return [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+
+
 def _times(path: Path) -> tuple[list[tuple[str, int]], str | None]:
     with open_log(path) as log:
         return [(m.topic, m.log_time_ns) for m in log.messages(decode=False)], log.damage
@@ -229,3 +238,50 @@ def test_a_chunk_whose_header_is_zeroed_is_not_lost_silently(
     assert (
         "does not match its chunk index" if index == "indexed" else "where its index lists"
     ) in (damage)
+
+
+def test_a_chunk_is_framed_as_mcap_frames_it_and_a_record_past_its_end_is_damage(
+    tmp_path: Path,
+) -> None:
+    """The reader frames a chunk's records itself (mcap's breakup_chunk was an eighth of
+    ingest's work): on an uncompressed chunk without a CRC, the one case where nothing else
+    catches a cut record, the same messages as mcap's, and a length that runs past the chunk's
+    end is damage (mcap gives the record cut short), the chunk skipped and said so."""
+    from mcap.stream_reader import breakup_chunk
+    from mcap.writer import CompressionType, Writer
+
+    path = tmp_path / "plain.mcap"
+    with path.open("wb") as f:
+        writer = Writer(f, compression=CompressionType.NONE, enable_crcs=False, chunk_size=200)
+        writer.start()
+        channel = writer.register_channel("/n", "json", schema_id=0)
+        for k in range(12):
+            writer.add_message(channel, log_time=k, publish_time=k, data=b'{"k": %d}' % k)
+        writer.finish()
+    chunks = _stream_chunks(path)
+    assert len(chunks) > 2 and all(c.uncompressed_crc == 0 for c in chunks)
+    channels: dict = {}
+    for chunk in chunks:
+        ours = [
+            (m.channel_id, m.log_time, m.publish_time, m.sequence, m.data)
+            for _, _, m in _chunk_messages(chunk, channels, {})
+        ]
+        theirs = [
+            (m.channel_id, m.log_time, m.publish_time, m.sequence, m.data)
+            for m in breakup_chunk(chunk)
+            if type(m).__name__ == "Message"
+        ]
+        assert ours == theirs and ours
+    data = bytearray(path.read_bytes())
+    # The second chunk's records begin after its opcode, length, times, size, CRC, an empty
+    # compression name and the records' length; the first message's length is made too long.
+    at = _chunks(path)[1].chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4 + 4 + 8
+    while data[at] != 0x05:
+        at += 1 + 8 + int.from_bytes(data[at + 1 : at + 9], "little")
+    data[at + 1 : at + 9] = (10**6).to_bytes(8, "little")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bytes(data))
+    got, damage = _times(cut)
+    assert damage is not None and "1 damaged chunk skipped" in damage
+    expected, _ = _times(path)
+    assert 0 < len(got) < len(expected) and set(got) < set(expected)

@@ -5,18 +5,22 @@ from __future__ import annotations
 import heapq
 import io
 import json
+import struct
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+import lz4.frame
 import numpy as np
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.summary import Summary
 
 from drivelog.errors import LogError
@@ -367,23 +371,65 @@ def _check_against_index(chunk: Chunk, index: Any) -> None:
         raise McapError("the chunk's header does not match its chunk index entry")
 
 
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
 def _chunk_messages(
     chunk: Chunk, channels: dict[int, Channel], schemas: dict[int, Schema]
 ) -> list[tuple[Schema | None, Channel, Message]]:
     """A chunk's messages, after its CRC is checked; Schema and Channel records in it are added
-    to `channels` and `schemas`. Raises on damage (the caller skips the chunk)."""
+    to `channels` and `schemas`. Raises on damage (the caller skips the chunk).
+
+    The records are framed here with struct over the chunk's bytes, not by mcap's
+    breakup_chunk, whose reading field by field through a stream was an eighth of ingest's
+    work; a record that runs past the chunk's end is damage here (mcap returns it cut short).
+    """
+    data = _chunk_bytes(chunk)
     out = []
-    for record in breakup_chunk(chunk, validate_crc=True):
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            channel = channels.get(record.channel_id)
+    at, end = 0, len(data)
+    while at < end:
+        if end - at < _RECORD_HEAD.size:
+            raise McapError("a record's header runs past the end of its chunk")
+        opcode, length = _RECORD_HEAD.unpack_from(data, at)
+        at += _RECORD_HEAD.size
+        if length > end - at:
+            raise McapError("a record runs past the end of its chunk")
+        if opcode == Opcode.MESSAGE:
+            if length < _MESSAGE_HEAD.size:
+                raise McapError("a message record shorter than its fields")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, at)
+            channel = channels.get(channel_id)
             if channel is None:
-                raise McapError(f"message on unknown channel {record.channel_id}")
-            out.append((schemas.get(channel.schema_id), channel, record))
+                raise McapError(f"message on unknown channel {channel_id}")
+            body = data[at + _MESSAGE_HEAD.size : at + length]
+            message = Message(channel_id, log_time, body, publish_time, sequence)
+            out.append((schemas.get(channel.schema_id), channel, message))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            fields = ReadDataStream(io.BytesIO(data[at : at + length]))
+            if opcode == Opcode.SCHEMA:
+                schema = Schema.read(fields)
+                schemas[schema.id] = schema
+            else:
+                channel = Channel.read(fields)
+                channels[channel.id] = channel
+        at += length  # any other record a chunk may hold is passed over, as mcap does
     return out
+
+
+def _chunk_bytes(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed, after their CRC is checked (0: none was written)."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise McapError(f"chunk compression {chunk.compression!r} is not supported")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(data), chunk)
+    return bytes(data)
 
 
 class _StreamScan:

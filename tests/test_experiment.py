@@ -184,6 +184,12 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
             assert plan.data.synth is not None and control.data.synth is not None, name
             assert plan.data.synth == replace(control.data.synth, labels=False), name
             onset = 20.0
+        elif stem.startswith("bins"):  # binsK-...: the control balanced over K steering bins
+            assert plan.data == control.data and plan.balance is not None, name
+            bins = int(stem.split("-")[0].removeprefix("bins"))
+            assert control.balance is not None, name
+            assert plan.balance == replace(control.balance, steering_bins=bins), name
+            onset = 20.0
         elif stem.startswith("size"):  # sizeW-...: the control's drives W pixels wide
             assert plan.data.synth is not None and control.data.synth is not None, name
             width = int(stem.split("-")[0].removeprefix("size"))

@@ -12,6 +12,7 @@ import pytest
 
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
+from drivelog.model import ModelConfig
 from drivelog.runs import final_model
 from pipelines.chain import Chain, RunSpec
 from pipelines.config import PretrainConfig
@@ -28,7 +29,8 @@ def _made(chain: Chain, root: Path) -> dict[str, Path]:
     chain.dataset([drive.log], drive.profile, root / "ds")
     chain.shards([root / "ds"], root / "shards", [], EXPORT)
     chain.perception([root / "ds"], root / "w.safetensors", PRETRAIN)
-    chain.features(root / "shards", root / "w.safetensors", PRETRAIN.channel_scale)
+    cameras = list(ModelConfig(kind=TRAIN.model).cameras)
+    chain.features(root / "shards", root / "w.safetensors", PRETRAIN.channel_scale, cameras)
     run = chain.run(root / "shards", root / "run", TRAIN, perception=root / "w.safetensors")
     return {"log": drive.log, "shards": root / "shards", "run": run}
 

@@ -34,6 +34,7 @@ from drivelog.config import (
 from drivelog.drive.results import ATTEMPTS, PROFILE, m_per_intervention_text
 from drivelog.drive.results import RECORD as DRIVE_RECORD
 from drivelog.errors import DrivelogError
+from drivelog.model import ModelConfig
 from drivelog.records import read_json
 from drivelog.settings import COUNT, SEED, Range, number
 from drivelog.shards import read_manifest
@@ -139,7 +140,8 @@ def _train(
         takeover_window_s=spec.takeover_window_s,
     )
     chain.shards(datasets, shards, inputs.test, cfg)
-    chain.features(shards, inputs.perception, inputs.training.channel_scale, ["front"])  # SV's
+    cameras = list(ModelConfig(kind=inputs.training.model).cameras)
+    chain.features(shards, inputs.perception, inputs.training.channel_scale, cameras)
     go_on = spec.retrain == "continue"
     return chain.run(
         shards,

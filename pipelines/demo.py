@@ -23,6 +23,7 @@ from drivelog.can import load_dbc
 from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.drive.results import results_table
 from drivelog.info import summarize_log
+from drivelog.model import ModelConfig
 from drivelog.progress import Progress
 from drivelog.runs import final_model
 from drivelog.shards import is_shards
@@ -109,8 +110,6 @@ def _train(out: Path, cfg: DemoConfig, chain: Chain, echo: Callable[[str], None]
         f"{name} {v['first']:.3f} -> {v['final']:.3f}" for name, v in pretrained["heads"].items()
     )
     echo(f"perception:  {weights}  (pretraining losses: {heads})")
-    cached = chain.features(out / "shards", weights, cfg.channel_scale, ["front"])  # SV's
-    echo(f"features:    {cached['folder']}  (the frozen encoder's output, for training)")
     train = TrainConfig(
         steps=cfg.steps,
         batch_size=32,
@@ -119,6 +118,9 @@ def _train(out: Path, cfg: DemoConfig, chain: Chain, echo: Callable[[str], None]
         val_every=max(cfg.steps // 2, 1),
         checkpoint_every=max(cfg.steps // 2, 1),
     )
+    cameras = list(ModelConfig(kind=train.model).cameras)
+    cached = chain.features(out / "shards", weights, cfg.channel_scale, cameras)
+    echo(f"features:    {cached['folder']}  (the frozen encoder's output, for training)")
     run = chain.run(out / "shards", out / "run-sv", train, perception=weights, echo=echo)
     echo(f"run:         {run}  (model {final_model(run)})")
     return run

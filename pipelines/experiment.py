@@ -162,16 +162,18 @@ def _prepare(plan: Plan, out: Path, chain: Chain) -> tuple[list[Path], list[Path
         )
         flow = chain.flow(train, out / "flow.safetensors", cfg, test)
     # Every variant with this frozen encoder trains from its cached output (docs/features.md).
-    cached = chain.features(shards, weights, t.channel_scale, feature_cameras(plan.variants))
-    chain.echo(f"features: {cached['folder']}")
+    cameras = feature_cameras(plan.variants)
+    if cameras:
+        cached = chain.features(shards, weights, t.channel_scale, cameras)
+        chain.echo(f"features: {cached['folder']}")
     return train, test, flow
 
 
 def feature_cameras(variants: tuple[str, ...]) -> list[str]:
     """The cameras whose cached features the variants read: those of every variant that
-    trains on a frozen encoder without flow (MVF and the end-to-end variants read images);
-    the front camera where none does, so that a plan's cache stays one small folder."""
-    cameras = {"front"}
+    trains on a frozen encoder without flow (MVF and the end-to-end variants read images, so
+    a plan of those alone caches none), in the shards' order."""
+    cameras: set[str] = set()
     for name in variants:
         spec = VARIANTS[name]
         if spec["model"] != "mvf" and not spec.get("e2e", False):

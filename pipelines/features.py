@@ -146,7 +146,7 @@ def run_features(
     if dtype not in FEATURE_DTYPES:
         raise DrivelogError(f"--dtype {dtype}: choose one of {', '.join(FEATURE_DTYPES)}")
     manifest = read_manifest(shards)
-    wanted = _cameras(manifest, cameras)
+    wanted = _cameras(shards, manifest, cameras)
     policy = DrivingPolicy(ModelConfig(channel_scale=perception_scale(weights, channel_scale)))
     load_perception(policy, weights)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -177,8 +177,11 @@ def run_features(
     return {**record, "folder": str(folder)}
 
 
-def _cameras(manifest: ShardManifest, cameras: Sequence[str] | None) -> list[str]:
-    """The cameras asked for, in the shards' order; every one of the shards' by default.
+def _cameras(
+    shards: StoragePath, manifest: ShardManifest, cameras: Sequence[str] | None
+) -> list[str]:
+    """The cameras asked for, in the shards' order; every one of the shards' by default. The
+    error names the shards, not an option: the experiment asks for its variants' cameras.
 
     Raises:
         DrivelogError: a camera the shards do not have, or none asked for.
@@ -189,7 +192,7 @@ def _cameras(manifest: ShardManifest, cameras: Sequence[str] | None) -> list[str
     if unknown or not cameras:
         have = ", ".join(manifest.cameras)
         what = f"no camera {unknown[0]}" if unknown else "no camera asked for"
-        raise DrivelogError(f"--cameras: the shards have {have}; {what}")
+        raise DrivelogError(f"{shards}: the shards have cameras {have}; {what}")
     return [c for c in manifest.cameras if c in cameras]
 
 

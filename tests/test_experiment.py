@@ -208,7 +208,8 @@ def test_a_plan_caches_the_features_of_the_cameras_its_variants_read_and_no_more
     """SV and its trend read the front camera's features; MV the side cameras' too; MVF and the
     end-to-end variants read images."""
     assert feature_cameras(("SV", "SV75", "SV25")) == ["front"]
-    assert feature_cameras(("MVF", "SVE2E", "SVE2EFT", "SVE2EPT")) == ["front"]
+    assert feature_cameras(("MVF", "SVE2E", "SVE2EPT")) == []
+    assert feature_cameras(("SV", "SVE2EFT")) == ["front"]
     assert feature_cameras(("SV", "MV", "MVF")) == ["front", "left", "right"]
     assert feature_cameras(tuple(VARIANTS)) == ["front", "left", "right"]
 

@@ -254,7 +254,7 @@ def test_the_cameras_asked_for_alone_and_a_cache_of_more_cameras_serves_fewer(
     assert lines == [f"{folder}: already made for this encoder, these shards and cameras"]
     for cameras, why in (([], "no camera asked for"), (["rear"], "no camera rear")):
         with pytest.raises(
-            DrivelogError, match=f"--cameras: the shards have front, left, right; {why}"
+            DrivelogError, match=f"the shards have cameras front, left, right; {why}"
         ):
             run_features(shards, weights, channel_scale=CHANNEL_SCALE, cameras=cameras, **QUIET)
 
@@ -352,7 +352,7 @@ def test_the_command_line(
     assert "x 1 camera, float16" in capsys.readouterr().out
     assert main([*args, "--out", str(tmp_path / "rear"), "--cameras", "rear"]) == 1
     err = capsys.readouterr().err.strip()
-    assert err.endswith("--cameras: the shards have front, left, right; no camera rear")
+    assert err.endswith(f"{shards}: the shards have cameras front, left, right; no camera rear")
     assert len(err.splitlines()) == 1 and not (tmp_path / "rear").exists()
 
 

@@ -427,8 +427,10 @@ def _chunk_bytes(chunk: Chunk) -> bytes:
         data = chunk.data
     else:
         raise McapError(f"chunk compression {chunk.compression!r} is not supported")
-    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(data), chunk)
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise CRCValidationError(chunk.uncompressed_crc, crc, chunk)
     return bytes(data)
 
 

@@ -200,6 +200,11 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
             assert plan.data == control.data, name
             onset = float(stem.split("-")[0].removeprefix("onset"))
         assert plan.routes.lookahead_m == onset, name
+        for token in stem.split("-")[1:]:  # ROW-binsK-...: ROW balanced over K steering bins
+            if token.startswith("bins"):
+                bins = int(token.removeprefix("bins"))
+                assert control.balance is not None, name
+                assert plan.balance == replace(control.balance, steering_bins=bins), name
         budget = {"long": 9600, "longer": 38400, "longest": 76800}
         assert plan.training.steps == budget.get(stem.split("-")[-1], 2400), name
 

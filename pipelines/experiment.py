@@ -172,7 +172,7 @@ def _prepare(plan: Plan, out: Path, chain: Chain) -> tuple[list[Path], list[Path
 def feature_cameras(variants: tuple[str, ...]) -> list[str]:
     """The cameras whose cached features the variants read: those of every variant that
     trains on a frozen encoder without flow (MVF and the end-to-end variants read images, so
-    a plan of those alone caches none), in the shards' order."""
+    a plan of those alone caches none), in the rig's order (MV's: front, left, right)."""
     cameras: set[str] = set()
     for name in variants:
         spec = VARIANTS[name]

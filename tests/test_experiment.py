@@ -184,11 +184,8 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
             assert plan.data.synth is not None and control.data.synth is not None, name
             assert plan.data.synth == replace(control.data.synth, labels=False), name
             onset = 20.0
-        elif stem.startswith("bins"):  # binsK-...: the control balanced over K steering bins
-            assert plan.data == control.data and plan.balance is not None, name
-            bins = int(stem.split("-")[0].removeprefix("bins"))
-            assert control.balance is not None, name
-            assert plan.balance == replace(control.balance, steering_bins=bins), name
+        elif stem.startswith("bins"):  # binsK-...: the control's data (its bins below)
+            assert plan.data == control.data, name
             onset = 20.0
         elif stem.startswith("size"):  # sizeW-...: the control's drives W pixels wide
             assert plan.data.synth is not None and control.data.synth is not None, name
@@ -200,7 +197,7 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
             assert plan.data == control.data, name
             onset = float(stem.split("-")[0].removeprefix("onset"))
         assert plan.routes.lookahead_m == onset, name
-        for token in stem.split("-")[1:]:  # ROW-binsK-...: ROW balanced over K steering bins
+        for token in stem.split("-"):  # binsK anywhere: balanced over K steering bins
             if token.startswith("bins"):
                 bins = int(token.removeprefix("bins"))
                 assert control.balance is not None, name

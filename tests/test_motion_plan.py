@@ -9,21 +9,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import torch
 
 from drivelog.config import TrainConfig
-from drivelog.dataset import read_parquet
 from drivelog.model import motion_plan_loss
-from drivelog.shards import read_manifest
 from drivelog.sim.env import LoopConfig
+from tests.test_export import all_rows
 
 FRAME_S = 1 / 15
-
-
-def _training_rows(shards: Path) -> pd.DataFrame:
-    names = read_manifest(shards).splits["train"].shards
-    return pd.concat([read_parquet(shards / name) for name in names], ignore_index=True)
 
 
 def _optimal_line(values: np.ndarray, delta: np.ndarray, gamma: float) -> np.ndarray:
@@ -39,7 +32,7 @@ def _optimal_line(values: np.ndarray, delta: np.ndarray, gamma: float) -> np.nda
 def test_the_losss_own_optimum_followed_at_the_loops_latency_steers_as_the_expert(
     training_shards: Path,
 ) -> None:
-    rows = _training_rows(training_shards)
+    rows = all_rows(training_shards, "train")
     n = sum(c.startswith("delta_") for c in rows.columns)
     steering = rows[[f"steering_{k}" for k in range(n)]].to_numpy(np.float64)
     delta = rows[[f"delta_{k}" for k in range(n)]].to_numpy(np.float64)

@@ -46,11 +46,18 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check drivelog pipelines cli tests benchmarks
 	$(VENV)/bin/mypy
 
+# The suite in TEST_WORKERS processes (pytest-xdist), each test file whole in one of them, so
+# that a module's fixtures are built once and only test_scale.py ever starts a Ray cluster.
+# Torch on one thread in each (and in the processes they start): its spinning threads on
+# cores shared with another worker slowed a test of test_features.py over fourfold.
+TEST_WORKERS ?= 2
+PYTEST := OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+
 test: lint
-	$(PY) -m pytest -q -m "not slow"
+	$(PYTEST) -m "not slow"
 
 test-all: lint
-	$(PY) -m pytest -q
+	$(PYTEST)
 
 # Every benchmark runs and prints its figures, and docs/benchmarks.md is written from them
 # (benchmarks/table.py); the target fails if any missed its bar.

@@ -10,6 +10,7 @@ columns). docs/drive.md.
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from collections.abc import Callable, Mapping
@@ -58,6 +59,8 @@ from pipelines.config import BASELINE, EXPERT
 from pipelines.executor import ExecutorConfig, Failure, open_executor
 from pipelines.figures import attempt_map, drive_summary
 from pipelines.recording import record_attempt
+
+logger = logging.getLogger(__name__)
 
 
 class _Driver:
@@ -398,6 +401,12 @@ def run_drive(
         **({"log_seconds": dict(log_seconds)} if log_seconds else {}),
     }
     _claim(out, record, force)
+    if cfg.attempts > 1 and not cfg.parked_cars_per_km:
+        logger.warning(
+            "--attempts %d without --parked-cars: attempts without the pace car repeat the "
+            "first of their route direction turn for turn and are scored once (docs/drive.md)",
+            cfg.attempts,
+        )
     atomic.write_json(out / RECORD, {**record, "status": "running"})
     attempts = _town(cfg).attempts()
     plan = [
@@ -417,6 +426,14 @@ def run_drive(
     atomic.write_text(out / TABLE, results_page(results, cfg.to_dict(), drivers, plan))
     atomic.write_json(out / RECORD, {**record, "status": "complete"})
     return results
+
+
+def _repeats_text(results: dict[str, Any]) -> str:
+    """How many attempts each policy repeated (not scored), where any did."""
+    repeated = {name: s["repeats"] for name, s in results.items() if s["repeats"]}
+    if not repeated:
+        return ""
+    return " (here: " + ", ".join(f"{name} {n}" for name, n in repeated.items()) + ")"
 
 
 def results_page(
@@ -443,7 +460,11 @@ def results_page(
         "following (the stretches under the straight command); traffic follow: behind the pace "
         "car. Turn and stop success: the share of turns taken and of the pace car's stops "
         "stopped behind, with the number judged; completed: attempts that reached the route's "
-        "end. docs/drive.md states every rule.",
+        "end. Scores count trials: an attempt without the pace car or parked cars repeats the "
+        "first of its route direction turn for turn (its seed draws nothing the policy meets), "
+        "so it is driven but not counted"
+        + _repeats_text(results)
+        + ". docs/drive.md states every rule.",
         "",
         f"![metres per intervention and interventions by type]({SUMMARY})",
         "",

@@ -309,6 +309,42 @@ def test_the_same_attempt_gives_the_same_result_bit_for_bit() -> None:
     assert one == two
 
 
+def test_without_traffic_or_parked_cars_every_seed_of_an_attempt_drives_alike() -> None:
+    """The premise of scoring trials: until its first takeover a policy meets the same
+    situation whatever the seed (which draws only the expert's speeds after a takeover, the
+    pace car's stops and the parked cars), so it drives the same line, bit for bit; with
+    parked cars each seed meets its own."""
+    attempt = town_attempts()[2]
+
+    def until_takeover(seed: int, cfg: LoopConfig) -> AttemptResult:
+        result = drive_attempt(attempt, SteerStraight(), cfg, seed)
+        engaged = np.asarray(result.trace["engaged"]) == 1
+        first_off = int(np.argmin(engaged)) if not engaged.all() else engaged.size
+        result.trace = {k: v[:first_off] for k, v in result.trace.items()}
+        return result
+
+    zero, one = (until_takeover(seed, LoopConfig()) for seed in (0, 1))
+    assert len(zero.trace["y"]) > 100 and zero.trace.keys() == one.trace.keys()
+    assert all(np.array_equal(zero.trace[k], one.trace[k], equal_nan=True) for k in zero.trace)
+    parked = [until_takeover(seed, LoopConfig(parked_cars_per_km=20.0)) for seed in (0, 1)]
+    assert parked[0].parked_m and parked[0].parked_m != parked[1].parked_m
+
+
+def test_scores_count_trials_a_repeat_of_an_attempt_once() -> None:
+    """Two seeds of A-forward without traffic or parked cars are one trial: scored once (the
+    first), the second a repeat; behind the pace car, or among parked cars, each is a trial."""
+    first = AttemptResult("A-forward", False, 100.0, 80.0, turns=[(LEFT, True), (RIGHT, False)])
+    again = replace(first, turns=[(LEFT, True), (RIGHT, True)])
+    back = replace(first, name="A-back", turns=[(LEFT, False)])
+    s = scores([first, back, again])
+    assert s["repeats"] == 1 and s["attempts"]["manoeuvres"] == {"A": 2}
+    assert s["success"]["left"]["n"] == 2 and s["success"]["right"]["rate"] == 0.0
+    assert s["distance_m"]["manoeuvres"] == 200.0
+    for other in (replace(first, traffic=True), replace(first, parked_m=[50.0])):
+        counted = scores([other, replace(other, turns=again.turns)])
+        assert counted["repeats"] == 0 and counted["success"]["right"]["n"] == 2
+
+
 @pytest.mark.parametrize(
     ("lateral", "turned_deg", "action", "expected"),
     [

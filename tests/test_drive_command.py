@@ -38,6 +38,7 @@ from tests.conftest import entities
 
 SCORE_KEYS = {
     *("attempts", "completed", "distance_m", "m_per_intervention", "interventions", "success"),
+    "repeats",
 }
 
 
@@ -271,6 +272,21 @@ def test_drive_puts_parked_cars_on_every_route_and_the_expert_passes_them(tmp_pa
         assert len(json.loads(record.read_text())["result"]["parked_m"]) >= 2, record.name
         assert record.with_suffix(".png").exists()
     assert "parked_cars_per_km 15" in (out / "results.md").read_text()
+
+
+def test_attempts_that_repeat_the_first_are_warned_of_driven_and_not_scored(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "d"
+    assert main(["drive", "expert", "--out", str(out), "--attempts", "2", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "--attempts 2 without --parked-cars: attempts without the pace car repeat" in (
+        captured.err
+    )
+    scored = json.loads(captured.out)["expert"]
+    assert scored["repeats"] == 4 and scored["attempts"]["manoeuvres"] == {"A": 2, "B": 2}
+    assert len(list((out / "attempts" / "expert").glob("*-seed1.json"))) == 4  # driven, kept
+    assert "(here: expert 4)" in (out / "results.md").read_text()
 
 
 def test_attempts_driven_in_worker_processes_are_the_same_to_the_bit(

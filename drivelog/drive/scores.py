@@ -13,6 +13,14 @@
   from the moment it starts to slow), each with its N and a Wilson interval; and the share of
   attempts completed (the route's end reached before the fifth intervention).
 - Attempts per route, without and with the pace car, as Table 1's "Attempts".
+
+Every score counts trials, not drives: an attempt without the pace car and without parked cars
+meets what every other seed of its route direction meets (its seed draws only the expert's
+speeds after a takeover; the loop is deterministic), so it drives as they do, turn for turn,
+and counting it again would count one trial twice and narrow every interval by a factor of
+about the square root of the attempts. Of those only the first of each route direction is
+scored; the others are `repeats` (driven, kept, not counted). With the pace car or parked cars
+each seed draws its own situation, and every attempt is a trial.
 """
 
 from __future__ import annotations
@@ -51,8 +59,23 @@ def success_rate(outcomes: list[bool]) -> dict[str, float | int | None]:
     return {"rate": p, "n": n, "low": float(centre - half), "high": float(centre + half)}
 
 
-def scores(results: list[AttemptResult]) -> dict[str, Any]:
-    """The closed-loop scores of one policy's attempts."""
+def trials(results: list[AttemptResult]) -> list[AttemptResult]:
+    """The attempts that are trials of their own, in order: all with the pace car or parked
+    cars, and of the others the first of each route direction (later ones repeat it)."""
+    seen: set[str] = set()
+    kept = []
+    for r in results:
+        if not (r.traffic or r.parked_m):
+            if r.name in seen:
+                continue
+            seen.add(r.name)
+        kept.append(r)
+    return kept
+
+
+def scores(driven: list[AttemptResult]) -> dict[str, Any]:
+    """The closed-loop scores of one policy's attempts, over its trials (`trials`)."""
+    results = trials(driven)
     static = [r for r in results if not r.traffic]
     traffic = [r for r in results if r.traffic]
     groups = {"manoeuvres": static, "traffic_follow": traffic}
@@ -70,6 +93,7 @@ def scores(results: list[AttemptResult]) -> dict[str, Any]:
     turns = [t for r in results for t in r.turns]
     return {
         "attempts": {group: _per_route(attempts) for group, attempts in groups.items()},
+        "repeats": len(driven) - len(results),
         "completed": {
             group: success_rate([r.completed for r in attempts])
             for group, attempts in groups.items()

@@ -272,7 +272,8 @@ class ClosedLoopConfig:
     attempts: int = number(
         1,
         DRIVE_ATTEMPTS,
-        "drives of each route direction, each with its own seed (default {default})",
+        "drives of each route direction, each with its own seed; without the pace car or "
+        "parked cars a later one repeats the first and is not scored (default {default})",
         metavar="N",
     )
     traffic: bool = switch("also drive every attempt behind a pace car that stops now and then")

@@ -33,6 +33,10 @@ from drivelog.errors import DrivelogError
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+#: The default bins: K steering bins (3 since 2026-12-24, shown by the turn study; was 10;
+#: docs/balance.md says why), then K2 speed bins inside each.
+STEERING_BINS, SPEED_BINS = 3, 5
+
 
 class BalanceError(DrivelogError):
     """Data that cannot be balanced (NaN values)."""
@@ -263,7 +267,10 @@ def _check_finite(name: str, values: FloatArray) -> None:
 
 
 def balance_weights(
-    steering: FloatArray, speed: FloatArray, steering_bins: int = 10, speed_bins: int = 5
+    steering: FloatArray,
+    speed: FloatArray,
+    steering_bins: int = STEERING_BINS,
+    speed_bins: int = SPEED_BINS,
 ) -> Balance:
     """The paper's weights for any table: steering bins, then speed bins inside each.
 
@@ -300,8 +307,8 @@ def balance_within(
     groups: NDArray[np.integer],
     steering: FloatArray,
     speed: FloatArray,
-    steering_bins: int = 10,
-    speed_bins: int = 5,
+    steering_bins: int = STEERING_BINS,
+    speed_bins: int = SPEED_BINS,
 ) -> tuple[FloatArray, dict[int, Balance]]:
     """The paper's weights computed inside each group on its own (each route command), every
     group keeping its row count as its total weight: steering is flattened among a turn's own

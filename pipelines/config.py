@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from drivelog.balance import SPEED_BINS, STEERING_BINS
 from drivelog.config import INGEST_UNIT_S, MINUTES
 from drivelog.settings import (
     BATCH,
@@ -44,8 +45,8 @@ class BalanceConfig:
     """The bin counts and what is balanced together; see docs/balance.md for why these
     defaults."""
 
-    steering_bins: int = number(10, BINS, "steering bins K (default {default})")
-    speed_bins: int = number(5, BINS, "speed bins K2 per steering bin (default {default})")
+    steering_bins: int = number(STEERING_BINS, BINS, "steering bins K (default {default})")
+    speed_bins: int = number(SPEED_BINS, BINS, "speed bins K2 per steering bin (default {default})")
     # "all": the paper's rule over every frame; "command": the same rule inside each route
     # command's frames on its own, each command keeping its frame count (needs annotate-routes).
     within: Literal["all", "command"] = choice(

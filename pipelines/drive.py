@@ -401,20 +401,8 @@ def run_drive(
         **({"log_seconds": dict(log_seconds)} if log_seconds else {}),
     }
     _claim(out, record, force)
-    if cfg.attempts > 1 and not cfg.parked_cars_per_km:
-        logger.warning(
-            "--attempts %d without --parked-cars: attempts without the pace car repeat the "
-            "first of their route direction turn for turn and are scored once (docs/drive.md)",
-            cfg.attempts,
-        )
     atomic.write_json(out / RECORD, {**record, "status": "running"})
-    attempts = _town(cfg).attempts()
-    plan = [
-        (attempt, seed, traffic)
-        for seed in range(cfg.attempts)
-        for traffic in ((False, True) if cfg.traffic else (False,))
-        for attempt in attempts
-    ]
+    attempts, plan = _attempt_plan(cfg)
     done, tasks = _to_drive(out, drivers, plan, attempts, cfg, shards, logs, log_seconds or {})
     _drive_all(tasks, drivers, plan, done, executor or ExecutorConfig("local", workers), echo)
     results = {
@@ -426,6 +414,27 @@ def run_drive(
     atomic.write_text(out / TABLE, results_page(results, cfg.to_dict(), drivers, plan))
     atomic.write_json(out / RECORD, {**record, "status": "complete"})
     return results
+
+
+def _attempt_plan(
+    cfg: ClosedLoopConfig,
+) -> tuple[list[Attempt], list[tuple[Attempt, int, bool]]]:
+    """The town's attempts, and what to drive in order: (attempt, seed, behind the pace car).
+    Attempts that will be driven but not scored (drivelog.drive.scores.trials) are said."""
+    if cfg.attempts > 1 and not cfg.parked_cars_per_km:
+        logger.warning(
+            "--attempts %d without --parked-cars: attempts without the pace car repeat the "
+            "first of their route direction turn for turn and are scored once (docs/drive.md)",
+            cfg.attempts,
+        )
+    attempts = _town(cfg).attempts()
+    plan = [
+        (attempt, seed, traffic)
+        for seed in range(cfg.attempts)
+        for traffic in ((False, True) if cfg.traffic else (False,))
+        for attempt in attempts
+    ]
+    return attempts, plan
 
 
 def _repeats_text(results: dict[str, Any]) -> str:

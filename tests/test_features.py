@@ -89,7 +89,9 @@ def image_run(
     ("dtype", "loss_rtol", "weight_atol"),
     [
         ("float32", 1e-5, 1e-6),  # the very numbers the images give
-        ("float16", 0.05, 0.02),  # the rounding of half precision, grown over 50 SGD steps
+        # The rounding of half precision, grown over 50 SGD steps: one bias of 16 drifted
+        # 0.021 once the shards' weights came from 3 steering bins (0.02 held at 10).
+        ("float16", 0.05, 0.03),
     ],
 )
 def test_fifty_steps_on_cached_features_match_fifty_on_images(

@@ -29,6 +29,10 @@ PREDICTION_COLUMNS = (
     *(f"predicted_{s}" for s in SIGNALS),
     *(f"predicted_{s}_slope" for s in SIGNALS),
 )
+#: Frames per forward pass when predicting. Without gradients a batch this size needs no more
+#: memory than a small training batch, and on a CPU a batch of 8 pays the per-layer overhead
+#: eight times as often: validating after training at batch 8 took twice as long as at 64.
+EVAL_BATCH = 64
 
 
 def errors(

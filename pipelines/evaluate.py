@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader
 from drivelog import atomic
 from drivelog.dataset import write_parquet
 from drivelog.errors import DrivelogError
-from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
+from drivelog.evaluate import EVAL_BATCH, constant_predictions, open_loop_metrics, predict
 from drivelog.features import cached_features
 from drivelog.loader import ShardDataset
 from drivelog.model import SIGNALS, DrivingPolicy
@@ -135,7 +135,7 @@ def _evaluate(
             cameras=list(policy.cfg.cameras),
             weighted=False,
             shuffle=False,
-            batch_size=64,
+            batch_size=EVAL_BATCH,
             flow=policy.cfg.flow,
             features=features,
         )

@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader
 from drivelog import __version__, atomic
 from drivelog.config import TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.evaluate import open_loop_metrics, predict
+from drivelog.evaluate import EVAL_BATCH, open_loop_metrics, predict
 from drivelog.export import SPLITS
 from drivelog.features import FeatureSet, cached_features
 from drivelog.loader import ShardDataset
@@ -145,7 +145,7 @@ def _validate(
         cameras=list(policy.cfg.cameras),
         weighted=False,
         shuffle=False,
-        batch_size=min(cfg.batch_size, 256),
+        batch_size=max(EVAL_BATCH, min(cfg.batch_size, 256)),
         flow=policy.cfg.flow,
         features=features,
     )

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import os
 import re
 import shutil
 import subprocess
@@ -172,9 +174,31 @@ TRAIN_SEEDS, TEST_SEED = (11, 12, 13), 14
 TRAINING = SynthConfig(minutes=1.0, camera_size=(64, 36))
 
 
+def built_once(factory: pytest.TempPathFactory, name: str, build: Callable[[Path], Path]) -> Path:
+    """A session's input that the test processes (pytest-xdist) share: the first to ask builds
+    it into the run's common temporary folder, under a lock; the others wait and take it. Each
+    process building its own cost the suite the build's time once more."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return build(factory.mktemp(name))
+    root = factory.getbasetemp().parent / name
+    built = root.with_name(f"{name}.built")  # holds the built path, written last
+    with root.with_name(f"{name}.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not built.exists():
+            shutil.rmtree(root, ignore_errors=True)
+            root.mkdir()
+            built.write_text(str(build(root)))
+    return Path(built.read_text())
+
+
 @pytest.fixture(scope="session")
 def training_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Shards (with --flow) of three synth drives for train/val and a fourth for test."""
+    """Shards (with --flow) of three synth drives for train/val and a fourth for test, built
+    once for every test process."""
+    return built_once(tmp_path_factory, "training", _training_shards)
+
+
+def _training_shards(root: Path) -> Path:
     from dataclasses import replace
 
     from drivelog.config import ExportConfig
@@ -182,8 +206,6 @@ def training_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from pipelines.export import run_export
     from pipelines.ingest import IngestConfig, run_ingest
     from pipelines.routes import run_routes
-
-    root = tmp_path_factory.mktemp("training")
 
     def dataset(name: str, seeds: tuple[int, ...]) -> Path:
         logs, profile = [], None

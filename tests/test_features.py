@@ -50,6 +50,23 @@ def shards(training_shards: Path, tmp_path: Path) -> Path:
     return Path(shutil.copytree(training_shards, tmp_path / "shards"))
 
 
+@pytest.fixture(scope="module")
+def made_once(
+    training_shards: Path, weights: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    """The session's shards with their features made (every camera, float16), once."""
+    shards = Path(shutil.copytree(training_shards, tmp_path_factory.mktemp("made") / "shards"))
+    run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
+    return shards
+
+
+@pytest.fixture
+def featured(made_once: Path, tmp_path: Path) -> Path:
+    """A copy of the shards with their features made, for the tests that begin there (making
+    them took each of those tests 11 s)."""
+    return Path(shutil.copytree(made_once, tmp_path / "shards"))
+
+
 def train(shards: Path, out: Path, weights: Path, **options: object) -> dict[str, object]:
     model = str(options.pop("model", "mv"))
     cfg = TrainConfig(
@@ -124,10 +141,11 @@ def test_fifty_steps_on_cached_features_match_fifty_on_images(
         assert vb[signal]["mae"] == pytest.approx(va[signal]["mae"], rel=10 * loss_rtol)
 
 
-def test_the_cache_holds_the_encoders_output_row_for_row(shards: Path, weights: Path) -> None:
+def test_the_cache_holds_the_encoders_output_row_for_row(featured: Path, weights: Path) -> None:
     """Read back with pyarrow: per shard, the shard's rows in the shard's row groups, and each
     camera's bytes are the encoder's output for the decoded image, in float16."""
-    made = run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
+    shards = featured
+    made = run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)  # made already
     policy = DrivingPolicy(ModelConfig(channel_scale=CHANNEL_SCALE))
     policy.encoder.load_state_dict(
         {k.removeprefix("encoder."): v for k, v in load_file(str(weights)).items()}
@@ -165,9 +183,9 @@ def test_the_cache_holds_the_encoders_output_row_for_row(shards: Path, weights: 
 
 
 def test_training_says_what_it_reads_and_reads_images_where_the_cache_cannot_serve(
-    shards: Path, weights: Path, tmp_path: Path
+    featured: Path, weights: Path, tmp_path: Path
 ) -> None:
-    run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
+    shards = featured
     folder = next((shards / "features").iterdir())
 
     def inputs(name: str, weights: Path = weights, **options: object) -> object:
@@ -290,9 +308,10 @@ def test_a_second_run_makes_nothing_and_only_its_own_files_are_touched(
 
 
 def test_damaged_or_foreign_features_are_one_line(
-    shards: Path, weights: Path, tmp_path: Path
+    featured: Path, weights: Path, tmp_path: Path
 ) -> None:
-    made = run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
+    shards = featured
+    made = run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)  # made already
     folder = Path(str(made["folder"]))
     for shard in read_manifest(shards).splits["train"].shards:
         table = pq.read_table(folder / shard)
@@ -359,12 +378,12 @@ def test_the_command_line(
 
 
 def test_a_run_reads_cached_features_in_its_own_process_by_default(
-    shards: Path, weights: Path, tmp_path: Path
+    featured: Path, weights: Path, tmp_path: Path
 ) -> None:
     """Loader workers by default: none reading cached features (on few cores a worker takes
     the trainer's CPU), 2 reading images; a count that is set is kept; a resumed run keeps its
     own count whatever it reads now (the count keys the batches already delivered)."""
-    run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)
+    shards = featured
     cfg = TrainConfig(
         model="sv", steps=4, batch_size=8, channel_scale=CHANNEL_SCALE, val_every=10**6
     )

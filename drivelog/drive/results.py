@@ -9,7 +9,8 @@ results.md and summary.png. This module alone spells those names.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+import copy
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +39,17 @@ def attempt_label(attempt: Attempt, seed: int, traffic: bool) -> str:
 
 
 def attempt_to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
-    out = asdict(result)
-    for series in ("trace", "plans", "expert"):
-        out.pop(series)
+    # Field by field, the 100 Hz series left out: `asdict` deep-copied them first, a quarter of
+    # an expert's whole attempt.
+    out = {
+        f.name: copy.deepcopy(getattr(result, f.name))
+        for f in fields(result)
+        if f.name not in ("trace", "plans", "expert")
+    }
+    out["interventions"] = [  # the type by name beside its code
+        {**asdict(i), "type": INTERVENTIONS[i.kind]} for i in result.interventions
+    ]
     out["seed"] = seed
-    for intervention in out["interventions"]:  # the type by name beside its code
-        intervention["type"] = INTERVENTIONS[intervention["kind"]]
     return out
 
 

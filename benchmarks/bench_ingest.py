@@ -28,7 +28,7 @@ from drivelog.config import SynthConfig
 from drivelog.images import Transcoder
 from drivelog.logs import open_log
 from drivelog.synth.log import CAMERA_TOPICS
-from pipelines.ingest import IngestConfig, _worker_init, run_ingest
+from pipelines.ingest import WORKER_PRELOAD, IngestConfig, _worker_init, run_ingest
 from pipelines.synth import run_synth
 
 TARGET = Transcoder(320, 180, 90)
@@ -44,7 +44,7 @@ def bare_loop(images: list[bytes], workers: int) -> float:
     """Seconds to transcode every image with `workers` processes (pool start included)."""
     start = time.perf_counter()
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["pipelines.ingest"])
+    context.set_forkserver_preload(WORKER_PRELOAD)  # the same server as ingest's
     with context.Pool(workers, initializer=_worker_init) as pool:
         for _ in pool.imap_unordered(_transcode, images, chunksize=16):
             pass

@@ -127,6 +127,20 @@ def _run_task(task: _Task) -> _TaskResult:
         gc.enable()
 
 
+#: What the forkserver imports before it forks the workers: the stage, and the modules its
+#: tasks import only when first used (cantools for the DBCs, fastparquet and fsspec for the
+#: writes, the MCAP decoders). Each worker's first unit imported them itself: half a second
+#: a worker, a tenth of a 45-s log's ingest on two workers (benchmarks/bench_ingest.py).
+WORKER_PRELOAD = [
+    "pipelines.ingest",
+    "cantools",
+    "fastparquet",
+    "fsspec",
+    "mcap_ros2.decoder",
+    "mcap_protobuf.decoder",
+]
+
+
 def _worker_init() -> None:
     import cv2
 
@@ -420,7 +434,7 @@ def run_ingest(
             raise DrivelogError(f"{out}: a memory:// dataset cannot be written by Ray workers")
         cfg = dataclasses.replace(cfg, workers=1)
     with (
-        open_executor(cfg.executor_config(), ["pipelines.ingest"], _worker_init) as executor,
+        open_executor(cfg.executor_config(), WORKER_PRELOAD, _worker_init) as executor,
         atomic.sole_writer(out, "ingest", inputs=[logs, profile_path]),
     ):
         return _ingest(logs, profile_path, out, cfg, executor, progress)

@@ -1,6 +1,8 @@
 """`drivelog synth` throughput against JPEG encoding alone, in the same run, on the same frames.
 
-For three cameras at 160x90 and at 320x180: a synthetic drive of `--minutes` written with one
+For three cameras at 160x90 and at 320x180: a synthetic drive of `--minutes` (by default the
+length synth writes by default, 2 minutes: at half a minute the workers' start, about 2.3 s,
+took most of their gain) written with one
 process and with `--workers` processes (the bytes must be the same), against the floor that
 no renderer can go under, encoding the same frames as JPEG (decoded from the log first, so the
 encode sees the very pixels the log holds). Prints camera frames per second for each, the
@@ -54,7 +56,7 @@ def timed_synth(out: Path, cfg: SynthConfig, workers: int) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=0.5)
+    parser.add_argument("--minutes", type=float, default=SynthConfig().minutes)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-synth-"))

@@ -28,14 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from drivelog.config import SPEED_BINS, STEERING_BINS
 from drivelog.errors import DrivelogError
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-
-#: The default bins: K steering bins (3 since 2026-12-24, shown by the turn study; was 10;
-#: docs/balance.md says why), then K2 speed bins inside each.
-STEERING_BINS, SPEED_BINS = 3, 5
 
 
 class BalanceError(DrivelogError):

@@ -37,6 +37,10 @@ TAKEOVER_WINDOW = Range(0, 60)  # seconds
 PARKED_PER_KM = Range(0, 100)  # at most one every 10 m of kerb, more than the spacing allows
 #: Front-camera seconds in one unit of ingest's work (drivelog.ingest.plan_units).
 INGEST_UNIT_S = 20.0
+#: The balancing's default bins (drivelog.balance): K steering bins (3 since 2026-12-24, shown
+#: by the turn study; was 10; docs/balance.md says why), then K2 speed bins inside each. Here,
+#: not in drivelog.balance, so that the command line's defaults do not import NumPy.
+STEERING_BINS, SPEED_BINS = 3, 5
 
 #: The paper's policies: single view, multi-view, multi-view with optical flow.
 Model = Literal["sv", "mv", "mvf"]

@@ -9,8 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from drivelog.balance import SPEED_BINS, STEERING_BINS
-from drivelog.config import INGEST_UNIT_S, MINUTES
+from drivelog.config import INGEST_UNIT_S, MINUTES, SPEED_BINS, STEERING_BINS
 from drivelog.settings import (
     BATCH,
     BINS,

@@ -137,21 +137,23 @@ def test_every_option_and_argument_is_explained() -> None:
             assert action.help, f"drivelog {name}: {action.dest} has no help"
 
 
-HEAVY = ("torch", "cv2", "pandas")
+# NumPy too: drivelog.balance on the import path put 0.2 s on every start (8a068bc, found by
+# bench_cli_start at 0.57 s beyond bare Python against its 0.5).
+HEAVY = ("torch", "cv2", "pandas", "numpy")
 
 
-def _heavy_modules_after(code: str) -> list[str]:
+def _heavy_modules_after(code: str, heavy: tuple[str, ...] = HEAVY) -> list[str]:
     """Run `code` in a fresh interpreter; return the heavy modules it left imported."""
-    check = f"{code}\nimport sys\nprint(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
+    check = f"{code}\nimport sys\nprint(' '.join(m for m in {heavy!r} if m in sys.modules))"
     done = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True)
     return done.stdout.split()
 
 
-def test_importing_the_command_line_loads_no_torch_cv2_or_pandas() -> None:
+def test_importing_the_command_line_loads_no_torch_cv2_pandas_or_numpy() -> None:
     assert _heavy_modules_after("import cli.main") == []
 
 
-def test_every_commands_help_loads_no_torch_cv2_or_pandas() -> None:
+def test_every_commands_help_loads_no_torch_cv2_pandas_or_numpy() -> None:
     code = (
         "import contextlib, io\n"
         "import argparse\n"
@@ -173,4 +175,4 @@ def test_info_on_a_log_loads_no_torch_cv2_or_pandas(synth_logs: dict) -> None:
         "with contextlib.redirect_stdout(io.StringIO()):\n"
         f"    assert main(['info', {str(synth_logs['mcap'].log)!r}]) == 0\n"
     )
-    assert _heavy_modules_after(code) == []
+    assert _heavy_modules_after(code, ("torch", "cv2", "pandas")) == []  # a log's times: NumPy

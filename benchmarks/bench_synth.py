@@ -9,13 +9,21 @@ encode sees the very pixels the log holds). Prints camera frames per second for 
 ratio of one process to the floor, and the gain of the workers over one process (the bar:
 1.5x with 2 workers on 2 cores).
 
-    python benchmarks/bench_synth.py [--minutes M] [--workers N]
+Then the renderer against the one of `--against` (b260aee, the tree when issue 37 asked for 3x
+at 320x180 on one core): that revision's drivelog and pipelines, taken from git (`git archive`,
+into a temporary folder: the repository is not touched), and this tree's, each writing the same
+half-minute drive at 320x180 in one process in a fresh Python, by turns (`--pairs` times); the
+figure is the median of the pairs' ratios. Skipped, with a line, where git lacks the revision.
+
+    python benchmarks/bench_synth.py [--minutes M] [--workers N] [--against REV] [--pairs P]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -32,6 +40,21 @@ from pipelines.synth import run_synth
 
 REQUIRED = 1.5
 SIZES = ((160, 90), (320, 180))
+AGAINST = "b260aee"
+AGAINST_REQUIRED = 3.0
+#: One process writing a drive, timed, in the tree that PYTHONPATH puts first.
+_ONE_PROCESS = """
+import sys, time
+from pathlib import Path
+from drivelog.config import SynthConfig
+from pipelines.synth import run_synth
+if __name__ == "__main__":
+    out, minutes, width, height = Path(sys.argv[1]), float(sys.argv[2]), *map(int, sys.argv[3:])
+    cfg = SynthConfig(minutes=minutes, seed=3, camera_size=(width, height))
+    start = time.perf_counter()
+    run_synth(out, "mcap", cfg, workers=1)
+    print(time.perf_counter() - start)
+"""
 
 
 def jpeg_alone(log: Path, quality: int) -> tuple[float, int]:
@@ -48,6 +71,36 @@ def jpeg_alone(log: Path, quality: int) -> tuple[float, int]:
     return time.perf_counter() - start, len(frames)
 
 
+def one_process_seconds(tree: Path, out: Path, minutes: float, size: tuple[int, int]) -> float:
+    """Seconds for `tree`'s synth to write a drive in one process, in a fresh Python."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    args = [sys.executable, "-c", _ONE_PROCESS, str(out), str(minutes), *map(str, size)]
+    done = subprocess.run(args, env=env, capture_output=True, text=True, check=True)
+    return float(done.stdout.split()[-1])
+
+
+def against_revision(revision: str, pairs: int, root: Path) -> float | None:
+    """The median ratio of `revision`'s one-process synth time to this tree's (half a minute at
+    320x180, by turns), or None where git lacks the revision."""
+    here = Path(__file__).resolve().parent.parent
+    old = root / "against"
+    old.mkdir()
+    archive = subprocess.run(
+        ["git", "-C", str(here), "archive", revision, "drivelog", "pipelines"], capture_output=True
+    )
+    if archive.returncode != 0:
+        print(f"against {revision}: skipped, git has no such revision here")
+        return None
+    subprocess.run(["tar", "-x", "-C", str(old)], input=archive.stdout, check=True)
+    ratios = []
+    for k in range(pairs):
+        before = one_process_seconds(old, root / f"old-{k}.mcap", 0.5, SIZES[1])
+        now = one_process_seconds(here, root / f"new-{k}.mcap", 0.5, SIZES[1])
+        ratios.append(before / now)
+        print(f"  {revision} {before:6.2f} s, this tree {now:6.2f} s: {before / now:.2f}x")
+    return float(np.median(ratios))
+
+
 def timed_synth(out: Path, cfg: SynthConfig, workers: int) -> float:
     start = time.perf_counter()
     run_synth(out, "mcap", cfg, workers=workers)
@@ -58,6 +111,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=SynthConfig().minutes)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--against", default=AGAINST)
+    parser.add_argument("--pairs", type=int, default=3)
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-synth-"))
     gains = []
@@ -80,6 +135,8 @@ def main() -> int:
             print(
                 f"  gain of {args.workers} processes:  {one / many:8.2f}x (required >= {REQUIRED})"
             )
+        print(f"one process at 320x180, {args.against}'s renderer against this tree's:")
+        speedup = against_revision(args.against, args.pairs, root)
     finally:
         shutil.rmtree(root, ignore_errors=True)
     met = [  # every size reported, whether or not one before it met its bar
@@ -91,6 +148,15 @@ def main() -> int:
         )
         for (w, h), g in zip(SIZES, gains, strict=True)
     ]
+    if speedup is not None:
+        met.append(
+            report_figure(
+                f"synth at 320x180, one process / {args.against}'s (median of pairs)",
+                speedup,
+                f"{args.against}'s synth, same drive, by turns",
+                at_least=AGAINST_REQUIRED,
+            )
+        )
     return 0 if all(met) else 1
 
 

@@ -48,7 +48,13 @@ def _commit() -> str:
     return head + (" with uncommitted changes" if git("status", "--porcelain", "-uno") else "")
 
 
-def write_table(rows: Path, out: Path) -> None:
+#: The benchmarks that `make bench` runs: every one gets a line, with its figures or without.
+BENCHMARKS = sorted(p.stem for p in Path(__file__).parent.glob("bench_*.py"))
+
+
+def write_table(rows: Path, out: Path, benchmarks: list[str] = BENCHMARKS) -> None:
+    """The table of `rows`, and a line for each of `benchmarks` that recorded no figure (it
+    failed before reporting, or was stopped): a missing figure is not a met one."""
     found = [json.loads(line) for line in rows.read_text().splitlines()] if rows.is_file() else []
     lines = [
         "# Benchmarks",
@@ -70,8 +76,12 @@ def write_table(rows: Path, out: Path) -> None:
             f"| `{r['bench']}` | {r['figure']} | {r['baseline']} | {r['bar']} | "
             f"{r['measured']:.3g} | {met} |"
         )
-    if not found:
-        lines.append("| (none recorded) | | | | | |")
+    reported = {r["bench"] for r in found}
+    for bench in benchmarks:
+        if bench not in reported:
+            lines.append(
+                f"| `{bench}` | no figure recorded: it failed or was stopped | | | | **no** |"
+            )
     out.write_text("\n".join(lines) + "\n")
 
 

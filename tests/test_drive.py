@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -12,8 +13,8 @@ import numpy as np
 import pytest
 
 from drivelog.config import RouteConfig
-from drivelog.drive.referee import AttemptResult, drive_attempt, turn_spans
-from drivelog.drive.results import results_table
+from drivelog.drive.referee import AttemptResult, Intervention, drive_attempt, turn_spans
+from drivelog.drive.results import attempt_from_json, attempt_to_json, results_table
 from drivelog.drive.scores import per_intervention, scores, success_rate
 from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.sim.car import CAN_HZ, WHEELBASE_M, Car, CarLimits, Plan
@@ -343,6 +344,31 @@ def test_scores_count_trials_a_repeat_of_an_attempt_once() -> None:
     for other in (replace(first, traffic=True), replace(first, parked_m=[50.0])):
         counted = scores([other, replace(other, turns=again.turns)])
         assert counted["repeats"] == 0 and counted["success"]["right"]["n"] == 2
+
+
+def test_an_attempt_record_reads_back_as_its_result_without_the_series() -> None:
+    """attempt_to_json keeps every field but the 100 Hz series and the plans, names each
+    intervention's type beside its code, and attempt_from_json reads it back."""
+    stop = Intervention(12.5, 140.0, INTERVENTIONS.index("failed_manoeuvre"), 3.0, 4.0, LEFT)
+    result = AttemptResult(
+        "B-back",
+        True,
+        300.0,
+        250.0,
+        [stop],
+        [(LEFT, False)],
+        [True],
+        False,
+        61.0,
+        parked_m=[55.0],
+        trace={"x": [0.0, 1.0]},
+        plans={"speed": [1.0]},
+        expert={"speed": [2.0]},
+    )
+    record = json.loads(json.dumps(attempt_to_json(result, seed=3)))
+    assert record["seed"] == 3 and record["interventions"][0]["type"] == "failed_manoeuvre"
+    assert not {"trace", "plans", "expert"} & record.keys()
+    assert attempt_from_json(record) == replace(result, trace={}, plans={}, expert={})
 
 
 @pytest.mark.parametrize(

@@ -41,14 +41,16 @@ def attempt_label(attempt: Attempt, seed: int, traffic: bool) -> str:
 def attempt_to_json(result: AttemptResult, seed: int) -> dict[str, Any]:
     # Field by field, the 100 Hz series left out: `asdict` deep-copied them first, a quarter of
     # an expert's whole attempt.
-    out = {
-        f.name: copy.deepcopy(getattr(result, f.name))
-        for f in fields(result)
-        if f.name not in ("trace", "plans", "expert")
-    }
-    out["interventions"] = [  # the type by name beside its code
-        {**asdict(i), "type": INTERVENTIONS[i.kind]} for i in result.interventions
-    ]
+    out: dict[str, Any] = {}
+    for f in fields(result):
+        if f.name in ("trace", "plans", "expert"):
+            continue
+        if f.name == "interventions":  # the type by name beside its code
+            out[f.name] = [
+                {**asdict(i), "type": INTERVENTIONS[i.kind]} for i in result.interventions
+            ]
+        else:
+            out[f.name] = copy.deepcopy(getattr(result, f.name))
     out["seed"] = seed
     return out
 

@@ -47,13 +47,14 @@ _ONE_PROCESS = """
 import sys, time
 from pathlib import Path
 from drivelog.config import SynthConfig
+import pipelines.synth
 from pipelines.synth import run_synth
 if __name__ == "__main__":
     out, minutes, width, height = Path(sys.argv[1]), float(sys.argv[2]), *map(int, sys.argv[3:])
     cfg = SynthConfig(minutes=minutes, seed=3, camera_size=(width, height))
     start = time.perf_counter()
     run_synth(out, "mcap", cfg, workers=1)
-    print(time.perf_counter() - start)
+    print(pipelines.synth.__file__, time.perf_counter() - start)
 """
 
 
@@ -74,9 +75,13 @@ def jpeg_alone(log: Path, quality: int) -> tuple[float, int]:
 def one_process_seconds(tree: Path, out: Path, minutes: float, size: tuple[int, int]) -> float:
     """Seconds for `tree`'s synth to write a drive in one process, in a fresh Python."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    args = [sys.executable, "-c", _ONE_PROCESS, str(out), str(minutes), *map(str, size)]
+    # -P: no working folder on sys.path, whose drivelog/ (the repository root's) would win.
+    args = [sys.executable, "-P", "-c", _ONE_PROCESS, str(out), str(minutes), *map(str, size)]
     done = subprocess.run(args, env=env, capture_output=True, text=True, check=True)
-    return float(done.stdout.split()[-1])
+    source, seconds = done.stdout.split()[-2:]
+    if not Path(source).is_relative_to(tree):
+        raise RuntimeError(f"{tree}'s synth was asked for, {source} ran")
+    return float(seconds)
 
 
 def against_revision(revision: str, pairs: int, root: Path) -> float | None:

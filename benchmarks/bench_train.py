@@ -11,7 +11,9 @@ The second case is where the loader, not the model, sets the pace: a small SV (c
 0.25) on cached features (`drivelog features`, of an untrained encoder: the speed is the same), with
 small epochs (128 samples, 4 batches) so that the run crosses an epoch every 4 steps, with the
 loader as it ships for cached features (read in the trainer's process: `--workers` unset).
-Against the same model on a ready batch of cached features.
+Against the same model on a ready batch of cached features. Its steps take about 5 ms, so each
+side times 400 of them (40 were a quarter of a second, shorter than the machine's swings in
+speed), best of 4 rounds.
 
 Prints the rates and each case's ratio of the data path as it ships to the ready tensors (the
 bar for both: the data path costs at most 10 %, ratio >= 0.9).
@@ -51,16 +53,14 @@ from pipelines.train import run_train
 REQUIRED = 0.9
 BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5
 ROUNDS = 2
-
-
-SMALL_SCALE, SMALL_EPOCH = 0.25, 128
+SMALL_SCALE, SMALL_EPOCH, SMALL_STEPS, SMALL_ROUNDS = 0.25, 128, 400, 4
 
 
 def ready_tensor_rate(
     shards: Path, cfg: TrainConfig, weights: Path | None = None, features: bool = False
 ) -> float:
     """Samples/s of the same training step on one batch already in memory (of cached
-    features, with `features`)."""
+    features, with `features`), over the steps of `cfg` after the warm-up."""
     policy = DrivingPolicy(ModelConfig(kind=cfg.model, channel_scale=cfg.channel_scale))
     feature_set: FeatureSet | None = None
     if weights is not None:
@@ -75,14 +75,14 @@ def ready_tensor_rate(
     )
     optimizer, _ = make_optimizer(policy, cfg)
     policy.train()
-    for step in range(WARMUP + STEPS):
+    for step in range(cfg.steps):
         if step == WARMUP:
             t0 = time.perf_counter()
         loss, _ = batch_loss(policy, policy, batch, cfg)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-    return STEPS * BATCH / (time.perf_counter() - t0)
+    return (cfg.steps - WARMUP) * BATCH / (time.perf_counter() - t0)
 
 
 def logged_rate(run: Path, warmup: int, log_every: int, batch: int) -> float:
@@ -126,7 +126,9 @@ def main() -> int:
         )
         weights = encoder_weights(root / "encoder.safetensors", SMALL_SCALE)
         run_features(root / "shards", weights, channel_scale=SMALL_SCALE, echo=lambda _: None)
-        small = replace(cfg, channel_scale=SMALL_SCALE, epoch_size=SMALL_EPOCH)
+        small = replace(
+            cfg, steps=WARMUP + SMALL_STEPS, channel_scale=SMALL_SCALE, epoch_size=SMALL_EPOCH
+        )
         loaded = ready = fresh = small_loaded = small_ready = 0.0
         for k in range(ROUNDS):
             loaded = max(loaded, data_path_rate(root / "shards", root / f"run{k}", cfg))
@@ -136,6 +138,7 @@ def main() -> int:
                 fresh = max(fresh, data_path_rate(root / "shards", root / f"fresh{k}", cfg))
             finally:
                 del os.environ[REUSE_SWITCH]
+        for k in range(SMALL_ROUNDS):
             run = root / f"small{k}"
             small_loaded = max(small_loaded, data_path_rate(root / "shards", run, small, weights))
             small_ready = max(small_ready, ready_tensor_rate(root / "shards", small, weights, True))

@@ -71,6 +71,14 @@ class FeatureSet:
         """One camera's features of one row, as stored (a read-only view of `data`)."""
         return np.frombuffer(data, dtype=self.dtype).reshape(self.shape)
 
+    def arrays(self, rows: list[bytes]) -> np.ndarray:
+        """One camera's features of several rows (n, *shape), read in one piece (a view of
+        their joined bytes)."""
+        size = np.dtype(self.dtype).itemsize * int(np.prod(self.shape))
+        if any(len(data) != size for data in rows):
+            raise ValueError(f"a row's features are not {size} bytes ({self.dtype} {self.shape})")
+        return np.frombuffer(b"".join(rows), dtype=self.dtype).reshape(len(rows), *self.shape)
+
     @property
     def torch_dtype(self) -> torch.dtype:
         return getattr(torch, self.dtype)  # type: ignore[no-any-return]

@@ -47,6 +47,9 @@ SAMPLE_FIELDS = (
 )
 
 
+#: A row group's sample fields as NumPy views of its tensors, which batches are gathered from.
+ARRAYS = "arrays"
+
 #: The bytes of row groups a reader keeps read across epochs: a split that fits is read from disk
 #: once, not once an epoch (small epochs over a small split, cached features above all, read
 #: every row group each epoch to draw a few batches from it).
@@ -78,7 +81,9 @@ class GroupCache:
 def _group_bytes(group: dict[str, Any]) -> int:
     """What a read row group holds: its tensors and arrays, and its images' or features' bytes."""
     size = 0
-    for value in group.values():
+    for name, value in group.items():
+        if name == ARRAYS:  # views of the tensors, counted already
+            continue
         if isinstance(value, torch.Tensor | np.ndarray):
             size += value.nbytes
         elif isinstance(value, dict):  # per camera, each row's bytes
@@ -88,21 +93,23 @@ def _group_bytes(group: dict[str, Any]) -> int:
 
 def _gathered(items: list[tuple[int, dict[str, Any], int]]) -> dict[str, torch.Tensor]:
     """Each sample field of the items' rows, in their order: indexed out of each row group at
-    once (a batch draws from a few groups), not row by row."""
+    once (a batch draws from a few groups), not row by row. In NumPy, on views of the groups'
+    tensors: a few small operations a field, each a third of torch's fixed cost (at a model
+    step of 5 ms, torch's took a fifth of the step: benchmarks/bench_train.py)."""
     groups: dict[int, tuple[dict[str, Any], list[int], list[int]]] = {}
     for place, (_, group, k) in enumerate(items):
         _, places, rows = groups.setdefault(id(group), (group, [], []))
         places.append(place)
         rows.append(k)
-    picks = [(group, torch.tensor(rows)) for group, _, rows in groups.values()]
+    picks = [(group[ARRAYS], np.asarray(rows)) for group, _, rows in groups.values()]
     if len(picks) == 1:  # one row group: its rows are in the items' order already
-        group, indices = picks[0]
-        return {name: group[name][indices] for name in SAMPLE_FIELDS}
-    order = torch.tensor([p for _, places, _ in groups.values() for p in places])
-    back = torch.empty_like(order)
-    back[order] = torch.arange(len(order))
+        arrays, indices = picks[0]
+        return {name: torch.from_numpy(arrays[name][indices]) for name in SAMPLE_FIELDS}
+    order = np.asarray([p for _, places, _ in groups.values() for p in places])
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
     return {
-        name: torch.cat([group[name][rows] for group, rows in picks])[back]
+        name: torch.from_numpy(np.concatenate([a[name][rows] for a, rows in picks])[back])
         for name in SAMPLE_FIELDS
     }
 
@@ -278,7 +285,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
         command = torch.zeros(len(table), 3)
         command[torch.arange(len(table)), column("command", np.int64)] = 1.0
-        return {
+        group = {
             "targets": torch.from_numpy(np.stack([block("speed"), block("steering")], axis=1)),
             "delta": torch.from_numpy(block("delta")),
             "command": command,
@@ -290,6 +297,8 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             "timestamp_ns": table["timestamp_ns"].to_numpy(np.int64),
             "images": {camera: table[camera].tolist() for camera in self._images()},
         }
+        group[ARRAYS] = {name: group[name].numpy() for name in SAMPLE_FIELDS}  # views, for batches
+        return group
 
     def _rows(self, rng: np.random.Generator) -> Iterator[tuple[int, dict[str, Any], int]]:
         rate = self.epoch_size / self.total_weight if self.total_weight > 0 else 1.0
@@ -407,9 +416,8 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                     batch[name] = torch.empty(size, dtype=dtype)
         if features is not None:
             out = batch["features"].numpy()
-            for i, (_, group, k) in enumerate(items):
-                for c, camera in enumerate(self.cameras):
-                    out[i, c] = features.array(group["features"][camera][k])
+            for c, camera in enumerate(self.cameras):
+                out[:, c] = features.arrays([group["features"][camera][k] for _, group, k in items])
             return batch
         out = batch["cameras"].numpy()
         for i, (_, group, k) in enumerate(items):

@@ -17,7 +17,7 @@ from safetensors.torch import load_file, save_file
 from cli.main import main
 from drivelog.config import ExportConfig, TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.features import RECORD, encoder_fingerprint, folder_name
+from drivelog.features import RECORD, FeatureSet, encoder_fingerprint, folder_name
 from drivelog.images import decode_jpeg
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.runs import METRICS
@@ -405,3 +405,13 @@ def test_a_run_reads_cached_features_in_its_own_process_by_default(
     assert loader_workers("resumed", resume=True) == 2
     resumed = json.loads((tmp_path / "resumed" / "run.json").read_text())
     assert resumed["inputs"].startswith("cached features") and resumed["steps_done"] == 4
+
+
+def test_rows_of_features_read_in_one_piece_are_the_rows_read_one_by_one() -> None:
+    cache = FeatureSet(Path("f"), "0" * 64, ("front",), "float16", (2, 3, 4), "")
+    rows = [np.arange(24, dtype=np.float16).tobytes(), np.ones(24, np.float16).tobytes()]
+    together = cache.arrays(rows)
+    assert together.shape == (2, 2, 3, 4)
+    assert all(np.array_equal(together[i], cache.array(r)) for i, r in enumerate(rows))
+    with pytest.raises(ValueError, match="not 48 bytes"):
+        cache.arrays([rows[0], rows[1][:-2]])

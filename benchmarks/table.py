@@ -40,12 +40,16 @@ def report_figure(
     return met
 
 
-def _commit() -> str:
+def measured_commit(table: Path) -> str:
+    """HEAD, and whether tracked files differ from it: all but `table`, which an earlier
+    `make bench` wrote (every run would otherwise call its own commit changed)."""
+
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], capture_output=True, text=True).stdout.strip()
 
     head = git("rev-parse", "--short", "HEAD") or "unknown"
-    return head + (" with uncommitted changes" if git("status", "--porcelain", "-uno") else "")
+    changed = git("status", "--porcelain", "-uno", "--", ".", f":(exclude){table.resolve()}")
+    return head + (" with uncommitted changes" if changed else "")
 
 
 #: The benchmarks that `make bench` runs: every one gets a line, with its figures or without.
@@ -64,7 +68,8 @@ def write_table(rows: Path, out: Path, benchmarks: list[str] = BENCHMARKS) -> No
         "data, and this table is what the last run measured. Each benchmark's docstring says what",
         "it runs; the docs of its stage say why the figure is what it is.",
         "",
-        f"Measured at {_commit()}, {time.strftime('%Y-%m-%d')}, on {platform.machine()} with "
+        f"Measured at {measured_commit(out)}, {time.strftime('%Y-%m-%d')}, on "
+        f"{platform.machine()} with "
         f"{os.cpu_count()} cores ({platform.python_implementation()} {platform.python_version()}).",
         "",
         "| benchmark | figure | baseline | bar | measured | met |",

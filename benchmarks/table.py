@@ -66,7 +66,9 @@ def write_table(rows: Path, out: Path, benchmarks: list[str] = BENCHMARKS) -> No
         "Written by `make bench` (benchmarks/table.py), not by hand: each benchmark in",
         "`benchmarks/` measures its figure against a baseline run in the same process on the same",
         "data, and this table is what the last run measured. Each benchmark's docstring says what",
-        "it runs; the docs of its stage say why the figure is what it is.",
+        "it runs; the docs of its stage say why the figure is what it is. `bench_machine`'s row",
+        "says whether the machine's two cores did two cores' work when it ran (where it is not",
+        "met, the run's two-process figures measure the host as much as drivelog).",
         "",
         f"Measured at {measured_commit(out)}, {time.strftime('%Y-%m-%d')}, on "
         f"{platform.machine()} with "

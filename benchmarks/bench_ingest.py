@@ -60,10 +60,7 @@ def main() -> int:
     root = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
     try:
         cfg = SynthConfig(minutes=args.minutes, seed=5, camera_size=(1280, 720))
-        # In this process (workers=1), as `drivelog ingest` runs in its own: synth's worker pool
-        # would start the process's one forkserver first, without ingest's preload, and every
-        # ingest below would fork workers that import the stage themselves (0.6 s a run).
-        synth = run_synth(root / "hd.mcap", "mcap", cfg, workers=1)
+        synth = run_synth(root / "hd.mcap", "mcap", cfg)
         with open_log(synth.log) as log:
             images = [bytes(m.message.data) for m in log.messages(list(CAMERA_TOPICS.values()))]
         fronts = len(images) // 3

@@ -103,18 +103,15 @@ class Executor:
     ) -> Iterator[tuple[int, Any]]:
         # Workers fork from a server that has imported the stage once: no import cost per
         # worker, and none of the parent's threads are inherited.
-        context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload(self.preload)
-        _start_forkserver()
         tries = [0] * len(tasks)
         left = set(range(len(tasks)))
         while left:
             # A worker that dies breaks the whole pool. The tasks that had started then each
             # count a try, and every unfinished task runs again in a fresh pool.
-            started = context.Array("b", len(tasks), lock=False)
-            with ProcessPoolExecutor(
+            started = multiprocessing.get_context("forkserver").Array("b", len(tasks), lock=False)
+            with forkserver_pool(
                 min(self.workers, len(left)),
-                context,
+                self.preload,
                 initializer=_start_worker,
                 initargs=(started, os.getpid(), self.initializer),
             ) as pool:
@@ -167,6 +164,47 @@ class Executor:
                 for next_index, task in queue:
                     pending[remote.remote(self.initializer, fn, task)] = next_index
                     break
+
+
+#: The preload of the forkserver that this process started (None: none yet), how many of this
+#: process's pools are open, and the lock over both.
+_served: list[str] | None = None
+_open_pools = 0
+_pools_lock = threading.Lock()
+
+
+@contextmanager
+def forkserver_pool(
+    workers: int, preload: list[str], **options: Any
+) -> Iterator[ProcessPoolExecutor]:
+    """A process pool whose workers fork from a server that has imported `preload`.
+
+    A process has one forkserver, and its preload is the one set when it starts: in a process
+    that runs stage after stage (`drivelog demo`, `drivelog experiment`) the first pool's held
+    for every later one, whose workers each imported their stage themselves (ingest after
+    synth: 0.6 s of a 2.2-s ingest, docs/dataset.md). So a pool whose preload the running
+    server lacks, while no other pool of this process is open, stops that server (its pools
+    closed, their workers have exited, so it exits at once) and starts one that preloads both.
+    """
+    global _served, _open_pools
+    with _pools_lock:
+        if _served is not None and not set(preload) <= set(_served) and not _open_pools:
+            from multiprocessing import forkserver
+
+            forkserver._forkserver._stop()  # type: ignore[attr-defined]  # as CPython's tests do
+            preload, _served = list(dict.fromkeys([*_served, *preload])), None
+        context = multiprocessing.get_context("forkserver")
+        if _served is None:
+            context.set_forkserver_preload(preload)
+            _start_forkserver()
+            _served = list(preload)
+        _open_pools += 1
+    try:
+        with ProcessPoolExecutor(workers, context, **options) as pool:
+            yield pool
+    finally:
+        with _pools_lock:
+            _open_pools -= 1
 
 
 def _start_forkserver() -> None:

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from drivelog.synth.log import (
     profile_toml,
     write_log,
 )
+from pipelines.executor import forkserver_pool
 
 #: Front frames per task when the cameras are rendered in worker processes (4 s at 15 Hz).
 CHUNK_FRAMES = 60
@@ -51,8 +51,9 @@ def parallel_camera_events(drive: SyntheticDrive, workers: int) -> Iterator[Any]
     worker are in flight (a slow writer holds no more than that in memory)."""
     n = drive.front_t.size
     chunks = [range(a, min(a + CHUNK_FRAMES, n)) for a in range(0, n, CHUNK_FRAMES)]
-    context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(workers, context, initializer=_hold, initargs=(drive,)) as pool:
+    with forkserver_pool(
+        workers, ["pipelines.synth"], initializer=_hold, initargs=(drive,)
+    ) as pool:
         pending: deque[Future[list[Any]]] = deque()
         for chunk in chunks:
             pending.append(pool.submit(_render, chunk))

@@ -18,10 +18,11 @@ import pytest
 from drivelog.config import SynthConfig
 from drivelog.errors import DrivelogError
 from pipelines import ingest as ingest_pipeline
-from pipelines.executor import ExecutorConfig, Failure, open_executor
+from pipelines.executor import ExecutorConfig, Failure, forkserver_pool, open_executor
 from pipelines.ingest import IngestConfig, run_ingest
 from pipelines.synth import run_synth
 from tests.conftest import files
+from tests.forkserver_probe import loaded
 
 ray = pytest.importorskip("ray")
 BIN = Path(sys.executable).parent
@@ -182,6 +183,18 @@ def test_a_task_that_always_dies_fails_after_its_retries_and_the_rest_finish(
         results = dict(executor.map(_always_die_on_three, [(str(tmp_path), i) for i in range(6)]))
     assert isinstance(results.pop(3), Failure)
     assert results == {0: 0, 1: 1, 2: 2, 4: 4, 5: 5}
+
+
+def test_a_pool_after_another_forks_from_a_server_that_preloaded_what_it_asks() -> None:
+    """A process has one forkserver, which imports its preload when it starts: a pool opened
+    after another (ingest after synth, in a demo) forked workers from the first pool's server,
+    without its own preload. It is started again with both, once the first pool is closed."""
+    with forkserver_pool(1, ["xml.dom.minidom"]) as pool:  # modules no stage imports
+        assert pool.submit(loaded, "xml.dom.minidom").result()
+        assert not pool.submit(loaded, "email.mime.text").result()
+    with forkserver_pool(1, ["email.mime.text"]) as pool:
+        assert pool.submit(loaded, "email.mime.text").result()
+        assert pool.submit(loaded, "xml.dom.minidom").result()  # and the first pool's
 
 
 def test_ray_ingest_is_byte_for_byte_the_local_ingest(

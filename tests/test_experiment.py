@@ -160,9 +160,10 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
     for name, plan in rows.items():
         assert plan.variants == ("SV",) and plan.routes is not None and plan.drive is not None
         stem = name.removeprefix("turns/").removesuffix(".toml")
-        if "-seeds" in stem:  # ROW-seedsN: the row ROW with training seeds 0 to N - 1
-            stem, count = stem.split("-seeds")
-            assert plan.trend.seeds == tuple(range(int(count))), name
+        if "-seeds" in stem:  # ROW-seedsN: ROW with training seeds 0 to N - 1; -seedsAtoB: A to B
+            stem, seeds = stem.split("-seeds")
+            first, last = seeds.split("to") if "to" in seeds else (0, int(seeds) - 1)
+            assert plan.trend.seeds == tuple(range(int(first), int(last) + 1)), name
             base = rows[f"turns/{stem}.toml"]
             assert replace(plan, trend=base.trend) == base, name
         if stem.startswith("data"):  # dataM-...: M minutes of data, the 20 m onset

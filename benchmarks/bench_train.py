@@ -4,8 +4,8 @@ A one-minute synthetic drive at 320x180 is ingested, balanced and exported; then
 (the loader with 2 workers: weighted sampling, shuffling, JPEG decoding; the paper's SV model
 at full width, perception frozen) is timed against a loop that trains the same model on one
 ready-made batch of the same shape, in the same process. Warm-up steps are left out of both;
-the two alternate, best of 2 rounds each (the machine's load varies), and so does the data path
-with the loader's block reuse off (drivelog.blocks), for reference.
+the two alternate, 2 rounds, and so does the data path with the loader's block reuse off
+(drivelog.blocks), for reference.
 
 The second case is where the loader, not the model, sets the pace: a small SV (channel scale
 0.25) on cached features (`drivelog features`, of an untrained encoder: the speed is the same), with
@@ -13,10 +13,13 @@ small epochs (128 samples, 4 batches) so that the run crosses an epoch every 4 s
 loader as it ships for cached features (read in the trainer's process: `--workers` unset).
 Against the same model on a ready batch of cached features. Its steps take about 5 ms, so each
 side times 400 of them (40 were a quarter of a second, shorter than the machine's swings in
-speed), best of 4 rounds.
+speed), 6 rounds.
 
-Prints the rates and each case's ratio of the data path as it ships to the ready tensors (the
-bar for both: the data path costs at most 10 %, ratio >= 0.9).
+Prints the rates and each case's ratio of the data path as it ships to the ready tensors: the
+median over rounds of the round's ratio, the two sides of a round back to back (until
+2026-12-25 the best rate of each side over its rounds, which pairs minutes apart on a host
+whose speed swings two-fold within minutes; printed beside it). The bar for both: the data
+path costs at most 10 %, ratio >= 0.9.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -53,7 +57,7 @@ from pipelines.train import run_train
 REQUIRED = 0.9
 BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5
 ROUNDS = 2
-SMALL_SCALE, SMALL_EPOCH, SMALL_STEPS, SMALL_ROUNDS = 0.25, 128, 400, 4
+SMALL_SCALE, SMALL_EPOCH, SMALL_STEPS, SMALL_ROUNDS = 0.25, 128, 400, 6
 
 
 def ready_tensor_rate(
@@ -101,6 +105,22 @@ def data_path_rate(shards: Path, out: Path, cfg: TrainConfig, weights: Path | No
     return logged_rate(out, WARMUP, LOG_EVERY, BATCH)
 
 
+def paired_ratio(loaded: list[float], ready: list[float]) -> float:
+    """The median over rounds of each round's data path / ready tensors: the two sides of a
+    round run back to back, so the machine's swings in speed (two-fold within minutes on this
+    host: benchmarks/bench_machine.py) reach both alike, where the best of each side may
+    come from different minutes."""
+    return float(statistics.median(a / b for a, b in zip(loaded, ready, strict=True)))
+
+
+def best(loaded: list[float], ready: list[float]) -> str:
+    return f"{max(loaded) / max(ready):.3f}"
+
+
+def rates(values: list[float]) -> str:
+    return " ".join(f"{v:8.1f}" for v in values)
+
+
 def encoder_weights(path: Path, channel_scale: float) -> Path:
     """An untrained encoder as a user's weights file: what `drivelog features` caches from."""
     torch.manual_seed(0)
@@ -129,29 +149,34 @@ def main() -> int:
         small = replace(
             cfg, steps=WARMUP + SMALL_STEPS, channel_scale=SMALL_SCALE, epoch_size=SMALL_EPOCH
         )
-        loaded = ready = fresh = small_loaded = small_ready = 0.0
+        loaded, ready, fresh, small_loaded, small_ready = [], [], [], [], []
         for k in range(ROUNDS):
-            loaded = max(loaded, data_path_rate(root / "shards", root / f"run{k}", cfg))
-            ready = max(ready, ready_tensor_rate(root / "shards", cfg))
+            loaded.append(data_path_rate(root / "shards", root / f"run{k}", cfg))
+            ready.append(ready_tensor_rate(root / "shards", cfg))
             os.environ[REUSE_SWITCH] = "0"
             try:
-                fresh = max(fresh, data_path_rate(root / "shards", root / f"fresh{k}", cfg))
+                fresh.append(data_path_rate(root / "shards", root / f"fresh{k}", cfg))
             finally:
                 del os.environ[REUSE_SWITCH]
         for k in range(SMALL_ROUNDS):
             run = root / f"small{k}"
-            small_loaded = max(small_loaded, data_path_rate(root / "shards", run, small, weights))
-            small_ready = max(small_ready, ready_tensor_rate(root / "shards", small, weights, True))
-        ratio, small_ratio = loaded / ready, small_loaded / small_ready
+            small_loaded.append(data_path_rate(root / "shards", run, small, weights))
+            small_ready.append(ready_tensor_rate(root / "shards", small, weights, True))
+        ratio, small_ratio = paired_ratio(loaded, ready), paired_ratio(small_loaded, small_ready)
         print(f"training, SV at 320x180, batch {BATCH}, perception frozen, CPU")
-        print(f"  ready tensors:  {ready:8.1f} samples/s")
-        print(f"  data path:      {loaded:8.1f} samples/s (2 loader workers)")
-        print(f"  without reuse:  {fresh:8.1f} samples/s (the loader's block reuse off)")
-        print(f"  ratio:          {ratio:8.3f} (required >= {REQUIRED})")
+        print(f"  ready tensors:  {rates(ready)} samples/s")
+        print(f"  data path:      {rates(loaded)} samples/s (2 loader workers)")
+        print(f"  without reuse:  {rates(fresh)} samples/s (the loader's block reuse off)")
+        print(
+            f"  ratio:          {ratio:8.3f} (median of rounds; best / best {best(loaded, ready)})"
+        )
         print(f"SV at channel scale {SMALL_SCALE:g} on cached features, epochs of {SMALL_EPOCH}")
-        print(f"  ready features: {small_ready:8.1f} samples/s")
-        print(f"  data path:      {small_loaded:8.1f} samples/s (read in the trainer's process)")
-        print(f"  ratio:          {small_ratio:8.3f} (required >= {REQUIRED})")
+        print(f"  ready features: {rates(small_ready)} samples/s")
+        print(f"  data path:      {rates(small_loaded)} samples/s (read in the trainer's process)")
+        print(
+            f"  ratio:          {small_ratio:8.3f} "
+            f"(median of rounds; best / best {best(small_loaded, small_ready)})"
+        )
         met = report_figure(
             "training data path / ready tensors (SV, images)",
             ratio,

@@ -18,6 +18,7 @@ it and for the shards whose manifest it records: anything else is stale and refu
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,13 +72,15 @@ class FeatureSet:
         """One camera's features of one row, as stored (a read-only view of `data`)."""
         return np.frombuffer(data, dtype=self.dtype).reshape(self.shape)
 
-    def arrays(self, rows: list[bytes]) -> np.ndarray:
-        """One camera's features of several rows (n, *shape), read in one piece (a view of
-        their joined bytes)."""
-        size = np.dtype(self.dtype).itemsize * int(np.prod(self.shape))
-        if any(len(data) != size for data in rows):
+    def arrays(self, rows: list[bytes], cameras: int = 1) -> np.ndarray:
+        """The features of several rows, `cameras` of them a row (row after row, camera after
+        camera), as (n, cameras, *shape): read in one piece, a writable view of their joined
+        bytes (the one copy a batch of them takes)."""
+        size = np.dtype(self.dtype).itemsize * math.prod(self.shape)
+        if set(map(len, rows)) - {size}:
             raise ValueError(f"a row's features are not {size} bytes ({self.dtype} {self.shape})")
-        return np.frombuffer(b"".join(rows), dtype=self.dtype).reshape(len(rows), *self.shape)
+        joined = np.frombuffer(bytearray().join(rows), dtype=self.dtype)
+        return joined.reshape(len(rows) // cameras, cameras, *self.shape)
 
     @property
     def torch_dtype(self) -> torch.dtype:

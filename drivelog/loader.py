@@ -17,6 +17,7 @@ import os
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from functools import partial
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +48,44 @@ SAMPLE_FIELDS = (
 )
 
 
-#: A row group's sample fields as NumPy views of its tensors, which batches are gathered from.
+#: Where a read row group keeps its sample fields packed (`Packed`), which batches are gathered
+#: from; the group's tensors of the fields are views of it.
 ARRAYS = "arrays"
+
+
+class Packed:
+    """A row group's sample fields packed by dtype into one (rows, columns) matrix each, a
+    field a run of columns: a batch's rows are gathered with one indexing a matrix (two in
+    all), not one a field (eleven), each NumPy call's fixed cost being what a small model's
+    data path spends (benchmarks/bench_train.py)."""
+
+    def __init__(self, fields: dict[str, np.ndarray]) -> None:
+        rows = len(next(iter(fields.values())))
+        columns: dict[np.dtype[Any], list[np.ndarray]] = {}
+        self.layout: list[tuple[str, np.dtype[Any], int, int, tuple[int, ...]]] = []
+        for name in SAMPLE_FIELDS:
+            flat = fields[name].reshape(rows, -1)
+            runs = columns.setdefault(flat.dtype, [])
+            start = sum(run.shape[1] for run in runs)
+            shape = fields[name].shape[1:]
+            self.layout.append((name, flat.dtype, start, start + flat.shape[1], shape))
+            runs.append(flat)
+        self.matrices = {dtype: np.concatenate(runs, axis=1) for dtype, runs in columns.items()}
+
+    def fields(
+        self, matrices: dict[np.dtype[Any], np.ndarray] | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Each field of `matrices` (default: this group's own, as views; else gathered rows
+        in this layout, each field contiguous)."""
+        own = matrices is None
+        source = self.matrices if matrices is None else matrices
+        out = {}
+        for name, dtype, start, stop, shape in self.layout:
+            m = source[dtype]
+            view = m[:, start:stop] if own else np.ascontiguousarray(m[:, start:stop])
+            out[name] = torch.from_numpy(view.reshape(len(m), *shape))
+        return out
+
 
 #: The bytes of row groups a reader keeps read across epochs: a split that fits is read from disk
 #: once, not once an epoch (small epochs over a small split, cached features above all, read
@@ -82,7 +119,7 @@ def _group_bytes(group: dict[str, Any]) -> int:
     """What a read row group holds: its tensors and arrays, and its images' or features' bytes."""
     size = 0
     for name, value in group.items():
-        if name == ARRAYS:  # views of the tensors, counted already
+        if name == ARRAYS:  # the sample fields' tensors are views of it: counted through them
             continue
         if isinstance(value, torch.Tensor | np.ndarray):
             size += value.nbytes
@@ -92,26 +129,24 @@ def _group_bytes(group: dict[str, Any]) -> int:
 
 
 def _gathered(items: list[tuple[int, dict[str, Any], int]]) -> dict[str, torch.Tensor]:
-    """Each sample field of the items' rows, in their order: indexed out of each row group at
-    once (a batch draws from a few groups), not row by row. In NumPy, on views of the groups'
-    tensors: a few small operations a field, each a third of torch's fixed cost (at a model
-    step of 5 ms, torch's took a fifth of the step: benchmarks/bench_train.py)."""
-    groups: dict[int, tuple[dict[str, Any], list[int], list[int]]] = {}
+    """Each sample field of the items' rows, in their order: gathered out of each row group's
+    packed matrices at once (a batch draws from a few groups), not row by row."""
+    groups: dict[int, tuple[Packed, list[int], list[int]]] = {}
     for place, (_, group, k) in enumerate(items):
-        _, places, rows = groups.setdefault(id(group), (group, [], []))
+        _, places, rows = groups.setdefault(id(group), (group[ARRAYS], [], []))
         places.append(place)
         rows.append(k)
-    picks = [(group[ARRAYS], np.asarray(rows)) for group, _, rows in groups.values()]
+    picks = list(groups.values())
     if len(picks) == 1:  # one row group: its rows are in the items' order already
-        arrays, indices = picks[0]
-        return {name: torch.from_numpy(arrays[name][indices]) for name in SAMPLE_FIELDS}
-    order = np.asarray([p for _, places, _ in groups.values() for p in places])
-    back = np.empty_like(order)
-    back[order] = np.arange(len(order))
-    return {
-        name: torch.from_numpy(np.concatenate([a[name][rows] for a, rows in picks])[back])
-        for name in SAMPLE_FIELDS
-    }
+        packed, _, rows = picks[0]
+        return packed.fields({t: m[rows] for t, m in packed.matrices.items()})
+    first = picks[0][0]
+    out = {t: np.empty((len(items), m.shape[1]), t) for t, m in first.matrices.items()}
+    for packed, places, rows in picks:
+        to, of = np.asarray(places), np.asarray(rows)
+        for t, m in packed.matrices.items():
+            out[t][to] = m[of]
+    return first.fields(out)
 
 
 def _image_shape(jpeg: bytes) -> tuple[int, int, int]:
@@ -272,35 +307,40 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         return [*ROW_COLUMNS, *target_columns(self.n), *self._images()]
 
     def _group(self, table: Any) -> dict[str, Any]:
-        """A row group as tensors, indexed per sample later (no per-row conversion)."""
+        """A row group as tensors (views of its packed sample fields), indexed per sample or
+        gathered per batch later (no per-row conversion)."""
         n = self.n
 
         def block(prefix: str) -> np.ndarray:
-            return np.ascontiguousarray(
-                table[[f"{prefix}_{i}" for i in range(n)]].to_numpy(np.float32)
-            )
+            return np.asarray(table[[f"{prefix}_{i}" for i in range(n)]], dtype=np.float32)
 
-        def column(name: str, dtype: type) -> torch.Tensor:
-            return torch.from_numpy(np.array(table[name].to_numpy(), dtype=dtype))
+        def column(name: str, dtype: type) -> np.ndarray:
+            return np.array(table[name].to_numpy(), dtype=dtype)
 
-        command = torch.zeros(len(table), 3)
-        command[torch.arange(len(table)), column("command", np.int64)] = 1.0
-        group = {
-            "targets": torch.from_numpy(np.stack([block("speed"), block("steering")], axis=1)),
-            "delta": torch.from_numpy(block("delta")),
-            "command": command,
-            **{name: column(name, np.float32) for name in ("speed", "steering", "weight")},
-            **{
-                name: column(name, np.int64)
-                for name in ("episode", "frame", "manoeuvre", "engaged", "intervention")
-            },
+        command = np.zeros((len(table), 3), np.float32)
+        command[np.arange(len(table)), column("command", np.int64)] = 1.0
+        packed = Packed(
+            {
+                "targets": np.stack([block("speed"), block("steering")], axis=1),
+                "delta": block("delta"),
+                "command": command,
+                **{name: column(name, np.float32) for name in ("speed", "steering", "weight")},
+                **{
+                    name: column(name, np.int64)
+                    for name in ("episode", "frame", "manoeuvre", "engaged", "intervention")
+                },
+            }
+        )
+        return {
+            **packed.fields(),
+            ARRAYS: packed,
             "timestamp_ns": table["timestamp_ns"].to_numpy(np.int64),
             "images": {camera: table[camera].tolist() for camera in self._images()},
         }
-        group[ARRAYS] = {name: group[name].numpy() for name in SAMPLE_FIELDS}  # views, for batches
-        return group
 
-    def _rows(self, rng: np.random.Generator) -> Iterator[tuple[int, dict[str, Any], int]]:
+    def _rows(self, rng: np.random.Generator) -> Iterator[tuple[int, dict[str, Any], list[int]]]:
+        """Row group after row group of this reader: (shard, the group, its rows drawn, in
+        order: a row drawn twice is there twice)."""
         rate = self.epoch_size / self.total_weight if self.total_weight > 0 else 1.0
         for shard in self.my_shards():
             index = self.shards.index(shard)
@@ -309,8 +349,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             for g in rng.permutation(count).tolist() if self.shuffle else range(count):
                 group = self.groups.get((shard, g), partial(self._read_group, files, g))
                 copies = self._draws(group["weight"].numpy(), group["timestamp_ns"], rate, rng)
-                for k in np.repeat(np.arange(len(copies)), copies).tolist():
-                    yield index, group, k
+                yield index, group, np.repeat(np.arange(len(copies)), copies).tolist()
 
     def _files(self, shard: str) -> tuple[Any, Any]:
         """A shard's Parquet file and its cached features' (None without), opened once."""
@@ -373,57 +412,47 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         shared-memory block, and the block crosses to the trainer in one hand-off."""
         worker = get_worker_info()
         worker_id, _ = self._reader()
+        items = self._items()
         skip = self.skip_batches.get(worker_id, 0) * size
-        items: list[tuple[int, dict[str, Any], int]] = []
-        for item in self._items():
-            if skip:
-                skip -= 1
-                continue
-            items.append(item)
-            if len(items) == size:
-                yield self._collate(items, worker_id, worker is not None)
-                items = []
-        if items:
-            yield self._collate(items, worker_id, worker is not None)
+        next(islice(items, skip, skip), None)  # the batches delivered before a resume
+        while batch := list(islice(items, size)):
+            yield self._collate(batch, worker_id, worker is not None)
 
     def _collate(
         self, items: list[tuple[int, dict[str, Any], int]], worker: int, shared: bool
     ) -> dict[str, torch.Tensor]:
-        small = _gathered(items)
-        small["shard"] = torch.tensor([shard for shard, _, _ in items])
-        small["worker"] = torch.tensor(worker)
-        shapes: Shapes = {name: (tuple(t.shape), t.dtype) for name, t in small.items()}
-        features = self.features
-        if features is not None:  # the cameras' cached features in place of their images
-            cached = (len(items), len(self.cameras), *features.shape)
-            shapes["features"] = (cached, features.torch_dtype)
+        """The items as a batch: their sample fields gathered, their cached features joined,
+        their images decoded straight into it; from a worker (`shared`), all of it in one
+        shared-memory block."""
+        batch = _gathered(items)
+        batch["shard"] = torch.tensor([shard for shard, _, _ in items])
+        batch["worker"] = torch.tensor(worker)
+        images: Shapes = {}
+        if self.features is not None:  # the cameras' cached features in place of their images
+            cameras = self.cameras
+            rows = [group["features"][camera][k] for _, group, k in items for camera in cameras]
+            batch["features"] = torch.from_numpy(self.features.arrays(rows, len(self.cameras)))
         else:
             _, group, k = items[0]
             shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
-            shapes["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
+            images["cameras"] = ((len(items), len(self.cameras), *shape), torch.uint8)
             if self.flow:
                 source = group["images"][FLOW_SOURCE][k]
-                shapes["previous"] = ((len(items), *_image_shape(source)), torch.uint8)
-        batch: dict[str, torch.Tensor]
+                images["previous"] = ((len(items), *_image_shape(source)), torch.uint8)
         if shared:
-            batch = new_batch(shapes, self.blocks)
-            for name, values in small.items():
-                batch[name].copy_(values)
-        else:  # read in the trainer's process: the gathered tensors are the batch's own
-            batch = dict(small)
-            for name, (size, dtype) in shapes.items():
-                if name not in batch:
-                    batch[name] = torch.empty(size, dtype=dtype)
-        if features is not None:
-            out = batch["features"].numpy()
-            for c, camera in enumerate(self.cameras):
-                out[:, c] = features.arrays([group["features"][camera][k] for _, group, k in items])
-            return batch
-        out = batch["cameras"].numpy()
-        for i, (_, group, k) in enumerate(items):
-            for c, camera in enumerate(self.cameras):
-                decode_jpeg(group["images"][camera][k], out[i, c])
-        if self.flow:
+            shapes: Shapes = {name: (tuple(t.shape), t.dtype) for name, t in batch.items()}
+            block = new_batch(shapes | images, self.blocks)
+            for name, values in batch.items():
+                block[name].copy_(values)
+            batch = block
+        else:  # read in the trainer's process: what was gathered and joined is the batch's own
+            batch |= {name: torch.empty(size, dtype=t) for name, (size, t) in images.items()}
+        if "cameras" in images:
+            out = batch["cameras"].numpy()
+            for i, (_, group, k) in enumerate(items):
+                for c, camera in enumerate(self.cameras):
+                    decode_jpeg(group["images"][camera][k], out[i, c])
+        if "previous" in images:
             previous = batch["previous"].numpy()
             for i, (_, group, k) in enumerate(items):
                 decode_jpeg(group["images"][FLOW_SOURCE][k], previous[i])
@@ -434,18 +463,24 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             yield self._tensors(*item)
 
     def _items(self) -> Iterator[tuple[int, dict[str, Any], int]]:
-        """(shard, row group, row) in the sampled, shuffled order of this reader."""
+        """(shard, row group, row) in the sampled, shuffled order of this reader: a shuffle
+        buffer, each row after it is full swapped for a random one of it. A row group's swaps
+        are drawn at once, right after its rows: NumPy's bounded integers drawn together are
+        the ones drawn one at a time, so the stream and the order are a draw a row's, at a
+        fraction of the cost (a draw a row was a fifth of a small model's data path)."""
         rank, _ = rank_and_world()
         rank = self.rank if self.rank is not None else rank
         rng = np.random.default_rng([self.seed, self.epoch, rank, self._reader()[0]])
         buffer: list[tuple[int, dict[str, Any], int]] = []
-        for item in self._rows(rng):
-            if len(buffer) < self.buffer_size:
-                buffer.append(item)
+        for shard, group, rows in self._rows(rng):
+            room = self.buffer_size - len(buffer)
+            buffer.extend((shard, group, k) for k in rows[:room])
+            if len(rows) <= room:
                 continue
-            j = int(rng.integers(len(buffer)))
-            buffer[j], item = item, buffer[j]
-            yield item
+            swaps = rng.integers(len(buffer), size=len(rows) - room).tolist()
+            for j, k in zip(swaps, rows[room:], strict=True):
+                item, buffer[j] = buffer[j], (shard, group, k)
+                yield item
         order = rng.permutation(len(buffer)) if self.shuffle else range(len(buffer))
         for j in order:
             yield buffer[int(j)]

@@ -156,8 +156,14 @@ def _collate(samples: list[dict[str, Tensor]], reader: int) -> dict[str, Tensor]
     return {**batch, "worker": torch.tensor(reader)}
 
 
-def _loader(data: IterableDataset[Any], workers: int, device: torch.device) -> DataLoader[Any]:
-    """The one loader of a run: its workers persist from epoch to epoch."""
+def _loader(
+    data: IterableDataset[Any], workers: int, device: torch.device
+) -> Iterable[dict[str, Tensor]]:
+    """The one loader of a run: its workers persist from epoch to epoch. Read in this process
+    onto the CPU, the dataset is its own loader: a DataLoader would add nothing but a profiler
+    scope a batch (a tenth of a small model's data path)."""
+    if workers == 0 and device.type != "cuda":
+        return data
     return DataLoader(
         data,
         batch_size=None,
@@ -168,7 +174,7 @@ def _loader(data: IterableDataset[Any], workers: int, device: torch.device) -> D
 
 
 def _steps(
-    data: DataLoader[Any],
+    data: Iterable[dict[str, Tensor]],
     readers: int,
     model: nn.Module,
     optimizer: torch.optim.Optimizer,

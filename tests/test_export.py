@@ -23,7 +23,7 @@ from drivelog.config import ExportConfig, RouteConfig
 from drivelog.dataset import read_parquet
 from drivelog.errors import DrivelogError
 from drivelog.images import decode_jpeg, jpeg_size
-from drivelog.loader import ShardDataset, deal_shards
+from drivelog.loader import SAMPLE_FIELDS, ShardDataset, deal_shards
 from drivelog.runs import header, write_record
 from pipelines.balance import run_balance
 from pipelines.drive import _training_onset
@@ -363,6 +363,47 @@ def test_batches_made_in_the_workers_hold_the_same_rows(shards: Path) -> None:
     assert sum(len(b["frame"]) for b in batches) == len(single)
     assert torch.equal(batches[0]["cameras"][5], single[5]["cameras"])
     assert torch.equal(batches[0]["targets"][5], single[5]["targets"])
+
+
+def test_a_batch_holds_each_field_of_its_samples_in_their_order(shards: Path) -> None:
+    """Batches gather their rows out of several row groups at once (drivelog.loader.Packed):
+    every field, in the trainer's process and from a worker, is the samples' own, in order."""
+    settings = {"buffer_size": 32, "seed": 1, "epoch_size": 200}
+    samples = list(ShardDataset(shards, "train", **settings))
+    here = list(ShardDataset(shards, "train", **settings, batch_size=24))
+    worker = torch.utils.data.DataLoader(
+        ShardDataset(shards, "train", **settings, batch_size=24), batch_size=None, num_workers=1
+    )
+    for batches in (here, list(worker)):
+        assert any(len(set(b["shard"].tolist())) > 1 for b in batches)  # rows of several groups
+        for name in (*SAMPLE_FIELDS, "cameras", "shard"):
+            together = torch.cat([b[name] for b in batches])
+            assert torch.equal(together, torch.stack([s[name] for s in samples])), name
+            assert all(b[name].is_contiguous() for b in batches), name
+
+
+def test_the_shuffle_is_a_buffer_each_later_row_swaps_into_at_a_random_place(
+    shards: Path,
+) -> None:
+    """The loader draws the swaps of a row group's rows together: the order is the one that
+    drawing a place for each row in turn gives, from the same stream."""
+    data = ShardDataset(shards, "train", cameras=[], buffer_size=16, seed=3)
+    data.set_epoch(2)
+    rng = np.random.default_rng([3, 2, 0, 0])  # seed, epoch, rank, reader
+    buffer: list[tuple[int, int, int]] = []
+    expected = []
+    for shard, group, rows in data._rows(rng):
+        for k in rows:
+            item = (shard, int(group["episode"][k]), int(group["frame"][k]))
+            if len(buffer) < 16:
+                buffer.append(item)
+                continue
+            j = int(rng.integers(len(buffer)))
+            buffer[j], item = item, buffer[j]
+            expected.append(item)
+    expected += [buffer[int(j)] for j in rng.permutation(len(buffer))]
+    got = [(int(s["shard"]), int(s["episode"]), int(s["frame"])) for s in data]
+    assert got == expected and len(got) > 3 * 16
 
 
 def test_each_rows_previous_front_image_is_the_frame_before_even_across_units(

@@ -411,7 +411,11 @@ def test_rows_of_features_read_in_one_piece_are_the_rows_read_one_by_one() -> No
     cache = FeatureSet(Path("f"), "0" * 64, ("front",), "float16", (2, 3, 4), "")
     rows = [np.arange(24, dtype=np.float16).tobytes(), np.ones(24, np.float16).tobytes()]
     together = cache.arrays(rows)
-    assert together.shape == (2, 2, 3, 4)
-    assert all(np.array_equal(together[i], cache.array(r)) for i, r in enumerate(rows))
+    assert together.shape == (2, 1, 2, 3, 4) and together.flags.writeable
+    assert all(np.array_equal(together[i, 0], cache.array(r)) for i, r in enumerate(rows))
+    cameras = cache.arrays([*rows, *rows[::-1]], cameras=2)  # row after row, camera after camera
+    assert cameras.shape == (2, 2, 2, 3, 4)
+    assert np.array_equal(cameras[0, 1], cache.array(rows[1]))
+    assert np.array_equal(cameras[1, 0], cache.array(rows[1]))
     with pytest.raises(ValueError, match="not 48 bytes"):
         cache.arrays([rows[0], rows[1][:-2]])

@@ -82,10 +82,6 @@ class FeatureSet:
         joined = np.frombuffer(bytearray().join(rows), dtype=self.dtype)
         return joined.reshape(len(rows) // cameras, cameras, *self.shape)
 
-    @property
-    def torch_dtype(self) -> torch.dtype:
-        return getattr(torch, self.dtype)  # type: ignore[no-any-return]
-
 
 def read_feature_set(folder: StoragePath) -> FeatureSet:
     """The cache in `folder` (FEATURES/<fingerprint>).

@@ -161,7 +161,8 @@ def _loader(
 ) -> Iterable[dict[str, Tensor]]:
     """The one loader of a run: its workers persist from epoch to epoch. Read in this process
     onto the CPU, the dataset is its own loader: a DataLoader would add nothing but a profiler
-    scope a batch (a tenth of a small model's data path)."""
+    scope a batch (a tenth of the loader's time there, profiled) and a draw from torch's random
+    state each epoch (docs/train.md)."""
     if workers == 0 and device.type != "cuda":
         return data
     return DataLoader(

@@ -139,7 +139,8 @@ def _gathered(items: list[tuple[int, dict[str, Any], int]]) -> dict[str, torch.T
     picks = list(groups.values())
     if len(picks) == 1:  # one row group: its rows are in the items' order already
         packed, _, rows = picks[0]
-        return packed.fields({t: m[rows] for t, m in packed.matrices.items()})
+        of = np.asarray(rows)
+        return packed.fields({t: m[of] for t, m in packed.matrices.items()})
     first = picks[0][0]
     out = {t: np.empty((len(items), m.shape[1]), t) for t, m in first.matrices.items()}
     for packed, places, rows in picks:
@@ -431,7 +432,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         if self.features is not None:  # the cameras' cached features in place of their images
             cameras = self.cameras
             rows = [group["features"][camera][k] for _, group, k in items for camera in cameras]
-            batch["features"] = torch.from_numpy(self.features.arrays(rows, len(self.cameras)))
+            batch["features"] = torch.from_numpy(self.features.arrays(rows, len(cameras)))
         else:
             _, group, k = items[0]
             shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()

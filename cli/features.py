@@ -59,6 +59,13 @@ def register(commands: Any) -> None:
         metavar="CAMERA",
         help="the cameras to cache (default: every camera of the shards; SV reads front alone)",
     )
+    parser.add_argument(
+        "--flow",
+        type=LOCAL,
+        metavar="FLOW",
+        help="also cache MVF's motion features from these optical-flow weights (drivelog "
+        "pretrain --flow; the shards exported with --flow), so that MVF trains from the cache",
+    )
     parser.set_defaults(run=run)
 
 
@@ -73,10 +80,14 @@ def run(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         batch_size=args.batch_size,
         cameras=args.cameras,
+        flow=args.flow,
     )
     rows, cameras = sum(s["rows"] for s in record["splits"].values()), len(record["cameras"])
+    motion = record.get("motion")
     print(
         f"features: {record['folder']} ({rows} rows x {cameras} camera{'s' * (cameras != 1)}, "
-        f"{record['dtype']} {'x'.join(map(str, record['shape']))})"
+        f"{record['dtype']} {'x'.join(map(str, record['shape']))}"
+        + (f"; motion {'x'.join(map(str, motion['shape']))}" if motion else "")
+        + ")"
     )
     return 0

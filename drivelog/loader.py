@@ -28,7 +28,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from drivelog.blocks import BlockPool, Shapes, new_batch
 from drivelog.errors import DrivelogError
 from drivelog.export import earliest_cut
-from drivelog.features import FeatureSet
+from drivelog.features import MOTION, FeatureSet
 from drivelog.images import decode_jpeg, jpeg_size
 from drivelog.shards import FLOW_SOURCE, ROW_COLUMNS, read_manifest, target_columns
 from drivelog.storage import StoragePath, as_path, parquet_file
@@ -181,7 +181,8 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
     (where the row came from);
     with `flow`, `previous` (H, W, 3) uint8 RGB: the front frame before, for MVF's flow model; with
     `features` (drivelog.features), `features` (C, channels, h, w) in the cache's dtype in place
-    of `cameras`: nothing is decoded.
+    of `cameras` (and with `flow`, the cached `motion` in place of `previous`): nothing is
+    decoded.
     Batches (`batch_size`) also carry `worker`, the DataLoader worker that made them; from a
     worker, a batch is a `drivelog.blocks.Batch` in one shared-memory block, reused once freed
     (`reuse_blocks=False` or DRIVELOG_REUSE_BLOCKS=0: a fresh block each).
@@ -242,8 +243,10 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         self.batch_size = batch_size
         self.flow = flow
         self.features = features
-        if features is not None and flow:
-            raise DrivelogError("cached features stand for the images; MVF's flow needs them")
+        if features is not None and flow and features.motion is None:
+            raise DrivelogError(
+                f"{features.folder}: no motion features for MVF's flow (drivelog features --flow)"
+            )
         if flow and not self.manifest.has_flow:
             raise DrivelogError(
                 f"{self.root}: no previous front frames for optical flow; export with --flow"
@@ -382,8 +385,9 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                 f"{pf.fn}: row group {g} does not hold the shard's {rows} rows; the features "
                 "are damaged (make them again with drivelog features)"
             )
-        table = pf.read_row_group_file(pf.row_groups[g], self.cameras, categories=None)
-        return {camera: table[camera].tolist() for camera in self.cameras}
+        columns = self.cameras + ([MOTION] if self.flow else [])
+        table = pf.read_row_group_file(pf.row_groups[g], columns, categories=None)
+        return {column: table[column].tolist() for column in columns}
 
     def _draws(
         self, weights: np.ndarray, times: np.ndarray, rate: float, rng: np.random.Generator
@@ -433,6 +437,10 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
             cameras = self.cameras
             rows = [group["features"][camera][k] for _, group, k in items for camera in cameras]
             batch["features"] = torch.from_numpy(self.features.arrays(rows, len(cameras)))
+            if self.features.motion is not None and self.flow:
+                rows = [group["features"][MOTION][k] for _, group, k in items]
+                motion = self.features.arrays(rows, 1, self.features.motion.shape)
+                batch["motion"] = torch.from_numpy(motion[:, 0])
         else:
             _, group, k = items[0]
             shape = _image_shape(group["images"][self.cameras[0]][k]) if self.cameras else ()
@@ -491,12 +499,17 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         if self.features is not None:
             arrays = [self.features.array(group["features"][c][k]) for c in self.cameras]
             sample["features"] = torch.from_numpy(np.stack(arrays))
+            if self.features.motion is not None and self.flow:
+                data = group["features"][MOTION][k]
+                sample["motion"] = torch.from_numpy(
+                    self.features.array(data, self.features.motion.shape).copy()
+                )
         else:
             images = [
                 torch.from_numpy(decode_jpeg(group["images"][camera][k])) for camera in self.cameras
             ]
             sample["cameras"] = torch.stack(images) if images else torch.zeros(0, dtype=torch.uint8)
         sample["shard"] = torch.tensor(shard)
-        if self.flow:
+        if self.flow and self.features is None:
             sample["previous"] = torch.from_numpy(decode_jpeg(group["images"][FLOW_SOURCE][k]))
         return sample

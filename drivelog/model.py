@@ -282,16 +282,25 @@ class DrivingPolicy(nn.Module):
         features: Tensor = self.encoder(x.flatten(0, 1))
         return features.view(b, c, *features.shape[1:])
 
+    def motion(self, previous: Tensor, front: Tensor, grid: tuple[int, int]) -> Tensor:
+        """MVF's motion features from the front frame before and this one ((B, H, W, 3) uint8
+        RGB): the flow model's features at a quarter of the image, averaged over the cells of
+        the encoder's `grid` (rows, columns); what `drivelog features --flow` caches."""
+        assert self.flow_net is not None
+        return F.adaptive_avg_pool2d(self.flow_net.features(previous, front), grid)
+
     def forward(
         self,
         cameras: Tensor | None,
         command: Tensor,
         previous: Tensor | None = None,
         features: Tensor | None = None,
+        motion: Tensor | None = None,
     ) -> Tensor:
         """The plan from camera images, or from their cached encoder features (`features`,
         any float dtype: perception is then skipped, everything after it is the same); MVF
-        also takes the front frame before, `previous` (B, H, W, 3) uint8 RGB."""
+        also takes the front frame before, `previous` (B, H, W, 3) uint8 RGB, or the cached
+        motion features of the two (`motion`, as `self.motion` gives them)."""
         if features is None:
             if cameras is None:
                 raise ValueError("give the cameras or their features")
@@ -308,15 +317,15 @@ class DrivingPolicy(nn.Module):
             if i > 0:  # the side views: corrupted by noise-dropout against causal confusion
                 f = noise_dropout(f, self.cfg.noise_drop, self.cfg.noise_scale, self.training)
             if i == 0 and self.flow_net is not None:
-                if previous is None or cameras is None:
+                if motion is not None:
+                    g = motion.float()
+                elif previous is not None and cameras is not None:
+                    g = self.motion(previous, cameras[:, 0], (f.shape[-2], f.shape[-1]))
+                else:
                     raise ValueError(
-                        "mvf needs the front camera's images, this one and the one before"
+                        "mvf needs the front camera's images, this one and the one before, "
+                        "or their cached motion features"
                     )
-                # The flow model's features at a quarter of the image, averaged over the cells of
-                # the encoder's grid.
-                g = F.adaptive_avg_pool2d(
-                    self.flow_net.features(previous, cameras[:, 0]), (f.shape[-2], f.shape[-1])
-                )
                 g = noise_dropout(g, self.cfg.noise_drop, self.cfg.noise_scale, self.training)
                 f = torch.cat([f, g], dim=1)
             parts.append(self.branches[i](f))
@@ -334,13 +343,14 @@ class DrivingPolicy(nn.Module):
 
 
 def plan_of(model: nn.Module, batch: dict[str, Tensor], device: torch.device) -> Tensor:
-    """A loader batch's plans: from its cached `features` where it has them, else from its
-    `cameras`; `model` is a DrivingPolicy, or one wrapped in DDP."""
+    """A loader batch's plans: from its cached `features` (and MVF's `motion`) where it has
+    them, else from its `cameras`; `model` is a DrivingPolicy, or one wrapped in DDP."""
     previous = batch["previous"].to(device, non_blocking=True) if "previous" in batch else None
     command = batch["command"].to(device)
     if "features" in batch:
         features = batch["features"].to(device, non_blocking=True)
-        plan: Tensor = model(None, command, previous, features=features)
+        motion = batch["motion"].to(device, non_blocking=True) if "motion" in batch else None
+        plan: Tensor = model(None, command, previous, features=features, motion=motion)
     else:
         plan = model(batch["cameras"].to(device, non_blocking=True), command, previous)
     return plan

@@ -146,6 +146,8 @@ def load_flow(policy: DrivingPolicy, path: Path) -> int:
         )
     if not path.is_file():
         raise DrivelogError(f"{path}: no such optical-flow weights file")
+    if not is_flow_weights(path):
+        raise DrivelogError(f"{path}: not optical-flow weights (drivelog pretrain --flow's)")
     version = read_metadata(path).get("format_version")
     if version != json.dumps(WEIGHTS_VERSION):
         raise DrivelogError(

@@ -209,12 +209,18 @@ class Chain:
         return out
 
     def features(
-        self, shards: Path, weights: Path, channel_scale: float, cameras: list[str]
+        self,
+        shards: Path,
+        weights: Path,
+        channel_scale: float,
+        cameras: list[str],
+        flow: Path | None = None,
     ) -> dict[str, Any]:
-        """The frozen encoder's output over every frame of the shards for `cameras` (drivelog
-        features), which skips itself when its record matches."""
+        """The frozen encoder's output over every frame of the shards for `cameras` (and with
+        `flow`, MVF's motion features: drivelog features), which skips itself when its record
+        matches."""
         return run_features(
-            shards, weights, channel_scale=channel_scale, cameras=cameras, echo=_quiet
+            shards, weights, channel_scale=channel_scale, cameras=cameras, flow=flow, echo=_quiet
         )
 
     def run(

@@ -161,22 +161,23 @@ def _prepare(plan: Plan, out: Path, chain: Chain) -> tuple[list[Path], list[Path
             steps=t.flow_pretrain_steps, batch_size=8, channel_scale=t.channel_scale
         )
         flow = chain.flow(train, out / "flow.safetensors", cfg, test)
-    # Every variant with this frozen encoder trains from its cached output (docs/features.md).
+    # Every variant with this frozen encoder trains from its cached output (docs/features.md),
+    # MVF from the frozen flow model's too.
     cameras = feature_cameras(plan.variants)
     if cameras:
-        cached = chain.features(shards, weights, t.channel_scale, cameras)
+        cached = chain.features(shards, weights, t.channel_scale, cameras, flow)
         chain.echo(f"features: {cached['folder']}")
     return train, test, flow
 
 
 def feature_cameras(variants: tuple[str, ...]) -> list[str]:
     """The cameras whose cached features the variants read: those of every variant that
-    trains on a frozen encoder without flow (MVF and the end-to-end variants read images, so
-    a plan of those alone caches none), in the rig's order (MV's: front, left, right)."""
+    trains on a frozen encoder (the end-to-end variants read images, so a plan of those alone
+    caches none), in the rig's order (MV's: front, left, right)."""
     cameras: set[str] = set()
     for name in variants:
         spec = VARIANTS[name]
-        if spec["model"] != "mvf" and not spec.get("e2e", False):
+        if not spec.get("e2e", False):
             cameras |= set(ModelConfig(kind=spec["model"]).cameras)
     return sorted(cameras, key=ModelConfig(kind="mv").cameras.index)
 

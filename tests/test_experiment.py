@@ -207,11 +207,19 @@ def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names
         assert plan.training.steps == budget.get(stem.split("-")[-1], 2400), name
 
 
+def test_table1_cached_is_table1_without_the_variants_that_train_perception_from_images() -> None:
+    full, cached = (load_plan(PLANS / name) for name in ("table1.toml", "table1-cached.toml"))
+    assert cached.variants == tuple(v for v in full.variants if not VARIANTS[v].get("e2e"))
+    assert cached.variants == ("SV", "MV", "MVF", "SV75", "SV50", "SV25")
+    assert replace(cached, variants=full.variants) == full
+
+
 def test_a_plan_caches_the_features_of_the_cameras_its_variants_read_and_no_more() -> None:
-    """SV and its trend read the front camera's features; MV the side cameras' too; MVF and the
-    end-to-end variants read images."""
+    """SV and its trend read the front camera's features; MV and MVF the side cameras' too
+    (MVF its flow model's features beside them); the end-to-end variants read images."""
     assert feature_cameras(("SV", "SV75", "SV25")) == ["front"]
-    assert feature_cameras(("MVF", "SVE2E", "SVE2EPT")) == []
+    assert feature_cameras(("SVE2E", "SVE2EPT")) == []
+    assert feature_cameras(("MVF", "SVE2E")) == ["front", "left", "right"]
     assert feature_cameras(("SV", "SVE2EFT")) == ["front"]
     assert feature_cameras(("SV", "MV", "MVF")) == ["front", "left", "right"]
     assert feature_cameras(tuple(VARIANTS)) == ["front", "left", "right"]

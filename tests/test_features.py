@@ -17,11 +17,20 @@ from safetensors.torch import load_file, save_file
 from cli.main import main
 from drivelog.config import ExportConfig, TrainConfig
 from drivelog.errors import DrivelogError
-from drivelog.features import RECORD, FeatureSet, encoder_fingerprint, folder_name
+from drivelog.features import (
+    MOTION,
+    RECORD,
+    FeatureSet,
+    cached_features,
+    encoder_fingerprint,
+    folder_name,
+)
+from drivelog.flow import WEIGHTS_VERSION
 from drivelog.images import decode_jpeg
 from drivelog.model import DrivingPolicy, ModelConfig
 from drivelog.runs import METRICS
-from drivelog.shards import read_manifest
+from drivelog.shards import FLOW_SOURCE, read_manifest
+from drivelog.weights import FLOW, FLOW_FORMAT, load_flow, load_perception, write_weights
 from pipelines.evaluate import run_evaluate
 from pipelines.export import run_export
 from pipelines.features import run_features
@@ -195,7 +204,9 @@ def test_training_says_what_it_reads_and_reads_images_where_the_cache_cannot_ser
     assert inputs("mv") == f"cached features {folder}"
     assert inputs("e2e", e2e=True) == "images: perception trains end to end"
     said = inputs("mvf", model="mvf", flow_weights="random")
-    assert said == "images: MVF's optical flow is computed from them"
+    assert said == f"images: {folder}: no motion features of this flow model (make them with " + (
+        "drivelog features --flow)"
+    )
     other = encoder_weights(tmp_path / "other.safetensors", 8)
     said = inputs("other", other)
     assert isinstance(said, str) and said.startswith("images: no features of this encoder")
@@ -205,6 +216,121 @@ def test_training_says_what_it_reads_and_reads_images_where_the_cache_cannot_ser
     from_images = run_evaluate([tmp_path / "mv"], shards, "test")[str(tmp_path / "mv")]
     for signal in ("speed", "steering"):
         assert from_cache[signal]["mae"] == pytest.approx(from_images[signal]["mae"], rel=1e-3)
+
+
+def flow_weights(path: Path, seed: int) -> Path:
+    """An untrained flow model as drivelog pretrain --flow would write its weights."""
+    torch.manual_seed(seed)
+    policy = DrivingPolicy(ModelConfig(kind="mvf", channel_scale=CHANNEL_SCALE))
+    summary = {"format": FLOW_FORMAT, "format_version": WEIGHTS_VERSION}
+    write_weights(path, FLOW, policy.flow_net, summary)  # type: ignore[arg-type]
+    return path
+
+
+@pytest.fixture(scope="module")
+def flow(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return flow_weights(tmp_path_factory.mktemp("flow") / "flow.safetensors", 3)
+
+
+def test_mvf_on_cached_motion_features_matches_mvf_on_images(
+    shards: Path, weights: Path, flow: Path, tmp_path: Path
+) -> None:
+    """MVF: the flow model's features of the front frame before and this one, cached beside
+    the cameras' (float32), give the losses and weights that the images give, step for step;
+    the cache holds them row for row as the model computes them."""
+    mvf = {"model": "mvf", "flow_weights": flow, "steps": 20}
+    images = train(shards, tmp_path / "images", weights, features=False, **mvf)
+    made = run_features(
+        shards, weights, channel_scale=CHANNEL_SCALE, dtype="float32", flow=flow, **QUIET
+    )
+    cached = train(shards, tmp_path / "cached", weights, **mvf)
+    assert cached["inputs"] == f"cached features {made['folder']}"
+    a, b = losses(tmp_path / "images"), losses(tmp_path / "cached")
+    assert len(a) == len(b) == 20
+    np.testing.assert_allclose(b, a, rtol=1e-5)
+    wa, wb = model_tensors(tmp_path / "images"), model_tensors(tmp_path / "cached")
+    for key in wa:
+        torch.testing.assert_close(wb[key], wa[key], atol=1e-6, rtol=0)
+    va, vb = images["validation"], cached["validation"]  # type: ignore[index]
+    for signal in ("speed", "steering"):
+        assert vb[signal]["mae"] == pytest.approx(va[signal]["mae"], rel=1e-4)
+    # Row for row: the stored motion features are the model's for the decoded pair.
+    folder = Path(str(made["folder"]))
+    record = json.loads((folder / RECORD).read_text())
+    policy = DrivingPolicy(ModelConfig(kind="mvf", channel_scale=CHANNEL_SCALE))
+    load_flow(policy, flow)
+    assert record["motion"]["fingerprint"] == encoder_fingerprint(policy.flow_net)
+    assert record["motion"]["shape"][1:] == record["shape"][1:]  # on the encoder's grid
+    shard = read_manifest(shards).splits["test"].shards[0]
+    stored, source = (pq.read_table(f / shard).to_pandas() for f in (folder, shards))
+    pair = [
+        torch.from_numpy(np.stack([decode_jpeg(j) for j in source[c][:8]]))
+        for c in (FLOW_SOURCE, "front")
+    ]
+    with torch.no_grad():
+        expected = policy.motion(*pair, tuple(record["shape"][1:])).numpy()
+    motion = np.stack(
+        [
+            np.frombuffer(b, np.float32).reshape(record["motion"]["shape"])
+            for b in stored[MOTION][:8]
+        ]
+    )
+    np.testing.assert_allclose(motion, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_motion_features_of_another_flow_model_are_stale_and_bad_flow_asks_are_one_line(
+    featured: Path, weights: Path, flow: Path, tmp_path: Path
+) -> None:
+    """A cache of the cameras alone serves SV and MV and not MVF, whose training would read
+    images and say why (cached_features: what training and evaluation ask); made with --flow
+    it serves all three; MVF on other flow weights finds it stale, and drivelog features
+    --flow with those makes it again. Asks that cannot be met are refused before anything is
+    written."""
+    shards = featured
+    folder = Path(
+        str(run_features(shards, weights, channel_scale=CHANNEL_SCALE, **QUIET)["folder"])
+    )
+
+    def inputs(flow: Path | None, model: str = "mvf") -> str:
+        policy = DrivingPolicy(ModelConfig(kind=model, channel_scale=CHANNEL_SCALE))
+        load_perception(policy, weights)
+        if flow is not None:
+            load_flow(policy, flow)
+        return cached_features(shards, policy, True)[1]
+
+    stale = f"images: {folder}: no motion features of this flow model (make them with drivelog "
+    assert inputs(flow) == stale + "features --flow)"
+    assert inputs(None, "mv") == f"cached features {folder}"
+    lines: list[str] = []
+    run_features(shards, weights, channel_scale=CHANNEL_SCALE, flow=flow, echo=lines.append)
+    assert any("without these motion features); making it again" in line for line in lines)
+    assert inputs(flow) == inputs(None, "sv") == f"cached features {folder}"
+    other = flow_weights(tmp_path / "other.safetensors", 4)
+    assert inputs(other) == stale + "features --flow)"  # made again as with `flow` above
+    lines.clear()  # a cache with motion features serves an ask without them
+    run_features(shards, weights, channel_scale=CHANNEL_SCALE, echo=lines.append)
+    assert lines == [f"{folder}: already made for this encoder, these shards and cameras"]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    for options, why in (
+        ({"cameras": ["left"]}, "--flow: MVF's motion features come with the front camera's"),
+        ({"flow": tmp_path / "nothing.safetensors"}, "no such optical-flow weights file"),
+        ({"flow": weights}, r"not optical-flow weights \(drivelog pretrain --flow's\)"),
+    ):
+        options = {"flow": flow, **options}
+        with pytest.raises(DrivelogError, match=why):
+            run_features(shards, weights, tmp_path / "f", channel_scale=CHANNEL_SCALE, **options)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_motion_features_need_the_shards_previous_frames(
+    training_shards: Path, weights: Path, flow: Path, tmp_path: Path
+) -> None:
+    datasets = read_manifest(training_shards).data["datasets"]
+    shards = tmp_path / "shards"
+    run_export([Path(d["path"]) for d in datasets["train"]], shards, cfg=ExportConfig(shard_mb=1))
+    with pytest.raises(DrivelogError, match="no previous front frames for optical flow; export"):
+        run_features(shards, weights, channel_scale=CHANNEL_SCALE, flow=flow, **QUIET)
+    assert not (shards / "features").exists()
 
 
 def test_features_of_other_shards_are_stale_refused_and_made_again(
@@ -266,7 +392,7 @@ def test_the_cameras_asked_for_alone_and_a_cache_of_more_cameras_serves_fewer(
     lines: list[str] = []
     again = run_features(shards, weights, channel_scale=CHANNEL_SCALE, echo=lines.append)
     assert again["cameras"] == ["front", "left", "right"]
-    assert any("or for fewer cameras); making it again" in line for line in lines)
+    assert any("for fewer cameras or without these motion" in line for line in lines)
     lines.clear()  # the three cameras' cache is current for the front one alone, in any order
     run_features(
         shards, weights, channel_scale=CHANNEL_SCALE, cameras=["right", "front"], echo=lines.append

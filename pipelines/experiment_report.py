@@ -296,7 +296,9 @@ def interval_verdict(
 
 
 def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
-    """The paper's three closed-loop findings that the plan's variants can test, each judged."""
+    """The paper's closed-loop findings that the plan's variants can test, each judged: SV
+    against SVE2E, the data trend, MV's turns and its disobeyed navigation against SV's, MVF's
+    stops behind the pace car against SV's."""
     out = []
     if "SV" in closed and "SVE2E" in closed:
         sv, e2e = (closed[n]["m_per_intervention"]["manoeuvres"] for n in ("SV", "SVE2E"))
@@ -334,17 +336,56 @@ def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
             + interval_verdict(turns["MV"], turns["SV"], "a policy reached no turn")
             + f"; here MV {_percent(turns['MV'])} against SV {_percent(turns['SV'])}."
         )
+    if (
+        "SV" in closed
+        and "MV" in closed
+        and all("interventions" in closed[n] for n in ("SV", "MV"))
+    ):
+        obeyed = {n: _obeyed_at_turns(closed[n]) for n in ("SV", "MV")}
+        out.append(
+            "MV fails fewer turns than SV through fewer disobeyed navigation interventions "
+            "(paper, Fig. 5b), as the share of the turns reached that gave none: "
+            + interval_verdict(obeyed["MV"], obeyed["SV"], "a policy reached no turn")
+            + f"; here MV {_percent(obeyed['MV'])} against SV {_percent(obeyed['SV'])}."
+        )
+    if "SV" in closed and "MVF" in closed:
+        stops = {n: _rate_of(closed[n]["success"]["stop_car"]) for n in ("SV", "MVF")}
+        out.append(
+            "MVF stops behind the pace car more often than SV (paper: 81 % against 65 %): "
+            + interval_verdict(stops["MVF"], stops["SV"], "a policy met no stop behind the car")
+            + f"; here MVF {_percent(stops['MVF'])} against SV {_percent(stops['SV'])}."
+        )
     return out or ["none: the plan lacks the variants that the paper's findings compare"]
+
+
+def _rate_of(success: dict[str, Any]) -> dict[str, Any]:
+    """A success rate of drivelog's scores (rate, n, Wilson interval) as a figure to judge."""
+    outcomes = _outcomes(success["rate"], success["n"])
+    rate = success_rate(outcomes)
+    return {**rate, "value": rate["rate"]}
+
+
+def _outcomes(rate: float | None, n: int) -> list[bool]:
+    done = round(rate * n) if n and rate is not None else 0
+    return [True] * done + [False] * (n - done)
 
 
 def _turn_success(score: dict[str, Any]) -> dict[str, Any]:
     """The success rate of left and right turns together, with its Wilson interval."""
     outcomes = []
     for side in ("left", "right"):
-        rate, n = score["success"][side]["rate"], score["success"][side]["n"]
-        done = round(rate * n) if n else 0
-        outcomes += [True] * done + [False] * (n - done)
+        outcomes += _outcomes(score["success"][side]["rate"], score["success"][side]["n"])
     rate = success_rate(outcomes)
+    return {**rate, "value": rate["rate"]}
+
+
+def _obeyed_at_turns(score: dict[str, Any]) -> dict[str, Any]:
+    """The share of the turns reached (left and right) at which no disobeyed-navigation
+    intervention was called, with its Wilson interval."""
+    n = sum(score["success"][side]["n"] for side in ("left", "right"))
+    by_command = score["interventions"]["by_command"]
+    disobeyed = sum(by_command[side]["disobeyed_navigation"] for side in ("left", "right"))
+    rate = success_rate([False] * min(disobeyed, n) + [True] * max(n - disobeyed, 0))
     return {**rate, "value": rate["rate"]}
 
 

@@ -349,6 +349,7 @@ def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
     assert "| SV | 1.00 / 1.00 |" in report and "| SVE2E | " in report
     assert "SV ahead of SVE2E" in report and "More data drives farther" in report
     assert "MV takes turns better than SV" in report
+    assert "MV fails fewer turns than SV through fewer disobeyed navigation" in report
 
 
 @pytest.mark.slow  # the dagger fixture: two rounds of drives, ingests and training (55 s)
@@ -544,3 +545,50 @@ def test_the_turn_finding_reads_the_turns_taken() -> None:
     assert "not reproduced" in finding(score((4, 5), (4, 5)), score((3, 5), (3, 5)))
     assert "a policy reached no turn" in finding(score((0, 0), (0, 0)), score((4, 5), (4, 5)))
     assert "here MV 80 % [49, 94] (n=10)" in finding(score((3, 5), (3, 5)), score((4, 5), (4, 5)))
+
+
+def test_the_disobeyed_navigation_finding_counts_the_turns_that_gave_none() -> None:
+    """Fig. 5b's finding: the share of the turns a policy reached (left and right) at which no
+    disobeyed-navigation intervention was called; MV's against SV's."""
+
+    def score(turns: int, disobeyed: tuple[int, int]) -> dict:
+        side = {"rate": 0.5, "n": turns // 2}
+        kinds = {"disobeyed_navigation": 0, "failed_manoeuvre": 3}
+        by_command = {
+            "straight": {**kinds, "disobeyed_navigation": 7},  # not at a turn: not counted
+            "left": {**kinds, "disobeyed_navigation": disobeyed[0]},
+            "right": {**kinds, "disobeyed_navigation": disobeyed[1]},
+        }
+        return {
+            "success": {"left": side, "right": side},
+            "interventions": {"by_command": by_command},
+        }
+
+    def finding(sv: dict, mv: dict) -> str:
+        (line,) = (f for f in findings({"SV": sv, "MV": mv}, {}) if "disobeyed" in f)
+        return line
+
+    assert "reproduced (the 95 %" in finding(score(20, (6, 4)), score(20, (0, 0)))
+    assert "here MV 100 % [84, 100] (n=20) against SV 50 % [30, 70] (n=20)" in finding(
+        score(20, (6, 4)), score(20, (0, 0))
+    )
+    assert "same direction" in finding(score(10, (1, 1)), score(10, (0, 0)))
+    assert "not reproduced" in finding(score(10, (0, 0)), score(10, (1, 1)))
+    assert "a policy reached no turn" in finding(score(0, (0, 0)), score(10, (0, 0)))
+
+
+def test_the_stop_finding_reads_the_stops_behind_the_pace_car() -> None:
+    def score(stops: int, n: int) -> dict:
+        return {"success": {"stop_car": {"rate": stops / n if n else None, "n": n}}}
+
+    def finding(sv: dict, mvf: dict) -> str:
+        (line,) = findings({"SV": sv, "MVF": mvf}, {})
+        return line
+
+    assert "reproduced (the 95 %" in finding(score(4, 20), score(18, 20))
+    assert "same direction" in finding(score(10, 16), score(13, 16))  # the paper's 65 and 81 %
+    assert "not reproduced" in finding(score(13, 16), score(10, 16))
+    assert "a policy met no stop behind the car" in finding(score(0, 0), score(3, 4))
+    assert "here MVF 81 % [57, 93] (n=16) against SV 62 % [39, 82] (n=16)" in finding(
+        score(10, 16), score(13, 16)
+    )

@@ -308,25 +308,7 @@ def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
             + f"; here {_m(sv)} against {_m(e2e)}."
         )
     if trend and "m_per_intervention" in next(iter(trend.values())):
-        rows = sorted(trend.values(), key=lambda r: r["fraction"])
-        means = [r["m_per_intervention"]["mean"] for r in rows]
-        spread = rows[0]["m_per_intervention"]["std"] + rows[-1]["m_per_intervention"]["std"]
-        rising = all(b >= a for a, b in itertools.pairwise(means))
-        if means[-1] - means[0] > spread and rising:
-            verdict = "reproduced (rising at every step, the ends apart by more than their s.d.)"
-        elif means[-1] > means[0]:
-            verdict = (
-                "same direction, within noise (more data drives farther, but not at every "
-                "step or not beyond the s.d.)"
-            )
-        else:
-            verdict = "not reproduced"
-        shown = ", ".join(
-            f"{100 * r['fraction']:.0f} %: {m:.0f}" for r, m in zip(rows, means, strict=True)
-        )
-        out.append(
-            f"More data drives farther (paper: 44, 67, 154, 222 m/int): {verdict}; here {shown}."
-        )
+        out.append(_trend_finding(trend))
     if "SV" in closed and "MV" in closed:
         turns = {n: _turn_success(closed[n]) for n in ("SV", "MV")}
         out.append(
@@ -356,6 +338,27 @@ def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
             + f"; here MVF {_percent(stops['MVF'])} against SV {_percent(stops['SV'])}."
         )
     return out or ["none: the plan lacks the variants that the paper's findings compare"]
+
+
+def _trend_finding(trend: dict[str, Any]) -> str:
+    """The data-quantity finding, judged on the trend's closed-loop means and their s.d."""
+    rows = sorted(trend.values(), key=lambda r: r["fraction"])
+    means = [r["m_per_intervention"]["mean"] for r in rows]
+    spread = rows[0]["m_per_intervention"]["std"] + rows[-1]["m_per_intervention"]["std"]
+    rising = all(b >= a for a, b in itertools.pairwise(means))
+    if means[-1] - means[0] > spread and rising:
+        verdict = "reproduced (rising at every step, the ends apart by more than their s.d.)"
+    elif means[-1] > means[0]:
+        verdict = (
+            "same direction, within noise (more data drives farther, but not at every "
+            "step or not beyond the s.d.)"
+        )
+    else:
+        verdict = "not reproduced"
+    shown = ", ".join(
+        f"{100 * r['fraction']:.0f} %: {m:.0f}" for r, m in zip(rows, means, strict=True)
+    )
+    return f"More data drives farther (paper: 44, 67, 154, 222 m/int): {verdict}; here {shown}."
 
 
 def _rate_of(success: dict[str, Any]) -> dict[str, Any]:

@@ -108,14 +108,14 @@ def test_the_numbers_are_those_of_drivelog_evaluate(
 def test_every_frozen_perception_variant_trains_from_cached_features(
     experiment: tuple[Path, dict],
 ) -> None:
-    """SV, MV and the trend's runs read the pretrained encoder's cached output; MVF (its flow
-    is computed from the images) and the end-to-end variants read the images."""
+    """SV, MV, MVF (its flow model's motion features too) and the trend's runs read the
+    pretrained encoder's cached output; the end-to-end variants read the images."""
     out, _ = experiment
     features = next((out / "shards" / "features").iterdir())
     for run in sorted((out / "runs").iterdir()):
         inputs = json.loads((run / "run.json").read_text())["inputs"]
         variant = run.name.split("-seed")[0]
-        if variant in ("SV", "MV", "SV75", "SV50", "SV25"):
+        if variant in ("SV", "MV", "MVF", "SV75", "SV50", "SV25"):
             assert inputs == f"cached features {features}", run.name
         else:
             assert inputs.startswith("images: "), run.name

@@ -501,6 +501,11 @@ def test_the_command_line(
     err = capsys.readouterr().err.strip()
     assert err.endswith(f"{shards}: the shards have cameras front, left, right; no camera rear")
     assert len(err.splitlines()) == 1 and not (tmp_path / "rear").exists()
+    flow = ["--out", str(tmp_path / "motion"), "--flow", str(tmp_path / "none.safetensors")]
+    assert main([*args, *flow]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("none.safetensors: no such optical-flow weights file")
+    assert len(err.splitlines()) == 1 and not (tmp_path / "motion").exists()
 
 
 def test_a_run_reads_cached_features_in_its_own_process_by_default(

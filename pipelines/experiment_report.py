@@ -361,11 +361,15 @@ def _trend_finding(trend: dict[str, Any]) -> str:
     return f"More data drives farther (paper: 44, 67, 154, 222 m/int): {verdict}; here {shown}."
 
 
-def _rate_of(success: dict[str, Any]) -> dict[str, Any]:
-    """A success rate of drivelog's scores (rate, n, Wilson interval) as a figure to judge."""
-    outcomes = _outcomes(success["rate"], success["n"])
+def _judged(outcomes: list[bool]) -> dict[str, Any]:
+    """The outcomes' success rate with its Wilson interval, as a figure interval_verdict reads."""
     rate = success_rate(outcomes)
     return {**rate, "value": rate["rate"]}
+
+
+def _rate_of(success: dict[str, Any]) -> dict[str, Any]:
+    """A success rate of drivelog's scores (rate, n, Wilson interval) as a figure to judge."""
+    return _judged(_outcomes(success["rate"], success["n"]))
 
 
 def _outcomes(rate: float | None, n: int) -> list[bool]:
@@ -378,8 +382,7 @@ def _turn_success(score: dict[str, Any]) -> dict[str, Any]:
     outcomes = []
     for side in ("left", "right"):
         outcomes += _outcomes(score["success"][side]["rate"], score["success"][side]["n"])
-    rate = success_rate(outcomes)
-    return {**rate, "value": rate["rate"]}
+    return _judged(outcomes)
 
 
 def _obeyed_at_turns(score: dict[str, Any]) -> dict[str, Any]:
@@ -388,8 +391,7 @@ def _obeyed_at_turns(score: dict[str, Any]) -> dict[str, Any]:
     n = sum(score["success"][side]["n"] for side in ("left", "right"))
     by_command = score["interventions"]["by_command"]
     disobeyed = sum(by_command[side]["disobeyed_navigation"] for side in ("left", "right"))
-    rate = success_rate([False] * min(disobeyed, n) + [True] * max(n - disobeyed, 0))
-    return {**rate, "value": rate["rate"]}
+    return _judged([False] * min(disobeyed, n) + [True] * max(n - disobeyed, 0))
 
 
 def _percent(value: dict[str, Any]) -> str:

@@ -11,9 +11,14 @@ The second case is where the loader, not the model, sets the pace: a small SV (c
 0.25) on cached features (`drivelog features`, of an untrained encoder: the speed is the same), with
 small epochs (128 samples, 4 batches) so that the run crosses an epoch every 4 steps, with the
 loader as it ships for cached features (read in the trainer's process: `--workers` unset).
-Against the same model on a ready batch of cached features. Its steps take about 5 ms, so each
-side times 400 of them (40 were a quarter of a second, shorter than the machine's swings in
-speed), 6 rounds.
+Against the same model on a ready batch of cached features. Its steps take 3 to 6 ms; each
+side times 100 of them after 50 of warm-up, 16 rounds, the side that goes first alternating,
+and the run logs a metrics row every 50 steps, a run's default (until 2026-12-25: 400 steps a
+side, 6 rounds, the data path always first, a row every 5 steps; one side took 2 s, and the
+machine's speed swings by a third within seconds, so that three sittings of the same tree gave
+medians of 0.82, 0.87 and 0.87 where 20 rounds of 100 steps, the first side alternating, gave
+0.87, 0.90 and 0.91: the shorter the pair, the more of a swing its two sides share; a row every
+5 steps wrote ten times the rows a run writes, the benchmark's own cost).
 
 Prints the rates and each case's ratio of the data path as it ships to the ready tensors: the
 median over rounds of the round's ratio, the two sides of a round back to back (until
@@ -57,11 +62,18 @@ from pipelines.train import run_train
 REQUIRED = 0.9
 BATCH, STEPS, WARMUP, LOG_EVERY = 32, 40, 10, 5
 ROUNDS = 2
-SMALL_SCALE, SMALL_EPOCH, SMALL_STEPS, SMALL_ROUNDS = 0.25, 128, 400, 6
+SMALL_SCALE, SMALL_EPOCH, SMALL_STEPS, SMALL_ROUNDS = 0.25, 128, 100, 16
+#: The small case's warm-up steps, and its metrics row every as many: a run's default
+#: (--log-every), where the steps are timed from the rows a run writes.
+SMALL_WARMUP = TrainConfig().log_every
 
 
 def ready_tensor_rate(
-    shards: Path, cfg: TrainConfig, weights: Path | None = None, features: bool = False
+    shards: Path,
+    cfg: TrainConfig,
+    weights: Path | None = None,
+    features: bool = False,
+    warmup: int = WARMUP,
 ) -> float:
     """Samples/s of the same training step on one batch already in memory (of cached
     features, with `features`), over the steps of `cfg` after the warm-up."""
@@ -80,13 +92,13 @@ def ready_tensor_rate(
     optimizer, _ = make_optimizer(policy, cfg)
     policy.train()
     for step in range(cfg.steps):
-        if step == WARMUP:
+        if step == warmup:
             t0 = time.perf_counter()
         loss, _ = batch_loss(policy, policy, batch, cfg)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-    return (cfg.steps - WARMUP) * BATCH / (time.perf_counter() - t0)
+    return (cfg.steps - warmup) * BATCH / (time.perf_counter() - t0)
 
 
 def logged_rate(run: Path, warmup: int, log_every: int, batch: int) -> float:
@@ -98,11 +110,13 @@ def logged_rate(run: Path, warmup: int, log_every: int, batch: int) -> float:
     return len(timed) * log_every * batch / seconds
 
 
-def data_path_rate(shards: Path, out: Path, cfg: TrainConfig, weights: Path | None = None) -> float:
+def data_path_rate(
+    shards: Path, out: Path, cfg: TrainConfig, weights: Path | None = None, warmup: int = WARMUP
+) -> float:
     """Samples/s that run_train logs, over the steps after the warm-up."""
     record = run_train(shards, out, cfg, perception_weights=weights, echo=lambda _: None)
     assert record["inputs"].startswith("cached") == (weights is not None), record["inputs"]
-    return logged_rate(out, WARMUP, LOG_EVERY, BATCH)
+    return logged_rate(out, warmup, cfg.log_every, BATCH)
 
 
 def paired_ratio(loaded: list[float], ready: list[float]) -> float:
@@ -147,8 +161,16 @@ def main() -> int:
         weights = encoder_weights(root / "encoder.safetensors", SMALL_SCALE)
         run_features(root / "shards", weights, channel_scale=SMALL_SCALE, echo=lambda _: None)
         small = replace(
-            cfg, steps=WARMUP + SMALL_STEPS, channel_scale=SMALL_SCALE, epoch_size=SMALL_EPOCH
+            cfg,
+            steps=SMALL_WARMUP + SMALL_STEPS,
+            channel_scale=SMALL_SCALE,
+            epoch_size=SMALL_EPOCH,
+            log_every=SMALL_WARMUP,
         )
+
+        def ready_small() -> float:
+            return ready_tensor_rate(root / "shards", small, weights, True, SMALL_WARMUP)
+
         loaded, ready, fresh, small_loaded, small_ready = [], [], [], [], []
         for k in range(ROUNDS):
             loaded.append(data_path_rate(root / "shards", root / f"run{k}", cfg))
@@ -160,8 +182,11 @@ def main() -> int:
                 del os.environ[REUSE_SWITCH]
         for k in range(SMALL_ROUNDS):
             run = root / f"small{k}"
-            small_loaded.append(data_path_rate(root / "shards", run, small, weights))
-            small_ready.append(ready_tensor_rate(root / "shards", small, weights, True))
+            if k % 2:
+                small_ready.append(ready_small())
+            small_loaded.append(data_path_rate(root / "shards", run, small, weights, SMALL_WARMUP))
+            if not k % 2:
+                small_ready.append(ready_small())
         ratio, small_ratio = paired_ratio(loaded, ready), paired_ratio(small_loaded, small_ready)
         print(f"training, SV at 320x180, batch {BATCH}, perception frozen, CPU")
         print(f"  ready tensors:  {rates(ready)} samples/s")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,15 +157,56 @@ def _collate(samples: list[dict[str, Tensor]], reader: int) -> dict[str, Tensor]
     return {**batch, "worker": torch.tensor(reader)}
 
 
+#: Read in the trainer's process, batches are read up to this many at a time (and up to
+#: READ_AHEAD_BYTES of them), across the ends of epochs: a training step leaves the loader's
+#: code and data out of the CPU's caches, so that the first batch read after a step costs
+#: about twice the next (a small model's batch of cached features; docs/train.md).
+READ_AHEAD_BATCHES, READ_AHEAD_BYTES = 16, 32 * 2**20
+
+
+class ReadAhead:
+    """The passes of `data`, each its next epoch, as a loader: each pass yields its epoch's
+    batches, read READ_AHEAD_BATCHES (or READ_AHEAD_BYTES) at a time from one stream of
+    passes, so that a read may run into the next epochs. The same batches in the same order
+    as the passes read one batch at a time; an error the data raises comes up to a read early.
+    """
+
+    def __init__(self, data: Iterable[dict[str, Tensor]]) -> None:
+        self.stream = self._passes(data)
+        self.read: deque[dict[str, Tensor] | None] = deque()
+
+    @staticmethod
+    def _passes(data: Iterable[dict[str, Tensor]]) -> Iterator[dict[str, Tensor] | None]:
+        while True:
+            yield from data
+            yield None  # the end of a pass
+
+    def __iter__(self) -> Iterator[dict[str, Tensor]]:
+        while True:
+            if not self.read:
+                self._read()
+            batch = self.read.popleft()
+            if batch is None:
+                return
+            yield batch
+
+    def _read(self) -> None:
+        size = 0
+        while len(self.read) < READ_AHEAD_BATCHES and size < READ_AHEAD_BYTES:
+            batch = next(self.stream)
+            self.read.append(batch)
+            size += sum(t.nbytes for t in batch.values()) if batch is not None else 0
+
+
 def _loader(
     data: IterableDataset[Any], workers: int, device: torch.device
 ) -> Iterable[dict[str, Tensor]]:
     """The one loader of a run: its workers persist from epoch to epoch. Read in this process
-    onto the CPU, the dataset is its own loader: a DataLoader would add nothing but a profiler
-    scope a batch (a tenth of the loader's time there, profiled) and a draw from torch's random
-    state each epoch (docs/train.md)."""
+    onto the CPU, the dataset read ahead is its own loader (ReadAhead): a DataLoader would add
+    nothing but a profiler scope a batch (a tenth of the loader's time there, profiled) and a
+    draw from torch's random state each epoch (docs/train.md)."""
     if workers == 0 and device.type != "cuda":
-        return data
+        return ReadAhead(data)
     return DataLoader(
         data,
         batch_size=None,
@@ -451,7 +493,13 @@ def fit(
     nan = torch.tensor(float("nan"), device=device)  # a part the batch did not have
 
     def batch_loss(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+        # On the CPU, where the batch is already: .to() on each field is a call a field, the
+        # code of each cold after the step before (a small model's data path, bench_train).
+        on_device = (
+            batch
+            if device.type == "cpu"
+            else {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+        )
         total, parts = loss(trained, on_device)
         values = [parts.get(name, nan).detach().to(torch.float64) for name in course.names]
         return total, torch.stack(values)

@@ -6,7 +6,7 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +16,7 @@ from safetensors.torch import load_file
 from torch.utils.data import DataLoader
 
 from cli.main import main
+from drivelog import trainer
 from drivelog.errors import DrivelogError
 from drivelog.evaluate import constant_predictions, open_loop_metrics, predict
 from drivelog.loader import GroupCache, ShardDataset
@@ -141,6 +142,53 @@ def test_a_persistent_loader_plays_epoch_after_epoch_as_new_loaders_did(
     passes = [_frames_of(loader) for _ in range(3)]
     assert passes == [fresh(4, skip_batches=skip), fresh(5), fresh(6)]
     assert passes[1] != passes[2] and len(passes[1]) > len(passes[0])
+
+
+@pytest.mark.parametrize("batches, size", [(16, 32 * 2**20), (3, 32 * 2**20), (16, 1)])
+def test_read_ahead_in_the_trainers_process_its_passes_are_the_datasets_passes(
+    training_shards: Path, monkeypatch: pytest.MonkeyPatch, batches: int, size: int
+) -> None:
+    """Read in the trainer's process, batches are read several at a time, across the ends of
+    epochs (trainer.ReadAhead, up to a count and a size of batches): each pass is still its
+    epoch's batches, in their order, a resume's skip in the first pass only."""
+    monkeypatch.setattr(trainer, "READ_AHEAD_BATCHES", batches)
+    monkeypatch.setattr(trainer, "READ_AHEAD_BYTES", size)
+    options = {"batch_size": 8, "epoch_size": 40, "seed": 3, "skip_batches": {0: 2}}
+
+    def passes(ahead: bool) -> list[list[list[int]]]:
+        data = ShardDataset(
+            training_shards,
+            "train",
+            passes_advance_epochs=True,
+            **options,  # type: ignore[arg-type]
+        )
+        data.set_epoch(4)
+        loader = trainer.ReadAhead(data) if ahead else data
+        return [_frames_of(loader) for _ in range(5)]
+
+    read = passes(True)
+    assert read == passes(False) and read[1] != read[2]
+
+
+def test_read_ahead_ends_a_pass_with_no_batch_at_once_and_passes_on_errors() -> None:
+    class Passes:
+        """Passes of 3, 0 and 2 batches, over and over; the seventh raises."""
+
+        def __init__(self) -> None:
+            self.n = 0
+
+        def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+            n, self.n = self.n, self.n + 1
+            if n == 6:
+                raise DrivelogError("pass 6 is damaged")
+            return iter([{"x": torch.tensor([n, i])} for i in range((3, 0, 2)[n % 3])])
+
+    read = trainer.ReadAhead(Passes())
+    got = [[b["x"].tolist() for b in read] for _ in range(4)]
+    assert got == [[[0, 0], [0, 1], [0, 2]], [], [[2, 0], [2, 1]], [[3, 0], [3, 1], [3, 2]]]
+    assert read.read  # it read into the passes after the fourth
+    with pytest.raises(DrivelogError, match="pass 6 is damaged"):
+        [list(read) for _ in range(3)]
 
 
 def test_a_reader_reads_a_split_that_fits_from_disk_once_across_epochs(

@@ -3,19 +3,24 @@
 For three cameras at 160x90 and at 320x180: a synthetic drive of `--minutes` (by default the
 length synth writes by default, 2 minutes: at half a minute the workers' start, about 2.3 s,
 took most of their gain) written with one
-process and with `--workers` processes (the bytes must be the same), against the floor that
-no renderer can go under, encoding the same frames as JPEG (decoded from the log first, so the
-encode sees the very pixels the log holds). Prints camera frames per second for each, the
-ratio of one process to the floor, and the gain of the workers over one process (the bar:
-1.5x with 2 workers on 2 cores).
+process and with `--workers` processes (the bytes must be the same), `--repeats` pairs of them
+by turns, the first of a pair alternating, against the floor that no renderer can go under,
+encoding the same frames as JPEG (decoded from the log first, so the encode sees the very
+pixels the log holds). Prints camera frames per second for each (the best of the repeats), the
+ratio of one process to the floor, and the gain of the workers over one process: the median of
+the pairs' (the bar: 1.5x with 2 workers on 2 cores; until 2026-12-25 one pair, whose gain read
+1.47 to 1.86 from run to run of the same tree).
 
 Then the renderer against the one of `--against` (b260aee, the tree when issue 37 asked for 3x
 at 320x180 on one core): that revision's drivelog and pipelines, taken from git (`git archive`,
 into a temporary folder: the repository is not touched), and this tree's, each writing the same
-half-minute drive at 320x180 in one process in a fresh Python, by turns (`--pairs` times); the
-figure is the median of the pairs' ratios. Skipped, with a line, where git lacks the revision.
+half-minute drive at 320x180 in one process in a fresh Python, by turns (`--pairs` times, 5:
+until 2026-12-25 3, and this tree's half minute took 2.8 to 4.3 s within one run, six pairs
+reading 2.37 to 4.31x); the figure is the median of the pairs' ratios. Skipped, with a line,
+where git lacks the revision.
 
-    python benchmarks/bench_synth.py [--minutes M] [--workers N] [--against REV] [--pairs P]
+    python benchmarks/bench_synth.py [--minutes M] [--workers N] [--repeats R] [--against REV]
+        [--pairs P]
 """
 
 from __future__ import annotations
@@ -117,28 +122,34 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=SynthConfig().minutes)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--against", default=AGAINST)
-    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--pairs", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-synth-"))
     gains = []
     try:
         for width, height in SIZES:
             cfg = SynthConfig(minutes=args.minutes, seed=3, camera_size=(width, height))
-            one = timed_synth(root / f"{width}-1" / "d.mcap", cfg, 1)
-            many = timed_synth(root / f"{width}-n" / "d.mcap", cfg, args.workers)
-            same = (root / f"{width}-1" / "d.mcap").read_bytes() == (
-                root / f"{width}-n" / "d.mcap"
-            ).read_bytes()
-            encode, frames = jpeg_alone(root / f"{width}-1" / "d.mcap", cfg.jpeg_quality)
-            gains.append(one / many if same else 0.0)
+            ones, manys, same = [], [], True
+            for k in range(args.repeats):  # by turns, the first of a pair alternating
+                one_log, many_log = root / f"{width}-1-{k}.mcap", root / f"{width}-n-{k}.mcap"
+                for workers in (1, args.workers) if k % 2 == 0 else (args.workers, 1):
+                    took = timed_synth(one_log if workers == 1 else many_log, cfg, workers)
+                    (ones if workers == 1 else manys).append(took)
+                same &= one_log.read_bytes() == many_log.read_bytes()
+            encode, frames = jpeg_alone(one_log, cfg.jpeg_quality)
+            gain = float(np.median([a / b for a, b in zip(ones, manys, strict=True)]))
+            gains.append(gain if same else 0.0)
+            one, many = min(ones), min(manys)
             print(f"three cameras at {width}x{height}, {frames} camera frames:")
-            print(f"  synth, 1 process:     {frames / one:8.1f} frames/s")
+            print(f"  synth, 1 process:     {frames / one:8.1f} frames/s (the best of {len(ones)})")
             rate = frames / many
             print(f"  synth, {args.workers} processes:   {rate:8.1f} frames/s (same bytes: {same})")
             print(f"  JPEG encoding alone:  {frames / encode:8.1f} frames/s (the floor)")
             print(f"  1 process / floor:    {encode / one:8.3f}")
             print(
-                f"  gain of {args.workers} processes:  {one / many:8.2f}x (required >= {REQUIRED})"
+                f"  gain of {args.workers} processes:  {gain:8.2f}x, median of {len(ones)} pairs "
+                f"(required >= {REQUIRED})"
             )
         print(f"one process at 320x180, {args.against}'s renderer against this tree's:")
         speedup = against_revision(args.against, args.pairs, root)
@@ -146,7 +157,7 @@ def main() -> int:
         shutil.rmtree(root, ignore_errors=True)
     met = [  # every size reported, whether or not one before it met its bar
         report_figure(
-            f"synth, {args.workers} processes / 1 at {w}x{h}",
+            f"synth, {args.workers} processes / 1 at {w}x{h} (median of pairs)",
             g,
             "synth in one process",
             at_least=REQUIRED,

@@ -146,6 +146,7 @@ class SyntheticDrive:
         self.cfg = cfg
         rng = np.random.default_rng(cfg.seed)
         self.grid = StreetGrid(cfg.seed)
+        self._renderers: dict[str, CameraRenderer] | None = None
         if driven is None:
             duration_s = cfg.minutes * 60.0
             self.route: RoutePath = build_route(
@@ -259,14 +260,26 @@ class SyntheticDrive:
         )
         return flow_to_size(flow, *self.cfg.camera_size)
 
+    def renderers(self) -> dict[str, CameraRenderer]:
+        """The rig's renderers at the render size, made once in a process: a worker of
+        `drivelog synth --workers` renders chunk after chunk, and made again for each, they
+        took a twentieth of its time (6 ms of a 60-frame chunk's 133 at 160x90)."""
+        if self._renderers is None:
+            width, height = render_size(*self.cfg.camera_size)
+            self._renderers = {c.name: CameraRenderer(self.grid, c, width, height) for c in RIG}
+        return self._renderers
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What a worker receives: all but the renderers made here (it makes its own)."""
+        return {**self.__dict__, "_renderers": None}
+
     def camera_events(self, frames: range | None = None) -> Iterator[_Event]:
         """The camera (and label) messages of the front frames `frames` (all by default), frame
         after frame. Each frame is a pure function of its time, so any range gives the bytes
         the whole drive gives there: ranges can be rendered apart (`drivelog synth --workers`)."""
         cfg = self.cfg
         frames = range(self.front_t.size) if frames is None else frames
-        width, height = render_size(*cfg.camera_size)
-        renderers = {c.name: CameraRenderer(self.grid, c, width, height) for c in RIG}
+        renderers = self.renderers()
         params = [int(cv2.IMWRITE_JPEG_QUALITY), cfg.jpeg_quality]
         previous: tuple[float, Frame] | None = None  # the last front frame written
         written = np.flatnonzero(self.camera_kept["front"][: frames.start])

@@ -101,12 +101,12 @@ def _train(
 
 
 def _drive(plan: Plan, runs: dict[str, Path], out: Path, chain: Chain) -> dict[str, Any]:
-    """Every run driven closed loop, and the constant predictor: the Table 1 runs (the first
-    seed's) of the variants in `drive.traffic` into DIR/drives-traffic, with and without the
-    pace car; the others into DIR/drives, without it. The scores per run name."""
+    """Every run driven closed loop, and the constant predictor: the runs of [table1]'s seeds
+    of the variants in `drive.traffic` into DIR/drives-traffic, with and without the pace car;
+    the others into DIR/drives, without it. The scores per run name."""
     assert plan.drive is not None
     cfg = ClosedLoopConfig(town=plan.drive.town, attempts=plan.drive.attempts)
-    traffic = {run_name(v, plan.trend.seeds[0]) for v in plan.drive.traffic}
+    traffic = {run_name(v, s) for v in plan.drive.traffic for s in plan.table1_seeds}
     followed = [str(path) for name, path in runs.items() if name in traffic]
     static = [str(path) for name, path in runs.items() if name not in traffic]
     scores: dict[str, Any] = {}

@@ -95,6 +95,15 @@ class Trend:
 
 
 @dataclass(frozen=True)
+class Table1:
+    """[table1]: the seeds that the variants outside the trend (MV, MVF, the end-to-end ones)
+    train with, each one of the trend's (SVE2EFT-seedN fine-tunes SV-seedN); empty: the
+    trend's first. Table 1's rows are the first's runs; the success-rate findings pool all."""
+
+    seeds: tuple[int, ...] = number((), SEED)
+
+
+@dataclass(frozen=True)
 class Drive:
     """[drive]: every run driven closed loop in the test town (`drivelog drive`)."""
 
@@ -120,9 +129,15 @@ class Plan:
     balance: BalanceConfig | None = None  # likewise, for drivelog balance's settings
     training: Training = field(default_factory=Training)
     trend: Trend = field(default_factory=Trend)
+    table1: Table1 = field(default_factory=Table1)
     drive: Drive | None = None
     dagger: Dagger | None = None
     variants: tuple[str, ...] = tuple(VARIANTS)
+
+    @property
+    def table1_seeds(self) -> tuple[int, ...]:
+        """The seeds of the variants outside the trend, Table 1's first ([table1] seeds)."""
+        return self.table1.seeds or self.trend.seeds[:1]
 
     @property
     def dagger_towns(self) -> tuple[int, ...]:
@@ -151,6 +166,12 @@ def load_plan(path: Path) -> Plan:
         )
     if not plan.trend.seeds:
         raise DrivelogError(f"{path}: [trend] seeds is empty")
+    outside = sorted(set(plan.table1.seeds) - set(plan.trend.seeds))
+    if outside:
+        raise DrivelogError(
+            f"{path}: table1.seeds holds {outside[0]}, which is not one of [trend] seeds "
+            "(Table 1's SV is the trend's, and SVE2EFT fine-tunes it)"
+        )
     for name in plan.drive.traffic if plan.drive else ():
         if name not in plan.variants:
             raise DrivelogError(f"{path}: drive.traffic names {name}, which is not a variant")
@@ -174,10 +195,11 @@ def _check_dagger(plan: Plan, path: Path) -> None:
 
 
 def planned_runs(plan: Plan) -> list[tuple[str, int]]:
-    """(variant, seed) of every run: the trend's variants once per seed, the others once."""
+    """(variant, seed) of every run: the trend's variants once per trend seed, the others
+    once per [table1] seed."""
     out = []
     for name in plan.variants:
-        seeds = plan.trend.seeds if name in TREND else plan.trend.seeds[:1]
+        seeds = plan.trend.seeds if name in TREND else plan.table1_seeds
         out += [(name, seed) for seed in seeds]
     return out
 

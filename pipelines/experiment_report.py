@@ -5,6 +5,7 @@ reproduce, as Markdown and figures (docs/experiment.md)."""
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -115,17 +116,24 @@ def report(
     table2: dict[str, dict[str, int]],
     trend: dict[str, Any],
     closed: dict[str, Any] | None,
+    pooled: dict[str, list[dict[str, Any]]] | None = None,
 ) -> str:
     """The report's Markdown: the plan's budget, Tables 1 and 2, the trend, SV against SVE2E
-    and, driven, the closed loop beside the paper."""
-    t, seeds = plan.training, plan.trend.seeds
+    and, driven, the closed loop beside the paper (`pooled`: each variant's scores over
+    [table1]'s seeds, which the success-rate findings pool)."""
+    t, seeds, table1_seeds = plan.training, plan.trend.seeds, plan.table1_seeds
     lines = [
         f"# Experiment report: {plan_path.name}",
         "",
         f"Training: {t.steps} steps, batch {t.batch_size}, channel scale {t.channel_scale:g}; "
         f"perception pretrained for {t.pretrain_steps} steps; SVE2EFT fine-tuned for "
-        f"{t.fine_tune_steps} steps. Table 1 uses seed {seeds[0]}; the trend all seeds "
-        f"({', '.join(map(str, seeds))}).",
+        f"{t.fine_tune_steps} steps. Table 1 uses seed {table1_seeds[0]}"
+        + (
+            f" (the variants outside the trend are trained with seeds {_listed(table1_seeds)})"
+            if len(table1_seeds) > 1
+            else ""
+        )
+        + f"; the trend all seeds ({_listed(seeds)}).",
         "",
         *_open_loop_table(table1),
     ]
@@ -158,8 +166,12 @@ def report(
         ]
     if closed is not None:
         assert plan.drive is not None
-        lines += _closed_loop_report(plan.drive, closed, trend)
+        lines += _closed_loop_report(plan.drive, closed, trend, pooled or {})
     return "\n".join(lines) + "\n"
+
+
+def _listed(seeds: tuple[int, ...]) -> str:
+    return ", ".join(map(str, seeds))
 
 
 def _open_loop_beside_paper(table1: dict[str, Any]) -> list[str]:
@@ -197,7 +209,12 @@ def _number(value: float | None, digits: int = 4) -> str:
     return f"{value:.{digits}f}" if value is not None else "-"
 
 
-def _closed_loop_report(drive: Drive, closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
+def _closed_loop_report(
+    drive: Drive,
+    closed: dict[str, Any],
+    trend: dict[str, Any],
+    pooled: dict[str, list[dict[str, Any]]],
+) -> list[str]:
     """Table 1's closed-loop columns, Fig. 5a and 5b closed loop, the paper's figures beside
     ours as ratios to SV, and which of its findings these drives reproduce."""
     lines = [
@@ -223,7 +240,14 @@ def _closed_loop_report(drive: Drive, closed: dict[str, Any], trend: dict[str, A
     if "SV" in closed:
         lines += _beside_paper(closed)
     lines += ["", "## The paper's findings, closed loop", ""]
-    lines += [f"- {finding}" for finding in findings(closed, trend)]
+    if any(len(scores) > 1 for scores in pooled.values()):
+        lines += [
+            "The success rates (turns, turns without disobeyed navigation, stops behind the "
+            "car) pool the outcomes of every seed a variant was trained with, each seed's "
+            "figure after it; m/int is Table 1's run's.",
+            "",
+        ]
+    lines += [f"- {finding}" for finding in findings(closed, trend, pooled)]
     return lines
 
 
@@ -295,10 +319,19 @@ def interval_verdict(
     return "not reproduced"
 
 
-def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
+def findings(
+    closed: dict[str, Any],
+    trend: dict[str, Any],
+    pooled: dict[str, list[dict[str, Any]]] | None = None,
+) -> list[str]:
     """The paper's closed-loop findings that the plan's variants can test, each judged: SV
     against SVE2E, the data trend, MV's turns and its disobeyed navigation against SV's, MVF's
-    stops behind the pace car against SV's."""
+    stops behind the pace car against SV's. The success rates pool the outcomes of `pooled`'s
+    scores of a variant (its seeds'), where given, else read `closed`'s (Table 1's run)."""
+
+    def rate(name: str, outcomes_of: Callable[[dict[str, Any]], list[bool]]) -> dict[str, Any]:
+        return _pooled((pooled or {}).get(name) or [closed[name]], outcomes_of)
+
     out = []
     if "SV" in closed and "SVE2E" in closed:
         sv, e2e = (closed[n]["m_per_intervention"]["manoeuvres"] for n in ("SV", "SVE2E"))
@@ -310,7 +343,7 @@ def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
     if trend and "m_per_intervention" in next(iter(trend.values())):
         out.append(_trend_finding(trend))
     if "SV" in closed and "MV" in closed:
-        turns = {n: _turn_success(closed[n]) for n in ("SV", "MV")}
+        turns = {n: rate(n, _turn_outcomes) for n in ("SV", "MV")}
         out.append(
             "MV takes turns better than SV (paper: SV drives past narrow side roads and cuts "
             "the kerb, MV does not; its success rates, left 70 % and right 86 %, are about "
@@ -323,7 +356,7 @@ def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
         and "MV" in closed
         and all("interventions" in closed[n] for n in ("SV", "MV"))
     ):
-        obeyed = {n: _obeyed_at_turns(closed[n]) for n in ("SV", "MV")}
+        obeyed = {n: rate(n, _obeyed_outcomes) for n in ("SV", "MV")}
         out.append(
             "MV fails fewer turns than SV through fewer disobeyed navigation interventions "
             "(paper, Fig. 5b), as the share of the turns reached that gave none: "
@@ -331,7 +364,7 @@ def findings(closed: dict[str, Any], trend: dict[str, Any]) -> list[str]:
             + f"; here MV {_percent(obeyed['MV'])} against SV {_percent(obeyed['SV'])}."
         )
     if "SV" in closed and "MVF" in closed:
-        stops = {n: _rate_of(closed[n]["success"]["stop_car"]) for n in ("SV", "MVF")}
+        stops = {n: rate(n, _stop_outcomes) for n in ("SV", "MVF")}
         out.append(
             "MVF stops behind the pace car more often than SV (paper: 81 % against 65 %): "
             + interval_verdict(stops["MVF"], stops["SV"], "a policy met no stop behind the car")
@@ -367,39 +400,55 @@ def _judged(outcomes: list[bool]) -> dict[str, Any]:
     return {**rate, "value": rate["rate"]}
 
 
-def _rate_of(success: dict[str, Any]) -> dict[str, Any]:
-    """A success rate of drivelog's scores (rate, n, Wilson interval) as a figure to judge."""
-    return _judged(_outcomes(success["rate"], success["n"]))
+def _pooled(
+    scores: list[dict[str, Any]], outcomes_of: Callable[[dict[str, Any]], list[bool]]
+) -> dict[str, Any]:
+    """The success rate of the scores' outcomes together, with its Wilson interval, as a
+    figure to judge; with more than one score, each one's rate too (`by_seed`)."""
+    each = [outcomes_of(score) for score in scores]
+    judged = _judged([outcome for outcomes in each for outcome in outcomes])
+    if len(scores) > 1:
+        judged["by_seed"] = [success_rate(outcomes)["rate"] for outcomes in each]
+    return judged
 
 
-def _outcomes(rate: float | None, n: int) -> list[bool]:
+def _outcomes(success: dict[str, Any]) -> list[bool]:
+    """The outcomes that a success rate of drivelog's scores (rate and n) counts."""
+    rate, n = success["rate"], success["n"]
     done = round(rate * n) if n and rate is not None else 0
     return [True] * done + [False] * (n - done)
 
 
-def _turn_success(score: dict[str, Any]) -> dict[str, Any]:
-    """The success rate of left and right turns together, with its Wilson interval."""
-    outcomes = []
-    for side in ("left", "right"):
-        outcomes += _outcomes(score["success"][side]["rate"], score["success"][side]["n"])
-    return _judged(outcomes)
+def _turn_outcomes(score: dict[str, Any]) -> list[bool]:
+    """The outcomes of the left and right turns together."""
+    return _outcomes(score["success"]["left"]) + _outcomes(score["success"]["right"])
 
 
-def _obeyed_at_turns(score: dict[str, Any]) -> dict[str, Any]:
-    """The share of the turns reached (left and right) at which no disobeyed-navigation
-    intervention was called, with its Wilson interval."""
+def _stop_outcomes(score: dict[str, Any]) -> list[bool]:
+    return _outcomes(score["success"]["stop_car"])
+
+
+def _obeyed_outcomes(score: dict[str, Any]) -> list[bool]:
+    """For each turn reached (left and right), whether no disobeyed-navigation intervention
+    was called at it."""
     n = sum(score["success"][side]["n"] for side in ("left", "right"))
     by_command = score["interventions"]["by_command"]
     disobeyed = sum(by_command[side]["disobeyed_navigation"] for side in ("left", "right"))
-    return _judged([False] * min(disobeyed, n) + [True] * max(n - disobeyed, 0))
+    return [False] * min(disobeyed, n) + [True] * max(n - disobeyed, 0)
 
 
 def _percent(value: dict[str, Any]) -> str:
     if value["value"] is None:
         return "- (no turn)"
+    seeds = value.get("by_seed")
+    by_seed = (
+        "; by seed " + ", ".join("-" if r is None else f"{100 * r:.0f} %" for r in seeds)
+        if seeds
+        else ""
+    )
     return (
         f"{100 * value['value']:.0f} % [{100 * value['low']:.0f}, {100 * value['high']:.0f}] "
-        f"(n={value['n']})"
+        f"(n={value['n']}{by_seed})"
     )
 
 
@@ -430,7 +479,7 @@ def write_report(
     """Table 1, Table 2, the trend, the DAgger rounds, the flow model's errors and open loop
     against closed loop into OUT (JSON, figures, report.md); return what run_experiment does.
     `metrics` and `closed` hold every run's scores by name, and the constant predictor's."""
-    first = {v: run_name(v, plan.trend.seeds[0]) for v in plan.variants}
+    first = {v: run_name(v, plan.table1_seeds[0]) for v in plan.variants}
     table1 = {v: metrics[name] for v, name in first.items()}
     table1["constant"] = metrics[BASELINE]
     closed_table = None
@@ -449,7 +498,10 @@ def write_report(
     atomic.write_json(out / "trend.json", trend)
     if trend:
         plot_trend(trend, out / "trend.png")
-    text = report(plan, plan_path, table1, table2, trend, closed_table)
+    pooled = None
+    if closed is not None:
+        pooled = {v: [closed[run_name(v, s)] for s in plan.table1_seeds] for v in plan.variants}
+    text = report(plan, plan_path, table1, table2, trend, closed_table, pooled)
     if dagger is not None:
         atomic.write_json(out / "dagger.json", dagger)
         dagger_plot(dagger, out / "dagger.png")

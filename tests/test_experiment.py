@@ -18,8 +18,8 @@ from drivelog.loader import ShardDataset
 from drivelog.shards import read_manifest
 from pipelines.chain import Chain
 from pipelines.config import PLANS
-from pipelines.experiment import _synth_data, feature_cameras, run_experiment
-from pipelines.experiment_plan import VARIANTS, load_plan, run_name
+from pipelines.experiment import _drive, _synth_data, feature_cameras, run_experiment
+from pipelines.experiment_plan import VARIANTS, load_plan, planned_runs, run_name
 from pipelines.experiment_report import findings, interval_verdict
 
 MICRO = """
@@ -212,6 +212,44 @@ def test_table1_cached_is_table1_without_the_variants_that_train_perception_from
     assert cached.variants == tuple(v for v in full.variants if not VARIANTS[v].get("e2e"))
     assert cached.variants == ("SV", "MV", "MVF", "SV75", "SV50", "SV25")
     assert replace(cached, variants=full.variants) == full
+
+
+def test_table1_seeds_train_the_variants_outside_the_trend_and_drive_behind_the_pace_car(
+    tmp_path: Path,
+) -> None:
+    """[table1] seeds: MV and MVF once per seed, the trend's variants once per trend seed;
+    every seed's run of a `drive.traffic` variant is driven behind the pace car (its stops are
+    pooled), the others without it; a seed outside the trend's is refused."""
+    plan_text = (
+        'variants = ["SV", "MV", "MVF", "SV50"]\n[data.synth]\n[trend]\nseeds = [0, 1, 2]\n'
+        '[drive]\ntraffic = ["SV", "MVF"]\n'
+    )
+    (tmp_path / "default.toml").write_text(plan_text)
+    default = load_plan(tmp_path / "default.toml")
+    assert default.table1_seeds == (0,)
+    assert ("MV", 0) in planned_runs(default) and ("MV", 1) not in planned_runs(default)
+    (tmp_path / "seeds.toml").write_text(plan_text + "[table1]\nseeds = [0, 2]\n")
+    plan = load_plan(tmp_path / "seeds.toml")
+    runs = planned_runs(plan)
+    assert [s for v, s in runs if v == "MV"] == [s for v, s in runs if v == "MVF"] == [0, 2]
+    assert [s for v, s in runs if v in ("SV", "SV50")] == [0, 1, 2, 0, 1, 2]
+
+    class Drives:  # what _drive asks of the chain: which runs are driven where
+        def __init__(self) -> None:
+            self.folders: dict[str, set[str]] = {}
+
+        def drives(self, given: list[str], out: Path, cfg: object, **_: object) -> dict:
+            self.folders[out.name] = {Path(p).name for p in given}
+            return {}
+
+    chain = Drives()
+    _drive(plan, {run_name(v, s): tmp_path / run_name(v, s) for v, s in runs}, tmp_path, chain)
+    traffic = {"SV-seed0", "SV-seed2", "MVF-seed0", "MVF-seed2", "constant"}
+    assert chain.folders["drives-traffic"] == traffic
+    assert chain.folders["drives"] == {run_name(v, s) for v, s in runs} - traffic
+    (tmp_path / "bad.toml").write_text(plan_text + "[table1]\nseeds = [0, 3]\n")
+    with pytest.raises(DrivelogError, match=r"table1.seeds holds 3, which is not one of \[trend\]"):
+        load_plan(tmp_path / "bad.toml")
 
 
 def test_a_plan_caches_the_features_of_the_cameras_its_variants_read_and_no_more() -> None:
@@ -592,3 +630,33 @@ def test_the_stop_finding_reads_the_stops_behind_the_pace_car() -> None:
     assert "here MVF 81 % [57, 93] (n=16) against SV 62 % [39, 82] (n=16)" in finding(
         score(10, 16), score(13, 16)
     )
+
+
+def test_the_success_rate_findings_pool_every_seeds_outcomes() -> None:
+    """With [table1] seeds, MV against SV (turns) and MVF against SV (stops) sum the seeds'
+    outcomes: 3 of 5 and 5 of 5 turns make 8 of 10, each seed's rate after the pooled one."""
+
+    def score(turns: tuple[int, int], stops: tuple[int, int]) -> dict:
+        def rate(k: int, n: int) -> dict:
+            return {"rate": k / n if n else None, "n": n}
+
+        side = rate(*turns)
+        return {"success": {"left": side, "right": rate(0, 0), "stop_car": rate(*stops)}}
+
+    first = {"SV": score((1, 5), (1, 5)), "MV": score((3, 5), (0, 0)), "MVF": score((0, 0), (2, 5))}
+    pooled = {
+        "SV": [first["SV"], score((2, 5), (2, 5))],
+        "MV": [first["MV"], score((5, 5), (0, 0))],
+        "MVF": [first["MVF"], score((0, 0), (5, 5))],
+    }
+    turns, stops = (
+        next(f for f in findings(first, {}, pooled) if f.startswith(start))
+        for start in ("MV takes turns", "MVF stops")
+    )
+    assert "here MV 80 % [49, 94] (n=10; by seed 60 %, 100 %)" in turns
+    assert "against SV 30 % [11, 60] (n=10; by seed 20 %, 40 %)" in turns
+    assert "same direction, within noise" in turns  # 49 % against 60 %: the intervals overlap
+    assert "here MVF 70 % [40, 89] (n=10; by seed 40 %, 100 %)" in stops
+    # Table 1's runs alone: the first seed's outcomes, no seed's figure after them.
+    alone = next(f for f in findings(first, {}) if f.startswith("MV takes turns"))
+    assert "here MV 60 % [23, 88] (n=5) against SV 20 % [4, 62] (n=5)" in alone

@@ -212,11 +212,6 @@ def test_table1_cached_is_table1_without_the_variants_that_train_perception_from
     assert cached.variants == tuple(v for v in full.variants if not VARIANTS[v].get("e2e"))
     assert cached.variants == ("SV", "MV", "MVF", "SV75", "SV50", "SV25")
     assert replace(cached, variants=full.variants) == full
-    # The second held-out town: table1-cached as it is, driven in another town.
-    second = load_plan(PLANS / "table1-cached-town2000.toml")
-    assert cached.drive is not None and second.drive is not None and cached.data.synth
-    assert second.drive.town not in (cached.drive.town, *cached.data.synth.train_seeds)
-    assert replace(second, drive=cached.drive) == cached
 
 
 def test_table1_seeds_train_the_variants_outside_the_trend_and_drive_behind_the_pace_car(

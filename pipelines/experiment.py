@@ -100,12 +100,14 @@ def _train(
     return {name: spec.out for name, spec in specs.items()}
 
 
-def _drive(plan: Plan, runs: dict[str, Path], out: Path, chain: Chain) -> dict[str, Any]:
-    """Every run driven closed loop, and the constant predictor: the runs of [table1]'s seeds
-    of the variants in `drive.traffic` into DIR/drives-traffic, with and without the pace car;
-    the others into DIR/drives, without it. The scores per run name."""
+def _drive(plan: Plan, runs: dict[str, Path], out: Path, chain: Chain, town: int) -> dict[str, Any]:
+    """Every run driven closed loop in `town`, and the constant predictor: the runs of
+    [table1]'s seeds of the variants in `drive.traffic` into DIR/drives-traffic, with and
+    without the pace car; the others into DIR/drives, without it (each folder's name ending
+    in -townN in the second town). The scores per run name."""
     assert plan.drive is not None
-    cfg = ClosedLoopConfig(town=plan.drive.town, attempts=plan.drive.attempts)
+    cfg = ClosedLoopConfig(town=town, attempts=plan.drive.attempts)
+    where = "" if town == plan.drive.town else f"-town{town}"
     traffic = {run_name(v, s) for v in plan.drive.traffic for s in plan.table1_seeds}
     followed = [str(path) for name, path in runs.items() if name in traffic]
     static = [str(path) for name, path in runs.items() if name not in traffic]
@@ -114,7 +116,8 @@ def _drive(plan: Plan, runs: dict[str, Path], out: Path, chain: Chain) -> dict[s
         if given:
             with_baseline = [*given, BASELINE] if behind or not followed else given
             behind_cfg = replace(cfg, traffic=behind)
-            scores |= chain.drives(with_baseline, out / folder, behind_cfg, shards=out / "shards")
+            drives = out / f"{folder}{where}"
+            scores |= chain.drives(with_baseline, drives, behind_cfg, shards=out / "shards")
     return scores
 
 
@@ -204,7 +207,8 @@ def run_experiment(
         train, test, flow = _prepare(plan, out, chain)
         runs = _train(plan, out, chain, out / "perception.safetensors", flow)
         results = chain.evaluate(list(runs.values()), out / "shards")
-        closed = _drive(plan, runs, out, chain) if plan.drive else None
+        towns = plan.drive.towns if plan.drive else ()
+        closed = [_drive(plan, runs, out, chain, town) for town in towns]
         dagger = _dagger(plan, out, (train, test), runs, chain) if plan.dagger else None
         flow_scores = flow_errors_of(flow) if flow is not None else None
         metrics = {name: results[str(path)] for name, path in runs.items()}

@@ -111,6 +111,13 @@ class Drive:
     attempts: int = number(1, DRIVE_ATTEMPTS)  # drives of each route direction
     # Also driven behind the pace car, as in the paper.
     traffic: tuple[str, ...] = ("SV", "MV", "MVF")
+    # Every run driven again in this town too, reported beside the first: a second held-out
+    # town, scored once at the end of a study (issue 33), so that no choice is tuned to one.
+    second_town: int | None = number(None, SEED)
+
+    @property
+    def towns(self) -> tuple[int, ...]:
+        return (self.town,) if self.second_town is None else (self.town, self.second_town)
 
 
 @dataclass(frozen=True)
@@ -175,6 +182,13 @@ def load_plan(path: Path) -> Plan:
     for name in plan.drive.traffic if plan.drive else ():
         if name not in plan.variants:
             raise DrivelogError(f"{path}: drive.traffic names {name}, which is not a variant")
+    if plan.drive is not None and plan.drive.second_town is not None:
+        trained = set(plan.data.synth.train_seeds if plan.data.synth else ())
+        if plan.drive.second_town in {plan.drive.town, *trained}:
+            raise DrivelogError(
+                f"{path}: drive.second_town {plan.drive.second_town} is the test town or a "
+                "training town; give another town's seed"
+            )
     if plan.dagger is not None:
         _check_dagger(plan, path)
     return plan
@@ -186,7 +200,7 @@ def _check_dagger(plan: Plan, path: Path) -> None:
         raise DrivelogError(f"{path}: [dagger] starts from SV and is scored by [drive]: add both")
     if not plan.dagger_towns:
         raise DrivelogError(f"{path}: [dagger] needs towns (the training drives' towns)")
-    tested = {plan.drive.town, *([plan.data.synth.test_seed] if plan.data.synth else [])}
+    tested = {*plan.drive.towns, *([plan.data.synth.test_seed] if plan.data.synth else [])}
     if tested & set(plan.dagger_towns):
         raise DrivelogError(
             f"{path}: dagger.towns holds town {min(tested & set(plan.dagger_towns))}, where the "

@@ -214,12 +214,17 @@ def _closed_loop_report(
     closed: dict[str, Any],
     trend: dict[str, Any],
     pooled: dict[str, list[dict[str, Any]]],
+    second: bool = False,
 ) -> list[str]:
     """Table 1's closed-loop columns, Fig. 5a and 5b closed loop, the paper's figures beside
-    ours as ratios to SV, and which of its findings these drives reproduce."""
+    ours as ratios to SV, and which of its findings these drives reproduce; `second`: of the
+    drives in the second held-out town, each heading saying so."""
+    town = drive.second_town if second else drive.town
+    where = f", town {town}" if second else ""
+    place = "the second held-out town" if second else "the test town"
     lines = [
         "",
-        f"## Table 1: closed loop in the test town (town {drive.town})",
+        f"## Table 1: closed loop in {place} (town {town})",
         "",
         f"Every run driven by `drivelog drive` (docs/drive.md): {drive.attempts} attempt(s) of "
         "each route direction, routes A and B; "
@@ -229,7 +234,7 @@ def _closed_loop_report(
         results_table(closed).rstrip("\n"),
     ]
     if trend and "m_per_intervention" in next(iter(trend.values())):
-        lines += ["", "## Data quantity (Fig. 5a, closed loop)", ""]
+        lines += ["", f"## Data quantity (Fig. 5a, closed loop){where}", ""]
         lines += ["| data | m per intervention (manoeuvres) | per seed |", "|---|---|---|"]
         for row in sorted(trend.values(), key=lambda r: -r["fraction"]):
             m = row["m_per_intervention"]
@@ -238,8 +243,8 @@ def _closed_loop_report(
                 f"| {100 * row['fraction']:.0f} % | {m['mean']:.0f} ± {m['std']:.0f} | {seeds} |"
             )
     if "SV" in closed:
-        lines += _beside_paper(closed)
-    lines += ["", "## The paper's findings, closed loop", ""]
+        lines += _beside_paper(closed, where)
+    lines += ["", f"## The paper's findings, closed loop{where}", ""]
     if any(len(scores) > 1 for scores in pooled.values()):
         lines += [
             "The success rates (turns, turns without disobeyed navigation, stops behind the "
@@ -274,13 +279,13 @@ def _figure(score: dict[str, Any], group: str, key: str) -> float | None:
     return float(value) if value is not None else float(score["distance_m"][key])
 
 
-def _beside_paper(closed: dict[str, Any]) -> list[str]:
+def _beside_paper(closed: dict[str, Any], where: str = "") -> list[str]:
     def ratio(value: float | None, sv: float | None) -> str:
         return "-" if value is None or not sv else f"{value / sv:.2f}"
 
     lines = [
         "",
-        "## Beside the paper: ratios to SV",
+        f"## Beside the paper: ratios to SV{where}",
         "",
         "Each cell is the variant's figure over SV's, ours / the paper's (its Table 1). "
         "A run with no intervention counts its distance as its m/int (a lower bound).",
@@ -364,7 +369,7 @@ def findings(
             + f"; here MV {_percent(obeyed['MV'])} against SV {_percent(obeyed['SV'])}."
         )
     if "SV" in closed and "MVF" in closed:
-        stops = {n: rate(n, _stop_outcomes) for n in ("SV", "MVF")}
+        stops = {n: rate(n, _outcomes_of("stop_car")) for n in ("SV", "MVF")}
         out.append(
             "MVF stops behind the pace car more often than SV (paper: 81 % against 65 %): "
             + interval_verdict(stops["MVF"], stops["SV"], "a policy met no stop behind the car")
@@ -424,8 +429,9 @@ def _turn_outcomes(score: dict[str, Any]) -> list[bool]:
     return _outcomes(score["success"]["left"]) + _outcomes(score["success"]["right"])
 
 
-def _stop_outcomes(score: dict[str, Any]) -> list[bool]:
-    return _outcomes(score["success"]["stop_car"])
+def _outcomes_of(kind: str) -> Callable[[dict[str, Any]], list[bool]]:
+    """The outcomes of one success rate of a score ("left", "right", "stop_car")."""
+    return lambda score: _outcomes(score["success"][kind])
 
 
 def _obeyed_outcomes(score: dict[str, Any]) -> list[bool]:
@@ -467,27 +473,63 @@ def flow_report(scores: dict[str, Any]) -> list[str]:
     ]
 
 
+def _table1_runs(plan: Plan, scores: dict[str, Any]) -> dict[str, Any]:
+    """Table 1's row of each variant (the run of [table1]'s first seed), and the constant's."""
+    rows = {v: scores[run_name(v, plan.table1_seeds[0])] for v in plan.variants}
+    return rows | {"constant": scores[BASELINE]}
+
+
+def _seeds_of(plan: Plan, scores: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Each variant's scores over [table1]'s seeds, which the success-rate findings pool."""
+    return {v: [scores[run_name(v, s)] for s in plan.table1_seeds] for v in plan.variants}
+
+
+def _towns_side_by_side(plan: Plan, towns: list[dict[str, Any]]) -> list[str]:
+    """The closed-loop figures that the findings read, per variant in each town: turns and
+    stops behind the car pooled over [table1]'s seeds, m/int on manoeuvres Table 1's run's."""
+    assert plan.drive is not None
+    first, second = (_seeds_of(plan, scores) for scores in towns)
+    lines = [
+        "",
+        f"## The two held-out towns side by side (town {plan.drive.town} / town "
+        f"{plan.drive.second_town})",
+        "",
+        "| model | turn left | turn right | stop: car | m/int: manoeuvres |",
+        "|---|---|---|---|---|",
+    ]
+    for name in plan.variants:
+        cells = []
+        for side in ("left", "right", "stop_car"):
+            rates = [_pooled(runs, _outcomes_of(side)) for runs in (first[name], second[name])]
+            cells.append(" / ".join("-" if r["value"] is None else _percent(r) for r in rates))
+        cells.append(
+            " / ".join(
+                m_per_intervention_text(runs[0]["m_per_intervention"]["manoeuvres"])
+                for runs in (first[name], second[name])
+            )
+        )
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write_report(
     plan: Plan,
     plan_path: Path,
     out: Path,
     metrics: dict[str, Any],
-    closed: dict[str, Any] | None,
+    towns: list[dict[str, Any]],
     dagger: dict[str, Any] | None,
     flow: dict[str, Any] | None,
 ) -> dict[str, Any]:
     """Table 1, Table 2, the trend, the DAgger rounds, the flow model's errors and open loop
     against closed loop into OUT (JSON, figures, report.md); return what run_experiment does.
-    `metrics` and `closed` hold every run's scores by name, and the constant predictor's."""
-    first = {v: run_name(v, plan.table1_seeds[0]) for v in plan.variants}
-    table1 = {v: metrics[name] for v, name in first.items()}
-    table1["constant"] = metrics[BASELINE]
-    closed_table = None
-    if closed is not None:
-        closed_table = {v: closed[name] for v, name in first.items()}
-        closed_table["constant"] = closed[BASELINE]
-        for v, score in closed_table.items():
-            table1[v] = {**table1[v], "closed_loop": score}
+    `metrics` holds every run's scores by name, and the constant predictor's; `towns`, driven,
+    the same of the closed loop in [drive]'s town and, where the plan has one, its second."""
+    table1 = _table1_runs(plan, metrics)
+    closed = towns[0] if towns else None
+    closed_table = _table1_runs(plan, closed) if closed is not None else None
+    for v, score in (closed_table or {}).items():
+        table1[v] = {**table1[v], "closed_loop": score}
     table2 = parameter_table(plan.training.channel_scale)
     runs = {name: m for name, m in metrics.items() if name != BASELINE}
     trend = trend_table(runs, closed, plan)
@@ -498,10 +540,25 @@ def write_report(
     atomic.write_json(out / "trend.json", trend)
     if trend:
         plot_trend(trend, out / "trend.png")
-    pooled = None
-    if closed is not None:
-        pooled = {v: [closed[run_name(v, s)] for s in plan.table1_seeds] for v in plan.variants}
+    pooled = _seeds_of(plan, closed) if closed is not None else None
     text = report(plan, plan_path, table1, table2, trend, closed_table, pooled)
+    if len(towns) > 1:
+        assert plan.drive is not None
+        second = towns[1]
+        second_trend = trend_table(runs, second, plan)
+        atomic.write_json(
+            out / "second_town.json",
+            {"town": plan.drive.second_town, "scores": second, "trend": second_trend},
+        )
+        lines = _towns_side_by_side(plan, towns)
+        lines += _closed_loop_report(
+            plan.drive,
+            _table1_runs(plan, second),
+            second_trend,
+            _seeds_of(plan, second),
+            second=True,
+        )
+        text += "\n".join(lines) + "\n"
     if dagger is not None:
         atomic.write_json(out / "dagger.json", dagger)
         dagger_plot(dagger, out / "dagger.png")
@@ -517,4 +574,6 @@ def write_report(
     result = {"table1": table1, "table2": table2, "trend": trend, "runs": runs}
     if flow is not None:
         result["flow"] = flow
+    if len(towns) > 1:
+        result["second_town"] = {"scores": towns[1], "trend": second_trend}
     return result | ({"dagger": dagger} if dagger is not None else {})

@@ -20,7 +20,7 @@ from pipelines.chain import Chain
 from pipelines.config import PLANS
 from pipelines.experiment import _drive, _synth_data, feature_cameras, run_experiment
 from pipelines.experiment_plan import VARIANTS, load_plan, planned_runs, run_name
-from pipelines.experiment_report import findings, interval_verdict
+from pipelines.experiment_report import _towns_side_by_side, findings, interval_verdict
 
 MICRO = """
 variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]
@@ -46,7 +46,7 @@ DRIVEN = (
         'variants = ["SV", "MV", "MVF", "SV75", "SV50", "SV25", "SVE2E", "SVE2EFT", "SVE2EPT"]',
         'variants = ["SV", "MV", "SV25", "SVE2E"]',
     ).replace("seeds = [0, 1]", "seeds = [0]")
-    + '[drive]\ntraffic = ["SV"]\n'
+    + '[drive]\ntraffic = ["SV"]\nsecond_town = 2000\n'
 )
 # Two DAgger rounds in one training town build on SV, driven and scored without the pace car.
 DAGGER = (
@@ -243,13 +243,72 @@ def test_table1_seeds_train_the_variants_outside_the_trend_and_drive_behind_the_
             return {}
 
     chain = Drives()
-    _drive(plan, {run_name(v, s): tmp_path / run_name(v, s) for v, s in runs}, tmp_path, chain)
+    folders = {run_name(v, s): tmp_path / run_name(v, s) for v, s in runs}
+    assert plan.drive is not None
+    _drive(plan, folders, tmp_path, chain, plan.drive.town)
     traffic = {"SV-seed0", "SV-seed2", "MVF-seed0", "MVF-seed2", "constant"}
     assert chain.folders["drives-traffic"] == traffic
     assert chain.folders["drives"] == {run_name(v, s) for v, s in runs} - traffic
+    _drive(plan, folders, tmp_path, chain, 2000)  # a second held-out town: folders of its own
+    assert chain.folders["drives-traffic-town2000"] == traffic
+    assert chain.folders["drives-town2000"] == chain.folders["drives"]
     (tmp_path / "bad.toml").write_text(plan_text + "[table1]\nseeds = [0, 3]\n")
     with pytest.raises(DrivelogError, match=r"table1.seeds holds 3, which is not one of \[trend\]"):
         load_plan(tmp_path / "bad.toml")
+
+
+def test_a_second_held_out_town_is_neither_the_test_town_nor_a_training_town(
+    tmp_path: Path,
+) -> None:
+    base = 'variants = ["SV"]\n[data.synth]\ntrain_seeds = [0, 2, 3]\n[drive]\ntraffic = []\n'
+    (tmp_path / "plan.toml").write_text(base + "second_town = 2000\n")
+    drive = load_plan(tmp_path / "plan.toml").drive
+    assert drive is not None and drive.towns == (1000, 2000)
+    for town in (1000, 2):
+        (tmp_path / "plan.toml").write_text(base + f"second_town = {town}\n")
+        with pytest.raises(DrivelogError, match=f"drive.second_town {town} is the test town"):
+            load_plan(tmp_path / "plan.toml")
+    (tmp_path / "plan.toml").write_text(base + "second_town = -1\n")
+    with pytest.raises(DrivelogError, match="drive.second_town must be from 0"):
+        load_plan(tmp_path / "plan.toml")
+    (tmp_path / "plan.toml").write_text(
+        base + "second_town = 7\n[dagger]\ntowns = [7]\n"
+    )
+    with pytest.raises(DrivelogError, match="holds town 7, where the plan tests"):
+        load_plan(tmp_path / "plan.toml")
+
+
+def test_the_towns_side_by_side_pool_the_seeds_in_each_town(tmp_path: Path) -> None:
+    """Each variant's turns and stops over [table1]'s seeds in each town, m/int its first
+    seed's run: 1 + 3 of 4 + 4 left turns in the test town, 2 + 2 in the second."""
+
+    def score(left: int, stops: int | None, m: float) -> dict:
+        def rate(k: int | None, n: int) -> dict:
+            return {"rate": None if k is None else k / n, "n": 0 if k is None else n}
+
+        success = {"left": rate(left, 4), "right": rate(4, 4), "stop_car": rate(stops, 4)}
+        figure = {"value": m, "low": m / 2, "high": m * 2}
+        return {"success": success, "m_per_intervention": {"manoeuvres": figure}}
+
+    (tmp_path / "plan.toml").write_text(
+        'variants = ["SV", "SV50"]\n[data.synth]\n[trend]\nseeds = [0, 1]\n'
+        "[table1]\nseeds = [0, 1]\n[drive]\ntraffic = []\nsecond_town = 2000\n"
+    )
+    plan = load_plan(tmp_path / "plan.toml")
+    towns = [
+        {"SV-seed0": score(1, None, 100), "SV-seed1": score(3, None, 300)},
+        {"SV-seed0": score(2, None, 50), "SV-seed1": score(2, None, 70)},
+    ]
+    for town in towns:
+        town |= {name.replace("SV", "SV50"): s for name, s in town.items()}
+    lines = _towns_side_by_side(plan, towns)
+    assert "(town 1000 / town 2000)" in lines[1]
+    (row,) = (line for line in lines if line.startswith("| SV |"))
+    left, right, stop, m = row.strip("| ").split(" | ")[1:]
+    assert left.startswith("50 % [22, 78] (n=8; by seed 25 %, 75 %) / 50 % [22, 78] (n=8;")
+    assert right.startswith("100 % [68, 100] (n=8")
+    assert stop == "- / -"  # never behind the pace car
+    assert m == "100 [50, 200] / 50 [25, 100]"
 
 
 def test_a_plan_caches_the_features_of_the_cameras_its_variants_read_and_no_more() -> None:
@@ -348,7 +407,8 @@ def _from_the_micro_plan(
 def driven(
     experiment: tuple[Path, dict], tmp_path_factory: pytest.TempPathFactory
 ) -> tuple[Path, dict]:
-    """Four runs of a micro plan, each driven closed loop (SV-seed0 behind the pace car too)."""
+    """Four runs of a micro plan, each driven closed loop in two towns (SV-seed0 behind the
+    pace car too)."""
     return _from_the_micro_plan(experiment, tmp_path_factory.mktemp("driven"), "driven", DRIVEN)
 
 
@@ -388,6 +448,21 @@ def test_every_variant_is_driven_and_its_scores_are_those_of_drivelog_drive(
     assert "SV ahead of SVE2E" in report and "More data drives farther" in report
     assert "MV takes turns better than SV" in report
     assert "MV fails fewer turns than SV through fewer disobeyed navigation" in report
+    # The second held-out town: every run driven there too, into folders of its own, and
+    # reported after the first, beside it.
+    second = {
+        **json.loads((out / "drives-town2000" / "results.json").read_text()),
+        **json.loads((out / "drives-traffic-town2000" / "results.json").read_text()),
+    }
+    assert set(second) == {*static, *followed} and second != {**static, **followed}
+    assert json.loads((out / "second_town.json").read_text())["scores"] == second
+    assert result["second_town"]["scores"] == second
+    for heading in (
+        "## The two held-out towns side by side (town 1000 / town 2000)",
+        "## Table 1: closed loop in the second held-out town (town 2000)",
+        "## The paper's findings, closed loop, town 2000",
+    ):
+        assert report.index(heading) > report.index("## The paper's findings, closed loop\n")
 
 
 @pytest.mark.slow  # the dagger fixture: two rounds of drives, ingests and training (55 s)

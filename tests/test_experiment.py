@@ -271,9 +271,7 @@ def test_a_second_held_out_town_is_neither_the_test_town_nor_a_training_town(
     (tmp_path / "plan.toml").write_text(base + "second_town = -1\n")
     with pytest.raises(DrivelogError, match=r"drive\.second_town must be from 0"):
         load_plan(tmp_path / "plan.toml")
-    (tmp_path / "plan.toml").write_text(
-        base + "second_town = 7\n[dagger]\ntowns = [7]\n"
-    )
+    (tmp_path / "plan.toml").write_text(base + "second_town = 7\n[dagger]\ntowns = [7]\n")
     with pytest.raises(DrivelogError, match="holds town 7, where the plan tests"):
         load_plan(tmp_path / "plan.toml")
 

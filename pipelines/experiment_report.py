@@ -512,6 +512,24 @@ def _towns_side_by_side(plan: Plan, towns: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _second_town(
+    plan: Plan, out: Path, runs: dict[str, Any], towns: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The second held-out town's scores and trend, written to OUT/second_town.json, and
+    (`lines`) its report: the two towns side by side, then its own closed-loop sections."""
+    assert plan.drive is not None
+    second = towns[1]
+    trend = trend_table(runs, second, plan)
+    atomic.write_json(
+        out / "second_town.json", {"town": plan.drive.second_town, "scores": second, "trend": trend}
+    )
+    lines = _towns_side_by_side(plan, towns)
+    lines += _closed_loop_report(
+        plan.drive, _table1_runs(plan, second), trend, _seeds_of(plan, second), second=True
+    )
+    return {"scores": second, "trend": trend, "lines": lines}
+
+
 def write_report(
     plan: Plan,
     plan_path: Path,
@@ -542,23 +560,9 @@ def write_report(
         plot_trend(trend, out / "trend.png")
     pooled = _seeds_of(plan, closed) if closed is not None else None
     text = report(plan, plan_path, table1, table2, trend, closed_table, pooled)
-    if len(towns) > 1:
-        assert plan.drive is not None
-        second = towns[1]
-        second_trend = trend_table(runs, second, plan)
-        atomic.write_json(
-            out / "second_town.json",
-            {"town": plan.drive.second_town, "scores": second, "trend": second_trend},
-        )
-        lines = _towns_side_by_side(plan, towns)
-        lines += _closed_loop_report(
-            plan.drive,
-            _table1_runs(plan, second),
-            second_trend,
-            _seeds_of(plan, second),
-            second=True,
-        )
-        text += "\n".join(lines) + "\n"
+    second = _second_town(plan, out, runs, towns) if len(towns) > 1 else None
+    if second is not None:
+        text += "\n".join(second.pop("lines")) + "\n"
     if dagger is not None:
         atomic.write_json(out / "dagger.json", dagger)
         dagger_plot(dagger, out / "dagger.png")
@@ -574,6 +578,6 @@ def write_report(
     result = {"table1": table1, "table2": table2, "trend": trend, "runs": runs}
     if flow is not None:
         result["flow"] = flow
-    if len(towns) > 1:
-        result["second_town"] = {"scores": towns[1], "trend": second_trend}
+    if second is not None:
+        result["second_town"] = second
     return result | ({"dagger": dagger} if dagger is not None else {})

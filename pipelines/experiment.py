@@ -5,7 +5,8 @@ the training budget and the seeds of the data-quantity trend. The pipeline expor
 once (with the previous front frames, for MVF), pretrains perception once, trains every variant
 of the paper's Section V (SV, MV, MVF, SV75, SV50, SV25, SVE2E, SVE2EFT, SVE2EPT), evaluates
 each on the test split with `drivelog evaluate`'s own code, drives each closed loop in the test
-town with `drivelog drive`'s own code (with a `[drive]` table), and writes the report
+town with `drivelog drive`'s own code (with a `[drive]` table; and in a second held-out town
+with its `second_town`), and writes the report
 (pipelines/experiment_report.py). With a `[dagger]` table it then runs rounds of learning from
 interventions from SV (pipelines/dagger.py). Every step is one of pipelines/chain.py's: a
 finished one is never done again, so an interrupted plan continues with what it has not

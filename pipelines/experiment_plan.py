@@ -173,6 +173,9 @@ def load_plan(path: Path) -> Plan:
         )
     if not plan.trend.seeds:
         raise DrivelogError(f"{path}: [trend] seeds is empty")
+    for table, seeds in (("trend", plan.trend.seeds), ("table1", plan.table1.seeds)):
+        if len(set(seeds)) != len(seeds):  # a run trained once would count twice
+            raise DrivelogError(f"{path}: {table}.seeds names a seed twice")
     outside = sorted(set(plan.table1.seeds) - set(plan.trend.seeds))
     if outside:
         raise DrivelogError(

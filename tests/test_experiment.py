@@ -252,6 +252,12 @@ def test_table1_seeds_train_the_variants_outside_the_trend_and_drive_behind_the_
     _drive(plan, folders, tmp_path, chain, 2000)  # a second held-out town: folders of its own
     assert chain.folders["drives-traffic-town2000"] == traffic
     assert chain.folders["drives-town2000"] == chain.folders["drives"]
+    (tmp_path / "twice.toml").write_text(plan_text + "[table1]\nseeds = [0, 2, 0]\n")
+    with pytest.raises(DrivelogError, match=r"table1\.seeds names a seed twice"):
+        load_plan(tmp_path / "twice.toml")
+    (tmp_path / "twice.toml").write_text(plan_text.replace("[0, 1, 2]", "[1, 1]"))
+    with pytest.raises(DrivelogError, match=r"trend\.seeds names a seed twice"):
+        load_plan(tmp_path / "twice.toml")
     (tmp_path / "bad.toml").write_text(plan_text + "[table1]\nseeds = [0, 3]\n")
     with pytest.raises(DrivelogError, match=r"table1.seeds holds 3, which is not one of \[trend\]"):
         load_plan(tmp_path / "bad.toml")

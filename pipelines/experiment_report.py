@@ -14,7 +14,7 @@ import numpy as np
 from drivelog import atomic
 from drivelog.config import MODELS
 from drivelog.drive.results import m_per_intervention_text, results_table
-from drivelog.drive.scores import success_rate
+from drivelog.drive.scores import m_per_intervention_figure, success_rate
 from drivelog.model import GROUPS, SIGNALS, DrivingPolicy, ModelConfig
 from pipelines.config import BASELINE
 from pipelines.dagger import plot as dagger_plot
@@ -50,7 +50,7 @@ def trend_table(
         runs = [run_name(variant, s) for s in plan.trend.seeds]
         series = {signal: [metrics[r][signal]["balanced_mae"] for r in runs] for signal in SIGNALS}
         if closed is not None:
-            figures = [_figure(closed[r], "m_per_intervention", "manoeuvres") for r in runs]
+            figures = [m_per_intervention_figure(closed[r]) for r in runs]
             series["m_per_intervention"] = [f or 0.0 for f in figures]  # None: drove nowhere
         row: dict[str, Any] = {"fraction": fraction}
         for name, values in series.items():
@@ -267,16 +267,12 @@ _RATIOS = (
 
 
 def _figure(score: dict[str, Any], group: str, key: str) -> float | None:
-    """One closed-loop figure of drivelog's scores as the paper prints it (m/int, or a rate).
-    With no intervention, m/int is the distance itself (the rate had the next metre brought
-    one: a lower bound, so that seeds can be averaged and ratios taken)."""
+    """One closed-loop figure of drivelog's scores as the paper prints it (m/int, with no
+    intervention the distance itself, or a rate)."""
     if group == "success":
         rate: float | None = score["success"][key]["rate"]
         return rate
-    if score["distance_m"][key] <= 0:
-        return None
-    value = score["m_per_intervention"][key]["value"]
-    return float(value) if value is not None else float(score["distance_m"][key])
+    return m_per_intervention_figure(score, key)
 
 
 def _beside_paper(closed: dict[str, Any], where: str = "") -> list[str]:

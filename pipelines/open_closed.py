@@ -22,20 +22,13 @@ from scipy.stats import spearmanr
 
 from drivelog import atomic
 from drivelog.dataset import BALANCE_RECORD
+from drivelog.drive.scores import m_per_intervention_figure
 from drivelog.records import read_json
 from pipelines.config import BASELINE
 from pipelines.figures import save_png
 
 #: Fewer runs than this say nothing about a rank correlation.
 MIN_RUNS = 3
-
-
-def _m_per_intervention(score: dict[str, Any]) -> float | None:
-    distance = score["distance_m"]["manoeuvres"]
-    if distance <= 0:
-        return None
-    value = score["m_per_intervention"]["manoeuvres"]["value"]
-    return float(value) if value is not None else float(distance)
 
 
 def _turn_success(score: dict[str, Any]) -> float | None:
@@ -54,7 +47,7 @@ def open_closed(open_loop: dict[str, Any], closed: dict[str, Any]) -> dict[str, 
     for name in (n for n in open_loop if n in closed):
         runs[name] = {
             "balanced_mae": open_loop[name]["combined"]["balanced_mae"],
-            "m_per_intervention": _m_per_intervention(closed[name]),
+            "m_per_intervention": m_per_intervention_figure(closed[name]),
             "turn_success": _turn_success(closed[name]),
         }
     return _correlated(runs)

@@ -15,7 +15,12 @@ import pytest
 from drivelog.config import RouteConfig
 from drivelog.drive.referee import AttemptResult, Intervention, drive_attempt, turn_spans
 from drivelog.drive.results import attempt_from_json, attempt_to_json, results_table
-from drivelog.drive.scores import per_intervention, scores, success_rate
+from drivelog.drive.scores import (
+    m_per_intervention_figure,
+    per_intervention,
+    scores,
+    success_rate,
+)
 from drivelog.routes import LEFT, RIGHT, STRAIGHT
 from drivelog.sim.car import CAN_HZ, WHEELBASE_M, Car, CarLimits, Plan
 from drivelog.sim.driver import Expert, nearest_index
@@ -421,6 +426,19 @@ def test_metres_per_intervention_and_its_interval_by_hand() -> None:
     assert none["value"] is None and none["high"] is None
     assert none["low"] == pytest.approx(1000 / 3.68888, rel=1e-4)  # the rule of three
     assert per_intervention(0.0, 0)["low"] is None
+
+
+def test_m_per_intervention_as_one_number_is_the_distance_where_none_came() -> None:
+    def score(distance: float, count: int) -> dict:
+        figure = per_intervention(distance, count)
+        return {
+            "distance_m": {"manoeuvres": distance},
+            "m_per_intervention": {"manoeuvres": figure},
+        }
+
+    assert m_per_intervention_figure(score(1000.0, 10)) == 100.0
+    assert m_per_intervention_figure(score(1000.0, 0)) == 1000.0  # a lower bound
+    assert m_per_intervention_figure(score(0.0, 0)) is None  # drove nowhere
 
 
 def test_the_interval_covers_the_true_rate_95_times_in_100() -> None:

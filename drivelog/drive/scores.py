@@ -48,6 +48,18 @@ def per_intervention(distance_m: float, count: int) -> dict[str, float | None]:
     return {"value": distance_m / count, "low": low, "high": high}
 
 
+def m_per_intervention_figure(score: dict[str, Any], key: str = "manoeuvres") -> float | None:
+    """A policy's metres per intervention as one number (`scores`' output; `key` a distance
+    kind): with no intervention the distance itself (the next metre might have brought one: a
+    lower bound, so that seeds can be averaged, ratios taken and runs ranked); None where it
+    drove nowhere."""
+    distance = score["distance_m"][key]
+    if distance <= 0:
+        return None
+    value = score["m_per_intervention"][key]["value"]
+    return float(value) if value is not None else float(distance)
+
+
 def success_rate(outcomes: list[bool]) -> dict[str, float | int | None]:
     """The share of successes, its N and its Wilson 95 % interval."""
     n = len(outcomes)

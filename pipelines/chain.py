@@ -195,17 +195,19 @@ class Chain:
         echo: Callable[[str], None] = _quiet,
     ) -> dict[str, Any]:
         """The encoder pretrained on the training datasets' images; the weights' record.
-        `echo` takes its progress lines."""
+        An interrupted pretraining goes on from its checkpoint (drivelog pretrain --resume's
+        rule: one of another configuration is refused). `echo` takes its progress lines."""
         if self._current(out, is_perception_weights(out), lambda: _made_from(out, cfg, train)):
             return {k: json.loads(v) for k, v in read_metadata(out).items()}
-        return run_pretrain(train, out, cfg, echo=echo)
+        return run_pretrain(train, out, cfg, echo=echo, resume=not self.fresh)
 
     def flow(self, train: list[Path], out: Path, cfg: PretrainConfig, heldout: list[Path]) -> Path:
-        """MVF's flow model, pretrained on the training data, scored on `heldout`'s true flow."""
+        """MVF's flow model, pretrained on the training data, scored on `heldout`'s true flow;
+        an interrupted pretraining goes on from its checkpoint, as perception's does."""
         if not self._current(
             out, is_current_flow_weights(out), lambda: _made_from(out, cfg, train)
         ):
-            run_pretrain_flow(train, out, cfg, heldout=heldout, echo=_quiet)
+            run_pretrain_flow(train, out, cfg, heldout=heldout, echo=_quiet, resume=not self.fresh)
         return out
 
     def features(

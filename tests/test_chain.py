@@ -14,8 +14,11 @@ from drivelog.config import ExportConfig, SynthConfig, TrainConfig
 from drivelog.errors import DrivelogError
 from drivelog.model import ModelConfig
 from drivelog.runs import final_model
+from drivelog.trainer import pretrain_checkpoint
 from pipelines.chain import Chain, RunSpec
 from pipelines.config import PretrainConfig
+from pipelines.pretrain import run_pretrain
+from pipelines.pretrain_flow import run_pretrain_flow
 
 DRIVE = SynthConfig(minutes=0.3, seed=0, camera_size=(64, 36), labels=True)
 EXPORT = ExportConfig(val_fraction=0.0, shard_mb=1)
@@ -69,6 +72,36 @@ def test_a_current_step_is_not_done_again_and_one_made_otherwise_is_refused(
     with pytest.raises(DrivelogError, match="another configuration"):
         chain.run(made["shards"], made["run"], replace(TRAIN, steps=12), perception=weights)
     assert _stamps(*_outputs(made)) == before
+
+
+@pytest.mark.parametrize("kind", ["perception", "flow"])
+def test_an_interrupted_pretraining_goes_on_from_its_checkpoint(
+    made: dict[str, Path], tmp_path: Path, kind: str
+) -> None:
+    """A plan stopped during a pretraining continues it (the same bytes as a run straight
+    through), as its runs continue theirs."""
+    dataset, cfg = [made["shards"].parent / "ds"], replace(PRETRAIN, steps=4, batch_size=2)
+    pretrain = run_pretrain_flow if kind == "flow" else run_pretrain
+    straight, stopped = tmp_path / "straight.safetensors", tmp_path / "stopped.safetensors"
+    options = {"heldout": dataset} if kind == "flow" else {}
+    pretrain(dataset, straight, cfg, echo=lambda _: None, **options)  # type: ignore[operator]
+    pretrain(dataset, stopped, cfg, echo=lambda _: None, stop_after=2)  # type: ignore[operator]
+    assert pretrain_checkpoint(stopped).is_file()
+    if kind == "flow":
+        Chain().flow(dataset, stopped, cfg, dataset)
+    else:
+        Chain().perception(dataset, stopped, cfg)
+    assert stopped.read_bytes() == straight.read_bytes()
+    assert not pretrain_checkpoint(stopped).exists()
+    # The checkpoint is read, not written over: one of another configuration is refused.
+    other = tmp_path / "other.safetensors"
+    pretrain(dataset, other, replace(cfg, seed=1), echo=lambda _: None, stop_after=1, **options)  # type: ignore[operator]
+    with pytest.raises(DrivelogError, match="another configuration or other data"):
+        if kind == "flow":
+            Chain().flow(dataset, other, cfg, dataset)
+        else:
+            Chain().perception(dataset, other, cfg)
+    assert pretrain_checkpoint(other).is_file()
 
 
 def test_runs_trained_at_once_go_on_past_one_that_fails_and_name_it(

@@ -139,6 +139,20 @@ class Chain:
             return made
         return run_synth(out, "mcap", cfg, force=True, progress=progress)
 
+    def synth_logs(
+        self, planned: list[tuple[Path, SynthConfig]], dataset: Path
+    ) -> list[SynthOutputs]:
+        """The synthetic drives that `dataset` is ingested from (`logs` each). Where the dataset
+        is there and a drive there was made with other settings, refused before any drive is
+        made again: the dataset step would refuse what they are made into, minutes later."""
+        if not self.fresh and (dataset / DATASET_RECORD).is_file():
+            for log, cfg in planned:
+                if log.exists() and made_by_synth(log, cfg) is None:
+                    raise DrivelogError(
+                        f"{log}: made with other settings, and {dataset} from it; {self.advice}"
+                    )
+        return [self.logs(log, cfg) for log, cfg in planned]
+
     def dataset(
         self,
         logs: list[Path],

@@ -63,13 +63,14 @@ def _synth_data(plan: Plan, out: Path, chain: Chain) -> tuple[Path, Path]:
     ):
         dataset = out / "data" / name
         made = not (dataset / DATASET_RECORD).is_file()
-        drives = [
-            chain.logs(
+        planned = [
+            (
                 out / "data" / f"{name}-{seed}.mcap",
                 replace(base, minutes=minutes, seed=seed, turn_share=share),
             )
             for seed in seeds
         ]
+        drives = chain.synth_logs(planned, dataset)
         chain.dataset([d.log for d in drives], drives[0].profile, dataset, routes, plan.balance)
         if made:
             chain.echo(f"data: {dataset}")

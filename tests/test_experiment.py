@@ -151,6 +151,23 @@ def test_a_plans_routes_and_balance_reach_its_drives_and_stale_shards_are_refuse
     assert set(balance["commands"]) >= {"straight"}
 
 
+def test_drives_made_otherwise_than_the_plan_says_are_refused_before_any_is_made_again(
+    experiment: tuple[Path, dict], tmp_path: Path
+) -> None:
+    """The plan's drives changed under a dataset made from them: refused at once, not after
+    minutes of making drives that the dataset step would then refuse."""
+    out = tmp_path / "out"
+    shutil.copytree(experiment[0] / "data", out / "data")
+    shutil.copy(experiment[0] / "experiment.json", out)
+    logs = sorted((out / "data").glob("*.mcap"))
+    before = [log.stat().st_mtime_ns for log in logs]
+    plan = tmp_path / "longer.toml"
+    plan.write_text(MICRO.replace("minutes = 0.3\n", "minutes = 0.4\n", 1))
+    with pytest.raises(DrivelogError, match=r"train-0\.mcap: made with other settings, and"):
+        run_experiment(plan, out, lambda _: None)
+    assert [log.stat().st_mtime_ns for log in logs] == before
+
+
 def test_every_shipped_plan_loads_and_the_turn_studys_rows_differ_as_their_names_say() -> None:
     plans = {p.relative_to(PLANS).as_posix(): load_plan(p) for p in PLANS.rglob("*.toml")}
     assert {"small.toml", "paper.toml", "dagger.toml", "turns/onset20.toml"} <= set(plans)

@@ -53,7 +53,7 @@ from pipelines.ingest import run_ingest
 from pipelines.pretrain import run_pretrain
 from pipelines.pretrain_flow import run_pretrain_flow
 from pipelines.routes import run_routes
-from pipelines.synth import SynthOutputs, made_by_synth, run_synth
+from pipelines.synth import SynthOutputs, made_by_synth, made_with, run_synth
 from pipelines.train import run_train
 from pipelines.view import run_view
 
@@ -147,7 +147,7 @@ class Chain:
         made again: the dataset step would refuse what they are made into, minutes later."""
         if not self.fresh and (dataset / DATASET_RECORD).is_file():
             for log, cfg in planned:
-                if log.exists() and made_by_synth(log, cfg) is None:
+                if log.exists() and not made_with(log, cfg):
                     raise DrivelogError(
                         f"{log}: made with other settings, and {dataset} from it; {self.advice}"
                     )

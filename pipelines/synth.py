@@ -152,12 +152,15 @@ def made_by_synth(out: Path, cfg: SynthConfig) -> SynthOutputs | None:
     profile, truth, dbc = side_paths(out)
     if not (is_synth(out) and out.exists() and profile.is_file() and dbc.is_file()):
         return None
-    record = read_json(truth)
-    if record.get("drivelog_version") != __version__:
-        return None
-    if record.get("config") != as_recorded(asdict(cfg)):
+    if read_json(truth).get("drivelog_version") != __version__ or not made_with(out, cfg):
         return None
     return SynthOutputs(out, profile, truth, dbc, None)
 
 
-__all__ = ["SynthOutputs", "format_for", "made_by_synth", "run_synth", "side_paths"]
+def made_with(out: Path, cfg: SynthConfig) -> bool:
+    """Whether the synthetic drive OUT's record (its ground truth) holds these settings."""
+    record = read_json(side_paths(out)[1])
+    return isinstance(record, dict) and record.get("config") == as_recorded(asdict(cfg))
+
+
+__all__ = ["SynthOutputs", "format_for", "made_by_synth", "made_with", "run_synth", "side_paths"]
